@@ -1,0 +1,34 @@
+"""The Blender layer: operators, the sidebar panel and the scene settings.
+
+Each stage has one module here (pipeline order below). A stage module provides
+``LABEL`` (its box heading), ``Settings`` (a PropertyGroup or None), ``classes``
+(registered in order) and ``draw(layout, context)`` for its box in the panel.
+Bulk data goes in and out of Blender through ``foreach_get``/``foreach_set``;
+the work itself is done by ``uw_addon`` (the core).
+"""
+
+from . import common, enhance, import_model, pipeline, reconstruct, recolour, trim
+
+STAGE_MODULES = (enhance, reconstruct, import_model, trim, recolour, pipeline)
+
+
+def register():
+    import bpy
+
+    from . import panel, properties
+    for module in (common,) + STAGE_MODULES:
+        for cls in module.classes:
+            bpy.utils.register_class(cls)
+    properties.register(STAGE_MODULES)
+    panel.register(STAGE_MODULES)
+
+
+def unregister():
+    import bpy
+
+    from . import panel, properties
+    panel.unregister()
+    properties.unregister()
+    for module in reversed((common,) + STAGE_MODULES):
+        for cls in reversed(module.classes):
+            bpy.utils.unregister_class(cls)

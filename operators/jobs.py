@@ -1,0 +1,173 @@
+"""Running long work from Blender's UI without freezing it.
+
+:class:`JobOperator` is a mixin for modal operators: ``start_job`` runs ``work``
+(a function taking a :class:`Progress`) in a worker thread, shows progress in the
+status bar, cancels on Esc, and calls ``finish(context, result)`` on the main
+thread, the only place that touches Blender data. In background mode (``-b``)
+there is no event loop, so the same work runs synchronously.
+
+Native code that can crash (pycolmap on bad input) goes through
+:func:`child_process_work`: the stage runs as ``python -m uw_addon <stage>`` in a
+child process with Blender's own Python, so a crash there is an error message,
+not a lost Blender session.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import bpy
+
+from ..uw_addon.progress import Cancelled, Progress, StderrReporter, parse_progress_line
+
+EXTENSION_ROOT = Path(__file__).resolve().parent.parent
+
+
+class ChildProcessError_(RuntimeError):
+    pass
+
+
+def child_process_work(stage_argv):
+    """A ``work`` function that runs ``python -m uw_addon <stage_argv> --json`` in a child."""
+
+    def work(progress: Progress):
+        env = dict(os.environ)
+        # The child sees what we see: the extension root (for ``uw_addon``) and the
+        # bundled wheels' site-packages that Blender put on our path.
+        paths = [str(EXTENSION_ROOT)] + [p for p in sys.path if p]
+        env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+        env["PYTHONNOUSERSITE"] = "1"
+        argv = [sys.executable, "-m", "uw_addon", *stage_argv, "--json", "--progress-lines"]
+        child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 env=env, cwd=str(EXTENSION_ROOT))
+        stderr_tail = []
+        stdout_lines = []
+
+        def read_stdout():
+            for line in child.stdout:
+                stdout_lines.append(line)
+
+        reader = threading.Thread(target=read_stdout, daemon=True)
+        reader.start()
+        try:
+            for line in child.stderr:
+                parsed = parse_progress_line(line)
+                if parsed is not None:
+                    progress.update(*parsed)
+                else:
+                    stderr_tail = (stderr_tail + [line.rstrip()])[-20:]
+        except Cancelled:
+            child.terminate()
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+            raise
+        child.wait()
+        reader.join(timeout=5)
+        result = None
+        for line in reversed(stdout_lines):
+            line = line.strip()
+            if line.startswith("{"):
+                try:
+                    result = json.loads(line)
+                except json.JSONDecodeError:
+                    pass
+                break
+        if child.returncode < 0 or result is None:
+            detail = "\n".join(stderr_tail[-5:]) or "no message"
+            raise ChildProcessError_(
+                f"'{stage_argv[0]}' stopped (exit status {child.returncode}): {detail}")
+        if "error" in result:
+            raise ChildProcessError_(result["error"])
+        return result
+
+    return work
+
+
+class JobOperator:
+    """Mixin for a modal operator that runs one job. Subclasses implement
+    ``finish(context, result)`` and call ``self.start_job(context, work, title)``."""
+
+    _timer = None
+    _thread = None
+    _progress = None
+    _outcome = None
+
+    def start_job(self, context, work, title: str):
+        self._title = title
+        if bpy.app.background or context.window is None:
+            progress = Progress(StderrReporter())
+            try:
+                result = work(progress)
+            except Cancelled:
+                self.report({"WARNING"}, f"{title}: cancelled")
+                return {"CANCELLED"}
+            except Exception as error:  # reported, not raised: Blender keeps running
+                self.report({"ERROR"}, f"{title}: {error}")
+                return {"CANCELLED"}
+            return self.finish(context, result)
+
+        self._progress = Progress()
+        self._outcome = None
+
+        def run():
+            try:
+                self._outcome = ("ok", work(self._progress))
+            except Cancelled:
+                self._outcome = ("cancelled", None)
+            except Exception as error:
+                self._outcome = ("error", error)
+
+        self._thread = threading.Thread(target=run, name=f"uw: {title}", daemon=True)
+        self._thread.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 100)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC" and event.value == "PRESS":
+            self._progress.cancel()
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        percent = int(self._progress.fraction * 100)
+        context.window_manager.progress_update(percent)
+        context.workspace.status_text_set(
+            f"{self._title}: {percent}%  {self._progress.message}   (Esc to cancel)")
+        if self._thread.is_alive():
+            return {"RUNNING_MODAL"}
+        self._end(context)
+        status, value = self._outcome
+        if status == "cancelled":
+            self.report({"WARNING"}, f"{self._title}: cancelled")
+            return {"CANCELLED"}
+        if status == "error":
+            self.report({"ERROR"}, f"{self._title}: {value}")
+            return {"CANCELLED"}
+        return self.finish(context, value)
+
+    def cancel(self, context):
+        if self._progress is not None:
+            self._progress.cancel()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+        self._end(context)
+
+    def _end(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+
+    def finish(self, context, result):  # pragma: no cover - overridden
+        return {"FINISHED"}

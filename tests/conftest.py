@@ -1,0 +1,70 @@
+"""Shared fixtures. Tests run against the real bpy module and the real pycolmap."""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DATASETS = ROOT.parent / "shared" / "datasets"
+EXTENSION_PACKAGE = "uw_photogrammetry"
+
+# cv2 before anything can load pycolmap (NOTES.md: import-order crash).
+import cv2  # noqa: E402,F401
+
+
+def run_cli(*args, timeout=600, env=None, cwd=None):
+    """Run ``python -m uw_addon ARGS`` in a child process; return CompletedProcess."""
+    full_env = dict(os.environ)
+    full_env["PYTHONPATH"] = os.pathsep.join([str(ROOT), full_env.get("PYTHONPATH", "")])
+    if env:
+        full_env.update(env)
+    return subprocess.run([sys.executable, "-m", "uw_addon", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, env=full_env,
+                          cwd=cwd or ROOT)
+
+
+def last_json(stdout: str) -> dict:
+    import json
+    lines = [line for line in stdout.strip().splitlines() if line.startswith("{")]
+    assert lines, f"no JSON line in stdout: {stdout!r}"
+    return json.loads(lines[-1])
+
+
+def load_extension():
+    """Import the repository root as Blender would import the extension, and register it."""
+    if EXTENSION_PACKAGE in sys.modules:
+        return sys.modules[EXTENSION_PACKAGE]
+    spec = importlib.util.spec_from_file_location(
+        EXTENSION_PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[EXTENSION_PACKAGE] = module
+    spec.loader.exec_module(module)
+    module.register()
+    return module
+
+
+@pytest.fixture(scope="session")
+def extension():
+    """The extension, registered in this process's bpy."""
+    import bpy  # noqa: F401
+    return load_extension()
+
+
+@pytest.fixture
+def empty_blend(extension):
+    """A fresh, empty scene with the extension registered; returns ``bpy``."""
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return bpy
+
+
+@pytest.fixture(scope="session")
+def datasets():
+    """``../shared/datasets`` (for benchmarks and optional real-data tests)."""
+    if not DATASETS.is_dir():
+        pytest.skip("../shared/datasets is not present")
+    return DATASETS

@@ -1,0 +1,164 @@
+"""Issue 2: layout, the bpy-free core, the CLI, the progress/cancel protocol."""
+
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, last_json, run_cli
+
+
+def run_python(code: str):
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=300)
+
+
+def test_core_import_leaves_bpy_out():
+    result = run_python("""
+        import sys, pkgutil, importlib
+        import uw_addon
+        for info in pkgutil.walk_packages(uw_addon.__path__, "uw_addon."):
+            importlib.import_module(info.name)
+        print("bpy" in sys.modules)
+    """)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
+
+
+def test_png_write_works_after_importing_every_module(tmp_path):
+    # NOTES.md: pycolmap loaded before cv2 makes cv2.imwrite(.png) abort (double free).
+    out = tmp_path / "after_import.png"
+    result = run_python(f"""
+        import pkgutil, importlib
+        import uw_addon
+        from uw_addon import deps
+        deps.pycolmap()
+        for info in pkgutil.walk_packages(uw_addon.__path__, "uw_addon."):
+            importlib.import_module(info.name)
+        import numpy as np, cv2
+        img = (np.arange(64 * 64 * 3) % 251).astype(np.uint8).reshape(64, 64, 3)
+        assert cv2.imwrite({str(out)!r}, img)
+        back = cv2.imread({str(out)!r})
+        assert (back == img).all()
+        print("ok")
+    """)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "ok"
+
+
+def test_help_lists_all_six_stages():
+    result = run_cli("--help")
+    assert result.returncode == 0, result.stderr
+    for stage in ("enhance", "reconstruct", "import", "trim", "recolour", "pipeline"):
+        assert f"    {stage} " in result.stdout or f"    {stage}\n" in result.stdout, stage
+
+
+def test_stage_not_built_fails_with_a_sentence():
+    from uw_addon import cli
+    not_built = [name for name, module in cli.STAGES + cli.TOOLS
+                 if getattr(cli._command_module(module), "NOT_BUILT", None)]
+    if not not_built:
+        pytest.skip("every stage is built")
+    result = run_cli(not_built[0], "--json")
+    assert result.returncode == cli.EXIT_NOT_BUILT
+    assert f"the '{not_built[0]}' stage is not built yet" in result.stderr
+    assert "not built yet" in last_json(result.stdout)["error"]
+
+
+def test_unknown_stage_is_a_usage_error():
+    result = run_cli("sharpen")
+    assert result.returncode == 2
+    assert "invalid choice" in result.stderr
+
+
+def test_progress_advances_and_maps_sub_ranges():
+    from uw_addon.progress import Progress
+    seen = []
+    progress = Progress(lambda fraction, message: seen.append((round(fraction, 6), message)))
+    first, second = progress.sub(0.0, 0.5), progress.sub(0.5, 1.0)
+    for i in range(1, 5):
+        first.update(i / 4, "first half")
+    for i in range(1, 5):
+        second.update(i / 4, "second half")
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions)
+    assert fractions[0] == pytest.approx(0.125) and fractions[-1] == pytest.approx(1.0)
+    assert seen[3] == (0.5, "first half")
+
+
+def test_cancel_stops_copy_and_leaves_no_partial_file(tmp_path):
+    from uw_addon.fileio import copy_file
+    from uw_addon.progress import Cancelled, Progress
+    source = tmp_path / "big.bin"
+    source.write_bytes(os.urandom(8 << 20))
+    destination = tmp_path / "out" / "big.bin"
+    updates = []
+
+    def on_update(fraction, message):
+        updates.append(fraction)
+        if len(updates) == 3:
+            progress.cancel()
+
+    progress = Progress(on_update)
+    with pytest.raises(Cancelled):
+        copy_file(source, destination, progress, chunk_bytes=1 << 20)
+    assert len(updates) == 3  # stopped at the next update after the cancel
+    assert updates == sorted(updates) and updates[-1] < 1.0
+    assert list((tmp_path / "out").iterdir()) == []
+
+    # Without a cancel the copy is complete and identical.
+    copy_file(source, destination, Progress(), chunk_bytes=1 << 20)
+    assert destination.read_bytes() == source.read_bytes()
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["big.bin"]
+
+
+def test_cancel_from_another_thread_stops_promptly(tmp_path):
+    from uw_addon.fileio import copy_file
+    from uw_addon.progress import Cancelled, Progress
+    source = tmp_path / "big.bin"
+    source.write_bytes(b"\0" * (64 << 20))
+    progress = Progress()
+    outcome = []
+
+    def work():
+        try:
+            copy_file(source, tmp_path / "copy.bin", progress, chunk_bytes=64 << 10)
+            outcome.append("done")
+        except Cancelled:
+            outcome.append("cancelled")
+
+    thread = threading.Thread(target=work)
+    thread.start()
+    progress.cancel()
+    thread.join(timeout=10)
+    assert outcome == ["cancelled"]
+    assert not (tmp_path / "copy.bin").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["big.bin"]
+
+
+def test_machine_progress_lines_round_trip():
+    import io
+    from uw_addon.progress import Progress, StderrReporter, parse_progress_line
+    stream = io.StringIO()
+    progress = Progress(StderrReporter(machine=True, interval=0, stream=stream))
+    progress.update(0.25, "matching features")
+    progress.update(1.0, "done")
+    parsed = [parse_progress_line(line) for line in stream.getvalue().splitlines()]
+    assert parsed == [(0.25, "matching features"), (1.0, "done")]
+    assert parse_progress_line("an ordinary log line") is None
+
+
+def test_atomic_path_keeps_destination_on_error(tmp_path):
+    from uw_addon.fileio import atomic_path
+    destination = tmp_path / "photo.jpg"
+    destination.write_bytes(b"original")
+    with pytest.raises(RuntimeError):
+        with atomic_path(destination) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("encoder died")
+    assert destination.read_bytes() == b"original"
+    assert [p.name for p in tmp_path.iterdir()] == ["photo.jpg"]

@@ -1,0 +1,55 @@
+"""Opening and saving .blend files for the CLI stages that need Blender data.
+
+Works in both headless forms: ``python -m uw_addon`` with the ``bpy`` module, and
+inside a Blender binary (``blender -b scene.blend --python .../__main__.py --``),
+where the scene is already loaded and ``--blend`` may be left out.
+``bpy`` is imported inside the functions: the core stays importable without it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .fileio import atomic_path
+
+
+class BlendFileError(Exception):
+    pass
+
+
+def open_blend(path=None):
+    """Load ``path`` (or keep the loaded file when None); return ``bpy``."""
+    import bpy
+    if path is None:
+        if not bpy.data.filepath and not bpy.app.background:
+            raise BlendFileError("no .blend given (--blend FILE) and none is open")
+        return bpy
+    path = Path(path)
+    if not path.is_file():
+        raise BlendFileError(f"{path}: no such .blend file")
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path.resolve()))
+    except RuntimeError as error:
+        raise BlendFileError(f"{path}: Blender could not open it ({error})") from error
+    return bpy
+
+
+def new_blend():
+    """An empty scene (factory settings, no default cube); return ``bpy``."""
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy
+
+
+def save_blend(path) -> Path:
+    """Save the current data to ``path`` atomically (a copy: the open file keeps its name)."""
+    import bpy
+    path = Path(path).resolve()
+    with atomic_path(path) as tmp:
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
+    # Blender may leave a "<file>1" backup of the temporary name behind.
+    leftover = Path(str(tmp) + "1")
+    if leftover.exists():
+        os.unlink(leftover)
+    return path

@@ -1,0 +1,145 @@
+"""The one command line: ``python -m uw_addon <stage> ...``.
+
+Each stage lives in ``uw_addon/commands/<stage>.py`` and exposes ``HELP`` (one
+line), ``configure(parser)`` and ``run(args, progress) -> dict``. A module that
+sets ``NOT_BUILT`` instead makes its sub-command fail with a plain sentence.
+``run`` returns the figures printed as the last stdout line under ``--json``; it
+raises :class:`CommandError` for a failure the user can act on. A non-empty
+``failed`` list in the result makes the exit status 1 (the batch went on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import signal
+import sys
+import time
+
+from . import __version__
+from .progress import Cancelled, Progress, StderrReporter
+
+# Pipeline order, then the helpers; (sub-command, module under commands/).
+STAGES = (
+    ("enhance", "enhance"),
+    ("reconstruct", "reconstruct"),
+    ("import", "import_model"),
+    ("trim", "trim"),
+    ("recolour", "recolour"),
+    ("pipeline", "pipeline"),
+)
+TOOLS = (
+    ("eval-features", "eval_features"),
+)
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_BUILT, EXIT_CANCELLED = 0, 1, 2, 3, 130
+
+
+class CommandError(Exception):
+    """A failure with a message for the user (names the file and the problem)."""
+
+
+def _command_module(module_name: str):
+    return importlib.import_module(f"{__package__}.commands.{module_name}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m uw_addon",
+        description="Underwater photogrammetry: dive photos to an exhibition-ready 3D model. "
+                    "Stages, in pipeline order: enhance, reconstruct, import, trim, recolour; "
+                    "'pipeline' runs them all.",
+    )
+    parser.add_argument("--version", action="version", version=f"uw_addon {__version__}")
+    sub = parser.add_subparsers(dest="stage", metavar="STAGE")
+    for name, module_name in STAGES + TOOLS:
+        module = _command_module(module_name)
+        help_text = getattr(module, "HELP", "")
+        if getattr(module, "NOT_BUILT", None):
+            help_text = f"{help_text} [not built yet]"
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--json", action="store_true",
+                       help="print one JSON object with the figures as the last line of stdout")
+        p.add_argument("--progress-lines", action="store_true",
+                       help="progress as machine-readable 'PROGRESS <fraction> <message>' lines on stderr")
+        p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+        if not getattr(module, "NOT_BUILT", None):
+            module.configure(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def _install_cancel_on_signals(progress: Progress):
+    """SIGTERM (a parent cancelling) and Ctrl-C become a cooperative cancel."""
+    def handler(signum, frame):
+        if progress.cancelled:  # second signal: stop now
+            raise KeyboardInterrupt
+        progress.cancel()
+    previous = {}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            previous[sig] = signal.signal(sig, handler)
+        except (ValueError, OSError):  # not the main thread
+            pass
+    return previous
+
+
+def main(argv=None) -> int:
+    from . import deps
+    deps.cv2()  # before anything can load pycolmap (see deps.py)
+
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if args.stage and unknown and not getattr(args._module, "NOT_BUILT", None):
+        parser.parse_args(argv)  # reports the unknown arguments and exits 2
+    if not args.stage:
+        parser.print_help()
+        return EXIT_USAGE
+    module = args._module
+
+    def emit(result: dict):
+        if args.json:
+            print(json.dumps(result, default=_json_default), flush=True)
+
+    not_built = getattr(module, "NOT_BUILT", None)
+    if not_built:
+        message = f"the '{args.stage}' stage is not built yet ({not_built})."
+        print(f"uw_addon {args.stage}: {message}", file=sys.stderr)
+        emit({"stage": args.stage, "error": message})
+        return EXIT_NOT_BUILT
+
+    reporter = None if args.quiet else StderrReporter(machine=args.progress_lines)
+    progress = Progress(reporter)
+    previous = _install_cancel_on_signals(progress)
+    started = time.perf_counter()
+    try:
+        result = module.run(args, progress) or {}
+        code = EXIT_FAILED if result.get("failed") else EXIT_OK
+    except Cancelled:
+        print(f"uw_addon {args.stage}: cancelled; nothing half-written was left behind.", file=sys.stderr)
+        result, code = {"cancelled": True}, EXIT_CANCELLED
+    except CommandError as error:
+        print(f"uw_addon {args.stage}: error: {error}", file=sys.stderr)
+        result, code = {"error": str(error)}, EXIT_FAILED
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    result.setdefault("stage", args.stage)
+    result.setdefault("seconds", round(time.perf_counter() - started, 3))
+    emit(result)
+    return code
+
+
+def _json_default(value):
+    # numpy scalars and arrays, paths
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return str(value)
+
+
+def blender_argv(argv):
+    """The arguments meant for us when running inside Blender (after ``--``)."""
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return []

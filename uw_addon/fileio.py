@@ -1,0 +1,73 @@
+"""Safe file writing: a temporary file in the same folder, then ``os.replace``.
+
+Nothing the product writes is ever left half-written: an exception (a cancel
+included) removes the temporary file and leaves the destination as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(destination, suffix: str | None = None):
+    """Yield a temporary path beside ``destination``; move it into place on success.
+
+    The temporary name keeps the destination's extension (OpenCV picks the
+    encoder from it), unless ``suffix`` says otherwise.
+    """
+    destination = Path(destination)
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    if suffix is None:
+        suffix = destination.suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{destination.stem}.", suffix=f".part{suffix}",
+                               dir=destination.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, destination)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(destination, data: bytes) -> None:
+    with atomic_path(destination) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def atomic_write_text(destination, text: str) -> None:
+    atomic_write_bytes(destination, text.encode("utf-8"))
+
+
+def is_partial(path) -> bool:
+    """True for the temporary files :func:`atomic_path` makes (for cleanup checks)."""
+    return ".part" in Path(path).name and Path(path).name.startswith(".")
+
+
+def copy_file(source, destination, progress=None, chunk_bytes: int = 8 << 20) -> None:
+    """Copy ``source`` to ``destination`` atomically, reporting progress per chunk.
+
+    A cancel (``progress.update`` raising) leaves no partial destination file.
+    """
+    source = Path(source)
+    total = max(source.stat().st_size, 1)
+    done = 0
+    with atomic_path(destination) as tmp:
+        with open(source, "rb") as src, open(tmp, "wb") as dst:
+            while True:
+                block = src.read(chunk_bytes)
+                if not block:
+                    break
+                dst.write(block)
+                done += len(block)
+                if progress is not None:
+                    progress.update(done / total, f"copying {source.name}")
+        os.utime(tmp, (source.stat().st_atime, source.stat().st_mtime))
