@@ -162,3 +162,16 @@ def test_atomic_path_keeps_destination_on_error(tmp_path):
             raise RuntimeError("encoder died")
     assert destination.read_bytes() == b"original"
     assert [p.name for p in tmp_path.iterdir()] == ["photo.jpg"]
+
+
+def test_main_file_runs_as_a_script_like_blender_python(tmp_path):
+    # `blender -b --python uw_addon/__main__.py -- <stage>` runs the file with no package:
+    # it must load uw_addon from its own folder and take the arguments after "--".
+    script = ROOT / "uw_addon" / "__main__.py"
+    result = subprocess.run([sys.executable, str(script), "--", "--help"], capture_output=True,
+                            text=True, cwd=tmp_path, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "reconstruct" in result.stdout and "recolour" in result.stdout
+    result = subprocess.run([sys.executable, str(script), "--version"], capture_output=True,
+                            text=True, cwd=tmp_path, timeout=120)
+    assert result.returncode == 0 and "uw_addon" in result.stdout
