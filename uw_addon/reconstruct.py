@@ -1,0 +1,395 @@
+"""Photos in, a standard COLMAP workspace out (pycolmap, CPU).
+
+``reconstruct(images, workspace, options, progress)`` runs SIFT extraction,
+matching, mapping and the iterative reprojection filter
+(:mod:`.reproj_filter`), and writes what COLMAP's GUI, OpenMVS and others open::
+
+    workspace/database.db
+    workspace/sparse/0/{cameras,images,points3D}.bin   (the filtered model)
+    workspace/dense/{images,sparse,stereo}             (undistorted, if asked for)
+
+Settings "keep detail" as the Adams paper recommends (section 3.2.1): native
+resolution, a high keypoint limit, guided matching. All the work happens in a
+hidden temporary folder inside the workspace, moved into place only at the end:
+a failed or cancelled run never leaves a workspace that looks complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .deps import cv2 as _cv2
+from .deps import pycolmap as _pycolmap
+from .imageio import ImageError, read_image
+from .progress import Cancelled, Progress, null_progress
+from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
+
+# What COLMAP's image reader decodes (EXR is not among them).
+PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+CAMERA_SHARING = ("single", "per-folder", "per-image")
+MATCHERS = ("exhaustive", "sequential", "spatial")
+MAPPERS = ("incremental", "global")
+
+
+class ReconstructError(Exception):
+    """A failure the user can act on; the message names the folder or file."""
+
+
+@dataclass
+class ReconstructOptions:
+    """Options of :func:`reconstruct`; every default is stated here and in the CLI help.
+
+    camera_model: COLMAP camera model for new cameras (default "SIMPLE_RADIAL",
+        COLMAP's own default; "OPENCV" models a housing's distortion more fully).
+    camera_sharing: "single" (default: one camera for all photos), "per-folder"
+        or "per-image". Photos of different sizes never share a camera: "single"
+        then becomes one camera per size, and the result says so.
+    max_image_size: longest side SIFT sees, in pixels; 0 (default) = native
+        resolution, no downscaling (COLMAP alone would downscale to 3200 px).
+    max_num_features: SIFT keypoint limit per photo (default 32768; COLMAP's is 8192).
+    max_num_matches: match limit per photo pair (default 65536; COLMAP's is 32768).
+    guided_matching: re-match guided by the two-view geometry (default True;
+        COLMAP's default is off).
+    matcher: "exhaustive" (default), "sequential" (video-like surveys, overlap
+        ``sequential_overlap``, default 10) or "spatial" (needs GPS in EXIF).
+    mapper: "incremental" (default) or "global" (COLMAP's global mapper, GLOMAP).
+    filter: the reprojection filter's options (:class:`FilterOptions`);
+        ``filter.max_error`` <= 0 turns the filter off.
+    undistort: write the undistorted ``dense/`` workspace (default True).
+    num_threads: threads for COLMAP (default -1: all cores).
+    """
+
+    camera_model: str = "SIMPLE_RADIAL"
+    camera_sharing: str = "single"
+    max_image_size: int = 0
+    max_num_features: int = 32768
+    max_num_matches: int = 65536
+    guided_matching: bool = True
+    matcher: str = "exhaustive"
+    sequential_overlap: int = 10
+    mapper: str = "incremental"
+    filter: FilterOptions = field(default_factory=FilterOptions)
+    undistort: bool = True
+    num_threads: int = -1
+
+
+@dataclass
+class ReconstructResult:
+    registered: int                # photos with a pose in the model
+    images: int                    # photos that went into COLMAP
+    points: int                    # 3D points after the filter
+    rms_before: float              # RMS reprojection error (px) before the filter
+    rms_after: float               # ... and after it
+    filter_rounds: list            # one dict per filter round
+    seconds: float
+    model_path: str                # workspace/sparse/0
+    workspace: str = ""
+    images_path: str = ""
+    cameras: int = 0
+    points_before_filter: int = 0
+    unregistered: list = field(default_factory=list)   # photo names without a pose
+    skipped: list = field(default_factory=list)        # [{"file", "reason"}] unreadable photos
+    warnings: list = field(default_factory=list)
+    phase_seconds: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def list_photos(images_dir: Path, exclude=()) -> list:
+    """Photo names under ``images_dir`` (relative, '/'-separated, sorted), skipping
+    hidden files and folders and anything under ``exclude`` (the workspace)."""
+    excluded = [Path(e).resolve() for e in exclude]
+    names = []
+    for root, dirs, files in os.walk(images_dir):
+        root_path = Path(root)
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".")
+                         and (root_path / d).resolve() not in excluded)
+        for name in files:
+            if not name.startswith(".") and Path(name).suffix.lower() in PHOTO_SUFFIXES:
+                names.append((root_path / name).relative_to(images_dir).as_posix())
+    return sorted(names)
+
+
+def _check_options(options: ReconstructOptions) -> None:
+    pycolmap = _pycolmap()
+    for value, allowed, what in ((options.camera_sharing, CAMERA_SHARING, "camera sharing"),
+                                 (options.matcher, MATCHERS, "matcher"),
+                                 (options.mapper, MAPPERS, "mapper")):
+        if value not in allowed:
+            raise ReconstructError(f"unknown {what} '{value}' (choose one of {', '.join(allowed)})")
+    if options.camera_model not in pycolmap.CameraModelId.__members__:
+        models = ", ".join(m for m in pycolmap.CameraModelId.__members__ if m != "INVALID")
+        raise ReconstructError(f"unknown camera model '{options.camera_model}' (COLMAP knows {models})")
+    if options.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
+        raise ReconstructError("this pycolmap has no global mapper; use --mapper incremental")
+
+
+def _scan_photos(images_dir: Path, names, progress: Progress):
+    """Decode every photo once: ``({name: (width, height)}, skipped)``.
+
+    Unreadable, empty or truncated photos are skipped and named; COLMAP would
+    otherwise drop them with only a log line.
+    """
+    cv2 = _cv2()
+    flags = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION  # COLMAP ignores EXIF rotation
+    sizes, skipped = {}, []
+    for i, name in enumerate(names):
+        progress.update(i / len(names), f"checking photo {i + 1}/{len(names)}: {name}")
+        try:
+            height, width = read_image(images_dir / name, flags).shape[:2]
+        except ImageError as error:
+            skipped.append({"file": str(images_dir / name), "reason": str(error)})
+            continue
+        sizes[name] = (width, height)
+    return sizes, skipped
+
+
+def _camera_groups(sizes: dict, sharing: str):
+    """Photos that share one camera: same folder (for per-folder) and same size."""
+    groups = {}
+    for name, size in sizes.items():
+        folder = name.rpartition("/")[0] if sharing == "per-folder" else ""
+        groups.setdefault((folder, size), []).append(name)
+    return list(groups.values())
+
+
+@contextlib.contextmanager
+def _cancel_token(progress: Progress):
+    """A pycolmap CancellationToken that fires when ``progress`` is cancelled
+    (from another thread), so long native calls stop early; raises Cancelled after."""
+    pycolmap = _pycolmap()
+    token = pycolmap.CancellationToken()
+    done = threading.Event()
+
+    def watch():
+        while not done.wait(0.2):
+            if progress.cancelled:
+                token.cancel()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        yield token
+    finally:
+        done.set()
+        watcher.join()
+    progress.check()
+
+
+def _import_and_extract(database, images_dir, sizes, options, progress, warnings):
+    pycolmap = _pycolmap()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    names = sorted(sizes)
+    if options.camera_sharing == "per-image":
+        pycolmap.import_images(database, images_dir, pycolmap.CameraMode.PER_IMAGE, names, reader)
+    else:
+        groups = _camera_groups(sizes, options.camera_sharing)
+        distinct_sizes = sorted({sizes[g[0]] for g in groups})
+        if options.camera_sharing == "single" and len(distinct_sizes) > 1:
+            described = ", ".join(f"{w}x{h}" for w, h in distinct_sizes)
+            warnings.append(f"the photos have {len(distinct_sizes)} different sizes ({described}): "
+                            f"one camera per size instead of a single camera")
+        for group in groups:  # each call makes one new camera for its group
+            pycolmap.import_images(database, images_dir, pycolmap.CameraMode.SINGLE, group, reader)
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = options.num_threads
+    native = max(max(size) for size in sizes.values())
+    extraction.max_image_size = options.max_image_size if options.max_image_size > 0 else native
+    extraction.sift.max_num_features = options.max_num_features
+    # Batches as large as the thread count keep COLMAP's per-image parallelism
+    # and still give per-photo progress and a prompt cancel.
+    batch = max(1, options.num_threads if options.num_threads > 0 else (os.cpu_count() or 1))
+    for start in range(0, len(names), batch):
+        progress.update(start / len(names),
+                        f"SIFT features: photo {start + 1}/{len(names)} ({names[start]})")
+        with _cancel_token(progress) as token:
+            pycolmap.extract_features(database, images_dir, names[start:start + batch],
+                                      pycolmap.CameraMode.SINGLE, reader, extraction,
+                                      cancellation_token=token)
+
+
+def _match(database, options, progress, warnings):
+    pycolmap = _pycolmap()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    matching.guided_matching = options.guided_matching
+    matching.max_num_matches = options.max_num_matches
+    with contextlib.closing(pycolmap.Database.open(database)) as db:
+        num_images = db.num_images()
+        with_gps = sum(1 for prior in db.read_all_pose_priors() if prior.has_position())
+    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
+    with _cancel_token(progress) as token:
+        if options.matcher == "exhaustive":
+            pycolmap.match_exhaustive(database, matching, cancellation_token=token)
+        elif options.matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = options.sequential_overlap
+            pycolmap.match_sequential(database, matching, pairing, cancellation_token=token)
+        else:
+            if with_gps == 0:
+                raise ReconstructError(
+                    "spatial matching needs GPS positions in the photos' EXIF, and none of the "
+                    f"{num_images} photos has one; use --matcher exhaustive or sequential")
+            if with_gps < num_images:
+                warnings.append(f"only {with_gps} of {num_images} photos have GPS: "
+                                f"the others get no spatial matches")
+            pycolmap.match_spatial(database, matching, cancellation_token=token)
+
+
+def _map(database, images_dir, output, options, num_images, progress):
+    pycolmap = _pycolmap()
+    output.mkdir(parents=True, exist_ok=True)
+    if options.mapper == "global":
+        progress.update(0.0, f"global mapping of {num_images} photos")
+        pipeline = pycolmap.GlobalPipelineOptions()
+        pipeline.num_threads = options.num_threads
+        models = pycolmap.global_mapping(database, images_dir, output, pipeline)
+        progress.check()
+    else:
+        pipeline = pycolmap.IncrementalPipelineOptions()
+        pipeline.num_threads = options.num_threads
+        registered = [0]
+        with _cancel_token(progress) as token:
+            def next_image():  # called by COLMAP after each registration; never raise in here
+                registered[0] += 1
+                try:
+                    progress.update(min(registered[0] / num_images, 1.0),
+                                    f"incremental mapping: {registered[0]} photos registered")
+                except Cancelled:
+                    token.cancel()
+            models = pycolmap.incremental_mapping(database, images_dir, output, pipeline,
+                                                  next_image_callback=next_image,
+                                                  cancellation_token=token)
+    if not models:
+        return None, 0
+    best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    return best, len(models)
+
+
+def _move_into_place(staging: Path, workspace: Path, parts) -> None:
+    """Swap the finished parts into the workspace. The old model goes first, the new
+    model last, so a crash in between never leaves a workspace that looks complete."""
+    trash = staging / ".old"
+    trash.mkdir()
+    order = ["sparse"] + [p for p in parts if p != "sparse"]
+    for part in order:
+        if (workspace / part).exists():
+            os.replace(workspace / part, trash / part)
+    for part in order[1:] + ["sparse"]:
+        if (staging / part).exists():
+            os.replace(staging / part, workspace / part)
+
+
+def reconstruct(images, workspace, options: ReconstructOptions | None = None,
+                progress: Progress | None = None) -> ReconstructResult:
+    """Reconstruct the photos in the folder ``images`` into the COLMAP workspace
+    ``workspace``. Raises :class:`ReconstructError` for bad input (the message
+    names the folder or file) and :class:`Cancelled` after a cancel."""
+    options = options or ReconstructOptions()
+    progress = progress or null_progress()
+    _check_options(options)
+    pycolmap = _pycolmap()
+    started = time.perf_counter()
+    phases = {}
+    images_dir = Path(images).resolve()
+    workspace = Path(workspace).resolve()
+    if not images_dir.is_dir():
+        raise ReconstructError(f"{images_dir}: no such folder of photos")
+    if workspace == images_dir:
+        raise ReconstructError(f"{workspace}: the workspace must not be the photo folder itself")
+
+    names = list_photos(images_dir, exclude=[workspace])
+    if not names:
+        raise ReconstructError(f"{images_dir}: no photos ({', '.join(sorted(PHOTO_SUFFIXES))}) "
+                               f"in this folder or its sub-folders")
+    sizes, skipped = _scan_photos(images_dir, names, progress.sub(0.0, 0.03))
+    if len(sizes) < 2:
+        raise ReconstructError(f"{images_dir}: {len(sizes)} readable photo(s) of {len(names)}; "
+                               f"a reconstruction needs at least two"
+                               + "".join(f"\n  skipped {s['reason']}" for s in skipped))
+    warnings = [f"skipped {s['reason']}" for s in skipped]
+    phases["check"] = time.perf_counter() - started
+
+    workspace.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".uw-reconstruct.", suffix=".part", dir=workspace))
+    try:
+        database = staging / "database.db"
+        pycolmap.Database.open(database).close()  # import_images wants an existing database
+
+        t = time.perf_counter()
+        _import_and_extract(database, images_dir, sizes, options, progress.sub(0.03, 0.45), warnings)
+        phases["extract"] = time.perf_counter() - t
+        with contextlib.closing(pycolmap.Database.open(database)) as db:
+            in_database = {image.name for image in db.read_all_images()}
+            num_cameras = db.num_cameras()
+        for name in sorted(set(sizes) - in_database):
+            warnings.append(f"skipped {images_dir / name}: COLMAP could not read it")
+
+        t = time.perf_counter()
+        _match(database, options, progress.sub(0.45, 0.65), warnings)
+        phases["match"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        model, num_models = _map(database, images_dir, staging / "mapped", options,
+                                 len(in_database), progress.sub(0.65, 0.85))
+        phases["map"] = time.perf_counter() - t
+        if model is None or model.num_reg_images() < 2:
+            raise ReconstructError(
+                f"{images_dir}: COLMAP could not build a model from {len(in_database)} photos "
+                f"(too few matches between them); try more overlap, --matcher exhaustive, "
+                f"or enhanced photos")
+        if num_models > 1:
+            warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
+                            f"({model.num_reg_images()} photos)")
+
+        t = time.perf_counter()
+        points_before = model.num_points3D()
+        if options.filter.max_error > 0:
+            filtered = filter_reconstruction(model, options.filter, progress.sub(0.85, 0.92))
+            rms_before, rms_after = filtered.rms_before, filtered.rms_after
+            rounds = [r.as_dict() for r in filtered.rounds]
+        else:
+            rms_before = rms_after = observation_rms(model)
+            rounds = []
+        phases["filter"] = time.perf_counter() - t
+
+        progress.update(0.92, "writing the model")
+        (staging / "sparse" / "0").mkdir(parents=True)
+        model.write(staging / "sparse" / "0")
+        shutil.rmtree(staging / "mapped")
+        if options.undistort:
+            t = time.perf_counter()
+            progress.update(0.93, "undistorting photos into dense/")
+            with _cancel_token(progress) as token:
+                pycolmap.undistort_images(staging / "dense", staging / "sparse" / "0", images_dir,
+                                          cancellation_token=token)
+            phases["undistort"] = time.perf_counter() - t
+
+        progress.check()
+        _move_into_place(staging, workspace, ["database.db", "sparse", "dense"])
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+    registered_names = {model.images[i].name for i in model.reg_image_ids()}
+    result = ReconstructResult(
+        registered=len(registered_names), images=len(in_database), points=model.num_points3D(),
+        rms_before=rms_before, rms_after=rms_after, filter_rounds=rounds,
+        seconds=time.perf_counter() - started, model_path=str(workspace / "sparse" / "0"),
+        workspace=str(workspace), images_path=str(images_dir), cameras=num_cameras,
+        points_before_filter=points_before,
+        unregistered=sorted(in_database - registered_names), skipped=skipped, warnings=warnings,
+        phase_seconds={k: round(v, 3) for k, v in phases.items()})
+    progress.update(1.0, f"{result.registered}/{result.images} photos registered, "
+                         f"{result.points} points, RMS {rms_after:.3f} px")
+    return result
