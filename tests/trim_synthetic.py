@@ -1,0 +1,192 @@
+"""A synthetic survey with a known true surface, for the cocoon tests and bench.
+
+A wreck-like hull (steep sides, a cabin, a broken notch) sits on an undulating
+seabed. Only a ragged patch around it is "surveyed": its surface is sampled
+into points with normals, with noise, and meshed by real Poisson (pycolmap),
+which closes the open patch into a bubble: the cocoon. Each face is labelled
+by the distance from its centroid to the TRUE surface (a dense sample of the
+surveyed heightfield), independently of the trimming code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# Surveyed footprint: an ellipse with a ragged rim (metres).
+RX, RY = 9.0, 6.0
+
+
+def height(x, y):
+    """The seabed and the wreck on it, as a height field."""
+    seabed = 0.15 * np.sin(0.5 * x) * np.cos(0.4 * y) + 0.05 * np.sin(1.3 * x + 0.7 * y)
+
+    def step(s, width=0.12):  # a steep but smooth wall
+        return 0.5 * (1 + np.tanh(s / width))
+
+    hull_r = (np.abs(x) / 4.0) ** 3 + (np.abs(y) / 1.2) ** 2
+    hull = 1.5 * step(1 - hull_r, 0.15)
+    cabin = 0.9 * step(0.7 - np.abs(x + 1.5)) * step(0.6 - np.abs(y))
+    notch = -0.8 * step(0.35 - np.abs(x - 2.0)) * step(1 - hull_r, 0.15)
+    return seabed + hull + cabin + notch
+
+
+def in_footprint(x, y):
+    angle = np.arctan2(y, x)
+    rim = 1 + 0.08 * np.sin(5 * angle) + 0.05 * np.cos(11 * angle + 1)
+    return (x / RX) ** 2 + (y / RY) ** 2 < rim ** 2
+
+
+def sample_surface(count, cell, rng):
+    """``count`` points uniform by area on the surveyed surface, with unit normals."""
+    xs = np.arange(-RX * 1.2, RX * 1.2, cell)
+    ys = np.arange(-RY * 1.2, RY * 1.2, cell)
+    gx, gy = np.meshgrid(xs, ys)
+    gz = height(gx, gy)
+    grid = np.stack([gx, gy, gz], -1)
+    a, b, c, d = grid[:-1, :-1], grid[:-1, 1:], grid[1:, 1:], grid[1:, :-1]
+    tri = np.concatenate([np.stack([a, b, c], -2).reshape(-1, 3, 3),
+                          np.stack([a, c, d], -2).reshape(-1, 3, 3)])
+    centre = tri.mean(axis=1)
+    tri = tri[in_footprint(centre[:, 0], centre[:, 1])]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(normal, axis=1)
+    pick = rng.choice(len(tri), count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    flip = r1 + r2 > 1
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = tri[pick]
+    points = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    normals = normal[pick] / (2 * area[pick, None])
+    return points, normals, float(area.sum())
+
+
+@dataclass
+class Scene:
+    points: np.ndarray     # (K,3) noisy support points
+    normals: np.ndarray
+    vertices: np.ndarray   # Poisson mesh
+    triangles: np.ndarray
+    density: np.ndarray    # per-vertex Poisson density
+    truth_distance: np.ndarray  # per face: centroid distance to the true surface
+    truth_cocoon: np.ndarray    # per face: the independent label
+    tolerance: float
+    cameras: object        # uw_addon.trim.Cameras
+    noise: float
+    spacing: float
+
+
+def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
+    """A lawn-mower pattern of downward cameras over the footprint (COLMAP convention)."""
+    from uw_addon.trim import Cameras
+    xs = np.arange(-RX, RX + 1e-9, step)
+    ys = np.arange(-RY, RY + 1e-9, step)
+    gx, gy = [g.ravel() for g in np.meshgrid(xs, ys)]
+    keep = in_footprint(gx, gy)
+    gx, gy = gx[keep], gy[keep]
+    centres = np.stack([gx, gy, np.full_like(gx, altitude + 1.0)], 1)
+    # Looking down -z: camera x = world x, camera y = -world y, camera z = -world z.
+    R = np.tile(np.diag([1.0, -1.0, -1.0]), (len(gx), 1, 1))
+    t = -np.einsum("nij,nj->ni", R, centres)
+    n = len(gx)
+    return Cameras(R=R, t=t, fx=np.full(n, focal), fy=np.full(n, focal),
+                   cx=np.full(n, size[0] / 2), cy=np.full(n, size[1] / 2),
+                   width=np.full(n, size[0]), height=np.full(n, size[1]))
+
+
+def write_points_ply(path, points, normals):
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(points)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property float nx\nproperty float ny\nproperty float nz\nend_header\n")
+    data = np.concatenate([points, normals], 1).astype("<f4")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(data.tobytes())
+
+
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4",
+              "uint": "<u4", "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1",
+              "int16": "<i2", "uint16": "<u2", "int32": "<i4", "uint32": "<u4",
+              "float32": "<f4", "float64": "<f8"}
+
+
+def read_mesh_ply(path):
+    """(vertex fields dict, (F,3) triangles) of a binary little-endian triangle PLY."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    elements, current = [], None
+    for line in raw[:end].decode("ascii").splitlines():
+        words = line.split()
+        if words[:1] == ["format"]:
+            assert words[1] == "binary_little_endian", words
+        elif words[:1] == ["element"]:
+            current = [words[1], int(words[2]), []]
+            elements.append(current)
+        elif words[:1] == ["property"]:
+            current[2].append(words[1:])
+    offset, vertex, faces = end, None, np.zeros((0, 3), np.int64)
+    for name, count, props in elements:
+        if name == "vertex":
+            dtype = np.dtype([(p[1], _PLY_TYPES[p[0]]) for p in props])
+            vertex = np.frombuffer(raw, dtype, count, offset)
+            offset += dtype.itemsize * count
+        elif name == "face":
+            _, count_type, index_type, _ = props[0]
+            dtype = np.dtype([("n", _PLY_TYPES[count_type]), ("i", _PLY_TYPES[index_type], 3)])
+            block = np.frombuffer(raw, dtype, count, offset)
+            assert (block["n"] == 3).all(), "only triangle PLYs"
+            faces = block["i"].astype(np.int64)
+            offset += dtype.itemsize * count
+    fields = {n: np.asarray(vertex[n], np.float64) for n in vertex.dtype.names}
+    return fields, faces
+
+
+def poisson(points, normals, workdir, depth):
+    """Real screened Poisson (pycolmap) with a tiny trim, so the cocoon stays."""
+    from uw_addon import deps
+    pycolmap = deps.pycolmap()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    src, dst = workdir / "points.ply", workdir / "poisson.ply"
+    write_points_ply(src, points, normals)
+    options = pycolmap.PoissonMeshingOptions()
+    options.depth = depth
+    options.trim = 1e-3  # NOTES.md: the default trim empties the mesh
+    options.color = False
+    pycolmap.poisson_meshing(str(src), str(dst), options)
+    fields, faces = read_mesh_ply(dst)
+    vertices = np.stack([fields["x"], fields["y"], fields["z"]], 1)
+    density = fields.get("value", np.zeros(len(vertices)))
+    return vertices, faces, density
+
+
+def make_scene(workdir, noise=0.006, count=60_000, depth=8, seed=0, truth_cell=0.02,
+               cameras=True):
+    rng = np.random.default_rng(seed)
+    points, normals, area = sample_surface(count, 0.05, rng)
+    spacing = float(np.sqrt(area / count))
+    noisy = points + rng.normal(0, noise, (count, 1)) * normals
+    # Normals from a real pipeline are a few degrees off, more with more noise.
+    tilted = normals + rng.normal(0, 0.05 + 2 * noise, normals.shape)
+    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+    vertices, triangles, density = poisson(noisy, tilted, workdir, depth)
+    from scipy.spatial import cKDTree
+    truth, _, _ = sample_surface(int(area / truth_cell ** 2), 0.05, np.random.default_rng(seed + 1))
+    centroids = vertices[triangles].mean(axis=1)
+    distance, _ = cKDTree(truth).query(centroids, workers=-1)
+    # A face is true surface within a few noise widths or point spacings of it.
+    tolerance = max(4 * noise, 4 * spacing)
+    return Scene(noisy, tilted, vertices, triangles, density, distance, distance > tolerance,
+                 tolerance, survey_cameras() if cameras else None, noise, spacing)
+
+
+def area_scores(truth_cocoon, removed, areas):
+    """Area-weighted precision and recall of the removed faces, and kept true-surface area."""
+    tp = areas[removed & truth_cocoon].sum()
+    precision = tp / max(areas[removed].sum(), 1e-300)
+    recall = tp / max(areas[truth_cocoon].sum(), 1e-300)
+    kept_surface = areas[~removed & ~truth_cocoon].sum() / max(areas[~truth_cocoon].sum(), 1e-300)
+    return float(precision), float(recall), float(kept_surface)
