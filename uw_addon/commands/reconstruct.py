@@ -1,2 +1,119 @@
+"""``python -m uw_addon reconstruct IMAGES --workspace DIR ...``
+
+The CLI face of :func:`uw_addon.reconstruct.reconstruct`. The Blender operator
+builds its child-process command line with :func:`to_argv`, and this module
+parses it back with :func:`options_from_args`, so both share one options object.
+"""
+
+from __future__ import annotations
+
+from ..reconstruct import (CAMERA_SHARING, MAPPERS, MATCHERS, ReconstructError,
+                           ReconstructOptions, reconstruct)
+from ..reproj_filter import FilterOptions
+
 HELP = "Reconstruct photos into a COLMAP workspace (pycolmap), with the iterative reprojection filter"
-NOT_BUILT = "tracked in issue #4"
+
+_D = ReconstructOptions()
+_F = FilterOptions()
+
+
+def configure(parser) -> None:
+    parser.add_argument("images", metavar="IMAGES", help="folder of photos (sub-folders included)")
+    parser.add_argument("--workspace", required=True, metavar="DIR",
+                        help="COLMAP workspace to write: database.db, sparse/0, dense/")
+    parser.add_argument("--matcher", choices=MATCHERS, default=_D.matcher,
+                        help=f"photo pairs to match (default {_D.matcher}; sequential for "
+                             f"video-like surveys; spatial needs GPS in the EXIF)")
+    parser.add_argument("--sequential-overlap", type=int, default=_D.sequential_overlap, metavar="N",
+                        help=f"sequential matcher: neighbours per photo (default {_D.sequential_overlap})")
+    parser.add_argument("--mapper", choices=MAPPERS, default=_D.mapper,
+                        help=f"incremental or COLMAP's global mapper (default {_D.mapper})")
+    parser.add_argument("--camera-model", default=_D.camera_model, metavar="MODEL",
+                        help=f"COLMAP camera model (default {_D.camera_model}; e.g. OPENCV, RADIAL, PINHOLE)")
+    parser.add_argument("--camera-sharing", choices=CAMERA_SHARING, default=_D.camera_sharing,
+                        help=f"one camera for all photos, per folder, or per photo (default "
+                             f"{_D.camera_sharing}); photos of different sizes never share one")
+    parser.add_argument("--max-image-size", type=int, default=_D.max_image_size, metavar="PX",
+                        help="longest side SIFT sees; 0 = native resolution (default 0; "
+                             "COLMAP alone downscales to 3200)")
+    parser.add_argument("--max-features", type=int, default=_D.max_num_features, metavar="N",
+                        help=f"SIFT keypoints per photo (default {_D.max_num_features}; COLMAP's 8192)")
+    parser.add_argument("--max-matches", type=int, default=_D.max_num_matches, metavar="N",
+                        help=f"matches per photo pair (default {_D.max_num_matches}; COLMAP's 32768)")
+    parser.add_argument("--no-guided-matching", dest="guided_matching", action="store_false",
+                        help="turn off guided matching (on by default)")
+    parser.add_argument("--max-reproj-error", type=float, default=_F.max_error, metavar="PX",
+                        help=f"filter: delete points whose RMS reprojection error exceeds this "
+                             f"(default {_F.max_error}); 0 turns the filter off")
+    parser.add_argument("--filter-rounds", type=int, default=_F.max_rounds, metavar="N",
+                        help=f"filter: at most N delete-then-bundle-adjust rounds (default {_F.max_rounds})")
+    parser.add_argument("--filter-min-fraction", type=float, default=_F.min_removed_fraction,
+                        metavar="F", help=f"filter: stop when a round removes less than this "
+                                          f"fraction of the points (default {_F.min_removed_fraction})")
+    parser.add_argument("--min-observations", type=int, default=_F.min_observations_per_image,
+                        metavar="N", help=f"filter: keep at least N observations in every photo "
+                                          f"(default {_F.min_observations_per_image})")
+    parser.add_argument("--no-undistort", dest="undistort", action="store_false",
+                        help="do not write the undistorted dense/ workspace")
+    parser.add_argument("--threads", type=int, default=_D.num_threads, metavar="N",
+                        help="threads for COLMAP (default -1: all cores)")
+    parser.add_argument("--colmap-log", action="store_true", help="show COLMAP's own log on stderr")
+
+
+def options_from_args(args) -> ReconstructOptions:
+    return ReconstructOptions(
+        camera_model=args.camera_model, camera_sharing=args.camera_sharing,
+        max_image_size=args.max_image_size, max_num_features=args.max_features,
+        max_num_matches=args.max_matches, guided_matching=args.guided_matching,
+        matcher=args.matcher, sequential_overlap=args.sequential_overlap, mapper=args.mapper,
+        filter=FilterOptions(max_error=args.max_reproj_error, max_rounds=args.filter_rounds,
+                             min_removed_fraction=args.filter_min_fraction,
+                             min_observations_per_image=args.min_observations),
+        undistort=args.undistort, num_threads=args.threads)
+
+
+def to_argv(images, workspace, options: ReconstructOptions) -> list:
+    """The ``reconstruct`` command line for these options (for a child process)."""
+    f = options.filter
+    argv = ["reconstruct", str(images), "--workspace", str(workspace),
+            "--matcher", options.matcher, "--sequential-overlap", str(options.sequential_overlap),
+            "--mapper", options.mapper, "--camera-model", options.camera_model,
+            "--camera-sharing", options.camera_sharing,
+            "--max-image-size", str(options.max_image_size),
+            "--max-features", str(options.max_num_features),
+            "--max-matches", str(options.max_num_matches),
+            "--max-reproj-error", repr(float(f.max_error)), "--filter-rounds", str(f.max_rounds),
+            "--filter-min-fraction", repr(float(f.min_removed_fraction)),
+            "--min-observations", str(f.min_observations_per_image),
+            "--threads", str(options.num_threads)]
+    if not options.guided_matching:
+        argv.append("--no-guided-matching")
+    if not options.undistort:
+        argv.append("--no-undistort")
+    return argv
+
+
+def run(args, progress) -> dict:
+    import sys
+
+    from .. import deps
+    from ..cli import CommandError
+    if not args.colmap_log:
+        deps.pycolmap().logging.minloglevel = 2  # errors only: progress lines stay readable
+    try:
+        result = reconstruct(args.images, args.workspace, options_from_args(args), progress)
+    except ReconstructError as error:
+        raise CommandError(str(error)) from None
+    if not args.quiet:
+        for line in result.warnings:
+            print(f"uw_addon reconstruct: warning: {line}", file=sys.stderr)
+        for r in result.filter_rounds:
+            print(f"filter round {r['round']}: removed {r['removed']} of {r['points_before']} points "
+                  f"({r['kept_by_guard']} kept to protect sparse photos), RMS "
+                  f"{r['rms_before']:.3f} -> {r['rms_after']:.3f} px", file=sys.stderr)
+        print(f"{result.registered}/{result.images} photos registered, {result.points} points, "
+              f"RMS {result.rms_before:.3f} -> {result.rms_after:.3f} px, model in {result.model_path}",
+              file=sys.stderr)
+    figures = result.as_dict()
+    figures["failed"] = result.skipped  # unreadable photos: the run went on without them
+    return figures
