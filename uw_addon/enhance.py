@@ -333,7 +333,8 @@ def collect_images(sources) -> tuple[list, list]:
     for source in map(Path, sources):
         if source.is_dir():
             for path in sorted(source.rglob("*")):
-                if path.suffix.lower() in IMAGE_SUFFIXES and path.is_file() and not path.name.startswith("."):
+                if (path.suffix.lower() in IMAGE_SUFFIXES and (path.is_file() or path.is_symlink())
+                        and not path.name.startswith(".")):  # a broken link is reported, not skipped
                     files.append((path, source))
         elif source.exists() or source.is_symlink():
             files.append((source, source.parent))

@@ -9,8 +9,10 @@ Per viewpoint, N exposures v_i become one 8-bit single-band image:
 2. Correct each exposure, ``e_i = (v_i - o) / s`` (eq. 2), and average them
    (eq. 3): random noise falls by 1/sqrt(N).
 3. Remaining noise variance (eqs. 5-7): brightness-adjust each corrected exposure,
-   v'_i = e_i * G(e_bar) / G(e_i), then n = sum (v'_i - e_bar)^2 / N^2 (the variance
-   of the mean), smoothed by a Gaussian of sigma 10. With one exposure there is
+   v'_i = e_i * G(e_bar) / G(e_i), then n = sum (v'_i - e_bar)^2 / (N (N-1)) (the
+   variance of the mean), smoothed by a Gaussian of sigma 10. The paper's eq. (7)
+   divides by N^2, which underestimates by (N-1)/N (a quarter for N = 4, measured);
+   we use the unbiased form. With one exposure there is
    nothing to compare, so the noise is Immerkaer's single-image estimate (1996),
    constant over the picture.
 4. Tone mapping (section 3.4, eqs. 4, 8-10): histogram equalisation in a square
@@ -200,7 +202,7 @@ def average_and_noise(exposures, fpn=None, band="green", name=""):
         value, _ = load(item)
         adjusted = value * (smooth_mean / np.maximum(_gauss(value), 1e-6))  # eq. (6)
         acc += (adjusted - mean) ** 2
-    variance = (acc / count ** 2).astype(np.float32)  # eq. (7)
+    variance = (acc / (count * (count - 1))).astype(np.float32)  # eq. (7), unbiased
     return mean, _gauss(variance), first  # eq. (5)
 
 

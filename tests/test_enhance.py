@@ -1,0 +1,317 @@
+"""Issue 3: Adams local enhancement, photo files (EXIF, orientation, bad input), the batch."""
+
+import os
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import last_json, run_cli
+from uw_addon import exif
+from uw_addon.enhance import EnhanceOptions, adams_enhance, clahe_continuous, enhance_batch
+from uw_addon.imageio import read_photo
+from uw_addon.progress import Cancelled, Progress
+
+
+def underwater_like(seed=0, size=(192, 256)):
+    """A hazy green-blue scene: smooth shading, texture, a lit patch (bimodal L)."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    shade = 0.35 + 0.25 * np.sin(xx / 23.0) * np.cos(yy / 31.0)
+    shade[h // 4:h // 2, w // 3:2 * w // 3] += 0.3
+    texture = cv2.GaussianBlur(rng.normal(0, 0.08, (h, w)).astype(np.float32), (0, 0), 1.5)
+    grey = np.clip(shade + texture, 0, 1)
+    bgr = np.dstack([grey * 0.95 + 0.05, grey * 0.85 + 0.08, grey * 0.35])  # blue-green cast
+    return np.clip(bgr * 255, 0, 255).astype(np.uint8)
+
+
+def unsaturated(bgr):
+    return (bgr.min(axis=2) > 0) & (bgr.max(axis=2) < 255)
+
+
+def lab8(bgr):
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+
+
+# --- the algorithm against OpenCV called directly ---------------------------------------
+
+@pytest.mark.parametrize("tile,clip", [(16, 1.0), (8, 2.0)])
+def test_clahe_on_L_equals_opencv_clahe(tile, clip):
+    image = underwater_like(1)
+    reference = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tile, tile)).apply(
+        cv2.cvtColor(image, cv2.COLOR_BGR2LAB)[:, :, 0])
+    steps = adams_enhance(image, EnhanceOptions(tile=tile, clip_limit=clip, strength=0.0))
+    assert np.array_equal(steps.l_after, reference)
+    # The written photo is 8-bit BGR: its L differs from the reference only by the
+    # LAB -> BGR -> LAB rounding, except where sRGB clips (a brighter L with the same
+    # strong cast leaves the gamut).
+    out = steps.image
+    inside_gamut = unsaturated(out)
+    assert inside_gamut.mean() > 0.9
+    diff = np.abs(lab8(out)[:, :, 0] - reference)
+    assert diff[inside_gamut].max() <= 1 and diff.mean() < 0.5
+    # ...and not by chance: an unenhanced L is far from it.
+    assert np.abs(lab8(image)[:, :, 0] - reference).mean() > 5
+
+
+@pytest.mark.parametrize("shape", [(192, 256), (190, 251), (192, 251), (97, 256)])
+def test_continuous_clahe_equals_opencv_on_integer_input(shape):
+    # The 16-bit path's own CLAHE, against OpenCV's 8-bit CLAHE on the same values
+    # (including sizes that are not multiples of the tile grid: OpenCV pads).
+    l = cv2.cvtColor(underwater_like(2)[:shape[0], :shape[1]], cv2.COLOR_BGR2LAB)[:, :, 0]
+    for tile, clip in ((16, 1.0), (8, 2.0), (5, 3.0)):
+        reference = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tile, tile)).apply(l)
+        mine = clahe_continuous(l.astype(np.float32), tile, clip)
+        assert np.abs(np.rint(mine) - reference).max() <= 1, (tile, clip)
+
+
+def test_a_and_b_untouched_by_the_clahe_step():
+    image = underwater_like(3)
+    out = adams_enhance(image, EnhanceOptions(strength=0.0)).image
+    before, after = lab8(image), lab8(out)
+    assert np.abs(after[:, :, 0] - before[:, :, 0]).mean() > 5  # L did change
+    inside_gamut = unsaturated(out)
+    for channel in (1, 2):  # a and b: only the 8-bit round trip's rounding, inside the sRGB gamut
+        diff = np.abs(after[:, :, channel] - before[:, :, channel])
+        assert diff[inside_gamut].max() <= 1 and diff.mean() < 0.3
+
+
+def reference_mask(image, tile=16, clip=1.0, side="bright"):
+    l = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)[:, :, 0]
+    l2 = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tile, tile)).apply(l)
+    _, mask = cv2.threshold(l2, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return mask > 0 if side == "bright" else mask == 0
+
+
+@pytest.mark.parametrize("side", ["bright", "dark"])
+def test_mask_means_of_a_and_b_are_neutral(side):
+    image = underwater_like(4)
+    mask = reference_mask(image, side=side)
+    before = lab8(image)
+    assert abs(before[:, :, 1][mask].mean() - 128) > 5  # there is a cast to remove
+    out = adams_enhance(image, EnhanceOptions(mask_side=side)).image
+    after = lab8(out)
+    for channel in (1, 2):
+        assert abs(after[:, :, channel][mask].mean() - 128) < 1.0
+
+
+def test_without_mask_the_whole_picture_is_neutral_and_strength_scales():
+    image = underwater_like(5)
+    after = lab8(adams_enhance(image, EnhanceOptions(use_mask=False)).image)
+    assert abs(after[:, :, 1].mean() - 128) < 1 and abs(after[:, :, 2].mean() - 128) < 1
+    cast = lab8(image)[:, :, 2].mean() - 128
+    half = lab8(adams_enhance(image, EnhanceOptions(use_mask=False, strength=0.5)).image)
+    assert abs((half[:, :, 2].mean() - 128) - cast / 2) < 1.5
+
+
+def test_16bit_stays_16bit_and_follows_the_8bit_result():
+    image = underwater_like(6)
+    deep = image.astype(np.uint16) * 257 + np.uint16(100)  # sub-8-bit detail
+    out = adams_enhance(deep).image
+    assert out.dtype == np.uint16
+    assert len(np.unique(out[:, :, 1])) > 512  # not quantised to 256 levels
+    lab = cv2.cvtColor(out.astype(np.float32) / 65535, cv2.COLOR_BGR2LAB)
+    mask = reference_mask(image)
+    # Inside the (8-bit reference) mask the float a/b means are near neutral; the
+    # masks of the two paths agree except at the threshold's edge.
+    assert abs(lab[:, :, 1][mask].mean()) < 1.5 and abs(lab[:, :, 2][mask].mean()) < 1.5
+    eight = adams_enhance(image).image
+    assert np.abs(out / 257.0 - eight).mean() < 2.0
+
+
+def test_grey_is_clahe_only_and_rgba_keeps_its_alpha():
+    grey = cv2.cvtColor(underwater_like(7), cv2.COLOR_BGR2GRAY)
+    reference = cv2.createCLAHE(clipLimit=1.0, tileGridSize=(16, 16)).apply(grey)
+    assert np.array_equal(adams_enhance(grey).image, reference)
+    bgra = np.dstack([underwater_like(8), np.random.default_rng(0).integers(0, 256, (192, 256), np.uint8)])
+    out = adams_enhance(bgra).image
+    assert out.shape == bgra.shape and np.array_equal(out[:, :, 3], bgra[:, :, 3])
+    assert np.array_equal(out[:, :, :3], adams_enhance(bgra[:, :, :3].copy()).image)
+
+
+# --- EXIF and orientation ---------------------------------------------------------------
+
+def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10), size=(256, 192)):
+    """A little-endian EXIF block built by hand (independent of uw_addon.exif)."""
+    entries0 = [(0x010F, 2, make.encode() + b"\0"), (0x0110, 2, model.encode() + b"\0"),
+                (0x0112, 3, struct.pack("<HH", orientation, 0))]
+    exif_entries = [(0x920A, 5, struct.pack("<II", *focal)), (0xA405, 3, struct.pack("<HH", 35, 0)),
+                    (0xA002, 4, struct.pack("<I", size[0])), (0xA003, 4, struct.pack("<I", size[1]))]
+    ifd0_at = 8
+    ifd0_len = 2 + 12 * (len(entries0) + 1) + 4
+    exif_at = ifd0_at + ifd0_len
+    exif_len = 2 + 12 * len(exif_entries) + 4
+    data_at = exif_at + exif_len
+    blobs = bytearray()
+
+    def ifd(entries, extra=()):
+        nonlocal blobs
+        out = struct.pack("<H", len(entries) + len(extra))
+        for tag, kind, value in list(entries) + list(extra):
+            count = len(value) if kind == 2 else 1
+            if len(value) <= 4:
+                out += struct.pack("<HHI", tag, kind, count) + value.ljust(4, b"\0")
+            else:
+                out += struct.pack("<HHII", tag, kind, count, data_at + len(blobs))
+                blobs += value
+        return out + b"\0\0\0\0"
+
+    first = ifd(entries0, [(0x8769, 4, struct.pack("<I", exif_at))])
+    second = ifd(exif_entries)
+    return b"II*\0" + struct.pack("<I", ifd0_at) + first + second + bytes(blobs)
+
+
+def jpeg_with_exif(image, block):
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    data = data.tobytes()
+    return data[:2] + b"\xff\xe1" + struct.pack(">H", len(block) + 8) + b"Exif\0\0" + block + data[2:]
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_orientation_is_applied_as_opencv_does(orientation):
+    stored = underwater_like(9, (48, 64))
+    data = jpeg_with_exif(stored, exif_block(orientation))
+    upright_by_opencv = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    mine = exif.apply_orientation(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), orientation)
+    assert mine.shape == upright_by_opencv.shape
+    assert np.array_equal(mine, upright_by_opencv)
+
+
+def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
+    import uw_addon.deps as deps
+    pycolmap = deps.pycolmap()
+    src, out = tmp_path / "in", tmp_path / "out"
+    src.mkdir()
+    stored = underwater_like(10)  # stored 192x256, Orientation 6: upright is 256x192 (portrait)
+    (src / "turned.jpg").write_bytes(jpeg_with_exif(stored, exif_block(6, size=(256, 192))))
+    (src / "plain.jpg").write_bytes(jpeg_with_exif(stored, exif_block(1)))
+    png = exif.into_png(cv2.imencode(".png", stored)[1].tobytes(), exif_block(8, size=(256, 192)))
+    (src / "turned.png").write_bytes(png)
+    result = enhance_batch([src], out, EnhanceOptions())
+    assert not result.failed and len(result.processed) == 3
+    for name, upright_shape in (("turned.jpg", (256, 192)), ("plain.jpg", (192, 256)), ("turned.png", (256, 192))):
+        data = (out / name).read_bytes()
+        as_stored = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        as_shown = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # applies EXIF orientation
+        assert as_stored.shape[:2] == upright_shape and as_shown.shape[:2] == upright_shape, name
+        block = exif.from_file_bytes(data)
+        tags = exif.read_tags(block)
+        assert tags["orientation"] == 1
+        assert (tags["make"], tags["model"]) == ("UWCam", "Diver 3000")
+        assert tags["focal_length"] == pytest.approx(24.5)
+        assert (tags["pixel_x"], tags["pixel_y"]) == (upright_shape[1], upright_shape[0])
+    # COLMAP, reading the files itself, finds the same camera prior in the original and the output.
+    original = pycolmap.infer_camera_from_image(str(src / "plain.jpg"))
+    enhanced = pycolmap.infer_camera_from_image(str(out / "plain.jpg"))
+    assert enhanced.has_prior_focal_length and original.has_prior_focal_length
+    assert enhanced.params[0] == pytest.approx(original.params[0])
+    # from FocalLengthIn35mmFilm, by the 35 mm frame diagonal
+    assert enhanced.params[0] == pytest.approx(35 * np.hypot(256, 192) / np.hypot(36, 24), rel=1e-3)
+
+
+# --- files, bad input, the batch --------------------------------------------------------
+
+def bad_and_odd_inputs(folder: Path):
+    folder.mkdir()
+    good = underwater_like(11)
+    cv2.imwrite(str(folder / "good.jpg"), good)
+    (folder / "zero.jpg").write_bytes(b"")
+    full = (folder / "good.jpg").read_bytes()
+    (folder / "truncated.jpg").write_bytes(full[: len(full) // 2])
+    (folder / "text.jpg").write_text("this is not a photo\n")
+    (folder / "gone.jpg").symlink_to(folder / "does-not-exist.jpg")  # unreadable: dangling link
+    cv2.imwrite(str(folder / "deep16.tif"), good.astype(np.uint16) * 257)
+    cv2.imwrite(str(folder / "grey.png"), cv2.cvtColor(good, cv2.COLOR_BGR2GRAY))
+    cv2.imwrite(str(folder / "rgba.png"), np.dstack([good, np.full(good.shape[:2], 99, np.uint8)]))
+    (folder / "épave à Brest.jpg").write_bytes(full)
+    if os.geteuid() != 0:  # root reads anything: this case only means something for users
+        (folder / "locked.jpg").write_bytes(full)
+        os.chmod(folder / "locked.jpg", 0)
+    return good
+
+
+def test_bad_input_is_reported_by_name_and_the_batch_goes_on(tmp_path):
+    good = bad_and_odd_inputs(tmp_path / "in")
+    out = tmp_path / "out"
+    run = run_cli("enhance", tmp_path / "in", "--out", out, "--json", "--jobs", "2", "--quiet")
+    assert run.returncode == 1, run.stderr  # something failed
+    result = last_json(run.stdout)
+    errors = {Path(item["file"]).name: item["error"] for item in result["failed"]}
+    expected = {"zero.jpg": "empty", "truncated.jpg": "truncated", "text.jpg": "not a JPEG",
+                "gone.jpg": "no such file"}
+    if os.geteuid() != 0:
+        expected["locked.jpg"] = "permission"
+    assert set(errors) == set(expected)
+    for name, reason in expected.items():
+        assert name in errors[name] and reason in errors[name], errors[name]
+    made = {Path(p).name for p in result["processed"]}
+    assert made == {"good.jpg", "deep16.tif", "grey.png", "rgba.png", "épave à Brest.jpg"}
+    assert cv2.imread(str(out / "deep16.tif"), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+    assert cv2.imread(str(out / "grey.png"), cv2.IMREAD_UNCHANGED).ndim == 2
+    rgba = cv2.imread(str(out / "rgba.png"), cv2.IMREAD_UNCHANGED)
+    assert rgba.shape[2] == 4 and (rgba[:, :, 3] == 99).all()
+    assert read_photo(out / "épave à Brest.jpg").image.shape == good.shape
+    assert sorted(p.name for p in out.iterdir()) == sorted(made)  # nothing else, no partial files
+    assert {"file", "error"} <= set(result["failed"][0]) and "seconds" in result
+
+
+def test_input_folder_is_refused_unless_a_suffix_is_given(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.jpg"), underwater_like(12))
+    run = run_cli("enhance", tmp_path, "--out", tmp_path, "--json", "--quiet")
+    assert run.returncode == 1 and "suffix" in last_json(run.stdout)["error"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg"]
+    run = run_cli("enhance", tmp_path, "--out", tmp_path, "--suffix", "_enh", "--json", "--quiet")
+    assert run.returncode == 0, run.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg", "a_enh.jpg"]
+
+
+def test_two_workers_write_the_same_files_as_one(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(4):
+        cv2.imwrite(str(src / f"p{i}.png"), underwater_like(20 + i))
+    one = enhance_batch([src], tmp_path / "one", EnhanceOptions(jobs=1))
+    two = enhance_batch([src], tmp_path / "two", EnhanceOptions(jobs=2))
+    assert len(one.processed) == len(two.processed) == 4
+    for i in range(4):
+        assert (tmp_path / "one" / f"p{i}.png").read_bytes() == (tmp_path / "two" / f"p{i}.png").read_bytes()
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_cancel_stops_the_batch_and_leaves_no_partial_file(tmp_path, jobs):
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(12):
+        cv2.imwrite(str(src / f"p{i:02d}.jpg"), underwater_like(i))
+    seen = []
+
+    def on_update(fraction, message):
+        seen.append(fraction)
+        if fraction > 0:
+            progress.cancel()
+
+    progress = Progress(on_update)
+    with pytest.raises(Cancelled):
+        enhance_batch([src], tmp_path / "out", EnhanceOptions(jobs=jobs), progress)
+    written = list((tmp_path / "out").iterdir()) if (tmp_path / "out").exists() else []
+    assert 1 <= len(written) < 12
+    for path in written:  # every file there is a whole, readable photo
+        assert not path.name.startswith(".") and cv2.imread(str(path)) is not None
+    assert max(seen) < 1.0
+
+
+def test_preview_picture_is_a_png_with_both_images_and_the_histograms(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.jpg"), underwater_like(13))
+    png = tmp_path / "preview.png"
+    run = run_cli("enhance", "--preview", tmp_path / "a.jpg", "--preview-png", png, "--out", tmp_path / "o",
+                  "--json", "--quiet")
+    assert run.returncode == 0, run.stderr
+    picture = cv2.imread(str(png))
+    assert picture.shape[1] == 1600 and picture.shape[0] == 800 * 192 // 256 + 320
+    # the yellow OTSU line and both histogram colours are drawn in the plot
+    plot = picture[-320:]
+    for colour in ((0, 200, 255), (200, 80, 0), (0, 0, 220)):
+        assert (np.abs(plot.astype(int) - colour).sum(axis=2) < 30).sum() > 50, colour
