@@ -1,2 +1,76 @@
+"""``python -m uw_addon import MODEL_OR_WORKSPACE --blend OUT.blend [--json]``
+
+Reads a COLMAP model (or finds it in a workspace) and writes a .blend with the
+cameras, the point cloud and the meshes in one collection. When OUT.blend exists,
+the collection is added to it (like an import in Blender); otherwise it is created.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .. import blender_session, model_import
+from ..cli import CommandError
+
 HELP = "Import a COLMAP model or workspace into a .blend: cameras, point cloud, meshes"
-NOT_BUILT = "tracked in issue #4"
+
+
+def configure(parser):
+    parser.add_argument("model", help="a COLMAP model folder (cameras/images/points3D .bin or .txt) "
+                                      "or a workspace (sparse/0, dense/0/sparse, fused.ply, meshed-*.ply)")
+    parser.add_argument("--blend", help="the .blend to write (added to when it exists); may be left out "
+                                        "inside a Blender binary with a file open")
+    parser.add_argument("--images", help="the photos' folder (default: found beside the model)")
+    parser.add_argument("--no-photos", action="store_true", help="no background photos on the cameras")
+    parser.add_argument("--no-points", action="store_true", help="leave out the sparse point cloud")
+    parser.add_argument("--no-meshes", action="store_true", help="leave out fused.ply and meshed-*.ply")
+    parser.add_argument("--sparse", action="store_true",
+                        help="in a workspace, take sparse/0 even when the undistorted dense model is there")
+    parser.add_argument("--undistort", metavar="DIR",
+                        help="undistort a distorted model and its photos with pycolmap into DIR first, "
+                             "then import the exact pinhole result")
+    parser.add_argument("--animate", action="store_true",
+                        help="add a camera that flies through the poses, one frame per photo")
+    parser.add_argument("--point-radius", type=float, help="point display radius (default: from the scene size)")
+    parser.add_argument("--name", help="collection name (default: the model or workspace folder name)")
+
+
+def options_from_args(args) -> model_import.ImportOptions:
+    return model_import.ImportOptions(
+        path=args.model, images_dir=args.images, import_photos=not args.no_photos,
+        import_points=not args.no_points, import_meshes=not args.no_meshes,
+        prefer_undistorted=not args.sparse, undistort_dir=args.undistort, animate=args.animate,
+        point_radius=args.point_radius, name=args.name)
+
+
+def run(args, progress) -> dict:
+    options = options_from_args(args)
+    if not args.blend:
+        import bpy
+        if not bpy.data.filepath:
+            raise CommandError("no .blend to import into: give --blend OUT.blend")
+    try:
+        plan = model_import.load(options, progress.sub(0.0, 0.7))
+    except model_import.ImportError_ as error:
+        raise CommandError(str(error)) from error
+    from .. import blender_import
+    progress.update(0.75, "building the Blender scene")
+    try:
+        if args.blend and Path(args.blend).is_file():
+            bpy = blender_session.open_blend(args.blend)
+        elif args.blend:
+            bpy = blender_session.new_blend()
+        else:
+            bpy = blender_session.open_blend(None)
+        result = blender_import.build(plan, options, bpy.context.scene)
+        progress.update(0.9, "saving")
+        saved = blender_session.save_blend(args.blend or bpy.data.filepath)
+    except blender_session.BlendFileError as error:
+        raise CommandError(str(error)) from error
+    progress.update(1.0, "imported")
+    result.update({"blend": str(saved), "model": plan.model_dir, "source": plan.source})
+    if not args.quiet:
+        for warning in result["warnings"]:
+            print(f"uw_addon import: warning: {warning}", file=sys.stderr)
+    return result
