@@ -1,10 +1,134 @@
-"""Panel box and operators of this stage (not built yet: #4)."""
+"""Import COLMAP: a folder browser, the panel box, and ``uw.import_colmap``.
+
+The model is read in the worker thread (:func:`model_import.load`, no Blender
+data); the scene is built in ``finish`` on the main thread. A call from a script
+or another operator (``bpy.ops.uw.import_colmap(directory=...)``) runs
+synchronously; the folder browser runs as a modal job (status bar, Esc cancels).
+"""
+
+import bpy
+
+from ..uw_addon import blender_import, model_import
+from ..uw_addon.progress import Cancelled, Progress
+from .jobs import JobOperator
 
 LABEL = "Import COLMAP"
 ICON = "IMPORT"
-Settings = None
-classes = ()
+
+
+class UW_PG_import_settings(bpy.types.PropertyGroup):
+    directory: bpy.props.StringProperty(
+        name="Model", subtype="DIR_PATH",
+        description="A COLMAP model folder or a workspace (sparse/0, dense/0/sparse, meshes)")
+    images_dir: bpy.props.StringProperty(
+        name="Photos", subtype="DIR_PATH",
+        description="The photos' folder (empty: found beside the model)")
+    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True)
+    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True,
+                                          description="fused.ply, meshed-poisson.ply, meshed-delaunay.ply")
+    animate: bpy.props.BoolProperty(name="Camera Path", default=False,
+                                    description="A camera flying through the poses, one frame per photo")
+
+
+Settings = UW_PG_import_settings
+
+
+class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
+    """Import a COLMAP model or workspace: cameras with photos, point cloud, meshes"""
+
+    bl_idname = "uw.import_colmap"
+    bl_label = "Import COLMAP"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"SKIP_SAVE"})
+    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"})
+    images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH")
+    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True)
+    import_points: bpy.props.BoolProperty(name="Points", default=True)
+    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True)
+    animate: bpy.props.BoolProperty(name="Camera Path", default=False)
+    # Set by invoke (the folder browser): run as a modal job instead of blocking.
+    as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"})
+
+    def invoke(self, context, event):
+        settings = context.scene.uw.import_model
+        self.images_dir, self.import_photos = settings.images_dir, settings.import_photos
+        self.import_meshes, self.animate = settings.import_meshes, settings.animate
+        self.as_job = True
+        if self.directory:  # the panel's button, with the folder already chosen
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def options(self):
+        return model_import.ImportOptions(
+            path=bpy.path.abspath(self.directory), images_dir=bpy.path.abspath(self.images_dir) or None,
+            import_photos=self.import_photos, import_points=self.import_points,
+            import_meshes=self.import_meshes, animate=self.animate)
+
+    def execute(self, context):
+        if not self.directory:
+            self.report({"ERROR"}, "Import COLMAP: choose a model or workspace folder")
+            return {"CANCELLED"}
+        self._options = self.options()
+
+        def work(progress):
+            try:
+                return model_import.load(self._options, progress)
+            except model_import.ImportError_ as error:
+                raise RuntimeError(str(error)) from None
+
+        if self.as_job:
+            context.scene.uw.import_model.directory = self.directory
+            return self.start_job(context, work, "Import COLMAP")
+        try:  # scripts and other operators: synchronous, errors reported (Blender keeps running)
+            plan = work(Progress())
+        except (RuntimeError, Cancelled) as error:
+            self.report({"ERROR"}, f"Import COLMAP: {error}")
+            return {"CANCELLED"}
+        return self.finish(context, plan)
+
+    def finish(self, context, plan):
+        try:
+            result = blender_import.build(plan, self._options, context.scene)
+        except Exception as error:  # nothing is left behind: build removes what it made
+            self.report({"ERROR"}, f"Import COLMAP: {error}")
+            return {"CANCELLED"}
+        for warning in result["warnings"]:
+            self.report({"WARNING"}, warning)
+        self.report({"INFO"}, f"Imported {result['cameras']} cameras, {result['points']} points and "
+                              f"{len(result['meshes'])} mesh(es) into '{result['collection']}'")
+        return {"FINISHED"}
+
+
+class UW_OT_use_colmap_camera(bpy.types.Operator):
+    """Look through the active imported camera, with its render size and pixel aspect"""
+
+    bl_idname = "uw.use_colmap_camera"
+    bl_label = "Look Through Camera"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and obj.type == "CAMERA" and "colmap_width" in obj
+
+    def execute(self, context):
+        blender_import.use_camera(context.active_object, context.scene)
+        return {"FINISHED"}
+
+
+classes = (UW_PG_import_settings, UW_OT_import_colmap, UW_OT_use_colmap_camera)
 
 
 def draw(layout, context):
-    layout.label(text="Not built yet (#4)")
+    settings = context.scene.uw.import_model
+    layout.prop(settings, "directory")
+    layout.prop(settings, "images_dir")
+    row = layout.row()
+    row.prop(settings, "import_photos")
+    row.prop(settings, "import_meshes")
+    layout.prop(settings, "animate")
+    op = layout.operator(UW_OT_import_colmap.bl_idname, icon="IMPORT")
+    op.directory = settings.directory
+    layout.operator(UW_OT_use_colmap_camera.bl_idname, icon="VIEW_CAMERA")
