@@ -25,6 +25,10 @@ How step 4 is computed (our choices, the paper leaves them open):
   picture's range. A bin of count h in a window of n pixels maps with gain
   h / (n * width); capping the gain at t is capping the count at n * t * width, a
   per-pixel clip limit without CLAHE's redistribution (eq. 10 scales the slope down).
+  Bins must not be finer than the samples: a lone sample in a bin must not look
+  denser than the cap, i.e. n * t / bins >= 1. The default 65 px window (n = 4225)
+  and 256 bins satisfy that for any noise sigma below a fifth of the range; a
+  much finer binning caps too much (measured against the sorted-sample form).
 - every bin's windowed count is one box filter over the picture; the loop runs over
   bins (256), never over pixels, and holds one count plane at a time.
 - the output range the cap leaves unused (1 - sum of capped counts / n) carries
@@ -209,12 +213,14 @@ def average_and_noise(exposures, fpn=None, band="green", name=""):
 # --- tone mapping -----------------------------------------------------------------------
 
 def tone_map(band: np.ndarray, noise_variance: np.ndarray, window: int = 65, bins: int = 256,
-             cap: float = 10.0 / 255.0, value_range=None) -> np.ndarray:
+             cap: float = 10.0 / 255.0, value_range=None, fill: bool = True) -> np.ndarray:
     """Noise-limited sliding-window histogram equalisation of a float band to float 0..1.
 
     ``noise_variance`` is in the band's units. ``value_range`` (lo, hi) defaults to
     the band's min and max. Gain is capped per pixel at cap / (3 sigma) in the
     normalised units (eq. 4); ``cap=inf`` gives plain sliding-window equalisation.
+    ``fill=False`` leaves out the smoothed brightness in the range the cap leaves
+    unused (the bare eqs. 8-10 mapping, for comparison).
     """
     cv2 = _cv2()
     lo, hi = value_range if value_range is not None else (float(band.min()), float(band.max()))
@@ -239,9 +245,10 @@ def tone_map(band: np.ndarray, noise_variance: np.ndarray, window: int = 65, bin
         capped = np.minimum(count, count_cap, out=count)
         np.copyto(cdf, below + frac * capped, where=inside)
         below += capped
-    unused = np.maximum(1.0 - below / np.float32(n), 0.0)
-    brightness = _gauss(v)
-    return np.clip(cdf / np.float32(n) + unused * brightness, 0.0, 1.0)
+    mapped = cdf / np.float32(n)
+    if fill:
+        mapped += np.maximum(1.0 - below / np.float32(n), 0.0) * _gauss(v)
+    return np.clip(mapped, 0.0, 1.0)
 
 
 def enhance_viewpoint(inputs, options, fpn=None):
