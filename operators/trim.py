@@ -1,10 +1,209 @@
-"""Panel box and operators of this stage (not built yet: #5)."""
+"""Trim Cocoon: preview the extrapolated faces around a mesh, then delete them.
+
+Thin layer over :mod:`uw_addon.blender_trim`: read the scene on the main thread,
+classify in the worker (:class:`JobOperator`), change the mesh in ``finish``.
+"""
+
+import bpy
+
+from ..uw_addon import blender_trim
+from ..uw_addon.trim import TrimOptions
+from .jobs import JobOperator
 
 LABEL = "Trim Cocoon"
 ICON = "MOD_DECIM"
-Settings = None
-classes = ()
+
+_D = TrimOptions()
+
+
+def _points_poll(self, obj):
+    return blender_trim.is_point_cloud(obj)
+
+
+class UW_PG_trim(bpy.types.PropertyGroup):
+    points_object: bpy.props.PointerProperty(
+        name="Points", type=bpy.types.Object, poll=_points_poll,
+        description="Point cloud supporting the mesh (empty: the reconstruction's own, "
+                    "a fused cloud first)")
+    use_cameras: bpy.props.BoolProperty(
+        name="Use Cameras", default=_D.use_cameras,
+        description="Keep faces the reconstruction's cameras saw on the observed surface")
+    far_spacing: bpy.props.FloatProperty(
+        name="Far (spacings)", default=_D.far_spacing, min=0.5, soft_max=20.0,
+        description="Faces farther from the points than this many local point spacings are cocoon "
+                    "unless a camera saw them on the surface")
+    max_edge_length: bpy.props.FloatProperty(
+        name="Max Edge", default=0.0, min=0.0, unit="LENGTH",
+        description="Remove Long Faces: faces with an edge longer than this go "
+                    "(0: automatic, 4 × the median longest edge)")
+
+
+Settings = UW_PG_trim
+
+
+def _settings(context):
+    return context.scene.uw.trim
+
+
+def _options(settings) -> TrimOptions:
+    return TrimOptions(far_spacing=settings.far_spacing, use_cameras=settings.use_cameras)
+
+
+def _target(operator, context):
+    """(mesh object, points object or None), or None after reporting the problem."""
+    try:
+        obj, picked = blender_trim.check_target(context.active_object, context.selected_objects)
+    except blender_trim.TrimSceneError as error:
+        operator.report({"ERROR"}, str(error))
+        return None
+    return obj, picked or _settings(context).points_object
+
+
+def _report_summary(operator, summary, verb):
+    for warning in summary["warnings"]:
+        operator.report({"WARNING"}, warning)
+    operator.report({"INFO"}, f"{verb} {summary['faces_removed']} of {summary['faces_before']} faces "
+                              f"({summary['area_removed_fraction']:.1%} of the area; "
+                              f"criteria: {summary['mode']})")
+
+
+class _TrimJob(JobOperator):
+    """Shared by Preview and Apply: classify in the worker, then ``use_result``."""
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and obj.type == "MESH"
+
+    def invoke(self, context, event):
+        return self.execute(context)
+
+    def execute(self, context):
+        target = _target(self, context)
+        if target is None:
+            return {"CANCELLED"}
+        obj, points = target
+        if len(obj.data.polygons) == 0:
+            self.report({"WARNING"}, f"'{obj.name}' has no faces: nothing to trim")
+            return {"CANCELLED"}
+        self._object_name = obj.name
+        if self.reuse_preview(obj):
+            return self.finish(context, None)
+        try:
+            data = blender_trim.gather(obj, points, _settings(context).use_cameras)
+        except blender_trim.TrimSceneError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        options = _options(_settings(context))
+        return self.start_job(context, lambda progress: blender_trim.classify(data, options, progress),
+                              self.bl_label)
+
+    def reuse_preview(self, obj):
+        return False
+
+    def finish(self, context, result):
+        obj = bpy.data.objects.get(self._object_name)
+        if obj is None:
+            self.report({"ERROR"}, "the mesh is gone")
+            return {"CANCELLED"}
+        try:
+            return self.use_result(context, obj, result)
+        except blender_trim.TrimSceneError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+
+
+class UW_OT_trim_preview(_TrimJob, bpy.types.Operator):
+    """Mark the cocoon of the active mesh: a face selection and the "uw_cocoon" face attribute"""
+
+    bl_idname = "uw.trim_preview"
+    bl_label = "Preview Cocoon"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def use_result(self, context, obj, result):
+        blender_trim.write_preview(obj, result)
+        summary = result.summary()
+        summary["faces_removed"] = int(result.cocoon.sum())
+        _report_summary(self, summary, "Marked")
+        return {"FINISHED"}
+
+
+class UW_OT_trim_apply(_TrimJob, bpy.types.Operator):
+    """Delete the cocoon faces of the active mesh (those of the last preview, else found now)"""
+
+    bl_idname = "uw.trim_apply"
+    bl_label = "Apply Trim"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def reuse_preview(self, obj):
+        self._preview = blender_trim.preview_mask(obj)
+        return self._preview is not None
+
+    def use_result(self, context, obj, result):
+        if result is None:  # the preview's marks
+            count = blender_trim.delete_faces(obj, self._preview)
+            self.report({"INFO"}, f"Deleted the {count} faces of the preview")
+            return {"FINISHED"}
+        blender_trim.write_preview(obj, result)
+        blender_trim.delete_faces(obj, result.cocoon)
+        _report_summary(self, result.summary(), "Deleted")
+        return {"FINISHED"}
+
+
+class UW_OT_trim_keep_largest(bpy.types.Operator):
+    """Delete every face outside the largest connected piece of the active mesh"""
+
+    bl_idname = "uw.trim_keep_largest"
+    bl_label = "Keep Largest Piece"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _TrimJob.poll(context)
+
+    def execute(self, context):
+        target = _target(self, context)
+        if target is None:
+            return {"CANCELLED"}
+        count = blender_trim.keep_largest_piece(target[0])
+        self.report({"INFO"}, f"Deleted {count} faces outside the largest piece")
+        return {"FINISHED"}
+
+
+class UW_OT_trim_long_faces(bpy.types.Operator):
+    """Delete the faces of the active mesh with an edge longer than Max Edge"""
+
+    bl_idname = "uw.trim_long_faces"
+    bl_label = "Remove Long Faces"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _TrimJob.poll(context)
+
+    def execute(self, context):
+        target = _target(self, context)
+        if target is None:
+            return {"CANCELLED"}
+        count, length = blender_trim.remove_long_faces(target[0], _settings(context).max_edge_length)
+        self.report({"INFO"}, f"Deleted {count} faces with an edge longer than {length:.4g}")
+        return {"FINISHED"}
+
+
+classes = (UW_PG_trim, UW_OT_trim_preview, UW_OT_trim_apply, UW_OT_trim_keep_largest,
+           UW_OT_trim_long_faces)
 
 
 def draw(layout, context):
-    layout.label(text="Not built yet (#5)")
+    settings = _settings(context)
+    layout.prop(settings, "points_object")
+    row = layout.row(align=True)
+    row.prop(settings, "far_spacing")
+    row.prop(settings, "use_cameras", text="Cameras")
+    row = layout.row(align=True)
+    row.operator(UW_OT_trim_preview.bl_idname, icon="HIDE_OFF")
+    row.operator(UW_OT_trim_apply.bl_idname, icon="TRASH")
+    layout.operator(UW_OT_trim_keep_largest.bl_idname, icon="STICKY_UVS_LOC")
+    row = layout.row(align=True)
+    row.operator(UW_OT_trim_long_faces.bl_idname, icon="FULLSCREEN_EXIT")
+    row.prop(settings, "max_edge_length", text="")

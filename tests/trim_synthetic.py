@@ -96,17 +96,6 @@ def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
                    width=np.full(n, size[0]), height=np.full(n, size[1]))
 
 
-def write_points_ply(path, points, normals):
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property float nx\nproperty float ny\nproperty float nz\nend_header\n")
-    data = np.concatenate([points, normals], 1).astype("<f4")
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(data.tobytes())
-
-
 _PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4",
               "uint": "<u4", "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1",
               "int16": "<i2", "uint16": "<u2", "int32": "<i4", "uint32": "<u4",
@@ -145,22 +134,12 @@ def read_mesh_ply(path):
 
 
 def poisson(points, normals, workdir, depth):
-    """Real screened Poisson (pycolmap) with a tiny trim, so the cocoon stays."""
-    from uw_addon import deps
-    pycolmap = deps.pycolmap()
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    src, dst = workdir / "points.ply", workdir / "poisson.ply"
-    write_points_ply(src, points, normals)
-    options = pycolmap.PoissonMeshingOptions()
-    options.depth = depth
-    options.trim = 1e-3  # NOTES.md: the default trim empties the mesh
-    options.color = False
-    pycolmap.poisson_meshing(str(src), str(dst), options)
-    fields, faces = read_mesh_ply(dst)
+    """Real screened Poisson (pycolmap, through the project's meshing core), cocoon kept."""
+    from uw_addon.meshing import MeshOptions, poisson_mesh
+    path = poisson_mesh(points, normals, None, Path(workdir) / "poisson.ply", MeshOptions(depth=depth))
+    fields, faces = read_mesh_ply(path)
     vertices = np.stack([fields["x"], fields["y"], fields["z"]], 1)
-    density = fields.get("value", np.zeros(len(vertices)))
-    return vertices, faces, density
+    return vertices, faces, fields.get("value", np.zeros(len(vertices)))
 
 
 def make_scene(workdir, noise=0.006, count=60_000, depth=8, seed=0, truth_cell=0.02,
@@ -190,3 +169,48 @@ def area_scores(truth_cocoon, removed, areas):
     recall = tp / max(areas[truth_cocoon].sum(), 1e-300)
     kept_surface = areas[~removed & ~truth_cocoon].sum() / max(areas[~truth_cocoon].sum(), 1e-300)
     return float(precision), float(recall), float(kept_surface)
+
+
+def blender_camera(bpy, name, R, t, focal, width, height):
+    """A Blender camera object with the COLMAP pose/intrinsics and the importer's properties."""
+    data = bpy.data.cameras.new(name)
+    data.sensor_fit = "AUTO"
+    data.sensor_width = 36.0
+    size = max(width, height)
+    data.lens = focal / size * 36.0
+    cam = bpy.data.objects.new(name, data)
+    rotation = R.T @ np.diag([1.0, -1.0, -1.0])  # Blender looks down -Z, +Y up
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation
+    matrix[:3, 3] = -R.T @ t
+    cam.matrix_world = [list(row) for row in matrix]
+    cam["uw_role"] = "camera"
+    cam["colmap_image_name"] = f"{name}.jpg"
+    cam["colmap_width"], cam["colmap_height"] = int(width), int(height)
+    return cam
+
+
+def blender_scene(bpy, scene: Scene, name="survey", with_points=True, with_cameras=True):
+    """The importer's layout: a collection with uw_source, the mesh, the cloud, the cameras."""
+    from uw_addon.blender_mesh import mesh_from_arrays
+    collection = bpy.data.collections.new(name)
+    collection["uw_source"] = f"/data/{name}"
+    bpy.context.scene.collection.children.link(collection)
+    mesh = bpy.data.objects.new(f"{name}_mesh", mesh_from_arrays(
+        f"{name}_mesh", scene.vertices, scene.triangles,
+        point_attributes={"density": scene.density}))
+    mesh["uw_role"] = "mesh"
+    collection.objects.link(mesh)
+    if with_points:
+        points = bpy.data.objects.new(f"{name}_points", mesh_from_arrays(f"{name}_points", scene.points))
+        points["uw_role"] = "points"
+        collection.objects.link(points)
+    if with_cameras and scene.cameras is not None:
+        c = scene.cameras
+        for j in range(len(c)):
+            collection.objects.link(blender_camera(bpy, f"{name}_cam{j:03d}", c.R[j], c.t[j], c.fx[j],
+                                                   c.width[j], c.height[j]))
+    bpy.context.view_layer.objects.active = mesh
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj is mesh)
+    return mesh

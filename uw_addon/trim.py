@@ -160,7 +160,16 @@ def _depth_buffers(points, cameras: Cameras, max_points: int, seed: int = 0):
         grid = np.full(gw * gh, np.inf)
         if len(z):
             np.minimum.at(grid, (v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64), z)
-        buffers.append((grid.reshape(gh, gw), cell))
+        grid = grid.reshape(gh, gw)
+        # A few cells inside a dense cloud are empty by chance: fill those that are
+        # mostly surrounded (not the cloud's rim, beyond which the cocoon hangs).
+        padded = np.pad(grid, 1, constant_values=np.inf)
+        around = np.stack([padded[i:i + gh, j:j + gw] for i in range(3) for j in range(3)
+                           if (i, j) != (1, 1)])
+        surrounded = np.isfinite(around).sum(axis=0) >= 6
+        fill = ~np.isfinite(grid) & surrounded
+        grid[fill] = around.min(axis=0)[fill]
+        buffers.append((grid, cell))
     return buffers
 
 

@@ -1,2 +1,65 @@
+"""``python -m uw_addon trim --blend IN.blend --object MESH [--points CLOUD] [--out OUT.blend]``
+
+The CLI face of :func:`uw_addon.blender_trim.trim_object` (the same code the
+Blender operators run). The input .blend is never modified: the trimmed scene
+goes to ``--out``; without it nothing is saved and only the figures are printed.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from ..cli import CommandError
+from ..trim import TrimOptions
+
 HELP = "Find and remove the extrapolated cocoon around a reconstructed mesh"
-NOT_BUILT = "tracked in issue #5"
+
+_D = TrimOptions()
+
+
+def configure(parser) -> None:
+    parser.add_argument("--blend", metavar="IN.blend",
+                        help="scene to read (inside a Blender binary: the open file if left out)")
+    parser.add_argument("--object", required=True, metavar="MESH", help="name of the mesh object to trim")
+    parser.add_argument("--points", metavar="POINTS_OBJECT",
+                        help="point cloud object (default: the reconstruction's own, a fused one first)")
+    parser.add_argument("--out", metavar="OUT.blend",
+                        help="where to save the trimmed scene (default: save nothing, print the figures)")
+    parser.add_argument("--far-spacing", type=float, default=_D.far_spacing, metavar="K",
+                        help=f"faces farther than K point spacings go unless a camera sees them on "
+                             f"the surface (default {_D.far_spacing})")
+    parser.add_argument("--no-cameras", dest="use_cameras", action="store_false",
+                        help="do not use camera support")
+
+
+def options_from_args(args) -> TrimOptions:
+    return TrimOptions(far_spacing=args.far_spacing, use_cameras=args.use_cameras)
+
+
+def run(args, progress) -> dict:
+    from .. import blender_session, blender_trim
+    try:
+        bpy = blender_session.open_blend(args.blend)
+    except blender_session.BlendFileError as error:
+        raise CommandError(str(error)) from error
+    obj = bpy.data.objects.get(args.object)
+    if obj is None:
+        raise CommandError(f"{args.blend or 'the open file'}: no object named '{args.object}'")
+    points = None
+    if args.points:
+        points = bpy.data.objects.get(args.points)
+        if points is None:
+            raise CommandError(f"{args.blend or 'the open file'}: no object named '{args.points}'")
+    try:
+        summary = blender_trim.trim_object(obj, points, options_from_args(args), progress.sub(0, 0.9))
+    except blender_trim.TrimSceneError as error:
+        raise CommandError(str(error)) from error
+    for warning in summary["warnings"]:
+        print(f"uw_addon trim: warning: {warning}", file=sys.stderr)
+    if args.out:
+        progress.update(0.95, "saving")
+        summary["out"] = str(blender_session.save_blend(args.out))
+    else:
+        summary["out"] = None
+    progress.update(1.0, f"{summary['faces_removed']} of {summary['faces_before']} faces removed")
+    return summary

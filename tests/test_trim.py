@@ -1,0 +1,152 @@
+"""Issue 5, the core: cocoon classification against a synthetic ground truth (real Poisson)."""
+
+import numpy as np
+import pytest
+
+from uw_addon import trim
+from uw_addon.progress import Cancelled, Progress
+
+import trim_synthetic as ts
+
+
+@pytest.fixture(scope="session")
+def survey(tmp_path_factory):
+    """A small wreck survey meshed by real Poisson (the cocoon is real), low noise."""
+    return ts.make_scene(tmp_path_factory.mktemp("survey"), noise=0.006, count=20_000, depth=7,
+                         truth_cell=0.04)
+
+
+@pytest.fixture(scope="session")
+def noisy_survey(tmp_path_factory):
+    return ts.make_scene(tmp_path_factory.mktemp("noisy"), noise=0.03, count=20_000, depth=7,
+                         truth_cell=0.04, seed=3)
+
+
+def test_the_synthetic_poisson_mesh_has_a_real_cocoon(survey):
+    # Guards the reference itself: a bench without a cocoon would prove nothing.
+    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    cocoon_area = areas[survey.truth_cocoon].sum() / areas.sum()
+    assert 0.3 < cocoon_area < 0.8
+    assert survey.truth_distance.max() > 2.0  # metres away from anything surveyed
+
+
+@pytest.mark.parametrize("which", ["survey", "noisy_survey"])
+def test_removed_faces_match_the_true_cocoon(which, request):
+    scene = request.getfixturevalue(which)
+    result = trim.classify(scene.vertices, scene.triangles, scene.points, scene.cameras,
+                           scene.density)
+    assert result.mode == "points+cameras" and not result.warnings
+    precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
+    assert precision >= 0.97, precision
+    assert recall >= 0.95, recall
+    assert kept >= 0.99, kept
+
+
+def test_points_alone_keep_the_surface(survey):
+    result = trim.classify(survey.vertices, survey.triangles, survey.points)
+    assert result.mode == "points"
+    precision, recall, kept = ts.area_scores(survey.truth_cocoon, result.cocoon, result.area)
+    assert precision >= 0.97 and kept >= 0.99
+    assert recall >= 0.9, recall
+
+
+def test_second_run_removes_nothing(survey):
+    first = trim.classify(survey.vertices, survey.triangles, survey.points, survey.cameras,
+                          survey.density)
+    assert first.faces_removed > 0
+    kept = survey.triangles[~first.cocoon]
+    second = trim.classify(survey.vertices, kept, survey.points, survey.cameras, survey.density)
+    assert second.faces_removed == 0
+
+
+def test_no_point_cloud_uses_geometry_and_says_so(survey):
+    result = trim.classify(survey.vertices, survey.triangles, None, density=survey.density)
+    assert result.mode == "geometric"
+    assert any("geometric criteria only" in w for w in result.warnings)
+    precision, recall, _ = ts.area_scores(survey.truth_cocoon, result.cocoon, result.area)
+    # Weaker than with points, but it still finds the big extrapolated faces.
+    assert precision > 0.9 and recall > 0.9
+
+
+def test_points_far_from_the_mesh_warn_and_mark_nothing(survey):
+    elsewhere = survey.points + np.array([100.0, 0.0, 0.0])
+    result = trim.classify(survey.vertices, survey.triangles, elsewhere, survey.cameras)
+    assert not result.cocoon.any()
+    assert any("do not belong together" in w for w in result.warnings)
+
+
+def test_empty_mesh():
+    result = trim.classify(np.zeros((0, 3)), np.zeros((0, 3), int), np.random.rand(10, 3))
+    assert len(result.cocoon) == 0 and result.faces_removed == 0
+    assert result.area_removed_fraction == 0.0
+    assert "no faces" in result.warnings[0]
+
+
+def grid(n, size=1.0, z=0.0):
+    xs, ys = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    vertices = np.stack([xs.ravel(), ys.ravel(), np.full(n * n, z)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    return vertices, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def test_non_manifold_mesh_is_classified():
+    # A sampled plane, plus a fin of three faces on one edge rising 1 m (non-manifold),
+    # plus a duplicated face: the fin is far from the points, the plane is not.
+    vertices, triangles = grid(21)
+    points = np.random.default_rng(0).random((4000, 3)) * [1, 1, 0]
+    fin_base = [210, 211]  # two neighbouring vertices in the middle row
+    top = len(vertices)
+    vertices = np.vstack([vertices, [[0.5, 0.5, 1.0], [0.5, 0.4, 0.9], [0.55, 0.6, 0.8]]])
+    fins = np.array([[fin_base[0], fin_base[1], top], [fin_base[0], fin_base[1], top + 1],
+                     [fin_base[0], fin_base[1], top + 2]])
+    triangles = np.vstack([triangles, fins, triangles[:1]])
+    result = trim.classify(vertices, triangles, points)
+    plane = len(triangles) - 4
+    assert not result.cocoon[:plane].any()
+    assert not result.cocoon[-1]  # the duplicate of a surface face stays
+    assert result.cocoon[plane:plane + 3].all()
+
+
+def test_camera_support_sees_the_surface_and_through_free_space():
+    # Independent geometry: a plane z=0 sampled by points, three cameras 2 m above.
+    rng = np.random.default_rng(1)
+    points = np.c_[rng.random((20000, 2)) * 4 - 2, np.zeros(20000)]
+    R = np.tile(np.diag([1.0, -1.0, -1.0]), (3, 1, 1))
+    centres = np.array([[-0.3, 0, 2.0], [0.0, 0.2, 2.0], [0.3, 0, 2.0]])
+    t = -np.einsum("nij,nj->ni", R, centres)
+    ones = np.ones(3)
+    cameras = trim.Cameras(R, t, 500 * ones, 500 * ones, 320 * ones, 240 * ones, 640 * ones, 480 * ones)
+    queries = np.array([[0.1, 0.1, 0.0],    # on the observed surface
+                        [0.1, 0.1, 1.0],    # in the water between cameras and seabed
+                        [0.1, 0.1, -1.0],   # below the seabed: hidden
+                        [30.0, 0.0, 0.0]])  # outside every image
+    seen, through = trim.camera_support(queries, np.full(4, 0.02), points, cameras)
+    assert seen.tolist() == [3, 0, 0, 0]
+    assert through.tolist() == [0, 3, 0, 0]
+
+
+def test_largest_piece_and_long_faces():
+    big_v, big_t = grid(11)
+    small_v, small_t = grid(3, size=0.2, z=5.0)
+    vertices = np.vstack([big_v, small_v])
+    triangles = np.vstack([big_t, small_t + len(big_v)])
+    keep = trim.largest_piece(vertices, triangles)
+    assert keep[:len(big_t)].all() and not keep[len(big_t):].any()
+    # The big grid's edges are 0.1 (diagonals 0.141); the small one's 0.1 too.
+    assert not trim.long_faces(vertices, triangles, 0.15).any()
+    assert trim.long_faces(vertices, triangles, 0.12).sum() == len(triangles)
+
+
+def test_cancel_stops_classification(survey):
+    progress = Progress()
+    progress.cancel()
+    with pytest.raises(Cancelled):
+        trim.classify(survey.vertices, survey.triangles, survey.points, progress=progress)
+
+
+def test_progress_advances(survey):
+    seen = []
+    trim.classify(survey.vertices, survey.triangles, survey.points, survey.cameras,
+                  progress=Progress(lambda f, m: seen.append(f)))
+    assert len(seen) >= 5 and seen == sorted(seen) and seen[-1] == 1.0

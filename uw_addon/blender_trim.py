@@ -1,0 +1,372 @@
+"""The scene side of cocoon trimming: find the data, preview the cocoon, delete it.
+
+``bpy`` is imported inside the functions. The steps are split so that the UI
+can read arrays on the main thread (:func:`gather`), classify in a worker
+(:func:`classify`), and change the mesh on the main thread again
+(:func:`write_preview`, :func:`delete_faces`). The CLI and the tests call the
+same functions in a row.
+
+Scene contract (the importer's): one reconstruction per collection with a
+``uw_source`` property; cameras have ``uw_role == "camera"``, the cloud
+``uw_role == "points"`` (a fused cloud's name ends in "fused"), meshes
+``uw_role == "mesh"`` with a float point attribute "density"; world space is
+COLMAP's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import trim
+from .blender_mesh import mesh_triangles, mesh_vertices, object_matrix
+
+PREVIEW_ATTRIBUTE = "uw_cocoon"         # face BOOLEAN: marked as cocoon by the preview
+SCORE_ATTRIBUTE = "uw_cocoon_score"     # face FLOAT: distance to the points in spacings
+
+
+class TrimSceneError(Exception):
+    """A problem the user can fix (wrong object, nothing to trim ...)."""
+
+
+@dataclass
+class TrimInput:
+    """Everything the classification needs, read from the scene as arrays."""
+
+    object_name: str
+    vertices: np.ndarray        # world coordinates
+    triangles: np.ndarray
+    triangle_polygon: np.ndarray  # polygon index of each triangle
+    polygon_count: int
+    points: np.ndarray | None
+    points_name: str | None
+    cameras: trim.Cameras | None
+    density: np.ndarray | None
+    notes: list = field(default_factory=list)
+
+
+@dataclass
+class PolygonResult:
+    """The classification per Blender polygon."""
+
+    cocoon: np.ndarray          # (P,) bool
+    score: np.ndarray           # (P,) float
+    area: np.ndarray            # (P,) world area
+    trim_result: trim.TrimResult
+    notes: list
+
+    def summary(self) -> dict:
+        total = float(self.area.sum())
+        removed = float(self.area[self.cocoon].sum())
+        summary = self.trim_result.summary()
+        summary.update(faces_before=int(len(self.cocoon)), faces_removed=int(self.cocoon.sum()),
+                       area_removed_fraction=round(removed / total, 6) if total > 0 else 0.0,
+                       warnings=self.notes + summary["warnings"])
+        return summary
+
+
+def _world(points, matrix):
+    points = np.asarray(points, np.float64)
+    return points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def is_point_cloud(obj) -> bool:
+    return obj is not None and obj.type == "MESH" and len(obj.data.polygons) == 0 and len(obj.data.vertices) > 0
+
+
+def reconstruction_objects(obj):
+    """The objects of the reconstruction ``obj`` belongs to (its collection's, innermost
+    first a collection with ``uw_source``), or of its own collections otherwise."""
+    import bpy
+    holders = [c for c in bpy.data.collections if obj.name in c.all_objects and "uw_source" in c]
+    if holders:
+        return list(min(holders, key=lambda c: len(c.all_objects)).all_objects)
+    objects = []
+    for collection in obj.users_collection:
+        objects.extend(collection.all_objects)
+    return objects
+
+
+def find_points(obj):
+    """The reconstruction's point cloud object for ``obj`` (a fused cloud preferred), or None."""
+    clouds = [o for o in reconstruction_objects(obj)
+              if o.get("uw_role") == "points" and is_point_cloud(o) and o is not obj]
+    if not clouds:
+        return None
+    fused = [o for o in clouds if o.name.lower().endswith("fused")]
+    return max(fused or clouds, key=lambda o: len(o.data.vertices))
+
+
+def find_cameras(obj):
+    return [o for o in reconstruction_objects(obj)
+            if o.get("uw_role") == "camera" and o.type == "CAMERA" and o.data.type == "PERSP"]
+
+
+def cameras_from_objects(camera_objects) -> trim.Cameras | None:
+    """COLMAP-convention pinhole cameras from Blender camera objects.
+
+    Blender looks down its local -Z with +Y up; COLMAP down +Z with +Y down. The
+    image size is the ``colmap_width``/``colmap_height`` properties; focal length
+    and principal point follow Blender's sensor fit and lens shift.
+    """
+    rows = []
+    for cam in camera_objects:
+        width, height = cam.get("colmap_width"), cam.get("colmap_height")
+        if not width or not height:
+            continue
+        width, height = float(width), float(height)
+        data = cam.data
+        fit = data.sensor_fit
+        if fit == "AUTO":
+            fit = "HORIZONTAL" if width >= height else "VERTICAL"
+            size_px, sensor = max(width, height), data.sensor_width
+        elif fit == "HORIZONTAL":
+            size_px, sensor = width, data.sensor_width
+        else:
+            size_px, sensor = height, data.sensor_height
+        focal = data.lens / sensor * size_px
+        cx = width / 2 - data.shift_x * size_px
+        cy = height / 2 + data.shift_y * size_px
+        matrix = object_matrix(cam)
+        rotation = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)  # drop scale
+        R = np.diag([1.0, -1.0, -1.0]) @ rotation.T
+        rows.append((R, -R @ matrix[:3, 3], focal, cx, cy, width, height))
+    if not rows:
+        return None
+    R, t, f, cx, cy, w, h = (np.array(column) for column in zip(*rows))
+    return trim.Cameras(R=R, t=t, fx=f, fy=f.copy(), cx=cx, cy=cy, width=w, height=h)
+
+
+def _read_density(mesh):
+    attribute = mesh.attributes.get("density")
+    if attribute is None or attribute.domain != "POINT" or attribute.data_type != "FLOAT":
+        return None
+    values = np.empty(len(mesh.vertices), np.float32)
+    attribute.data.foreach_get("value", values)
+    return values
+
+
+def check_target(obj, selected=()):
+    """The mesh to trim and the point cloud picked by selection (or None); raises
+    :class:`TrimSceneError` with a plain sentence for anything else."""
+    if obj is None:
+        raise TrimSceneError("no active object: select the mesh to trim")
+    if obj.type != "MESH":
+        raise TrimSceneError(f"'{obj.name}' is a {obj.type.lower()}, not a mesh")
+    picked = None
+    others = [o for o in selected if o is not obj]
+    meshes = [o.name for o in others if o.type == "MESH" and not is_point_cloud(o)]
+    if meshes:
+        raise TrimSceneError(f"several meshes are selected ({', '.join([obj.name] + meshes)}): "
+                             "select only the mesh to trim (and, if you like, its point cloud)")
+    clouds = [o for o in others if is_point_cloud(o)]
+    if len(clouds) > 1:
+        raise TrimSceneError("several point clouds are selected: pick one")
+    if clouds:
+        picked = clouds[0]
+    return obj, picked
+
+
+def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
+    """Read the mesh (world space), its point cloud and cameras into arrays."""
+    if obj is None or obj.type != "MESH":
+        raise TrimSceneError("the object to trim must be a mesh")
+    mesh = obj.data
+    notes = []
+    triangles, triangle_polygon = mesh_triangles(mesh)
+    vertices = _world(mesh_vertices(mesh), object_matrix(obj))
+    if points_obj is None:
+        points_obj = find_points(obj)
+    elif not is_point_cloud(points_obj):
+        raise TrimSceneError(f"'{points_obj.name}' is not a point cloud (a mesh with vertices only)")
+    points = None
+    if points_obj is not None:
+        points = _world(mesh_vertices(points_obj.data), object_matrix(points_obj))
+    else:
+        notes.append("no point cloud found beside the mesh (pick one, or import the "
+                     "reconstruction): only geometric criteria were used")
+    cameras = None
+    if use_cameras and points is not None:
+        cameras = cameras_from_objects(find_cameras(obj))
+    return TrimInput(obj.name, vertices, triangles, triangle_polygon, len(mesh.polygons),
+                     points, points_obj.name if points_obj else None, cameras,
+                     _read_density(mesh), notes)
+
+
+def polygon_vote(triangle_polygon, polygon_count, triangle_mask, triangle_area):
+    """A polygon is marked when most of its area (over its triangles) is marked;
+    a zero-area polygon when any of its triangles is. Returns (mask, polygon areas)."""
+    area = np.bincount(triangle_polygon, weights=triangle_area, minlength=polygon_count)
+    marked = np.bincount(triangle_polygon, weights=triangle_area * triangle_mask, minlength=polygon_count)
+    any_marked = np.bincount(triangle_polygon, weights=triangle_mask, minlength=polygon_count) > 0
+    return np.where(area > 0, marked > 0.5 * area, any_marked), area
+
+
+def classify(data: TrimInput, options: trim.TrimOptions | None = None, progress=None) -> PolygonResult:
+    """Pure numpy (safe in a worker thread): the cocoon per polygon."""
+    result = trim.classify(data.vertices, data.triangles, data.points, data.cameras,
+                           data.density, options, progress)
+    cocoon, area = polygon_vote(data.triangle_polygon, data.polygon_count, result.cocoon, result.area)
+    weight = np.bincount(data.triangle_polygon, weights=result.area, minlength=data.polygon_count)
+    score = np.bincount(data.triangle_polygon, weights=result.area * result.score,
+                        minlength=data.polygon_count) / np.maximum(weight, 1e-300)
+    return PolygonResult(cocoon, score, area, result, list(data.notes))
+
+
+def _set_face_attribute(mesh, name, data_type, values):
+    attribute = mesh.attributes.get(name)
+    if attribute is not None and (attribute.domain != "FACE" or attribute.data_type != data_type):
+        mesh.attributes.remove(attribute)
+        attribute = None
+    if attribute is None:
+        attribute = mesh.attributes.new(name, data_type, "FACE")
+    attribute.data.foreach_set("value", values)
+
+
+def _object_mode(obj):
+    """Leave Edit mode (it holds the mesh in a BMesh); returns True if it was on."""
+    import bpy
+    if obj.mode != "EDIT":
+        return False
+    with bpy.context.temp_override(active_object=obj, object=obj):
+        bpy.ops.object.mode_set(mode="OBJECT")
+    return True
+
+
+def _edit_mode(obj):
+    import bpy
+    with bpy.context.temp_override(active_object=obj, object=obj):
+        bpy.ops.object.mode_set(mode="EDIT")
+
+
+def write_preview(obj, result: PolygonResult) -> None:
+    """Mark the cocoon: a face selection plus the ``uw_cocoon`` face attribute."""
+    was_editing = _object_mode(obj)
+    mesh = obj.data
+    if len(mesh.polygons) != len(result.cocoon):
+        raise TrimSceneError(f"'{obj.name}' changed since it was classified: run the preview again")
+    _set_face_attribute(mesh, PREVIEW_ATTRIBUTE, "BOOLEAN", result.cocoon)
+    _set_face_attribute(mesh, SCORE_ATTRIBUTE, "FLOAT", result.score.astype(np.float32))
+    select_faces(mesh, result.cocoon)
+    if was_editing:
+        _edit_mode(obj)
+
+
+def select_faces(mesh, mask) -> None:
+    """Select exactly the faces in ``mask`` (and their edges and vertices)."""
+    mask = np.asarray(mask, bool)
+    loop_start = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_start", loop_start)
+    loop_total = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", loop_total)
+    loop_selected = np.repeat(mask, loop_total)
+    corner_vertex = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", corner_vertex)
+    corner_edge = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("edge_index", corner_edge)
+    vertex_selected = np.zeros(len(mesh.vertices), bool)
+    vertex_selected[corner_vertex[loop_selected]] = True
+    edge_selected = np.zeros(len(mesh.edges), bool)
+    edge_selected[corner_edge[loop_selected]] = True
+    mesh.vertices.foreach_set("select", vertex_selected)
+    mesh.edges.foreach_set("select", edge_selected)
+    mesh.polygons.foreach_set("select", mask)
+    mesh.update()
+
+
+def preview_mask(obj):
+    """The faces the last preview marked, or None if there was no preview."""
+    was_editing = _object_mode(obj)
+    try:
+        attribute = obj.data.attributes.get(PREVIEW_ATTRIBUTE)
+        if attribute is None or attribute.domain != "FACE":
+            return None
+        values = np.zeros(len(obj.data.polygons), bool)
+        attribute.data.foreach_get("value", values)
+        return values
+    finally:
+        if was_editing:
+            _edit_mode(obj)
+
+
+def delete_faces(obj, mask) -> int:
+    """Delete the faces in ``mask`` (and the edges and vertices left unused).
+
+    One BMesh pass in C (``bmesh.ops.delete``) keeps every attribute, UV map and
+    material; about 3 s for 300k of 1M faces here. Works in Edit and Object mode;
+    the calling operator's UNDO makes it one undo step.
+    """
+    import bmesh
+    mask = np.asarray(mask, bool)
+    was_editing = _object_mode(obj)
+    mesh = obj.data
+    if len(mask) != len(mesh.polygons):
+        if was_editing:
+            _edit_mode(obj)
+        raise TrimSceneError(f"'{obj.name}' changed since it was classified: run the preview again")
+    count = int(mask.sum())
+    if count:
+        bm = bmesh.new()
+        try:
+            bm.from_mesh(mesh)
+            bm.faces.ensure_lookup_table()
+            faces = bm.faces
+            bmesh.ops.delete(bm, geom=[faces[i] for i in np.flatnonzero(mask).tolist()],
+                             context="FACES")
+            bm.to_mesh(mesh)
+        finally:
+            bm.free()
+        mesh.update()
+    if was_editing:
+        _edit_mode(obj)
+    return count
+
+
+def object_triangles(obj):
+    """(world vertices, triangles, triangle→polygon, polygon count) of a mesh object."""
+    was_editing = _object_mode(obj)
+    try:
+        triangles, triangle_polygon = mesh_triangles(obj.data)
+        vertices = _world(mesh_vertices(obj.data), object_matrix(obj))
+        return vertices, triangles, triangle_polygon, len(obj.data.polygons)
+    finally:
+        if was_editing:
+            _edit_mode(obj)
+
+
+def keep_largest_piece(obj) -> int:
+    """Delete every face outside the largest connected piece; returns the count deleted."""
+    vertices, triangles, triangle_polygon, count = object_triangles(obj)
+    if count == 0:
+        return 0
+    keep = trim.largest_piece(vertices, triangles)
+    _, area, _ = trim.face_geometry(vertices, triangles)
+    mask, _ = polygon_vote(triangle_polygon, count, ~keep, area)
+    return delete_faces(obj, mask)
+
+
+def remove_long_faces(obj, max_length: float) -> tuple[int, float]:
+    """Delete faces with an edge longer than ``max_length`` (world units; 0 means
+    automatic: the long-face factor × the median longest edge). Returns (count, length)."""
+    vertices, triangles, triangle_polygon, count = object_triangles(obj)
+    if count == 0:
+        return 0, max_length
+    _, area, longest = trim.face_geometry(vertices, triangles)
+    if max_length <= 0:
+        max_length = trim.TrimOptions().long_edge_factor * float(np.median(longest))
+    mask = np.zeros(count, bool)
+    np.logical_or.at(mask, triangle_polygon, longest > max_length)
+    return delete_faces(obj, mask), max_length
+
+
+def trim_object(obj, points_obj=None, options=None, progress=None) -> dict:
+    """Gather, classify, preview and delete: the CLI's one call. Returns the figures."""
+    data = gather(obj, points_obj)
+    result = classify(data, options, progress)
+    write_preview(obj, result)
+    delete_faces(obj, result.cocoon)
+    summary = result.summary()
+    summary.update(object=obj.name, points_object=data.points_name,
+                   cameras=len(data.cameras) if data.cameras is not None else 0)
+    return summary
