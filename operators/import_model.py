@@ -60,7 +60,7 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
-    def options(self):
+    def import_options(self):
         return model_import.ImportOptions(
             path=bpy.path.abspath(self.directory), images_dir=bpy.path.abspath(self.images_dir) or None,
             import_photos=self.import_photos, import_points=self.import_points,
@@ -70,7 +70,7 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         if not self.directory:
             self.report({"ERROR"}, "Import COLMAP: choose a model or workspace folder")
             return {"CANCELLED"}
-        self._options = self.options()
+        self._options = self.import_options()
 
         def work(progress):
             try:

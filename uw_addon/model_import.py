@@ -116,12 +116,13 @@ def blender_intrinsics(fx, fy, cx, cy, width, height) -> Intrinsics:
     else:
         aspect_x, aspect_y = 1.0, fx / fy
     ycor = aspect_y / aspect_x
+    # The fitted side spans the sensor: lens / sensor = focal / side, in that side's pixels.
     if width * aspect_x >= height * aspect_y:
-        fit, viewfac, focal = "HORIZONTAL", width, fx
+        fit, viewfac, focal_per_side = "HORIZONTAL", width, fx / width
     else:
-        fit, viewfac, focal = "VERTICAL", ycor * height, fx * ycor  # fx * ycor == fy
+        fit, viewfac, focal_per_side = "VERTICAL", ycor * height, fy / height
     sensor = SENSOR_MM
-    lens = focal / (viewfac if fit == "HORIZONTAL" else height) * sensor
+    lens = focal_per_side * sensor
     if lens < 1.0:  # Blender's smallest lens: grow the sensor instead
         sensor, lens = sensor / lens, 1.0
     return Intrinsics(

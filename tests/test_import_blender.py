@@ -1,0 +1,265 @@
+"""Issue 4 (import): cameras, points and meshes in Blender, checked against COLMAP itself."""
+
+import shutil
+import struct
+
+import numpy as np
+import pytest
+
+from conftest import last_json, run_cli
+from uw_addon import blender_import, deps, model_import
+
+pycolmap = deps.pycolmap()
+
+SCEAUX = "sbcv_colmap_examples_sceaux"
+
+
+def import_model(bpy, path, **options):
+    bpy.ops.uw.import_colmap(directory=str(path), **options)
+    (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
+    return collection
+
+
+def cameras_of(collection):
+    return sorted((o for o in collection.objects if o.get("uw_role") == "camera"), key=lambda o: o.name)
+
+
+def max_projection_difference(bpy, collection, reconstruction, points_xyz) -> tuple[float, int]:
+    """Largest pixel distance between Blender's and pycolmap's pinhole projection of the points."""
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+
+    scene = bpy.context.scene
+    worst, compared = 0.0, 0
+    homogeneous = np.c_[points_xyz, np.ones(len(points_xyz))]
+    for obj in cameras_of(collection):
+        blender_import.use_camera(obj, scene)  # render size = colmap_width x colmap_height
+        image = reconstruction.images[obj["colmap_image_id"]]
+        camera = reconstruction.cameras[image.camera_id]
+        assert (scene.render.resolution_x, scene.render.resolution_y) == (camera.width, camera.height)
+        pinhole = pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
+                                  params=[camera.focal_length_x, camera.focal_length_y,
+                                          camera.principal_point_x, camera.principal_point_y])
+        in_camera = (image.cam_from_world().matrix() @ homogeneous.T).T
+        front = in_camera[:, 2] > 1e-3 * np.abs(in_camera[:, 2]).max()
+        expected = pinhole.img_from_cam(in_camera[front])
+        view = np.array([world_to_camera_view(scene, obj, Vector(p))[:2] for p in points_xyz[front]])
+        # Blender: 0..1 from the bottom left; COLMAP: pixels from the top left corner.
+        got = np.c_[view[:, 0] * camera.width, (1.0 - view[:, 1]) * camera.height]
+        worst = max(worst, float(np.abs(got - expected).max()))
+        compared += int(front.sum())
+    return worst, compared
+
+
+PROJECTION_CASES = [
+    ("statue_of_liberty_colmap", {}, 40),
+    (f"{SCEAUX}/colmap_example_model_bin", {}, 11),
+    (f"{SCEAUX}/colmap_example_model_txt", {}, 11),
+    (f"{SCEAUX}/colmap_example_model_not_shared_txt", {}, 11),
+    (f"{SCEAUX}/colmap_example_model_txt_missing_cams_and_subfolders", {}, 9),
+    ("batmobile_colmap312_rigs_frames", {}, 25),
+]
+
+
+@pytest.mark.parametrize("relative, options, registered", PROJECTION_CASES,
+                         ids=[c[0].split("/")[-1] for c in PROJECTION_CASES])
+def test_projection_equals_colmap(datasets, empty_blend, relative, options, registered):
+    bpy = empty_blend
+    collection = import_model(bpy, datasets / relative, **options)
+    plan = model_import.load(model_import.ImportOptions(str(datasets / relative), import_meshes=False))
+    reconstruction = pycolmap.Reconstruction(plan.model_dir)
+    assert len(cameras_of(collection)) == registered == reconstruction.num_reg_images()
+    worst, compared = max_projection_difference(bpy, collection, reconstruction, plan.points.xyz)
+    print(f"{relative}: {compared} projections, max difference {worst:.5f} px")
+    assert compared > 1000
+    assert worst < 0.1
+
+
+def test_undistorted_dense_workspace_matches_the_full_camera(datasets, empty_blend):
+    # dense/0/sparse is PINHOLE (undistorted): the pinhole part is the whole camera, and the
+    # workspace's undistorted photos and Poisson mesh come along.
+    bpy = empty_blend
+    workspace = datasets / "marychrisgo_colmap_dense_poisson"
+    collection = import_model(bpy, workspace)
+    plan = model_import.load(model_import.ImportOptions(str(workspace), import_meshes=False))
+    assert plan.model_dir.endswith("dense/0/sparse")
+    reconstruction = pycolmap.Reconstruction(plan.model_dir)
+    assert {c.model.name for c in reconstruction.cameras.values()} == {"PINHOLE"}
+    worst, compared = max_projection_difference(bpy, collection, reconstruction, plan.points.xyz)
+    assert compared > 1000 and worst < 0.1
+    for obj in cameras_of(collection):
+        assert obj.data.background_images[0].image.filepath.endswith(f"dense/0/images/{obj['colmap_image_name']}")
+    (mesh,) = [o for o in collection.objects if o.get("uw_role") == "mesh"]
+    assert len(mesh.data.polygons) == 122532
+    density = np.empty(len(mesh.data.vertices), np.float32)
+    mesh.data.attributes["density"].data.foreach_get("value", density)
+    assert 9 < density.min() < density.max() < 11
+    assert "Col" in mesh.data.color_attributes
+
+
+def test_batmobile_warns_about_the_frame_size(datasets, empty_blend):
+    plan = model_import.load(model_import.ImportOptions(str(datasets / "batmobile_colmap312_rigs_frames")))
+    assert any("720x1280" in w and "675x1200" in w for w in plan.warnings), plan.warnings
+    assert any("SIMPLE_RADIAL" in w and "pinhole part" in w for w in plan.warnings)
+
+
+@pytest.mark.parametrize("size, params", [((1024, 768), [900.0, 880.0, 500.0, 390.0]),
+                                          ((600, 1000), [700.0, 760.0, 310.0, 480.0])],
+                         ids=["landscape_fx_gt_fy", "portrait_fy_gt_fx"])
+def test_synthetic_truth_cameras_and_points(tmp_path, empty_blend, size, params):
+    """pycolmap.synthesize_dataset (2-camera rigs): centres and orientations equal the truth,
+    and projection equals COLMAP's with fx != fy (pixel aspect) in both sensor fits."""
+    bpy = empty_blend
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 2, 2, 4
+    options.num_points3D = 300
+    options.camera_width, options.camera_height = size
+    options.camera_model_id, options.camera_params = pycolmap.CameraModelId.PINHOLE, params
+    truth = pycolmap.synthesize_dataset(options)
+    model = tmp_path / "workspace" / "sparse" / "0"
+    model.mkdir(parents=True)
+    truth.write(str(model))
+    collection = import_model(bpy, tmp_path / "workspace")
+    assert collection.name == "workspace" and collection["uw_source"] == str(tmp_path / "workspace")
+    cameras = cameras_of(collection)
+    assert len(cameras) == truth.num_reg_images() == 16
+    worst_centre = worst_axes = 0.0
+    for obj in cameras:
+        image = truth.images[obj["colmap_image_id"]]
+        assert obj["colmap_image_name"] == image.name and obj["colmap_camera_id"] == image.camera_id
+        assert (obj["colmap_width"], obj["colmap_height"]) == size
+        matrix = np.array(obj.matrix_world)
+        worst_centre = max(worst_centre, np.abs(matrix[:3, 3] - image.projection_center()).max())
+        # Blender camera axes in the world: +X = COLMAP +X, +Y = COLMAP -Y, -Z = viewing direction.
+        rotation = image.cam_from_world().rotation.matrix()
+        expected_axes = np.stack([rotation[0], -rotation[1], -rotation[2]], axis=1)
+        worst_axes = max(worst_axes, np.abs(matrix[:3, :3] - expected_axes).max())
+        np.testing.assert_allclose(-matrix[:3, 2], image.viewing_direction(), atol=1e-6)
+    print(f"synthetic: max centre error {worst_centre:.2e}, max axis error {worst_axes:.2e}")
+    assert worst_centre < 1e-6 and worst_axes < 1e-6
+    (points,) = [o for o in collection.objects if o.get("uw_role") == "points"]
+    mesh = points.data
+    assert len(mesh.vertices) == truth.num_points3D()
+    assert {"Col", "error", "track_length"} <= set(mesh.attributes.keys())
+    assert points.modifiers["Point Display"].node_group is not None
+    xyz = np.array([p.xyz for p in truth.points3D.values()])
+    worst, compared = max_projection_difference(bpy, collection, truth, xyz)
+    assert compared > 1000 and worst < 0.1
+
+
+def test_nothing_half_imported_when_building_fails(datasets, empty_blend):
+    bpy = empty_blend
+    options = model_import.ImportOptions(str(datasets / "statue_of_liberty_colmap"))
+    plan = model_import.load(options)
+    plan.meshes.append(model_import.MeshPlan("broken", "mesh", model_import.ply_io.PlyMesh(
+        path="broken.ply", vertices=np.zeros((4, 2)), faces=np.array([[0, 1, 7]]))))
+    before = {name: len(getattr(bpy.data, name)) for name in ("objects", "collections", "meshes",
+                                                              "cameras", "images", "node_groups", "materials")}
+    with pytest.raises(Exception):
+        blender_import.build(plan, options)
+    after = {name: len(getattr(bpy.data, name)) for name in before}
+    assert after == before
+
+
+def test_photos_and_subfolder_names(datasets, empty_blend, tmp_path):
+    # Image names with sub-folders resolve inside the photos' folder given.
+    bpy = empty_blend
+    photos = tmp_path / "photos"
+    for sub in ("sub1", "sub2"):
+        (photos / sub).mkdir(parents=True)
+    model = datasets / SCEAUX / "colmap_example_model_txt_missing_cams_and_subfolders"
+    names = [line.split()[9] for line in (model / "images.txt").read_text().splitlines()
+             if line and not line.startswith("#") and len(line.split()) == 10]
+    for name in names:
+        shutil.copy(datasets / "sceaux_castle" / "images" / name.split("/")[-1], photos / name)
+    collection = import_model(bpy, model, images_dir=str(photos))
+    for obj in cameras_of(collection):
+        path = obj.data.background_images[0].image.filepath
+        assert path == str(photos / obj["colmap_image_name"])
+
+
+# ----------------------------------------------------------------------------- bad input
+
+def data_counts(bpy):
+    return {name: len(getattr(bpy.data, name)) for name in ("objects", "collections", "meshes", "cameras",
+                                                            "images")}
+
+
+def expect_refusal(bpy, folder, *needles):
+    before = data_counts(bpy)
+    with pytest.raises(RuntimeError) as info:
+        bpy.ops.uw.import_colmap(directory=str(folder))
+    for needle in needles:
+        assert str(needle) in str(info.value), str(info.value)
+    assert data_counts(bpy) == before  # nothing half-imported
+    return str(info.value)
+
+
+@pytest.fixture
+def small_model(tmp_path):
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_frames_per_rig, options.num_points3D = 1, 3, 50
+    rec = pycolmap.synthesize_dataset(options)
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "txt").mkdir()
+    rec.write_binary(str(tmp_path / "bin"))
+    rec.write_text(str(tmp_path / "txt"))
+    return tmp_path
+
+
+def test_bad_input_is_refused_by_name(empty_blend, small_model, tmp_path):
+    bpy = empty_blend
+    # a truncated images.bin
+    images_bin = small_model / "bin" / "images.bin"
+    data = images_bin.read_bytes()
+    images_bin.write_bytes(data[: len(data) // 2])
+    expect_refusal(bpy, small_model / "bin", images_bin, "truncated")
+    images_bin.write_bytes(data)
+    # a malformed text line
+    cameras_txt = small_model / "txt" / "cameras.txt"
+    text = cameras_txt.read_text()
+    cameras_txt.write_text(text.replace(" 1024 768 ", " 1024 seven ", 1))
+    expect_refusal(bpy, small_model / "txt", cameras_txt, "line 4")
+    # an unknown camera model
+    cameras_txt.write_text(text.replace("SIMPLE_RADIAL", "BARREL_LENS"))
+    expect_refusal(bpy, small_model / "txt", cameras_txt, "unknown camera model 'BARREL_LENS'")
+    cameras_txt.write_text(text)
+    # an image name that climbs out of the images folder
+    images_txt = small_model / "txt" / "images.txt"
+    text = images_txt.read_text()
+    images_txt.write_text(text.replace(" camera000001_frame000001.png", " ../../secret.png"))
+    expect_refusal(bpy, small_model / "txt", images_txt, "climbs out")
+    images_txt.write_text(text)
+    # missing files
+    (small_model / "bin" / "cameras.bin").unlink()
+    expect_refusal(bpy, small_model / "bin", small_model / "bin", "cameras.bin missing")
+    # an empty model
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for name in ("cameras", "images", "points3D"):
+        (empty / f"{name}.bin").write_bytes(struct.pack("<Q", 0))
+    expect_refusal(bpy, empty, empty / "images.bin", "empty model")
+    # a folder of photos with no model
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for k in range(3):
+        (photos / f"p{k}.jpg").write_bytes(b"\xff\xd8\xff\xd9")
+    expect_refusal(bpy, photos, photos, "no COLMAP model", "3 photo(s)")
+    # Blender is still running and imports a good model afterwards.
+    bpy.ops.uw.import_colmap(directory=str(small_model / "txt"), import_photos=False)
+    assert len(bpy.data.cameras) == 3
+
+
+def test_cli_import_writes_a_blend(small_model, tmp_path):
+    out = tmp_path / "out.blend"
+    result = run_cli("import", small_model / "bin", "--blend", out, "--json", "--animate", "--quiet")
+    assert result.returncode == 0, result.stderr
+    figures = last_json(result.stdout)
+    assert figures["cameras"] == 3 and figures["points"] == 50 and figures["meshes"] == []
+    assert isinstance(figures["warnings"], list) and out.is_file()
+    # added to, not replaced, when the .blend exists
+    result = run_cli("import", small_model / "txt", "--blend", out, "--json", "--name", "again")
+    assert last_json(result.stdout)["collection"] == "again"
+    check = run_cli("import", tmp_path / "nothing_here", "--blend", tmp_path / "x.blend", "--json")
+    assert check.returncode == 1 and "nothing_here: no such file" in last_json(check.stdout)["error"]
+    assert not (tmp_path / "x.blend").exists()
