@@ -263,3 +263,51 @@ def test_cli_import_writes_a_blend(small_model, tmp_path):
     check = run_cli("import", tmp_path / "nothing_here", "--blend", tmp_path / "x.blend", "--json")
     assert check.returncode == 1 and "nothing_here: no such file" in last_json(check.stdout)["error"]
     assert not (tmp_path / "x.blend").exists()
+
+
+def test_undistorted_import_matches_the_full_camera(datasets, empty_blend, tmp_path):
+    # pycolmap undistorts the photos and the model; the result is PINHOLE, so the pinhole
+    # projection is the full camera, and no "pinhole part only" warning remains.
+    bpy = empty_blend
+    source = datasets / "statue_of_liberty_colmap"
+    options = model_import.ImportOptions(str(source), undistort_dir=str(tmp_path / "undistorted"))
+    plan = model_import.load(options)
+    assert not any("pinhole part" in w for w in plan.warnings)
+    assert any("undistorted with pycolmap" in w for w in plan.warnings)
+    blender_import.build(plan, options)
+    (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
+    reconstruction = pycolmap.Reconstruction(plan.model_dir)
+    assert {c.model.name for c in reconstruction.cameras.values()} == {"PINHOLE"}
+    worst, compared = max_projection_difference(bpy, collection, reconstruction, plan.points.xyz)
+    assert compared > 1000 and worst < 0.1
+    for obj in cameras_of(collection):
+        assert obj.data.background_images[0].image.filepath.startswith(str(tmp_path / "undistorted" / "images"))
+    assert not any(p.name.startswith(".") for p in (source / "sparse" / "0").iterdir())  # input untouched
+
+
+def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, small_model):
+    # A workspace as COLMAP lays it out: sparse/0 plus dense/fused.ply (x y z nx ny nz rgb).
+    bpy = empty_blend
+    workspace = tmp_path / "dive"
+    shutil.copytree(small_model / "bin", workspace / "sparse" / "0")
+    (workspace / "dense").mkdir()
+    rng = np.random.default_rng(1)
+    fused = np.empty(500, np.dtype([("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)]))
+    fused["p"], fused["n"], fused["c"] = rng.normal(size=(500, 3)), [0, 0, 1], rng.integers(0, 255, (500, 3))
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 500\n" + "".join(
+        f"property float {n}\n" for n in ("x", "y", "z", "nx", "ny", "nz")) +
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    (workspace / "dense" / "fused.ply").write_bytes(header.encode() + fused.tobytes())
+    (workspace / "dense" / "meshed-delaunay.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    collection = import_model(bpy, workspace, import_photos=False)
+    by_name = {o.name: o for o in collection.objects}
+    fused_obj = by_name["dive fused"]
+    assert fused_obj["uw_role"] == "points" and len(fused_obj.data.vertices) == 500
+    colors = np.empty(500 * 4, np.float32)
+    fused_obj.data.color_attributes["Col"].data.foreach_get("color_srgb", colors)
+    assert np.abs(colors.reshape(-1, 4)[:, :3] * 255 - fused["c"]).max() < 0.5
+    delaunay = by_name["dive meshed-delaunay"]
+    assert delaunay["uw_role"] == "mesh" and len(delaunay.data.polygons) == 1
+    assert by_name["dive points"]["uw_role"] == "points"
