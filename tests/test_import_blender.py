@@ -311,3 +311,28 @@ def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, sm
     delaunay = by_name["dive meshed-delaunay"]
     assert delaunay["uw_role"] == "mesh" and len(delaunay.data.polygons) == 1
     assert by_name["dive points"]["uw_role"] == "points"
+
+
+def test_camera_path_animation(empty_blend, small_model):
+    bpy = empty_blend
+    collection = import_model(bpy, small_model / "txt", import_photos=False, animate=True)
+    (path,) = [o for o in collection.objects if o.get("uw_role") == "camera_path"]
+    scene = bpy.context.scene
+    assert (scene.frame_start, scene.frame_end) == (1, 3)
+    for frame, cam in enumerate(cameras_of(collection), start=1):  # one frame per photo, by name
+        scene.frame_set(frame)
+        np.testing.assert_allclose(np.array(path.matrix_world), np.array(cam.matrix_world), atol=1e-5)
+
+
+def test_progress_advances_and_cancel_stops_before_any_data(empty_blend, small_model):
+    from uw_addon.progress import Cancelled, Progress
+    seen = []
+    plan = model_import.load(model_import.ImportOptions(str(small_model / "bin")),
+                             Progress(lambda fraction, message: seen.append(fraction)))
+    assert len(seen) >= 4 and seen == sorted(seen) and seen[-1] == 1.0 and plan.cameras
+    progress = Progress()
+    progress.cancel()
+    before = data_counts(empty_blend)
+    with pytest.raises(Cancelled):
+        model_import.load(model_import.ImportOptions(str(small_model / "bin")), progress)
+    assert data_counts(empty_blend) == before

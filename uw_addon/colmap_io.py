@@ -523,15 +523,18 @@ def _sensor_type(path, value) -> str:
 
 # ----------------------------------------------------------------------------- text
 
-def _text_lines(path: Path):
-    """(line number, tokens) of the data lines (comments and blank lines skipped)."""
+def _read_text_lines(path: Path) -> list:
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError as error:
         raise ModelError(f"{path}: not a text file (byte {error.start} is not UTF-8)") from error
     except OSError as error:
         raise ModelError(f"{path}: cannot read ({error.strerror or error})") from error
-    for number, line in enumerate(text.splitlines(), start=1):
+
+
+def _text_lines(path: Path):
+    """(line number, text) of the data lines (comments and blank lines skipped)."""
+    for number, line in enumerate(_read_text_lines(path), start=1):
         stripped = line.strip()
         if stripped and not stripped.startswith("#"):
             yield number, stripped
@@ -587,12 +590,7 @@ def _read_cameras_txt(path: Path) -> dict:
 def _read_images_txt(path: Path) -> dict:
     images = {}
     # images.txt has two lines per image; blank POINTS2D lines count, so walk raw lines.
-    try:
-        raw = path.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError as error:
-        raise ModelError(f"{path}: not a text file (byte {error.start} is not UTF-8)") from error
-    except OSError as error:
-        raise ModelError(f"{path}: cannot read ({error.strerror or error})") from error
+    raw = _read_text_lines(path)
     i = 0
     while i < len(raw):
         stripped = raw[i].strip()
