@@ -1,10 +1,170 @@
-"""Panel box and operators of this stage (not built yet: #3)."""
+"""Panel box and operators of the enhance stage (issue 3).
+
+The batch runs as ``python -m uw_addon enhance ...`` in a child process (the UI
+never freezes, Esc cancels); the preview is one photo, made in-process and shown
+in an Image Editor when there is a UI.
+"""
+
+from pathlib import Path
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from ..uw_addon.enhance import EnhanceOptions, default_jobs
+from .jobs import JobOperator, child_process_work
 
 LABEL = "Enhance Photos"
 ICON = "IMAGE_DATA"
-Settings = None
-classes = ()
+
+_D = EnhanceOptions()
+
+
+class UW_PG_enhance(bpy.types.PropertyGroup):
+    input_dir: StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of dive photos (never modified)")
+    output_dir: StringProperty(name="Output", subtype="DIR_PATH", description="Folder for the enhanced copies")
+    method: EnumProperty(name="Method", items=[
+        ("adams", "Adams (CLAHE + grey world)", "Local enhancement of each photo"),
+        ("noise-aware", "Noise-aware (multi-exposure)", "Aldeeb & Hellwich: average exposures per viewpoint, "
+                                                         "noise-limited tone mapping, one band")],
+        default=_D.method)
+    tile: IntProperty(name="Tile Grid", default=_D.tile, min=1, max=64, description="CLAHE tiles per side")
+    clip_limit: FloatProperty(name="Clip Limit", default=_D.clip_limit, min=0.0, max=40.0)
+    use_mask: BoolProperty(name="OTSU Mask", default=_D.use_mask,
+                           description="Grey-world statistics inside the OTSU mask only")
+    mask_side: EnumProperty(name="Mask Side", items=[("bright", "Bright", ""), ("dark", "Dark", "")],
+                            default=_D.mask_side)
+    strength: FloatProperty(name="Colour Shift", default=_D.strength, min=0.0, max=2.0)
+    suffix: StringProperty(name="Suffix", default="", description="Appended to names; needed to write "
+                                                                    "into the photos' own folder")
+    jobs: IntProperty(name="Workers", default=default_jobs(), min=1, max=64)
+    fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH", description="Fixed-pattern-noise calibration")
+    group: EnumProperty(name="Viewpoints", items=[("subfolder", "Sub-folders", ""), ("pattern", "Name Pattern", "")],
+                        default=_D.group)
+    band: EnumProperty(name="Band", items=[("green", "Green", ""), ("L", "L", "")], default=_D.band)
+    window: IntProperty(name="Window", default=_D.window, min=3, max=1001)
+    preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH")
+
+
+Settings = UW_PG_enhance
+
+
+def _abs(path: str) -> str:
+    return bpy.path.abspath(path) if path else ""
+
+
+def enhance_argv(s) -> list:
+    argv = ["enhance", _abs(s.input_dir), "--out", _abs(s.output_dir), "--method", s.method,
+            "--tile", str(s.tile), "--clip-limit", repr(s.clip_limit), "--mask-side", s.mask_side,
+            "--strength", repr(s.strength), "--jobs", str(s.jobs), "--group", s.group, "--band", s.band,
+            "--window", str(s.window)]
+    if not s.use_mask:
+        argv.append("--no-mask")
+    if s.suffix:
+        argv += ["--suffix", s.suffix]
+    if s.fpn_file:
+        argv += ["--fpn", _abs(s.fpn_file)]
+    return argv
+
+
+def options_from_settings(s) -> EnhanceOptions:
+    return EnhanceOptions(method=s.method, tile=s.tile, clip_limit=s.clip_limit, use_mask=s.use_mask,
+                          mask_side=s.mask_side, strength=s.strength)
+
+
+class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
+    """Enhance every photo of the input folder into the output folder (Esc cancels)"""
+
+    bl_idname = "uw.enhance_images"
+    bl_label = "Enhance Photos"
+
+    def execute(self, context):
+        s = context.scene.uw.enhance
+        if not s.input_dir or not s.output_dir:
+            self.report({"ERROR"}, "Enhance: choose the photos folder and the output folder")
+            return {"CANCELLED"}
+        return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
+
+    def invoke(self, context, event):
+        return self.execute(context)
+
+    def finish(self, context, result):
+        failed = result.get("failed", [])
+        for item in failed[:10]:
+            self.report({"WARNING"}, item["error"])
+        self.report({"WARNING"} if failed else {"INFO"},
+                    f"Enhance: {len(result.get('processed', []))} written, {len(failed)} failed "
+                    f"({result.get('seconds', 0):.1f} s)")
+        return {"FINISHED"}
+
+
+class UW_OT_enhance_preview(bpy.types.Operator):
+    """Before/after of one photo with its luminance histograms and the OTSU threshold, as a PNG"""
+
+    bl_idname = "uw.enhance_preview"
+    bl_label = "Preview"
+
+    def execute(self, context):
+        from ..uw_addon.enhance import write_preview
+        from ..uw_addon.imageio import ImageError
+        s = context.scene.uw.enhance
+        photo = _abs(s.preview_photo)
+        if not photo:
+            self.report({"ERROR"}, "Enhance preview: choose a photo")
+            return {"CANCELLED"}
+        folder = Path(_abs(s.output_dir) or bpy.app.tempdir).resolve()
+        png = folder.with_name(folder.name + "_previews") / f"{Path(photo).stem}.png"
+        try:
+            write_preview(photo, png, options_from_settings(s))
+        except (ImageError, ValueError, OSError) as error:
+            self.report({"ERROR"}, f"Enhance preview: {error}")
+            return {"CANCELLED"}
+        image = bpy.data.images.load(str(png), check_existing=True)
+        image.reload()
+        _show_in_image_editor(context, image)
+        self.report({"INFO"}, f"Preview written to {png}")
+        return {"FINISHED"}
+
+
+def _show_in_image_editor(context, image):
+    """Show ``image`` in an Image Editor of the current screen, or a new window's."""
+    if bpy.app.background or context.window is None:
+        return
+    areas = [a for a in context.screen.areas if a.type == "IMAGE_EDITOR"]
+    if not areas:
+        bpy.ops.wm.window_new()
+        areas = [bpy.context.window_manager.windows[-1].screen.areas[0]]
+        areas[0].type = "IMAGE_EDITOR"
+    areas[0].spaces.active.image = image
+
+
+classes = (UW_PG_enhance, UW_OT_enhance_images, UW_OT_enhance_preview)
 
 
 def draw(layout, context):
-    layout.label(text="Not built yet (#3)")
+    s = context.scene.uw.enhance
+    layout.prop(s, "input_dir")
+    layout.prop(s, "output_dir")
+    layout.prop(s, "suffix")
+    layout.prop(s, "method")
+    col = layout.column(align=True)
+    if s.method == "adams":
+        row = col.row(align=True)
+        row.prop(s, "tile")
+        row.prop(s, "clip_limit")
+        row = col.row(align=True)
+        row.prop(s, "use_mask")
+        sub = row.row(align=True)
+        sub.enabled = s.use_mask
+        sub.prop(s, "mask_side", text="")
+        col.prop(s, "strength")
+    else:
+        col.prop(s, "fpn_file")
+        col.prop(s, "group")
+        row = col.row(align=True)
+        row.prop(s, "band")
+        row.prop(s, "window")
+    layout.prop(s, "jobs")
+    row = layout.row(align=True)
+    row.prop(s, "preview_photo", text="")
+    row.operator("uw.enhance_preview", icon="IMAGE_DATA")
+    layout.operator("uw.enhance_images", icon="PLAY")
