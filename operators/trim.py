@@ -150,44 +150,42 @@ class UW_OT_trim_apply(_TrimJob, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class UW_OT_trim_keep_largest(bpy.types.Operator):
+class _DeleteOperator:
+    """A direct deletion on the active mesh: subclasses give ``delete(obj, settings)``."""
+
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _TrimJob.poll(context)
+
+    def execute(self, context):
+        target = _target(self, context)
+        if target is None:
+            return {"CANCELLED"}
+        self.report({"INFO"}, self.delete(target[0], _settings(context)))
+        return {"FINISHED"}
+
+
+class UW_OT_trim_keep_largest(_DeleteOperator, bpy.types.Operator):
     """Delete every face outside the largest connected piece of the active mesh"""
 
     bl_idname = "uw.trim_keep_largest"
     bl_label = "Keep Largest Piece"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        return _TrimJob.poll(context)
-
-    def execute(self, context):
-        target = _target(self, context)
-        if target is None:
-            return {"CANCELLED"}
-        count = blender_trim.keep_largest_piece(target[0])
-        self.report({"INFO"}, f"Deleted {count} faces outside the largest piece")
-        return {"FINISHED"}
+    def delete(self, obj, settings):
+        return f"Deleted {blender_trim.keep_largest_piece(obj)} faces outside the largest piece"
 
 
-class UW_OT_trim_long_faces(bpy.types.Operator):
+class UW_OT_trim_long_faces(_DeleteOperator, bpy.types.Operator):
     """Delete the faces of the active mesh with an edge longer than Max Edge"""
 
     bl_idname = "uw.trim_long_faces"
     bl_label = "Remove Long Faces"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        return _TrimJob.poll(context)
-
-    def execute(self, context):
-        target = _target(self, context)
-        if target is None:
-            return {"CANCELLED"}
-        count, length = blender_trim.remove_long_faces(target[0], _settings(context).max_edge_length)
-        self.report({"INFO"}, f"Deleted {count} faces with an edge longer than {length:.4g}")
-        return {"FINISHED"}
+    def delete(self, obj, settings):
+        count, length = blender_trim.remove_long_faces(obj, settings.max_edge_length)
+        return f"Deleted {count} faces with an edge longer than {length:.4g}"
 
 
 classes = (UW_PG_trim, UW_OT_trim_preview, UW_OT_trim_apply, UW_OT_trim_keep_largest,

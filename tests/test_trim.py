@@ -7,19 +7,7 @@ from uw_addon import trim
 from uw_addon.progress import Cancelled, Progress
 
 import trim_synthetic as ts
-
-
-@pytest.fixture(scope="session")
-def survey(tmp_path_factory):
-    """A small wreck survey meshed by real Poisson (the cocoon is real), low noise."""
-    return ts.make_scene(tmp_path_factory.mktemp("survey"), noise=0.006, count=20_000, depth=7,
-                         truth_cell=0.04)
-
-
-@pytest.fixture(scope="session")
-def noisy_survey(tmp_path_factory):
-    return ts.make_scene(tmp_path_factory.mktemp("noisy"), noise=0.03, count=20_000, depth=7,
-                         truth_cell=0.04, seed=3)
+from trim_synthetic import noisy_survey, survey  # noqa: F401 (fixtures)
 
 
 def test_the_synthetic_poisson_mesh_has_a_real_cocoon(survey):

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 # Surveyed footprint: an ellipse with a ragged rim (metres).
 RX, RY = 9.0, 6.0
@@ -183,7 +184,8 @@ def blender_camera(bpy, name, R, t, focal, width, height):
     matrix = np.eye(4)
     matrix[:3, :3] = rotation
     matrix[:3, 3] = -R.T @ t
-    cam.matrix_world = [list(row) for row in matrix]
+    from mathutils import Matrix  # a plain nested list would be read column-major
+    cam.matrix_world = Matrix(matrix.tolist())
     cam["uw_role"] = "camera"
     cam["colmap_image_name"] = f"{name}.jpg"
     cam["colmap_width"], cam["colmap_height"] = int(width), int(height)
@@ -214,3 +216,16 @@ def blender_scene(bpy, scene: Scene, name="survey", with_points=True, with_camer
     for obj in bpy.context.view_layer.objects:
         obj.select_set(obj is mesh)
     return mesh
+
+
+@pytest.fixture(scope="session")
+def survey(tmp_path_factory):
+    """A small wreck survey meshed by real Poisson (the cocoon is real), low noise."""
+    return make_scene(tmp_path_factory.mktemp("survey"), noise=0.006, count=20_000, depth=7,
+                         truth_cell=0.04)
+
+
+@pytest.fixture(scope="session")
+def noisy_survey(tmp_path_factory):
+    return make_scene(tmp_path_factory.mktemp("noisy"), noise=0.03, count=20_000, depth=7,
+                         truth_cell=0.04, seed=3)

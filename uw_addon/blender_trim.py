@@ -15,6 +15,7 @@ COLMAP's.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,8 +108,9 @@ def cameras_from_objects(camera_objects) -> trim.Cameras | None:
     """COLMAP-convention pinhole cameras from Blender camera objects.
 
     Blender looks down its local -Z with +Y up; COLMAP down +Z with +Y down. The
-    image size is the ``colmap_width``/``colmap_height`` properties; focal length
-    and principal point follow Blender's sensor fit and lens shift.
+    image size is the ``colmap_width``/``colmap_height`` properties; focal lengths
+    and principal point are the importer's ``colmap_pinhole`` [fx, fy, cx, cy] when
+    present, else follow Blender's lens, sensor fit and shift.
     """
     rows = []
     for cam in camera_objects:
@@ -116,6 +118,13 @@ def cameras_from_objects(camera_objects) -> trim.Cameras | None:
         if not width or not height:
             continue
         width, height = float(width), float(height)
+        matrix = object_matrix(cam)
+        rotation = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)  # drop scale
+        R = np.diag([1.0, -1.0, -1.0]) @ rotation.T
+        if "colmap_pinhole" in cam:  # the importer keeps COLMAP's exact numbers
+            fx, fy, cx, cy = (float(v) for v in cam["colmap_pinhole"])
+            rows.append((R, -R @ matrix[:3, 3], fx, fy, cx, cy, width, height))
+            continue
         data = cam.data
         fit = data.sensor_fit
         if fit == "AUTO":
@@ -128,19 +137,20 @@ def cameras_from_objects(camera_objects) -> trim.Cameras | None:
         focal = data.lens / sensor * size_px
         cx = width / 2 - data.shift_x * size_px
         cy = height / 2 + data.shift_y * size_px
-        matrix = object_matrix(cam)
-        rotation = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)  # drop scale
-        R = np.diag([1.0, -1.0, -1.0]) @ rotation.T
-        rows.append((R, -R @ matrix[:3, 3], focal, cx, cy, width, height))
+        rows.append((R, -R @ matrix[:3, 3], focal, focal, cx, cy, width, height))
     if not rows:
         return None
-    R, t, f, cx, cy, w, h = (np.array(column) for column in zip(*rows))
-    return trim.Cameras(R=R, t=t, fx=f, fy=f.copy(), cx=cx, cy=cy, width=w, height=h)
+    R, t, fx, fy, cx, cy, w, h = (np.array(column) for column in zip(*rows))
+    return trim.Cameras(R=R, t=t, fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h)
 
 
 def _read_density(mesh):
-    attribute = mesh.attributes.get("density")
-    if attribute is None or attribute.domain != "POINT" or attribute.data_type != "FLOAT":
+    # "density" by the contract; "value" is the name in COLMAP's Poisson PLY.
+    for name in ("density", "value"):
+        attribute = mesh.attributes.get(name)
+        if attribute is not None and attribute.domain == "POINT" and attribute.data_type == "FLOAT":
+            break
+    else:
         return None
     values = np.empty(len(mesh.vertices), np.float32)
     attribute.data.foreach_get("value", values)
@@ -172,10 +182,12 @@ def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
     """Read the mesh (world space), its point cloud and cameras into arrays."""
     if obj is None or obj.type != "MESH":
         raise TrimSceneError("the object to trim must be a mesh")
-    mesh = obj.data
+    with object_mode(obj):
+        mesh = obj.data
+        triangles, triangle_polygon = mesh_triangles(mesh)
+        vertices = _world(mesh_vertices(mesh), object_matrix(obj))
+        density, polygon_count = _read_density(mesh), len(mesh.polygons)
     notes = []
-    triangles, triangle_polygon = mesh_triangles(mesh)
-    vertices = _world(mesh_vertices(mesh), object_matrix(obj))
     if points_obj is None:
         points_obj = find_points(obj)
     elif not is_point_cloud(points_obj):
@@ -189,9 +201,8 @@ def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
     cameras = None
     if use_cameras and points is not None:
         cameras = cameras_from_objects(find_cameras(obj))
-    return TrimInput(obj.name, vertices, triangles, triangle_polygon, len(mesh.polygons),
-                     points, points_obj.name if points_obj else None, cameras,
-                     _read_density(mesh), notes)
+    return TrimInput(obj.name, vertices, triangles, triangle_polygon, polygon_count,
+                     points, points_obj.name if points_obj else None, cameras, density, notes)
 
 
 def polygon_vote(triangle_polygon, polygon_count, triangle_mask, triangle_area):
@@ -224,33 +235,36 @@ def _set_face_attribute(mesh, name, data_type, values):
     attribute.data.foreach_set("value", values)
 
 
-def _object_mode(obj):
-    """Leave Edit mode (it holds the mesh in a BMesh); returns True if it was on."""
+@contextlib.contextmanager
+def object_mode(obj):
+    """Object mode for the duration (Edit mode keeps the mesh in a BMesh, where the
+    attribute arrays read as empty); Edit mode comes back afterwards."""
     import bpy
-    if obj.mode != "EDIT":
-        return False
-    with bpy.context.temp_override(active_object=obj, object=obj):
-        bpy.ops.object.mode_set(mode="OBJECT")
-    return True
-
-
-def _edit_mode(obj):
-    import bpy
-    with bpy.context.temp_override(active_object=obj, object=obj):
-        bpy.ops.object.mode_set(mode="EDIT")
+    editing = obj.mode == "EDIT"
+    if editing:
+        with bpy.context.temp_override(active_object=obj, object=obj):
+            bpy.ops.object.mode_set(mode="OBJECT")
+    try:
+        yield
+    finally:
+        if editing:
+            with bpy.context.temp_override(active_object=obj, object=obj):
+                bpy.ops.object.mode_set(mode="EDIT")
 
 
 def write_preview(obj, result: PolygonResult) -> None:
     """Mark the cocoon: a face selection plus the ``uw_cocoon`` face attribute."""
-    was_editing = _object_mode(obj)
-    mesh = obj.data
-    if len(mesh.polygons) != len(result.cocoon):
+    with object_mode(obj):
+        mesh = obj.data
+        _check_unchanged(obj, len(result.cocoon))
+        _set_face_attribute(mesh, PREVIEW_ATTRIBUTE, "BOOLEAN", result.cocoon)
+        _set_face_attribute(mesh, SCORE_ATTRIBUTE, "FLOAT", result.score.astype(np.float32))
+        select_faces(mesh, result.cocoon)
+
+
+def _check_unchanged(obj, face_count):
+    if len(obj.data.polygons) != face_count:
         raise TrimSceneError(f"'{obj.name}' changed since it was classified: run the preview again")
-    _set_face_attribute(mesh, PREVIEW_ATTRIBUTE, "BOOLEAN", result.cocoon)
-    _set_face_attribute(mesh, SCORE_ATTRIBUTE, "FLOAT", result.score.astype(np.float32))
-    select_faces(mesh, result.cocoon)
-    if was_editing:
-        _edit_mode(obj)
 
 
 def select_faces(mesh, mask) -> None:
@@ -269,25 +283,31 @@ def select_faces(mesh, mask) -> None:
     vertex_selected[corner_vertex[loop_selected]] = True
     edge_selected = np.zeros(len(mesh.edges), bool)
     edge_selected[corner_edge[loop_selected]] = True
-    mesh.vertices.foreach_set("select", vertex_selected)
-    mesh.edges.foreach_set("select", edge_selected)
-    mesh.polygons.foreach_set("select", mask)
+    # Through the selection attributes: in bpy 5.0.1, after edges are computed
+    # (mesh.update, from_pydata) ".select_edge" holds bools but is typed INT32_2D,
+    # and ``edges.foreach_set("select")`` then segfaults. Recreate it as BOOLEAN.
+    for name, domain, values in ((".select_vert", "POINT", vertex_selected),
+                                 (".select_edge", "EDGE", edge_selected),
+                                 (".select_poly", "FACE", mask)):
+        attribute = mesh.attributes.get(name)
+        if attribute is not None and attribute.data_type != "BOOLEAN":
+            mesh.attributes.remove(attribute)
+            attribute = None
+        if attribute is None:
+            attribute = mesh.attributes.new(name, "BOOLEAN", domain)
+        attribute.data.foreach_set("value", values)
     mesh.update()
 
 
 def preview_mask(obj):
     """The faces the last preview marked, or None if there was no preview."""
-    was_editing = _object_mode(obj)
-    try:
+    with object_mode(obj):
         attribute = obj.data.attributes.get(PREVIEW_ATTRIBUTE)
         if attribute is None or attribute.domain != "FACE":
             return None
         values = np.zeros(len(obj.data.polygons), bool)
         attribute.data.foreach_get("value", values)
         return values
-    finally:
-        if was_editing:
-            _edit_mode(obj)
 
 
 def delete_faces(obj, mask) -> int:
@@ -299,40 +319,31 @@ def delete_faces(obj, mask) -> int:
     """
     import bmesh
     mask = np.asarray(mask, bool)
-    was_editing = _object_mode(obj)
-    mesh = obj.data
-    if len(mask) != len(mesh.polygons):
-        if was_editing:
-            _edit_mode(obj)
-        raise TrimSceneError(f"'{obj.name}' changed since it was classified: run the preview again")
     count = int(mask.sum())
-    if count:
-        bm = bmesh.new()
-        try:
-            bm.from_mesh(mesh)
-            bm.faces.ensure_lookup_table()
-            faces = bm.faces
-            bmesh.ops.delete(bm, geom=[faces[i] for i in np.flatnonzero(mask).tolist()],
-                             context="FACES")
-            bm.to_mesh(mesh)
-        finally:
-            bm.free()
-        mesh.update()
-    if was_editing:
-        _edit_mode(obj)
+    with object_mode(obj):
+        mesh = obj.data
+        _check_unchanged(obj, len(mask))
+        if count:
+            bm = bmesh.new()
+            try:
+                bm.from_mesh(mesh)
+                bm.faces.ensure_lookup_table()
+                faces = bm.faces
+                bmesh.ops.delete(bm, geom=[faces[i] for i in np.flatnonzero(mask).tolist()],
+                                 context="FACES")
+                bm.to_mesh(mesh)
+            finally:
+                bm.free()
+            mesh.update()
     return count
 
 
 def object_triangles(obj):
     """(world vertices, triangles, triangle→polygon, polygon count) of a mesh object."""
-    was_editing = _object_mode(obj)
-    try:
+    with object_mode(obj):
         triangles, triangle_polygon = mesh_triangles(obj.data)
         vertices = _world(mesh_vertices(obj.data), object_matrix(obj))
         return vertices, triangles, triangle_polygon, len(obj.data.polygons)
-    finally:
-        if was_editing:
-            _edit_mode(obj)
 
 
 def keep_largest_piece(obj) -> int:

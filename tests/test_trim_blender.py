@@ -1,0 +1,233 @@
+"""Issue 5, the Blender side: finding the data, preview, apply (undoable), CLI, bad input."""
+
+import numpy as np
+import pytest
+
+from conftest import last_json, run_cli
+from uw_addon import blender_trim, trim
+
+import trim_synthetic as ts
+from trim_synthetic import survey  # noqa: F401 (fixture)
+
+
+def face_attribute(mesh, name, dtype=bool):
+    values = np.zeros(len(mesh.polygons), dtype)
+    mesh.attributes[name].data.foreach_get("value", values)
+    return values
+
+
+def test_gather_finds_the_fused_cloud_and_the_cameras(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey)
+    sparse = bpy.data.objects["survey_points"]
+    fused_mesh = sparse.data.copy()
+    fused = bpy.data.objects.new("survey dense fused", fused_mesh)
+    fused["uw_role"] = "points"
+    fused.location = (0.0, 0.0, 0.5)  # world space counts, not the mesh's own
+    bpy.data.collections["survey"].objects.link(fused)
+    # Another reconstruction's cloud must not be picked.
+    other = bpy.data.collections.new("other")
+    other["uw_source"] = "/data/other"
+    bpy.context.scene.collection.children.link(other)
+    stranger = bpy.data.objects.new("other fused", sparse.data.copy())
+    stranger["uw_role"] = "points"
+    other.objects.link(stranger)
+    bpy.context.view_layer.update()
+    data = blender_trim.gather(mesh)
+    assert data.points_name == "survey dense fused"
+    np.testing.assert_allclose(data.points, survey.points + [0, 0, 0.5], atol=1e-5)
+    assert len(data.cameras) == len(survey.cameras)
+    assert data.density is not None and len(data.density) == len(survey.vertices)
+
+
+def test_camera_intrinsics_match_blenders_own_projection(empty_blend):
+    # Blender's world_to_camera_view is the independent reference for lens/shift/sensor fit.
+    bpy = empty_blend
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+    angle = 0.3
+    R = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
+    cam = ts.blender_camera(bpy, "cam", R, np.array([0.2, -0.1, 3.0]), 700.0, 800, 600)
+    cam.data.shift_x, cam.data.shift_y = 0.05, -0.03
+    bpy.context.scene.collection.objects.link(cam)
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y = 800, 600
+    bpy.context.view_layer.update()
+    cameras = blender_trim.cameras_from_objects([cam])
+    world = np.array([[0.3, 0.2, 0.1], [-0.5, 0.4, -0.2], [0.0, -0.6, 0.3]])
+    xc = world @ cameras.R[0].T + cameras.t[0]
+    u = cameras.fx[0] * xc[:, 0] / xc[:, 2] + cameras.cx[0]
+    v = cameras.fy[0] * xc[:, 1] / xc[:, 2] + cameras.cy[0]
+    for p, uu, vv in zip(world, u, v):
+        ndc = world_to_camera_view(scene, cam, Vector(p))
+        assert ndc.z > 0
+        assert uu == pytest.approx(ndc.x * 800, abs=1e-3)
+        assert vv == pytest.approx((1 - ndc.y) * 600, abs=1e-3)
+
+
+def test_preview_then_apply_in_object_mode(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey)
+    mesh.data.uv_layers.new(name="UVMap")
+    before = len(mesh.data.polygons)
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    marked = face_attribute(mesh.data, blender_trim.PREVIEW_ATTRIBUTE)
+    selected = np.zeros(before, bool)
+    mesh.data.polygons.foreach_get("select", selected)
+    assert (selected == marked).all()
+    # Against the truth: what the preview marks is the cocoon (area-weighted).
+    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    precision, recall, kept = ts.area_scores(survey.truth_cocoon, marked, areas)
+    assert precision >= 0.97 and recall >= 0.95 and kept >= 0.99
+    assert len(mesh.data.polygons) == before  # a preview deletes nothing
+
+    assert bpy.ops.uw.trim_apply() == {"FINISHED"}
+    after = len(mesh.data.polygons)
+    assert after == before - marked.sum()
+    assert "UVMap" in mesh.data.uv_layers and "density" in mesh.data.attributes
+    # Running it again removes nothing.
+    mesh.data.attributes.remove(mesh.data.attributes[blender_trim.PREVIEW_ATTRIBUTE])
+    assert bpy.ops.uw.trim_apply() == {"FINISHED"}
+    assert len(mesh.data.polygons) == after
+    # ed.undo needs a window, which background bpy has not: check the operators
+    # declare UNDO (each deletion is one operator call, so one undo step).
+    for name in ("preview", "apply", "keep_largest", "long_faces"):
+        assert "UNDO" in getattr(bpy.types, f"UW_OT_trim_{name}").bl_options
+
+
+def test_edit_mode_preview_and_apply(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey)
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert mesh.mode == "EDIT"
+    import bmesh
+    bm = bmesh.from_edit_mesh(mesh.data)
+    selected = sum(f.select for f in bm.faces)
+    assert bpy.ops.uw.trim_apply() == {"FINISHED"}
+    assert mesh.mode == "EDIT"
+    bm = bmesh.from_edit_mesh(mesh.data)
+    assert len(bm.faces) == len(survey.triangles) - selected
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert len(mesh.data.polygons) == len(survey.triangles) - selected
+
+
+def test_quads_vote_by_area(empty_blend):
+    bpy = empty_blend
+    from uw_addon.blender_mesh import mesh_from_arrays
+    # Two quads: one on the sampled plane, one standing 2 m above it.
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                         [0, 0, 2], [1, 0, 2], [1, 1, 2], [0, 1, 2]], float)
+    quads = np.array([[0, 1, 2, 3], [4, 5, 6, 7]])
+    obj = bpy.data.objects.new("quads", mesh_from_arrays("quads", vertices, quads))
+    bpy.context.scene.collection.objects.link(obj)
+    cloud = bpy.data.objects.new("cloud", mesh_from_arrays(
+        "cloud", np.c_[np.random.default_rng(0).random((500, 2)), np.zeros(500)]))
+    bpy.context.scene.collection.objects.link(cloud)
+    data = blender_trim.gather(obj, cloud)
+    result = blender_trim.classify(data)
+    assert result.cocoon.tolist() == [False, True]
+
+
+def test_several_meshes_selected_is_refused(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey)
+    other = bpy.data.objects.new("other", mesh.data.copy())
+    bpy.context.scene.collection.objects.link(other)
+    other.select_set(True)
+    mesh.select_set(True)
+    with pytest.raises(RuntimeError, match="several meshes are selected"):
+        bpy.ops.uw.trim_preview()
+    assert blender_trim.PREVIEW_ATTRIBUTE not in mesh.data.attributes
+
+
+def test_selected_cloud_is_the_pick(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey, with_points=False, with_cameras=False)
+    from uw_addon.blender_mesh import mesh_from_arrays
+    cloud = bpy.data.objects.new("my cloud", mesh_from_arrays("my cloud", survey.points))
+    bpy.context.scene.collection.objects.link(cloud)
+    cloud.select_set(True)
+    obj, picked = blender_trim.check_target(mesh, bpy.context.selected_objects)
+    assert obj is mesh and picked is cloud
+
+
+def test_no_point_cloud_is_said_plainly(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey, with_points=False)
+    data = blender_trim.gather(mesh)
+    assert data.points is None and data.cameras is None
+    summary = blender_trim.classify(data).summary()
+    assert summary["mode"] == "geometric"
+    assert any("no point cloud found" in w for w in summary["warnings"])
+
+
+def test_empty_mesh_operator_does_nothing(empty_blend):
+    bpy = empty_blend
+    obj = bpy.data.objects.new("empty", bpy.data.meshes.new("empty"))
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.uw.trim_preview() == {"CANCELLED"}
+    assert blender_trim.trim_object(obj)["faces_removed"] == 0
+
+
+def test_keep_largest_piece_and_remove_long_faces(empty_blend, survey):
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey)
+    from uw_addon.blender_mesh import mesh_from_arrays
+    # Add a loose triangle far away: Keep Largest Piece removes exactly it.
+    before = len(mesh.data.polygons)
+    island = bpy.data.objects.new("island", mesh_from_arrays(
+        "island", np.array([[50, 50, 0], [51, 50, 0], [50, 51, 0]], float), np.array([[0, 1, 2]])))
+    bpy.context.scene.collection.objects.link(island)
+    with bpy.context.temp_override(active_object=mesh, selected_editable_objects=[mesh, island]):
+        bpy.ops.object.join()
+    assert len(mesh.data.polygons) == before + 1
+    assert bpy.ops.uw.trim_keep_largest() == {"FINISHED"}
+    assert len(mesh.data.polygons) == before
+    # Long faces: every face with an edge longer than 1 m, checked by direct measurement.
+    bpy.context.scene.uw.trim.max_edge_length = 1.0
+    _, _, longest = trim.face_geometry(survey.vertices, survey.triangles)
+    assert bpy.ops.uw.trim_long_faces() == {"FINISHED"}
+    assert len(mesh.data.polygons) == before - (longest > 1.0).sum()
+
+
+def test_cli_trims_a_saved_scene_and_a_second_run_removes_nothing(empty_blend, survey, tmp_path):
+    bpy = empty_blend
+    ts.blender_scene(bpy, survey)
+    from uw_addon.blender_session import save_blend
+    source = save_blend(tmp_path / "in.blend")
+    stamp = source.stat().st_mtime_ns
+    out = tmp_path / "out.blend"
+    first = run_cli("trim", "--blend", source, "--object", "survey_mesh", "--out", out, "--json")
+    assert first.returncode == 0, first.stderr
+    figures = last_json(first.stdout)
+    assert figures["faces_before"] == len(survey.triangles)
+    assert 0 < figures["faces_removed"] < figures["faces_before"]
+    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    truth_fraction = areas[survey.truth_cocoon].sum() / areas.sum()
+    assert figures["area_removed_fraction"] == pytest.approx(truth_fraction, abs=0.03)
+    assert source.stat().st_mtime_ns == stamp  # the input is never modified
+    second = run_cli("trim", "--blend", out, "--object", "survey_mesh", "--json")
+    assert second.returncode == 0, second.stderr
+    assert last_json(second.stdout)["faces_removed"] == 0
+
+
+def test_cli_wrong_pairing_warns_and_keeps_everything(empty_blend, survey, tmp_path):
+    bpy = empty_blend
+    ts.blender_scene(bpy, survey)
+    bpy.data.objects["survey_points"].location = (500.0, 0.0, 0.0)
+    from uw_addon.blender_session import save_blend
+    source = save_blend(tmp_path / "in.blend")
+    result = run_cli("trim", "--blend", source, "--object", "survey_mesh", "--json")
+    assert result.returncode == 0, result.stderr
+    assert last_json(result.stdout)["faces_removed"] == 0
+    assert "do not belong together" in result.stderr
+
+
+def test_cli_unknown_object_is_a_plain_error(tmp_path, empty_blend):
+    from uw_addon.blender_session import save_blend
+    source = save_blend(tmp_path / "in.blend")
+    result = run_cli("trim", "--blend", source, "--object", "nope", "--json")
+    assert result.returncode == 1
+    assert "no object named 'nope'" in last_json(result.stdout)["error"]
