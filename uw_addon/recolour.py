@@ -15,8 +15,10 @@ anything else), then every new page is written to a temporary file and all are
 moved into place at the very end: a cancel or a kill leaves every texture either
 as it was or fully written, and :func:`restore` brings the originals back byte for byte.
 
-8-bit sRGB pages take an exact shortcut: the float-LAB result of each of the
-2^24 colours is computed once into a table, then pages are looked up in it.
+Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
+histogram (cv2.calcHist) with LAB computed once per colour present, and the
+float-LAB result of each of the 2^24 colours is computed once into a table that
+every page is looked up in. The numbers are those of the per-texel float path.
 """
 
 from __future__ import annotations
@@ -212,48 +214,71 @@ class _Bins:
         return (self.sum_a[keep].sum() / n, self.sum_b[keep].sum() / n), int(round(n))
 
 
-class _ColourTable:
-    """Float-LAB facts for all 2^24 8-bit sRGB colours, indexed by the little-endian BGRA word."""
-
-    CHUNK = 1 << 20
-
-    def __init__(self):
-        self.a = np.empty(_COLOURS, np.float32)
-        self.b = np.empty(_COLOURS, np.float32)
-        self.l_bin = np.empty(_COLOURS, np.uint8)
-        for start, colours in self._chunks():
-            lab = bgr_to_lab_float(colours)[0]
-            self.a[start:start + len(lab)] = lab[:, 1]
-            self.b[start:start + len(lab)] = lab[:, 2]
-            self.l_bin[start:start + len(lab)] = _l_bin(lab[:, 0])
-
-    @classmethod
-    def _chunks(cls):
-        for start in range(0, _COLOURS, cls.CHUNK):
-            words = np.arange(start, start + cls.CHUNK, dtype=np.uint32)
-            yield start, words.view(np.uint8).reshape(1, -1, 4)[:, :, :3]
-
-    @classmethod
-    def shifted(cls, da: float, db: float) -> np.ndarray:
-        """uint32 words: the output BGR of every colour after the shift (alpha byte 0)."""
-        cv2 = _cv2()
-        table = np.empty(_COLOURS, np.uint32)
-        for start, colours in cls._chunks():
-            lab = bgr_to_lab_float(colours)
-            lab[..., 1] += np.float32(da)
-            lab[..., 2] += np.float32(db)
-            out = cv2.cvtColor(lab_float_to_bgr(lab, np.uint8), cv2.COLOR_BGR2BGRA)
-            table[start:start + cls.CHUNK] = out.view(np.uint32).ravel() & 0xFFFFFF
-        return table
+_CHUNK = 1 << 20
 
 
-def _colour_words(bgr_or_bgra: np.ndarray) -> np.ndarray:
-    """(H, W) uint32 colour index of an 8-bit page (alpha ignored)."""
+def _word_colours(words: np.ndarray) -> np.ndarray:
+    """(1, N, 3) uint8 BGR of colour words (little-endian B | G << 8 | R << 16)."""
+    return np.ascontiguousarray(words, np.uint32).view(np.uint8).reshape(1, -1, 4)[:, :, :3]
+
+
+def _lab_of_words(words: np.ndarray) -> np.ndarray:
+    return bgr_to_lab_float(_word_colours(words))[0]
+
+
+def shifted_colour_table(da: float, db: float) -> np.ndarray:
+    """uint32 words: the float-LAB result of every 8-bit sRGB colour after the shift (alpha byte 0).
+
+    A page looked up in it is identical to the page converted, shifted and converted back.
+    """
     cv2 = _cv2()
-    if bgr_or_bgra.shape[2] == 3:
-        bgr_or_bgra = cv2.cvtColor(bgr_or_bgra, cv2.COLOR_BGR2BGRA)
-    words = np.ascontiguousarray(bgr_or_bgra).view(np.uint32)[..., 0]
-    return words & np.uint32(0xFFFFFF)
+    table = np.empty(_COLOURS, np.uint32)
+    for start in range(0, _COLOURS, _CHUNK):
+        lab = bgr_to_lab_float(_word_colours(np.arange(start, start + _CHUNK, dtype=np.uint32)))
+        lab[..., 1] += np.float32(da)
+        lab[..., 2] += np.float32(db)
+        out = cv2.cvtColor(lab_float_to_bgr(lab, np.uint8), cv2.COLOR_BGR2BGRA)
+        table[start:start + _CHUNK] = out.view(np.uint32).ravel() & 0xFFFFFF
+    return table
+
+
+def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
+    """(colour words present, their texel counts) over the covered texels of an 8-bit page.
+
+    cv2.calcHist counts in int32 and returns float32: exact while a band has at most 2^24 texels.
+    """
+    cv2 = _cv2()
+    rows = max(1, min(rows, _COLOURS // image.shape[1]))
+    counts = np.zeros(_COLOURS, np.float64)
+    for band in _bands(image.shape[0], rows):
+        mask = None if cover is None else cover[band].view(np.uint8)
+        # channels R, G, B: the flat bin index is the little-endian colour word.
+        counts += cv2.calcHist([image[band]], [2, 1, 0], mask, [256, 256, 256], [0, 256] * 3).ravel()
+    present = np.flatnonzero(counts)
+    return present.astype(np.uint32), counts[present]
+
+
+def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 1024) -> None:
+    """Look every texel of an 8-bit BGR(A) page up in ``table``, in place (alpha kept)."""
+    cv2 = _cv2()
+    h, w, channels = image.shape
+    bgra = np.empty((min(rows, h), w, 4), np.uint8)
+    words = np.empty((min(rows, h), w), np.uint32)
+    for band in _bands(h, rows):
+        n = band.stop - band.start
+        source = image[band]
+        if channels == 3:
+            cv2.cvtColor(source, cv2.COLOR_BGR2BGRA, dst=bgra[:n])
+            view = bgra[:n].view(np.uint32)[..., 0]
+        else:
+            view = source.view(np.uint32)[..., 0]
+        np.bitwise_and(view, np.uint32(0xFFFFFF), out=words[:n])
+        np.take(table, words[:n], out=words[:n])
+        if channels == 3:
+            cv2.cvtColor(words[:n].view(np.uint8).reshape(n, w, 4), cv2.COLOR_BGRA2BGR, dst=source)
+        else:
+            view &= np.uint32(0xFF000000)
+            view |= words[:n]
 
 
 # ---------------------------------------------------------------- pages
@@ -455,6 +480,85 @@ def _same_bytes(a: Path, b: Path) -> bool:
 
 # ---------------------------------------------------------------- the two passes
 
+@dataclass
+class _Measured:
+    page: TexturePage
+    stats: PageStats
+    bins: _Bins
+    colours: tuple | None   # (words, counts) on the colour-table path
+
+
+def _add_lab(bins: _Bins, lab: np.ndarray, mask) -> None:
+    pick = (lambda c: c.ravel()) if mask is None else (lambda c: c[mask])
+    bins.add(_l_bin(pick(lab[..., 0])), pick(lab[..., 1]).astype(np.float64),
+             pick(lab[..., 2]).astype(np.float64))
+
+
+def _measure(page: TexturePage, image: np.ndarray, options: RecolourOptions, use_table: bool) -> _Measured:
+    h, w = image.shape[:2]
+    cover = _coverage(page, h, w)
+    bins, colours = _Bins(), None
+    if use_table:
+        colours = _colour_counts(image, cover)
+        lab = _lab_of_words(colours[0])
+        bins.add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64),
+                 weights=colours[1])
+    else:
+        for rows in _bands(h, options.band_rows):
+            _add_lab(bins, to_lab(image[rows, :, :3], page.is_linear), None if cover is None else cover[rows])
+    return _Measured(page, PageStats(page.name, w, h, str(image.dtype), image.shape[2]), bins, colours)
+
+
+def _correct(item: _Measured, image: np.ndarray, shift, table, options: RecolourOptions) -> _Bins:
+    """Shift ``image`` in place; returns the statistics of the result over the same texels."""
+    after = _Bins()
+    if item.colours is not None:
+        _apply_table(image, table)
+        words, counts = item.colours
+        lab = _lab_of_words(table[words])
+        after.add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64), weights=counts)
+        return after
+    page = item.page
+    cover = _coverage(page, *image.shape[:2])
+    for rows in _bands(image.shape[0], options.band_rows):
+        lab = to_lab(image[rows, :, :3], page.is_linear)
+        lab[..., 1] += shift[0]
+        lab[..., 2] += shift[1]
+        out = from_lab(lab, image.dtype, page.is_linear)
+        image[rows, :, :3] = out
+        _add_lab(after, to_lab(out, page.is_linear), None if cover is None else cover[rows])
+    return after
+
+
+def _back_up(pages: list, options: RecolourOptions):
+    """Manifest first, then hard links of the originals: restorable whatever happens next."""
+    folder = Path(options.backup_dir) if options.backup_dir else default_backup_dir(pages[0].path)
+    folder.mkdir(parents=True, exist_ok=True)
+    manifest = _plan_backups(pages, folder)
+    _write_manifest(folder, _public(manifest))
+    by_texture = {e["texture"]: e for e in manifest["entries"]}
+    for page in pages:
+        _remove_partials(page)
+        entry = by_texture[str(page.path.resolve())]
+        if entry.pop("fresh"):
+            _keep_original(page.path, folder / entry["backup"])
+    return folder, manifest
+
+
+def _write_page(page: TexturePage, image: np.ndarray, options: RecolourOptions, commit: contextlib.ExitStack):
+    if page.array is not None:
+        page.new_array = image
+    elif page.data is not None:
+        page.new_data = _encode(page, image, options, page.data)
+    else:
+        encoded = _encode(page, image, options, _head(page.path) if page.suffix == ".exr" else None)
+        # The temporary file is moved into place when ``commit`` closes, with all the others.
+        tmp = commit.enter_context(atomic_path(page.path))
+        with open(tmp, "wb") as f:
+            f.write(encoded)
+        shutil.copymode(page.path, tmp)  # mkstemp makes 0600 files
+
+
 def recolour(pages: list, options: RecolourOptions | None = None, progress: Progress | None = None) -> RecolourResult:
     """Measure the global cast of ``pages`` (as if concatenated) and shift every page by the same amount.
 
@@ -465,8 +569,6 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
     options = options or RecolourOptions()
     progress = progress or null_progress()
     result = RecolourResult()
-    cv2 = _cv2()
-
     usable = []
     for page in pages:
         reason = _check_page(page)
@@ -475,14 +577,12 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         else:
             usable.append(page)
 
-    # Pass 1: statistics.
-    stats_progress = progress.sub(0.0, 0.4)
-    total_bins = _Bins()
-    page_bins, page_colours, page_stats, kept = [], [], [], []
-    table = None
-    last_image = None
+    # Pass 1: statistics, one page at a time.
+    measured, total, last_image = [], _Bins(), None
+    use_table = False
     for number, page in enumerate(usable):
-        stats_progress.update(number / max(len(usable), 1), f"measuring {page.name}")
+        progress.update(0.4 * number / len(usable), f"measuring {page.name}")
+        last_image = None
         try:
             image = _decode(page)
         except ImageError as error:
@@ -491,155 +591,72 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         if image.ndim == 2 or image.shape[2] < 3:
             result.skipped.append((page.name, "grey image: no colour to balance"))
             continue
-        h, w = image.shape[:2]
-        cover = _coverage(page, h, w)
-        bins = _Bins()
-        colours = None
-        if _use_table(image, page, options, table is not None):
-            table = table or _ColourTable()
-            words = _colour_words(image)
-            if cover is not None:
-                words = np.where(cover, words, np.uint32(_COLOURS))
-            counts = np.bincount(words.ravel(), minlength=_COLOURS + 1)[:_COLOURS]
-            del words
-            present = np.flatnonzero(counts)
-            colours = (present.astype(np.uint32), counts[present].astype(np.float64))
-            bins.add(table.l_bin[present].astype(np.intp), table.a[present].astype(np.float64),
-                     table.b[present].astype(np.float64), weights=colours[1])
-        else:
-            for rows in _bands(h, options.band_rows):
-                lab = to_lab(image[rows, :, :3], page.is_linear)
-                m = None if cover is None else cover[rows]
-                sel = (lambda c: c.ravel()) if m is None else (lambda c: c[m])
-                bins.add(_l_bin(sel(lab[..., 0])), sel(lab[..., 1]).astype(np.float64),
-                         sel(lab[..., 2]).astype(np.float64))
-        del cover
-        total_bins += bins
-        page_bins.append(bins)
-        page_colours.append(colours)
-        page_stats.append(PageStats(page.name, w, h, str(image.dtype), image.shape[2]))
-        kept.append(page)
+        use_table = _use_table(image, options, use_table)
+        item = _measure(page, image, options, use_table and image.dtype == np.uint8 and not page.is_linear)
+        total += item.bins
+        measured.append(item)
         last_image = image
         del image
-
-    if not kept:
+    if not measured:
         raise RecolourError("nothing to recolour: " + ("; ".join(f"{n}: {r}" for n, r in result.skipped)
                                                       or "no texture images"))
+
     threshold = -1
     if options.use_otsu:
-        threshold = otsu_threshold(total_bins.count)
+        threshold = otsu_threshold(total.count)
         result.otsu_l = round(threshold / 2.55, 2)
-    cast, count = total_bins.mean(threshold)
+    result.cast_before, count = total.mean(threshold)
     if count == 0:
         raise RecolourError("no covered texels: the objects' UVs do not cover any texel of their textures")
-    result.cast_before = cast
-    result.shift = grey_world_shift(*cast, strength=options.strength)
-    for stats, bins in zip(page_stats, page_bins):
-        stats.mean_ab, stats.covered = bins.mean(threshold)
-    result.pages = page_stats
-
+    result.shift = grey_world_shift(*result.cast_before, strength=options.strength)
+    for item in measured:
+        item.stats.mean_ab, item.stats.covered = item.bins.mean(threshold)
+    result.pages = [item.stats for item in measured]
     if options.dry_run:
-        result.cast_after = cast
+        result.cast_after = result.cast_before
         progress.update(1.0, "measured (dry run)")
         return result
 
-    # Backups before any write: manifest first, then the hard links.
-    file_pages = [p for p in kept if p.path is not None]
-    folder = None
+    file_pages = [item.page for item in measured if item.page.path is not None]
+    folder = manifest = None
     if file_pages:
-        folder = Path(options.backup_dir) if options.backup_dir else default_backup_dir(file_pages[0].path)
-        folder.mkdir(parents=True, exist_ok=True)
-        manifest = _plan_backups(file_pages, folder)
-        _write_manifest(folder, _public(manifest))
-        by_texture = {e["texture"]: e for e in manifest["entries"]}
-        for page in file_pages:
-            _remove_partials(page)
-            entry = by_texture[str(page.path.resolve())]
-            if entry.pop("fresh"):
-                _keep_original(page.path, folder / entry["backup"])
+        folder, manifest = _back_up(file_pages, options)
         result.backup = str(folder)
 
     # Pass 2: correction, last page first (it is still in memory).
-    da, db = (np.float32(v) for v in result.shift)
-    shifted = _ColourTable.shifted(da, db) if any(c is not None for c in page_colours) else None
-    fix_progress = progress.sub(0.4, 1.0)
-    after_bins = [_Bins() for _ in kept]
-    swatches = {}
+    shift = tuple(np.float32(v) for v in result.shift)
+    table = shifted_colour_table(*shift) if any(m.colours is not None for m in measured) else None
+    after_total, swatches = _Bins(), {}
     with contextlib.ExitStack() as commit:
-        for step, k in enumerate(reversed(range(len(kept)))):
-            page = kept[k]
-            fix_progress.update(step / len(kept), f"recolouring {page.name}")
-            image = last_image if step == 0 else _decode(page)
+        for step, k in enumerate(reversed(range(len(measured)))):
+            item = measured[k]
+            progress.update(0.4 + 0.6 * step / len(measured), f"recolouring {item.page.name}")
+            image = last_image if last_image is not None else _decode(item.page)
             last_image = None
-            before_swatch = _thumbnail(image) if options.picture else None
-            h, w = image.shape[:2]
-            if page_colours[k] is not None:
-                present, weights = page_colours[k]
-                for rows in _bands(h, 2048):
-                    band = image[rows]
-                    new = np.take(shifted, _colour_words(band))
-                    if band.shape[2] == 4:
-                        words = band.view(np.uint32)[..., 0]
-                        words &= np.uint32(0xFF000000)
-                        words |= new
-                    else:
-                        band[...] = cv2.cvtColor(new.view(np.uint8).reshape(band.shape[0], w, 4),
-                                                 cv2.COLOR_BGRA2BGR)
-                after = cv2.cvtColor(shifted[present].view(np.uint8).reshape(1, -1, 4), cv2.COLOR_BGRA2BGR)
-                lab = bgr_to_lab_float(after)[0]
-                after_bins[k].add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64),
-                                  lab[:, 2].astype(np.float64), weights=weights)
-            else:
-                cover = _coverage(page, h, w)
-                for rows in _bands(h, options.band_rows):
-                    lab = to_lab(image[rows, :, :3], page.is_linear)
-                    lab[..., 1] += da
-                    lab[..., 2] += db
-                    out = from_lab(lab, image.dtype, page.is_linear)
-                    image[rows, :, :3] = out
-                    lab = to_lab(out, page.is_linear)
-                    m = None if cover is None else cover[rows]
-                    sel = (lambda c: c.ravel()) if m is None else (lambda c: c[m])
-                    after_bins[k].add(_l_bin(sel(lab[..., 0])), sel(lab[..., 1]).astype(np.float64),
-                                      sel(lab[..., 2]).astype(np.float64))
-                del cover
+            before = _thumbnail(image) if options.picture else None
+            after = _correct(item, image, shift, table, options)
+            item.stats.mean_ab_after, _ = after.mean(threshold)
+            after_total += after
             if options.picture:
-                swatches[k] = (before_swatch, _thumbnail(image))
-            fix_progress.update((step + 0.7) / len(kept), f"writing {page.name}")
-            if page.array is not None:
-                page.new_array = image
-            elif page.data is not None:
-                page.new_data = _encode(page, image, options, page.data)
-            else:
-                original = _head(page.path) if page.suffix == ".exr" else None
-                encoded = _encode(page, image, options, original)
-                del image
-                tmp = commit.enter_context(atomic_path(page.path))
-                with open(tmp, "wb") as f:
-                    f.write(encoded)
-                shutil.copymode(page.path, tmp)  # mkstemp makes 0600 files
-                del encoded
-            image = None
-        fix_progress.update(0.99, "moving the new textures into place")
-    # Leaving the ExitStack moved every temporary file into place (or, on an error, removed them all).
-    result.written = [p.name for p in kept]
+                swatches[k] = (before, _thumbnail(image))
+            progress.update(0.4 + 0.6 * (step + 0.7) / len(measured), f"writing {item.page.name}")
+            _write_page(item.page, image, options, commit)
+            del image
+        progress.update(0.99, "moving the new textures into place")
+    # Leaving the ExitStack moved every temporary file into place (on an error: removed them all).
+    result.written = [item.page.name for item in measured]
+    result.cast_after, _ = after_total.mean(threshold)
 
     if folder is not None:
+        written = {str(p.path.resolve()) for p in file_pages}
         for entry in manifest["entries"]:
-            path = Path(entry["texture"])
-            if any(path == p.path.resolve() for p in file_pages):
-                entry["written"] = _stat_pair(path)
+            if entry["texture"] in written:
+                entry["written"] = _stat_pair(Path(entry["texture"]))
         _write_manifest(folder, _public(manifest))
-
-    threshold_after = threshold
-    after_total = _Bins()
-    for stats, bins in zip(page_stats, after_bins):
-        after_total += bins
-        stats.mean_ab_after, _ = bins.mean(threshold_after)
-    result.cast_after, _ = after_total.mean(threshold_after)
     if options.picture:
         from .recolour_picture import draw_picture
-        result.picture = str(draw_picture(options.picture, kept, swatches, total_bins, after_total, result))
+        result.picture = str(draw_picture(options.picture, [m.page for m in measured], swatches,
+                                          total, after_total, result))
     progress.update(1.0, "recoloured")
     return result
 
@@ -654,8 +671,7 @@ def _public(manifest: dict) -> dict:
                                       for e in manifest["entries"]]}
 
 
-def _use_table(image: np.ndarray, page: TexturePage, options: RecolourOptions, built: bool) -> bool:
-    """The colour table pays for itself (about 1.5 s to build) on big 8-bit pages."""
+def _use_table(image: np.ndarray, options: RecolourOptions, built: bool) -> bool:
+    """Once built (about 1 s), the colour table serves every later 8-bit page; worth it for big pages."""
     texels = image.shape[0] * image.shape[1]
-    return (image.dtype == np.uint8 and not page.is_linear and np.little_endian
-            and (built or texels >= options.table_min_texels))
+    return np.little_endian and (built or texels >= options.table_min_texels)
