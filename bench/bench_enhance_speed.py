@@ -1,0 +1,140 @@
+"""Benchmark (issue 3): Adams enhancement of 24 MP JPEGs, end to end, against the OpenCV floor.
+
+End to end = what ``enhance_batch`` does per photo: read the file, decode, EXIF
+and orientation, LAB, CLAHE on L, OTSU, grey world, back to BGR, encode with the
+EXIF re-inserted, atomic write. The floor = the bare OpenCV calls that work needs
+(imdecode, cvtColor, split, CLAHE, threshold, mean, 2 LUTs, merge, cvtColor,
+imencode, write), timed in the same run on the same files. One OpenCV thread
+everywhere, so "one worker" means one core. Targets: end to end <= 1.5x the floor
+with one worker; two workers >= 1.7x the one-worker throughput.
+
+    .venv/bin/python bench/bench_enhance_speed.py [--photos 6] [--megapixels 24]
+
+The photos are real underwater frames upscaled (INTER_CUBIC) with a little grain,
+carrying a camera EXIF block. The machine is shared (2 cores): figures move from
+run to run; each measurement is the best of --repeat runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
+
+import cv2  # noqa: E402  (before anything can load pycolmap)
+import numpy as np  # noqa: E402
+
+from uw_addon import exif  # noqa: E402
+from uw_addon.enhance import EnhanceOptions, enhance_batch  # noqa: E402
+
+DATASETS = ROOT.parent / "shared" / "datasets"
+
+
+def make_photos(folder: Path, count: int, megapixels: float) -> list:
+    sources = sorted((DATASETS / "underwater" / "single").glob("*.jpg"))
+    kermit = DATASETS / "bundler_kermit" / "kermit000.jpg"
+    block = exif.from_jpeg(kermit.read_bytes()) if kermit.exists() else None
+    width = int(round(np.sqrt(megapixels * 1e6 * 1.5)))
+    height = int(round(width / 1.5))
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(count):
+        if sources:
+            small = cv2.imread(str(sources[i % len(sources)]))
+        else:
+            small = rng.integers(0, 255, (480, 720, 3), np.uint8)
+        big = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
+        big = cv2.add(big, rng.integers(0, 6, big.shape, np.uint8))  # grain: photo-like entropy
+        data = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+        if block:
+            data = exif.into_jpeg(data, block)
+        path = folder / f"photo_{i:02d}.jpg"
+        path.write_bytes(data)
+        paths.append(path)
+    return paths
+
+
+def floor_once(paths, out: Path, tile=16, clip=1.0):
+    """The bare OpenCV calls, per photo."""
+    out.mkdir(exist_ok=True)
+    clahe = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tile, tile))
+    ramp = np.arange(256, dtype=np.float32)
+    for path in paths:
+        image = cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+        lab = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)
+        l, a, b = cv2.split(lab)
+        l2 = clahe.apply(l)
+        _, mask = cv2.threshold(l2, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        mean = cv2.mean(lab, mask)
+        a2 = cv2.LUT(a, np.clip(np.rint(ramp + 128 - mean[1]), 0, 255).astype(np.uint8))
+        b2 = cv2.LUT(b, np.clip(np.rint(ramp + 128 - mean[2]), 0, 255).astype(np.uint8))
+        bgr = cv2.cvtColor(cv2.merge([l2, a2, b2]), cv2.COLOR_LAB2BGR)
+        data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])[1]
+        (out / path.name).write_bytes(data.tobytes())
+
+
+def timed(function, repeat):
+    best = float("inf")
+    for _ in range(repeat):
+        started = time.perf_counter()
+        function()
+        best = min(best, time.perf_counter() - started)
+    return best
+
+
+def load_average() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split()[0]
+    except OSError:
+        return "?"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--photos", type=int, default=6)
+    parser.add_argument("--megapixels", type=float, default=24.0)
+    parser.add_argument("--repeat", type=int, default=2)
+    args = parser.parse_args()
+    cv2.setNumThreads(1)
+    work = Path(tempfile.mkdtemp(prefix="uw_bench_enhance_"))
+    try:
+        (work / "in").mkdir()
+        paths = make_photos(work / "in", args.photos, args.megapixels)
+        h, w = cv2.imread(str(paths[0]), cv2.IMREAD_REDUCED_COLOR_8).shape[:2]
+        print(f"{len(paths)} JPEGs of about {h * w * 64 / 1e6:.1f} MP, quality 92, with EXIF; one OpenCV thread "
+              "per process; shared 2-core machine, best of", args.repeat)
+
+        def ours(jobs):
+            def run():
+                shutil.rmtree(work / f"out{jobs}", ignore_errors=True)
+                result = enhance_batch([work / "in"], work / f"out{jobs}", EnhanceOptions(jobs=jobs, jpeg_quality=95))
+                assert not result.failed, result.failed
+            return run
+
+        # Interleaved, best of each: other people's work on the machine hits all three alike.
+        floor = one = two = float("inf")
+        for _ in range(args.repeat):
+            floor = min(floor, timed(lambda: floor_once(paths, work / "floor"), 1))
+            one = min(one, timed(ours(1), 1))
+            two = min(two, timed(ours(2), 1))
+        n = len(paths)
+        print(f"floor (bare OpenCV calls)   {floor / n:6.3f} s/photo")
+        print(f"end to end, 1 worker        {one / n:6.3f} s/photo   ratio to floor {one / floor:5.2f}  "
+              f"(target <= 1.5)")
+        print(f"end to end, 2 workers       {two / n:6.3f} s/photo   throughput x{one / two:4.2f} of 1 worker "
+              f"(target >= 1.7; includes starting 2 worker processes)")
+        print(f"load average at the end: {load_average()} (2 cores; above 2 the 2-worker figure is not meaningful)")
+        kept = exif.read_tags(exif.from_jpeg((work / "out1" / paths[0].name).read_bytes()))
+        print(f"EXIF kept in the output: {kept}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
