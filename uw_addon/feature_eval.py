@@ -22,7 +22,7 @@ from .progress import null_progress
 
 @dataclass
 class EvalOptions:
-    pairs: str = "neighbours"  # neighbours | all
+    pairs: str = "neighbours"  # neighbours | all | none
     max_size: int = 1600  # long side at which SIFT runs (both sets alike)
     ransac_px: float = 4.0
     ratio: float = 0.8
@@ -129,14 +129,14 @@ def evaluate(orig_dir, enh_dir, options: EvalOptions | None = None, progress=Non
             continue
         result.images.append(row)
         current = (original.name, *pair_features)
-        partners = features[-1:] if options.pairs == "neighbours" else features
+        partners = {"neighbours": features[-1:], "all": features}.get(options.pairs, [])
         for previous in partners:
             result.pairs.append({
                 "a": previous[0], "b": current[0],
                 "verified_orig": verified_matches(previous[1], current[1], options.ratio, options.ransac_px),
                 "verified_enh": verified_matches(previous[2], current[2], options.ratio, options.ransac_px),
             })
-        features = [current] if options.pairs == "neighbours" else features + [current]
+        features = features + [current] if options.pairs == "all" else [current]
     result.totals = _totals(result)
     progress.update(1.0, "done")
     return result

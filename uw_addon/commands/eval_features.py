@@ -15,7 +15,7 @@ def configure(parser):
     d = EvalOptions()
     parser.add_argument("original", metavar="ORIG_DIR")
     parser.add_argument("enhanced", metavar="ENH_DIR")
-    parser.add_argument("--pairs", choices=("neighbours", "all"), default=d.pairs,
+    parser.add_argument("--pairs", choices=("neighbours", "all", "none"), default=d.pairs,
                         help="which image pairs to match: neighbours in name order (default) or all")
     parser.add_argument("--max-size", type=int, default=d.max_size, help="long side SIFT runs at (1600)")
     parser.add_argument("--ransac-px", type=float, default=d.ransac_px,
