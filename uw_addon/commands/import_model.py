@@ -46,14 +46,16 @@ def options_from_args(args) -> model_import.ImportOptions:
 
 def run(args, progress) -> dict:
     options = options_from_args(args)
-    if not args.blend:
-        import bpy
-        if not bpy.data.filepath:
-            raise CommandError("no .blend to import into: give --blend OUT.blend")
-    try:
+    try:  # the whole model is read and checked before Blender is touched
         plan = model_import.load(options, progress.sub(0.0, 0.7))
     except model_import.ImportError_ as error:
         raise CommandError(str(error)) from error
+    try:
+        import bpy
+    except ImportError as error:
+        raise CommandError(f"Blender's bpy module is not available here ({error})") from error
+    if not args.blend and not bpy.data.filepath:
+        raise CommandError("no .blend to import into: give --blend OUT.blend")
     from .. import blender_import
     progress.update(0.75, "building the Blender scene")
     try:
