@@ -1,0 +1,93 @@
+"""From a reconstructed COLMAP workspace to a textured mesh, on the CPU.
+
+    workspace/meshed-poisson.ply      Poisson mesh (extrapolated: the cocoon is kept
+                                      for trimming), vertex colours, density "value"
+    workspace/textured/textured.obj   the mesh with UVs, .mtl and atlas pages
+
+The undistorted model (``dense/sparse`` + ``dense/images``, pinhole cameras) is
+preferred when the workspace has it, because texturing samples photos through a
+pinhole projection; a distorted sparse model falls back to its pinhole part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from .deps import pycolmap as _pycolmap
+from .meshing import MeshOptions, mesh_from_reconstruction
+from .ply_io import read_ply
+from .progress import null_progress
+from .texturing import Camera, TextureOptions, texture_mesh, write_obj
+
+
+@dataclasses.dataclass
+class SurfaceOptions:
+    mesh: MeshOptions = dataclasses.field(default_factory=MeshOptions)
+    texture: TextureOptions = dataclasses.field(default_factory=TextureOptions)
+    texture_mesh: bool = True
+
+
+class SurfaceError(Exception):
+    pass
+
+
+def find_model(workspace: Path):
+    """(model folder, images folder, undistorted?) of a workspace."""
+    workspace = Path(workspace)
+    for model, images, undistorted in ((workspace / "dense" / "sparse", workspace / "dense" / "images", True),
+                                       (workspace / "sparse" / "0", workspace / "images", False),
+                                       (workspace / "sparse", workspace / "images", False)):
+        if (model / "cameras.bin").is_file() or (model / "cameras.txt").is_file():
+            return model, images, undistorted
+    raise SurfaceError(f"{workspace}: no COLMAP model (dense/sparse or sparse/0) in this workspace")
+
+
+def pinhole_cameras(reconstruction, images_dir: Path):
+    """A :class:`Camera` per registered image with a readable photo (pinhole part of the model)."""
+    cameras = []
+    for image in reconstruction.images.values():
+        if not image.has_pose:
+            continue
+        camera = reconstruction.cameras[image.camera_id]
+        K = np.asarray(camera.calibration_matrix(), np.float64)
+        pose = image.cam_from_world()
+        matrix = np.asarray(pose.matrix(), np.float64)
+        path = Path(images_dir) / image.name
+        if path.is_file():
+            cameras.append(Camera(K, matrix[:, :3], matrix[:, 3], camera.width, camera.height, path))
+    return cameras
+
+
+def build_surface(workspace, options: SurfaceOptions | None = None, progress=None, images_dir=None) -> dict:
+    """Mesh the workspace's points with Poisson and texture the mesh from its photos."""
+    options = options or SurfaceOptions()
+    progress = progress or null_progress()
+    workspace = Path(workspace)
+    model, found_images, undistorted = find_model(workspace)
+    images_dir = Path(images_dir) if images_dir and not undistorted else found_images
+    mesh_path = workspace / "meshed-poisson.ply"
+    progress.update(0.0, "meshing the reconstructed points (Poisson)")
+    mesh_from_reconstruction(model, mesh_path, options.mesh, progress.sub(0.0, 0.3))
+    mesh = read_ply(mesh_path)
+    result = {"mesh": str(mesh_path), "mesh_vertices": int(len(mesh.vertices)),
+              "mesh_faces": int(len(mesh.faces) if mesh.faces is not None else 0),
+              "undistorted": undistorted, "warnings": []}
+    if not undistorted:
+        result["warnings"].append(
+            f"{model}: no undistorted model; texturing uses the cameras' pinhole part only")
+    if not options.texture_mesh:
+        progress.update(1.0, "mesh written")
+        return result
+    pycolmap = _pycolmap()
+    cameras = pinhole_cameras(pycolmap.Reconstruction(str(model)), images_dir)
+    if not cameras:
+        raise SurfaceError(f"{images_dir}: none of the model's photos were found here; cannot texture")
+    textured = texture_mesh(mesh.vertices, mesh.faces[:, :3], cameras, options.texture, progress.sub(0.3, 0.95))
+    obj = write_obj(textured, workspace / "textured", "textured", options.texture.image_format)
+    result.update({"textured_mesh": str(obj), "texture_pages": len(textured.pages),
+                   "faces_without_photo": int((textured.face_camera < 0).sum())})
+    progress.update(1.0, "textured mesh written")
+    return result
