@@ -36,6 +36,7 @@ cv2.imwrite(path, cv2.add(base, grain))
 _FLOOR = """
 import cv2, json, resource, sys, time
 paths = sys.argv[1:]
+cpu = time.process_time()
 t = time.perf_counter()
 for p in paths:
     image = cv2.imread(p, cv2.IMREAD_UNCHANGED)
@@ -43,7 +44,8 @@ for p in paths:
     cv2.imwrite(name[0] + '.floor.' + name[1], image)
     del image
 seconds = time.perf_counter() - t
-print(json.dumps({"seconds": seconds, "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+print(json.dumps({"seconds": seconds, "cpu": time.process_time() - cpu,
+                  "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
 """
 
 _END_TO_END = """
@@ -52,18 +54,30 @@ sys.path[:0] = [sys.argv[1], sys.argv[1] + '/tests']
 import cv2, bpy
 from recolour_scene import textured_object
 from uw_addon.blender_textures import recolour_objects
+from uw_addon.progress import Progress
 from uw_addon.recolour import RecolourOptions
 paths = sys.argv[2:]
+phases, last = {}, [None, 0.0]
+def phase(fraction, message):  # wall time per kind of step ("measuring", "recolouring", ...)
+    now = time.perf_counter()
+    if last[0] is not None:
+        phases[last[0]] = phases.get(last[0], 0.0) + now - last[1]
+    last[:] = [message.split(" ")[0], now]
 bpy.ops.wm.read_homefile(use_empty=True)
 images = [bpy.data.images.load(p) for p in paths]
 obj = textured_object(bpy, "Bench", images)
 baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+cpu = time.process_time()
 t = time.perf_counter()
-result, _ = recolour_objects([obj], RecolourOptions())
+last[:] = ["gather", t]
+result, _ = recolour_objects([obj], RecolourOptions(), Progress(phase))
+phase(1.0, "blender-reload")
 sizes = [tuple(image.size) for image in images]  # forces Blender to decode the reloaded files
 seconds = time.perf_counter() - t
+phase(1.0, "end")
 assert all(image.has_data for image in images) and len(result.written) == len(paths), result.skipped
-print(json.dumps({"seconds": seconds, "baseline_kib": baseline,
+print(json.dumps({"seconds": seconds, "cpu": time.process_time() - cpu, "phases": phases,
+                  "baseline_kib": baseline,
                   "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "cast_before": result.cast_before, "cast_after": result.cast_after}))
 """
@@ -98,10 +112,13 @@ def main(argv=None):
 
     gib = 1 << 20
     ratio = run["seconds"] / floor["seconds"]
+    cpu_ratio = run["cpu"] / floor["cpu"]
     print(f"four {args.size}x{args.size} 8-bit {args.format.upper()} textures")
     print(f"  read+write with OpenCV (floor): {floor['seconds']:.2f} s, peak {floor['peak_kib'] / gib:.2f} GiB")
     print(f"  recolour end to end:            {run['seconds']:.2f} s, peak {run['peak_kib'] / gib:.2f} GiB "
           f"(bpy + scene before the run: {run['baseline_kib'] / gib:.2f} GiB)")
+    print("  phases (wall s): " + ", ".join(f"{k} {v:.1f}" for k, v in run["phases"].items()))
+    print(f"  CPU time: floor {floor['cpu']:.1f} s, recolour {run['cpu']:.1f} s, ratio {cpu_ratio:.2f}")
     print(f"  ratio {ratio:.2f} (target <= 3), peak {'within' if run['peak_kib'] <= 2 * gib else 'OVER'} 2 GiB; "
           f"cast a,b {run['cast_before'][0]:+.2f},{run['cast_before'][1]:+.2f} -> "
           f"{run['cast_after'][0]:+.2f},{run['cast_after'][1]:+.2f}")

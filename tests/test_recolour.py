@@ -120,3 +120,156 @@ def test_four_pages_one_global_cast_equals_literal_procedure(four_page_scene):
     assert not summary["failed"] and len(summary["restored"]) == 4
     for path in paths:
         assert path.read_bytes() == originals[path]
+
+
+def _array_pages(seed=3, size=128):
+    rng = np.random.default_rng(seed)
+    pages, masks = [], []
+    for k in range(3):
+        base = cv2.resize(rng.integers(0, 255, (8, 8, 3), dtype=np.uint8), (size, size),
+                          interpolation=cv2.INTER_CUBIC)
+        page = cv2.add(base, (40, 25 + 5 * k, 0, 0))
+        if k == 1:  # an RGBA page: alpha must come back untouched
+            page = cv2.cvtColor(page, cv2.COLOR_BGR2BGRA)
+            page[..., 3] = rng.integers(0, 256, (size, size))
+        mask = np.zeros((size, size), bool)
+        mask[10 + 5 * k:100, 20:110 - 10 * k] = True
+        pages.append(page)
+        masks.append(mask)
+    return pages, masks
+
+
+def test_colour_table_path_equals_per_texel_path_and_literal():
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    pages, masks = _array_pages()
+    outputs = []
+    for table_min in (0, 1 << 40):  # force the colour table / force the per-texel float path
+        items = [TexturePage(f"p{k}", array=p, coverage=m) for k, (p, m) in enumerate(zip(pages, masks))]
+        result = recolour(items, RecolourOptions(table_min_texels=table_min))
+        outputs.append([item.new_array for item in items])
+    for a, b in zip(*outputs):
+        assert np.array_equal(a, b)
+    literal, cast = literal_grey_world([p[..., :3] for p in pages], masks)
+    assert np.allclose(result.cast_before, cast, atol=1e-3)
+    for new, ref, page in zip(outputs[0], literal, pages):
+        assert new.shape == page.shape
+        assert np.abs(new[..., :3].astype(int) - ref.astype(int)).max() <= 1
+    assert np.array_equal(outputs[0][1][..., 3], pages[1][..., 3])
+
+
+def test_coverage_mask_follows_texel_centres_keeps_overlaps_and_udim_tiles():
+    from uw_addon.uv_coverage import coverage_mask
+    rect = (0.2, 0.1, 0.7, 0.6)
+    u0, v0, u1, v1 = rect
+    quad = np.array([[[u0, v0], [u1, v0], [u1, v1]], [[u0, v0], [u1, v1], [u0, v1]]])
+    truth = page_mask(rect, 200, erode=0)
+    got = coverage_mask(quad, 200, 200, erode_px=0)
+    # Texels whose centre is inside are all covered; at most a one-texel rim more.
+    assert got[truth].all()
+    assert not (got & ~cv2.dilate(truth.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)).any()
+    eroded = coverage_mask(quad, 200, 200, erode_px=2)
+    assert eroded.sum() < got.sum() and got[eroded].all()
+    # Overlapping islands (even-odd filling would punch a hole) and a second UDIM tile.
+    overlap = np.concatenate([quad, quad + 0.05, quad + [1.0, 0.0]])
+    both = coverage_mask(overlap, 200, 200, erode_px=0, tile=1001)
+    assert both[truth].all()
+    tile2 = coverage_mask(overlap, 200, 200, erode_px=0, tile=1002)
+    assert np.array_equal(tile2, got)
+
+
+def test_otsu_limits_the_estimate_to_bright_texels():
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    rng = np.random.default_rng(5)
+    lab = np.zeros((64, 128, 3), np.float32)
+    lab[:, :64, 0] = rng.uniform(15, 30, (64, 64))    # shadows with a red cast
+    lab[:, :64, 1] = 20
+    lab[:, 64:, 0] = rng.uniform(60, 85, (64, 64))    # lit seabed with a green cast
+    lab[:, 64:, 1] = -10
+    lab[..., 2] = rng.normal(-5, 2, (64, 128))
+    page = lab_float_to_bgr(lab, np.uint8)
+    result = recolour([TexturePage("p", array=page)], RecolourOptions(use_otsu=True))
+    ref_lab = bgr_to_lab_float(page)
+    l8 = np.clip(np.rint(ref_lab[..., 0] * 2.55), 0, 255).astype(np.uint8)
+    threshold, bright = cv2.threshold(l8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    bright = bright > 0
+    assert abs(result.otsu_l * 2.55 - threshold) <= 1
+    assert np.allclose(result.cast_before, ref_lab[..., 1:][bright].mean(axis=0), atol=0.05)
+    assert result.cast_before[0] < -9  # not the +5 of all texels together
+
+
+def _exr_is_half_on_disk(path):
+    from uw_addon.recolour import _exr_is_half
+    return _exr_is_half(Path(path).read_bytes())
+
+
+@pytest.mark.parametrize("suffix,dtype,channels", [
+    (".png", np.uint16, 3), (".tif", np.uint16, 3), (".jpg", np.uint8, 3), (".png", np.uint8, 4),
+    (".exr", np.float32, 3)])
+def test_formats_depths_and_alpha_are_kept(tmp_path, suffix, dtype, channels):
+    import os
+    os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, to_lab
+    rng = np.random.default_rng(7)
+    linear = suffix == ".exr"
+    lab = np.empty((96, 96, 3), np.float32)
+    lab[..., 0] = rng.uniform(30, 80, (96, 96))
+    lab[..., 1] = rng.normal(-8, 4, (96, 96))
+    lab[..., 2] = rng.normal(-12, 4, (96, 96))
+    from uw_addon.recolour import from_lab
+    page = from_lab(lab, dtype, linear)
+    if channels == 4:
+        page = np.dstack([page, rng.integers(0, 256, (96, 96), dtype=np.uint8)])
+    path = tmp_path / f"tex{suffix}"
+    params = [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_HALF] if linear else []
+    assert cv2.imwrite(str(path), page, params)
+    original = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    result = recolour([TexturePage(path.name, path=path)], RecolourOptions())
+    new = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert result.written == [path.name] and path.exists()
+    assert new.dtype == original.dtype and new.shape == original.shape
+    mean_ab = to_lab(new[..., :3], linear)[..., 1:].reshape(-1, 2).mean(axis=0)
+    assert np.all(np.abs(mean_ab) <= (1.0 if suffix == ".jpg" else 0.5)), mean_ab
+    if channels == 4:
+        assert np.array_equal(new[..., 3], original[..., 3])
+    if linear:
+        assert _exr_is_half_on_disk(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([path.name, "uw_recolour_backup"])
+
+
+def test_cancel_while_writing_leaves_every_texture_as_it_was(tmp_path):
+    from uw_addon.progress import Cancelled, Progress
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    pages, masks = _array_pages()
+    paths = write_pages(tmp_path, [p for p in pages])
+    before = {p: sha(p) for p in paths}
+    messages = []
+
+    def watch(fraction, message):
+        messages.append((fraction, message))
+        if message.startswith("writing texture_0"):  # the last one: the others wait in temp files
+            progress.cancel()
+
+    progress = Progress(watch)
+    with pytest.raises(Cancelled):
+        items = [TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)]
+        recolour(items, RecolourOptions(), progress)
+        progress.update(1.0)
+    assert {p: sha(p) for p in paths} == before
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted([p.name for p in paths] + ["uw_recolour_backup"])
+    fractions = [f for f, _ in messages]
+    assert fractions == sorted(fractions) and fractions[-1] < 1.0
+    assert restore(tmp_path / "uw_recolour_backup")["failed"] == []
+
+
+def test_picture_has_swatches_and_histograms(tmp_path):
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    pages, masks = _array_pages()
+    picture = tmp_path / "recolour.png"
+    items = [TexturePage(f"p{k}", array=p, coverage=m) for k, (p, m) in enumerate(zip(pages, masks))]
+    result = recolour(items, RecolourOptions(picture=str(picture)))
+    image = cv2.imread(str(picture))
+    assert result.picture == str(picture) and image is not None
+    assert image.shape[0] > 3 * 192 + 2 * 150 and image.shape[1] >= 2 * 192
+    # The left swatch of the first row is the page before; the right one after (bluer -> less blue).
+    left, right = image[20:20 + 192, 4:4 + 192], image[20:20 + 192, 204:204 + 192]
+    assert left[..., 0].mean() > right[..., 0].mean() + 3

@@ -237,7 +237,8 @@ def _add_pages(out: Gathered, image, uv, options: RecolourOptions):
             return
         template = bpy.path.abspath(image.filepath, library=image.library)
         for tile in image.tiles:
-            page = TexturePage(f"{name}.{tile.number}", path=Path(_tile_path(template, tile.number)),
+            path = Path(_tile_path(template, tile.number))
+            page = TexturePage(path.name, path=path,
                                coverage=_cover(uv, options.erode_px, tile.number), linear=linear)
             out.pages.append(page)
             out.targets[id(page)] = (image, tile.number)

@@ -28,6 +28,7 @@ import glob
 import json
 import os
 import shutil
+import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -338,7 +339,9 @@ def _check_page(page: TexturePage) -> str | None:
         return "missing on disk"
     if not os.access(page.path, os.R_OK):
         return "cannot be read (permission denied)"
-    if not os.access(page.path, os.W_OK) or not os.access(page.path.parent, os.W_OK):
+    # Mode bits too: root may write anything, but a file marked read-only means "do not touch".
+    no_write_bits = not page.path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH)
+    if no_write_bits or not os.access(page.path, os.W_OK) or not os.access(page.path.parent, os.W_OK):
         return "read-only: cannot be written in place"
     return None
 

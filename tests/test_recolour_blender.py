@@ -1,0 +1,205 @@
+"""Recolouring from Blender: bad input, the CLI, the operators, UDIM and packed images, a kill half-way."""
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import ROOT, last_json, run_cli
+from recolour_scene import RECTS, cast_pages, page_mask, textured_object
+
+from uw_addon.color import bgr_to_lab_float
+
+
+def sha(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def covered_cast(images, masks):
+    ab = np.concatenate([bgr_to_lab_float(i[..., :3])[..., 1:][m] for i, m in zip(images, masks)])
+    return ab.astype(np.float64).mean(axis=0)
+
+
+@pytest.fixture
+def scene(empty_blend, tmp_path):
+    """Four textures on disk, an object "Wreck" using them; returns (bpy, obj, paths, masks)."""
+    bpy = empty_blend
+    pages, _ = cast_pages(128)
+    paths = []
+    for k, page in enumerate(pages):
+        paths.append(tmp_path / f"wreck_{k}.png")
+        cv2.imwrite(str(paths[-1]), page)
+    obj = textured_object(bpy, "Wreck", [bpy.data.images.load(str(p)) for p in paths])
+    return bpy, obj, paths, [page_mask(r, 128) for r in RECTS]
+
+
+def test_object_without_material_and_material_without_images(empty_blend):
+    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender_textures import recolour_objects
+    from uw_addon.recolour import RecolourError
+    bpy = empty_blend
+    bare = bpy.data.objects.new("Bare", mesh_from_arrays("Bare", np.eye(3), np.array([[0, 1, 2]])))
+    bpy.context.scene.collection.objects.link(bare)
+    with pytest.raises(RecolourError, match="Bare: has no material"):
+        recolour_objects([bare])
+    plain = bpy.data.objects.new("Plain", mesh_from_arrays("Plain", np.eye(3), np.array([[0, 1, 2]])))
+    plain.data.materials.append(bpy.data.materials.new("Grey paint"))
+    with pytest.raises(RecolourError, match="material 'Grey paint' has no image texture"):
+        recolour_objects([plain])
+
+
+def test_missing_and_read_only_textures_are_skipped_and_the_rest_recoloured(scene):
+    from uw_addon.blender_textures import recolour_objects
+    bpy, obj, paths, masks = scene
+    paths[1].unlink()
+    os.chmod(paths[2], 0o444)
+    read_only_sha = sha(paths[2])
+    try:
+        result, _ = recolour_objects([obj])
+    finally:
+        os.chmod(paths[2], 0o644)
+    skipped = dict(result.skipped)
+    assert "missing on disk" in skipped[paths[1].name]
+    assert "read-only" in skipped[paths[2].name]
+    assert sha(paths[2]) == read_only_sha
+    assert sorted(result.written) == sorted([paths[0].name, paths[3].name])
+    kept = [cv2.imread(str(paths[k])) for k in (0, 3)]
+    assert np.all(np.abs(covered_cast(kept, [masks[0], masks[3]])) <= 0.5)
+    assert result.as_dict()["failed"]  # the CLI exits 1
+
+
+def test_texture_shared_with_an_unselected_object_warns(scene):
+    from uw_addon.blender_textures import recolour_objects
+    bpy, obj, paths, masks = scene
+    other = obj.copy()
+    other.name = "Wreck copy"
+    bpy.context.scene.collection.objects.link(other)
+    result, _ = recolour_objects([obj])
+    warnings = [w for w in result.warnings if "Wreck copy" in w]
+    assert len(warnings) == 4 and all("changes there too" in w for w in warnings)
+
+
+def test_killed_half_way_leaves_no_texture_half_written_and_originals_restorable(tmp_path):
+    """A child recolours four 1K textures and SIGKILLs itself while writing the third."""
+    pages, _ = cast_pages(1024)
+    paths = []
+    for k, page in enumerate(pages):
+        paths.append(tmp_path / f"page_{k}.png")
+        cv2.imwrite(str(paths[-1]), page)
+    originals = {p: p.read_bytes() for p in paths}
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from uw_addon.progress import Progress
+        from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+        def die(fraction, message):
+            if message.startswith("writing page_1"):
+                os.kill(os.getpid(), signal.SIGKILL)
+        paths = {[str(p) for p in paths]!r}
+        recolour([TexturePage(os.path.basename(p), path=p) for p in paths], RecolourOptions(), Progress(die))
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == -signal.SIGKILL, done.stderr
+    for path in paths:  # every texture is whole: the new ones never replaced them
+        assert path.read_bytes() == originals[path]
+    leftovers = [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert leftovers  # the killed run's temporary files (pages 3 and 2 were encoded)
+
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    summary = restore(tmp_path / "uw_recolour_backup")
+    assert not summary["failed"] and sorted(summary["unchanged"]) == sorted(map(str, paths))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # cleaned up
+    # A new run then works and can still be undone byte for byte.
+    recolour([TexturePage(p.name, path=p) for p in paths], RecolourOptions())
+    assert all(p.read_bytes() != originals[p] for p in paths)
+    restore(tmp_path / "uw_recolour_backup")
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+
+def test_udim_tiles_and_packed_images(empty_blend, tmp_path):
+    from uw_addon.blender_textures import recolour_objects, restore_objects
+    bpy = empty_blend
+    pages, _ = cast_pages(128)
+    for k, tile in enumerate((1001, 1002)):
+        cv2.imwrite(str(tmp_path / f"hull.{tile}.png"), pages[k])
+    tiled = bpy.data.images.load(str(tmp_path / "hull.1001.png"))
+    tiled.source = "TILED"
+    tiled.filepath = str(tmp_path / "hull.<UDIM>.png")
+    tiled.tiles.new(tile_number=1002)
+    packed_path = tmp_path / "packed.png"
+    cv2.imwrite(str(packed_path), pages[2])
+    packed = bpy.data.images.load(str(packed_path))
+    packed.pack()
+    packed_bytes = packed_path.read_bytes()
+    packed_path.unlink()
+    obj = textured_object(bpy, "Hull", [tiled, packed], rects=RECTS[:2], through_group=(False, False))
+    # Half of the first material's quads move to the second UDIM tile (u + 1).
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers[0].uv.foreach_get("vector", uv)
+    uv = uv.reshape(-1, 2)
+    slots = np.array([polygon.material_index for polygon in obj.data.polygons])
+    first = np.flatnonzero(slots == 0)
+    moved = first[len(first) // 2:]
+    uv[(moved[:, None] * 4 + np.arange(4)).ravel(), 0] += 1.0
+    obj.data.uv_layers[0].uv.foreach_set("vector", uv.ravel())
+    tile_files = [tmp_path / f"hull.{tile}.png" for tile in (1001, 1002)]
+    tile_bytes = [p.read_bytes() for p in tile_files]
+
+    result, gathered = recolour_objects([obj])
+    assert sorted(result.written) == ["hull.1001.png", "hull.1002.png", "packed.png"]
+    assert {p.name for p in gathered.pages} == {"hull.1001.png", "hull.1002.png", "packed.png"}
+    covered = {p.name: p.covered for p in result.pages}
+    assert covered["hull.1001.png"] > 0 and covered["hull.1002.png"] > 0
+    assert bytes(packed.packed_file.data) != packed_bytes
+    assert bpy.data.images[packed.name + ".uw_backup"].use_fake_user
+    new_packed = cv2.imdecode(np.frombuffer(bytes(packed.packed_file.data), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert new_packed.shape == pages[2].shape and new_packed.dtype == np.uint8
+    for path, old in zip(tile_files, tile_bytes):
+        assert path.read_bytes() != old and cv2.imread(str(path)).shape == pages[0].shape
+    summary = restore_objects([obj])
+    assert packed.name in summary["restored"] and bytes(packed.packed_file.data) == packed_bytes
+    assert [p.read_bytes() for p in tile_files] == tile_bytes
+
+
+def test_operators_recolour_then_restore(scene):
+    bpy, obj, paths, masks = scene
+    originals = {p: p.read_bytes() for p in paths}
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    bpy.context.scene.uw.recolour.strength = 1.0
+    assert bpy.ops.uw.recolour_textures() == {"FINISHED"}
+    assert np.all(np.abs(covered_cast([cv2.imread(str(p)) for p in paths], masks)) <= 0.5)
+    assert bpy.ops.uw.restore_textures() == {"FINISHED"}
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+
+def test_cli_recolour_json_and_restore(scene, tmp_path):
+    bpy, obj, paths, masks = scene
+    originals = {p: p.read_bytes() for p in paths}
+    blend = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    picture = tmp_path / "recolour.png"
+    done = run_cli("recolour", "--blend", blend, "--object", "Wreck", "--json", "--picture", picture)
+    assert done.returncode == 0, done.stderr
+    out = last_json(done.stdout)
+    assert sorted(out["images"]) == sorted(p.name for p in paths)
+    before = np.array(out["cast_before"])
+    assert before[0] < -8 and before[1] < -10 and np.all(np.abs(out["cast_after"]) <= 0.5)
+    assert np.allclose(out["shift"], -before, atol=1e-3)
+    assert Path(out["backup"]).is_dir() and picture.is_file()
+    assert np.all(np.abs(covered_cast([cv2.imread(str(p)) for p in paths], masks)) <= 0.5)
+
+    done = run_cli("recolour", "--blend", blend, "--object", "Wreck", "--restore", "--json")
+    assert done.returncode == 0, done.stderr
+    assert len(last_json(done.stdout)["restored"]) == 4
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+    done = run_cli("recolour", "--blend", blend, "--object", "Nope", "--json")
+    assert done.returncode == 1 and "no object named 'Nope'" in done.stderr
