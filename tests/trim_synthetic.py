@@ -97,50 +97,13 @@ def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
                    width=np.full(n, size[0]), height=np.full(n, size[1]))
 
 
-_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4",
-              "uint": "<u4", "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1",
-              "int16": "<i2", "uint16": "<u2", "int32": "<i4", "uint32": "<u4",
-              "float32": "<f4", "float64": "<f8"}
-
-
-def read_mesh_ply(path):
-    """(vertex fields dict, (F,3) triangles) of a binary little-endian triangle PLY."""
-    raw = Path(path).read_bytes()
-    end = raw.index(b"end_header\n") + len(b"end_header\n")
-    elements, current = [], None
-    for line in raw[:end].decode("ascii").splitlines():
-        words = line.split()
-        if words[:1] == ["format"]:
-            assert words[1] == "binary_little_endian", words
-        elif words[:1] == ["element"]:
-            current = [words[1], int(words[2]), []]
-            elements.append(current)
-        elif words[:1] == ["property"]:
-            current[2].append(words[1:])
-    offset, vertex, faces = end, None, np.zeros((0, 3), np.int64)
-    for name, count, props in elements:
-        if name == "vertex":
-            dtype = np.dtype([(p[1], _PLY_TYPES[p[0]]) for p in props])
-            vertex = np.frombuffer(raw, dtype, count, offset)
-            offset += dtype.itemsize * count
-        elif name == "face":
-            _, count_type, index_type, _ = props[0]
-            dtype = np.dtype([("n", _PLY_TYPES[count_type]), ("i", _PLY_TYPES[index_type], 3)])
-            block = np.frombuffer(raw, dtype, count, offset)
-            assert (block["n"] == 3).all(), "only triangle PLYs"
-            faces = block["i"].astype(np.int64)
-            offset += dtype.itemsize * count
-    fields = {n: np.asarray(vertex[n], np.float64) for n in vertex.dtype.names}
-    return fields, faces
-
-
 def poisson(points, normals, workdir, depth):
     """Real screened Poisson (pycolmap, through the project's meshing core), cocoon kept."""
     from uw_addon.meshing import MeshOptions, poisson_mesh
+    from uw_addon.ply_io import read_ply
     path = poisson_mesh(points, normals, None, Path(workdir) / "poisson.ply", MeshOptions(depth=depth))
-    fields, faces = read_mesh_ply(path)
-    vertices = np.stack([fields["x"], fields["y"], fields["z"]], 1)
-    return vertices, faces, fields.get("value", np.zeros(len(vertices)))
+    ply = read_ply(path)
+    return ply.vertices, ply.faces.astype(np.int64), ply.attributes["value"]
 
 
 def make_scene(workdir, noise=0.006, count=60_000, depth=8, seed=0, truth_cell=0.02,

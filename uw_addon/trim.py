@@ -40,7 +40,7 @@ class TrimOptions:
     near_spacing: float = 2.0       # closer than this (in point spacings): surface
     far_spacing: float = 3.0        # beyond: cocoon unless a camera sees it on the surface
     certain_spacing: float = 8.0    # beyond: cocoon whatever the cameras say
-    spacing_neighbours: int = 8     # local spacing = mean distance to this many neighbours
+    spacing_neighbours: int = 6     # local spacing = mean distance to this many neighbours
     use_cameras: bool = True
     min_views: int = 1              # cameras that must see a face on the surface to keep it
     use_density: bool = True
@@ -110,20 +110,39 @@ def face_geometry(vertices, triangles):
     return centroids, areas, edges.max(axis=1)
 
 
-def point_spacing(points, tree=None, neighbours: int = 8) -> np.ndarray:
-    """Local spacing at each point: mean distance to its ``neighbours`` nearest others."""
+def point_spacing(points, tree=None, neighbours: int = 6, at=None) -> np.ndarray:
+    """Local spacing: mean distance to the ``neighbours`` nearest other points, at each
+    point (or only at the points indexed by ``at``)."""
     from scipy.spatial import cKDTree
     points = np.asarray(points, np.float64)
     if tree is None:
         tree = cKDTree(points)
+    query = points if at is None else points[at]
     k = min(neighbours + 1, len(points))
-    if k < 2:
-        return np.ones(len(points))
-    dist, _ = tree.query(points, k=k, workers=-1)
+    if k < 2 or len(query) == 0:
+        return np.ones(len(query))
+    dist, _ = tree.query(query, k=k, workers=-1)
     spacing = dist[:, 1:].mean(axis=1)
-    # Duplicated points give zero spacing; fall back on the cloud's median.
+    # Duplicated points give zero spacing; fall back on the median.
     median = np.median(spacing[spacing > 0]) if np.any(spacing > 0) else 1.0
     return np.where(spacing > 0, spacing, median)
+
+
+def distance_in_spacings(centroids, points, tree, neighbours, certain):
+    """Distance from each centroid to its nearest point, over that point's spacing.
+
+    Far queries are slow in a KD-tree and need no exact answer: the search stops
+    at ``certain`` × (a generous spacing), beyond which the score is 1e6.
+    Spacing is only measured at the points that are someone's nearest.
+    """
+    sample = np.random.default_rng(0).choice(len(points), min(len(points), 20_000), replace=False)
+    generous = 2.0 * np.quantile(point_spacing(points, tree, neighbours, at=sample), 0.999)
+    dist, nearest = tree.query(centroids, k=1, workers=-1, distance_upper_bound=certain * generous)
+    found = np.isfinite(dist)
+    used, inverse = np.unique(nearest[found], return_inverse=True)
+    spacing = np.full(len(centroids), generous)
+    spacing[found] = point_spacing(points, tree, neighbours, at=used)[inverse]
+    return np.minimum(dist / spacing, 1e6), spacing  # finite, for attributes and averages
 
 
 def _robust_low(values, reference, mads):
@@ -158,8 +177,12 @@ def _depth_buffers(points, cameras: Cameras, max_points: int, seed: int = 0):
         cell = max(np.sqrt(w * h / cells), 4.0)  # pixels per cell side
         gw, gh = int(np.ceil(w / cell)), int(np.ceil(h / cell))
         grid = np.full(gw * gh, np.inf)
-        if len(z):
-            np.minimum.at(grid, (v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64), z)
+        # Nearest depth per cell: sort by cell then depth, take each cell's first
+        # (much faster than np.minimum.at).
+        cells_of = (v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64)
+        order = np.lexsort((z, cells_of))
+        first = np.flatnonzero(np.diff(cells_of[order], prepend=-1) != 0)
+        grid[cells_of[order][first]] = z[order][first]
         grid = grid.reshape(gh, gw)
         # A few cells inside a dense cloud are empty by chance: fill those that are
         # mostly surrounded (not the cloud's rim, beyond which the cocoon hangs).
@@ -295,12 +318,9 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
         points = np.asarray(points, np.float64).reshape(-1, 3)
         _progress(progress, 0.05, "indexing the point cloud")
         tree = cKDTree(points)
-        _progress(progress, 0.15, "measuring point spacing")
-        spacing_at_point = point_spacing(points, tree, options.spacing_neighbours)
-        _progress(progress, 0.40, "distance from faces to points")
-        dist, nearest = tree.query(centroids, k=1, workers=-1)
-        spacing = spacing_at_point[nearest]
-        score = dist / spacing
+        _progress(progress, 0.15, "distance from faces to points, in point spacings")
+        score, spacing = distance_in_spacings(centroids, points, tree, options.spacing_neighbours,
+                                              options.certain_spacing)
         surface = score <= options.near_spacing
         surface_area = areas[surface].sum() / max(areas.sum(), 1e-300)
         if surface_area < options.min_surface_fraction:
@@ -317,7 +337,8 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
         if cameras is not None and len(cameras) and options.use_cameras:
             mode = "points+cameras"
             _progress(progress, 0.60, "camera support")
-            idx = np.flatnonzero(candidate)
+            # Beyond certain_spacing the cameras cannot change the label: skip those.
+            idx = np.flatnonzero(candidate & (score <= options.certain_spacing))
             seen, through = camera_support(centroids[idx], spacing[idx], points, cameras,
                                            options.depth_points)
             views = np.full(m, -1, np.int32)
