@@ -203,3 +203,47 @@ def test_cli_recolour_json_and_restore(scene, tmp_path):
 
     done = run_cli("recolour", "--blend", blend, "--object", "Nope", "--json")
     assert done.returncode == 1 and "no object named 'Nope'" in done.stderr
+
+
+def test_cli_packed_image_saved_in_the_blend_and_restored(empty_blend, tmp_path):
+    bpy = empty_blend
+    pages, _ = cast_pages(128)
+    source = tmp_path / "hull.png"
+    cv2.imwrite(str(source), pages[0])
+    image = bpy.data.images.load(str(source))
+    image.pack()
+    original = source.read_bytes()
+    source.unlink()
+    textured_object(bpy, "Hull", [image], rects=RECTS[:1], through_group=(False,))
+    blend = tmp_path / "packed.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+
+    done = run_cli("recolour", "--blend", blend, "--json", "--save")  # default objects: uw_role == "mesh"
+    assert done.returncode == 0, done.stderr
+    out = last_json(done.stdout)
+    assert out["images"] == ["hull.png"] and out["objects"] == ["Hull"] and out["backup"] is None
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    new = bytes(bpy.data.images["hull.png"].packed_file.data)
+    assert new != original and bytes(bpy.data.images["hull.png.uw_backup"].packed_file.data) == original
+    decoded = cv2.imdecode(np.frombuffer(new, np.uint8), cv2.IMREAD_UNCHANGED)
+    mask = page_mask(RECTS[0], 128)
+    assert np.all(np.abs(covered_cast([decoded], [mask])) <= 0.5)
+
+    done = run_cli("recolour", "--blend", blend, "--object", "Hull", "--restore", "--save", "--json")
+    assert done.returncode == 0, done.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    assert bytes(bpy.data.images["hull.png"].packed_file.data) == original
+
+
+def test_restore_touches_only_the_selected_objects_textures(scene):
+    from uw_addon.blender_textures import recolour_objects, restore_objects
+    bpy, obj, paths, masks = scene
+    other_path = paths[0].parent / "anchor.png"
+    cv2.imwrite(str(other_path), cast_pages(64)[0][3])
+    other = textured_object(bpy, "Anchor", [bpy.data.images.load(str(other_path))], through_group=(False,))
+    recolour_objects([obj])
+    recolour_objects([other])
+    anchor_recoloured = other_path.read_bytes()
+    summary = restore_objects([obj])
+    assert len(summary["restored"]) == 4 and str(other_path) not in summary["restored"]
+    assert other_path.read_bytes() == anchor_recoloured

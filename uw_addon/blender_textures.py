@@ -349,7 +349,7 @@ def restore_objects(objects, progress=None, backup_dir=None) -> dict:
     for folder in folders:
         if not (folder / "manifest.json").is_file():
             continue
-        done = restore(folder, progress)
+        done = restore(folder, progress, only=[p.path for p in gathered.pages if p.path is not None])
         for key in ("restored", "unchanged", "failed"):
             summary[key] += done[key]
         summary["backup"].append(str(folder))

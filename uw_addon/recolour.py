@@ -437,9 +437,10 @@ def default_backup_dir(path) -> Path:
     return Path(path).resolve().parent / BACKUP_FOLDER
 
 
-def restore(backup_dir, progress: Progress | None = None) -> dict:
+def restore(backup_dir, progress: Progress | None = None, only=None) -> dict:
     """Put the originals listed in ``backup_dir``'s manifest back, byte for byte.
 
+    ``only``: restore just these texture paths (other objects' textures may share the folder).
     Returns ``{"restored": [...], "unchanged": [...], "failed": [{"image", "reason"}]}``.
     """
     progress = progress or null_progress()
@@ -448,7 +449,8 @@ def restore(backup_dir, progress: Progress | None = None) -> dict:
         raise RecolourError(f"{folder}: no recolour backup here (no {MANIFEST})")
     manifest = _read_manifest(folder)
     restored, unchanged, failed = [], [], []
-    entries = manifest["entries"]
+    wanted = None if only is None else {str(Path(p).resolve()) for p in only}
+    entries = [e for e in manifest["entries"] if wanted is None or e["texture"] in wanted]
     for number, entry in enumerate(entries):
         progress.update(number / max(len(entries), 1), f"restoring {Path(entry['texture']).name}")
         texture, backup = Path(entry["texture"]), folder / entry["backup"]
