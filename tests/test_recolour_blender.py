@@ -27,6 +27,16 @@ def covered_cast(images, masks):
     return ab.astype(np.float64).mean(axis=0)
 
 
+def packed_image(bpy, path, page):
+    """An image packed into the .blend (its file is gone afterwards); returns (image, file bytes)."""
+    cv2.imwrite(str(path), page)
+    image = bpy.data.images.load(str(path))
+    image.pack()
+    data = path.read_bytes()
+    path.unlink()
+    return image, data
+
+
 @pytest.fixture
 def scene(empty_blend, tmp_path):
     """Four textures on disk, an object "Wreck" using them; returns (bpy, obj, paths, masks)."""
@@ -133,12 +143,7 @@ def test_udim_tiles_and_packed_images(empty_blend, tmp_path):
     tiled.source = "TILED"
     tiled.filepath = str(tmp_path / "hull.<UDIM>.png")
     tiled.tiles.new(tile_number=1002)
-    packed_path = tmp_path / "packed.png"
-    cv2.imwrite(str(packed_path), pages[2])
-    packed = bpy.data.images.load(str(packed_path))
-    packed.pack()
-    packed_bytes = packed_path.read_bytes()
-    packed_path.unlink()
+    packed, packed_bytes = packed_image(bpy, tmp_path / "packed.png", pages[2])
     obj = textured_object(bpy, "Hull", [tiled, packed], rects=RECTS[:2], through_group=(False, False))
     # Half of the first material's quads move to the second UDIM tile (u + 1).
     uv = np.empty(len(obj.data.loops) * 2, np.float32)
@@ -208,12 +213,7 @@ def test_cli_recolour_json_and_restore(scene, tmp_path):
 def test_cli_packed_image_saved_in_the_blend_and_restored(empty_blend, tmp_path):
     bpy = empty_blend
     pages, _ = cast_pages(128)
-    source = tmp_path / "hull.png"
-    cv2.imwrite(str(source), pages[0])
-    image = bpy.data.images.load(str(source))
-    image.pack()
-    original = source.read_bytes()
-    source.unlink()
+    image, original = packed_image(bpy, tmp_path / "hull.png", pages[0])
     textured_object(bpy, "Hull", [image], rects=RECTS[:1], through_group=(False,))
     blend = tmp_path / "packed.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
