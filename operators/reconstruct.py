@@ -1,10 +1,157 @@
-"""Panel box and operators of this stage (not built yet: #4)."""
+"""Reconstruct: photos to a COLMAP workspace, in a child process (a COLMAP crash
+stays an error message; Blender keeps running). Thin: settings -> options -> the
+``reconstruct`` command line (:func:`uw_addon.commands.reconstruct.to_argv`)."""
+
+import bpy
+
+from ..uw_addon.commands.reconstruct import to_argv
+from ..uw_addon.reconstruct import ReconstructOptions
+from ..uw_addon.reproj_filter import FilterOptions
+from .jobs import JobOperator, child_process_work
 
 LABEL = "Reconstruct"
 ICON = "CAMERA_DATA"
-Settings = None
-classes = ()
+
+_D = ReconstructOptions()
+_F = FilterOptions()
+
+
+def _items(*pairs):
+    return [(key, label, description) for key, label, description in pairs]
+
+
+class UW_PG_reconstruct(bpy.types.PropertyGroup):
+    images_dir: bpy.props.StringProperty(
+        name="Photos", subtype="DIR_PATH", description="Folder of photos (sub-folders included)")
+    workspace_dir: bpy.props.StringProperty(
+        name="Workspace", subtype="DIR_PATH",
+        description="COLMAP workspace to write (database.db, sparse/0, dense/)")
+    matcher: bpy.props.EnumProperty(name="Matcher", default=_D.matcher, items=_items(
+        ("exhaustive", "Exhaustive", "Every pair of photos"),
+        ("sequential", "Sequential", "Neighbours in file order (video-like surveys)"),
+        ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)")))
+    sequential_overlap: bpy.props.IntProperty(
+        name="Overlap", default=_D.sequential_overlap, min=1,
+        description="Sequential matcher: neighbours matched per photo")
+    mapper: bpy.props.EnumProperty(name="Mapper", default=_D.mapper, items=_items(
+        ("incremental", "Incremental", "COLMAP's incremental mapper"),
+        ("global", "Global", "COLMAP's global mapper (GLOMAP)")))
+    camera_model: bpy.props.EnumProperty(name="Camera Model", default=_D.camera_model, items=_items(
+        ("SIMPLE_PINHOLE", "Simple Pinhole", "f, cx, cy"),
+        ("PINHOLE", "Pinhole", "fx, fy, cx, cy"),
+        ("SIMPLE_RADIAL", "Simple Radial", "f, cx, cy, k (COLMAP's default)"),
+        ("RADIAL", "Radial", "f, cx, cy, k1, k2"),
+        ("OPENCV", "OpenCV", "fx, fy, cx, cy, k1, k2, p1, p2")))
+    camera_sharing: bpy.props.EnumProperty(name="Cameras", default=_D.camera_sharing, items=_items(
+        ("single", "Single", "One camera for all photos (one per photo size)"),
+        ("per-folder", "Per Folder", "One camera per sub-folder"),
+        ("per-image", "Per Photo", "One camera per photo")))
+    max_image_size: bpy.props.IntProperty(
+        name="Max Image Size", default=_D.max_image_size, min=0,
+        description="Longest side SIFT sees, in pixels; 0 = native resolution")
+    max_num_features: bpy.props.IntProperty(
+        name="Max Keypoints", default=_D.max_num_features, min=256,
+        description="SIFT keypoints per photo")
+    guided_matching: bpy.props.BoolProperty(
+        name="Guided Matching", default=_D.guided_matching,
+        description="Re-match guided by the two-view geometry")
+    max_reproj_error: bpy.props.FloatProperty(
+        name="Max RMS Error", default=_F.max_error, min=0.0, unit="NONE",
+        description="Filter: delete points whose RMS reprojection error exceeds this "
+                    "many pixels, then bundle-adjust (0 turns the filter off)")
+    filter_rounds: bpy.props.IntProperty(
+        name="Filter Rounds", default=_F.max_rounds, min=1, description="Filter: round limit")
+    undistort: bpy.props.BoolProperty(
+        name="Undistorted Workspace", default=_D.undistort,
+        description="Also write dense/ with undistorted photos")
+    import_after: bpy.props.BoolProperty(
+        name="Import When Done", default=True,
+        description="Import the model into the scene when the reconstruction finishes")
+    last_summary: bpy.props.StringProperty(name="Last Result", default="")
+
+
+Settings = UW_PG_reconstruct
+
+
+def options_from_settings(settings) -> ReconstructOptions:
+    return ReconstructOptions(
+        camera_model=settings.camera_model, camera_sharing=settings.camera_sharing,
+        max_image_size=settings.max_image_size, max_num_features=settings.max_num_features,
+        guided_matching=settings.guided_matching, matcher=settings.matcher,
+        sequential_overlap=settings.sequential_overlap, mapper=settings.mapper,
+        filter=FilterOptions(max_error=settings.max_reproj_error,
+                             max_rounds=settings.filter_rounds),
+        undistort=settings.undistort)
+
+
+def _importer_available() -> bool:
+    return hasattr(bpy.ops.uw, "import_colmap")
+
+
+class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
+    """Reconstruct the photos into a COLMAP workspace (features, matching, mapping, reprojection filter)"""
+
+    bl_idname = "uw.reconstruct"
+    bl_label = "Reconstruct"
+
+    def invoke(self, context, event):
+        return self.execute(context)
+
+    def execute(self, context):
+        settings = context.scene.uw.reconstruct
+        images = bpy.path.abspath(settings.images_dir)
+        workspace = bpy.path.abspath(settings.workspace_dir)
+        if not settings.images_dir or not settings.workspace_dir:
+            self.report({"ERROR"}, "Reconstruct: choose a photo folder and a workspace folder")
+            return {"CANCELLED"}
+        self._workspace = workspace
+        argv = to_argv(images, workspace, options_from_settings(settings))
+        return self.start_job(context, child_process_work(argv), "Reconstruct")
+
+    def finish(self, context, result):
+        settings = context.scene.uw.reconstruct
+        summary = (f"{result['registered']}/{result['images']} photos registered, "
+                   f"{result['points']} points, RMS {result['rms_before']:.2f} -> "
+                   f"{result['rms_after']:.2f} px")
+        settings.last_summary = summary
+        for warning in result.get("warnings", []):
+            self.report({"WARNING"}, f"Reconstruct: {warning}")
+        self.report({"INFO"}, f"Reconstruct: {summary}; model in {result['model_path']}")
+        if settings.import_after and _importer_available():
+            try:
+                bpy.ops.uw.import_colmap(directory=result["workspace"],
+                                          images_dir=result["images_path"])
+            except (TypeError, RuntimeError) as error:  # the importer reports its own errors
+                self.report({"WARNING"}, f"Reconstruct: the import did not run: {error}")
+        return {"FINISHED"}
+
+
+classes = (UW_PG_reconstruct, UW_OT_reconstruct)
 
 
 def draw(layout, context):
-    layout.label(text="Not built yet (#4)")
+    settings = context.scene.uw.reconstruct
+    layout.prop(settings, "images_dir")
+    layout.prop(settings, "workspace_dir")
+    col = layout.column(align=True)
+    col.prop(settings, "camera_model")
+    col.prop(settings, "camera_sharing")
+    col.prop(settings, "matcher")
+    if settings.matcher == "sequential":
+        col.prop(settings, "sequential_overlap")
+    col.prop(settings, "mapper")
+    col = layout.column(align=True)
+    col.label(text="Detail")
+    col.prop(settings, "max_image_size")
+    col.prop(settings, "max_num_features")
+    col.prop(settings, "guided_matching")
+    col = layout.column(align=True)
+    col.label(text="Reprojection Filter")
+    col.prop(settings, "max_reproj_error")
+    col.prop(settings, "filter_rounds")
+    layout.prop(settings, "undistort")
+    if _importer_available():
+        layout.prop(settings, "import_after")
+    layout.operator(UW_OT_reconstruct.bl_idname, icon="CAMERA_DATA")
+    if settings.last_summary:
+        layout.label(text=settings.last_summary)

@@ -185,10 +185,16 @@ def _cancel_token(progress: Progress):
     progress.check()
 
 
-def _import_and_extract(database, images_dir, sizes, options, progress, warnings):
-    pycolmap = _pycolmap()
-    reader = pycolmap.ImageReaderOptions()
+def _reader_options(options):
+    reader = _pycolmap().ImageReaderOptions()
     reader.camera_model = options.camera_model
+    return reader
+
+
+def _import(database, images_dir, sizes, options, warnings):
+    """Photos and cameras into the database, one camera per sharing group."""
+    pycolmap = _pycolmap()
+    reader = _reader_options(options)
     names = sorted(sizes)
     if options.camera_sharing == "per-image":
         pycolmap.import_images(database, images_dir, pycolmap.CameraMode.PER_IMAGE, names, reader)
@@ -202,10 +208,30 @@ def _import_and_extract(database, images_dir, sizes, options, progress, warnings
         for group in groups:  # each call makes one new camera for its group
             pycolmap.import_images(database, images_dir, pycolmap.CameraMode.SINGLE, group, reader)
 
+
+def _check_gps(database, images_dir, options, warnings):
+    """Spatial matching needs GPS: say so before the slow extraction starts."""
+    if options.matcher != "spatial":
+        return
+    with contextlib.closing(_pycolmap().Database.open(database)) as db:
+        num_images = db.num_images()
+        with_gps = sum(1 for prior in db.read_all_pose_priors() if prior.has_position())
+    if with_gps == 0:
+        raise ReconstructError(
+            f"{images_dir}: spatial matching needs GPS positions in the photos' EXIF, and none "
+            f"of the {num_images} photos has one; use --matcher exhaustive or sequential")
+    if with_gps < num_images:
+        warnings.append(f"only {with_gps} of {num_images} photos have GPS: "
+                        f"the others get no spatial matches")
+
+
+def _extract(database, images_dir, names, native_size, options, progress):
+    """SIFT features, a few photos per call, for per-photo progress and cancel."""
+    pycolmap = _pycolmap()
+    reader = _reader_options(options)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = options.num_threads
-    native = max(max(size) for size in sizes.values())
-    extraction.max_image_size = options.max_image_size if options.max_image_size > 0 else native
+    extraction.max_image_size = options.max_image_size if options.max_image_size > 0 else native_size
     extraction.sift.max_num_features = options.max_num_features
     # Batches as large as the thread count keep COLMAP's per-image parallelism
     # and still give per-photo progress and a prompt cancel.
@@ -219,15 +245,12 @@ def _import_and_extract(database, images_dir, sizes, options, progress, warnings
                                       cancellation_token=token)
 
 
-def _match(database, options, progress, warnings):
+def _match(database, options, num_images, progress):
     pycolmap = _pycolmap()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.guided_matching = options.guided_matching
     matching.max_num_matches = options.max_num_matches
-    with contextlib.closing(pycolmap.Database.open(database)) as db:
-        num_images = db.num_images()
-        with_gps = sum(1 for prior in db.read_all_pose_priors() if prior.has_position())
     progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
     with _cancel_token(progress) as token:
         if options.matcher == "exhaustive":
@@ -237,13 +260,6 @@ def _match(database, options, progress, warnings):
             pairing.overlap = options.sequential_overlap
             pycolmap.match_sequential(database, matching, pairing, cancellation_token=token)
         else:
-            if with_gps == 0:
-                raise ReconstructError(
-                    "spatial matching needs GPS positions in the photos' EXIF, and none of the "
-                    f"{num_images} photos has one; use --matcher exhaustive or sequential")
-            if with_gps < num_images:
-                warnings.append(f"only {with_gps} of {num_images} photos have GPS: "
-                                f"the others get no spatial matches")
             pycolmap.match_spatial(database, matching, cancellation_token=token)
 
 
@@ -275,6 +291,18 @@ def _map(database, images_dir, output, options, num_images, progress):
         return None, 0
     best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
     return best, len(models)
+
+
+@contextlib.contextmanager
+def _phase(phases: dict, name: str, images_dir: Path):
+    """Time one phase; pycolmap's failed checks (ValueError/RuntimeError) become a
+    ReconstructError that says where it stopped."""
+    started = time.perf_counter()
+    try:
+        yield
+    except (ValueError, RuntimeError) as error:
+        raise ReconstructError(f"{images_dir}: COLMAP stopped during '{name}': {error}") from None
+    phases[name] = round(time.perf_counter() - started, 3)
 
 
 def _move_into_place(staging: Path, workspace: Path, parts) -> None:
@@ -319,31 +347,31 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
                                f"a reconstruction needs at least two"
                                + "".join(f"\n  skipped {s['reason']}" for s in skipped))
     warnings = [f"skipped {s['reason']}" for s in skipped]
-    phases["check"] = time.perf_counter() - started
+    phases["check"] = round(time.perf_counter() - started, 3)
 
     workspace.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".uw-reconstruct.", suffix=".part", dir=workspace))
     try:
         database = staging / "database.db"
-        pycolmap.Database.open(database).close()  # import_images wants an existing database
+        with _phase(phases, "extract", images_dir):
+            pycolmap.Database.open(database).close()  # import_images wants an existing database
+            _import(database, images_dir, sizes, options, warnings)
+            _check_gps(database, images_dir, options, warnings)
+            with contextlib.closing(pycolmap.Database.open(database)) as db:
+                in_database = {image.name for image in db.read_all_images()}
+                num_cameras = db.num_cameras()
+            for name in sorted(set(sizes) - in_database):
+                warnings.append(f"skipped {images_dir / name}: COLMAP could not read it")
+            native_size = max(max(size) for size in sizes.values())
+            _extract(database, images_dir, sorted(in_database), native_size, options,
+                     progress.sub(0.03, 0.45))
 
-        t = time.perf_counter()
-        _import_and_extract(database, images_dir, sizes, options, progress.sub(0.03, 0.45), warnings)
-        phases["extract"] = time.perf_counter() - t
-        with contextlib.closing(pycolmap.Database.open(database)) as db:
-            in_database = {image.name for image in db.read_all_images()}
-            num_cameras = db.num_cameras()
-        for name in sorted(set(sizes) - in_database):
-            warnings.append(f"skipped {images_dir / name}: COLMAP could not read it")
+        with _phase(phases, "match", images_dir):
+            _match(database, options, len(in_database), progress.sub(0.45, 0.65))
 
-        t = time.perf_counter()
-        _match(database, options, progress.sub(0.45, 0.65), warnings)
-        phases["match"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        model, num_models = _map(database, images_dir, staging / "mapped", options,
-                                 len(in_database), progress.sub(0.65, 0.85))
-        phases["map"] = time.perf_counter() - t
+        with _phase(phases, "map", images_dir):
+            model, num_models = _map(database, images_dir, staging / "mapped", options,
+                                     len(in_database), progress.sub(0.65, 0.85))
         if model is None or model.num_reg_images() < 2:
             raise ReconstructError(
                 f"{images_dir}: COLMAP could not build a model from {len(in_database)} photos "
@@ -353,28 +381,25 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
             warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
                             f"({model.num_reg_images()} photos)")
 
-        t = time.perf_counter()
         points_before = model.num_points3D()
-        if options.filter.max_error > 0:
-            filtered = filter_reconstruction(model, options.filter, progress.sub(0.85, 0.92))
-            rms_before, rms_after = filtered.rms_before, filtered.rms_after
-            rounds = [r.as_dict() for r in filtered.rounds]
-        else:
-            rms_before = rms_after = observation_rms(model)
-            rounds = []
-        phases["filter"] = time.perf_counter() - t
+        with _phase(phases, "filter", images_dir):
+            if options.filter.max_error > 0:
+                filtered = filter_reconstruction(model, options.filter, progress.sub(0.85, 0.92))
+                rms_before, rms_after = filtered.rms_before, filtered.rms_after
+                rounds = [r.as_dict() for r in filtered.rounds]
+            else:
+                rms_before = rms_after = observation_rms(model)
+                rounds = []
 
         progress.update(0.92, "writing the model")
         (staging / "sparse" / "0").mkdir(parents=True)
         model.write(staging / "sparse" / "0")
         shutil.rmtree(staging / "mapped")
         if options.undistort:
-            t = time.perf_counter()
             progress.update(0.93, "undistorting photos into dense/")
-            with _cancel_token(progress) as token:
+            with _phase(phases, "undistort", images_dir), _cancel_token(progress) as token:
                 pycolmap.undistort_images(staging / "dense", staging / "sparse" / "0", images_dir,
                                           cancellation_token=token)
-            phases["undistort"] = time.perf_counter() - t
 
         progress.check()
         _move_into_place(staging, workspace, ["database.db", "sparse", "dense"])
@@ -389,7 +414,7 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
         workspace=str(workspace), images_path=str(images_dir), cameras=num_cameras,
         points_before_filter=points_before,
         unregistered=sorted(in_database - registered_names), skipped=skipped, warnings=warnings,
-        phase_seconds={k: round(v, 3) for k, v in phases.items()})
+        phase_seconds=phases)
     progress.update(1.0, f"{result.registered}/{result.images} photos registered, "
                          f"{result.points} points, RMS {rms_after:.3f} px")
     return result

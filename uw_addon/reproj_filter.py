@@ -25,8 +25,9 @@ class FilterOptions:
     """Options of :func:`filter_reconstruction`.
 
     max_error: a point whose RMS reprojection error over its observations exceeds
-        this many pixels is deleted (default 1.0 px; COLMAP's mapper already
-        drops observations over 4 px).
+        this many pixels is deleted (default 2.0 px: on the pool sample, COLMAP's
+        median point RMS was 1.1 px and 11% of points exceeded 2 px, 57% exceeded
+        1 px; COLMAP's mapper already drops observations over 4 px).
     max_rounds: at most this many delete-then-adjust rounds (default 5).
     min_removed_fraction: stop once a round removes less than this fraction of
         the points (default 0.01, i.e. 1%).
@@ -37,7 +38,7 @@ class FilterOptions:
         (default True, as COLMAP's mapper does).
     """
 
-    max_error: float = 1.0
+    max_error: float = 2.0
     max_rounds: int = 5
     min_removed_fraction: float = 0.01
     min_observations_per_image: int = 30
