@@ -179,6 +179,9 @@ def _cancel_token(progress: Progress):
     watcher.start()
     try:
         yield token
+    except InterruptedError:  # how pycolmap stops on a cancelled token
+        progress.check()
+        raise
     finally:
         done.set()
         watcher.join()

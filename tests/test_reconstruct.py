@@ -1,0 +1,176 @@
+"""Reconstruct end to end with the real pycolmap: CLI, core, operator, bad input.
+
+Real SfM runs on ``bundler_kermit`` (11 photos, 640x480) from ../shared/datasets
+(skipped when absent). The written model is checked with pycolmap's own reader and
+projection, not with this project's code.
+"""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import last_json, run_cli
+from uw_addon.cli import build_parser
+from uw_addon.commands.reconstruct import options_from_args, to_argv
+from uw_addon.deps import pycolmap as _pycolmap
+from uw_addon.progress import Cancelled, Progress
+from uw_addon.reconstruct import ReconstructOptions, reconstruct
+from uw_addon.reproj_filter import FilterOptions
+
+pycolmap = _pycolmap()
+cv2 = __import__("cv2")
+
+# Fewer keypoints and no guided matching keep the tests that are not about detail fast.
+FAST = ["--max-features", "2048", "--no-guided-matching", "--no-undistort"]
+
+
+@pytest.fixture
+def kermit(datasets):
+    folder = datasets / "bundler_kermit"
+    if not folder.is_dir():
+        pytest.skip("bundler_kermit is not present")
+    return folder
+
+
+def colmap_rms(model) -> float:
+    """RMS over all observations through COLMAP's own Image.project_point."""
+    squared = []
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        for point2D in image.get_observation_points2D():
+            projected = image.project_point(model.points3D[point2D.point3D_id].xyz)
+            squared.append(np.sum((projected - point2D.xy) ** 2))
+    return float(np.sqrt(np.mean(squared)))
+
+
+def staging_left(workspace):
+    return [p.name for p in workspace.iterdir() if p.name.startswith(".uw-reconstruct")]
+
+
+def test_cli_reconstructs_kermit_into_a_colmap_workspace(kermit, tmp_path):
+    workspace = tmp_path / "ws"
+    done = run_cli("reconstruct", kermit, "--workspace", workspace, "--json")
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = last_json(done.stdout)
+    assert result["registered"] == result["images"] == 11
+    assert "filter round 1" in done.stderr
+
+    model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    assert model.num_reg_images() == 11
+    assert model.num_points3D() == result["points"] > 300
+    assert model.num_cameras() == 1 and model.cameras[1].width == 640
+    # The written model is the filtered one, and its RMS is what was reported.
+    assert colmap_rms(model) == pytest.approx(result["rms_after"], rel=1e-6)
+    assert result["rms_after"] <= result["rms_before"]
+    assert result["filter_rounds"] and result["filter_rounds"][0]["removed"] >= 0
+    assert (workspace / "database.db").stat().st_size > 0
+    assert len(list((workspace / "dense" / "images").iterdir())) == 11
+    assert pycolmap.Reconstruction(str(workspace / "dense" / "sparse")).num_reg_images() == 11
+    assert staging_left(workspace) == []
+
+
+def test_bad_photos_are_skipped_and_sizes_get_their_own_camera(kermit, tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    originals = sorted(kermit.glob("*.jpg"))[:8]
+    for i, source in enumerate(originals):
+        if i in (2, 5):  # smaller copies: a different size must not share the 640x480 camera
+            image = cv2.imread(str(source))
+            cv2.imwrite(str(photos / source.name), cv2.resize(image, (480, 360), interpolation=cv2.INTER_AREA))
+        else:
+            shutil.copy(source, photos / source.name)
+    (photos / "empty.jpg").write_bytes(b"")
+    data = originals[0].read_bytes()
+    (photos / "truncated.jpg").write_bytes(data[: len(data) // 2])
+    (photos / "notes.txt").write_text("not a photo")
+
+    workspace = tmp_path / "ws"
+    done = run_cli("reconstruct", photos, "--workspace", workspace, "--json", *FAST)
+    result = last_json(done.stdout)
+    assert done.returncode == 1, done.stderr[-2000:]  # the run went on; skipped photos are failures
+    failed = {item["file"].rsplit("/", 1)[-1]: item["reason"] for item in result["failed"]}
+    assert set(failed) == {"empty.jpg", "truncated.jpg"}
+    assert "empty" in failed["empty.jpg"] and "truncated" in failed["truncated.jpg"]
+    assert result["images"] == 8 and result["cameras"] == 2
+    assert any("different sizes" in w for w in result["warnings"])
+    assert "different sizes" in done.stderr
+
+    # Each photo's camera has that photo's own size (read back with pycolmap and OpenCV).
+    database = pycolmap.Database.open(str(workspace / "database.db"))
+    cameras = {c.camera_id: c for c in database.read_all_cameras()}
+    for image in database.read_all_images():
+        height, width = cv2.imread(str(photos / image.name)).shape[:2]
+        camera = cameras[image.camera_id]
+        assert (camera.width, camera.height) == (width, height), image.name
+    database.close()
+    assert result["registered"] >= 2 and (workspace / "sparse" / "0" / "points3D.bin").is_file()
+
+
+def test_no_photos_is_a_clear_error_and_writes_nothing(tmp_path):
+    photos = tmp_path / "no photos here"
+    photos.mkdir()
+    (photos / "readme.txt").write_text("x")
+    workspace = tmp_path / "ws"
+    done = run_cli("reconstruct", photos, "--workspace", workspace, "--json")
+    assert done.returncode == 1
+    error = last_json(done.stdout)["error"]
+    assert str(photos) in error and "no photos" in error
+    assert not workspace.exists()
+
+    (photos / "one.jpg").write_bytes(b"")
+    done = run_cli("reconstruct", tmp_path / "missing", "--workspace", workspace, "--json")
+    assert "no such folder" in last_json(done.stdout)["error"]
+    done = run_cli("reconstruct", photos, "--workspace", workspace, "--json")
+    error = last_json(done.stdout)["error"]
+    assert "at least two" in error and "one.jpg" in error
+
+
+def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
+    workspace = tmp_path / "ws"
+    (workspace / "sparse" / "0").mkdir(parents=True)
+    (workspace / "sparse" / "0" / "marker").write_text("previous model")
+    progress = Progress(lambda fraction, message: "SIFT" in message and progress.cancel())
+    with pytest.raises(Cancelled):
+        reconstruct(kermit, workspace, ReconstructOptions(max_num_features=1024), progress)
+    assert (workspace / "sparse" / "0" / "marker").read_text() == "previous model"
+    assert not (workspace / "database.db").exists()
+    assert staging_left(workspace) == []
+
+
+def test_cli_options_round_trip():
+    options = ReconstructOptions(
+        camera_model="OPENCV", camera_sharing="per-folder", max_image_size=1600,
+        max_num_features=4096, max_num_matches=1000, guided_matching=False, matcher="sequential",
+        sequential_overlap=4, mapper="global", undistort=False, num_threads=2,
+        filter=FilterOptions(max_error=1.5, max_rounds=3, min_removed_fraction=0.05,
+                             min_observations_per_image=12))
+    argv = to_argv("/photos", "/ws", options)
+    args = build_parser().parse_args(argv)
+    assert options_from_args(args) == options
+    defaults = options_from_args(build_parser().parse_args(["reconstruct", "p", "--workspace", "w"]))
+    assert defaults == ReconstructOptions()
+
+
+def test_unknown_camera_model_is_refused(tmp_path):
+    done = run_cli("reconstruct", tmp_path, "--workspace", tmp_path / "ws", "--camera-model", "FISHEYE9",
+                   "--json")
+    assert done.returncode == 1 and "unknown camera model 'FISHEYE9'" in last_json(done.stdout)["error"]
+
+
+def test_operator_runs_in_a_child_process(empty_blend, kermit, tmp_path):
+    bpy = empty_blend
+    settings = bpy.context.scene.uw.reconstruct
+    settings.images_dir = str(tmp_path / "empty")
+    (tmp_path / "empty").mkdir()
+    settings.workspace_dir = str(tmp_path / "ws")
+    with pytest.raises(RuntimeError, match="no photos"):  # reported as an error, Blender keeps running
+        bpy.ops.uw.reconstruct()
+    assert not (tmp_path / "ws" / "sparse").exists()
+
+    settings.images_dir = str(kermit)
+    settings.max_num_features, settings.guided_matching = 2048, False
+    settings.undistort, settings.import_after = False, False
+    assert bpy.ops.uw.reconstruct() == {"FINISHED"}
+    assert settings.last_summary.startswith("11/11 photos registered")
+    assert pycolmap.Reconstruction(str(tmp_path / "ws" / "sparse" / "0")).num_reg_images() == 11
