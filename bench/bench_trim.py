@@ -79,7 +79,7 @@ def ground_truth():
 
 def _workbench(bpy, obj, path, color_type, cocoon=None):
     """A Workbench render of ``obj`` from a fixed oblique view; cocoon faces in red."""
-    from mathutils import Matrix, Vector
+    from mathutils import Matrix
     scene = bpy.context.scene
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.render.resolution_x, scene.render.resolution_y = 960, 720
@@ -97,16 +97,29 @@ def _workbench(bpy, obj, path, color_type, cocoon=None):
         attribute.data.foreach_set("color", colours.astype(np.float32).ravel())
         mesh.color_attributes.active_color = attribute
         shading.color_type = "VERTEX"
+    elif mesh.color_attributes.get("bench_cocoon") is not None:
+        mesh.color_attributes.remove(mesh.color_attributes["bench_cocoon"])
+        if len(mesh.color_attributes):  # the reconstruction's own colours
+            mesh.color_attributes.active_color = mesh.color_attributes[0]
     for other in scene.objects:
         other.hide_render = other is not obj
-    corners = np.array([obj.matrix_world @ Vector(c) for c in obj.bound_box])
-    centre, size = corners.mean(axis=0), np.ptp(corners, axis=0).max()
     cam = scene.camera
     if cam is None or cam.get("bench") is None:
+        # Frame the bulk of the vertices (stray pieces aside), looking along the
+        # surface's normal (PCA), from the reconstruction's cameras' side if known.
+        from uw_addon.blender_mesh import mesh_vertices
+        world = blender_trim._world(mesh_vertices(mesh)[::7], np.array(obj.matrix_world))
+        low, high = np.percentile(world, [2, 98], axis=0)
+        centre, size = (low + high) / 2, (high - low).max()
+        axes = np.linalg.eigh(np.cov((world - centre).T))[1]
+        normal, across = axes[:, 0], axes[:, 2]
+        shots = [np.array(o.matrix_world.translation) for o in scene.objects if o.get("uw_role") == "camera"]
+        side = np.mean(shots, axis=0) - centre if shots else np.array([0.9, -1.3, 1.1])
+        normal = normal if normal @ side > 0 else -normal
         cam = bpy.data.objects.new("bench camera", bpy.data.cameras.new("bench camera"))
         cam["bench"] = True
         scene.collection.objects.link(cam)
-        eye = centre + size * np.array([0.9, -1.3, 1.1])
+        eye = centre + size * (1.6 * normal + 0.6 * across)
         forward = (centre - eye) / np.linalg.norm(centre - eye)
         right = np.cross(forward, [0, 0, 1.0])
         right /= np.linalg.norm(right)
