@@ -32,6 +32,7 @@ import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+
 import numpy as np
 
 from .color import bgr_to_lab_float, grey_world_shift, lab_float_to_bgr, max_value
@@ -119,15 +120,16 @@ class RecolourResult:
     picture: str | None = None
 
     def as_dict(self) -> dict:
+        def ab(pair):  # JSON has no NaN: a page without covered texels has no mean
+            return [None if v != v else round(float(v), 3) for v in pair]
         return {
             "images": [p.name for p in self.pages],
-            "cast_before": [round(v, 3) for v in self.cast_before],
-            "cast_after": [round(v, 3) for v in self.cast_after],
-            "shift": [round(v, 3) for v in self.shift],
+            "cast_before": ab(self.cast_before),
+            "cast_after": ab(self.cast_after),
+            "shift": ab(self.shift),
             "otsu_l": self.otsu_l,
-            "pages": [{"name": p.name, "size": [p.width, p.height], "dtype": p.dtype,
-                       "covered": p.covered, "mean_ab": [round(v, 3) for v in p.mean_ab],
-                       "mean_ab_after": [round(v, 3) for v in p.mean_ab_after]} for p in self.pages],
+            "pages": [{"name": p.name, "size": [p.width, p.height], "dtype": p.dtype, "covered": p.covered,
+                       "mean_ab": ab(p.mean_ab), "mean_ab_after": ab(p.mean_ab_after)} for p in self.pages],
             "written": list(self.written),
             "failed": [{"image": n, "reason": r} for n, r in self.skipped],
             "warnings": list(self.warnings),
@@ -325,7 +327,7 @@ def _coverage(page: TexturePage, height: int, width: int):
         cover = cover(height, width)
     if cover is None:
         return None
-    cover = np.asarray(cover, bool)
+    cover = np.ascontiguousarray(cover, bool)
     if cover.shape != (height, width):
         raise RecolourError(f"{page.name}: coverage mask is {cover.shape[::-1]}, image is {(width, height)}")
     return cover
