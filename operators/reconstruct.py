@@ -104,7 +104,6 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         if not settings.images_dir or not settings.workspace_dir:
             self.report({"ERROR"}, "Reconstruct: choose a photo folder and a workspace folder")
             return {"CANCELLED"}
-        self._workspace = workspace
         argv = to_argv(images, workspace, options_from_settings(settings))
         return self.start_job(context, child_process_work(argv), "Reconstruct")
 

@@ -174,3 +174,11 @@ def test_operator_runs_in_a_child_process(empty_blend, kermit, tmp_path):
     assert bpy.ops.uw.reconstruct() == {"FINISHED"}
     assert settings.last_summary.startswith("11/11 photos registered")
     assert pycolmap.Reconstruction(str(tmp_path / "ws" / "sparse" / "0")).num_reg_images() == 11
+
+
+def test_camera_groups_follow_sharing_and_size():
+    from uw_addon.reconstruct import camera_groups
+    sizes = {"a/1.jpg": (640, 480), "a/2.jpg": (640, 480), "b/3.jpg": (640, 480), "b/4.jpg": (320, 240)}
+    as_sets = lambda groups: sorted(sorted(g) for g in groups)  # noqa: E731
+    assert as_sets(camera_groups(sizes, "single")) == [["a/1.jpg", "a/2.jpg", "b/3.jpg"], ["b/4.jpg"]]
+    assert as_sets(camera_groups(sizes, "per-folder")) == [["a/1.jpg", "a/2.jpg"], ["b/3.jpg"], ["b/4.jpg"]]

@@ -152,7 +152,7 @@ def _scan_photos(images_dir: Path, names, progress: Progress):
     return sizes, skipped
 
 
-def _camera_groups(sizes: dict, sharing: str):
+def camera_groups(sizes: dict, sharing: str):
     """Photos that share one camera: same folder (for per-folder) and same size."""
     groups = {}
     for name, size in sizes.items():
@@ -202,7 +202,7 @@ def _import(database, images_dir, sizes, options, warnings):
     if options.camera_sharing == "per-image":
         pycolmap.import_images(database, images_dir, pycolmap.CameraMode.PER_IMAGE, names, reader)
     else:
-        groups = _camera_groups(sizes, options.camera_sharing)
+        groups = camera_groups(sizes, options.camera_sharing)
         distinct_sizes = sorted({sizes[g[0]] for g in groups})
         if options.camera_sharing == "single" and len(distinct_sizes) > 1:
             described = ", ".join(f"{w}x{h}" for w, h in distinct_sizes)
