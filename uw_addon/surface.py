@@ -4,6 +4,10 @@
                                       for trimming), vertex colours, density "value"
     workspace/textured/textured.obj   the mesh with UVs, .mtl and atlas pages
 
+The textured mesh is trimmed first (:mod:`uw_addon.trim`, against the model's
+points and cameras), so no atlas space is spent on the cocoon; the untrimmed
+Poisson mesh stays in the workspace for anyone who wants to trim by hand.
+
 The undistorted model (``dense/sparse`` + ``dense/images``, pinhole cameras) is
 preferred when the workspace has it, because texturing samples photos through a
 pinhole projection; a distorted sparse model falls back to its pinhole part.
@@ -21,6 +25,8 @@ from .meshing import MeshOptions, mesh_from_reconstruction
 from .ply_io import read_ply
 from .progress import null_progress
 from .texturing import Camera, TextureOptions, texture_mesh, write_obj
+from .trim import Cameras as TrimCameras
+from .trim import TrimOptions, classify
 
 
 @dataclasses.dataclass
@@ -28,6 +34,7 @@ class SurfaceOptions:
     mesh: MeshOptions = dataclasses.field(default_factory=MeshOptions)
     texture: TextureOptions = dataclasses.field(default_factory=TextureOptions)
     texture_mesh: bool = True
+    trim: TrimOptions | None = dataclasses.field(default_factory=TrimOptions)  # None: keep the cocoon
 
 
 class SurfaceError(Exception):
@@ -82,12 +89,36 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
         progress.update(1.0, "mesh written")
         return result
     pycolmap = _pycolmap()
-    cameras = pinhole_cameras(pycolmap.Reconstruction(str(model)), images_dir)
+    reconstruction = pycolmap.Reconstruction(str(model))
+    cameras = pinhole_cameras(reconstruction, images_dir)
     if not cameras:
         raise SurfaceError(f"{images_dir}: none of the model's photos were found here; cannot texture")
-    textured = texture_mesh(mesh.vertices, mesh.faces[:, :3], cameras, options.texture, progress.sub(0.3, 0.95))
+    vertices, faces = mesh.vertices, mesh.faces[:, :3]
+    if options.trim is not None:
+        progress.update(0.3, "trimming the cocoon before texturing")
+        points = np.array([p.xyz for p in reconstruction.points3D.values()], np.float64)
+        trimmed = classify(vertices, faces, points, trim_cameras(cameras), mesh.attributes.get("value"),
+                           options.trim, progress.sub(0.3, 0.4))
+        result.update(trimmed.summary())
+        result["warnings"] += trimmed.warnings
+        vertices, faces = compact(vertices, faces[~trimmed.cocoon])
+    textured = texture_mesh(vertices, faces, cameras, options.texture, progress.sub(0.4, 0.95))
     obj = write_obj(textured, workspace / "textured", "textured", options.texture.image_format)
     result.update({"textured_mesh": str(obj), "texture_pages": len(textured.pages),
                    "faces_without_photo": int((textured.face_camera < 0).sum())})
     progress.update(1.0, "textured mesh written")
     return result
+
+
+def trim_cameras(cameras) -> TrimCameras:
+    """The texturing cameras in the trimming core's array form."""
+    K = np.array([c.K for c in cameras])
+    return TrimCameras(R=np.array([c.R for c in cameras]), t=np.array([c.t for c in cameras]),
+                       fx=K[:, 0, 0], fy=K[:, 1, 1], cx=K[:, 0, 2], cy=K[:, 1, 2],
+                       width=np.array([c.width for c in cameras]), height=np.array([c.height for c in cameras]))
+
+
+def compact(vertices, faces):
+    """Drop vertices no face uses; renumber the faces."""
+    used, inverse = np.unique(faces.ravel(), return_inverse=True)
+    return vertices[used], inverse.reshape(faces.shape)

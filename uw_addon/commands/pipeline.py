@@ -1,2 +1,48 @@
-HELP = "Run the whole chain: enhance, reconstruct, import, trim, recolour; save .blend and .glb"
-NOT_BUILT = "tracked in issue the pipeline issue"
+"""``python -m uw_addon pipeline [IMAGES] [--out DIR] ...``: the whole chain."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+HELP = ("Run the whole chain: enhance, reconstruct, mesh and texture, trim, import, recolour; "
+        "save .blend and .glb (no IMAGES: the underwater sample in samples/pool)")
+
+
+def configure(parser) -> None:
+    parser.add_argument("images", nargs="?", help="folder of survey photos (default: the shipped sample)")
+    parser.add_argument("--out", help="output folder (default: out/sample for the sample, else IMAGES/../uw_out)")
+    parser.add_argument("--no-enhance", action="store_true", help="reconstruct from the original photos")
+    parser.add_argument("--no-trim", action="store_true", help="keep the extrapolated cocoon")
+    parser.add_argument("--no-recolour", action="store_true", help="leave the textures' colours alone")
+    parser.add_argument("--no-glb", action="store_true", help="save the .blend only")
+    parser.add_argument("--mesh-depth", type=int, default=9, help="Poisson octree depth (default 9)")
+    parser.add_argument("--page-size", type=int, default=4096, help="texture page size in texels (default 4096)")
+    parser.add_argument("--pages", type=int, default=4, help="texture pages to fill, about (default 4)")
+    parser.add_argument("--matcher", choices=("exhaustive", "sequential", "spatial"), default="exhaustive")
+
+
+def run(args, progress) -> dict:
+    from ..cli import CommandError
+    from ..pipeline import SAMPLE_IMAGES, PipelineError, PipelineOptions, run_pipeline
+    from ..reconstruct import ReconstructOptions
+
+    if args.images:
+        images = Path(args.images)
+        out = Path(args.out) if args.out else images.resolve().parent / "uw_out"
+    else:
+        images = SAMPLE_IMAGES
+        if not images.is_dir():
+            raise CommandError(f"{images}: the sample is not here (it ships with the repository, "
+                               "not the extension); give a folder of photos")
+        out = Path(args.out) if args.out else Path.cwd() / "out" / "sample"
+        print(f"uw_addon pipeline: running on the shipped sample {images} into {out}", flush=True)
+    if not images.is_dir():
+        raise CommandError(f"{images}: no such folder of photos")
+    options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,
+                              recolour=not args.no_recolour, export_glb=not args.no_glb,
+                              mesh_depth=args.mesh_depth, page_size=args.page_size, max_pages=args.pages,
+                              reconstruct_options=ReconstructOptions(matcher=args.matcher))
+    try:
+        return run_pipeline(images, out, options, progress)
+    except PipelineError as error:
+        raise CommandError(str(error)) from None

@@ -1,0 +1,153 @@
+"""The whole chain, headless: photos in, ``model.blend`` and ``model.glb`` out.
+
+    out/enhanced/         enhanced photos (same names, EXIF kept)
+    out/workspace/        a standard COLMAP workspace (database, sparse/0, dense/,
+                          meshed-poisson.ply, textured/ mesh and atlas pages)
+    out/model.blend       cameras, point cloud and the trimmed, recoloured textured mesh
+    out/model.glb         the textured mesh for the exhibition
+    out/summary.json      every stage's figures
+
+Each step calls the same core function as its own CLI stage and operator. The
+mesh is trimmed before it is textured (no atlas space for the cocoon); the
+recolouring works on the textured mesh's pages after import, in place (they are
+this run's own files, and a backup is kept all the same).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from .fileio import atomic_write_text
+from .progress import null_progress
+
+# The sample that ships with the repository (not with the extension zip).
+SAMPLE_IMAGES = Path(__file__).resolve().parent.parent / "samples" / "pool" / "images"
+
+
+class PipelineError(Exception):
+    pass
+
+
+@dataclasses.dataclass
+class PipelineOptions:
+    enhance: bool = True
+    trim: bool = True
+    recolour: bool = True
+    mesh_depth: int = 9
+    page_size: int = 4096
+    max_pages: int = 4
+    enhance_options: object = None      # enhance.EnhanceOptions (defaults when None)
+    reconstruct_options: object = None  # reconstruct.ReconstructOptions
+    export_glb: bool = True
+
+
+# Share of the progress bar each step takes (measured on the sample, roughly).
+_STEPS = (("enhance", 0.05), ("reconstruct", 0.55), ("surface", 0.25), ("blender", 0.15))
+
+
+def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progress=None) -> dict:
+    """Run every stage on ``images`` (a folder or files) into ``out_dir``; return the figures."""
+    from .enhance import EnhanceOptions, enhance_batch
+    from .reconstruct import ReconstructOptions, reconstruct
+    from .surface import SurfaceOptions, build_surface
+    from .meshing import MeshOptions
+    from .texturing import TextureOptions
+
+    options = options or PipelineOptions()
+    progress = progress or null_progress()
+    out_dir = Path(out_dir).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    spans, start = {}, 0.0
+    for name, share in _STEPS:
+        spans[name] = progress.sub(start, start + share)
+        start += share
+    summary = {"images": str(images), "out": str(out_dir), "steps": {}}
+    started = time.perf_counter()
+
+    photos = images
+    if options.enhance:
+        result = enhance_batch([images], out_dir / "enhanced", options.enhance_options or EnhanceOptions(),
+                               spans["enhance"])
+        summary["steps"]["enhance"] = {"processed": len(result.processed), "failed": result.failed,
+                                       "seconds": round(result.seconds, 2)}
+        if not result.processed:
+            raise PipelineError(f"{images}: no photo could be enhanced")
+        photos = out_dir / "enhanced"
+
+    workspace = out_dir / "workspace"
+    reconstruction = reconstruct(photos, workspace, options.reconstruct_options or ReconstructOptions(),
+                                 spans["reconstruct"])
+    summary["steps"]["reconstruct"] = {key: reconstruction.as_dict()[key] for key in (
+        "registered", "images", "points", "rms_before", "rms_after", "seconds")}
+
+    surface_options = SurfaceOptions(mesh=MeshOptions(depth=options.mesh_depth),
+                                     texture=TextureOptions(page_size=options.page_size,
+                                                            max_pages=options.max_pages))
+    if not options.trim:
+        surface_options.trim = None
+    surface = build_surface(workspace, surface_options, spans["surface"], images_dir=photos)
+    summary["steps"]["surface"] = surface
+
+    summary["steps"]["blender"] = build_blend(workspace, Path(surface["textured_mesh"]), out_dir,
+                                              options, spans["blender"])
+    summary["seconds"] = round(time.perf_counter() - started, 2)
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=str))
+    progress.update(1.0, f"done: {out_dir / 'model.blend'}")
+    return summary
+
+
+def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options: PipelineOptions, progress) -> dict:
+    """A new .blend with the reconstruction and the textured mesh; recolour; save; export."""
+    from . import blender_import, blender_session, blender_textures
+    from .model_import import ImportOptions, load
+    from .recolour import RecolourOptions
+
+    bpy = blender_session.new_blend()
+    progress.update(0.05, "importing cameras and points")
+    import_options = ImportOptions(path=str(workspace), import_meshes=False)
+    plan = load(import_options, progress.sub(0.05, 0.3))
+    figures = blender_import.build(plan, import_options)
+    collection = bpy.data.collections[figures["collection"]]
+
+    progress.update(0.35, "importing the textured mesh")
+    before = set(bpy.data.objects)
+    bpy.ops.wm.obj_import(filepath=str(textured_obj), forward_axis="Y", up_axis="Z")
+    meshes = [obj for obj in bpy.data.objects if obj not in before and obj.type == "MESH"]
+    if not meshes:
+        raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
+    for obj in meshes:
+        obj["uw_role"] = "mesh"
+        for parent in list(obj.users_collection):
+            parent.objects.unlink(obj)
+        collection.objects.link(obj)
+    result = {"cameras": figures.get("cameras"), "points": figures.get("points"),
+              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes)}
+
+    if options.recolour:
+        progress.update(0.5, "recolouring the textures together")
+        recoloured, _ = blender_textures.recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 0.8))
+        result["recolour"] = {key: recoloured.as_dict()[key]
+                              for key in ("images", "cast_before", "cast_after", "shift", "backup")}
+
+    progress.update(0.85, "saving model.blend")
+    blend = blender_session.save_blend(out_dir / "model.blend")
+    result["blend"] = str(blend)
+    if options.export_glb:
+        progress.update(0.9, "exporting model.glb")
+        result["glb"] = str(export_glb(meshes, out_dir / "model.glb"))
+    return result
+
+
+def export_glb(objects, destination: Path) -> Path:
+    """The given objects (with their textures) as one binary glTF, written atomically."""
+    import bpy
+    from .fileio import atomic_path
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj in objects)
+    with atomic_path(destination) as tmp:
+        bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
+                                  export_yup=True, export_apply=True)
+    return destination
