@@ -1,0 +1,72 @@
+"""The whole chain on a small cut of the shipped sample: photos in, .blend and .glb out."""
+
+import json
+import struct
+
+import pytest
+
+from conftest import ROOT, last_json, run_cli
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(tmp_path_factory):
+    import cv2
+    folder = tmp_path_factory.mktemp("pipeline")
+    images = folder / "images"
+    images.mkdir()
+    for path in sorted((ROOT / "samples" / "pool" / "images").glob("*.jpg"))[:6]:
+        photo = cv2.imread(str(path))
+        cv2.imwrite(str(images / path.name), cv2.resize(photo, (480, 270), interpolation=cv2.INTER_AREA))
+    out = folder / "out"
+    result = run_cli("pipeline", images, "--out", out, "--page-size", "1024", "--pages", "1",
+                     "--mesh-depth", "7", "--json", timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out, last_json(result.stdout)
+
+
+def read_glb(path):
+    data = path.read_bytes()
+    magic, version, length = struct.unpack_from("<4sII", data, 0)
+    assert magic == b"glTF" and version == 2 and length == len(data)
+    chunk_length, chunk_type = struct.unpack_from("<I4s", data, 12)
+    assert chunk_type == b"JSON"
+    return json.loads(data[20:20 + chunk_length])
+
+
+def test_every_stage_ran_and_reported(pipeline_run):
+    out, summary = pipeline_run
+    steps = summary["steps"]
+    assert steps["enhance"]["processed"] == 6 and not steps["enhance"]["failed"]
+    assert steps["reconstruct"]["registered"] == 6
+    assert steps["reconstruct"]["rms_after"] <= steps["reconstruct"]["rms_before"] + 1e-9
+    assert steps["surface"]["faces_removed"] > 0  # the Poisson cocoon was trimmed
+    assert steps["blender"]["cameras"] == 6
+    assert (out / "workspace" / "sparse" / "0").is_dir() and (out / "workspace" / "meshed-poisson.ply").is_file()
+    assert json.loads((out / "summary.json").read_text())["steps"]["reconstruct"]["registered"] == 6
+
+
+def test_glb_is_a_textured_model_blender_reads_back(pipeline_run, empty_blend):
+    out, summary = pipeline_run
+    bpy = empty_blend
+    gltf = read_glb(out / "model.glb")
+    pages = summary["steps"]["surface"]["texture_pages"]
+    assert len(gltf["images"]) == pages and len(gltf["meshes"]) >= 1
+    bpy.ops.import_scene.gltf(filepath=str(out / "model.glb"))
+    meshes = [obj for obj in bpy.data.objects if obj.type == "MESH"]
+    triangles = 0
+    for obj in meshes:
+        obj.data.calc_loop_triangles()
+        triangles += len(obj.data.loop_triangles)
+    assert triangles == summary["steps"]["blender"]["mesh_faces"]
+    assert len([image for image in bpy.data.images if image.size[0] == 1024]) == pages
+
+
+def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_blend):
+    out, summary = pipeline_run
+    bpy = empty_blend
+    bpy.ops.wm.open_mainfile(filepath=str(out / "model.blend"))
+    roles = [obj.get("uw_role") for obj in bpy.data.objects]
+    assert roles.count("camera") == 6 and roles.count("points") == 1 and roles.count("mesh") >= 1
+    recolour = summary["steps"]["blender"]["recolour"]
+    assert len(recolour["images"]) == summary["steps"]["surface"]["texture_pages"]
+    assert (out / "workspace" / "textured" / "uw_recolour_backup").is_dir()
