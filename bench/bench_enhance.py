@@ -42,7 +42,10 @@ def sfm(images: Path, workspace: Path):
         from uw_addon.reconstruct import ReconstructOptions, reconstruct
     except ImportError:
         return None
-    options = ReconstructOptions(matcher="sequential", undistort=False)
+    # Lighter than the stage's defaults (32k features, guided matching took ~3 min per
+    # frame on this shared machine): the comparison between variants is what counts.
+    options = ReconstructOptions(matcher="sequential", undistort=False, max_num_features=8192,
+                                 guided_matching=False)
     result = reconstruct(images, workspace, options)
     return result.registered, result.images, result.points
 
