@@ -39,7 +39,7 @@ def child_process_work(stage_argv):
         env = dict(os.environ)
         # The child sees what we see: the extension root (for ``uw_addon``) and the
         # bundled wheels' site-packages that Blender put on our path.
-        paths = [str(EXTENSION_ROOT)] + [p for p in sys.path if p]
+        paths = [str(EXTENSION_ROOT)] + [p for p in sys.path if p and not _is_blender_scripts_path(p)]
         env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
         env["PYTHONNOUSERSITE"] = "1"
         argv = [sys.executable, "-m", "uw_addon", *stage_argv, "--json", "--progress-lines"]
@@ -88,6 +88,12 @@ def child_process_work(stage_argv):
         return result
 
     return work
+
+
+def _is_blender_scripts_path(path: str) -> bool:
+    """Blender's own ``scripts/`` folders (startup, modules, add-ons) hold a ``bpy`` package
+    that only works inside Blender: a child Python must not see them."""
+    return "scripts" in Path(path).parts
 
 
 class JobOperator:

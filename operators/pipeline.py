@@ -1,10 +1,98 @@
-"""Panel box and operators of this stage (not built yet: the pipeline issue)."""
+"""Whole pipeline from the panel: photos to a textured, trimmed, recoloured model.
+
+The native part of the chain (enhance, COLMAP, meshing, texturing: code that can
+crash) runs as ``python -m uw_addon pipeline --no-blender`` in a child process;
+a child has no Blender data, so the import into the open scene and the
+recolouring then run here, on the main thread (the same ``build_scene`` the CLI
+uses), and the textured model is exported as ``model.glb``.
+"""
+
+from pathlib import Path
+
+import bpy
+
+from ..uw_addon.pipeline import PipelineOptions, build_scene, export_glb
+from ..uw_addon.progress import Progress
+from .jobs import JobOperator, child_process_work
 
 LABEL = "Whole Pipeline"
 ICON = "PLAY"
-Settings = None
-classes = ()
+
+
+class UW_PG_pipeline(bpy.types.PropertyGroup):
+    images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH",
+                                         description="Folder of survey photos")
+    out_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
+                                      description="Folder for enhanced photos, the workspace, model.blend and model.glb")
+    enhance: bpy.props.BoolProperty(name="Enhance", default=True, description="Adams local enhancement first")
+    trim: bpy.props.BoolProperty(name="Trim Cocoon", default=True)
+    recolour: bpy.props.BoolProperty(name="Recolour Textures", default=True)
+    mesh_depth: bpy.props.IntProperty(name="Mesh Depth", default=9, min=5, max=13,
+                                      description="Poisson octree depth (detail of the mesh)")
+    page_size: bpy.props.EnumProperty(name="Texture Size", default="4096", items=[
+        ("2048", "2K", ""), ("4096", "4K", ""), ("8192", "8K", "")])
+
+
+Settings = UW_PG_pipeline
+
+
+class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
+    """Enhance, reconstruct, mesh, trim, texture and recolour, then append the model"""
+
+    bl_idname = "uw.run_pipeline"
+    bl_label = "Run Whole Pipeline"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def invoke(self, context, event):
+        return self.execute(context)
+
+    def execute(self, context):
+        settings = context.scene.uw.pipeline
+        images = bpy.path.abspath(settings.images_dir)
+        if not images or not Path(images).is_dir():
+            self.report({"ERROR"}, f"Photos: '{settings.images_dir}' is not a folder")
+            return {"CANCELLED"}
+        out = bpy.path.abspath(settings.out_dir) or str(Path(images).resolve().parent / "uw_out")
+        argv = ["pipeline", images, "--out", out, "--mesh-depth", str(settings.mesh_depth),
+                "--page-size", settings.page_size, "--no-blender"]
+        argv += [flag for flag, on in (("--no-enhance", settings.enhance), ("--no-trim", settings.trim)) if not on]
+        return self.start_job(context, child_process_work(argv), "Pipeline")
+
+    def finish(self, context, result):
+        settings = context.scene.uw.pipeline
+        steps = result.get("steps", {})
+        surface = steps.get("surface", {})
+        if not surface.get("textured_mesh"):
+            self.report({"ERROR"}, "Pipeline: finished without a textured mesh")
+            return {"CANCELLED"}
+        out = Path(result["out"])
+        options = PipelineOptions(recolour=settings.recolour)
+        try:
+            scene = build_scene(out / "workspace", Path(surface["textured_mesh"]), options, Progress(),
+                                context.scene)
+            export_glb(scene.pop("mesh_objects"), out / "model.glb")
+        except Exception as error:  # reported: Blender keeps running, the files stay on disk
+            self.report({"ERROR"}, f"Pipeline: the model was made in {out} but not imported: {error}")
+            return {"CANCELLED"}
+        reconstruct = steps["reconstruct"]
+        self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "
+                              f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; "
+                              f"{out / 'model.glb'}")
+        return {"FINISHED"}
 
 
 def draw(layout, context):
-    layout.label(text="Not built yet (the pipeline issue)")
+    settings = context.scene.uw.pipeline
+    layout.prop(settings, "images_dir")
+    layout.prop(settings, "out_dir")
+    row = layout.row(align=True)
+    row.prop(settings, "enhance", toggle=True)
+    row.prop(settings, "trim", toggle=True)
+    row.prop(settings, "recolour", toggle=True)
+    row = layout.row(align=True)
+    row.prop(settings, "mesh_depth")
+    row.prop(settings, "page_size", text="")
+    layout.operator(UW_OT_run_pipeline.bl_idname, icon="PLAY")
+
+
+classes = (UW_PG_pipeline, UW_OT_run_pipeline)

@@ -70,3 +70,21 @@ def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_
     recolour = summary["steps"]["blender"]["recolour"]
     assert len(recolour["images"]) == summary["steps"]["surface"]["texture_pages"]
     assert (out / "workspace" / "textured" / "uw_recolour_backup").is_dir()
+
+
+def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, empty_blend, tmp_path):
+    """The panel's operator: same chain, in a child process, result appended to the open scene.
+    (Reuses the photos of the CLI run; the child writes its own output folder.)"""
+    out, summary = pipeline_run
+    bpy = empty_blend
+    settings = bpy.context.scene.uw.pipeline
+    settings.images_dir = str(out / "enhanced")
+    settings.out_dir = str(tmp_path / "ui_out")
+    settings.enhance = False
+    settings.recolour = False
+    settings.mesh_depth = 6
+    settings.page_size = "2048"
+    assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
+    roles = [obj.get("uw_role") for obj in bpy.context.scene.objects]
+    assert roles.count("camera") == 6 and roles.count("mesh") >= 1
+    assert (tmp_path / "ui_out" / "model.glb").is_file()

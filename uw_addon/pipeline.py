@@ -42,6 +42,7 @@ class PipelineOptions:
     enhance_options: object = None      # enhance.EnhanceOptions (defaults when None)
     reconstruct_options: object = None  # reconstruct.ReconstructOptions
     export_glb: bool = True
+    blender: bool = True  # False: stop after the textured mesh (a child process without bpy)
 
 
 # Share of the progress bar each step takes (measured on the sample, roughly).
@@ -91,8 +92,9 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     surface = build_surface(workspace, surface_options, spans["surface"], images_dir=photos)
     summary["steps"]["surface"] = surface
 
-    summary["steps"]["blender"] = build_blend(workspace, Path(surface["textured_mesh"]), out_dir,
-                                              options, spans["blender"])
+    if options.blender:
+        summary["steps"]["blender"] = build_blend(workspace, Path(surface["textured_mesh"]), out_dir,
+                                                  options, spans["blender"])
     summary["seconds"] = round(time.perf_counter() - started, 2)
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=str))
     progress.update(1.0, f"done: {out_dir / 'model.blend'}")
@@ -100,16 +102,31 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
 
 
 def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options: PipelineOptions, progress) -> dict:
-    """A new .blend with the reconstruction and the textured mesh; recolour; save; export."""
-    from . import blender_import, blender_session, blender_textures
+    """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported."""
+    from . import blender_session
+    blender_session.new_blend()
+    result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85))
+    progress.update(0.85, "saving model.blend")
+    result["blend"] = str(blender_session.save_blend(out_dir / "model.blend"))
+    if options.export_glb:
+        progress.update(0.9, "exporting model.glb")
+        result["glb"] = str(export_glb(result.pop("mesh_objects"), out_dir / "model.glb"))
+    result.pop("mesh_objects", None)
+    return result
+
+
+def build_scene(workspace: Path, textured_obj: Path, options: PipelineOptions, progress, scene=None) -> dict:
+    """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour."""
+    import bpy
+    from . import blender_import, blender_textures
     from .model_import import ImportOptions, load
     from .recolour import RecolourOptions
 
-    bpy = blender_session.new_blend()
+    scene = scene or bpy.context.scene
     progress.update(0.05, "importing cameras and points")
     import_options = ImportOptions(path=str(workspace), import_meshes=False)
     plan = load(import_options, progress.sub(0.05, 0.3))
-    figures = blender_import.build(plan, import_options)
+    figures = blender_import.build(plan, import_options, scene)
     collection = bpy.data.collections[figures["collection"]]
 
     progress.update(0.35, "importing the textured mesh")
@@ -123,21 +140,15 @@ def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options: Pip
         for parent in list(obj.users_collection):
             parent.objects.unlink(obj)
         collection.objects.link(obj)
-    result = {"cameras": figures.get("cameras"), "points": figures.get("points"),
-              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes)}
+    result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
+              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes}
 
     if options.recolour:
         progress.update(0.5, "recolouring the textures together")
-        recoloured, _ = blender_textures.recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 0.8))
+        recoloured, _ = blender_textures.recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 1.0))
         result["recolour"] = {key: recoloured.as_dict()[key]
                               for key in ("images", "cast_before", "cast_after", "shift", "backup")}
-
-    progress.update(0.85, "saving model.blend")
-    blend = blender_session.save_blend(out_dir / "model.blend")
-    result["blend"] = str(blend)
-    if options.export_glb:
-        progress.update(0.9, "exporting model.glb")
-        result["glb"] = str(export_glb(meshes, out_dir / "model.glb"))
+    progress.update(1.0, "scene built")
     return result
 
 

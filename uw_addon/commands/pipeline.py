@@ -15,6 +15,8 @@ def configure(parser) -> None:
     parser.add_argument("--no-trim", action="store_true", help="keep the extrapolated cocoon")
     parser.add_argument("--no-recolour", action="store_true", help="leave the textures' colours alone")
     parser.add_argument("--no-glb", action="store_true", help="save the .blend only")
+    parser.add_argument("--no-blender", action="store_true",
+                        help="stop after the textured mesh (no .blend, .glb or recolouring; needs no bpy)")
     parser.add_argument("--mesh-depth", type=int, default=9, help="Poisson octree depth (default 9)")
     parser.add_argument("--page-size", type=int, default=4096, help="texture page size in texels (default 4096)")
     parser.add_argument("--pages", type=int, default=4, help="texture pages to fill, about (default 4)")
@@ -39,7 +41,7 @@ def run(args, progress) -> dict:
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
     options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,
-                              recolour=not args.no_recolour, export_glb=not args.no_glb,
+                              recolour=not args.no_recolour, export_glb=not args.no_glb, blender=not args.no_blender,
                               mesh_depth=args.mesh_depth, page_size=args.page_size, max_pages=args.pages,
                               reconstruct_options=ReconstructOptions(matcher=args.matcher))
     try:
