@@ -175,3 +175,18 @@ def test_main_file_runs_as_a_script_like_blender_python(tmp_path):
     result = subprocess.run([sys.executable, str(script), "--version"], capture_output=True,
                             text=True, cwd=tmp_path, timeout=120)
     assert result.returncode == 0 and "uw_addon" in result.stdout
+
+
+def test_atomic_writes_get_ordinary_permissions(tmp_path):
+    from uw_addon.fileio import atomic_write_bytes
+    umask = os.umask(0o022)
+    try:
+        atomic_write_bytes(tmp_path / "new.txt", b"x")
+        assert (tmp_path / "new.txt").stat().st_mode & 0o777 == 0o644
+        existing = tmp_path / "existing.txt"
+        existing.write_bytes(b"old")
+        existing.chmod(0o640)
+        atomic_write_bytes(existing, b"new")
+        assert existing.stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(umask)

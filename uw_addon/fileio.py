@@ -26,6 +26,15 @@ def atomic_path(destination, suffix: str | None = None):
     fd, tmp = tempfile.mkstemp(prefix=f".{destination.stem}.", suffix=f".part{suffix}",
                                dir=destination.parent)
     os.close(fd)
+    # mkstemp makes the file 0600; give it the mode a plain open() would (or the one the
+    # file it replaces had), so atomic writes do not quietly make outputs private.
+    try:
+        mode = destination.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
+    os.chmod(tmp, mode)
     try:
         yield Path(tmp)
         os.replace(tmp, destination)
