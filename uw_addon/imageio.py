@@ -8,7 +8,6 @@ paths on Windows).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,9 +16,6 @@ import numpy as np
 from . import exif as _exif
 from .deps import cv2 as _cv2
 from .fileio import atomic_path, atomic_write_bytes
-
-_UMASK = os.umask(0o022)  # read once (setting it is process-wide), put straight back
-os.umask(_UMASK)
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr"}
 
@@ -81,12 +77,6 @@ def encode_image(path, image: np.ndarray, params=None) -> bytes:
 def write_image(path, image: np.ndarray, params=None) -> None:
     """Encode by the extension of ``path`` and write atomically (temp file, then rename)."""
     atomic_write_bytes(path, encode_image(path, image, params))
-    _usual_permissions(path)
-
-
-def _usual_permissions(path) -> None:
-    # The temporary file is created 0600; a photo should get the user's usual mode.
-    os.chmod(path, 0o666 & ~_UMASK)
 
 
 # --- photos: upright pixels and their EXIF --------------------------------------------
@@ -161,4 +151,3 @@ def write_photo(path, image: np.ndarray, exif: bytes | None = None, params=None)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
-        _usual_permissions(tmp)

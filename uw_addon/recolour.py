@@ -563,7 +563,7 @@ def _write_page(page: TexturePage, image: np.ndarray, options: RecolourOptions, 
         tmp = commit.enter_context(atomic_path(page.path))
         with open(tmp, "wb") as f:
             f.write(encoded)
-        shutil.copymode(page.path, tmp)  # mkstemp makes 0600 files
+        shutil.copymode(page.path, tmp)
 
 
 def recolour(pages: list, options: RecolourOptions | None = None, progress: Progress | None = None) -> RecolourResult:
