@@ -57,16 +57,20 @@ def test_help_lists_all_six_stages():
         assert f"    {stage} " in result.stdout or f"    {stage}\n" in result.stdout, stage
 
 
-def test_stage_not_built_fails_with_a_sentence():
+def test_stage_not_built_fails_with_a_sentence(monkeypatch, capsys):
+    """Every stage is built now; the mechanism still has to hold for the next one."""
+    import types
     from uw_addon import cli
-    not_built = [name for name, module in cli.STAGES + cli.TOOLS
-                 if getattr(cli._command_module(module), "NOT_BUILT", None)]
-    if not not_built:
-        pytest.skip("every stage is built")
-    result = run_cli(not_built[0], "--json")
-    assert result.returncode == cli.EXIT_NOT_BUILT
-    assert f"the '{not_built[0]}' stage is not built yet" in result.stderr
-    assert "not built yet" in last_json(result.stdout)["error"]
+    placeholder = types.ModuleType("uw_addon.commands.future_stage")
+    placeholder.HELP = "a stage still being written"
+    placeholder.NOT_BUILT = "tracked in its issue"
+    monkeypatch.setitem(sys.modules, "uw_addon.commands.future_stage", placeholder)
+    monkeypatch.setattr(cli, "TOOLS", cli.TOOLS + (("future-stage", "future_stage"),))
+    code = cli.main(["future-stage", "--some-option", "x", "--json"])
+    out, err = capsys.readouterr()
+    assert code == cli.EXIT_NOT_BUILT
+    assert "the 'future-stage' stage is not built yet (tracked in its issue)." in err
+    assert "not built yet" in last_json(out)["error"]
 
 
 def test_unknown_stage_is_a_usage_error():
