@@ -12,3 +12,36 @@ def test_child_process_reports_a_failed_stage_as_an_error(extension):
         work(Progress())
     assert "/nonexistent/model" in str(error.value) or "not built yet" in str(error.value)
 
+
+
+def test_child_process_progress_and_cancel_leave_no_partial_file(extension, tmp_path):
+    """The UI's path: a real stage (enhance) in a child process reports progress to the
+    parent; cancelling terminates it, and the output folder holds only complete photos."""
+    import cv2
+    import numpy as np
+    from uw_addon.imageio import read_image
+    from uw_photogrammetry.operators.jobs import child_process_work
+    src = tmp_path / "photos"
+    src.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        cv2.imwrite(str(src / f"p{i:02d}.jpg"), rng.integers(0, 255, (1200, 1600, 3), np.uint8))
+    out = tmp_path / "enhanced"
+    seen = []
+
+    def on_update(fraction, message):
+        seen.append(fraction)
+        if len(seen) == 3:
+            progress.cancel()
+
+    progress = Progress(on_update)
+    with pytest.raises(Cancelled):
+        child_process_work(["enhance", str(src), "--out", str(out)])(progress)
+    assert len(seen) >= 3 and seen == sorted(seen)
+    written = sorted(out.iterdir()) if out.exists() else []
+    assert len([p for p in written if p.suffix == ".jpg"]) < 40  # it really stopped early
+    for path in written:
+        assert not path.name.startswith("."), f"partial file left: {path.name}"
+        if path.suffix == ".jpg":
+            assert read_image(path).shape == (1200, 1600, 3)  # complete, decodable
+
