@@ -134,12 +134,14 @@ def test_grey_is_clahe_only_and_rgba_keeps_its_alpha():
 
 # --- EXIF and orientation ---------------------------------------------------------------
 
-def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10), size=(256, 192)):
-    """A little-endian EXIF block built by hand (independent of uw_addon.exif)."""
+def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10), size=(256, 192), order="<"):
+    """An EXIF block built by hand (independent of uw_addon.exif), in either byte order."""
+    o = order
     entries0 = [(0x010F, 2, make.encode() + b"\0"), (0x0110, 2, model.encode() + b"\0"),
-                (0x0112, 3, struct.pack("<HH", orientation, 0))]
-    exif_entries = [(0x920A, 5, struct.pack("<II", *focal)), (0xA405, 3, struct.pack("<HH", 35, 0)),
-                    (0xA002, 4, struct.pack("<I", size[0])), (0xA003, 4, struct.pack("<I", size[1]))]
+                (0x0112, 3, struct.pack(o + "HH", orientation, 0))]
+    exif_entries = [(0x920A, 5, struct.pack(o + "II", *focal)), (0xA405, 3, struct.pack(o + "HH", 35, 0)),
+                    (0xA002, 4, struct.pack(o + "I", size[0])), (0xA003, 4, struct.pack(o + "I", size[1])),
+                    (0x9000, 7, b"0232")]
     ifd0_at = 8
     ifd0_len = 2 + 12 * (len(entries0) + 1) + 4
     exif_at = ifd0_at + ifd0_len
@@ -149,19 +151,20 @@ def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10),
 
     def ifd(entries, extra=()):
         nonlocal blobs
-        out = struct.pack("<H", len(entries) + len(extra))
+        out = struct.pack(o + "H", len(entries) + len(extra))
         for tag, kind, value in list(entries) + list(extra):
-            count = len(value) if kind == 2 else 1
+            count = len(value) if kind in (2, 7) else 1
             if len(value) <= 4:
-                out += struct.pack("<HHI", tag, kind, count) + value.ljust(4, b"\0")
+                out += struct.pack(o + "HHI", tag, kind, count) + value.ljust(4, b"\0")
             else:
-                out += struct.pack("<HHII", tag, kind, count, data_at + len(blobs))
+                out += struct.pack(o + "HHII", tag, kind, count, data_at + len(blobs))
                 blobs += value
         return out + b"\0\0\0\0"
 
-    first = ifd(entries0, [(0x8769, 4, struct.pack("<I", exif_at))])
+    first = ifd(entries0, [(0x8769, 4, struct.pack(o + "I", exif_at))])
     second = ifd(exif_entries)
-    return b"II*\0" + struct.pack("<I", ifd0_at) + first + second + bytes(blobs)
+    magic = b"II*\0" if o == "<" else b"MM\0*"
+    return magic + struct.pack(o + "I", ifd0_at) + first + second + bytes(blobs)
 
 
 def jpeg_with_exif(image, block):
@@ -210,6 +213,132 @@ def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
     assert enhanced.params[0] == pytest.approx(original.params[0])
     # from FocalLengthIn35mmFilm, by the 35 mm frame diagonal
     assert enhanced.params[0] == pytest.approx(35 * np.hypot(256, 192) / np.hypot(36, 24), rel=1e-3)
+
+
+# --- EXIF in TIFF output ----------------------------------------------------------------
+
+def tiff_ifd0(data: bytes) -> list:
+    """(tag, type, count) of a TIFF file's IFD0, parsed here (independent of uw_addon.exif)."""
+    o = "<" if data[:2] == b"II" else ">"
+    at = struct.unpack(o + "I", data[4:8])[0]
+    n = struct.unpack(o + "H", data[at:at + 2])[0]
+    return [struct.unpack(o + "HHI", data[at + 2 + 12 * i:at + 10 + 12 * i]) for i in range(n)]
+
+
+def with_orientation(data: bytes, value: int) -> bytes:
+    """``data`` (a TIFF file) with the SHORT value of its IFD0 Orientation entry set to ``value``."""
+    o = "<" if data[:2] == b"II" else ">"
+    at = struct.unpack(o + "I", data[4:8])[0]
+    for i, (tag, kind, count) in enumerate(tiff_ifd0(data)):
+        if tag == 0x0112:
+            pos = at + 2 + 12 * i + 8
+            return data[:pos] + struct.pack(o + "H", value) + data[pos + 2:]
+    raise AssertionError("no Orientation entry")
+
+
+def big_endian_tiff(image: np.ndarray) -> bytes:
+    """An uncompressed big-endian RGB TIFF (one strip) built by hand: OpenCV writes only
+    little-endian files, this is the other byte order on the target side."""
+    h, w = image.shape[:2]
+    depth = image.dtype.itemsize
+    pixels = np.ascontiguousarray(image[:, :, ::-1]).astype(">u2" if depth == 2 else np.uint8).tobytes()
+    entries = [(256, 3, 1, struct.pack(">HH", w, 0)), (257, 3, 1, struct.pack(">HH", h, 0)),
+               (258, 3, 3, None), (259, 3, 1, struct.pack(">HH", 1, 0)), (262, 3, 1, struct.pack(">HH", 2, 0)),
+               (273, 4, 1, None), (277, 3, 1, struct.pack(">HH", 3, 0)), (278, 3, 1, struct.pack(">HH", h, 0)),
+               (279, 4, 1, struct.pack(">I", len(pixels))), (284, 3, 1, struct.pack(">HH", 1, 0))]
+    ifd_at = 8
+    bits_at = ifd_at + 2 + 12 * len(entries) + 4
+    strip_at = bits_at + 6 + 2
+    out = b"MM\0*" + struct.pack(">I", ifd_at) + struct.pack(">H", len(entries))
+    for tag, kind, count, value in entries:
+        if tag == 258:
+            value = struct.pack(">I", bits_at)
+        elif tag == 273:
+            value = struct.pack(">I", strip_at)
+        out += struct.pack(">HHI", tag, kind, count) + value
+    out += b"\0\0\0\0" + struct.pack(">HHH", *([8 * depth] * 3)) + b"\0\0"
+    return out + pixels
+
+
+@pytest.mark.parametrize("depth", [8, 16])
+@pytest.mark.parametrize("source_order", ["<", ">"])
+@pytest.mark.parametrize("target", ["opencv", "big-endian"])
+def test_tiff_output_keeps_exif_and_its_pixels(tmp_path, depth, source_order, target):
+    import uw_addon.deps as deps
+    from uw_addon.imageio import write_photo
+    pycolmap = deps.pycolmap()
+    image = underwater_like(30)
+    if depth == 16:
+        image = image.astype(np.uint16) * 257 + 3
+    block = exif_block(1, size=(256, 192), order=source_order)
+    jpeg = tmp_path / "original.jpg"  # the same EXIF in a JPEG, the reference
+    jpeg.write_bytes(jpeg_with_exif(underwater_like(30), block))
+    tif = tmp_path / "enhanced.tif"
+    if target == "opencv":
+        write_photo(tif, image, block)
+        plain = cv2.imencode(".tif", image)[1].tobytes()
+    else:
+        plain = big_endian_tiff(image)
+        tif.write_bytes(exif.into_tiff(plain, block))
+    data = tif.read_bytes()
+    decoded = cv2.imread(str(tif), cv2.IMREAD_UNCHANGED)
+    assert decoded.dtype == image.dtype and np.array_equal(decoded, image)
+    assert np.array_equal(decoded, cv2.imdecode(np.frombuffer(plain, np.uint8), cv2.IMREAD_UNCHANGED))
+    assert data[8:len(plain)] == plain[8:]  # pixels and the encoder's IFD0 untouched, all else appended
+    tags = [t[0] for t in tiff_ifd0(data)]
+    assert tags == sorted(tags) and {0x010F, 0x0110, 0x0112, 0x8769} <= set(tags)
+    assert {t[0] for t in tiff_ifd0(plain)} <= set(tags)  # the encoder's own tags are all kept
+    read = exif.read_tags(exif.from_file_bytes(data))
+    assert (read["make"], read["model"], read["orientation"]) == ("UWCam", "Diver 3000", 1)
+    assert read["focal_length"] == pytest.approx(24.5)
+    # COLMAP reads the TIFF itself: the same focal prior as from the original's EXIF.
+    original = pycolmap.infer_camera_from_image(str(jpeg))
+    enhanced = pycolmap.infer_camera_from_image(str(tif))
+    assert original.has_prior_focal_length and enhanced.has_prior_focal_length
+    assert enhanced.params[0] == pytest.approx(original.params[0])
+    assert enhanced.params[0] == pytest.approx(35 * np.hypot(256, 192) / np.hypot(36, 24), rel=1e-3)
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+@pytest.mark.parametrize("depth", [8, 16])
+def test_tiff_orientation_is_applied_once(tmp_path, orientation, depth):
+    stored = underwater_like(32, (48, 64))
+    if depth == 16:
+        stored = stored.astype(np.uint16) * 257
+    path = tmp_path / "photo.tif"
+    path.write_bytes(with_orientation(exif.into_tiff(cv2.imencode(".tif", stored)[1].tobytes(), exif_block(1)),
+                                      orientation))
+    photo = read_photo(path)
+    assert np.array_equal(photo.image, exif.apply_orientation(stored, orientation))
+    assert exif.read_tags(photo.exif)["orientation"] == 1
+
+
+def test_a_tiff_batch_keeps_the_tiffs_exif_and_turns_it_upright(tmp_path):
+    import uw_addon.deps as deps
+    pycolmap = deps.pycolmap()
+    src, out = tmp_path / "in", tmp_path / "out"
+    src.mkdir()
+    stored = underwater_like(31)  # stored 192x256, Orientation 6 in the TIFF's IFD0
+    plain = cv2.imencode(".tif", stored)[1].tobytes()
+    (src / "turned.tif").write_bytes(with_orientation(exif.into_tiff(plain, exif_block(1, size=(256, 192), order=">")), 6))
+    (src / "deep.tif").write_bytes(exif.into_tiff(cv2.imencode(".tif", stored.astype(np.uint16) * 257)[1].tobytes(),
+                                                  exif_block(1)))
+    (src / "bare.tif").write_bytes(plain)
+    result = enhance_batch([src], out, EnhanceOptions())
+    assert not result.failed and len(result.processed) == 3
+    notes = {(Path(n["file"]).name, n["note"]) for n in result.notes}
+    assert notes == {("bare.tif", "the source had no EXIF")}  # and no "TIFF keeps no EXIF"
+    for name, shape, dtype in (("turned.tif", (256, 192), np.uint8), ("deep.tif", (192, 256), np.uint16)):
+        data = (out / name).read_bytes()
+        decoded = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED)
+        assert decoded.shape[:2] == shape and decoded.dtype == dtype
+        tags = exif.read_tags(exif.from_file_bytes(data))
+        assert tags["orientation"] == 1 and (tags["make"], tags["model"]) == ("UWCam", "Diver 3000")
+        assert (tags["pixel_x"], tags["pixel_y"]) == (shape[1], shape[0])
+        original = pycolmap.infer_camera_from_image(str(src / name))
+        enhanced = pycolmap.infer_camera_from_image(str(out / name))
+        assert enhanced.has_prior_focal_length and enhanced.params[0] == pytest.approx(original.params[0])
+    assert exif.from_file_bytes((out / "bare.tif").read_bytes()) is None
 
 
 # --- files, bad input, the batch --------------------------------------------------------

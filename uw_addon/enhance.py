@@ -393,7 +393,7 @@ def run_task(task: Task, options: EnhanceOptions, fpn=None) -> dict:
             from .noise_aware import enhance_viewpoint
             image, exif_block, notes = enhance_viewpoint(task.inputs, options, fpn)
         write_photo(task.output, image, exif_block, _write_params(task.output, options))
-        if exif_block is None and task.output.suffix.lower() not in {".tif", ".tiff"}:
+        if exif_block is None:
             notes.append("the source had no EXIF")
         return {"output": str(task.output), "notes": notes}
     except (ImageError, ValueError, OSError, MemoryError) as error:

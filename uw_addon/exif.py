@@ -1,9 +1,10 @@
-"""EXIF in pure Python: find it in a JPEG or PNG, fix its orientation, put it back.
+"""EXIF in pure Python: find it in a JPEG, PNG or TIFF, fix its orientation, put it back.
 
 OpenCV's encoders drop EXIF, and photogrammetry needs it (FocalLength, Make, Model
 tell COLMAP the camera). We keep the source's EXIF block as bytes (the TIFF
 structure that starts with ``II*\\0`` or ``MM\\0*``) and insert it into the encoded
-output: a JPEG APP1 ``Exif\\0\\0`` segment, or a PNG ``eXIf`` chunk.
+output: a JPEG APP1 ``Exif\\0\\0`` segment, a PNG ``eXIf`` chunk, or, for TIFF,
+the file's own IFD0 (see :func:`tiff_parts`).
 
 Orientation: the enhancement works on upright pixels (:func:`apply_orientation`
 does what ``cv2.imread`` does with its default flags), so the copied EXIF must say
@@ -11,8 +12,22 @@ Orientation = 1, and for the four transposing orientations the pixel dimensions
 swap. :func:`normalized` patches both in place in a copy; nothing else changes,
 so offsets inside the block stay valid.
 
-TIFF output keeps no EXIF: OpenCV 4.11 has no metadata writer, and rewriting a
-TIFF's own IFDs is out of scope (the enhance summary says so per file).
+TIFF: a TIFF file is itself a TIFF structure, so its "EXIF" is the descriptive
+tags of its IFD0 (Make, Model, Orientation, ...) plus its Exif and GPS sub-IFDs.
+:func:`from_tiff` copies those into a compact standalone block (the strips and
+other structural tags stay behind). OpenCV 4.11 writes no metadata into TIFF, so
+:func:`tiff_parts` adds the block to the encoded file: the sub-IFDs and a new
+IFD0 (the encoder's entries, the descriptive tags, Orientation = 1 and the
+sub-IFD pointers, sorted by tag) are appended at the end and the header points
+at the new IFD0. Pixel data and the encoder's out-of-line values stay where they
+are, byte for byte. Values are converted when the source's byte order differs.
+MakerNote and the Interoperability IFD are not carried over to TIFF: they may
+hold offsets that a move breaks.
+
+Bytes-like inputs: the parsers accept ``bytes`` and ``memoryview`` alike, so a
+24 MP encoded buffer is never copied to add a few hundred bytes of EXIF
+(:func:`jpeg_parts`, :func:`png_parts` and :func:`tiff_parts` return pieces to
+write one after the other).
 """
 
 from __future__ import annotations
@@ -25,10 +40,19 @@ import numpy as np
 ORIENTATION = 0x0112
 MAKE, MODEL = 0x010F, 0x0110
 EXIF_IFD = 0x8769
+GPS_IFD = 0x8825
+INTEROP_IFD = 0xA005
+MAKER_NOTE = 0x927C
 FOCAL_LENGTH = 0x920A
 PIXEL_X, PIXEL_Y = 0xA002, 0xA003
 
-_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8}
+_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8, 13: 4}
+# struct code of each numeric type's elements (rationals are two elements each)
+_TYPE_CODES = {3: "H", 4: "I", 5: "I", 8: "h", 9: "i", 10: "i", 11: "f", 12: "d", 13: "I"}
+# IFD0 tags that describe the photo, not the pixel layout: the ones carried over
+# (ImageDescription, Make, Model, Orientation, X/YResolution, ResolutionUnit, Software,
+# DateTime, Artist, Copyright)
+_DESCRIPTIVE = {0x010E, MAKE, MODEL, ORIENTATION, 0x011A, 0x011B, 0x0128, 0x0131, 0x0132, 0x013B, 0x8298}
 _EXIF_HEADER = b"Exif\x00\x00"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -91,11 +115,17 @@ def from_png(data: bytes) -> bytes | None:
     return None
 
 
+def is_tiff(data) -> bool:
+    return data[:4] in (b"II*\x00", b"MM\x00*")
+
+
 def from_file_bytes(data: bytes) -> bytes | None:
     if data[:2] == b"\xff\xd8":
         return from_jpeg(data)
     if data[:8] == _PNG_SIGNATURE:
         return from_png(data)
+    if is_tiff(data):
+        return from_tiff(data)
     return None
 
 
@@ -106,6 +136,8 @@ def _byte_order(tiff: bytes) -> str:
         return "<"
     if tiff[:4] == b"MM\x00*":
         return ">"
+    if tiff[:4] in (b"II+\x00", b"MM\x00+"):
+        raise ExifError("BigTIFF is not supported")
     raise ExifError("not a TIFF-structured EXIF block")
 
 
@@ -213,37 +245,210 @@ def apply_orientation(image: np.ndarray, value: int) -> np.ndarray:
     return image
 
 
+# --- whole IFDs: reading, converting, laying out --------------------------------------
+
+def _ifd_end(tiff, offset: int, order: str) -> int:
+    """Where the entries of the IFD at ``offset`` end (its next-IFD offset follows)."""
+    if offset < 8 or offset + 2 > len(tiff):
+        raise ExifError("IFD offset outside the data")
+    end = offset + 2 + 12 * struct.unpack(order + "H", tiff[offset:offset + 2])[0]
+    if end + 4 > len(tiff):
+        raise ExifError("IFD runs past the end of the data")
+    return end
+
+
+def _read_ifd(tiff, offset: int, order: str):
+    """(entries, next_offset) of one IFD; entries are (tag, type, count, value bytes).
+
+    Entries of an unknown type or whose value lies outside the data are left out.
+    """
+    end = _ifd_end(tiff, offset, order)
+    entries = []
+    for pos in range(offset + 2, end, 12):
+        tag, kind, n = struct.unpack(order + "HHI", tiff[pos:pos + 8])
+        if kind not in _TYPE_SIZES:
+            continue
+        size = _TYPE_SIZES[kind] * n
+        if size <= 4:
+            raw = bytes(tiff[pos + 8:pos + 8 + size])
+        else:
+            at = struct.unpack(order + "I", tiff[pos + 8:pos + 12])[0]
+            if at + size > len(tiff):
+                continue
+            raw = bytes(tiff[at:at + size])
+        entries.append((tag, kind, n, raw))
+    return entries, struct.unpack(order + "I", tiff[end:end + 4])[0]
+
+
+def _convert(kind: int, count: int, raw: bytes, source: str, target: str) -> bytes:
+    """``raw`` values of ``kind`` from byte order ``source`` to ``target``."""
+    code = _TYPE_CODES.get(kind)
+    if source == target or code is None:
+        return raw
+    n = count * (2 if kind in (5, 10) else 1)
+    return struct.pack(f"{target}{n}{code}", *struct.unpack(f"{source}{n}{code}", raw))
+
+
+def _pointer(entries, tag, order):
+    for t, kind, n, raw in entries:
+        if t == tag and kind in (4, 13) and n == 1:
+            return struct.unpack(order + "I", raw)[0]
+    return None
+
+
+def _collect(tiff, order: str, ifd0: int):
+    """(descriptive IFD0 entries, Exif IFD entries, GPS IFD entries) of a TIFF structure."""
+    entries, _ = _read_ifd(tiff, ifd0, order)
+    subs = []
+    for tag in (EXIF_IFD, GPS_IFD):
+        offset = _pointer(entries, tag, order)
+        sub = []
+        if offset:
+            sub, _ = _read_ifd(tiff, offset, order)
+            # Offsets inside these would point at the old positions once moved.
+            sub = [e for e in sub if e[0] not in (INTEROP_IFD, MAKER_NOTE, EXIF_IFD, GPS_IFD)]
+        subs.append(sub)
+    return [e for e in entries if e[0] in _DESCRIPTIVE], subs[0], subs[1]
+
+
+def _ifd_bytes(entries, at: int, order: str, next_offset: int = 0) -> bytes:
+    """One IFD written at file offset ``at``, its long values right after it.
+
+    ``entries``: (tag, type, count, value bytes) or (tag, type, count, None, field),
+    the latter kept as its 4-byte value/offset field (data left where it is).
+    """
+    entries = sorted(entries, key=lambda e: e[0])
+    head = bytearray(struct.pack(order + "H", len(entries)))
+    values = bytearray()
+    data_at = at + 2 + 12 * len(entries) + 4
+    for entry in entries:
+        tag, kind, n, raw = entry[:4]
+        head += struct.pack(order + "HHI", tag, kind, n)
+        if raw is None:
+            head += entry[4]
+        elif len(raw) <= 4:
+            head += raw.ljust(4, b"\x00")
+        else:
+            head += struct.pack(order + "I", data_at + len(values))
+            values += raw
+            if len(values) % 2:
+                values += b"\x00"  # values start on a word boundary
+    head += struct.pack(order + "I", next_offset)
+    return bytes(head + values)
+
+
+def _layout(start: int, order: str, ifd0, exif_ifd, gps_ifd, ifd0_next: int = 0):
+    """(bytes written at ``start``, offset of IFD0 in them): Exif IFD, GPS IFD, IFD0."""
+    out = bytearray()
+    ifd0 = [e for e in ifd0 if e[0] not in (EXIF_IFD, GPS_IFD)]
+    for tag, sub in ((EXIF_IFD, exif_ifd), (GPS_IFD, gps_ifd)):
+        if sub:
+            at = start + len(out)
+            out += _ifd_bytes(sub, at, order)
+            ifd0.append((tag, 4, 1, struct.pack(order + "I", at)))
+    ifd0_at = start + len(out)
+    out += _ifd_bytes(ifd0, ifd0_at, order, ifd0_next)
+    return bytes(out), ifd0_at
+
+
+def _in_order(entries, source: str, target: str):
+    return [(tag, kind, n, _convert(kind, n, raw, source, target)) for tag, kind, n, raw in entries]
+
+
+def from_tiff(data) -> bytes | None:
+    """A standalone EXIF block with a TIFF file's descriptive IFD0 tags and its Exif
+    and GPS IFDs, or None when it has none of them (e.g. a TIFF written by OpenCV)."""
+    order = _byte_order(data)
+    ifd0, exif_ifd, gps_ifd = _collect(data, order, struct.unpack(order + "I", data[4:8])[0])
+    if not (ifd0 or exif_ifd or gps_ifd):
+        return None
+    header = (b"II*\x00" if order == "<" else b"MM\x00*")
+    tail, ifd0_at = _layout(8, order, ifd0, exif_ifd, gps_ifd)
+    return header + struct.pack(order + "I", ifd0_at) + tail
+
+
+def tiff_parts(tiff, block: bytes) -> list:
+    """Pieces of ``tiff`` (an encoded TIFF file) carrying ``block``'s EXIF; join to get the file.
+
+    The new IFD0 = the file's own IFD0 entries (the encoder's structural tags, their
+    out-of-line data untouched), the block's descriptive IFD0 tags, Orientation = 1
+    and pointers to copies of the block's Exif and GPS IFDs. All of it is appended;
+    the header's IFD0 offset is the only byte changed before the end of the file.
+    """
+    order = _byte_order(tiff)
+    source = _byte_order(block)
+    ifd0_offset = struct.unpack(order + "I", tiff[4:8])[0]
+    end = _ifd_end(tiff, ifd0_offset, order)
+    descriptive, exif_ifd, gps_ifd = _collect(block, source, struct.unpack(source + "I", block[4:8])[0])
+    replaced = {e[0] for e in descriptive} | {ORIENTATION, EXIF_IFD, GPS_IFD}
+    own = []
+    for pos in range(ifd0_offset + 2, end, 12):
+        tag, kind, n = struct.unpack(order + "HHI", tiff[pos:pos + 8])
+        if tag not in replaced:
+            own.append((tag, kind, n, None, bytes(tiff[pos + 8:pos + 12])))
+    ifd0 = own + [e for e in _in_order(descriptive, source, order) if e[0] != ORIENTATION]
+    ifd0.append((ORIENTATION, 3, 1, struct.pack(order + "H", 1)))
+    next_ifd = struct.unpack(order + "I", tiff[end:end + 4])[0]
+    padding = (-len(tiff)) % 4
+    tail, ifd0_at = _layout(len(tiff) + padding, order, ifd0, _in_order(exif_ifd, source, order),
+                            _in_order(gps_ifd, source, order), next_ifd)
+    view = memoryview(tiff)
+    return [bytes(view[:4]) + struct.pack(order + "I", ifd0_at), view[8:], b"\x00" * padding + tail]
+
+
+def into_tiff(tiff, block: bytes) -> bytes:
+    """``tiff`` (an encoded TIFF file) with ``block``'s EXIF added (see :func:`tiff_parts`)."""
+    return b"".join(tiff_parts(tiff, block))
+
+
 # --- writing the block back -------------------------------------------------------------
 
-def into_jpeg(jpeg: bytes, tiff: bytes) -> bytes:
-    """``jpeg`` with its EXIF replaced by ``tiff`` (after SOI and a JFIF APP0, if any)."""
+def jpeg_parts(jpeg, tiff: bytes) -> list:
+    """Pieces of ``jpeg`` with its EXIF replaced by ``tiff`` (after SOI and a JFIF APP0, if any)."""
     payload = _EXIF_HEADER + tiff
     if len(payload) + 2 > 0xFFFF:
         raise ExifError("EXIF block too large for one JPEG APP1 segment")
     segment = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+    view = memoryview(jpeg)
     insert_at, drop = 2, []
-    for marker, start, end in _jpeg_segments(jpeg):
+    for marker, start, end in _jpeg_segments(view):
         if marker == 0xE0 and insert_at == start:
             insert_at = end
-        if marker == 0xE1 and jpeg[start + 4:start + 10] == _EXIF_HEADER:
+        if marker == 0xE1 and view[start + 4:start + 10] == _EXIF_HEADER:
             drop.append((start, end))
-    for start, end in reversed(drop):
-        jpeg = jpeg[:start] + jpeg[end:]
-    return jpeg[:insert_at] + segment + jpeg[insert_at:]
+    parts, pos = [view[:insert_at], segment], insert_at
+    for start, end in drop:
+        if start >= pos:
+            parts.append(view[pos:start])
+            pos = end
+    parts.append(view[pos:])
+    return parts
 
 
-def into_png(png: bytes, tiff: bytes) -> bytes:
-    """``png`` with an ``eXIf`` chunk holding ``tiff``, placed before the first IDAT."""
+def into_jpeg(jpeg, tiff: bytes) -> bytes:
+    """``jpeg`` with its EXIF replaced by ``tiff`` (after SOI and a JFIF APP0, if any)."""
+    return b"".join(jpeg_parts(jpeg, tiff))
+
+
+def png_parts(png, tiff: bytes) -> list:
+    """Pieces of ``png`` with an ``eXIf`` chunk holding ``tiff``, placed before the first IDAT."""
     chunk = struct.pack(">I", len(tiff)) + b"eXIf" + tiff
     chunk += struct.pack(">I", zlib.crc32(chunk[4:]) & 0xFFFFFFFF)
-    out, inserted = bytearray(png[:8]), False
-    for kind, start, end in _png_chunks(png):
+    view = memoryview(png)
+    parts, inserted, pos = [], False, 0
+    for kind, start, end in _png_chunks(view):
         if kind == b"eXIf":
-            continue
-        if kind == b"IDAT" and not inserted:
-            out += chunk
-            inserted = True
-        out += png[start:end]
+            parts.append(view[pos:start])
+            pos = end
+        elif kind == b"IDAT" and not inserted:
+            parts += [view[pos:start], chunk]
+            pos, inserted = start, True
     if not inserted:
         raise ExifError("PNG without image data")
-    return bytes(out)
+    parts.append(view[pos:])
+    return parts
+
+
+def into_png(png, tiff: bytes) -> bytes:
+    """``png`` with an ``eXIf`` chunk holding ``tiff``, placed before the first IDAT."""
+    return b"".join(png_parts(png, tiff))

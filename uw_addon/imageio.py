@@ -8,6 +8,7 @@ paths on Windows).
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,13 +66,18 @@ def _decode(path: Path, data: bytes, flags) -> np.ndarray:
     return image
 
 
-def encode_image(path, image: np.ndarray, params=None) -> bytes:
+def _encode(path, image: np.ndarray, params=None):
+    """OpenCV's encoded buffer as a memoryview (no copy of the encoded bytes)."""
     cv2 = _cv2()
     suffix = Path(path).suffix.lower()
     ok, buffer = cv2.imencode(suffix, image, list(params or []))
     if not ok:
         raise ImageError(f"{path}: OpenCV could not encode a {image.dtype} image as {suffix}")
-    return buffer.tobytes()
+    return memoryview(buffer.reshape(-1))
+
+
+def encode_image(path, image: np.ndarray, params=None) -> bytes:
+    return bytes(_encode(path, image, params))
 
 
 def write_image(path, image: np.ndarray, params=None) -> None:
@@ -86,7 +92,7 @@ class Photo:
     """Upright pixels of a photo and what to carry over to the enhanced copy.
 
     ``exif`` is the source's EXIF block (TIFF structure) with Orientation already
-    set to 1, or None; ``notes`` says what could not be kept (e.g. TIFF metadata).
+    set to 1, or None; ``notes`` says what could not be kept (e.g. malformed EXIF).
     """
 
     image: np.ndarray
@@ -98,46 +104,53 @@ class Photo:
 def read_photo(path) -> Photo:
     """Decode ``path`` keeping depth and alpha, turned upright by its EXIF Orientation.
 
-    ``IMREAD_UNCHANGED`` does not apply the orientation (measured: a JPEG with
-    Orientation 6 decodes 640x480, not 480x640), so we apply it here, exactly as
-    ``cv2.imread``'s default would, and the kept EXIF says Orientation = 1: no
-    viewer or reconstruction tool turns the picture a second time.
+    ``IMREAD_UNCHANGED`` does not apply the orientation of a JPEG or PNG (measured:
+    a JPEG with Orientation 6 decodes 640x480, not 480x640), so we apply it here,
+    exactly as ``cv2.imread``'s default would; a TIFF comes out of OpenCV already
+    turned. The kept EXIF says Orientation = 1: no viewer or reconstruction tool
+    turns the picture a second time.
     """
     cv2 = _cv2()
     path = Path(path)
     data = _read_bytes(path)
     image = _decode(path, data, cv2.IMREAD_UNCHANGED)
-    suffix = path.suffix.lower()
     notes = []
     block = None
     try:
-        if suffix in {".tif", ".tiff"}:
-            # A TIFF file is itself a TIFF structure: its IFD0 holds Orientation.
-            value = _exif.orientation(data)
-            notes.append("TIFF output keeps no EXIF/TIFF tags (OpenCV cannot write them)")
-        else:
-            block = _exif.from_file_bytes(data)
-            value = _exif.orientation(block)
-        if value != 1:
+        # A TIFF file is itself a TIFF structure: from_tiff keeps its descriptive
+        # IFD0 tags (Orientation among them) and its Exif/GPS IFDs.
+        block = _exif.from_file_bytes(data)
+        value = _exif.orientation(block)
+        # OpenCV's TIFF decoder turns the pixels itself, even with IMREAD_UNCHANGED
+        # (measured, all 8 orientations, 8 and 16 bits); its JPEG and PNG decoders do not.
+        if value != 1 and not _exif.is_tiff(data):
             image = _exif.apply_orientation(image, value)
         if block is not None:
             block = _exif.normalized(block, transposed=value >= 5)
-    except (_exif.ExifError, ValueError, IndexError) as error:
+    except (_exif.ExifError, ValueError, IndexError, struct.error) as error:
         notes.append(f"EXIF dropped (malformed: {error})")
         block, value = None, 1
     return Photo(image=image, exif=block, orientation=value, notes=tuple(notes))
 
 
-def encode_photo(path, image: np.ndarray, exif: bytes | None = None, params=None) -> bytes:
-    """Encoded bytes for ``path``'s format with ``exif`` inserted (JPEG APP1, PNG eXIf)."""
-    data = encode_image(path, image, params)
+def _photo_parts(path, image: np.ndarray, exif: bytes | None, params) -> list:
+    """The encoded file as pieces to write one after the other (EXIF added without
+    copying the encoded buffer: a 24 MP JPEG is several MB)."""
+    data = _encode(path, image, params)
     if exif:
         suffix = Path(path).suffix.lower()
         if suffix in {".jpg", ".jpeg"}:
-            data = _exif.into_jpeg(data, exif)
-        elif suffix == ".png":
-            data = _exif.into_png(data, exif)
-    return data
+            return _exif.jpeg_parts(data, exif)
+        if suffix == ".png":
+            return _exif.png_parts(data, exif)
+        if suffix in {".tif", ".tiff"}:
+            return _exif.tiff_parts(data, exif)
+    return [data]
+
+
+def encode_photo(path, image: np.ndarray, exif: bytes | None = None, params=None) -> bytes:
+    """Encoded bytes for ``path``'s format with ``exif`` inserted (JPEG APP1, PNG eXIf, TIFF IFD0)."""
+    return b"".join(_photo_parts(path, image, exif, params))
 
 
 def write_photo(path, image: np.ndarray, exif: bytes | None = None, params=None) -> None:
@@ -147,7 +160,8 @@ def write_photo(path, image: np.ndarray, exif: bytes | None = None, params=None)
     its inputs, and an fsync per 24 MP photo costs more than the encode. The
     temp-file-then-rename still means nobody ever sees a half-written photo.
     """
-    data = encode_photo(path, image, exif, params)
+    parts = _photo_parts(path, image, exif, params)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            f.write(data)
+            for part in parts:
+                f.write(part)
