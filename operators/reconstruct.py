@@ -54,7 +54,8 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
         description="SIFT keypoints per photo")
     guided_matching: bpy.props.BoolProperty(
         name="Guided Matching", default=_D.guided_matching,
-        description="Re-match guided by the two-view geometry")
+        description="Re-match guided by the two-view geometry (slow and memory-hungry "
+                    "on the CPU with many keypoints)")
     max_reproj_error: bpy.props.FloatProperty(
         name="Max RMS Error", default=_F.max_error, min=0.0, unit="NONE",
         description="Filter: delete points whose RMS reprojection error exceeds this "

@@ -21,8 +21,8 @@ from uw_addon.reproj_filter import FilterOptions
 pycolmap = _pycolmap()
 cv2 = __import__("cv2")
 
-# Fewer keypoints and no guided matching keep the tests that are not about detail fast.
-FAST = ["--max-features", "2048", "--no-guided-matching", "--no-undistort"]
+# Fewer keypoints keep the tests that are not about detail fast.
+FAST = ["--max-features", "2048", "--no-undistort"]
 
 
 @pytest.fixture
@@ -141,7 +141,7 @@ def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
 def test_cli_options_round_trip():
     options = ReconstructOptions(
         camera_model="OPENCV", camera_sharing="per-folder", max_image_size=1600,
-        max_num_features=4096, max_num_matches=1000, guided_matching=False, matcher="sequential",
+        max_num_features=4096, max_num_matches=1000, guided_matching=True, matcher="sequential",
         sequential_overlap=4, mapper="global", undistort=False, num_threads=2,
         filter=FilterOptions(max_error=1.5, max_rounds=3, min_removed_fraction=0.05,
                              min_observations_per_image=12))
@@ -182,3 +182,16 @@ def test_camera_groups_follow_sharing_and_size():
     as_sets = lambda groups: sorted(sorted(g) for g in groups)  # noqa: E731
     assert as_sets(camera_groups(sizes, "single")) == [["a/1.jpg", "a/2.jpg", "b/3.jpg"], ["b/4.jpg"]]
     assert as_sets(camera_groups(sizes, "per-folder")) == [["a/1.jpg", "a/2.jpg"], ["b/3.jpg"], ["b/4.jpg"]]
+
+
+def test_extraction_plan_keeps_native_size_while_memory_allows():
+    from uw_addon.reconstruct import SIFT_BYTES_PER_PIXEL, extraction_plan
+    photo = (6000, 4000)  # 24 MP: about 7.2 GB of SIFT memory at native size
+    need = 6000 * 4000 * SIFT_BYTES_PER_PIXEL
+    assert extraction_plan(photo, 0, 2, None) == (2, 6000, None)
+    assert extraction_plan(photo, 0, 2, 4 * need + 1) == (2, 6000, None)
+    threads, size, note = extraction_plan(photo, 0, 2, 2 * need + 1)
+    assert (threads, size) == (1, 6000) and "1 photo(s) at a time" in note
+    threads, size, note = extraction_plan(photo, 0, 2, need)
+    assert threads == 1 and size == int(6000 * 0.5 ** 0.5) and "downscaled" in note
+    assert extraction_plan(photo, 3200, 2, None) == (2, 3200, None)

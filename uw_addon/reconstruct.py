@@ -9,7 +9,8 @@ matching, mapping and the iterative reprojection filter
     workspace/dense/{images,sparse,stereo}             (undistorted, if asked for)
 
 Settings "keep detail" as the Adams paper recommends (section 3.2.1): native
-resolution, a high keypoint limit, guided matching. All the work happens in a
+resolution (as far as memory allows), a high keypoint limit; guided matching is
+an option (off by default: see ReconstructOptions). All the work happens in a
 hidden temporary folder inside the workspace, moved into place only at the end:
 a failed or cancelled run never leaves a workspace that looks complete.
 """
@@ -36,6 +37,9 @@ PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 CAMERA_SHARING = ("single", "per-folder", "per-image")
 MATCHERS = ("exhaustive", "sequential", "spatial")
 MAPPERS = ("incremental", "global")
+# Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo (measured:
+# 3.4 GB for two 6 MP photos extracted in parallel at 16384 keypoints).
+SIFT_BYTES_PER_PIXEL = 300
 
 
 class ReconstructError(Exception):
@@ -52,11 +56,19 @@ class ReconstructOptions:
         or "per-image". Photos of different sizes never share a camera: "single"
         then becomes one camera per size, and the result says so.
     max_image_size: longest side SIFT sees, in pixels; 0 (default) = native
-        resolution, no downscaling (COLMAP alone would downscale to 3200 px).
-    max_num_features: SIFT keypoint limit per photo (default 32768; COLMAP's is 8192).
+        resolution, no downscaling (COLMAP alone would downscale to 3200 px). When
+        the free memory cannot hold even one photo's SIFT at that size (about
+        300 bytes per pixel, measured), it is lowered and the result says so;
+        fewer photos are then extracted in parallel first.
+    max_num_features: SIFT keypoint limit per photo (default 16384; COLMAP's is
+        8192). With two orientations per keypoint a 6 MP photo then gives about
+        29,000 keypoints.
     max_num_matches: match limit per photo pair (default 65536; COLMAP's is 32768).
-    guided_matching: re-match guided by the two-view geometry (default True;
-        COLMAP's default is off).
+    guided_matching: re-match guided by the two-view geometry (default False).
+        The paper uses it "if available"; COLMAP's CPU implementation builds a
+        dense keypoint-by-keypoint table: one 6 MP pair with 29,000 keypoints
+        each took 79 s and 9.5 GB, against 3.4 s and 60 MB without, so it is
+        only practical for small photos or low keypoint limits.
     matcher: "exhaustive" (default), "sequential" (video-like surveys, overlap
         ``sequential_overlap``, default 10) or "spatial" (needs GPS in EXIF).
     mapper: "incremental" (default) or "global" (COLMAP's global mapper, GLOMAP).
@@ -69,9 +81,9 @@ class ReconstructOptions:
     camera_model: str = "SIMPLE_RADIAL"
     camera_sharing: str = "single"
     max_image_size: int = 0
-    max_num_features: int = 32768
+    max_num_features: int = 16384
     max_num_matches: int = 65536
-    guided_matching: bool = True
+    guided_matching: bool = False
     matcher: str = "exhaustive"
     sequential_overlap: int = 10
     mapper: str = "incremental"
@@ -228,17 +240,55 @@ def _check_gps(database, images_dir, options, warnings):
                         f"the others get no spatial matches")
 
 
-def _extract(database, images_dir, names, native_size, options, progress):
+def available_memory():
+    """Bytes of memory available now (Linux /proc/meminfo), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def extraction_plan(largest, max_image_size, threads, available):
+    """``(threads, max_image_size, note)`` so that the parallel SIFT extractions fit
+    in half the available memory: fewer threads first, then a smaller size."""
+    width, height = largest
+    longest = max(width, height)
+    size = max_image_size if 0 < max_image_size < longest else longest
+    if available is None:
+        return threads, size, None
+    budget = available / 2
+    per_photo = width * height * (size / longest) ** 2 * SIFT_BYTES_PER_PIXEL
+    if per_photo * threads <= budget:
+        return threads, size, None
+    if per_photo <= budget:
+        fit = int(budget // per_photo)
+        return fit, size, (f"SIFT on {fit} photo(s) at a time instead of {threads}: "
+                           f"{available / 2**30:.1f} GB of memory free")
+    smaller = int(size * (budget / per_photo) ** 0.5)
+    return 1, smaller, (f"photos downscaled to {smaller} px for SIFT (native {longest} px "
+                        f"needs about {per_photo / 2**30:.1f} GB; {available / 2**30:.1f} GB free)")
+
+
+def _extract(database, images_dir, names, largest, options, progress, warnings):
     """SIFT features, a few photos per call, for per-photo progress and cancel."""
     pycolmap = _pycolmap()
     reader = _reader_options(options)
+    threads = options.num_threads if options.num_threads > 0 else (os.cpu_count() or 1)
+    threads, size, note = extraction_plan(largest, options.max_image_size, threads,
+                                          available_memory())
+    if note:
+        warnings.append(note)
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = options.num_threads
-    extraction.max_image_size = options.max_image_size if options.max_image_size > 0 else native_size
+    extraction.num_threads = threads
+    extraction.max_image_size = size
     extraction.sift.max_num_features = options.max_num_features
     # Batches as large as the thread count keep COLMAP's per-image parallelism
     # and still give per-photo progress and a prompt cancel.
-    batch = max(1, options.num_threads if options.num_threads > 0 else (os.cpu_count() or 1))
+    batch = threads
     for start in range(0, len(names), batch):
         progress.update(start / len(names),
                         f"SIFT features: photo {start + 1}/{len(names)} ({names[start]})")
@@ -365,9 +415,9 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
                 num_cameras = db.num_cameras()
             for name in sorted(set(sizes) - in_database):
                 warnings.append(f"skipped {images_dir / name}: COLMAP could not read it")
-            native_size = max(max(size) for size in sizes.values())
-            _extract(database, images_dir, sorted(in_database), native_size, options,
-                     progress.sub(0.03, 0.45))
+            largest = max(sizes.values(), key=lambda size: size[0] * size[1])
+            _extract(database, images_dir, sorted(in_database), largest, options,
+                     progress.sub(0.03, 0.45), warnings)
 
         with _phase(phases, "match", images_dir):
             _match(database, options, len(in_database), progress.sub(0.45, 0.65))

@@ -7,6 +7,8 @@ parses it back with :func:`options_from_args`, so both share one options object.
 
 from __future__ import annotations
 
+import argparse
+
 from ..reconstruct import (CAMERA_SHARING, MAPPERS, MATCHERS, ReconstructError,
                            ReconstructOptions, reconstruct)
 from ..reproj_filter import FilterOptions
@@ -40,8 +42,11 @@ def configure(parser) -> None:
                         help=f"SIFT keypoints per photo (default {_D.max_num_features}; COLMAP's 8192)")
     parser.add_argument("--max-matches", type=int, default=_D.max_num_matches, metavar="N",
                         help=f"matches per photo pair (default {_D.max_num_matches}; COLMAP's 32768)")
-    parser.add_argument("--no-guided-matching", dest="guided_matching", action="store_false",
-                        help="turn off guided matching (on by default)")
+    parser.add_argument("--guided-matching", action=argparse.BooleanOptionalAction,
+                        default=_D.guided_matching,
+                        help="re-match guided by the two-view geometry (default off: on the "
+                             "CPU it costs about 20x the time and GBs of memory per pair "
+                             "at high keypoint counts)")
     parser.add_argument("--max-reproj-error", type=float, default=_F.max_error, metavar="PX",
                         help=f"filter: delete points whose RMS reprojection error exceeds this "
                              f"(default {_F.max_error}); 0 turns the filter off")
@@ -86,8 +91,7 @@ def to_argv(images, workspace, options: ReconstructOptions) -> list:
             "--filter-min-fraction", repr(float(f.min_removed_fraction)),
             "--min-observations", str(f.min_observations_per_image),
             "--threads", str(options.num_threads)]
-    if not options.guided_matching:
-        argv.append("--no-guided-matching")
+    argv.append("--guided-matching" if options.guided_matching else "--no-guided-matching")
     if not options.undistort:
         argv.append("--no-undistort")
     return argv
