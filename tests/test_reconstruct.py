@@ -130,6 +130,7 @@ def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
     workspace = tmp_path / "ws"
     (workspace / "sparse" / "0").mkdir(parents=True)
     (workspace / "sparse" / "0" / "marker").write_text("previous model")
+    (workspace / ".uw-reconstruct.killed.part").mkdir()  # what a killed run leaves
     progress = Progress(lambda fraction, message: "SIFT" in message and progress.cancel())
     with pytest.raises(Cancelled):
         reconstruct(kermit, workspace, ReconstructOptions(max_num_features=1024), progress)

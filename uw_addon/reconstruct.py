@@ -403,6 +403,8 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
     phases["check"] = round(time.perf_counter() - started, 3)
 
     workspace.mkdir(parents=True, exist_ok=True)
+    for stale in workspace.glob(".uw-reconstruct.*.part"):  # left by a killed run
+        shutil.rmtree(stale, ignore_errors=True)
     staging = Path(tempfile.mkdtemp(prefix=".uw-reconstruct.", suffix=".part", dir=workspace))
     try:
         database = staging / "database.db"
