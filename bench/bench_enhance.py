@@ -37,17 +37,20 @@ DATASETS = ROOT.parent / "shared" / "datasets" / "underwater"
 VARIANTS = (("16x16/1.0", 16, 1.0), ("8x8/2.0", 8, 2.0))
 
 
+# Lighter than the stage's defaults (32k features, exhaustive guided matching took hours
+# on this shared machine): the sequence is a video, so each frame is matched with its
+# neighbours only. The comparison between variants is what counts.
+SFM_SETTINGS = dict(matcher="sequential", sequential_overlap=10, max_num_features=8192,
+                    guided_matching=False, undistort=False)
+
+
 def sfm(images: Path, workspace: Path):
     try:
         from uw_addon.reconstruct import ReconstructOptions, reconstruct
     except ImportError:
         return None
-    # Lighter than the stage's defaults (32k features, guided matching took ~3 min per
-    # frame on this shared machine): the comparison between variants is what counts.
-    options = ReconstructOptions(matcher="sequential", undistort=False, max_num_features=8192,
-                                 guided_matching=False)
-    result = reconstruct(images, workspace, options)
-    return result.registered, result.images, result.points
+    result = reconstruct(images, workspace, ReconstructOptions(**SFM_SETTINGS))
+    return result
 
 
 def main():
@@ -91,15 +94,19 @@ def main():
                   f"keypoint ratio {totals.get('keypoint_ratio')}")
         if args.no_sfm:
             return
-        print("SfM of the pool sequence (registered / images, 3D points):")
+        settings = ", ".join(f"{k}={v}" for k, v in SFM_SETTINGS.items())
+        print(f"SfM of the pool sequence, {args.frames} frames of 1280x720 "
+              f"(uw_addon.reconstruct: {settings}; SIMPLE_RADIAL, one camera, incremental mapper, "
+              "native resolution, the stage's 2 px filter):", flush=True)
+        print(f"  {'variant':10} {'registered':>10} {'3D points':>10} {'RMS px':>7} {'seconds':>8}")
         for label in ("original",) + tuple(v[0] for v in VARIANTS):
             started = time.perf_counter()
             outcome = sfm(rows[("pool", label)][1], work / f"sfm_{label.replace('/', '_')}")
             if outcome is None:
                 print("SfM: not available yet")
                 break
-            print(f"  {label:10} {outcome[0]}/{outcome[1]} registered, {outcome[2]} points "
-                  f"({time.perf_counter() - started:.0f} s)")
+            print(f"  {label:10} {f'{outcome.registered}/{outcome.images}':>10} {outcome.points:10d} "
+                  f"{outcome.rms_after:7.3f} {time.perf_counter() - started:8.0f}", flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
