@@ -4,7 +4,9 @@ End to end = what ``enhance_batch`` does per photo: read the file, decode, EXIF
 and orientation, LAB, CLAHE on L, OTSU, grey world, back to BGR, encode with the
 EXIF re-inserted, atomic write. The floor = the bare OpenCV calls that work needs
 (imdecode, cvtColor, split, CLAHE, threshold, mean, 2 LUTs, merge, cvtColor,
-imencode, write), timed in the same run on the same files. One OpenCV thread
+imencode, write), on whole images, timed in the same run on the same files. The
+stage runs its per-pixel calls in cache-sized strips (uw_addon.enhance._adams_8bit),
+so it can come in under that floor. One OpenCV thread
 everywhere, so "one worker" means one core. Targets: end to end <= 1.5x the floor
 with one worker; two workers >= 1.7x the one-worker throughput.
 
@@ -18,6 +20,9 @@ run to run; each measurement is the best of --repeat runs.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as futures
+import multiprocessing
+import resource
 import shutil
 import sys
 import tempfile
@@ -79,6 +84,17 @@ def floor_once(paths, out: Path, tile=16, clip=1.0):
         (out / path.name).write_bytes(data.tobytes())
 
 
+def _floor_worker(paths, out):
+    cv2.setNumThreads(1)
+    floor_once(paths, out)
+
+
+def floor_two(pool, paths, out: Path):
+    """The floor split over 2 already-running processes: what 2 cores give right now."""
+    out.mkdir(exist_ok=True)
+    list(pool.map(_floor_worker, [paths[0::2], paths[1::2]], [out, out]))
+
+
 def timed(function, repeat):
     best = float("inf")
     for _ in range(repeat):
@@ -88,9 +104,19 @@ def timed(function, repeat):
     return best
 
 
+def cpu_seconds() -> float:
+    """CPU time (user + system) of this process and of its finished children."""
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        usage = resource.getrusage(who)
+        total += usage.ru_utime + usage.ru_stime
+    return total
+
+
 def load_average() -> str:
+    """The 1, 5 and 15 minute load averages."""
     try:
-        return Path("/proc/loadavg").read_text().split()[0]
+        return " / ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return "?"
 
@@ -102,6 +128,7 @@ def main():
     parser.add_argument("--repeat", type=int, default=2)
     args = parser.parse_args()
     cv2.setNumThreads(1)
+    print(f"load average (1 / 5 / 15 min) at the start: {load_average()}")
     work = Path(tempfile.mkdtemp(prefix="uw_bench_enhance_"))
     try:
         (work / "in").mkdir()
@@ -110,26 +137,39 @@ def main():
         print(f"{len(paths)} JPEGs of about {h * w * 64 / 1e6:.1f} MP, quality 92, with EXIF; one OpenCV thread "
               "per process; shared 2-core machine, best of", args.repeat)
 
+        cpu = {1: float("inf"), 2: float("inf")}
+
         def ours(jobs):
             def run():
                 shutil.rmtree(work / f"out{jobs}", ignore_errors=True)
+                before = cpu_seconds()
                 result = enhance_batch([work / "in"], work / f"out{jobs}", EnhanceOptions(jobs=jobs, jpeg_quality=95))
+                cpu[jobs] = min(cpu[jobs], cpu_seconds() - before)
                 assert not result.failed, result.failed
             return run
 
-        # Interleaved, best of each: other people's work on the machine hits all three alike.
-        floor = one = two = float("inf")
-        for _ in range(args.repeat):
-            floor = min(floor, timed(lambda: floor_once(paths, work / "floor"), 1))
-            one = min(one, timed(ours(1), 1))
-            two = min(two, timed(ours(2), 1))
+        # Interleaved, best of each: other people's work on the machine hits all alike.
+        floor = one = two = ceiling = float("inf")
+        context = multiprocessing.get_context("spawn")
+        with futures.ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
+            list(pool.map(abs, [1, 2]))  # started and warm: the ceiling excludes process start
+            for _ in range(args.repeat):
+                floor = min(floor, timed(lambda: floor_once(paths, work / "floor"), 1))
+                one = min(one, timed(ours(1), 1))
+                two = min(two, timed(ours(2), 1))
+                ceiling = min(ceiling, timed(lambda: floor_two(pool, paths, work / "floor2"), 1))
         n = len(paths)
         print(f"floor (bare OpenCV calls)   {floor / n:6.3f} s/photo")
         print(f"end to end, 1 worker        {one / n:6.3f} s/photo   ratio to floor {one / floor:5.2f}  "
               f"(target <= 1.5)")
         print(f"end to end, 2 workers       {two / n:6.3f} s/photo   throughput x{one / two:4.2f} of 1 worker "
-              f"(target >= 1.7; includes starting 2 worker processes)")
-        print(f"load average at the end: {load_average()} (2 cores; above 2 the 2-worker figure is not meaningful)")
+              f"(target >= 1.7; this process and 1 spawned worker, its start included)")
+        print(f"machine ceiling now: the floor in 2 warm processes, throughput x{floor / ceiling:4.2f} of the floor "
+              "in 1 (a 2-worker figure cannot beat this)")
+        print(f"CPU time per photo (all processes): 1 worker {cpu[1] / n:.3f} s, 2 workers {cpu[2] / n:.3f} s "
+              "(equal = no parallel overhead; the wall-clock gain then needs 2 free cores)")
+        print(f"load average (1 / 5 / 15 min) at the end: {load_average()} "
+              "(2 cores; above 2 the 2-worker figure is not meaningful)")
         kept = exif.read_tags(exif.from_jpeg((work / "out1" / paths[0].name).read_bytes()))
         print(f"EXIF kept in the output: {kept}")
     finally:

@@ -122,6 +122,28 @@ def test_16bit_stays_16bit_and_follows_the_8bit_result():
     assert np.abs(out / 257.0 - eight).mean() < 2.0
 
 
+@pytest.mark.parametrize("strip_pixels", [1, 1000, 1 << 18])
+@pytest.mark.parametrize("use_mask", [True, False])
+def test_strips_give_the_whole_image_result(monkeypatch, strip_pixels, use_mask):
+    """The 8-bit path works strip by strip; it equals the plain whole-image OpenCV calls."""
+    import uw_addon.enhance as enhance
+    monkeypatch.setattr(enhance, "STRIP_PIXELS", strip_pixels)
+    image = underwater_like(14, (101, 67))  # rows not a multiple of any strip height
+    options = EnhanceOptions(tile=4, clip_limit=2.0, use_mask=use_mask, strength=0.7)
+    lab = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)
+    l, a, b = cv2.split(lab)
+    l2 = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(4, 4)).apply(l)
+    mask = cv2.threshold(l2, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)[1] if use_mask else None
+    mean = cv2.mean(lab, mask)
+    ramp = np.arange(256, dtype=np.float32)
+    a2 = cv2.LUT(a, np.clip(np.rint(ramp + 0.7 * (128 - mean[1])), 0, 255).astype(np.uint8))
+    b2 = cv2.LUT(b, np.clip(np.rint(ramp + 0.7 * (128 - mean[2])), 0, 255).astype(np.uint8))
+    expected = cv2.cvtColor(cv2.merge([l2, a2, b2]), cv2.COLOR_LAB2BGR)
+    assert np.array_equal(adams_enhance(image, options).image, expected)
+    bgra = np.dstack([image, np.full(image.shape[:2], 7, np.uint8)])
+    assert np.array_equal(adams_enhance(bgra, options).image[:, :, :3], expected)
+
+
 def test_grey_is_clahe_only_and_rgba_keeps_its_alpha():
     grey = cv2.cvtColor(underwater_like(7), cv2.COLOR_BGR2GRAY)
     reference = cv2.createCLAHE(clipLimit=1.0, tileGridSize=(16, 16)).apply(grey)
