@@ -273,3 +273,47 @@ def test_picture_has_swatches_and_histograms(tmp_path):
     # The left swatch of the first row is the page before; the right one after (bluer -> less blue).
     left, right = image[20:20 + 192, 4:4 + 192], image[20:20 + 192, 204:204 + 192]
     assert left[..., 0].mean() > right[..., 0].mean() + 3
+
+
+@pytest.mark.parametrize("table_min", [0, 1 << 40])
+def test_page_cache_decodes_each_file_once_and_changes_nothing(tmp_path, monkeypatch, table_min):
+    """cache_bytes keeps pass 1's decoded pages for pass 2; any budget gives the same bytes."""
+    import uw_addon.recolour as core
+    pages, masks = _array_pages()
+    page_bytes = pages[0].nbytes
+    decodes, outputs = [], {}
+    real_read = core.read_image
+    monkeypatch.setattr(core, "read_image", lambda path: decodes.append(Path(path).name) or real_read(path))
+    for budget in (0, page_bytes, 1 << 30):  # one page at a time, a budget for one page, the default
+        folder = tmp_path / str(budget)
+        folder.mkdir()
+        paths = write_pages(folder, pages)
+        originals = [p.read_bytes() for p in paths]
+        decodes.clear()
+        items = [core.TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)]
+        core.recolour(items, core.RecolourOptions(cache_bytes=budget, table_min_texels=table_min))
+        outputs[budget] = [p.read_bytes() for p in paths]
+        counts = {p.name: decodes.count(p.name) for p in paths}
+        if budget == 1 << 30:
+            assert counts == {p.name: 1 for p in paths}
+        elif budget == 0:  # streamed: only the last page measured stays in memory for pass 2
+            assert counts == {"texture_0.png": 2, "texture_1.png": 2, "texture_2.png": 1}
+        else:  # the first page fits the budget, the last is the one in memory
+            assert counts == {"texture_0.png": 1, "texture_1.png": 2, "texture_2.png": 1}
+        assert core.restore(folder / "uw_recolour_backup")["failed"] == []
+        assert [p.read_bytes() for p in paths] == originals
+    assert outputs[0] == outputs[page_bytes] == outputs[1 << 30]
+
+
+def test_colour_counts_stay_exact_beyond_float32_bins():
+    """One colour on more than 2^24 texels: float32 calcHist would round; the banded fallback is exact."""
+    from uw_addon.recolour import _colour_counts
+    image = np.full((4097, 4096, 3), (7, 80, 200), np.uint8)
+    image[0, 0] = (1, 2, 3)
+    words, counts = _colour_counts(image, None)
+    assert list(words) == [1 | 2 << 8 | 3 << 16, 7 | 80 << 8 | 200 << 16]
+    assert list(counts) == [1, 4097 * 4096 - 1]  # odd and > 2^24: not a float32 value
+    cover = np.zeros((4097, 4096), bool)
+    cover[:100] = True
+    words, counts = _colour_counts(image, cover)  # small counts: the one-call path
+    assert list(counts) == [1, 100 * 4096 - 1]

@@ -10,6 +10,14 @@ passes, one page in memory at a time (four 8K pages are 3 GiB as float):
 2. correction: every page's a and b shift by the same amount, L is kept, the
    whole page (background included) is shifted, so no seams appear.
 
+Decoded pages of the statistics pass are kept for the correction pass while they
+fit in ``RecolourOptions.cache_bytes`` (default 1 GiB: four 8K 8-bit BGR pages are
+768 MiB), so each file is decoded once; pages beyond the budget are streamed as
+before, decoded again in the correction pass, and then at most the budget plus one
+page is in memory (``cache_bytes=0``: one page in memory at a time). While the budget
+has room, OpenCV decodes the next page, or encodes the previous one, in a second
+thread during the numpy work on the current page (OpenCV releases the GIL).
+
 File pages are backed up first (hard links beside the textures; manifest before
 anything else), then every new page is written to a temporary file and all are
 moved into place at the very end: a cancel or a kill leaves every texture either
@@ -30,6 +38,7 @@ import os
 import shutil
 import stat
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,6 +70,7 @@ class RecolourOptions:
     picture: str | None = None     # PNG with before/after swatches and a/b histograms
     dry_run: bool = False          # measure and report only; nothing is written
     band_rows: int = 1024          # rows per band on the float path (memory)
+    cache_bytes: int = 1 << 30     # decoded pages kept between the two passes (0: one page at a time)
     table_min_texels: int = 1 << 24  # 8-bit pages of at least this many texels use the exact colour table
 
 
@@ -248,9 +258,17 @@ def shifted_colour_table(da: float, db: float) -> np.ndarray:
 def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
     """(colour words present, their texel counts) over the covered texels of an 8-bit page.
 
-    cv2.calcHist counts in int32 and returns float32: exact while a band has at most 2^24 texels.
+    cv2.calcHist counts in int32 and returns float32: exact while no bin reaches 2^24
+    (checked; float32 rounding is monotonic), else band by band with at most 2^24 texels each.
     """
     cv2 = _cv2()
+    mask = None if cover is None else cover.view(np.uint8)
+    # channels R, G, B: the flat bin index is the little-endian colour word.
+    hist = cv2.calcHist([image], [2, 1, 0], mask, [256, 256, 256], [0, 256] * 3).ravel()
+    if hist.max() < _COLOURS:
+        present = np.flatnonzero(hist)
+        return present.astype(np.uint32), hist[present].astype(np.float64)
+    del hist
     rows = max(1, min(rows, _COLOURS // image.shape[1]))
     counts = np.zeros(_COLOURS, np.float64)
     for band in _bands(image.shape[0], rows):
@@ -267,6 +285,7 @@ def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 1024) -> None
     h, w, channels = image.shape
     bgra = np.empty((min(rows, h), w, 4), np.uint8)
     words = np.empty((min(rows, h), w), np.uint32)
+    index = np.empty((min(rows, h), w), np.intp)  # np.take is much slower with uint32 indices
     for band in _bands(h, rows):
         n = band.stop - band.start
         source = image[band]
@@ -275,8 +294,9 @@ def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 1024) -> None
             view = bgra[:n].view(np.uint32)[..., 0]
         else:
             view = source.view(np.uint32)[..., 0]
-        np.bitwise_and(view, np.uint32(0xFFFFFF), out=words[:n])
-        np.take(table, words[:n], out=words[:n])
+        np.bitwise_and(view, np.uint32(0xFFFFFF), out=index[:n])
+        # Every index is < 2^24 (masked): "clip" only skips the bounds check.
+        np.take(table, index[:n], out=words[:n], mode="clip")
         if channels == 3:
             cv2.cvtColor(words[:n].view(np.uint8).reshape(n, w, 4), cv2.COLOR_BGRA2BGR, dst=source)
         else:
@@ -493,6 +513,7 @@ class _Measured:
     stats: PageStats
     bins: _Bins
     colours: tuple | None   # (words, counts) on the colour-table path
+    image: np.ndarray | None = None  # the decoded page, kept for the correction pass (cache_bytes)
 
 
 def _add_lab(bins: _Bins, lab: np.ndarray, mask) -> None:
@@ -552,13 +573,21 @@ def _back_up(pages: list, options: RecolourOptions):
     return folder, manifest
 
 
-def _write_page(page: TexturePage, image: np.ndarray, options: RecolourOptions, commit: contextlib.ExitStack):
+def _encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions):
+    """The new bytes of a file or ``data`` page (None for an array page); may run in a worker thread."""
+    if page.array is not None:
+        return None
+    if page.data is not None:
+        return _encode(page, image, options, page.data)
+    return _encode(page, image, options, _head(page.path) if page.suffix == ".exr" else None)
+
+
+def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextlib.ExitStack):
     if page.array is not None:
         page.new_array = image
     elif page.data is not None:
-        page.new_data = _encode(page, image, options, page.data)
+        page.new_data = encoded
     else:
-        encoded = _encode(page, image, options, _head(page.path) if page.suffix == ".exr" else None)
         # The temporary file is moved into place when ``commit`` closes, with all the others.
         tmp = commit.enter_context(atomic_path(page.path))
         with open(tmp, "wb") as f:
@@ -584,26 +613,49 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         else:
             usable.append(page)
 
-    # Pass 1: statistics, one page at a time.
+    with ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+        return _recolour(usable, options, progress, result, io)
+
+
+def _read(page: TexturePage):
+    """(image, None) or (None, ImageError): a decode, possibly in the I/O thread."""
+    try:
+        return _decode(page), None
+    except ImageError as error:
+        return None, error
+
+
+def _recolour(usable: list, options: RecolourOptions, progress: Progress, result: RecolourResult,
+              io: ThreadPoolExecutor) -> RecolourResult:
+    # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
+    # and while a page of the same size still fits, the next one is decoded during this one's statistics.
     measured, total, last_image = [], _Bins(), None
-    use_table = False
+    use_table, cached, ahead = False, 0, None
     for number, page in enumerate(usable):
         progress.update(0.4 * number / len(usable), f"measuring {page.name}")
-        last_image = None
-        try:
-            image = _decode(page)
-        except ImageError as error:
+        last_image = None  # an uncached page is dropped before the next is decoded
+        image, error = ahead.result() if ahead is not None else _read(page)
+        ahead = None
+        if error is not None:
             result.skipped.append((page.name, str(error).replace(f"{page.path}: ", "")))
             continue
         if image.ndim == 2 or image.shape[2] < 3:
             result.skipped.append((page.name, "grey image: no colour to balance"))
             continue
+        if number + 1 < len(usable) and cached + 2 * image.nbytes <= options.cache_bytes:
+            ahead = io.submit(_read, usable[number + 1])
         use_table = _use_table(image, options, use_table)
         item = _measure(page, image, options, use_table and image.dtype == np.uint8 and not page.is_linear)
         total += item.bins
         measured.append(item)
-        last_image = image
+        if cached + image.nbytes <= options.cache_bytes:
+            item.image, cached = image, cached + image.nbytes
+        else:
+            last_image = image  # still in memory: the correction pass starts with it
         del image
+    if last_image is not None:
+        measured[-1].image = last_image
+        last_image = None
     if not measured:
         raise RecolourError("nothing to recolour: " + ("; ".join(f"{n}: {r}" for n, r in result.skipped)
                                                       or "no texture images"))
@@ -630,25 +682,37 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         folder, manifest = _back_up(file_pages, options)
         result.backup = str(folder)
 
-    # Pass 2: correction, last page first (it is still in memory).
+    # Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
     shift = tuple(np.float32(v) for v in result.shift)
     table = shifted_colour_table(*shift) if any(m.colours is not None for m in measured) else None
     after_total, swatches = _Bins(), {}
     with contextlib.ExitStack() as commit:
-        for step, k in enumerate(reversed(range(len(measured)))):
+        order = sorted(reversed(range(len(measured))), key=lambda k: measured[k].image is None)
+        pending = None  # (page, image, encoding): a page being encoded while the next is corrected
+        for step, k in enumerate(order):
             item = measured[k]
             progress.update(0.4 + 0.6 * step / len(measured), f"recolouring {item.page.name}")
-            image = last_image if last_image is not None else _decode(item.page)
-            last_image = None
+            image = item.image if item.image is not None else _decode(item.page)
+            item.image = None
             before = _thumbnail(image) if options.picture else None
             after = _correct(item, image, shift, table, options)
             item.stats.mean_ab_after, _ = after.mean(threshold)
             after_total += after
             if options.picture:
                 swatches[k] = (before, _thumbnail(image))
+            if pending is not None:  # every earlier page is in its temporary file before "writing"
+                _write_page(pending[0], pending[1], pending[2].result(), commit)
+                pending = None
             progress.update(0.4 + 0.6 * (step + 0.7) / len(measured), f"writing {item.page.name}")
-            _write_page(item.page, image, options, commit)
+            if step + 1 < len(order) and measured[order[step + 1]].image is not None:
+                # The next page is already in memory: encode this one meanwhile (no extra memory).
+                pending = (item.page, image, io.submit(_encode_page, item.page, image, options))
+            else:
+                _write_page(item.page, image, _encode_page(item.page, image, options), commit)
             del image
+        if pending is not None:
+            _write_page(pending[0], pending[1], pending[2].result(), commit)
+            pending = None
         progress.update(0.99, "moving the new textures into place")
     # Leaving the ExitStack moved every temporary file into place (on an error: removed them all).
     result.written = [item.page.name for item in measured]
