@@ -196,3 +196,29 @@ def test_extraction_plan_keeps_native_size_while_memory_allows():
     threads, size, note = extraction_plan(photo, 0, 2, need)
     assert threads == 1 and size == int(6000 * 0.5 ** 0.5) and "downscaled" in note
     assert extraction_plan(photo, 3200, 2, None) == (2, 3200, None)
+
+
+def test_panel_box_draws_only_existing_settings(empty_blend):
+    """The box's draw() names real properties and the real operator (no UI in -b)."""
+    from uw_photogrammetry.operators import reconstruct as box
+    bpy = empty_blend
+    drawn = []
+
+    class Layout:  # records what draw() asks for; Blender's UILayout needs a window
+        def prop(self, data, name, **kw):
+            assert name in data.bl_rna.properties, name
+            drawn.append(name)
+
+        def operator(self, idname, **kw):
+            module, name = idname.split(".")
+            assert hasattr(getattr(bpy.ops, module), name)
+            drawn.append(idname)
+
+        def column(self, **kw):
+            return self
+
+        def label(self, **kw):
+            pass
+
+    box.draw(Layout(), bpy.context)
+    assert "uw.reconstruct" in drawn and "max_reproj_error" in drawn
