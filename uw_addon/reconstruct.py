@@ -432,9 +432,9 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
                 f"{images_dir}: COLMAP could not build a model from {len(in_database)} photos "
                 f"(too few matches between them); try more overlap, --matcher exhaustive, "
                 f"or enhanced photos")
-        if num_models > 1:
+        if num_models > 1 and model.num_reg_images() < len(in_database):
             warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
-                            f"({model.num_reg_images()} photos)")
+                            f"({model.num_reg_images()} of {len(in_database)} photos)")
 
         points_before = model.num_points3D()
         with _phase(phases, "filter", images_dir):
