@@ -19,6 +19,7 @@ if __package__ in (None, ""):
         _module = importlib.util.module_from_spec(_spec)
         sys.modules["uw_addon"] = _module
         _spec.loader.exec_module(_module)
+    # The one absolute import of the package: run as a script, there is no parent package.
     from uw_addon.cli import blender_argv, main
 
     # Inside Blender, our arguments come after "--"; as a plain script, all of them.

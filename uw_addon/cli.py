@@ -13,9 +13,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import signal
 import sys
 import time
+import traceback
 
 from . import __version__
 from .progress import Cancelled, Progress, StderrReporter
@@ -122,6 +124,12 @@ def main(argv=None) -> int:
     except CommandError as error:
         print(f"uw_addon {args.stage}: error: {error}", file=sys.stderr)
         result, code = {"error": str(error)}, EXIT_FAILED
+    except Exception as error:  # the core's own errors name the file; no traceback for users
+        if os.environ.get("UW_DEBUG"):
+            traceback.print_exc()
+        message = str(error) or type(error).__name__
+        print(f"uw_addon {args.stage}: error: {message} (set UW_DEBUG=1 for the traceback)", file=sys.stderr)
+        result, code = {"error": message}, EXIT_FAILED
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

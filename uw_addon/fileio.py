@@ -12,6 +12,12 @@ import tempfile
 from pathlib import Path
 
 
+# Read once at import: setting the umask (the only way to read it) is process-wide, and
+# doing it per write would briefly make other threads' new files world-writable.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
 @contextlib.contextmanager
 def atomic_path(destination, suffix: str | None = None):
     """Yield a temporary path beside ``destination``; move it into place on success.
@@ -31,9 +37,7 @@ def atomic_path(destination, suffix: str | None = None):
     try:
         mode = destination.stat().st_mode & 0o7777
     except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
+        mode = 0o666 & ~_UMASK
     os.chmod(tmp, mode)
     try:
         yield Path(tmp)

@@ -95,11 +95,13 @@ def poisson_mesh(points, normals, colors, output_ply, options: MeshOptions | Non
     poisson_options.num_threads = options.max_threads
     if progress is not None:
         progress.update(0.1, f"Poisson meshing (depth {options.depth})")
-    with atomic_path(output_ply) as tmp:
-        pycolmap.poisson_meshing(str(source), str(tmp), poisson_options)
-        if not tmp.exists() or tmp.stat().st_size == 0:
-            raise MeshingError(f"{output_ply}: Poisson meshing produced no mesh")
-    source.unlink(missing_ok=True)
+    try:
+        with atomic_path(output_ply) as tmp:
+            pycolmap.poisson_meshing(str(source), str(tmp), poisson_options)
+            if not tmp.exists() or tmp.stat().st_size == 0:
+                raise MeshingError(f"{output_ply}: Poisson meshing produced no mesh")
+    finally:
+        source.unlink(missing_ok=True)
     if progress is not None:
         progress.update(1.0, "mesh written")
     return output_ply

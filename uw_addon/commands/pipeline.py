@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 HELP = ("Run the whole chain: enhance, reconstruct, mesh and texture, trim, import, recolour; "
@@ -37,7 +38,7 @@ def run(args, progress) -> dict:
             raise CommandError(f"{images}: the sample is not here (it ships with the repository, "
                                "not the extension); give a folder of photos")
         out = Path(args.out) if args.out else Path.cwd() / "out" / "sample"
-        print(f"uw_addon pipeline: running on the shipped sample {images} into {out}", flush=True)
+        print(f"uw_addon pipeline: running on the shipped sample {images} into {out}", file=sys.stderr, flush=True)
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
     options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,
