@@ -36,58 +36,73 @@ def child_process_work(stage_argv):
     """A ``work`` function that runs ``python -m uw_addon <stage_argv> --json`` in a child."""
 
     def work(progress: Progress):
-        env = dict(os.environ)
-        # The child sees what we see: the extension root (for ``uw_addon``) and the
-        # bundled wheels' site-packages that Blender put on our path.
-        paths = [str(EXTENSION_ROOT)] + [p for p in sys.path if p and not _is_blender_scripts_path(p)]
-        env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
-        env["PYTHONNOUSERSITE"] = "1"
         argv = [sys.executable, "-m", "uw_addon", *stage_argv, "--json", "--progress-lines"]
-        child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                 env=env, cwd=str(EXTENSION_ROOT))
-        stderr_tail = []
-        stdout_lines = []
-
-        def read_stdout():
-            for line in child.stdout:
-                stdout_lines.append(line)
-
-        reader = threading.Thread(target=read_stdout, daemon=True)
-        reader.start()
-        try:
-            for line in child.stderr:
-                parsed = parse_progress_line(line)
-                if parsed is not None:
-                    progress.update(*parsed)
-                else:
-                    stderr_tail = (stderr_tail + [line.rstrip()])[-20:]
-        except Cancelled:
-            child.terminate()
-            try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                child.kill()
-            raise
-        child.wait()
-        reader.join(timeout=5)
-        result = None
-        for line in reversed(stdout_lines):
-            line = line.strip()
-            if line.startswith("{"):
-                try:
-                    result = json.loads(line)
-                except json.JSONDecodeError:
-                    pass
-                break
-        if child.returncode < 0 or result is None:
-            detail = "\n".join(stderr_tail[-5:]) or "no message"
-            raise ChildProcessError_(
-                f"'{stage_argv[0]}' stopped (exit status {child.returncode}): {detail}")
+        result = run_child(argv, progress, name=stage_argv[0])
+        if result.get("cancelled"):
+            raise Cancelled("cancelled")
         if "error" in result:
             raise ChildProcessError_(result["error"])
         return result
 
     return work
+
+
+def run_child(argv, progress: Progress, name: str) -> dict:
+    """Run ``argv``, feed its ``PROGRESS`` lines to ``progress``, return the last JSON object
+    it printed on stdout. A cancel terminates the child at once, even while it prints
+    nothing (one COLMAP phase can be silent for minutes), and raises :class:`Cancelled`."""
+    env = dict(os.environ)
+    # The child sees what we see: the extension root (for ``uw_addon``) and the
+    # bundled wheels' site-packages that Blender put on our path.
+    paths = [str(EXTENSION_ROOT)] + [p for p in sys.path if p and not _is_blender_scripts_path(p)]
+    env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+    env["PYTHONNOUSERSITE"] = "1"
+    child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=env, cwd=str(EXTENSION_ROOT))
+    stdout_lines, stderr_tail = [], []
+    terminated = threading.Event()
+
+    def read_stdout():
+        for line in child.stdout:
+            stdout_lines.append(line)
+
+    def terminate_on_cancel():
+        while child.poll() is None:
+            if progress.wait_for_cancel(0.2):
+                terminated.set()
+                child.terminate()  # the CLI turns SIGTERM into a clean cancel
+                try:
+                    child.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                return
+
+    threads = [threading.Thread(target=read_stdout, daemon=True),
+               threading.Thread(target=terminate_on_cancel, daemon=True)]
+    for thread in threads:
+        thread.start()
+    for line in child.stderr:
+        parsed = parse_progress_line(line)
+        if parsed is None:
+            stderr_tail = (stderr_tail + [line.rstrip()])[-20:]
+        elif not progress.cancelled:
+            progress.update(*parsed)
+    child.wait()
+    for thread in threads:
+        thread.join(timeout=15)
+    if terminated.is_set():
+        progress.check()  # raises Cancelled (the caller's own class)
+    detail = "\n".join(stderr_tail[-5:]) or "no message"
+    if child.returncode < 0:  # killed by a signal: a native crash, whatever it printed before
+        raise ChildProcessError_(f"'{name}' crashed (signal {-child.returncode}): {detail}")
+    for line in reversed(stdout_lines):
+        line = line.strip()
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except json.JSONDecodeError:
+                pass
+    raise ChildProcessError_(f"'{name}' stopped (exit status {child.returncode}): {detail}")
 
 
 def _is_blender_scripts_path(path: str) -> bool:
@@ -164,7 +179,7 @@ class JobOperator:
         if self._progress is not None:
             self._progress.cancel()
         if self._thread is not None:
-            self._thread.join(timeout=30)
+            self._thread.join(timeout=15)  # the child is terminated at once; this is its clean-up
         self._end(context)
 
     def _end(self, context):

@@ -45,3 +45,25 @@ def test_child_process_progress_and_cancel_leave_no_partial_file(extension, tmp_
         if path.suffix == ".jpg":
             assert read_image(path).shape == (1200, 1600, 3)  # complete, decodable
 
+
+
+def test_cancel_terminates_a_silent_child_at_once(extension):
+    """A COLMAP phase can print nothing for minutes: the cancel must not wait for a line."""
+    import sys
+    import threading
+    import time
+    from uw_photogrammetry.operators.jobs import run_child
+    progress = Progress()
+    threading.Timer(1.0, progress.cancel).start()
+    started = time.monotonic()
+    with pytest.raises(Cancelled):
+        run_child([sys.executable, "-c", "import time; time.sleep(120)"], progress, name="sleep")
+    assert time.monotonic() - started < 8
+
+
+def test_a_crashed_child_is_an_error_naming_the_signal(extension):
+    import sys
+    from uw_photogrammetry.operators.jobs import ChildProcessError_, run_child
+    code = "import os, signal, sys; print('{\"ok\": 1}', flush=True); os.kill(os.getpid(), signal.SIGSEGV)"
+    with pytest.raises(ChildProcessError_, match="crashed"):
+        run_child([sys.executable, "-c", code], Progress(), name="crash")

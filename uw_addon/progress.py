@@ -48,6 +48,10 @@ class Progress:
     def cancel(self) -> None:
         self._cancel_event.set()
 
+    def wait_for_cancel(self, timeout: float) -> bool:
+        """Block up to ``timeout`` seconds; True once a cancel was asked for."""
+        return self._cancel_event.wait(timeout)
+
     def check(self) -> None:
         """Raise :class:`Cancelled` if a cancel was asked for."""
         if self._cancel_event.is_set():
