@@ -283,3 +283,67 @@ def test_ply_ascii_binary_and_mixed_faces(tmp_path):
     (tmp_path / "c.ply").write_bytes(head.format(fmt="binary_little_endian").encode() + table.tobytes()[:40])
     with pytest.raises(ply_io.PlyError, match="c.ply: truncated"):
         ply_io.read_ply(tmp_path / "c.ply")
+
+
+# ----------------------------------------------------------------------------- rotations
+
+# 180 degrees about x, y, z and skew axes: w is 0 there, and the old copysign method
+# took the signs of x, y, z from differences that are ~0 (a random sign each).
+HALF_TURN_AXES = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -2, 3], [-0.3, 0.2, -0.9]]
+
+
+def assert_quaternions_match_scipy(rotations):
+    for reference in rotations:
+        x, y, z, w = reference.as_quat()  # scipy is xyzw; ours is COLMAP's wxyz
+        expected = np.array([w, x, y, z])
+        q = colmap_io._matrix_to_quaternion(reference.as_matrix())
+        assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12)
+        # q and -q are the same rotation: compare up to that sign.
+        assert min(np.abs(q - expected).max(), np.abs(q + expected).max()) < 1e-9, (reference.as_rotvec(), q)
+        np.testing.assert_allclose(colmap_io.quaternion_to_matrix(q), reference.as_matrix(), atol=1e-9)
+
+
+def half_turn(axis) -> np.ndarray:
+    """The textbook 180-degree rotation 2nn^T - I: exactly symmetric, so the old method's
+    differences r21 - r12 ... are exactly 0 and say nothing about the signs."""
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    return 2 * np.outer(n, n) - np.eye(3)
+
+
+@pytest.mark.parametrize("axis", HALF_TURN_AXES, ids=str)
+def test_half_turn_quaternion(axis):
+    from scipy.spatial.transform import Rotation
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    q = colmap_io._matrix_to_quaternion(half_turn(n))
+    # The truth: (0, n) or (0, -n).
+    assert abs(q[0]) < 1e-12 and min(np.abs(q[1:] - n).max(), np.abs(q[1:] + n).max()) < 1e-12, q
+    np.testing.assert_allclose(colmap_io.quaternion_to_matrix(q), half_turn(n), atol=1e-12)
+    # scipy's half turn, and a hair either side of it (where the largest component changes).
+    assert_quaternions_match_scipy(Rotation.from_rotvec(n * angle)
+                                   for angle in (np.pi, np.pi - 1e-7, np.pi + 1e-7))
+
+
+def test_random_quaternions_match_scipy():
+    from scipy.spatial.transform import Rotation
+    assert_quaternions_match_scipy(Rotation.random(2000, random_state=7))
+
+
+def test_half_turn_rig_sensor_composes_like_pycolmap(tmp_path):
+    # sensor_from_rig chosen so that one image's composed cam_from_world is a half turn about
+    # a skew axis: the pose read through frames.txt must equal pycolmap's own composition.
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 2, 3
+    options.num_points3D = 50
+    rec = pycolmap.synthesize_dataset(options)
+    (rig,) = rec.rigs.values()
+    (sensor, pose), = rig.non_ref_sensors.items()
+    frame = next(iter(rec.frames.values()))
+    rig_from_world = frame.rig_from_world.rotation.matrix()
+    from scipy.spatial.transform import Rotation
+    wanted = half_turn([1.0, -2.0, 3.0]) @ rig_from_world.T
+    quat = Rotation.from_matrix(wanted).as_quat()  # xyzw, as Rotation3d takes it
+    rig.set_sensor_from_rig(sensor, pycolmap.Rigid3d(pycolmap.Rotation3d(quat), pose.translation))
+    rec.write_text(str(tmp_path))
+    model = colmap_io.read_model(tmp_path)
+    assert_same_as_pycolmap(model, pycolmap.Reconstruction(str(tmp_path)))
+    assert model.warnings == []  # images.txt (written by COLMAP) agrees with the composition
