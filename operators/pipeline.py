@@ -70,10 +70,17 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         try:
             scene = build_scene(out / "workspace", Path(surface["textured_mesh"]), options, Progress(),
                                 context.scene)
-            export_glb(scene.pop("mesh_objects"), out / "model.glb")
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
             self.report({"ERROR"}, f"Pipeline: the model was made in {out} but not imported: {error}")
             return {"CANCELLED"}
+        for warning in scene["warnings"]:
+            self.report({"WARNING"}, f"Pipeline: {warning}")
+        try:
+            export_glb(scene.pop("mesh_objects"), out / "model.glb")
+        except Exception as error:
+            self.report({"ERROR"}, f"Pipeline: the model is in the scene, but {out / 'model.glb'} "
+                                   f"was not written: {error}")
+            return {"FINISHED"}
         reconstruct = steps["reconstruct"]
         self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "
                               f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; "

@@ -88,3 +88,32 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
     roles = [obj.get("uw_role") for obj in bpy.context.scene.objects]
     assert roles.count("camera") == 6 and roles.count("mesh") >= 1
     assert (tmp_path / "ui_out" / "model.glb").is_file()
+
+
+def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_blend, tmp_path):
+    """Cameras and points import first; when the textured mesh then fails, they go again."""
+    from uw_addon.pipeline import PipelineError, PipelineOptions, build_scene
+    from uw_addon.progress import Progress
+    out, _ = pipeline_run
+    bpy = empty_blend
+    before = (len(bpy.data.objects), len(bpy.data.collections), len(bpy.data.meshes), len(bpy.data.cameras))
+    empty_obj = tmp_path / "empty.obj"
+    empty_obj.write_text("# no geometry\n")
+    with pytest.raises(PipelineError, match="empty.obj"):
+        build_scene(out / "workspace", empty_obj, PipelineOptions(), Progress())
+    after = (len(bpy.data.objects), len(bpy.data.collections), len(bpy.data.meshes), len(bpy.data.cameras))
+    assert after == before
+
+
+def test_glb_export_keeps_the_users_selection(pipeline_run, empty_blend, tmp_path):
+    from uw_addon.pipeline import export_glb
+    bpy = empty_blend
+    bpy.ops.mesh.primitive_cube_add()
+    cube = bpy.context.active_object
+    bpy.ops.mesh.primitive_uv_sphere_add()
+    sphere = bpy.context.active_object
+    cube.select_set(True)  # the user's selection: both, sphere active
+    export_glb([cube], tmp_path / "cube.glb")
+    assert read_glb(tmp_path / "cube.glb")["meshes"][0]["name"] == cube.data.name
+    assert set(bpy.context.selected_objects) == {cube, sphere}
+    assert bpy.context.view_layer.objects.active == sphere

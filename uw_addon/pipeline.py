@@ -118,9 +118,8 @@ def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options: Pip
 def build_scene(workspace: Path, textured_obj: Path, options: PipelineOptions, progress, scene=None) -> dict:
     """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour."""
     import bpy
-    from . import blender_import, blender_textures
+    from . import blender_import
     from .model_import import ImportOptions, load
-    from .recolour import RecolourOptions
 
     scene = scene or bpy.context.scene
     progress.update(0.05, "importing cameras and points")
@@ -129,36 +128,70 @@ def build_scene(workspace: Path, textured_obj: Path, options: PipelineOptions, p
     figures = blender_import.build(plan, import_options, scene)
     collection = bpy.data.collections[figures["collection"]]
 
+    try:
+        result = _add_textured_mesh(textured_obj, collection, figures, options, progress)
+    except BaseException:  # a cancel included: nothing half-built stays in the user's scene
+        _remove_collection(collection)
+        raise
+    progress.update(1.0, "scene built")
+    return result
+
+
+def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> dict:
+    import bpy
+    from . import blender_textures
+    from .recolour import RecolourError, RecolourOptions
+
     progress.update(0.35, "importing the textured mesh")
     before = set(bpy.data.objects)
     bpy.ops.wm.obj_import(filepath=str(textured_obj), forward_axis="Y", up_axis="Z")
     meshes = [obj for obj in bpy.data.objects if obj not in before and obj.type == "MESH"]
-    if not meshes:
-        raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
     for obj in meshes:
         obj["uw_role"] = "mesh"
         for parent in list(obj.users_collection):
             parent.objects.unlink(obj)
         collection.objects.link(obj)
+    if not meshes:
+        raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
     result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
-              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes}
+              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes,
+              "warnings": []}
 
     if options.recolour:
         progress.update(0.5, "recolouring the textures together")
-        recoloured, _ = blender_textures.recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 1.0))
-        result["recolour"] = {key: recoloured.as_dict()[key]
-                              for key in ("images", "cast_before", "cast_after", "shift", "backup")}
-    progress.update(1.0, "scene built")
+        try:
+            recoloured, _ = blender_textures.recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 1.0))
+        except RecolourError as error:  # the model stands without it; say so
+            result["warnings"].append(f"textures not recoloured: {error}")
+        else:
+            result["recolour"] = {key: recoloured.as_dict()[key]
+                                  for key in ("images", "cast_before", "cast_after", "shift", "backup")}
     return result
+
+
+def _remove_collection(collection) -> None:
+    """Remove what this run added: the collection, its sub-collections, objects and their data."""
+    import bpy
+    objects = list(collection.all_objects)
+    data = {obj.data for obj in objects if obj.data is not None}
+    materials = {slot.material for obj in objects for slot in obj.material_slots if slot.material}
+    bpy.data.batch_remove([*objects, *data, *materials, *collection.children_recursive, collection])
 
 
 def export_glb(objects, destination: Path) -> Path:
     """The given objects (with their textures) as one binary glTF, written atomically."""
     import bpy
     from .fileio import atomic_path
-    for obj in bpy.context.view_layer.objects:
-        obj.select_set(obj in objects)
-    with atomic_path(destination) as tmp:
-        bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
-                                  export_yup=True, export_apply=True)
+    view_layer = bpy.context.view_layer
+    selected, active = set(bpy.context.selected_objects), view_layer.objects.active
+    try:
+        for obj in view_layer.objects:
+            obj.select_set(obj in objects)
+        with atomic_path(destination) as tmp:
+            bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
+                                      export_yup=True, export_apply=True)
+    finally:  # the user's selection is theirs
+        for obj in view_layer.objects:
+            obj.select_set(obj in selected)
+        view_layer.objects.active = active
     return destination
