@@ -336,3 +336,60 @@ def test_progress_advances_and_cancel_stops_before_any_data(empty_blend, small_m
     with pytest.raises(Cancelled):
         model_import.load(model_import.ImportOptions(str(small_model / "bin")), progress)
     assert data_counts(empty_blend) == before
+
+
+def write_orbit_model(folder, count=12, radius=5.0):
+    """A hand-written text model: ``count`` cameras orbiting the origin once (360 degrees),
+    looking at it, named in orbit order. Their quaternions pass through w = 0 twice."""
+    from scipy.spatial.transform import Rotation
+    folder.mkdir(parents=True)
+    (folder / "cameras.txt").write_text("1 PINHOLE 640 480 500 500 320 240\n")
+    lines = []
+    for k in range(count):
+        angle = 2 * np.pi * k / count
+        centre = radius * np.array([np.cos(angle), np.sin(angle), 0.3])
+        forward = -centre / np.linalg.norm(centre)          # COLMAP +z
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)                       # COLMAP +x
+        down = np.cross(forward, right)                      # COLMAP +y
+        rotation = np.stack([right, down, forward])          # cam_from_world
+        x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+        t = -rotation @ centre
+        lines += [f"{k + 1} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]} 1 orbit_{k:02d}.jpg", ""]
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    points = np.random.default_rng(0).normal(scale=0.5, size=(20, 3))
+    (folder / "points3D.txt").write_text("".join(f"{i + 1} {p[0]} {p[1]} {p[2]} 128 128 128 0.5\n"
+                                                 for i, p in enumerate(points)))
+
+
+def rotation_angle(a, b) -> float:
+    """Angle in degrees of the rotation between two 3x3 rotation matrices."""
+    cos = (np.trace(np.asarray(a).T @ np.asarray(b)) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+
+
+def test_camera_path_turns_the_short_way(empty_blend, tmp_path):
+    # Through a full orbit, q and -q alternate as Blender decomposes the matrices; keys must
+    # keep one sign, or the interpolation between two poses 30 degrees apart spins around.
+    bpy = empty_blend
+    write_orbit_model(tmp_path / "orbit", count=12)
+    collection = import_model(bpy, tmp_path / "orbit", import_photos=False, animate=True)
+    (path,) = [o for o in collection.objects if o.get("uw_role") == "camera_path"]
+    assert path.rotation_mode == "QUATERNION"
+    cameras = cameras_of(collection)
+    assert [c["colmap_image_name"] for c in cameras] == [f"orbit_{k:02d}.jpg" for k in range(12)]
+    scene = bpy.context.scene
+    for frame, cam in enumerate(cameras, start=1):  # on the keys: exactly the cameras
+        scene.frame_set(frame)
+        np.testing.assert_allclose(np.array(path.matrix_world), np.array(cam.matrix_world), atol=1e-5)
+    quaternions = []
+    for frame in range(1, len(cameras)):
+        scene.frame_set(frame, subframe=0.5)  # half-way: between the two poses
+        middle = np.array(path.matrix_world)[:3, :3]
+        before, after = (np.array(c.matrix_world)[:3, :3] for c in cameras[frame - 1:frame + 1])
+        step = rotation_angle(before, after)
+        assert step == pytest.approx(30.0, abs=0.5)
+        assert rotation_angle(before, middle) + rotation_angle(middle, after) < step + 1.0, frame
+        quaternions.append(np.array(path.rotation_quaternion))
+    quaternions = np.array(quaternions)
+    assert (np.einsum("ij,ij->i", quaternions[1:], quaternions[:-1]) > 0).all()

@@ -347,3 +347,14 @@ def test_half_turn_rig_sensor_composes_like_pycolmap(tmp_path):
     model = colmap_io.read_model(tmp_path)
     assert_same_as_pycolmap(model, pycolmap.Reconstruction(str(tmp_path)))
     assert model.warnings == []  # images.txt (written by COLMAP) agrees with the composition
+
+
+def test_continuous_quaternions_keep_one_side():
+    # A slow turn through 720 degrees: (cos a/2, sin a/2 n) is continuous by construction;
+    # the keys come with random signs, as matrix decompositions give them.
+    angle = np.linspace(0, 4 * np.pi, 50)
+    truth = np.c_[np.cos(angle / 2), np.sin(angle / 2)[:, None] * [0.0, 0.6, 0.8]]
+    signs = np.random.default_rng(3).choice([-1.0, 1.0], len(truth))
+    fixed = model_import.continuous_quaternions(truth * signs[:, None])
+    assert (np.einsum("ij,ij->i", fixed[1:], fixed[:-1]) > 0).all()
+    np.testing.assert_allclose(fixed * signs[0], truth, atol=1e-12)  # the truth, up to one sign

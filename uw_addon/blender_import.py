@@ -9,7 +9,10 @@ modifier (works in background mode, unlike GPU draw handlers, and renders).
 
 from __future__ import annotations
 
+import numpy as np
+
 from .blender_mesh import mesh_from_arrays
+from .model_import import continuous_quaternions
 
 POINTS_NODE_GROUP = "UW Point Display"
 POINTS_MATERIAL = "UW Point Colour"
@@ -166,7 +169,11 @@ def _points_node_group(bpy, created):
 
 
 def _camera_path(bpy, plan, camera_objects, collection, created, scene):
-    """One camera keyed through every pose in image-name order (one frame per photo)."""
+    """One camera keyed through every pose in image-name order (one frame per photo).
+
+    Keys are quaternions of one continuous sign (so each step turns the short way),
+    written into the F-curves in bulk.
+    """
     first = camera_objects[0]
     data = first.data.copy()
     created.append(data)
@@ -178,13 +185,19 @@ def _camera_path(bpy, plan, camera_objects, collection, created, scene):
         obj[key] = first[key]
     collection.objects.link(obj)
     obj.rotation_mode = "QUATERNION"
-    for frame, cam in enumerate(camera_objects, start=1):
-        location, rotation, _scale = cam.matrix_world.decompose()
-        obj.location, obj.rotation_quaternion = location, rotation
-        obj.keyframe_insert("location", frame=frame)
-        obj.keyframe_insert("rotation_quaternion", frame=frame)
-    if obj.animation_data and obj.animation_data.action:
-        created.append(obj.animation_data.action)
+    poses = [cam.matrix_world.decompose() for cam in camera_objects]
+    locations = np.array([location for location, _rotation, _scale in poses])
+    rotations = continuous_quaternions([rotation for _location, rotation, _scale in poses])
+    action = bpy.data.actions.new(f"{plan.name} camera path")
+    created.append(action)
+    obj.animation_data_create().action = action
+    frames = np.arange(1, len(poses) + 1, dtype=np.float64)
+    for path, values in (("location", locations), ("rotation_quaternion", rotations)):
+        for index in range(values.shape[1]):
+            fcurve = action.fcurve_ensure_for_datablock(obj, path, index=index)
+            fcurve.keyframe_points.add(len(frames))
+            fcurve.keyframe_points.foreach_set("co", np.c_[frames, values[:, index]].astype(np.float32).ravel())
+            fcurve.update()  # handles
+    obj.location, obj.rotation_quaternion = locations[0], rotations[0]
     scene.frame_start, scene.frame_end = 1, len(camera_objects)
     return obj
-

@@ -140,6 +140,19 @@ def camera_matrix_world(rotation: np.ndarray, translation: np.ndarray) -> np.nda
     return matrix
 
 
+def continuous_quaternions(quaternions) -> np.ndarray:
+    """(N,4) quaternions with each one's sign flipped to side with the one before.
+
+    q and -q are the same rotation, but Blender interpolates the components: keys that
+    change sign make the camera spin the long way round between them.
+    """
+    q = np.asarray(quaternions, np.float64).reshape(-1, 4)
+    flips = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
+    # Every flip so far changes the sign once more.
+    odd = np.concatenate([[0], np.cumsum(flips)]) % 2 == 1
+    return np.where(odd[:, None], -q, q)
+
+
 # ----------------------------------------------------------------------------- finding things
 
 @dataclass
