@@ -89,7 +89,7 @@ def test_bad_photos_are_skipped_and_sizes_get_their_own_camera(kermit, tmp_path)
     done = run_cli("reconstruct", photos, "--workspace", workspace, "--json", *FAST)
     result = last_json(done.stdout)
     assert done.returncode == 1, done.stderr[-2000:]  # the run went on; skipped photos are failures
-    failed = {item["file"].rsplit("/", 1)[-1]: item["reason"] for item in result["failed"]}
+    failed = {item["file"].rsplit("/", 1)[-1]: item["error"] for item in result["failed"]}
     assert set(failed) == {"empty.jpg", "truncated.jpg"}
     assert "empty" in failed["empty.jpg"] and "truncated" in failed["truncated.jpg"]
     assert result["images"] == 8 and result["cameras"] == 2

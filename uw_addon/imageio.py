@@ -8,6 +8,7 @@ paths on Windows).
 
 from __future__ import annotations
 
+import re
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,15 +56,156 @@ def _decode(path: Path, data: bytes, flags) -> np.ndarray:
     cv2 = _cv2()
     if not data:
         raise ImageError(f"{path}: empty file (0 bytes)")
-    if path.suffix.lower() in {".jpg", ".jpeg"} and not data.startswith(b"\xff\xd8"):
-        raise ImageError(f"{path}: not a JPEG (no start-of-image marker; wrong extension or not an image)")
-    if path.suffix.lower() in {".jpg", ".jpeg"} and not data.rstrip(b"\0").endswith(b"\xff\xd9"):
+    if path.suffix.lower() in {".jpg", ".jpeg"}:
         # OpenCV decodes a truncated JPEG into a grey-padded image without a word.
-        raise ImageError(f"{path}: truncated JPEG (no end-of-image marker)")
+        jpeg_layout(data, path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if image is None:
         raise ImageError(f"{path}: not a readable image (unknown format or corrupt data)")
     return image
+
+
+# --- sizes and completeness from the file's structure, without decoding ---------------
+
+# Frame headers (SOF0..SOF15 but DHT C4, JPG C8, DAC CC) carry the picture's size.
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+# In entropy-coded data 0xFF is followed by 0x00 (stuffing) or a restart marker;
+# anything else (but more 0xFF fill) is the next real marker.
+_JPEG_MARKER_IN_SCAN = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+# Bytes per value of each TIFF field type (BYTE, ASCII, SHORT, LONG, RATIONAL, ...).
+_TIFF_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8, 13: 4}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def jpeg_layout(data, path) -> tuple:
+    """``((width, height), end)`` of the first picture in a JPEG: ``end`` is just past
+    its end-of-image marker. Walks the segments and scans without decoding; data
+    after the marker (camera trailers, an appended MPF picture) is allowed. Raises
+    :class:`ImageError` naming ``path`` for a missing start, a cut-off file (no
+    end-of-image marker) or a broken marker structure."""
+    if not data.startswith(b"\xff\xd8"):
+        raise ImageError(f"{path}: not a JPEG (no start-of-image marker; wrong extension or not an image)")
+    cut_off = ImageError(f"{path}: truncated JPEG (cut off before the end-of-image marker)")
+    size, pos, n = None, 2, len(data)
+    while True:
+        if pos >= n:
+            raise cut_off
+        if data[pos] != 0xFF:
+            raise ImageError(f"{path}: corrupt JPEG (no marker at byte {pos})")
+        while pos < n and data[pos] == 0xFF:  # fill bytes may precede a marker
+            pos += 1
+        if pos >= n:
+            raise cut_off
+        code = data[pos]
+        pos += 1
+        if code == 0xD9:
+            if size is None:
+                raise ImageError(f"{path}: corrupt JPEG (no frame header before the end-of-image marker)")
+            return size, pos
+        if code == 0x01 or 0xD0 <= code <= 0xD7:  # markers without a length
+            continue
+        if pos + 2 > n:
+            raise cut_off
+        length = (data[pos] << 8) | data[pos + 1]
+        if length < 2 or code == 0xD8:
+            raise ImageError(f"{path}: corrupt JPEG (bad segment at byte {pos - 2})")
+        end = pos + length
+        if end > n:
+            raise cut_off
+        if code in _JPEG_SOF and size is None:
+            if length < 7:
+                raise ImageError(f"{path}: corrupt JPEG (short frame header)")
+            height, width = struct.unpack_from(">HH", data, pos + 3)
+            if not width or not height:
+                raise ImageError(f"{path}: JPEG frame header gives a size of {width}x{height}")
+            size = (width, height)
+        pos = end
+        if code == 0xDA:  # start of scan: entropy-coded data up to the next marker
+            found = _JPEG_MARKER_IN_SCAN.search(data, pos)
+            if found is None:
+                raise cut_off
+            pos = found.start()
+
+
+def _png_size(data, path) -> tuple:
+    """(width, height) of a PNG from IHDR, after walking its chunks to IEND."""
+    if data[12:16] != b"IHDR" or len(data) < 33:
+        raise ImageError(f"{path}: corrupt PNG (no IHDR chunk first)")
+    width, height = struct.unpack_from(">II", data, 16)
+    pos, n, has_data = 8, len(data), False
+    while True:
+        if pos + 12 > n:
+            raise ImageError(f"{path}: truncated PNG (cut off before the IEND chunk)")
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        pos += 12 + length
+        if pos > n:
+            raise ImageError(f"{path}: truncated PNG (chunk {kind.decode('latin-1')!r} is cut off)")
+        has_data |= kind == b"IDAT"
+        if kind == b"IEND":
+            break
+    if not has_data:
+        raise ImageError(f"{path}: corrupt PNG (no image data)")
+    return width, height
+
+
+def _tiff_size(data, path):
+    """(width, height) of a classic TIFF's first picture from IFD0, after checking that
+    its strips or tiles lie inside the file; None for what this does not parse (BigTIFF)."""
+    order = {b"II*\x00": "<", b"MM\x00*": ">"}.get(bytes(data[:4]))
+    if order is None:
+        return None
+    n = len(data)
+    corrupt = ImageError(f"{path}: truncated or corrupt TIFF (IFD0 outside the file)")
+    if n < 8:
+        raise corrupt
+    ifd = struct.unpack_from(order + "I", data, 4)[0]
+    if ifd + 2 > n:
+        raise corrupt
+    count = struct.unpack_from(order + "H", data, ifd)[0]
+    if ifd + 2 + 12 * count + 4 > n:  # the entries, then the next IFD's offset
+        raise corrupt
+    tags = {}
+    for i in range(count):
+        tag, kind, values, inline = struct.unpack_from(order + "HHI4s", data, ifd + 2 + 12 * i)
+        size = _TIFF_TYPE_SIZES.get(kind, 0) * values
+        where = ifd + 10 + 12 * i if size <= 4 else struct.unpack(order + "I", inline)[0]
+        if where + size > n:  # every tag's values must be in the file, not only ours
+            raise ImageError(f"{path}: truncated TIFF (tag {tag} runs to byte {where + size}, "
+                             f"the file has {n})")
+        item = {3: "H", 4: "I"}.get(kind)
+        if item is not None and tag in (256, 257, 273, 279, 324, 325):
+            tags[tag] = struct.unpack_from(f"{order}{values}{item}", data, where)
+    if 256 not in tags or 257 not in tags:
+        raise ImageError(f"{path}: corrupt TIFF (no width or height in IFD0)")
+    for offsets, counts in ((273, 279), (324, 325)):  # strips, tiles
+        if offsets in tags and counts in tags:
+            ends = [o + c for o, c in zip(tags[offsets], tags[counts])]
+            if ends and max(ends) > n:
+                raise ImageError(f"{path}: truncated TIFF (image data runs to byte {max(ends)}, "
+                                 f"the file has {n})")
+    return tags[256][0], tags[257][0]
+
+
+def image_size(path) -> tuple:
+    """``(width, height)`` of an image as stored (EXIF Orientation not applied), from
+    its header, without decoding. JPEG, PNG and TIFF are checked for completeness
+    (end-of-image marker, IEND, strips inside the file); other files are decoded.
+    Raises :class:`ImageError` naming the file for an empty, truncated or non-image file.
+    """
+    cv2 = _cv2()
+    path = Path(path)
+    data = _read_bytes(path)
+    if not data:
+        raise ImageError(f"{path}: empty file (0 bytes)")
+    if data.startswith(b"\xff\xd8") or path.suffix.lower() in {".jpg", ".jpeg"}:
+        return jpeg_layout(data, path)[0]
+    if data.startswith(_PNG_SIGNATURE):
+        return _png_size(data, path)
+    size = _tiff_size(data, path)
+    if size is not None:
+        return size
+    height, width = _decode(path, data, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION).shape[:2]
+    return width, height
 
 
 def _encode(path, image: np.ndarray, params=None):

@@ -26,9 +26,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .deps import cv2 as _cv2
 from .deps import pycolmap as _pycolmap
-from .imageio import ImageError, read_image
+from .imageio import ImageError, image_size
 from .progress import Cancelled, Progress, null_progress
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
@@ -107,7 +106,7 @@ class ReconstructResult:
     cameras: int = 0
     points_before_filter: int = 0
     unregistered: list = field(default_factory=list)   # photo names without a pose
-    skipped: list = field(default_factory=list)        # [{"file", "reason"}] unreadable photos
+    skipped: list = field(default_factory=list)        # [{"file", "error"}] unreadable photos
     warnings: list = field(default_factory=list)
     phase_seconds: dict = field(default_factory=dict)
 
@@ -145,22 +144,19 @@ def _check_options(options: ReconstructOptions) -> None:
 
 
 def _scan_photos(images_dir: Path, names, progress: Progress):
-    """Decode every photo once: ``({name: (width, height)}, skipped)``.
+    """Every photo's size from its header: ``({name: (width, height)}, skipped)``.
 
-    Unreadable, empty or truncated photos are skipped and named; COLMAP would
-    otherwise drop them with only a log line.
+    The size is as stored (COLMAP ignores EXIF rotation). Unreadable, empty or
+    truncated photos are skipped and named; COLMAP would otherwise drop them with
+    only a log line.
     """
-    cv2 = _cv2()
-    flags = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION  # COLMAP ignores EXIF rotation
     sizes, skipped = {}, []
     for i, name in enumerate(names):
         progress.update(i / len(names), f"checking photo {i + 1}/{len(names)}: {name}")
         try:
-            height, width = read_image(images_dir / name, flags).shape[:2]
+            sizes[name] = image_size(images_dir / name)
         except ImageError as error:
-            skipped.append({"file": str(images_dir / name), "reason": str(error)})
-            continue
-        sizes[name] = (width, height)
+            skipped.append({"file": str(images_dir / name), "error": str(error)})
     return sizes, skipped
 
 
@@ -398,8 +394,8 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
     if len(sizes) < 2:
         raise ReconstructError(f"{images_dir}: {len(sizes)} readable photo(s) of {len(names)}; "
                                f"a reconstruction needs at least two"
-                               + "".join(f"\n  skipped {s['reason']}" for s in skipped))
-    warnings = [f"skipped {s['reason']}" for s in skipped]
+                               + "".join(f"\n  skipped {s['error']}" for s in skipped))
+    warnings = [f"skipped {s['error']}" for s in skipped]
     phases["check"] = round(time.perf_counter() - started, 3)
 
     workspace.mkdir(parents=True, exist_ok=True)
