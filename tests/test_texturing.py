@@ -106,3 +106,63 @@ def test_hidden_faces_are_not_painted_from_a_camera_that_cannot_see_them(tmp_pat
     assert under.any() and far.any()
     assert (chosen[under] == -1).all()
     assert (chosen[far] == 0).mean() > 0.9
+
+
+def plates_mesh():
+    """Nine separate plates on the plane: nine charts, so small pages overflow onto several."""
+    vertices, faces = [], []
+    for ox in (-1.2, 0.0, 1.2):
+        for oy in (-1.2, 0.0, 1.2):
+            v, f = plane_mesh(8, 0.5)
+            faces.append(f + sum(len(p) for p in vertices))
+            vertices.append(v + [ox, oy, 0.0])
+    return np.concatenate(vertices), np.concatenate(faces)
+
+
+def _textured_plane(tmp_path, options, mesh=plane_mesh):
+    import cv2
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cameras = []
+    for i, centre in enumerate([(-1.0, -0.5, 4.0), (1.2, 0.4, 4.5), (0.0, 1.5, 3.8)]):
+        R, t = look_at(np.array(centre), np.zeros(3))
+        path = tmp_path / f"photo_{i}.png"
+        cv2.imwrite(str(path), render_plane_photo(K, R, t, 640, 480))
+        cameras.append(Camera(K, R, t, 640, 480, path))
+    vertices, faces = mesh()
+    return texture_mesh(vertices, faces, cameras, options), cameras
+
+
+def test_each_photo_is_decoded_once_across_pages_when_the_cache_holds_them(tmp_path, monkeypatch):
+    from uw_addon import texturing
+    decoded = []
+    real_read = texturing.read_image
+    monkeypatch.setattr(texturing, "read_image", lambda path, *a: decoded.append(path) or real_read(path, *a))
+    textured, cameras = _textured_plane(tmp_path, TextureOptions(page_size=128), plates_mesh)
+    assert len(textured.pages) >= 2
+    assert len(decoded) == len(set(decoded))  # none twice
+    decoded.clear()
+    _textured_plane(tmp_path, TextureOptions(page_size=128, photo_cache_bytes=0), plates_mesh)
+    assert len(decoded) > len(set(decoded))  # without a cache, pages share photos: decoded again
+
+
+def test_obj_reads_back_in_blenders_importer(tmp_path, empty_blend):
+    """Blender's own OBJ reader (independent of our writer) sees our vertices, UVs and pages."""
+    bpy = empty_blend
+    textured, _ = _textured_plane(tmp_path, TextureOptions(page_size=256, max_pages=2, fill=0.3))
+    path = write_obj(textured, tmp_path / "textured")
+    bpy.ops.wm.obj_import(filepath=str(path), forward_axis="Y", up_axis="Z")
+    meshes = [obj.data for obj in bpy.data.objects if obj.type == "MESH"]
+    assert sum(len(m.polygons) for m in meshes) == len(textured.faces)
+    for mesh in meshes:
+        corners = np.empty(len(mesh.loops), np.int64)
+        mesh.loops.foreach_get("vertex_index", corners)
+        positions = np.empty(len(mesh.vertices) * 3, np.float32)
+        mesh.vertices.foreach_get("co", positions)
+        uv = np.empty(len(mesh.loops) * 2, np.float32)
+        mesh.uv_layers.active.data.foreach_get("uv", uv)
+        loop_positions = positions.reshape(-1, 3)[corners]
+        # every loop's (position, uv) pair is one of ours
+        ours = {tuple(np.round(np.r_[v, t], 4)) for v, t in zip(textured.vertices, textured.uvs)}
+        theirs = {tuple(np.round(np.r_[v, t], 4)) for v, t in zip(loop_positions, uv.reshape(-1, 2))}
+        assert theirs <= ours
+    assert {m.name.rsplit(".", 1)[0] for m in bpy.data.materials} >= {f"textured_{i}" for i in range(len(textured.pages))}

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .deps import cv2 as _cv2
-from .fileio import atomic_write_text
+from .fileio import atomic_path, atomic_write_text
 from .imageio import read_image, write_image
 
 
@@ -36,6 +36,7 @@ class TextureOptions:
     zbuffer_scale: float = 0.25  # visibility buffer resolution relative to each photo
     depth_tolerance: float = 0.02  # relative depth difference still counted as visible
     image_format: str = "png"    # png or jpg for the pages
+    photo_cache_bytes: int = 1 << 30  # decoded photos kept between pages (a photo often feeds several)
 
 
 @dataclasses.dataclass
@@ -243,10 +244,26 @@ def fill_gutters(page, covered, width: int):
     return page
 
 
+class _PhotoCache:
+    """Decoded photos, least recently used dropped first once over ``budget`` bytes."""
+
+    def __init__(self, budget: int):
+        self.budget, self.photos, self.decoded = budget, {}, 0
+
+    def get(self, path: Path) -> np.ndarray:
+        photo = self.photos.pop(path, None)
+        if photo is None:
+            photo = read_image(path, _cv2().IMREAD_COLOR)
+            self.decoded += 1
+        self.photos[path] = photo  # now the most recent
+        while len(self.photos) > 1 and sum(p.nbytes for p in self.photos.values()) > self.budget:
+            self.photos.pop(next(iter(self.photos)))
+        return photo
+
+
 def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None, progress=None) -> TexturedMesh:
     """Unwrap ``vertices``/``faces`` and paint the pages from the ``cameras``' photos."""
     from .progress import null_progress
-    cv2 = _cv2()
     options = options or TextureOptions()
     progress = progress or null_progress()
     vertices = np.asarray(vertices, np.float64)
@@ -264,6 +281,7 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
 
     size = options.page_size
     pages = []
+    photos = _PhotoCache(options.photo_cache_bytes)
     for page_index in range(page_count):
         page_progress = progress.sub(0.45 + 0.55 * page_index / page_count,
                                      0.45 + 0.55 * (page_index + 1) / page_count)
@@ -280,14 +298,16 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         points = np.einsum("nk,nkd->nd", bary[texels].astype(np.float64), corners)
         page = np.zeros((size * size, 3), np.uint8)
         cams_of_texels = face_camera[faces_of_texels]
-        for camera_index in np.unique(cams_of_texels[cams_of_texels >= 0]):
-            page_progress.update(0.1 + 0.8 * camera_index / len(cameras),
-                                 f"page {page_index + 1}: sampling {cameras[camera_index].image_path.name}")
-            select = np.flatnonzero(cams_of_texels == camera_index)
+        used = np.unique(cams_of_texels[cams_of_texels >= 0])
+        if page_index % 2:  # start where the last page ended: those photos are still cached
+            used = used[::-1]
+        for done, camera_index in enumerate(used):
             camera = cameras[camera_index]
+            page_progress.update(0.1 + 0.8 * done / len(used),
+                                 f"page {page_index + 1}: sampling {camera.image_path.name}")
+            select = np.flatnonzero(cams_of_texels == camera_index)
             pixels, _ = camera.project(points[select])
-            photo = read_image(camera.image_path, cv2.IMREAD_COLOR)
-            page[texels[select]] = sample_bilinear(photo, pixels)
+            page[texels[select]] = sample_bilinear(photos.get(camera.image_path), pixels)
         painted = np.zeros(size * size, bool)
         painted[texels[cams_of_texels >= 0]] = True
         image = fill_gutters(page.reshape(size, size, 3), painted.reshape(size, size), options.gutter)
@@ -295,6 +315,14 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         page_progress.update(1.0, f"page {page_index + 1} done")
     return TexturedMesh(new_vertices.astype(np.float32), new_faces.astype(np.int32), uvs, face_page,
                         vmapping, pages, face_camera)
+
+
+def _write_rows(stream, template: str, rows: np.ndarray, chunk: int = 200_000) -> None:
+    """``template`` (one row's %-format with its newline) for every row: one format call per
+    chunk is 2-4x faster than a per-line f-string and keeps memory bounded."""
+    for start in range(0, len(rows), chunk):
+        block = rows[start:start + chunk]
+        stream.write((template * len(block)) % tuple(block.ravel().tolist()))
 
 
 def write_obj(textured: TexturedMesh, folder, name: str = "textured", image_format: str = "png") -> Path:
@@ -309,14 +337,14 @@ def write_obj(textured: TexturedMesh, folder, name: str = "textured", image_form
         mtl += [f"newmtl {material}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "d 1", "illum 1",
                 f"map_Kd {material}.{image_format}", ""]
     atomic_write_text(folder / f"{name}.mtl", "\n".join(mtl))
-    lines = [f"mtllib {name}.mtl"]
-    lines.append("\n".join(f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in textured.vertices))
-    lines.append("\n".join(f"vt {u:.7g} {v:.7g}" for u, v in textured.uvs))
-    faces = textured.faces + 1
-    for page, material in enumerate(material_names):
-        lines.append(f"usemtl {material}")
-        chosen = faces[textured.face_page == page]
-        lines.append("\n".join(f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in chosen))
     path = folder / f"{name}.obj"
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    faces = textured.faces.astype(np.int64) + 1
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as stream:
+        stream.write(f"mtllib {name}.mtl\n")
+        _write_rows(stream, "v %.7g %.7g %.7g\n", textured.vertices)
+        _write_rows(stream, "vt %.7g %.7g\n", textured.uvs)
+        for page, material in enumerate(material_names):
+            stream.write(f"usemtl {material}\n")
+            chosen = faces[textured.face_page == page]
+            _write_rows(stream, "f %d/%d %d/%d %d/%d\n", np.repeat(chosen, 2, axis=1))
     return path
