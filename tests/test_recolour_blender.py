@@ -37,6 +37,14 @@ def packed_image(bpy, path, page):
     return image, data
 
 
+def page_files(folder, pages):
+    """pages written as page_<k>.png; returns (paths, {path: original bytes})."""
+    paths = [folder / f"page_{k}.png" for k in range(len(pages))]
+    for path, page in zip(paths, pages):
+        assert cv2.imwrite(str(path), page)
+    return paths, {p: p.read_bytes() for p in paths}
+
+
 @pytest.fixture
 def scene(empty_blend, tmp_path):
     """Four textures on disk, an object "Wreck" using them; returns (bpy, obj, paths, masks)."""
@@ -99,12 +107,8 @@ def test_texture_shared_with_an_unselected_object_warns(scene):
 def test_killed_half_way_leaves_no_texture_half_written_and_originals_restorable(tmp_path):
     """A child recolours four 1K textures and SIGKILLs itself while writing the third."""
     pages, _ = cast_pages(1024)
-    paths = []
-    for k, page in enumerate(pages):
-        paths.append(tmp_path / f"page_{k}.png")
-        cv2.imwrite(str(paths[-1]), page)
-    originals = {p: p.read_bytes() for p in paths}
-    code = textwrap.dedent(f"""
+    paths, originals = page_files(tmp_path, pages)
+    _run_killed_child(f"""
         import os, signal, sys
         sys.path.insert(0, {str(ROOT)!r})
         from uw_addon.progress import Progress
@@ -115,8 +119,6 @@ def test_killed_half_way_leaves_no_texture_half_written_and_originals_restorable
         paths = {[str(p) for p in paths]!r}
         recolour([TexturePage(os.path.basename(p), path=p) for p in paths], RecolourOptions(), Progress(die))
     """)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode == -signal.SIGKILL, done.stderr
     for path in paths:  # every texture is whole: the new ones never replaced them
         assert path.read_bytes() == originals[path]
     leftovers = [p for p in tmp_path.iterdir() if p.name.startswith(".")]
@@ -247,3 +249,83 @@ def test_restore_touches_only_the_selected_objects_textures(scene):
     summary = restore_objects([obj])
     assert len(summary["restored"]) == 4 and str(other_path) not in summary["restored"]
     assert other_path.read_bytes() == anchor_recoloured
+
+
+def _run_killed_child(code: str):
+    done = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == -signal.SIGKILL, done.stderr
+    return done
+
+
+def test_killed_after_the_first_replace_a_rerun_keeps_the_true_originals(tmp_path):
+    """SIGKILL right after the first new texture is moved into place (the critical point: before
+    the run could note it in the manifest); a re-run must not back up that recoloured file."""
+    pages, _ = cast_pages(256)
+    paths, originals = page_files(tmp_path, pages)
+    # Fault injection in the child only: os.replace kills the process after the first texture replace.
+    _run_killed_child(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+        real_replace = os.replace
+        def replace(source, destination):
+            real_replace(source, destination)
+            if str(destination).endswith(".png") and "uw_recolour_backup" not in str(destination):
+                os.kill(os.getpid(), signal.SIGKILL)
+        os.replace = replace
+        paths = {[str(p) for p in paths]!r}
+        recolour([TexturePage(os.path.basename(p), path=p) for p in paths], RecolourOptions())
+    """)
+    changed = [p for p in paths if p.read_bytes() != originals[p]]
+    assert len(changed) == 1  # the kill came after exactly one replace
+    assert cv2.imread(str(changed[0])).shape == pages[0].shape  # whole, not half-written
+
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    recolour([TexturePage(p.name, path=p) for p in paths], RecolourOptions())  # the re-run
+    assert all(p.read_bytes() != originals[p] for p in paths)
+    summary = restore(tmp_path / "uw_recolour_backup")
+    assert not summary["failed"], summary
+    for path in paths:
+        assert path.read_bytes() == originals[path], path.name
+
+
+def test_a_second_concurrent_recolour_is_refused_and_a_dead_runs_lock_is_taken_over(tmp_path):
+    """A child holds the textures (paused while measuring); a second run and a restore are refused
+    while it lives; once it is killed its lock is stale and a new run goes through."""
+    from uw_addon.recolour import LOCK, RecolourError, RecolourOptions, TexturePage, recolour, restore
+    pages, _ = cast_pages(64)
+    paths, originals = page_files(tmp_path, pages)
+    backup = tmp_path / "uw_recolour_backup"
+    code = textwrap.dedent(f"""
+        import os, sys, time
+        sys.path.insert(0, {str(ROOT)!r})
+        from uw_addon.progress import Progress
+        from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+        def pause(fraction, message):
+            if message.startswith("measuring"):
+                print("HOLDING", flush=True)
+                time.sleep(120)
+        paths = {[str(p) for p in paths]!r}
+        recolour([TexturePage(os.path.basename(p), path=p) for p in paths], RecolourOptions(), Progress(pause))
+    """)
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "HOLDING"
+        assert (backup / LOCK).read_text().strip() == str(child.pid)
+        items = [TexturePage(p.name, path=p) for p in paths]
+        with pytest.raises(RecolourError, match=f"another recolour or restore \\(process {child.pid}\\)"):
+            recolour(items, RecolourOptions())
+        (backup / "manifest.json").write_text('{"version": 1, "entries": []}')
+        with pytest.raises(RecolourError, match="another recolour or restore"):
+            restore(backup)
+        assert all(p.read_bytes() == originals[p] for p in paths)
+        assert (backup / LOCK).read_text().strip() == str(child.pid)  # the refused runs left it alone
+    finally:
+        child.kill()
+        child.wait()
+    assert (backup / LOCK).is_file()  # the killed run could not remove it: stale now
+    result = recolour([TexturePage(p.name, path=p) for p in paths], RecolourOptions())
+    assert len(result.written) == 4 and not (backup / LOCK).exists()
+    restore(backup)
+    assert all(p.read_bytes() == originals[p] for p in paths) and not (backup / LOCK).exists()

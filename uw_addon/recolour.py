@@ -22,6 +22,10 @@ File pages are backed up first (hard links beside the textures; manifest before
 anything else), then every new page is written to a temporary file and all are
 moved into place at the very end: a cancel or a kill leaves every texture either
 as it was or fully written, and :func:`restore` brings the originals back byte for byte.
+The manifest notes each new file's size and mtime before any is moved into place
+(a rename keeps both), so a re-run after a kill among the replaces knows them as
+ours; a backup, once made, is never overwritten. One run (or restore) at a time per
+backup folder: ``recolour.lock`` holds the PID, and a dead process's lock is stale.
 
 Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
 histogram (cv2.calcHist) with LAB computed once per colour present, and the
@@ -38,6 +42,7 @@ import os
 import shutil
 import stat
 import struct
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +57,7 @@ from .progress import Progress, null_progress
 
 BACKUP_FOLDER = "uw_recolour_backup"
 MANIFEST = "manifest.json"
+LOCK = "recolour.lock"  # beside the manifest: one recolour or restore at a time per backup folder
 LINEAR_SUFFIXES = {".exr", ".hdr"}
 _COLOURS = 1 << 24
 
@@ -409,37 +415,50 @@ def _stat_pair(path: Path):
 
 
 def _keep_original(source: Path, backup: Path) -> None:
-    """Backup by hard link (free; our writes replace the inode), else by copy."""
-    tmp = backup.with_name(f".{backup.name}.link")
-    with contextlib.suppress(FileNotFoundError):
-        os.unlink(tmp)
+    """Backup by hard link (free; our writes replace the inode), else by copy; never over a backup."""
+    if backup.exists():
+        raise RecolourError(f"{backup}: a backup is already there; it is never overwritten")
     try:
-        os.link(source, tmp)
-        os.replace(tmp, backup)
-    except OSError:
+        os.link(source, backup)
+    except FileExistsError:
+        raise RecolourError(f"{backup}: a backup is already there; it is never overwritten") from None
+    except OSError:  # no hard links here (FAT, another device...): a full copy, on disk before we go on
         copy_file(source, backup)
+        with open(backup, "rb+") as f:
+            os.fsync(f.fileno())
+
+
+def _is_original(texture: Path, backup: Path) -> bool:
+    """The texture still holds the backed-up bytes (the same inode while nothing replaced it)."""
+    try:
+        return os.path.samefile(texture, backup) or _same_bytes(texture, backup)
+    except OSError:
+        return False
 
 
 def _plan_backups(pages, folder: Path) -> dict:
-    """The manifest after this run's backups; keeps an older backup when the file is still our output."""
+    """The manifest after this run's backups. An existing backup is never replaced: it is kept while
+    the texture is our output ("written", noted before it was moved into place) or still the original;
+    a texture changed by someone else since gets a new backup under a new name."""
     manifest = _read_manifest(folder)
     entries = {e["texture"]: e for e in manifest["entries"]}
-    used = {e["backup"] for e in manifest["entries"]}
+    used = {e["backup"] for e in manifest["entries"]} | {p.name for p in folder.iterdir()}
     for page in pages:
         key = str(page.path.resolve())
         old = entries.get(key)
         now = _stat_pair(page.path)
-        if old and old.get("written") == now and (folder / old["backup"]).is_file():
-            old["fresh"] = False
-            continue  # the backup already holds the true original: a second run keeps it
-        if old:
-            name = old["backup"]
-        else:
-            number = len(used)
-            while f"{number:03d}_{page.path.name}" in used:
-                number += 1
-            name = f"{number:03d}_{page.path.name}"
-            used.add(name)
+        if old and (folder / old["backup"]).is_file():
+            if old.get("written") == now or _is_original(page.path, folder / old["backup"]):
+                old["fresh"] = False
+                continue
+        elif old:  # killed between the manifest and the backup: the texture was never replaced
+            old.update(original=now, written=None, fresh=True)
+            continue
+        number = len(used)
+        while f"{number:03d}_{page.path.name}" in used:
+            number += 1
+        name = f"{number:03d}_{page.path.name}"
+        used.add(name)
         entries[key] = {"texture": key, "backup": name, "original": now, "written": None, "fresh": True}
     manifest["entries"] = list(entries.values())
     return manifest
@@ -453,6 +472,70 @@ def _remove_partials(page: TexturePage) -> None:
         if is_partial(leftover):
             with contextlib.suppress(OSError):
                 os.unlink(leftover)
+
+
+def _pid_alive(pid: int) -> bool:
+    if os.name == "nt":  # os.kill(pid, 0) would send CTRL_C_EVENT on Windows
+        import ctypes
+        kernel = ctypes.windll.kernel32
+        handle = kernel.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
+        if not handle:
+            return False
+        code = ctypes.c_ulong()
+        kernel.GetExitCodeProcess(handle, ctypes.byref(code))
+        kernel.CloseHandle(handle)
+        return code.value == 259  # STILL_ACTIVE
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def _lock_owner(lock: Path) -> int | None:
+    """The PID in a lock file; -1 while it is being written; None when gone or stale."""
+    try:
+        return int(lock.read_text("ascii").strip())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        with contextlib.suppress(OSError):  # no PID yet: held, unless its writer died long ago
+            if time.time() - lock.stat().st_mtime < 10:
+                return -1
+        return None
+
+
+@contextlib.contextmanager
+def _locked(folder: Path | None):
+    """Hold ``folder``'s lock file (our PID inside) for the block; a lock of a dead process is stale."""
+    if folder is None:
+        yield
+        return
+    lock = folder / LOCK
+    for _attempt in range(3):
+        try:
+            fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            break
+        except FileExistsError:
+            owner = _lock_owner(lock)
+            if owner is not None and (owner < 0 or _pid_alive(owner)):
+                who = "another process" if owner < 0 else f"process {owner}"
+                raise RecolourError(
+                    f"{folder}: another recolour or restore ({who}) is working on these textures; "
+                    f"wait for it to finish (if none is running, delete {lock})") from None
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(lock)  # stale: its process is gone (killed); take it over
+    else:
+        raise RecolourError(f"{lock}: cannot take the recolour lock")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        yield
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(lock)
 
 
 def default_backup_dir(path) -> Path:
@@ -469,6 +552,11 @@ def restore(backup_dir, progress: Progress | None = None, only=None) -> dict:
     folder = Path(backup_dir)
     if not (folder / MANIFEST).is_file():
         raise RecolourError(f"{folder}: no recolour backup here (no {MANIFEST})")
+    with _locked(folder):
+        return _restore(folder, progress, only)
+
+
+def _restore(folder: Path, progress: Progress, only) -> dict:
     manifest = _read_manifest(folder)
     restored, unchanged, failed = [], [], []
     wanted = None if only is None else {str(Path(p).resolve()) for p in only}
@@ -558,10 +646,8 @@ def _correct(item: _Measured, image: np.ndarray, shift, table, options: Recolour
     return after
 
 
-def _back_up(pages: list, options: RecolourOptions):
+def _back_up(pages: list, folder: Path):
     """Manifest first, then hard links of the originals: restorable whatever happens next."""
-    folder = Path(options.backup_dir) if options.backup_dir else default_backup_dir(pages[0].path)
-    folder.mkdir(parents=True, exist_ok=True)
     manifest = _plan_backups(pages, folder)
     _write_manifest(folder, _public(manifest))
     by_texture = {e["texture"]: e for e in manifest["entries"]}
@@ -570,7 +656,7 @@ def _back_up(pages: list, options: RecolourOptions):
         entry = by_texture[str(page.path.resolve())]
         if entry.pop("fresh"):
             _keep_original(page.path, folder / entry["backup"])
-    return folder, manifest
+    return manifest
 
 
 def _encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions):
@@ -582,7 +668,7 @@ def _encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions)
     return _encode(page, image, options, _head(page.path) if page.suffix == ".exr" else None)
 
 
-def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextlib.ExitStack):
+def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextlib.ExitStack, written: dict):
     if page.array is not None:
         page.new_array = image
     elif page.data is not None:
@@ -593,6 +679,8 @@ def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextli
         with open(tmp, "wb") as f:
             f.write(encoded)
         shutil.copymode(page.path, tmp)
+        # A rename keeps size and mtime: the texture will have these once it is in place.
+        written[str(page.path.resolve())] = _stat_pair(tmp)
 
 
 def recolour(pages: list, options: RecolourOptions | None = None, progress: Progress | None = None) -> RecolourResult:
@@ -613,8 +701,13 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         else:
             usable.append(page)
 
-    with ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
-        return _recolour(usable, options, progress, result, io)
+    file_pages = [page for page in usable if page.path is not None]
+    folder = None
+    if file_pages and not options.dry_run:
+        folder = Path(options.backup_dir) if options.backup_dir else default_backup_dir(file_pages[0].path)
+        folder.mkdir(parents=True, exist_ok=True)
+    with _locked(folder), ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+        return _recolour(usable, options, progress, result, io, folder)
 
 
 def _read(page: TexturePage):
@@ -626,7 +719,7 @@ def _read(page: TexturePage):
 
 
 def _recolour(usable: list, options: RecolourOptions, progress: Progress, result: RecolourResult,
-              io: ThreadPoolExecutor) -> RecolourResult:
+              io: ThreadPoolExecutor, folder: Path | None) -> RecolourResult:
     # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
     # and while a page of the same size still fits, the next one is decoded during this one's statistics.
     measured, total, last_image = [], _Bins(), None
@@ -677,15 +770,17 @@ def _recolour(usable: list, options: RecolourOptions, progress: Progress, result
         return result
 
     file_pages = [item.page for item in measured if item.page.path is not None]
-    folder = manifest = None
-    if file_pages:
-        folder, manifest = _back_up(file_pages, options)
+    manifest = None
+    if folder is not None and file_pages:
+        manifest = _back_up(file_pages, folder)
         result.backup = str(folder)
+    else:
+        folder = None
 
     # Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
     shift = tuple(np.float32(v) for v in result.shift)
     table = shifted_colour_table(*shift) if any(m.colours is not None for m in measured) else None
-    after_total, swatches = _Bins(), {}
+    after_total, swatches, written = _Bins(), {}, {}
     with contextlib.ExitStack() as commit:
         order = sorted(reversed(range(len(measured))), key=lambda k: measured[k].image is None)
         pending = None  # (page, image, encoding): a page being encoded while the next is corrected
@@ -701,29 +796,29 @@ def _recolour(usable: list, options: RecolourOptions, progress: Progress, result
             if options.picture:
                 swatches[k] = (before, _thumbnail(image))
             if pending is not None:  # every earlier page is in its temporary file before "writing"
-                _write_page(pending[0], pending[1], pending[2].result(), commit)
+                _write_page(pending[0], pending[1], pending[2].result(), commit, written)
                 pending = None
             progress.update(0.4 + 0.6 * (step + 0.7) / len(measured), f"writing {item.page.name}")
             if step + 1 < len(order) and measured[order[step + 1]].image is not None:
                 # The next page is already in memory: encode this one meanwhile (no extra memory).
                 pending = (item.page, image, io.submit(_encode_page, item.page, image, options))
             else:
-                _write_page(item.page, image, _encode_page(item.page, image, options), commit)
+                _write_page(item.page, image, _encode_page(item.page, image, options), commit, written)
             del image
         if pending is not None:
-            _write_page(pending[0], pending[1], pending[2].result(), commit)
+            _write_page(pending[0], pending[1], pending[2].result(), commit, written)
             pending = None
         progress.update(0.99, "moving the new textures into place")
+        if folder is not None:
+            # Before any texture is replaced: a run killed among the replaces leaves a manifest that
+            # knows every new texture as ours, so a re-run keeps the backups of the true originals.
+            for entry in manifest["entries"]:
+                entry["written"] = written.get(entry["texture"], entry.get("written"))
+            _write_manifest(folder, _public(manifest))
     # Leaving the ExitStack moved every temporary file into place (on an error: removed them all).
     result.written = [item.page.name for item in measured]
     result.cast_after, _ = after_total.mean(threshold)
 
-    if folder is not None:
-        written = {str(p.path.resolve()) for p in file_pages}
-        for entry in manifest["entries"]:
-            if entry["texture"] in written:
-                entry["written"] = _stat_pair(Path(entry["texture"]))
-        _write_manifest(folder, _public(manifest))
     if options.picture:
         from .recolour_picture import draw_picture
         result.picture = str(draw_picture(options.picture, [m.page for m in measured], swatches,
