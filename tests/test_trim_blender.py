@@ -85,14 +85,38 @@ def test_preview_then_apply_in_object_mode(empty_blend, survey):
     after = len(mesh.data.polygons)
     assert after == before - marked.sum()
     assert "UVMap" in mesh.data.uv_layers and "density" in mesh.data.attributes
-    # Running it again removes nothing.
-    mesh.data.attributes.remove(mesh.data.attributes[blender_trim.PREVIEW_ATTRIBUTE])
+    # The labels went with the faces: nothing stale is left for a second apply.
+    assert blender_trim.PREVIEW_ATTRIBUTE not in mesh.data.attributes
+    assert blender_trim.SCORE_ATTRIBUTE not in mesh.data.attributes
+    # Running it again (a fresh classification) removes nothing.
     assert bpy.ops.uw.trim_apply() == {"FINISHED"}
     assert len(mesh.data.polygons) == after
+    # And a preview of the trimmed mesh marks nothing.
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert not face_attribute(mesh.data, blender_trim.PREVIEW_ATTRIBUTE).any()
     # ed.undo needs a window, which background bpy has not: check the operators
     # declare UNDO (each deletion is one operator call, so one undo step).
     for name in ("preview", "apply", "keep_largest", "long_faces"):
         assert "UNDO" in getattr(bpy.types, f"UW_OT_trim_{name}").bl_options
+
+
+def test_apply_after_an_edit_does_not_use_the_old_labels(empty_blend, survey):
+    # Preview, then the geometry changes (one vertex moved): the labels are stale, so
+    # Apply classifies again instead of deleting what the preview marked.
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey)
+    before = len(mesh.data.polygons)
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert blender_trim.preview_mask(mesh) is not None
+    # A label no classification would give: everything is cocoon.
+    mesh.data.attributes[blender_trim.PREVIEW_ATTRIBUTE].data.foreach_set("value", np.ones(before, bool))
+    mesh.data.vertices[0].co.z += 1e-3
+    assert blender_trim.preview_mask(mesh) is None
+    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    assert bpy.ops.uw.trim_apply() == {"FINISHED"}
+    removed = before - len(mesh.data.polygons)
+    truth = int(survey.truth_cocoon.sum())
+    assert 0.8 * truth < removed < 1.2 * truth  # the cocoon, not the whole mesh
 
 
 def test_edit_mode_preview_and_apply(empty_blend, survey):
@@ -100,6 +124,8 @@ def test_edit_mode_preview_and_apply(empty_blend, survey):
     mesh = ts.blender_scene(bpy, survey)
     bpy.ops.object.mode_set(mode="EDIT")
     assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert mesh.mode == "EDIT"
+    assert blender_trim.preview_mask(mesh) is not None  # Edit mode round trips keep it fresh
     assert mesh.mode == "EDIT"
     import bmesh
     bm = bmesh.from_edit_mesh(mesh.data)

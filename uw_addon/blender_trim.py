@@ -16,6 +16,7 @@ COLMAP's.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from .blender_mesh import mesh_triangles, mesh_vertices, object_matrix
 
 PREVIEW_ATTRIBUTE = "uw_cocoon"         # face BOOLEAN: marked as cocoon by the preview
 SCORE_ATTRIBUTE = "uw_cocoon_score"     # face FLOAT: distance to the points in spacings
+PREVIEW_GEOMETRY = "uw_cocoon_geometry"  # mesh property: fingerprint of the geometry the preview saw
 
 
 class TrimSceneError(Exception):
@@ -259,7 +261,33 @@ def write_preview(obj, result: PolygonResult) -> None:
         _check_unchanged(obj, len(result.cocoon))
         _set_face_attribute(mesh, PREVIEW_ATTRIBUTE, "BOOLEAN", result.cocoon)
         _set_face_attribute(mesh, SCORE_ATTRIBUTE, "FLOAT", result.score.astype(np.float32))
+        mesh[PREVIEW_GEOMETRY] = geometry_fingerprint(mesh)
         select_faces(mesh, result.cocoon)
+
+
+def geometry_fingerprint(mesh) -> str:
+    """A digest of the vertex positions and the faces' corners (Object mode): a preview's
+    labels hold only for the geometry they were computed on."""
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    corners = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", corners)
+    loop_total = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", loop_total)
+    digest = hashlib.blake2b(digest_size=16)
+    for array in (co, corners, loop_total):
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def clear_preview(mesh) -> None:
+    """Forget the preview's labels (after a deletion they describe another mesh)."""
+    for name in (PREVIEW_ATTRIBUTE, SCORE_ATTRIBUTE):
+        attribute = mesh.attributes.get(name)
+        if attribute is not None:
+            mesh.attributes.remove(attribute)
+    if PREVIEW_GEOMETRY in mesh:
+        del mesh[PREVIEW_GEOMETRY]
 
 
 def _check_unchanged(obj, face_count):
@@ -300,10 +328,13 @@ def select_faces(mesh, mask) -> None:
 
 
 def preview_mask(obj):
-    """The faces the last preview marked, or None if there was no preview."""
+    """The faces the last preview marked, or None if there was no preview or the
+    mesh was edited since (its labels would be stale)."""
     with object_mode(obj):
         attribute = obj.data.attributes.get(PREVIEW_ATTRIBUTE)
         if attribute is None or attribute.domain != "FACE":
+            return None
+        if obj.data.get(PREVIEW_GEOMETRY) != geometry_fingerprint(obj.data):
             return None
         values = np.zeros(len(obj.data.polygons), bool)
         attribute.data.foreach_get("value", values)
@@ -315,7 +346,8 @@ def delete_faces(obj, mask) -> int:
 
     One BMesh pass in C (``bmesh.ops.delete``) keeps every attribute, UV map and
     material; about 3 s for 300k of 1M faces here. Works in Edit and Object mode;
-    the calling operator's UNDO makes it one undo step.
+    the calling operator's UNDO makes it one undo step. The preview's labels go too:
+    they describe the mesh before.
     """
     import bmesh
     mask = np.asarray(mask, bool)
@@ -335,6 +367,7 @@ def delete_faces(obj, mask) -> int:
             finally:
                 bm.free()
             mesh.update()
+        clear_preview(mesh)
     return count
 
 
