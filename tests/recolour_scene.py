@@ -20,6 +20,22 @@ RECTS = ((0.10, 0.15, 0.80, 0.85), (0.05, 0.30, 0.70, 0.95), (0.20, 0.05, 0.95, 
 BACKGROUND_BGR = (0, 128, 255)
 
 
+def lab_of(bgr: np.ndarray, linear: bool = False) -> np.ndarray:
+    """Float LAB (L 0..100, a/b signed) straight from OpenCV: the tests' reference, not our helpers."""
+    top = 1.0 if bgr.dtype.kind == "f" else np.iinfo(bgr.dtype).max
+    code = cv2.COLOR_LBGR2LAB if linear else cv2.COLOR_BGR2LAB
+    return cv2.cvtColor(bgr.astype(np.float32) / np.float32(top), code)
+
+
+def bgr_of(lab: np.ndarray, dtype=np.uint8, linear: bool = False) -> np.ndarray:
+    """Float LAB back to BGR of ``dtype`` with OpenCV (rounded and clipped for integers)."""
+    bgr = cv2.cvtColor(lab.astype(np.float32), cv2.COLOR_LAB2LBGR if linear else cv2.COLOR_LAB2BGR)
+    if np.dtype(dtype).kind == "f":
+        return bgr.astype(dtype)
+    top = np.iinfo(dtype).max
+    return np.clip(np.rint(bgr * np.float32(top)), 0, top).astype(dtype)
+
+
 def _noise(rng, size, octaves=(8, 32, 128)):
     out = np.zeros((size, size), np.float32)
     for cells, weight in zip(octaves, (1.0, 0.5, 0.25)):
@@ -54,7 +70,6 @@ def cast_pages(size: int = 256, seed: int = 0, cast=CAST, tints=TINTS):
 
     Also returns the truth: each page's mean (a, b) over its covered texels before any cast.
     """
-    from uw_addon.color import lab_float_to_bgr
     whole = seabed_lab(2 * size, seed)
     pages, neutral = [], []
     for k, (tint, rect) in enumerate(zip(tints, RECTS)):
@@ -63,7 +78,7 @@ def cast_pages(size: int = 256, seed: int = 0, cast=CAST, tints=TINTS):
         neutral.append(lab[..., 1:][page_mask(rect, size)].mean(axis=0))
         lab[..., 1] += cast[0] + tint[0]
         lab[..., 2] += cast[1] + tint[1]
-        bgr = lab_float_to_bgr(lab, np.uint8)
+        bgr = bgr_of(lab)
         bgr[~page_mask(rect, size, erode=0)] = BACKGROUND_BGR
         pages.append(bgr)
     return pages, np.array(neutral)

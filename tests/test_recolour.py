@@ -12,20 +12,20 @@ import cv2
 import numpy as np
 import pytest
 
-from recolour_scene import CAST, RECTS, TINTS, cast_pages, page_mask, textured_object
-
-from uw_addon.color import bgr_to_lab_float, lab_float_to_bgr
+from recolour_scene import CAST, RECTS, TINTS, bgr_of, cast_pages, lab_of, page_mask, textured_object
 
 
 def literal_grey_world(pages, masks):
-    """Adams 3.3 literally: one concatenated image, grey world on its covered texels, split back."""
+    """Adams 3.3 literally, with numpy and cv2.cvtColor only: one concatenated image, grey world
+    on its covered texels, split back."""
     whole = np.concatenate(pages, axis=1)
     mask = np.concatenate(masks, axis=1)
-    lab = bgr_to_lab_float(whole)
-    mean_a, mean_b = lab[..., 1][mask].mean(), lab[..., 2][mask].mean()
-    lab[..., 1] -= mean_a
-    lab[..., 2] -= mean_b
-    out = lab_float_to_bgr(lab, whole.dtype)
+    lab = cv2.cvtColor(whole.astype(np.float32) / np.float32(255), cv2.COLOR_BGR2LAB)
+    mean_a, mean_b = lab[..., 1][mask].mean(dtype=np.float64), lab[..., 2][mask].mean(dtype=np.float64)
+    lab[..., 1] -= np.float32(mean_a)
+    lab[..., 2] -= np.float32(mean_b)
+    bgr = cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
+    out = np.clip(np.rint(bgr * np.float32(255)), 0, 255).astype(np.uint8)
     return np.split(out, len(pages), axis=1), (mean_a, mean_b)
 
 
@@ -33,7 +33,7 @@ def covered_means(pages, masks):
     """Per page and all together: mean (a, b) in float LAB over the covered texels."""
     per_page, sums, count = [], np.zeros(2), 0
     for page, mask in zip(pages, masks):
-        ab = bgr_to_lab_float(page)[..., 1:][mask].astype(np.float64)
+        ab = lab_of(page)[..., 1:][mask].astype(np.float64)
         per_page.append(ab.mean(axis=0))
         sums += ab.sum(axis=0)
         count += len(ab)
@@ -99,7 +99,7 @@ def test_four_pages_one_global_cast_equals_literal_procedure(four_page_scene):
     for new, ref in zip(after, literal):
         assert np.abs(new.astype(int) - ref.astype(int)).max() <= 1
     # Counting the orange background would have measured something else entirely.
-    whole_lab = bgr_to_lab_float(np.concatenate(pages, axis=1))
+    whole_lab = lab_of(np.concatenate(pages, axis=1))
     assert np.abs(whole_lab[..., 1:].reshape(-1, 2).mean(0) - np.array(literal_cast)).max() > 3
 
     # Blender shows the new pixels (reloaded).
@@ -186,9 +186,9 @@ def test_otsu_limits_the_estimate_to_bright_texels():
     lab[:, 64:, 0] = rng.uniform(60, 85, (64, 64))    # lit seabed with a green cast
     lab[:, 64:, 1] = -10
     lab[..., 2] = rng.normal(-5, 2, (64, 128))
-    page = lab_float_to_bgr(lab, np.uint8)
+    page = bgr_of(lab)
     result = recolour([TexturePage("p", array=page)], RecolourOptions(use_otsu=True))
-    ref_lab = bgr_to_lab_float(page)
+    ref_lab = lab_of(page)
     l8 = np.clip(np.rint(ref_lab[..., 0] * 2.55), 0, 255).astype(np.uint8)
     threshold, bright = cv2.threshold(l8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     bright = bright > 0
@@ -208,15 +208,14 @@ def _exr_is_half_on_disk(path):
 def test_formats_depths_and_alpha_are_kept(tmp_path, suffix, dtype, channels):
     import os
     os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, to_lab
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
     rng = np.random.default_rng(7)
     linear = suffix == ".exr"
     lab = np.empty((96, 96, 3), np.float32)
     lab[..., 0] = rng.uniform(30, 80, (96, 96))
     lab[..., 1] = rng.normal(-8, 4, (96, 96))
     lab[..., 2] = rng.normal(-12, 4, (96, 96))
-    from uw_addon.recolour import from_lab
-    page = from_lab(lab, dtype, linear)
+    page = bgr_of(lab, dtype, linear)
     if channels == 4:
         page = np.dstack([page, rng.integers(0, 256, (96, 96), dtype=np.uint8)])
     path = tmp_path / f"tex{suffix}"
@@ -227,7 +226,7 @@ def test_formats_depths_and_alpha_are_kept(tmp_path, suffix, dtype, channels):
     new = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert result.written == [path.name] and path.exists()
     assert new.dtype == original.dtype and new.shape == original.shape
-    mean_ab = to_lab(new[..., :3], linear)[..., 1:].reshape(-1, 2).mean(axis=0)
+    mean_ab = lab_of(new[..., :3], linear)[..., 1:].reshape(-1, 2).mean(axis=0)
     assert np.all(np.abs(mean_ab) <= (1.0 if suffix == ".jpg" else 0.5)), mean_ab
     if channels == 4:
         assert np.array_equal(new[..., 3], original[..., 3])

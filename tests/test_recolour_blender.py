@@ -13,9 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, last_json, run_cli
-from recolour_scene import RECTS, cast_pages, page_mask, textured_object
-
-from uw_addon.color import bgr_to_lab_float
+from recolour_scene import RECTS, cast_pages, lab_of, page_mask, textured_object
 
 
 def sha(path):
@@ -23,7 +21,7 @@ def sha(path):
 
 
 def covered_cast(images, masks):
-    ab = np.concatenate([bgr_to_lab_float(i[..., :3])[..., 1:][m] for i, m in zip(images, masks)])
+    ab = np.concatenate([lab_of(i[..., :3])[..., 1:][m] for i, m in zip(images, masks)])
     return ab.astype(np.float64).mean(axis=0)
 
 
