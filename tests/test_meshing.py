@@ -1,5 +1,7 @@
 """CPU meshing: oriented normals, and a Poisson surface on the true shape."""
 
+from pathlib import Path
+
 import numpy as np
 
 from uw_addon.meshing import MeshOptions, estimate_normals, poisson_mesh
@@ -45,3 +47,35 @@ def test_poisson_surface_lies_on_the_sphere(tmp_path):
     # Most of the surface sits on the sphere; the extrapolated rest is what trimming is for.
     assert np.median(np.abs(radius - 1.0)) < 0.02
     assert not list(tmp_path.glob(".*part*"))
+
+
+def test_texturing_cameras_project_like_colmap(tmp_path):
+    """The surface stage's cameras (read with our numpy reader, rigs resolved) put every
+    observed 3D point where COLMAP's own projection does, and meshing sees the same points."""
+    import pycolmap
+    from uw_addon.colmap_io import read_model
+    from uw_addon.surface import pinhole_cameras
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 2, 2, 3
+    options.num_points3D = 200
+    options.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    options.camera_params = [300.0, 310.0, 320.0, 240.0]
+    options.camera_width, options.camera_height = 640, 480
+    truth = pycolmap.synthesize_dataset(options)
+    truth.write(str(tmp_path))
+    for image in truth.images.values():
+        (tmp_path / image.name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / image.name).write_bytes(b"")  # only has to exist
+    model = read_model(tmp_path)
+    cameras = {c.image_path.name: c for c in pinhole_cameras(model, tmp_path)}
+    assert len(cameras) == len(truth.images)
+    xyz = np.array([p.xyz for p in truth.points3D.values()])
+    for image in truth.images.values():
+        camera = truth.cameras[image.camera_id]
+        cam_points = np.array([image.cam_from_world() * p for p in xyz])
+        front = cam_points[:, 2] > 0
+        expected = np.array([camera.img_from_cam(p) for p in cam_points[front]])
+        ours, depth = cameras[Path(image.name).name].project(xyz[front])
+        np.testing.assert_allclose(ours + 0.5, expected, atol=1e-6)  # ours: pixel centres at 0
+        np.testing.assert_allclose(depth, cam_points[front, 2], rtol=1e-9)
+    np.testing.assert_allclose(np.sort(model.points.xyz, axis=0), np.sort(xyz, axis=0), atol=1e-9)

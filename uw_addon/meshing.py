@@ -109,16 +109,16 @@ def poisson_mesh(points, normals, colors, output_ply, options: MeshOptions | Non
 
 def mesh_from_reconstruction(model_dir, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
     """Poisson mesh of a COLMAP sparse model's points (normals faced towards the cameras)."""
+    from .colmap_io import read_model
+    return mesh_from_model(read_model(model_dir), output_ply, options, progress)
+
+
+def mesh_from_model(model, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
+    """The same from a :class:`uw_addon.colmap_io.Model` already read (its arrays, no per-point loop)."""
     options = options or MeshOptions()
-    pycolmap = _pycolmap()
-    reconstruction = pycolmap.Reconstruction(str(model_dir))
-    points3d = reconstruction.points3D
-    if len(points3d) < 10:
-        raise MeshingError(f"{model_dir}: the model has {len(points3d)} points: too few to mesh")
-    ids = np.fromiter(points3d.keys(), dtype=np.int64, count=len(points3d))
-    xyz = np.array([points3d[i].xyz for i in ids], np.float64)
-    rgb = np.array([points3d[i].color for i in ids], np.uint8)
-    centres = np.array([image.projection_center() for image in reconstruction.images.values()
-                        if image.has_pose], np.float64)
-    normals = estimate_normals(xyz, centres, options.normal_neighbours)
-    return poisson_mesh(xyz, normals, rgb, output_ply, options, progress)
+    points = model.points
+    if len(points.xyz) < 10:
+        raise MeshingError(f"{model.path}: the model has {len(points.xyz)} points: too few to mesh")
+    centres = np.array([image.center for image in model.images.values()], np.float64)
+    normals = estimate_normals(points.xyz, centres, options.normal_neighbours)
+    return poisson_mesh(points.xyz, normals, points.rgb, output_ply, options, progress)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .deps import pycolmap as _pycolmap
-from .meshing import MeshOptions, mesh_from_reconstruction
+from .colmap_io import read_model
+from .meshing import MeshOptions, mesh_from_model
 from .ply_io import read_ply
 from .progress import null_progress
 from .texturing import Camera, TextureOptions, texture_mesh, write_obj
@@ -52,19 +52,18 @@ def find_model(workspace: Path):
     raise SurfaceError(f"{workspace}: no COLMAP model (dense/sparse or sparse/0) in this workspace")
 
 
-def pinhole_cameras(reconstruction, images_dir: Path):
-    """A :class:`Camera` per registered image with a readable photo (pinhole part of the model)."""
+def pinhole_cameras(model, images_dir: Path):
+    """A :class:`Camera` per registered image of a :class:`colmap_io.Model` with a readable
+    photo (the pinhole part of its camera)."""
     cameras = []
-    for image in reconstruction.images.values():
-        if not image.has_pose:
-            continue
-        camera = reconstruction.cameras[image.camera_id]
-        K = np.asarray(camera.calibration_matrix(), np.float64)
-        pose = image.cam_from_world()
-        matrix = np.asarray(pose.matrix(), np.float64)
+    for image in model.images.values():
+        camera = model.cameras[image.camera_id]
+        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         path = Path(images_dir) / image.name
         if path.is_file():
-            cameras.append(Camera(K, matrix[:, :3], matrix[:, 3], camera.width, camera.height, path))
+            cameras.append(Camera(K, image.rotation, np.asarray(image.tvec, np.float64),
+                                  camera.width, camera.height, path))
     return cameras
 
 
@@ -77,7 +76,8 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
     images_dir = Path(images_dir) if images_dir and not undistorted else found_images
     mesh_path = workspace / "meshed-poisson.ply"
     progress.update(0.0, "meshing the reconstructed points (Poisson)")
-    mesh_from_reconstruction(model, mesh_path, options.mesh, progress.sub(0.0, 0.3))
+    sparse = read_model(model)
+    mesh_from_model(sparse, mesh_path, options.mesh, progress.sub(0.0, 0.3))
     mesh = read_ply(mesh_path)
     result = {"mesh": str(mesh_path), "mesh_vertices": int(len(mesh.vertices)),
               "mesh_faces": int(len(mesh.faces) if mesh.faces is not None else 0),
@@ -88,16 +88,13 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
     if not options.texture_mesh:
         progress.update(1.0, "mesh written")
         return result
-    pycolmap = _pycolmap()
-    reconstruction = pycolmap.Reconstruction(str(model))
-    cameras = pinhole_cameras(reconstruction, images_dir)
+    cameras = pinhole_cameras(sparse, images_dir)
     if not cameras:
         raise SurfaceError(f"{images_dir}: none of the model's photos were found here; cannot texture")
     vertices, faces = mesh.vertices, mesh.faces[:, :3]
     if options.trim is not None:
         progress.update(0.3, "trimming the cocoon before texturing")
-        points = np.array([p.xyz for p in reconstruction.points3D.values()], np.float64)
-        trimmed = classify(vertices, faces, points, trim_cameras(cameras), mesh.attributes.get("value"),
+        trimmed = classify(vertices, faces, sparse.points.xyz, trim_cameras(cameras), mesh.attributes.get("value"),
                            options.trim, progress.sub(0.3, 0.4))
         result.update(trimmed.summary())
         result["warnings"] += trimmed.warnings
