@@ -358,3 +358,122 @@ def test_continuous_quaternions_keep_one_side():
     fixed = model_import.continuous_quaternions(truth * signs[:, None])
     assert (np.einsum("ij,ij->i", fixed[1:], fixed[:-1]) > 0).all()
     np.testing.assert_allclose(fixed * signs[0], truth, atol=1e-12)  # the truth, up to one sign
+
+
+# Faces that carry more than their vertex indices, as some tools write them.
+FACE_EXTRAS_HEADER = ("ply\nformat {fmt} 1.0\nelement vertex {nv}\nproperty float x\nproperty float y\n"
+                      "property float z\nelement face {nf}\nproperty int flags\n"
+                      "property list uchar int vertex_indices\nproperty uchar red\nproperty uchar green\n"
+                      "property uchar blue\nproperty list uchar float texcoord\nend_header\n")
+
+
+def write_faces_with_extras(path, fmt, vertices, faces, flags, colors, texcoords):
+    """A handmade PLY writer (numpy structured records), independent of the reader."""
+    header = FACE_EXTRAS_HEADER.format(fmt=fmt, nv=len(vertices), nf=len(faces)).encode()
+    if fmt == "ascii":
+        body = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in vertices.tolist())
+        for face, flag, color, uv in zip(faces, flags, colors, texcoords):
+            body += " ".join(map(str, [flag, len(face), *face, *color, len(uv), *np.asarray(uv).tolist()])) + "\n"
+        path.write_bytes(header + body.encode())
+        return
+    order = "<" if fmt == "binary_little_endian" else ">"
+    chunks = [vertices.astype(order + "f4").tobytes()]
+    for face, flag, color, uv in zip(faces, flags, colors, texcoords):
+        record = np.dtype([("flags", order + "i4"), ("n", "u1"), ("v", order + "i4", (len(face),)),
+                           ("rgb", "u1", (3,)), ("m", "u1"), ("uv", order + "f4", (len(uv),))])
+        row = np.zeros(1, record)
+        row["flags"], row["n"], row["v"], row["rgb"], row["m"], row["uv"] = flag, len(face), face, color, len(uv), uv
+        chunks.append(row.tobytes())
+    path.write_bytes(header + b"".join(chunks))
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+@pytest.mark.parametrize("sizes", ["triangles", "mixed"])
+def test_ply_faces_with_extra_properties(tmp_path, fmt, sizes):
+    rng = np.random.default_rng(5)
+    vertices = rng.normal(size=(30, 3)).astype(np.float32)
+    corner_counts = [3] * 40 if sizes == "triangles" else [3, 4, 5, 3] * 10
+    faces = [rng.choice(30, k, replace=False) for k in corner_counts]
+    flags = rng.integers(-1000, 1000, len(faces))
+    colors = rng.integers(0, 256, (len(faces), 3))
+    texcoords = [rng.random(2 * k).astype(np.float32) for k in corner_counts]
+    path = tmp_path / "extras.ply"
+    write_faces_with_extras(path, fmt, vertices, faces, flags, colors, texcoords)
+    mesh = ply_io.read_ply(path)
+    np.testing.assert_array_equal(mesh.vertices, vertices)
+    if sizes == "triangles":
+        assert mesh.face_lists is None
+        np.testing.assert_array_equal(mesh.faces, np.array(faces))
+    else:
+        assert mesh.faces is None
+        assert [f.tolist() for f in mesh.face_lists] == [f.tolist() for f in faces]
+    np.testing.assert_array_equal(mesh.face_attributes["flags"], flags)
+    for k, name in enumerate(("red", "green", "blue")):
+        np.testing.assert_array_equal(mesh.face_attributes[name], colors[:, k])
+    got = mesh.face_attributes["texcoord"]
+    assert len(got) == len(texcoords)
+    for a, b in zip(got, texcoords):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+def test_ply_faces_with_extras_as_blender_reads_them(tmp_path, empty_blend, fmt):
+    # Blender's own PLY importer is the independent reader of the same handmade file.
+    bpy = empty_blend
+    rng = np.random.default_rng(6)
+    vertices = rng.normal(size=(50, 3)).astype(np.float32)
+    faces = [np.array([i, (i + 1) % 50, (i + 7) % 50]) for i in range(50)]  # distinct (Blender merges twins)
+    path = tmp_path / "extras.ply"
+    write_faces_with_extras(path, fmt, vertices, faces, rng.integers(0, 9, 50), rng.integers(0, 256, (50, 3)),
+                            [rng.random(6).astype(np.float32) for _ in faces])
+    ours = ply_io.read_ply(path)
+    bpy.ops.wm.ply_import(filepath=str(path))
+    theirs = bpy.context.selected_objects[0].data
+    assert len(theirs.polygons) == len(ours.faces) == 50
+    corners = np.empty(len(theirs.loops), np.int32)
+    theirs.loops.foreach_get("vertex_index", corners)
+    co = np.empty(len(theirs.vertices) * 3, np.float32)
+    theirs.vertices.foreach_get("co", co)
+    # Blender may merge or reorder vertices: compare the faces' corner positions.
+    np.testing.assert_array_equal(co.reshape(-1, 3)[corners].reshape(-1, 3, 3), ours.vertices[ours.faces])
+
+
+@pytest.mark.parametrize("ascii_format", [False, True])
+def test_ply_written_by_blenders_exporter(tmp_path, empty_blend, ascii_format):
+    bpy = empty_blend
+    from uw_addon.blender_mesh import mesh_from_arrays
+    rng = np.random.default_rng(8)
+    vertices = rng.normal(size=(80, 3))
+    triangles = np.array([rng.choice(80, 3, replace=False) for _ in range(100)])
+    obj = bpy.data.objects.new("exported", mesh_from_arrays("exported", vertices, triangles))
+    bpy.context.scene.collection.objects.link(obj)
+    obj.select_set(True)
+    path = tmp_path / "blender.ply"
+    bpy.ops.wm.ply_export(filepath=str(path), ascii_format=ascii_format, export_selected_objects=True,
+                          export_uv=False, export_normals=False, export_colors="NONE")
+    mesh = ply_io.read_ply(path)
+    corners = np.empty(len(obj.data.loops), np.int32)
+    obj.data.loops.foreach_get("vertex_index", corners)
+    np.testing.assert_allclose(mesh.vertices[mesh.faces], vertices[corners.reshape(-1, 3)], atol=1e-6)
+
+
+def test_ply_bad_faces_with_extras_are_named(tmp_path):
+    vertices = np.zeros((4, 3), np.float32)
+    faces = [np.array([0, 1, 2]), np.array([1, 2, 3])]
+    args = (vertices, faces, [1, 2], [[1, 2, 3], [4, 5, 6]], [np.zeros(6, np.float32)] * 2)
+    binary = tmp_path / "cut.ply"
+    write_faces_with_extras(binary, "binary_little_endian", *args)
+    binary.write_bytes(binary.read_bytes()[:-5])
+    with pytest.raises(ply_io.PlyError, match="cut.ply: truncated at 'face' 1"):
+        ply_io.read_ply(binary)
+    text = tmp_path / "short.ply"
+    write_faces_with_extras(text, "ascii", *args)
+    lines = text.read_text().splitlines()
+    lines[-1] = " ".join(lines[-1].split()[:-2])  # the last face lost two texture coordinates
+    text.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ply_io.PlyError, match="short.ply: 'face' 1 .* does not match its properties"):
+        ply_io.read_ply(text)
+    lines[-1] = lines[-1].replace(" 3 ", " x ", 1)
+    text.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ply_io.PlyError, match="short.ply: 'face' 1"):
+        ply_io.read_ply(text)

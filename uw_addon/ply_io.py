@@ -2,8 +2,10 @@
 
 Gives vertex positions, colours, normals, faces and every other vertex
 property (Poisson's ``value`` density, COLMAP's ``visibility`` ...) by name.
-Fixed-size records are parsed in one ``np.frombuffer``; faces are parsed in one
-go when they all have the same corner count (the usual case), else one by one.
+Fixed-size records are parsed in one ``np.frombuffer``; elements with lists
+(faces) too when every record has the first one's list lengths (the usual case),
+else record by record. Faces may carry other properties beside their vertex index
+list (a colour, flags, texture coordinates): they are read and kept by name.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ _TYPES = {
 _POSITION = ("x", "y", "z")
 _NORMAL = ("nx", "ny", "nz")
 _COLOR = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
+_FACE_INDICES = ("vertex_indices", "vertex_index")
 
 
 class PlyError(Exception):
@@ -37,6 +40,7 @@ class PlyMesh:
     normals: np.ndarray | None = None    # (N,3) float32
     attributes: dict = field(default_factory=dict)  # other vertex properties, float arrays
     face_lists: list | None = None       # faces of mixed sizes (list of arrays), if any
+    face_attributes: dict = field(default_factory=dict)  # other face properties by name
 
 
 @dataclass
@@ -81,13 +85,33 @@ def read_ply(path) -> PlyMesh:
     for name in names:
         if name not in used:
             mesh.attributes[name] = vertex[name].astype(np.float32)
-    faces = tables.get("face")
-    if faces is not None and len(faces):
-        mesh.faces, mesh.face_lists = faces if isinstance(faces, tuple) else (faces, None)
-        if mesh.faces is not None and mesh.faces.size and (mesh.faces.max() >= len(mesh.vertices)
-                                                             or mesh.faces.min() < 0):
-            raise PlyError(f"{path}: a face refers to a vertex that does not exist")
+    face_element = next((e for e in elements if e.name == "face"), None)
+    if face_element is not None and face_element.count:
+        _set_faces(path, mesh, face_element, tables["face"])
     return mesh
+
+
+def _set_faces(path, mesh, element, columns):
+    """Faces (or face_lists) from the face element's vertex index list; the other
+    properties go to ``face_attributes``."""
+    lists = [name for name, t in element.properties if isinstance(t, tuple)]
+    named = [name for name in lists if name in _FACE_INDICES]
+    if not (named or lists):
+        raise PlyError(f"{path}: the face element has no list of vertex indices")
+    index_name = (named or lists)[0]
+    indices = columns[index_name]
+    if isinstance(indices, list):
+        sizes = {len(f) for f in indices}
+        if len(sizes) == 1:
+            indices = np.stack(indices)
+        else:
+            mesh.face_lists = [f.astype(np.int32) for f in indices]
+    if not isinstance(indices, list):
+        mesh.faces = indices.astype(np.int32)
+    used = np.concatenate(mesh.face_lists) if mesh.faces is None else mesh.faces
+    if used.size and (used.max() >= len(mesh.vertices) or used.min() < 0):
+        raise PlyError(f"{path}: a face refers to a vertex that does not exist")
+    mesh.face_attributes = {name: values for name, values in columns.items() if name != index_name}
 
 
 def _to_uint8(values: np.ndarray) -> np.ndarray:
@@ -140,8 +164,7 @@ def _header(path, data: bytes):
 def _read_binary(path, data, offset, elements, order):
     tables = {}
     for element in elements:
-        lists = [p for p in element.properties if isinstance(p[1], tuple)]
-        if not lists:
+        if not any(isinstance(t, tuple) for _name, t in element.properties):
             dtype = np.dtype([(name, order + t) for name, t in element.properties])
             size = dtype.itemsize * element.count
             if offset + size > len(data):
@@ -149,54 +172,63 @@ def _read_binary(path, data, offset, elements, order):
                                f"from byte {offset}, file is {len(data)} bytes)")
             tables[element.name] = np.frombuffer(data, dtype, element.count, offset)
             offset += size
-        elif element.name == "face" and len(element.properties) == 1:
-            tables["face"], offset = _binary_faces(path, data, offset, element, order)
         else:
-            offset = _skip_binary(path, data, offset, element, order)
+            tables[element.name], offset = _binary_records(path, data, offset, element, order)
     return tables
 
 
-def _binary_faces(path, data, offset, element, order):
-    count_type, index_type = (np.dtype(order + t) for t in element.properties[0][1])
+def _binary_records(path, data, offset, element, order):
+    """(columns, offset after) of an element with list properties: name -> (n,) or (n,k)
+    array; a list property whose lengths vary comes as a list of arrays."""
     n = element.count
     if n == 0:
-        return None, offset
-    if offset + count_type.itemsize > len(data):
-        raise PlyError(f"{path}: truncated at the first face (byte {offset})")
-    corners = int(np.frombuffer(data, count_type, 1, offset)[0])
-    record = np.dtype([("n", count_type), ("v", index_type, (corners,))])
+        return {name: np.zeros(0) for name, _t in element.properties}, offset
+    # The first record's list lengths give a fixed layout; one frombuffer reads all
+    # records if every record has it.
+    fields, position = [], offset
+    for i, (_name, t) in enumerate(element.properties):
+        if isinstance(t, tuple):
+            count_type, item = np.dtype(order + t[0]), np.dtype(order + t[1])
+            if position + count_type.itemsize > len(data):
+                raise PlyError(f"{path}: truncated at the first '{element.name}' (byte {position})")
+            k = int(np.frombuffer(data, count_type, 1, position)[0])
+            fields += [(f"n{i}", count_type), (f"p{i}", item, (k,))]
+            position += count_type.itemsize + k * item.itemsize
+        else:
+            fields.append((f"p{i}", np.dtype(order + t)))
+            position += np.dtype(t).itemsize
+    record = np.dtype(fields)
     if offset + record.itemsize * n <= len(data):
-        faces = np.frombuffer(data, record, n, offset)
-        if np.all(faces["n"] == corners):
-            return faces["v"].astype(np.int32), offset + record.itemsize * n
-    # Mixed polygon sizes: walk them (rare in photogrammetry output).
-    face_lists = []
-    for i in range(n):
-        if offset + count_type.itemsize > len(data):
-            raise PlyError(f"{path}: truncated at face {i} (byte {offset})")
-        k = int(np.frombuffer(data, count_type, 1, offset)[0])
-        offset += count_type.itemsize
-        if offset + k * index_type.itemsize > len(data):
-            raise PlyError(f"{path}: truncated at face {i} (byte {offset})")
-        face_lists.append(np.frombuffer(data, index_type, k, offset).astype(np.int32))
-        offset += k * index_type.itemsize
-    return (None, face_lists), offset
+        table = np.frombuffer(data, record, n, offset)
+        lengths = [(f"n{i}", record[f"p{i}"].shape[0]) for i, (_name, t) in enumerate(element.properties)
+                   if isinstance(t, tuple)]
+        if all(np.all(table[name] == k) for name, k in lengths):
+            columns = {name: table[f"p{i}"] for i, (name, _t) in enumerate(element.properties)}
+            return columns, offset + record.itemsize * n
+    return _walk_binary(path, data, offset, element, order)
 
 
-def _skip_binary(path, data, offset, element, order):
+def _walk_binary(path, data, offset, element, order):
+    """Record by record, for lists of varying lengths (rare in photogrammetry output)."""
+    kinds = [(name, np.dtype(order + t[0]), np.dtype(order + t[1])) if isinstance(t, tuple)
+             else (name, None, np.dtype(order + t)) for name, t in element.properties]
+    columns = {name: [] for name, _count, _item in kinds}
+    size = len(data)
     for i in range(element.count):
-        for _name, t in element.properties:
-            if isinstance(t, tuple):
-                count_type, item = np.dtype(order + t[0]), np.dtype(order + t[1])
-                if offset + count_type.itemsize > len(data):
-                    raise PlyError(f"{path}: truncated in element '{element.name}' {i}")
+        for name, count_type, item in kinds:
+            k = 1
+            if count_type is not None:
+                if offset + count_type.itemsize > size:
+                    raise PlyError(f"{path}: truncated at '{element.name}' {i} (byte {offset})")
                 k = int(np.frombuffer(data, count_type, 1, offset)[0])
-                offset += count_type.itemsize + k * item.itemsize
-            else:
-                offset += np.dtype(t).itemsize
-    if offset > len(data):
-        raise PlyError(f"{path}: truncated in element '{element.name}'")
-    return offset
+                offset += count_type.itemsize
+            if offset + k * item.itemsize > size:
+                raise PlyError(f"{path}: truncated at '{element.name}' {i} (byte {offset})")
+            values = np.frombuffer(data, item, k, offset)
+            columns[name].append(values if count_type is not None else values[0])
+            offset += k * item.itemsize
+    return {name: (values if count_type is not None else np.array(values, item))
+            for (name, count_type, item), values in zip(kinds, columns.values())}, offset
 
 
 def _read_ascii(path, body: bytes, elements):
@@ -226,14 +258,53 @@ def _read_ascii(path, body: bytes, elements):
             for k, (name, _t) in enumerate(element.properties):
                 table[name] = values[:, k]
             tables[element.name] = table
-        elif element.name == "face" and len(element.properties) == 1 and element.count:
-            rows = [line.split() for line in chunk]
-            sizes = {len(r) for r in rows}
-            try:
-                if len(sizes) == 1:
-                    tables["face"] = np.array(rows, dtype=np.int64)[:, 1:].astype(np.int32)
-                else:
-                    tables["face"] = (None, [np.array(r[1:], dtype=np.int32) for r in rows])
-            except ValueError:
-                raise PlyError(f"{path}: a face has an index that is not an integer") from None
+        elif element.count:
+            tables[element.name] = _ascii_records(path, chunk, element, first_body_line)
     return tables
+
+
+def _ascii_records(path, chunk, element, first_line):
+    """Columns (as :func:`_binary_records` gives them) of an ascii element with lists."""
+    rows = [line.split() for line in chunk]
+    properties = element.properties
+    if len({len(r) for r in rows}) == 1:  # likely one layout for all: parse as one table
+        try:
+            values = np.array(rows, dtype=np.float64)
+        except ValueError:
+            raise PlyError(f"{path}: element '{element.name}' has a value that is not a number") from None
+        columns, position = {}, 0
+        for name, t in properties:
+            if isinstance(t, tuple):
+                k = int(values[0, position])
+                if not np.all(values[:, position] == k):
+                    break
+                columns[name] = values[:, position + 1:position + 1 + k].astype(t[1])
+                position += 1 + k
+            else:
+                columns[name] = values[:, position].astype(t)
+                position += 1
+        else:
+            if position == values.shape[1]:
+                return columns
+    columns = {name: [] for name, _t in properties}
+    for number, row in enumerate(rows):
+        position = 0
+        try:
+            for name, t in properties:
+                if isinstance(t, tuple):
+                    k = int(row[position])
+                    columns[name].append(np.array(row[position + 1:position + 1 + k], np.float64).astype(t[1]))
+                    if len(columns[name][-1]) != k:
+                        raise IndexError
+                    position += 1 + k
+                else:
+                    columns[name].append(float(row[position]))
+                    position += 1
+            if position != len(row):
+                raise IndexError
+        except (IndexError, ValueError):
+            raise PlyError(f"{path}: '{element.name}' {number} (line {first_line + number + 1} after the "
+                           f"header) does not match its properties "
+                           f"({', '.join(name for name, _t in properties)})") from None
+    return {name: (values if isinstance(t, tuple) else np.array(values).astype(t))
+            for (name, t), values in zip(properties, columns.values())}
