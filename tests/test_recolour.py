@@ -177,6 +177,35 @@ def test_coverage_mask_follows_texel_centres_keeps_overlaps_and_udim_tiles():
     assert np.array_equal(tile2, got)
 
 
+def test_coverage_mask_equals_brute_force_centres_in_triangles():
+    """Random overlapping, off-page and degenerate triangles against every texel centre tested
+    against every triangle (same-side test of the three edges), in plain numpy."""
+    from uw_addon.uv_coverage import coverage_mask
+    rng = np.random.default_rng(11)
+    width, height = 53, 41
+    corners = rng.uniform(-0.2, 1.2, (60, 1, 2))
+    tris = corners + rng.normal(0, 0.15, (60, 3, 2))          # small and large, many overlapping
+    tris[0] = [[0.1, 0.1], [0.9, 0.1], [0.1, 0.9]]            # a big one
+    tris[1] = tris[0]                                          # the same again (even-odd would cancel it)
+    tris[2] = [[0.2, 0.5], [0.4, 0.5], [0.8, 0.5]]            # degenerate: covers nothing
+    got = coverage_mask(tris, width, height, erode_px=0)
+    u = (np.arange(width) + 0.5) / width
+    v = 1 - (np.arange(height) + 0.5) / height
+    pu, pv = np.meshgrid(u, v)
+    truth = np.zeros((height, width), bool)
+    for a, b, c in tris:
+        def side(p, q):
+            return (q[0] - p[0]) * (pv - p[1]) - (q[1] - p[1]) * (pu - p[0])
+        s1, s2, s3 = side(a, b), side(b, c), side(c, a)
+        area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        if area != 0:
+            truth |= ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+    assert truth.sum() > 500 and np.array_equal(got, truth)
+    eroded = coverage_mask(tris, width, height, erode_px=1)
+    assert np.array_equal(eroded, cv2.erode(truth.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool))
+    assert not coverage_mask(np.empty((0, 3, 2)), width, height).any()
+
+
 def test_otsu_limits_the_estimate_to_bright_texels():
     from uw_addon.recolour import RecolourOptions, TexturePage, recolour
     rng = np.random.default_rng(5)

@@ -1,9 +1,15 @@
 """Which texels of a texture page the mesh actually uses.
 
-UV triangles are rasterised into a coverage mask, then eroded by 1-2 px so the
-texels at chart borders (bled, filtered, half-covered) do not count in the
-statistics. NOTES.md: counting unused atlas background biases the grey-world
-estimate, even to the wrong sign.
+UV triangles are rasterised into a coverage mask (a texel counts when its centre
+is inside a triangle), then eroded by 1-2 px so the texels at chart borders (bled,
+filtered, half-covered) do not count in the statistics. NOTES.md: counting unused
+atlas background biases the grey-world estimate, even to the wrong sign.
+
+The rasteriser is vectorised over triangles: for a strip of rows, every
+(triangle, row) pair gives one span of texel columns, and the spans are summed
+into a difference array (np.bincount) whose running sum along each row is the
+number of triangles covering a texel. Counting, unlike cv2.fillPoly with many
+polygons (even-odd rule), keeps overlapping UV islands covered.
 """
 
 from __future__ import annotations
@@ -12,7 +18,9 @@ import numpy as np
 
 from .deps import cv2 as _cv2
 
-_SHIFT = 4  # fixed-point bits for sub-pixel vertex positions in cv2.fillConvexPoly
+_EPS = 1e-7          # texel centres on an edge count as inside (shared edges leave no gaps)
+_STRIP_ROWS = 256    # rows per strip: the difference array stays small (8K wide: 16 MiB)
+_MAX_SPANS = 1 << 20  # (triangle, row) pairs computed at once (memory)
 
 
 def udim_tile(uv_triangles: np.ndarray) -> np.ndarray:
@@ -29,27 +37,76 @@ def coverage_mask(uv_triangles: np.ndarray, width: int, height: int, erode_px: i
 
     UVs are Blender's: (0, 0) is the bottom-left corner of the image. With
     ``tile`` (a UDIM number) only triangles of that tile are drawn, in its local
-    0..1 square. Each triangle is filled on its own (cv2.fillPoly with many
-    polygons uses the even-odd rule: overlapping UV islands would cancel out).
+    0..1 square.
     """
     cv2 = _cv2()
-    mask = np.zeros((height, width), np.uint8)
     tris = np.asarray(uv_triangles, dtype=np.float64).reshape(-1, 3, 2)
     if tile is not None and len(tris):
         tris = tris[udim_tile(tris) == tile]
-        offset = np.array([(tile - 1001) % 10, (tile - 1001) // 10], np.float64)
-        tris = tris - offset
-    if len(tris) == 0:
-        return mask.astype(bool)
-    # Texel (row i, column j) has its centre at u = (j + 0.5) / W, v = 1 - (i + 0.5) / H.
+        tris = tris - np.array([(tile - 1001) % 10, (tile - 1001) // 10], np.float64)
+    # Texel (row i, column j) has its centre at x = j, y = i here: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H.
     x = tris[..., 0] * width - 0.5
     y = (1.0 - tris[..., 1]) * height - 0.5
-    points = np.rint(np.stack([x, y], axis=-1) * (1 << _SHIFT)).astype(np.int32)
-    inside = np.all((points[..., 0] > -(width << _SHIFT)) & (points[..., 0] < (2 * width) << _SHIFT)
-                    & (points[..., 1] > -(height << _SHIFT)) & (points[..., 1] < (2 * height) << _SHIFT),
-                    axis=1)
-    for triangle in points[inside]:
-        cv2.fillConvexPoly(mask, triangle, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    # Vertices sorted top to bottom: every row crosses the long edge 0-2 and one of 0-1 / 1-2.
+    order = np.argsort(y, axis=1)
+    x, y = np.take_along_axis(x, order, axis=1), np.take_along_axis(y, order, axis=1)
+    area = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    first_row = np.ceil(y[:, 0] - _EPS)
+    last_row = np.floor(y[:, 2] + _EPS)
+    keep = (np.isfinite(area) & (area != 0) & (first_row <= last_row)
+            & (last_row >= 0) & (first_row <= height - 1)
+            & (x.max(axis=1) >= -_EPS) & (x.min(axis=1) <= width - 1 + _EPS))
+    x, y = x[keep], y[keep]
+    first_row = np.clip(first_row[keep], 0, height - 1).astype(np.int64)
+    last_row = np.clip(last_row[keep], 0, height - 1).astype(np.int64)
+
+    mask = np.zeros((height, width), np.uint8)
+    for top in range(0, height, _STRIP_ROWS):
+        bottom = min(height, top + _STRIP_ROWS)
+        here = np.flatnonzero((first_row < bottom) & (last_row >= top))
+        if len(here) == 0:
+            continue
+        lo = np.maximum(first_row[here], top)
+        rows_each = np.minimum(last_row[here], bottom - 1) - lo + 1
+        diff = np.zeros((bottom - top) * (width + 1), np.int64)
+        for part in _parts(rows_each):
+            diff += _span_diff(x[here[part]], y[here[part]], lo[part], rows_each[part], top, width, len(diff))
+        counts = np.cumsum(diff.reshape(bottom - top, width + 1)[:, :width], axis=1)
+        np.greater(counts, 0, out=mask[top:bottom].view(bool))
     if erode_px > 0:
         mask = cv2.erode(mask, np.ones((3, 3), np.uint8), iterations=int(erode_px))
-    return mask.astype(bool)
+    return mask.view(bool)
+
+
+def _parts(rows_each: np.ndarray):
+    """Slices of triangles with at most about _MAX_SPANS (triangle, row) pairs each."""
+    ends = np.cumsum(rows_each)
+    start = 0
+    while start < len(rows_each):
+        base = ends[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(ends, base + _MAX_SPANS, side="right")))
+        yield slice(start, stop)
+        start = stop
+
+
+def _slope(x, y, a: int, b: int) -> np.ndarray:
+    """dx/dy of edge a-b (0 for a horizontal edge: then only its end point is used)."""
+    dy = y[:, b] - y[:, a]
+    return np.divide(x[:, b] - x[:, a], dy, out=np.zeros_like(dy), where=dy != 0)
+
+
+def _span_diff(x, y, first_row, rows_each, top: int, width: int, size: int) -> np.ndarray:
+    """+1 at each span's first column, -1 after its last, over the strip's flat (row, column + 1) grid."""
+    which = np.repeat(np.arange(len(rows_each)), rows_each)
+    offset = np.arange(len(which)) - np.repeat(np.cumsum(rows_each) - rows_each, rows_each)
+    row = (first_row[which] + offset).astype(np.float64)
+    long_x = x[which, 0] + (row - y[which, 0]) * _slope(x, y, 0, 2)[which]
+    upper = row < y[which, 1]
+    short_x = np.where(upper, x[which, 0] + (row - y[which, 0]) * _slope(x, y, 0, 1)[which],
+                       x[which, 1] + (row - y[which, 1]) * _slope(x, y, 1, 2)[which])
+    left = np.maximum(np.ceil(np.minimum(long_x, short_x) - _EPS), 0)
+    right = np.minimum(np.floor(np.maximum(long_x, short_x) + _EPS), width - 1)
+    good = left <= right
+    base = (row[good].astype(np.int64) - top) * (width + 1)
+    return (np.bincount(base + left[good].astype(np.int64), minlength=size)
+            - np.bincount(base + right[good].astype(np.int64) + 1, minlength=size))
