@@ -2,8 +2,11 @@
 stays an error message; Blender keeps running). Thin: settings -> options -> the
 ``reconstruct`` command line (:func:`uw_addon.commands.reconstruct.to_argv`)."""
 
+from pathlib import Path
+
 import bpy
 
+from ..uw_addon import model_import
 from ..uw_addon.commands.reconstruct import to_argv
 from ..uw_addon.reconstruct import ReconstructOptions
 from ..uw_addon.reproj_filter import FilterOptions
@@ -85,6 +88,20 @@ def options_from_settings(settings) -> ReconstructOptions:
         undistort=settings.undistort)
 
 
+def photos_for_import(result) -> str:
+    """The photo folder to give the importer for this workspace: empty when the
+    importer finds the photos of the model it chooses by itself (dense/images beside
+    the undistorted dense/sparse), else the original photos, which are the sparse
+    model's (the originals with an undistorted model would not match its cameras)."""
+    try:
+        found = model_import.locate(result["workspace"])
+    except model_import.ImportError_:
+        return ""  # the importer says what is wrong
+    if found.images_dir is not None:
+        return ""
+    return result["images_path"] if found.model_dir == Path(result["model_path"]) else ""
+
+
 def _importer_available() -> bool:
     return hasattr(bpy.ops.uw, "import_colmap")
 
@@ -120,7 +137,7 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         if settings.import_after and _importer_available():
             try:
                 bpy.ops.uw.import_colmap(directory=result["workspace"],
-                                          images_dir=result["images_path"])
+                                          images_dir=photos_for_import(result))
             except (TypeError, RuntimeError) as error:  # the importer reports its own errors
                 self.report({"WARNING"}, f"Reconstruct: the import did not run: {error}")
         return {"FINISHED"}

@@ -68,3 +68,17 @@ def datasets():
     if not DATASETS.is_dir():
         pytest.skip("../shared/datasets is not present")
     return DATASETS
+
+
+POOL_SAMPLE = ROOT / "samples" / "pool" / "images"
+
+
+@pytest.fixture(scope="session")
+def pool_small(tmp_path_factory):
+    """The repository's pool sample (10 real underwater frames) downscaled to 400x225:
+    real SfM on it takes seconds, and it ships with the repository (CI has it)."""
+    folder = tmp_path_factory.mktemp("pool_small")
+    for source in sorted(POOL_SAMPLE.glob("*.jpg")):
+        image = cv2.imread(str(source))
+        assert cv2.imwrite(str(folder / source.name), cv2.resize(image, (400, 225), interpolation=cv2.INTER_AREA))
+    return folder

@@ -1,11 +1,13 @@
 """Reconstruct end to end with the real pycolmap: CLI, core, operator, bad input.
 
-Real SfM runs on ``bundler_kermit`` (11 photos, 640x480) from ../shared/datasets
-(skipped when absent). The written model is checked with pycolmap's own reader and
+Real SfM runs on the repository's pool sample (10 underwater frames, downscaled:
+always there, CI included) and on ``bundler_kermit`` (11 photos, 640x480) from
+../shared/datasets (skipped when absent). The written model is checked with pycolmap's own reader and
 projection, not with this project's code.
 """
 
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,6 +69,41 @@ def test_cli_reconstructs_kermit_into_a_colmap_workspace(kermit, tmp_path):
     assert (workspace / "database.db").stat().st_size > 0
     assert len(list((workspace / "dense" / "images").iterdir())) == 11
     assert pycolmap.Reconstruction(str(workspace / "dense" / "sparse")).num_reg_images() == 11
+    assert staging_left(workspace) == []
+
+
+# The pool sample is a video-like sequence: sequential matching, few keypoints.
+POOL_FAST = ["--matcher", "sequential", "--sequential-overlap", "3", "--max-features", "1024"]
+
+
+def test_cli_reconstructs_the_pool_sample_and_sets_old_outputs_aside(pool_small, tmp_path):
+    """A re-used workspace: the old meshes and dense/ must not stay beside the new model."""
+    workspace = tmp_path / "ws"
+    old = {"meshed-poisson.ply": "old mesh", "textured/textured.obj": "old obj", "dense/fused.ply": "old points",
+           "dense/images/frame.jpg": "old photo", "sparse/0/cameras.bin": "old model"}
+    for name, text in old.items():
+        (workspace / name).parent.mkdir(parents=True, exist_ok=True)
+        (workspace / name).write_text(text)
+    done = run_cli("reconstruct", pool_small, "--workspace", workspace, "--json", "--no-undistort", *POOL_FAST)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = last_json(done.stdout)
+    assert result["images"] == 10 and result["registered"] >= 8 and result["failed"] == []
+
+    model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    assert model.num_reg_images() == result["registered"]
+    assert model.num_points3D() == result["points"] > 300
+    assert colmap_rms(model) == pytest.approx(result["rms_after"], rel=1e-6)
+    height, width = cv2.imread(str(sorted(pool_small.iterdir())[0])).shape[:2]
+    assert [(c.width, c.height) for c in model.cameras.values()] == [(width, height)]
+
+    assert not any((workspace / name).exists() for name in ("meshed-poisson.ply", "textured", "dense"))
+    aside = [p for p in workspace.iterdir() if p.name.startswith("stale-")]
+    assert len(aside) == 1
+    for name in ("meshed-poisson.ply", "textured/textured.obj", "dense/fused.ply"):
+        assert (aside[0] / name).read_text() == old[name]
+    warnings = "\n".join(result["warnings"])
+    assert "meshed-poisson.ply" in warnings and str(aside[0]) in warnings
+    assert f"removed the previous model's {workspace / 'dense'}" in warnings
     assert staging_left(workspace) == []
 
 
@@ -175,6 +212,27 @@ def test_operator_runs_in_a_child_process(empty_blend, kermit, tmp_path):
     assert bpy.ops.uw.reconstruct() == {"FINISHED"}
     assert settings.last_summary.startswith("11/11 photos registered")
     assert pycolmap.Reconstruction(str(tmp_path / "ws" / "sparse" / "0")).num_reg_images() == 11
+
+
+def test_operator_imports_the_photos_of_the_imported_model(empty_blend, pool_small, tmp_path):
+    """Import When Done: undistorted cameras get the undistorted photos, the sparse
+    model's cameras the original ones."""
+    bpy = empty_blend
+    settings = bpy.context.scene.uw.reconstruct
+    settings.images_dir, settings.workspace_dir = str(pool_small), str(tmp_path / "ws")
+    settings.matcher, settings.sequential_overlap, settings.max_num_features = "sequential", 3, 1024
+    settings.import_after = True
+    for undistort, photos in ((True, tmp_path / "ws" / "dense" / "images"), (False, pool_small)):
+        settings.undistort = undistort
+        before = set(bpy.data.objects)
+        assert bpy.ops.uw.reconstruct() == {"FINISHED"}
+        cameras = [o for o in bpy.data.objects if o not in before and "colmap_width" in o]
+        assert len(cameras) >= 8, undistort
+        for obj in cameras:
+            photo = Path(obj.data.background_images[0].image.filepath)
+            assert photo.parent == photos, (undistort, photo)
+            height, width = cv2.imread(str(photo)).shape[:2]
+            assert (width, height) == (obj["colmap_width"], obj["colmap_height"])
 
 
 def test_camera_groups_follow_sharing_and_size():

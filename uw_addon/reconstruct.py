@@ -354,14 +354,47 @@ def _phase(phases: dict, name: str, images_dir: Path):
     phases[name] = round(time.perf_counter() - started, 3)
 
 
-def _move_into_place(staging: Path, workspace: Path, parts) -> None:
+# What later stages (or COLMAP's dense steps) make from a model, at the top of a
+# workspace or in dense/: none of it matches a new model.
+DERIVED_OUTPUTS = ("fused.ply", "meshed-poisson.ply", "meshed-delaunay.ply", "textured")
+
+
+def _set_aside_derived(workspace: Path):
+    """Move the previous model's meshes and textures into ``workspace/stale-<time>``
+    (out of the importer's and the surface step's way, but not deleted: they may
+    have taken hours). Returns that folder and the moved paths, or (None, [])."""
+    found = [folder / name for folder in (workspace, workspace / "dense")
+             for name in DERIVED_OUTPUTS if (folder / name).exists()]
+    if not found:
+        return None, []
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    aside, n = workspace / f"stale-{stamp}", 1
+    while aside.exists():
+        aside, n = workspace / f"stale-{stamp}-{n}", n + 1
+    for path in found:
+        target = aside / path.relative_to(workspace)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target)
+    return aside, [str(p.relative_to(workspace)) for p in found]
+
+
+def _move_into_place(staging: Path, workspace: Path, parts, warnings) -> None:
     """Swap the finished parts into the workspace. The old model goes first, the new
-    model last, so a crash in between never leaves a workspace that looks complete."""
+    model last, so a crash in between never leaves a workspace that looks complete.
+    Old parts this run does not write (dense/ without undistort) go too: they
+    belong to the old model."""
+    aside, moved = _set_aside_derived(workspace)
+    if moved:
+        warnings.append(f"moved the previous model's {', '.join(moved)} to {aside}: "
+                        f"they do not match the new model")
     trash = staging / ".old"
     trash.mkdir()
     order = ["sparse"] + [p for p in parts if p != "sparse"]
     for part in order:
         if (workspace / part).exists():
+            if not (staging / part).exists():
+                warnings.append(f"removed the previous model's {workspace / part} "
+                                f"(this run did not make a new one)")
             os.replace(workspace / part, trash / part)
     for part in order[1:] + ["sparse"]:
         if (staging / part).exists():
@@ -453,7 +486,7 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
                                           cancellation_token=token)
 
         progress.check()
-        _move_into_place(staging, workspace, ["database.db", "sparse", "dense"])
+        _move_into_place(staging, workspace, ["database.db", "sparse", "dense"], warnings)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 
