@@ -147,10 +147,33 @@ def test_synthetic_truth_cameras_and_points(tmp_path, empty_blend, size, params)
     assert compared > 1000 and worst < 0.1
 
 
-def test_nothing_half_imported_when_building_fails(datasets, empty_blend):
-    bpy = empty_blend
-    options = model_import.ImportOptions(str(datasets / "statue_of_liberty_colmap"))
+def synthetic_workspace(folder, model_id="PINHOLE", params=(330.0, 320.0, 198.0, 152.0), frames=8,
+                        points=300, sub_folders=()):
+    """A workspace made by pycolmap alone: sparse/0 from synthesize_dataset and its photos
+    rendered by synthesize_images, image names spread over ``sub_folders`` if given."""
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 1, frames
+    options.num_points3D = points
+    options.camera_width, options.camera_height = 400, 300
+    options.camera_model_id, options.camera_params = getattr(pycolmap.CameraModelId, model_id), list(params)
+    reconstruction = pycolmap.synthesize_dataset(options)
+    photos = folder / "images"
+    photos.mkdir(parents=True)
+    for k, image in enumerate(sorted(reconstruction.images.values(), key=lambda im: im.name)):
+        if sub_folders:
+            image.name = f"{sub_folders[k % len(sub_folders)]}/{image.name}"
+    for sub in sub_folders:
+        (photos / sub).mkdir(parents=True, exist_ok=True)
+    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), reconstruction, str(photos))
+    model = folder / "sparse" / "0"
+    model.mkdir(parents=True)
+    reconstruction.write(str(model))
+    return model, photos
+
+
+def assert_nothing_half_imported(bpy, options):
     plan = model_import.load(options)
+    assert any(cam.photo for cam in plan.cameras) and plan.points is not None  # photos and points too
     plan.meshes.append(model_import.MeshPlan("broken", "mesh", model_import.ply_io.PlyMesh(
         path="broken.ply", vertices=np.zeros((4, 2)), faces=np.array([[0, 1, 7]]))))
     before = {name: len(getattr(bpy.data, name)) for name in ("objects", "collections", "meshes",
@@ -161,9 +184,27 @@ def test_nothing_half_imported_when_building_fails(datasets, empty_blend):
     assert after == before
 
 
+def test_nothing_half_imported_when_building_fails(datasets, empty_blend):
+    assert_nothing_half_imported(empty_blend, model_import.ImportOptions(str(datasets / "statue_of_liberty_colmap")))
+
+
+def test_nothing_half_imported_when_building_fails_synthetic(empty_blend, tmp_path):
+    synthetic_workspace(tmp_path / "dive", frames=3, points=50)
+    assert_nothing_half_imported(empty_blend, model_import.ImportOptions(str(tmp_path / "dive")))
+
+
+def assert_photos_found_in_subfolders(bpy, model, photos):
+    collection = import_model(bpy, model, images_dir=str(photos))
+    cameras = cameras_of(collection)
+    assert cameras and all("/" in obj["colmap_image_name"] for obj in cameras)
+    for obj in cameras:
+        path = obj.data.background_images[0].image.filepath
+        assert path == str(photos / obj["colmap_image_name"])
+    return collection
+
+
 def test_photos_and_subfolder_names(datasets, empty_blend, tmp_path):
     # Image names with sub-folders resolve inside the photos' folder given.
-    bpy = empty_blend
     photos = tmp_path / "photos"
     for sub in ("sub1", "sub2"):
         (photos / sub).mkdir(parents=True)
@@ -172,10 +213,21 @@ def test_photos_and_subfolder_names(datasets, empty_blend, tmp_path):
              if line and not line.startswith("#") and len(line.split()) == 10]
     for name in names:
         shutil.copy(datasets / "sceaux_castle" / "images" / name.split("/")[-1], photos / name)
-    collection = import_model(bpy, model, images_dir=str(photos))
-    for obj in cameras_of(collection):
-        path = obj.data.background_images[0].image.filepath
-        assert path == str(photos / obj["colmap_image_name"])
+    assert_photos_found_in_subfolders(empty_blend, model, photos)
+
+
+def test_photos_and_subfolder_names_synthetic(empty_blend, tmp_path):
+    # The photos live elsewhere than beside the model, in two sub-folders named by the model.
+    bpy = empty_blend
+    model, photos = synthetic_workspace(tmp_path / "dive", sub_folders=("left", "right/deep"))
+    moved = tmp_path / "elsewhere"
+    shutil.move(str(photos), str(moved))
+    collection = assert_photos_found_in_subfolders(bpy, model, moved)
+    reconstruction = pycolmap.Reconstruction(str(model))
+    assert {image.name.split("/")[0] for image in reconstruction.images.values()} == {"left", "right"}
+    xyz = np.array([p.xyz for p in reconstruction.points3D.values()])
+    worst, compared = max_projection_difference(bpy, collection, reconstruction, xyz)
+    assert compared > 1000 and worst < 0.1
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -265,12 +317,10 @@ def test_cli_import_writes_a_blend(small_model, tmp_path):
     assert not (tmp_path / "x.blend").exists()
 
 
-def test_undistorted_import_matches_the_full_camera(datasets, empty_blend, tmp_path):
-    # pycolmap undistorts the photos and the model; the result is PINHOLE, so the pinhole
-    # projection is the full camera, and no "pinhole part only" warning remains.
-    bpy = empty_blend
-    source = datasets / "statue_of_liberty_colmap"
-    options = model_import.ImportOptions(str(source), undistort_dir=str(tmp_path / "undistorted"))
+def assert_undistorted_import_is_the_full_camera(bpy, source, undistorted):
+    """pycolmap undistorts the photos and the model; the result is PINHOLE, so the pinhole
+    projection is the full camera, and no "pinhole part only" warning remains."""
+    options = model_import.ImportOptions(str(source), undistort_dir=str(undistorted))
     plan = model_import.load(options)
     assert not any("pinhole part" in w for w in plan.warnings)
     assert any("undistorted with pycolmap" in w for w in plan.warnings)
@@ -281,8 +331,30 @@ def test_undistorted_import_matches_the_full_camera(datasets, empty_blend, tmp_p
     worst, compared = max_projection_difference(bpy, collection, reconstruction, plan.points.xyz)
     assert compared > 1000 and worst < 0.1
     for obj in cameras_of(collection):
-        assert obj.data.background_images[0].image.filepath.startswith(str(tmp_path / "undistorted" / "images"))
+        path = obj.data.background_images[0].image.filepath
+        assert path == str(undistorted / "images" / obj["colmap_image_name"])
+    return plan
+
+
+def test_undistorted_import_matches_the_full_camera(datasets, empty_blend, tmp_path):
+    source = datasets / "statue_of_liberty_colmap"
+    assert_undistorted_import_is_the_full_camera(empty_blend, source, tmp_path / "undistorted")
     assert not any(p.name.startswith(".") for p in (source / "sparse" / "0").iterdir())  # input untouched
+
+
+@pytest.mark.parametrize("model_id, params", [
+    ("SIMPLE_RADIAL", (330.0, 198.0, 152.0, -0.12)),
+    ("OPENCV", (330.0, 318.0, 203.0, 147.0, -0.1, 0.03, 0.002, -0.001))])
+def test_undistorted_import_matches_the_full_camera_synthetic(empty_blend, tmp_path, model_id, params):
+    model, _photos = synthetic_workspace(tmp_path / "dive", model_id, params, sub_folders=("a", "b"))
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in model.iterdir())
+    plan = model_import.load(model_import.ImportOptions(str(tmp_path / "dive")))
+    assert any(model_id in w and "pinhole part" in w for w in plan.warnings)  # distorted before
+    plan = assert_undistorted_import_is_the_full_camera(empty_blend, tmp_path / "dive", tmp_path / "undistorted")
+    # Undistortion changed the camera (not a pass-through of the distorted one).
+    (camera,) = pycolmap.Reconstruction(plan.model_dir).cameras.values()
+    assert (camera.width, camera.height) != (400, 300) or abs(camera.focal_length_x - params[0]) > 1
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in model.iterdir()) == before  # input untouched
 
 
 def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, small_model):
