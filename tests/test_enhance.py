@@ -419,6 +419,26 @@ def test_input_folder_is_refused_unless_a_suffix_is_given(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg", "a_enh.jpg"]
 
 
+def test_an_output_folder_inside_the_input_folder_is_not_walked(tmp_path):
+    photos = tmp_path / "photos"
+    (photos / "deep").mkdir(parents=True)
+    for i, name in enumerate(("a.jpg", "b.png", "deep/c.jpg")):
+        cv2.imwrite(str(photos / name), underwater_like(30 + i))
+    out = photos / "enhanced"
+    first = {}
+    for run_number in (1, 2):  # the second run finds the first run's outputs inside photos/
+        run = run_cli("enhance", photos, "--out", out, "--json", "--quiet")
+        assert run.returncode == 0, run.stderr
+        result = last_json(run.stdout)
+        assert sorted(Path(p).relative_to(out).as_posix() for p in result["processed"]) == \
+            ["a.jpg", "b.png", "deep/c.jpg"]
+        made = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+        assert made == ["a.jpg", "b.png", "deep/c.jpg"], run_number  # no enhanced/enhanced/...
+        outputs = {name: (out / name).read_bytes() for name in made}
+        first = first or outputs
+        assert outputs == first  # enhanced once, from the originals, both times
+
+
 def test_two_workers_write_the_same_files_as_one(tmp_path):
     src = tmp_path / "in"
     src.mkdir()

@@ -156,3 +156,27 @@ def test_cli_groups_exposures_per_viewpoint_and_reports_a_bad_one(tmp_path):
                   "--group", "pattern", "--json", "--quiet")
     assert run.returncode == 0, run.stderr
     assert [p.split("/")[-1] for p in last_json(run.stdout)["processed"]] == ["wall.png"]
+
+
+def test_two_workers_apply_the_fpn_calibration_as_one_does(tmp_path):
+    """With --jobs 2 the workers load the calibration themselves (once each): same files."""
+    from uw_addon.enhance import EnhanceOptions, enhance_batch
+    rng = np.random.default_rng(5)
+    h, w = 64, 96
+    fpn = {"scale": (1 + rng.normal(0, 0.2, (h, w))).astype(np.float32),
+           "offset": rng.normal(0, 0.05, (h, w)).astype(np.float32), "stops": 4, "blur_sigma": 25.0}
+    fpn_file = na.save_fpn(tmp_path / "fpn.npz", fpn)
+    src = tmp_path / "dive"
+    for view in range(5):
+        (src / f"view{view}").mkdir(parents=True)
+        for i in range(2):
+            v = scene(h, w) * fpn["scale"] + fpn["offset"] + rng.normal(0, 0.02, (h, w))
+            cv2.imwrite(str(src / f"view{view}" / f"shot{i}.png"), np.clip(v * 255, 0, 255).astype(np.uint8))
+    runs = {}
+    for name, jobs, calibration in (("one", 1, str(fpn_file)), ("two", 2, str(fpn_file)), ("none", 2, None)):
+        result = enhance_batch([src], tmp_path / name, EnhanceOptions(method="noise-aware", jobs=jobs,
+                                                                        fpn_file=calibration))
+        assert len(result.processed) == 5 and not result.failed, result.failed
+        runs[name] = [(tmp_path / name / f"view{v}.png").read_bytes() for v in range(5)]
+    assert runs["two"] == runs["one"]
+    assert all(a != b for a, b in zip(runs["none"], runs["one"]))  # the calibration did something

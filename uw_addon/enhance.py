@@ -349,17 +349,22 @@ class BatchResult:
         return result
 
 
-def collect_images(sources) -> tuple[list, list]:
+def collect_images(sources, exclude=()) -> tuple[list, list]:
     """(image files, failures) from files and folders; folders are walked recursively
-    (sub-folders are viewpoints for the noise-aware method). Each file comes with the
-    folder it was found under, so outputs keep their relative paths."""
+    (sub-folders are viewpoints for the noise-aware method), but never into a folder
+    of ``exclude`` (the output folder: re-running must not enhance the enhanced).
+    Each file comes with the folder it was found under, so outputs keep their
+    relative paths."""
+    excluded = {Path(e).resolve() for e in exclude}
     files, failed = [], []
     for source in map(Path, sources):
         if source.is_dir():
-            for path in sorted(source.rglob("*")):
-                if (path.suffix.lower() in IMAGE_SUFFIXES and (path.is_file() or path.is_symlink())
-                        and not path.name.startswith(".")):  # a broken link is reported, not skipped
-                    files.append((path, source))
+            found = []
+            for root, dirs, names in os.walk(source):
+                dirs[:] = [d for d in dirs if (Path(root) / d).resolve() not in excluded]
+                found += [Path(root) / name for name in names
+                          if Path(name).suffix.lower() in IMAGE_SUFFIXES and not name.startswith(".")]
+            files += [(path, source) for path in sorted(found)]  # a broken link is listed: reported later
         elif source.exists() or source.is_symlink():
             files.append((source, source.parent))
         else:
@@ -370,7 +375,7 @@ def collect_images(sources) -> tuple[list, list]:
 def plan_tasks(sources, out_dir, options: EnhanceOptions) -> tuple[list, list]:
     """The tasks of a batch and the inputs refused before any work (duplicates, etc.)."""
     out_dir = Path(out_dir)
-    files, failed = collect_images(sources)
+    files, failed = collect_images(sources, exclude=[out_dir])
     resolved_out = out_dir.resolve()
     if not options.suffix:
         for path, root in files:
@@ -431,9 +436,28 @@ def _message(path, error) -> str:
     return text if str(path) in text else f"{path}: {text}"
 
 
-def _worker_init():
+# A worker process's FPN calibration, loaded once by _worker_init: sent with every
+# task it would be pickled per photo (two float32 planes of the sensor's size).
+_worker_fpn = None
+_worker_fpn_error = None
+
+
+def _worker_init(fpn_file=None):
+    global _worker_fpn, _worker_fpn_error
     # One OpenCV thread per worker process: N workers use N cores, not N x cores.
     _cv2().setNumThreads(1)
+    if fpn_file:
+        from .noise_aware import load_fpn
+        try:
+            _worker_fpn = load_fpn(fpn_file)
+        except ValueError as error:  # changed since the batch loaded it: each task says so
+            _worker_fpn_error = str(error)
+
+
+def _run_in_worker(task: Task, options: EnhanceOptions) -> dict:
+    if _worker_fpn_error:
+        return {"file": str(task.inputs[0]), "error": f"{task.inputs[0]}: {_worker_fpn_error}"}
+    return run_task(task, options, _worker_fpn)
 
 
 def enhance_batch(sources, out_dir, options: EnhanceOptions | None = None,
@@ -491,7 +515,8 @@ def _run_pool(tasks, options, fpn, jobs, collect, progress):
     # either is not safe.
     context = multiprocessing.get_context("spawn")
     workers = jobs - 1
-    pool = futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init)
+    pool = futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
+                                       initargs=(options.fpn_file if fpn is not None else None,))
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -505,7 +530,7 @@ def _run_pool(tasks, options, fpn, jobs, collect, progress):
                 task = next(queue, None)
                 if task is None:
                     return
-                pending[pool.submit(run_task, task, options, fpn)] = task
+                pending[pool.submit(_run_in_worker, task, options)] = task
 
         def harvest(finished):
             nonlocal done_count
