@@ -414,9 +414,11 @@ def test_input_folder_is_refused_unless_a_suffix_is_given(tmp_path):
     run = run_cli("enhance", tmp_path, "--out", tmp_path, "--json", "--quiet")
     assert run.returncode == 1 and "suffix" in last_json(run.stdout)["error"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg"]
-    run = run_cli("enhance", tmp_path, "--out", tmp_path, "--suffix", "_enh", "--json", "--quiet")
-    assert run.returncode == 0, run.stderr
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg", "a_enh.jpg"]
+    for _ in range(2):  # the second run makes a_enh.jpg again from a.jpg, and no a_enh_enh.jpg
+        run = run_cli("enhance", tmp_path, "--out", tmp_path, "--suffix", "_enh", "--json", "--quiet")
+        assert run.returncode == 0, run.stderr
+        assert [Path(p).name for p in last_json(run.stdout)["processed"]] == ["a_enh.jpg"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg", "a_enh.jpg"]
 
 
 def test_an_output_folder_inside_the_input_folder_is_not_walked(tmp_path):

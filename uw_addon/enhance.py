@@ -382,15 +382,15 @@ def plan_tasks(sources, out_dir, options: EnhanceOptions) -> tuple[list, list]:
             if path.resolve().parent == resolved_out:
                 raise ValueError(f"the output folder {out_dir} holds input photos ({path.name}); "
                                  "choose another folder or give a suffix")
+    planned = _outputs(files, out_dir, options)
+    # With a suffix into the input folder, an earlier run's outputs are among the
+    # inputs: leave them out (they are made again from their originals).
+    outputs = {output.resolve() for _, output in planned}
+    originals = [(path, root) for path, root in files if path.resolve() not in outputs]
+    if len(originals) < len(files):
+        planned = _outputs(originals, out_dir, options)
     tasks, seen = [], {}
-    if options.method == "adams":
-        groups = [([path], path.relative_to(root)) for path, root in files]
-    else:
-        from .noise_aware import group_exposures
-        groups = group_exposures(files, options.group, options.group_pattern)
-    for inputs, relative in groups:
-        relative = Path(relative)
-        output = out_dir / relative.parent / f"{relative.stem}{options.suffix}{inputs[0].suffix}"
+    for inputs, output in planned:
         key = str(output.resolve())
         if key in seen:
             failed.append({"file": str(inputs[0]),
@@ -402,6 +402,17 @@ def plan_tasks(sources, out_dir, options: EnhanceOptions) -> tuple[list, list]:
         seen[key] = inputs[0]
         tasks.append(Task(list(inputs), output))
     return tasks, failed
+
+
+def _outputs(files, out_dir: Path, options: EnhanceOptions) -> list:
+    """(inputs, output path) of each task: one photo, or one viewpoint's exposures."""
+    if options.method == "adams":
+        groups = [([path], path.relative_to(root)) for path, root in files]
+    else:
+        from .noise_aware import group_exposures
+        groups = group_exposures(files, options.group, options.group_pattern)
+    return [(inputs, out_dir / Path(relative).parent / f"{Path(relative).stem}{options.suffix}{inputs[0].suffix}")
+            for inputs, relative in groups]
 
 
 def _write_params(output: Path, options: EnhanceOptions):
