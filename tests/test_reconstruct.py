@@ -81,6 +81,7 @@ def test_cli_reconstructs_the_pool_sample_and_sets_old_outputs_aside(pool_small,
     workspace = tmp_path / "ws"
     old = {"meshed-poisson.ply": "old mesh", "textured/textured.obj": "old obj", "dense/fused.ply": "old points",
            "dense/images/frame.jpg": "old photo", "sparse/0/cameras.bin": "old model"}
+    old["stale-outputs/meshed-poisson.ply"] = "set aside by an earlier run"
     for name, text in old.items():
         (workspace / name).parent.mkdir(parents=True, exist_ok=True)
         (workspace / name).write_text(text)
@@ -97,12 +98,13 @@ def test_cli_reconstructs_the_pool_sample_and_sets_old_outputs_aside(pool_small,
     assert [(c.width, c.height) for c in model.cameras.values()] == [(width, height)]
 
     assert not any((workspace / name).exists() for name in ("meshed-poisson.ply", "textured", "dense"))
-    aside = [p for p in workspace.iterdir() if p.name.startswith("stale-")]
-    assert len(aside) == 1
+    aside = workspace / "stale-outputs"  # only the latest set is kept there
+    assert sorted(p.relative_to(aside).as_posix() for p in aside.rglob("*") if p.is_file()) == \
+        ["dense/fused.ply", "meshed-poisson.ply", "textured/textured.obj"]
     for name in ("meshed-poisson.ply", "textured/textured.obj", "dense/fused.ply"):
-        assert (aside[0] / name).read_text() == old[name]
+        assert (aside / name).read_text() == old[name]
     warnings = "\n".join(result["warnings"])
-    assert "meshed-poisson.ply" in warnings and str(aside[0]) in warnings
+    assert "meshed-poisson.ply" in warnings and str(aside) in warnings
     assert f"removed the previous model's {workspace / 'dense'}" in warnings
     assert staging_left(workspace) == []
 

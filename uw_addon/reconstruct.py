@@ -12,7 +12,9 @@ Settings "keep detail" as the Adams paper recommends (section 3.2.1): native
 resolution (as far as memory allows), a high keypoint limit; guided matching is
 an option (off by default: see ReconstructOptions). All the work happens in a
 hidden temporary folder inside the workspace, moved into place only at the end:
-a failed or cancelled run never leaves a workspace that looks complete.
+a failed or cancelled run never leaves a workspace that looks complete. In a
+re-used workspace, meshes and textures made from the previous model go to
+``stale-outputs/`` (the warnings say so): they would not match the new one.
 """
 
 from __future__ import annotations
@@ -357,20 +359,20 @@ def _phase(phases: dict, name: str, images_dir: Path):
 # What later stages (or COLMAP's dense steps) make from a model, at the top of a
 # workspace or in dense/: none of it matches a new model.
 DERIVED_OUTPUTS = ("fused.ply", "meshed-poisson.ply", "meshed-delaunay.ply", "textured")
+STALE_FOLDER = "stale-outputs"
 
 
 def _set_aside_derived(workspace: Path):
-    """Move the previous model's meshes and textures into ``workspace/stale-<time>``
-    (out of the importer's and the surface step's way, but not deleted: they may
-    have taken hours). Returns that folder and the moved paths, or (None, [])."""
+    """Move the previous model's meshes and textures into ``workspace/stale-outputs``
+    (out of the importer's and the surface step's way, but not deleted at once:
+    they may have taken hours). Only the latest set is kept there, so re-runs do
+    not pile up copies. Returns that folder and the moved paths, or (None, [])."""
     found = [folder / name for folder in (workspace, workspace / "dense")
              for name in DERIVED_OUTPUTS if (folder / name).exists()]
     if not found:
         return None, []
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    aside, n = workspace / f"stale-{stamp}", 1
-    while aside.exists():
-        aside, n = workspace / f"stale-{stamp}-{n}", n + 1
+    aside = workspace / STALE_FOLDER
+    shutil.rmtree(aside, ignore_errors=True)
     for path in found:
         target = aside / path.relative_to(workspace)
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -385,8 +387,8 @@ def _move_into_place(staging: Path, workspace: Path, parts, warnings) -> None:
     belong to the old model."""
     aside, moved = _set_aside_derived(workspace)
     if moved:
-        warnings.append(f"moved the previous model's {', '.join(moved)} to {aside}: "
-                        f"they do not match the new model")
+        warnings.append(f"moved the previous model's {', '.join(moved)} to {aside} (replacing "
+                        f"what an earlier run put there): they do not match the new model")
     trash = staging / ".old"
     trash.mkdir()
     order = ["sparse"] + [p for p in parts if p != "sparse"]
