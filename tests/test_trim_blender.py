@@ -257,3 +257,46 @@ def test_cli_unknown_object_is_a_plain_error(tmp_path, empty_blend):
     result = run_cli("trim", "--blend", source, "--object", "nope", "--json")
     assert result.returncode == 1
     assert "no object named 'nope'" in last_json(result.stdout)["error"]
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_delete_faces_removes_exactly_the_mask(empty_blend, mode):
+    # A grid whose faces carry their own index: what is left must be the unmasked faces,
+    # in order, with their attributes and UVs, hidden faces included, and no loose vertices.
+    bpy = empty_blend
+    from uw_addon.blender_mesh import mesh_from_arrays
+    n = 30
+    grid = np.stack(np.meshgrid(np.arange(n), np.arange(n)), -1).reshape(-1, 2)
+    vertices = np.c_[grid, np.zeros(len(grid))].astype(float)
+    index = np.arange(n * n).reshape(n, n)
+    quads = np.stack([index[:-1, :-1], index[:-1, 1:], index[1:, 1:], index[1:, :-1]], -1).reshape(-1, 4)
+    mesh = mesh_from_arrays("grid", vertices, quads)
+    mesh.attributes.new("face_id", "INT", "FACE").data.foreach_set("value", np.arange(len(quads)))
+    uv = mesh.uv_layers.new(name="UVMap")
+    corner_uv = vertices[quads.ravel(), :2] / n
+    uv.data.foreach_set("uv", corner_uv.astype(np.float32).ravel())
+    hidden = np.zeros(len(quads), bool)
+    hidden[::7] = True
+    mesh.polygons.foreach_set("hide", hidden)
+    obj = bpy.data.objects.new("grid", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    mask = np.random.default_rng(2).random(len(quads)) < 0.4
+    assert (mask & hidden).any()
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    assert blender_trim.delete_faces(obj, mask) == mask.sum()
+    assert obj.mode == mode
+    bpy.ops.object.mode_set(mode="OBJECT")
+    kept = quads[~mask]
+    assert len(mesh.polygons) == len(kept)
+    assert face_attribute(mesh, "face_id", np.int32).tolist() == np.flatnonzero(~mask).tolist()
+    assert len(mesh.vertices) == len(np.unique(kept))
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    corners = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", corners)
+    np.testing.assert_array_equal(co.reshape(-1, 3)[corners], vertices[kept.ravel()])
+    got_uv = np.empty(len(mesh.loops) * 2, np.float32)
+    mesh.uv_layers["UVMap"].data.foreach_get("uv", got_uv)
+    np.testing.assert_allclose(got_uv.reshape(-1, 2), vertices[kept.ravel(), :2] / n, atol=1e-6)

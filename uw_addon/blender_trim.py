@@ -290,8 +290,8 @@ def clear_preview(mesh) -> None:
         del mesh[PREVIEW_GEOMETRY]
 
 
-def _check_unchanged(obj, face_count):
-    if len(obj.data.polygons) != face_count:
+def _check_unchanged(obj, face_count, current=None):
+    if (len(obj.data.polygons) if current is None else current) != face_count:
         raise TrimSceneError(f"'{obj.name}' changed since it was classified: run the preview again")
 
 
@@ -344,31 +344,42 @@ def preview_mask(obj):
 def delete_faces(obj, mask) -> int:
     """Delete the faces in ``mask`` (and the edges and vertices left unused).
 
-    One BMesh pass in C (``bmesh.ops.delete``) keeps every attribute, UV map and
-    material; about 3 s for 300k of 1M faces here. Works in Edit and Object mode;
-    the calling operator's UNDO makes it one undo step. The preview's labels go too:
-    they describe the mesh before.
+    One ``bmesh.ops.delete`` in C keeps every attribute, UV map and material. In Edit
+    mode it works on the edit BMesh itself (no round trip through the mesh); its face
+    order is the mesh's, as every step before re-entered Edit mode from the mesh. The
+    calling operator's UNDO makes it one undo step. The preview's labels go too: they
+    describe the mesh before.
     """
     import bmesh
     mask = np.asarray(mask, bool)
     count = int(mask.sum())
-    with object_mode(obj):
-        mesh = obj.data
-        _check_unchanged(obj, len(mask))
+    mesh = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(mesh)
+        _check_unchanged(obj, len(mask), len(bm.faces))
         if count:
-            bm = bmesh.new()
-            try:
-                bm.from_mesh(mesh)
-                bm.faces.ensure_lookup_table()
-                faces = bm.faces
-                bmesh.ops.delete(bm, geom=[faces[i] for i in np.flatnonzero(mask).tolist()],
-                                 context="FACES")
-                bm.to_mesh(mesh)
-            finally:
-                bm.free()
-            mesh.update()
+            bmesh.ops.delete(bm, geom=_masked_faces(bm, mask), context="FACES")
+            bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=True)
         clear_preview(mesh)
+        return count
+    _check_unchanged(obj, len(mask))
+    if count:
+        bm = bmesh.new()
+        try:
+            bm.from_mesh(mesh)
+            bmesh.ops.delete(bm, geom=_masked_faces(bm, mask), context="FACES")
+            bm.to_mesh(mesh)
+        finally:
+            bm.free()
+        mesh.update()
+    clear_preview(mesh)
     return count
+
+
+def _masked_faces(bm, mask) -> list:
+    """The BMesh faces where ``mask`` is True (picked by numpy, not a Python loop)."""
+    faces = np.fromiter(bm.faces, dtype=object, count=len(bm.faces))
+    return faces[mask].tolist()
 
 
 def object_triangles(obj):
