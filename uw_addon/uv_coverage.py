@@ -7,7 +7,7 @@ atlas background biases the grey-world estimate, even to the wrong sign.
 
 The rasteriser is vectorised over triangles: for a strip of rows, every
 (triangle, row) pair gives one span of texel columns, and the spans are summed
-into a difference array (np.bincount) whose running sum along each row is the
+into a difference array (np.add.at) whose running sum along each row is the
 number of triangles covering a texel. Counting, unlike cv2.fillPoly with many
 polygons (even-odd rule), keeps overlapping UV islands covered.
 """
@@ -61,6 +61,9 @@ def coverage_mask(uv_triangles: np.ndarray, width: int, height: int, erode_px: i
     last_row = np.clip(last_row[keep], 0, height - 1).astype(np.int64)
 
     mask = np.zeros((height, width), np.uint8)
+    # One difference buffer for all strips: fresh 16 MiB arrays per strip cost more in page faults
+    # than the counting itself (measured: 0.8 s for two triangles on an 8K page).
+    diff = np.zeros((min(height, _STRIP_ROWS), width + 1), np.int64)
     for top in range(0, height, _STRIP_ROWS):
         bottom = min(height, top + _STRIP_ROWS)
         here = np.flatnonzero((first_row < bottom) & (last_row >= top))
@@ -68,11 +71,12 @@ def coverage_mask(uv_triangles: np.ndarray, width: int, height: int, erode_px: i
             continue
         lo = np.maximum(first_row[here], top)
         rows_each = np.minimum(last_row[here], bottom - 1) - lo + 1
-        diff = np.zeros((bottom - top) * (width + 1), np.int64)
+        strip = diff[:bottom - top]
+        strip.fill(0)
         for part in _parts(rows_each):
-            diff += _span_diff(x[here[part]], y[here[part]], lo[part], rows_each[part], top, width, len(diff))
-        counts = np.cumsum(diff.reshape(bottom - top, width + 1)[:, :width], axis=1)
-        np.greater(counts, 0, out=mask[top:bottom].view(bool))
+            _add_spans(strip.reshape(-1), x[here[part]], y[here[part]], lo[part], rows_each[part], top, width)
+        np.cumsum(strip, axis=1, out=strip)  # texel (row, column): how many triangles cover it
+        np.greater(strip[:, :width], 0, out=mask[top:bottom].view(bool))
     if erode_px > 0:
         mask = cv2.erode(mask, np.ones((3, 3), np.uint8), iterations=int(erode_px))
     return mask.view(bool)
@@ -95,8 +99,8 @@ def _slope(x, y, a: int, b: int) -> np.ndarray:
     return np.divide(x[:, b] - x[:, a], dy, out=np.zeros_like(dy), where=dy != 0)
 
 
-def _span_diff(x, y, first_row, rows_each, top: int, width: int, size: int) -> np.ndarray:
-    """+1 at each span's first column, -1 after its last, over the strip's flat (row, column + 1) grid."""
+def _add_spans(diff, x, y, first_row, rows_each, top: int, width: int) -> None:
+    """+1 at each span's first column, -1 after its last, in the strip's flat (row, column + 1) ``diff``."""
     which = np.repeat(np.arange(len(rows_each)), rows_each)
     offset = np.arange(len(which)) - np.repeat(np.cumsum(rows_each) - rows_each, rows_each)
     row = (first_row[which] + offset).astype(np.float64)
@@ -108,5 +112,5 @@ def _span_diff(x, y, first_row, rows_each, top: int, width: int, size: int) -> n
     right = np.minimum(np.floor(np.maximum(long_x, short_x) + _EPS), width - 1)
     good = left <= right
     base = (row[good].astype(np.int64) - top) * (width + 1)
-    return (np.bincount(base + left[good].astype(np.int64), minlength=size)
-            - np.bincount(base + right[good].astype(np.int64) + 1, minlength=size))
+    np.add.at(diff, base + left[good].astype(np.int64), 1)
+    np.add.at(diff, base + right[good].astype(np.int64) + 1, -1)
