@@ -141,7 +141,7 @@ def _array_pages(seed=3, size=128):
 
 def test_colour_table_path_equals_per_texel_path_and_literal():
     from uw_addon.recolour import RecolourOptions, TexturePage, recolour
-    pages, masks = _array_pages()
+    pages, masks = _array_pages(size=131)  # not a multiple of the lookup's strip of rows
     outputs = []
     for table_min in (0, 1 << 40):  # force the colour table / force the per-texel float path
         items = [TexturePage(f"p{k}", array=p, coverage=m) for k, (p, m) in enumerate(zip(pages, masks))]

@@ -272,7 +272,7 @@ def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
     # channels R, G, B: the flat bin index is the little-endian colour word.
     hist = cv2.calcHist([image], [2, 1, 0], mask, [256, 256, 256], [0, 256] * 3).ravel()
     if hist.max() < _COLOURS:
-        present = np.flatnonzero(hist)
+        present = np.flatnonzero(hist > 0)  # a bool array: numpy's fast nonzero (5x)
         return present.astype(np.uint32), hist[present].astype(np.float64)
     del hist
     rows = max(1, min(rows, _COLOURS // image.shape[1]))
@@ -285,8 +285,12 @@ def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
     return present.astype(np.uint32), counts[present]
 
 
-def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 1024) -> None:
-    """Look every texel of an 8-bit BGR(A) page up in ``table``, in place (alpha kept)."""
+def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 32) -> None:
+    """Look every texel of an 8-bit BGR(A) page up in ``table``, in place (alpha kept).
+
+    Strips of a few rows keep the scratch arrays in cache, leaving it to the table
+    (measured on an 8K page: 0.55-0.6 s with 8-32 rows, 1.36 s with 1024).
+    """
     cv2 = _cv2()
     h, w, channels = image.shape
     bgra = np.empty((min(rows, h), w, 4), np.uint8)
