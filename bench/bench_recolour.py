@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -105,15 +106,18 @@ def main(argv=None):
         for k, path in enumerate(paths):
             if not path.exists():
                 subprocess.run([sys.executable, "-c", _MAKE, str(args.size), str(path), str(k)], check=True)
+        load_before = os.getloadavg()[0]
         floor = _child(_FLOOR, *paths)
         run = _child(_END_TO_END, ROOT, *paths)
+        load_after = os.getloadavg()[0]
         for path in folder.glob("*.floor.*"):
             path.unlink()
 
     gib = 1 << 20
     ratio = run["seconds"] / floor["seconds"]
     cpu_ratio = run["cpu"] / floor["cpu"]
-    print(f"four {args.size}x{args.size} 8-bit {args.format.upper()} textures")
+    print(f"four {args.size}x{args.size} 8-bit {args.format.upper()} textures "
+          f"(1-minute load average {load_before:.2f} before, {load_after:.2f} after, {os.cpu_count()} CPUs)")
     print(f"  read+write with OpenCV (floor): {floor['seconds']:.2f} s, peak {floor['peak_kib'] / gib:.2f} GiB")
     print(f"  recolour end to end:            {run['seconds']:.2f} s, peak {run['peak_kib'] / gib:.2f} GiB "
           f"(bpy + scene before the run: {run['baseline_kib'] / gib:.2f} GiB)")
