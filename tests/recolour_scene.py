@@ -1,10 +1,11 @@
 """Test data for recolouring: a synthetic underwater texture cut into pages, and a Blender object using them.
 
-The texture is built in float LAB so its true cast is known: a neutral seabed
+The synthetic texture is built in float LAB so its true cast is known: a neutral seabed
 (rocks, sand, weed patches; a and b average 0 over the whole texture by
 construction) plus a common underwater cast, plus a small tint per page. Texels
 outside each page's UV rectangle are OpenMVS-orange background, which biases
-any estimate that counts it (NOTES.md).
+any estimate that counts it (NOTES.md). :func:`photo_pages` cuts the same four
+pages from a real underwater photo instead (its cast is unknown, its look real).
 """
 
 from __future__ import annotations
@@ -82,6 +83,26 @@ def cast_pages(size: int = 256, seed: int = 0, cast=CAST, tints=TINTS):
         bgr[~page_mask(rect, size, erode=0)] = BACKGROUND_BGR
         pages.append(bgr)
     return pages, np.array(neutral)
+
+
+def photo_pages(path, size: int = 256, tints=TINTS):
+    """Four 8-bit BGR pages cut from the centre of a real underwater photo (its own cast is the
+    common one), each with its tint; orange background outside its rect. Returns the pages."""
+    photo = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if photo is None:
+        raise FileNotFoundError(path)
+    h, w = photo.shape[:2]
+    whole = lab_of(photo[(h - 2 * size) // 2:(h + 2 * size) // 2, (w - 2 * size) // 2:(w + 2 * size) // 2])
+    pages = []
+    for k, (tint, rect) in enumerate(zip(tints, RECTS)):
+        r, c = divmod(k, 2)
+        lab = whole[r * size:(r + 1) * size, c * size:(c + 1) * size].copy()
+        lab[..., 1] += tint[0]
+        lab[..., 2] += tint[1]
+        bgr = bgr_of(lab)
+        bgr[~page_mask(rect, size, erode=0)] = BACKGROUND_BGR
+        pages.append(bgr)
+    return pages
 
 
 def _grid(rect, z, n=6):

@@ -12,7 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from recolour_scene import CAST, RECTS, TINTS, bgr_of, cast_pages, lab_of, page_mask, textured_object
+from recolour_scene import CAST, RECTS, TINTS, bgr_of, cast_pages, lab_of, page_mask, photo_pages, textured_object
+
+REAL_PHOTO = "underwater/single/uieb_waternet_616.png"  # 1280x720 reef, strong blue cast (b about -17)
 
 
 def literal_grey_world(pages, masks):
@@ -53,10 +55,14 @@ def write_pages(folder, pages, names=None, suffix=".png"):
     return paths
 
 
-@pytest.fixture
-def four_page_scene(empty_blend, tmp_path):
+@pytest.fixture(params=["synthetic", "real"])
+def four_page_scene(request, empty_blend, tmp_path):
+    """Four textures on one object; "real": cut from a real underwater photo (truth unknown: None)."""
     bpy = empty_blend
-    pages, neutral = cast_pages(256)
+    if request.param == "real":
+        pages, neutral = photo_pages(request.getfixturevalue("datasets") / REAL_PHOTO), None
+    else:
+        pages, neutral = cast_pages(256)
     paths = write_pages(tmp_path, pages)
     images = [bpy.data.images.load(str(p)) for p in paths]
     obj = textured_object(bpy, "Wreck", images)
@@ -78,8 +84,9 @@ def test_four_pages_one_global_cast_equals_literal_procedure(four_page_scene):
     masks = [page_mask(rect, 256) for rect in RECTS]
     originals = {p: p.read_bytes() for p in paths + [rough_path]}
     before_pages, before_all = covered_means(pages, masks)
-    # The synthetic truth: each page's mean is the cast plus its tint (up to 8-bit rounding).
-    assert np.allclose(before_pages, neutral + np.array(CAST) + np.array(TINTS), atol=0.5)
+    if neutral is not None:  # the synthetic truth: each page's mean is the cast plus its tint (8-bit rounding)
+        assert np.allclose(before_pages, neutral + np.array(CAST) + np.array(TINTS), atol=0.5)
+    assert np.abs(before_all).max() > 5  # a cast worth removing
 
     result, gathered = recolour_objects([obj], RecolourOptions())
 
