@@ -352,3 +352,27 @@ def test_colour_counts_stay_exact_beyond_float32_bins():
     cover[:100] = True
     words, counts = _colour_counts(image, cover)  # small counts: the one-call path
     assert list(counts) == [1, 100 * 4096 - 1]
+
+
+def test_a_texture_changed_after_a_run_gets_a_new_backup_and_the_old_one_stays(tmp_path):
+    """Someone edits a recoloured texture: the next run backs the edit up under a new name
+    (a backup is never overwritten), so Restore brings back the edit, and the first original remains."""
+    import json
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    pages, masks = _array_pages()
+    paths = write_pages(tmp_path, pages)
+    originals = [p.read_bytes() for p in paths]
+    recolour([TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)], RecolourOptions())
+    edited = cv2.add(pages[0], (0, 0, 60, 0))  # a user's own edit of the first texture
+    assert cv2.imwrite(str(paths[0]), edited)
+    edited_bytes = paths[0].read_bytes()
+    recolour([TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)], RecolourOptions())
+    folder = tmp_path / "uw_recolour_backup"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    backups = {Path(e["texture"]).name: e["backup"] for e in manifest["entries"]}
+    assert (folder / backups[paths[0].name]).read_bytes() == edited_bytes
+    kept = sorted(p.name for p in folder.glob(f"*_{paths[0].name}"))
+    assert len(kept) == 2 and any((folder / name).read_bytes() == originals[0] for name in kept)
+    restore(folder)
+    assert paths[0].read_bytes() == edited_bytes
+    assert [p.read_bytes() for p in paths[1:]] == originals[1:]

@@ -660,7 +660,19 @@ def _back_up(pages: list, folder: Path):
         entry = by_texture[str(page.path.resolve())]
         if entry.pop("fresh"):
             _keep_original(page.path, folder / entry["backup"])
+    _sync_folder(folder)
     return manifest
+
+
+def _sync_folder(folder: Path) -> None:
+    """The backups' directory entries reach the disk before any texture is replaced (POSIX only)."""
+    if os.name == "nt":
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions):
