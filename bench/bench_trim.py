@@ -65,7 +65,8 @@ def ground_truth():
             result = trim.classify(scene.vertices, scene.triangles, **kwargs)
             seconds = time.perf_counter() - started
             precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
-            again = trim.classify(scene.vertices, scene.triangles[~result.cocoon], **kwargs)
+            again = trim.classify(scene.vertices, scene.triangles[~result.cocoon], **kwargs,
+                                  reference=result.reference)
             line = (f"  {label:24s} precision {precision:.4f}  recall {recall:.4f}  "
                     f"true surface kept {kept:.2%}  second run removes {again.faces_removed}  "
                     f"({seconds:.2f} s)")

@@ -47,6 +47,19 @@ def test_second_run_removes_nothing(survey):
     assert second.faces_removed == 0
 
 
+def test_geometric_second_run_removes_nothing_on_the_first_runs_scale(survey):
+    """Without points the thresholds are relative to the mesh's own faces, which the first run
+    changes; measured again they would move (and mark more). The first run's scale is kept."""
+    first = trim.classify(survey.vertices, survey.triangles, density=survey.density)
+    assert first.mode == "geometric" and first.faces_removed > 0
+    assert set(first.reference) == {"median_edge", "density_median", "density_mad"}
+    kept = survey.triangles[~first.cocoon]
+    remeasured = trim.classify(survey.vertices, kept, density=survey.density)
+    assert remeasured.faces_removed > 0  # what the kept scale is for
+    second = trim.classify(survey.vertices, kept, density=survey.density, reference=first.reference)
+    assert second.faces_removed == 0
+
+
 def test_no_point_cloud_uses_geometry_and_says_so(survey):
     result = trim.classify(survey.vertices, survey.triangles, None, density=survey.density)
     assert result.mode == "geometric"

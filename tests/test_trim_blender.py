@@ -300,3 +300,28 @@ def test_delete_faces_removes_exactly_the_mask(empty_blend, mode):
     got_uv = np.empty(len(mesh.loops) * 2, np.float32)
     mesh.uv_layers["UVMap"].data.foreach_get("uv", got_uv)
     np.testing.assert_allclose(got_uv.reshape(-1, 2), vertices[kept.ravel(), :2] / n, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_geometric_mode_twice_removes_nothing_the_second_time(empty_blend, survey, mode):
+    """No point cloud: the operators keep the first trim's scale on the mesh it left, so
+    Preview + Apply a second time marks nothing; after a remesh-like edit it measures afresh."""
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey, with_points=False)
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert bpy.ops.uw.trim_apply() == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    after_first = len(mesh.data.polygons)
+    assert after_first < len(survey.triangles)
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert not blender_trim.preview_mask(mesh).any()
+    assert blender_trim.trim_object(mesh)["faces_removed"] == 0
+    assert len(mesh.data.polygons) == after_first
+    # One face fewer (any edit that changes the counts): the stored scale no longer applies.
+    blender_trim.delete_faces(mesh, np.eye(1, len(mesh.data.polygons), dtype=bool)[0])
+    assert blender_trim.gather(mesh).reference == {}

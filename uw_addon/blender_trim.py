@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,8 @@ from .blender_mesh import mesh_triangles, mesh_vertices, object_matrix
 PREVIEW_ATTRIBUTE = "uw_cocoon"         # face BOOLEAN: marked as cocoon by the preview
 SCORE_ATTRIBUTE = "uw_cocoon_score"     # face FLOAT: distance to the points in spacings
 PREVIEW_GEOMETRY = "uw_cocoon_geometry"  # mesh property: fingerprint of the geometry the preview saw
+PREVIEW_REFERENCE = "uw_cocoon_reference"  # mesh property: the scale the preview measured (geometric mode)
+TRIM_REFERENCE = "uw_trim_reference"       # mesh property: that scale, kept for the mesh the trim left
 
 
 class TrimSceneError(Exception):
@@ -47,6 +50,7 @@ class TrimInput:
     cameras: trim.Cameras | None
     density: np.ndarray | None
     notes: list = field(default_factory=list)
+    reference: dict = field(default_factory=dict)  # the scale of the trim that made this mesh
 
 
 @dataclass
@@ -189,6 +193,7 @@ def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
         triangles, triangle_polygon = mesh_triangles(mesh)
         vertices = _world(mesh_vertices(mesh), object_matrix(obj))
         density, polygon_count = _read_density(mesh), len(mesh.polygons)
+        reference = stored_reference(mesh)
     notes = []
     if points_obj is None:
         points_obj = find_points(obj)
@@ -204,7 +209,7 @@ def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
     if use_cameras and points is not None:
         cameras = cameras_from_objects(find_cameras(obj))
     return TrimInput(obj.name, vertices, triangles, triangle_polygon, polygon_count,
-                     points, points_obj.name if points_obj else None, cameras, density, notes)
+                     points, points_obj.name if points_obj else None, cameras, density, notes, reference)
 
 
 def polygon_vote(triangle_polygon, polygon_count, triangle_mask, triangle_area):
@@ -219,7 +224,7 @@ def polygon_vote(triangle_polygon, polygon_count, triangle_mask, triangle_area):
 def classify(data: TrimInput, options: trim.TrimOptions | None = None, progress=None) -> PolygonResult:
     """Pure numpy (safe in a worker thread): the cocoon per polygon."""
     result = trim.classify(data.vertices, data.triangles, data.points, data.cameras,
-                           data.density, options, progress)
+                           data.density, options, progress, data.reference)
     cocoon, area = polygon_vote(data.triangle_polygon, data.polygon_count, result.cocoon, result.area)
     weight = np.bincount(data.triangle_polygon, weights=result.area, minlength=data.polygon_count)
     score = np.bincount(data.triangle_polygon, weights=result.area * result.score,
@@ -262,6 +267,7 @@ def write_preview(obj, result: PolygonResult) -> None:
         _set_face_attribute(mesh, PREVIEW_ATTRIBUTE, "BOOLEAN", result.cocoon)
         _set_face_attribute(mesh, SCORE_ATTRIBUTE, "FLOAT", result.score.astype(np.float32))
         mesh[PREVIEW_GEOMETRY] = geometry_fingerprint(mesh)
+        mesh[PREVIEW_REFERENCE] = json.dumps(result.trim_result.reference)
         select_faces(mesh, result.cocoon)
 
 
@@ -286,8 +292,28 @@ def clear_preview(mesh) -> None:
         attribute = mesh.attributes.get(name)
         if attribute is not None:
             mesh.attributes.remove(attribute)
-    if PREVIEW_GEOMETRY in mesh:
-        del mesh[PREVIEW_GEOMETRY]
+    for name in (PREVIEW_GEOMETRY, PREVIEW_REFERENCE):
+        if name in mesh:
+            del mesh[name]
+
+
+def _keep_reference(mesh, face_count: int, vertex_count: int) -> None:
+    """After a deletion: the preview's scale, tied to the size of the mesh it left."""
+    reference = json.loads(mesh.get(PREVIEW_REFERENCE) or "{}")
+    if reference:
+        mesh[TRIM_REFERENCE] = json.dumps(dict(reference, faces=face_count, vertices=vertex_count))
+
+
+def stored_reference(mesh) -> dict:
+    """The scale of the trim that left this mesh, if it is still that mesh (same face and
+    vertex counts: a remesh or a join measures afresh)."""
+    try:
+        reference = json.loads(mesh.get(TRIM_REFERENCE) or "{}")
+    except (TypeError, ValueError):
+        return {}
+    if reference.pop("faces", None) != len(mesh.polygons) or reference.pop("vertices", None) != len(mesh.vertices):
+        return {}
+    return reference
 
 
 def _check_unchanged(obj, face_count, current=None):
@@ -360,6 +386,7 @@ def delete_faces(obj, mask) -> int:
         if count:
             bmesh.ops.delete(bm, geom=_masked_faces(bm, mask), context="FACES")
             bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=True)
+        _keep_reference(mesh, len(bm.faces), len(bm.verts))
         clear_preview(mesh)
         return count
     _check_unchanged(obj, len(mask))
@@ -372,6 +399,7 @@ def delete_faces(obj, mask) -> int:
         finally:
             bm.free()
         mesh.update()
+    _keep_reference(mesh, len(mesh.polygons), len(mesh.vertices))
     clear_preview(mesh)
     return count
 

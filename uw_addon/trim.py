@@ -78,6 +78,10 @@ class TrimResult:
     mode: str               # "points+cameras", "points" or "geometric"
     warnings: list = field(default_factory=list)
     views: np.ndarray | None = None  # (M,) cameras seeing the face on the surface (-1: not tested)
+    # Geometric mode: the scale the thresholds were measured on (median edge, density
+    # median and spread). Passed back in for the trimmed mesh, a second run marks nothing:
+    # measured again, the scale itself would move with the faces removed.
+    reference: dict = field(default_factory=dict)
 
     @property
     def faces_removed(self) -> int:
@@ -145,10 +149,15 @@ def distance_in_spacings(centroids, points, tree, neighbours, certain):
     return np.minimum(dist / spacing, 1e6), spacing  # finite, for attributes and averages
 
 
+def _robust_spread(reference):
+    """(median, scaled MAD) of ``reference``."""
+    median = np.median(reference)
+    return float(median), float(1.4826 * np.median(np.abs(reference - median)))
+
+
 def _robust_low(values, reference, mads):
     """Values below median - mads × (scaled MAD) of ``reference``."""
-    median = np.median(reference)
-    mad = 1.4826 * np.median(np.abs(reference - median))
+    median, mad = _robust_spread(reference)
     if not np.isfinite(mad) or mad <= 0:
         return np.zeros(len(values), bool)
     return values < median - mads * mad
@@ -281,12 +290,14 @@ def grow(triangles, vertex_count, kept, allowed, rings):
 
 
 def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
-             density=None, options: TrimOptions | None = None, progress=None) -> TrimResult:
+             density=None, options: TrimOptions | None = None, progress=None,
+             reference: dict | None = None) -> TrimResult:
     """Label each triangle as cocoon (True) or surface.
 
     ``vertices`` (N,3), ``triangles`` (M,3) in the points' coordinates;
     ``points`` (K,3) the supporting cloud (None: geometric criteria only);
-    ``cameras`` optional; ``density`` optional (N,) Poisson density per vertex.
+    ``cameras`` optional; ``density`` optional (N,) Poisson density per vertex;
+    ``reference`` the :attr:`TrimResult.reference` of the run that trimmed this mesh.
     """
     options = options or TrimOptions()
     vertices = np.asarray(vertices, np.float64).reshape(-1, 3)
@@ -368,11 +379,15 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
         warnings.append("no point cloud: geometric criteria only (face size"
                         + (", Poisson density" if face_density is not None else "")
                         + "); distance and camera support were not used")
-        score = longest / np.median(longest)
+        reference = dict(reference or {})
+        edge = reference.setdefault("median_edge", float(np.median(longest)))
+        score = longest / edge
         cocoon = score > options.long_edge_factor
         reasons[cocoon] |= LONG
         if face_density is not None:
-            low = _robust_low(face_density, face_density, options.density_mads)
+            if "density_median" not in reference:
+                reference["density_median"], reference["density_mad"] = _robust_spread(face_density)
+            low = face_density < reference["density_median"] - options.density_mads * reference["density_mad"]
             reasons[low] |= LOW_DENSITY
             cocoon |= low
         allowed = ~cocoon | (score <= 2 * options.long_edge_factor)
@@ -386,4 +401,5 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
     cocoon = ~pieces_kept
     reasons[~cocoon] = 0
     _progress(progress, 1.0, f"{cocoon.sum()} of {m} faces are cocoon")
-    return TrimResult(cocoon, score, reasons, areas, mode, warnings, views)
+    return TrimResult(cocoon, score, reasons, areas, mode, warnings, views,
+                      reference if mode == "geometric" else {})
