@@ -85,8 +85,11 @@ def run_child(argv, progress: Progress, name: str) -> dict:
         parsed = parse_progress_line(line)
         if parsed is None:
             stderr_tail = (stderr_tail + [line.rstrip()])[-20:]
-        elif not progress.cancelled:
-            progress.update(*parsed)
+        else:
+            try:
+                progress.update(*parsed)
+            except Cancelled:  # the watcher terminates the child; keep draining its pipe till then
+                pass
     child.wait()
     for thread in threads:
         thread.join(timeout=15)

@@ -96,13 +96,13 @@ def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_ble
     from uw_addon.progress import Progress
     out, _ = pipeline_run
     bpy = empty_blend
-    before = (len(bpy.data.objects), len(bpy.data.collections), len(bpy.data.meshes), len(bpy.data.cameras))
+    kinds = ("objects", "collections", "meshes", "cameras", "materials", "node_groups", "images", "actions")
+    before = {kind: len(getattr(bpy.data, kind)) for kind in kinds}
     empty_obj = tmp_path / "empty.obj"
     empty_obj.write_text("# no geometry\n")
     with pytest.raises(PipelineError, match="empty.obj"):
         build_scene(out / "workspace", empty_obj, PipelineOptions(), Progress())
-    after = (len(bpy.data.objects), len(bpy.data.collections), len(bpy.data.meshes), len(bpy.data.cameras))
-    assert after == before
+    assert {kind: len(getattr(bpy.data, kind)) for kind in kinds} == before
 
 
 def test_glb_export_keeps_the_users_selection(pipeline_run, empty_blend, tmp_path):

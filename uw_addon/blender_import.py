@@ -168,6 +168,14 @@ def _points_node_group(bpy, created):
     return group
 
 
+def _new_fcurve(action, obj, path: str, index: int):
+    """An F-curve of ``action`` on ``obj``: slotted actions (Blender 4.4+; 5.0 removed
+    ``action.fcurves``) or the legacy list of 4.2 and 4.3, which the manifest allows."""
+    if hasattr(action, "fcurve_ensure_for_datablock"):
+        return action.fcurve_ensure_for_datablock(obj, path, index=index)
+    return action.fcurves.new(path, index=index)
+
+
 def _camera_path(bpy, plan, camera_objects, collection, created, scene):
     """One camera keyed through every pose in image-name order (one frame per photo).
 
@@ -194,7 +202,7 @@ def _camera_path(bpy, plan, camera_objects, collection, created, scene):
     frames = np.arange(1, len(poses) + 1, dtype=np.float64)
     for path, values in (("location", locations), ("rotation_quaternion", rotations)):
         for index in range(values.shape[1]):
-            fcurve = action.fcurve_ensure_for_datablock(obj, path, index=index)
+            fcurve = _new_fcurve(action, obj, path, index)
             fcurve.keyframe_points.add(len(frames))
             fcurve.keyframe_points.foreach_set("co", np.c_[frames, values[:, index]].astype(np.float32).ravel())
             fcurve.update()  # handles

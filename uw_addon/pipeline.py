@@ -125,13 +125,14 @@ def build_scene(workspace: Path, textured_obj: Path, options: PipelineOptions, p
     progress.update(0.05, "importing cameras and points")
     import_options = ImportOptions(path=str(workspace), import_meshes=False)
     plan = load(import_options, progress.sub(0.05, 0.3))
+    before = _data_snapshot()
     figures = blender_import.build(plan, import_options, scene)
     collection = bpy.data.collections[figures["collection"]]
 
     try:
         result = _add_textured_mesh(textured_obj, collection, figures, options, progress)
-    except BaseException:  # a cancel included: nothing half-built stays in the user's scene
-        _remove_collection(collection)
+    except BaseException:  # a cancel included: nothing half-built stays in the user's file
+        _remove_new_data(before)
         raise
     progress.update(1.0, "scene built")
     return result
@@ -169,13 +170,20 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
     return result
 
 
-def _remove_collection(collection) -> None:
-    """Remove what this run added: the collection, its sub-collections, objects and their data."""
+# What an import and the OBJ importer create (photos, point material, node groups included).
+_DATA_KINDS = ("objects", "meshes", "cameras", "materials", "node_groups", "images", "actions", "collections")
+
+
+def _data_snapshot() -> dict:
     import bpy
-    objects = list(collection.all_objects)
-    data = {obj.data for obj in objects if obj.data is not None}
-    materials = {slot.material for obj in objects for slot in obj.material_slots if slot.material}
-    bpy.data.batch_remove([*objects, *data, *materials, *collection.children_recursive, collection])
+    return {kind: set(getattr(bpy.data, kind)) for kind in _DATA_KINDS}
+
+
+def _remove_new_data(before: dict) -> None:
+    """Remove every datablock made since ``before``."""
+    import bpy
+    bpy.data.batch_remove([block for kind in _DATA_KINDS for block in getattr(bpy.data, kind)
+                           if block not in before[kind]])
 
 
 def export_glb(objects, destination: Path) -> Path:
