@@ -60,6 +60,21 @@ def test_geometric_second_run_removes_nothing_on_the_first_runs_scale(survey):
     assert second.faces_removed == 0
 
 
+def test_geometric_density_without_spread_marks_nothing_by_density():
+    """Quantised density (more than half the values equal): a zero MAD must not turn
+    'below the median' into 'low'."""
+    x, y = np.meshgrid(np.arange(40.0), np.arange(40.0))
+    vertices = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    i = np.arange(39)[:, None] * 40 + np.arange(39)[None, :]
+    triangles = np.concatenate([np.stack([i, i + 1, i + 41], -1).reshape(-1, 3),
+                                np.stack([i, i + 41, i + 40], -1).reshape(-1, 3)])
+    density = np.ones(len(vertices))
+    density[: len(vertices) // 3] = 0.999
+    result = trim.classify(vertices, triangles, density=density)
+    assert result.reference["density_mad"] == 0
+    assert result.faces_removed == 0
+
+
 def test_no_point_cloud_uses_geometry_and_says_so(survey):
     result = trim.classify(survey.vertices, survey.triangles, None, density=survey.density)
     assert result.mode == "geometric"

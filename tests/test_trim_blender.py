@@ -322,6 +322,17 @@ def test_geometric_mode_twice_removes_nothing_the_second_time(empty_blend, surve
     assert not blender_trim.preview_mask(mesh).any()
     assert blender_trim.trim_object(mesh)["faces_removed"] == 0
     assert len(mesh.data.polygons) == after_first
-    # One face fewer (any edit that changes the counts): the stored scale no longer applies.
-    blender_trim.delete_faces(mesh, np.eye(1, len(mesh.data.polygons), dtype=bool)[0])
+    data = blender_trim.gather(mesh)
+    assert data.reference  # still exactly the trimmed mesh, where it was
+    data.reference = {}
+    measured_afresh = int(blender_trim.classify(data).cocoon.sum())
+    # Scaled up ten times, the old scale would mark every face: it must be measured afresh
+    # (and a fresh measurement does not depend on the scale).
+    mesh.scale = (10.0, 10.0, 10.0)
+    bpy.context.view_layer.update()
+    assert blender_trim.gather(mesh).reference == {}
+    assert blender_trim.trim_object(mesh)["faces_removed"] == measured_afresh < 0.1 * after_first
+    # Any other edit of the geometry (a vertex moved) measures afresh too.
+    assert blender_trim.gather(mesh).reference  # that trim kept its own scale
+    mesh.data.vertices[0].co.x += 0.01
     assert blender_trim.gather(mesh).reference == {}

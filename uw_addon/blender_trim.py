@@ -29,7 +29,7 @@ PREVIEW_ATTRIBUTE = "uw_cocoon"         # face BOOLEAN: marked as cocoon by the 
 SCORE_ATTRIBUTE = "uw_cocoon_score"     # face FLOAT: distance to the points in spacings
 PREVIEW_GEOMETRY = "uw_cocoon_geometry"  # mesh property: fingerprint of the geometry the preview saw
 PREVIEW_REFERENCE = "uw_cocoon_reference"  # mesh property: the scale the preview measured (geometric mode)
-TRIM_REFERENCE = "uw_trim_reference"       # mesh property: that scale, kept for the mesh the trim left
+TRIM_REFERENCE = "uw_trim_reference"       # object property: that scale, for the geometry and placement the trim left
 
 
 class TrimSceneError(Exception):
@@ -193,7 +193,7 @@ def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
         triangles, triangle_polygon = mesh_triangles(mesh)
         vertices = _world(mesh_vertices(mesh), object_matrix(obj))
         density, polygon_count = _read_density(mesh), len(mesh.polygons)
-        reference = stored_reference(mesh)
+        reference = stored_reference(obj)
     notes = []
     if points_obj is None:
         points_obj = find_points(obj)
@@ -297,21 +297,27 @@ def clear_preview(mesh) -> None:
             del mesh[name]
 
 
-def _keep_reference(mesh, face_count: int, vertex_count: int) -> None:
-    """After a deletion: the preview's scale, tied to the size of the mesh it left."""
-    reference = json.loads(mesh.get(PREVIEW_REFERENCE) or "{}")
+def _keep_reference(obj) -> None:
+    """After a deletion: the preview's scale (world units), tied to the geometry and the
+    placement it is valid for (Object mode data)."""
+    reference = json.loads(obj.data.get(PREVIEW_REFERENCE) or "{}")
     if reference:
-        mesh[TRIM_REFERENCE] = json.dumps(dict(reference, faces=face_count, vertices=vertex_count))
+        obj[TRIM_REFERENCE] = json.dumps(dict(reference, geometry=geometry_fingerprint(obj.data),
+                                              matrix=np.ravel(object_matrix(obj)).tolist()))
+    elif TRIM_REFERENCE in obj:
+        del obj[TRIM_REFERENCE]  # another deletion (largest piece, long faces): no longer this mesh
 
 
-def stored_reference(mesh) -> dict:
-    """The scale of the trim that left this mesh, if it is still that mesh (same face and
-    vertex counts: a remesh or a join measures afresh)."""
+def stored_reference(obj) -> dict:
+    """The scale of the trim that left this mesh, if it is still exactly that mesh where it
+    was (any edit, a rescale or a move measures afresh). Object mode."""
     try:
-        reference = json.loads(mesh.get(TRIM_REFERENCE) or "{}")
+        reference = json.loads(obj.get(TRIM_REFERENCE) or "{}")
     except (TypeError, ValueError):
         return {}
-    if reference.pop("faces", None) != len(mesh.polygons) or reference.pop("vertices", None) != len(mesh.vertices):
+    geometry, matrix = reference.pop("geometry", None), reference.pop("matrix", None)
+    if (not reference or geometry != geometry_fingerprint(obj.data) or matrix is None
+            or not np.allclose(matrix, np.ravel(object_matrix(obj)), rtol=0, atol=1e-9)):
         return {}
     return reference
 
@@ -386,7 +392,8 @@ def delete_faces(obj, mask) -> int:
         if count:
             bmesh.ops.delete(bm, geom=_masked_faces(bm, mask), context="FACES")
             bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=True)
-        _keep_reference(mesh, len(bm.faces), len(bm.verts))
+        obj.update_from_editmode()  # the mesh data as it now is, for the reference's fingerprint
+        _keep_reference(obj)
         clear_preview(mesh)
         return count
     _check_unchanged(obj, len(mask))
@@ -399,7 +406,7 @@ def delete_faces(obj, mask) -> int:
         finally:
             bm.free()
         mesh.update()
-    _keep_reference(mesh, len(mesh.polygons), len(mesh.vertices))
+    _keep_reference(obj)
     clear_preview(mesh)
     return count
 

@@ -387,7 +387,9 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
         if face_density is not None:
             if "density_median" not in reference:
                 reference["density_median"], reference["density_mad"] = _robust_spread(face_density)
-            low = face_density < reference["density_median"] - options.density_mads * reference["density_mad"]
+            median, mad = reference["density_median"], reference["density_mad"]
+            low = (face_density < median - options.density_mads * mad if np.isfinite(mad) and mad > 0
+                   else np.zeros(m, bool))  # no spread (quantised density): nothing stands out
             reasons[low] |= LOW_DENSITY
             cocoon |= low
         allowed = ~cocoon | (score <= 2 * options.long_edge_factor)
