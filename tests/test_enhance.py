@@ -237,6 +237,41 @@ def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
     assert enhanced.params[0] == pytest.approx(35 * np.hypot(256, 192) / np.hypot(36, 24), rel=1e-3)
 
 
+def test_stray_bytes_between_jpeg_segments_are_read_as_libjpeg_does(tmp_path):
+    from uw_addon.imageio import ImageError, image_size, read_image
+    pool = sorted((Path(__file__).resolve().parent.parent / "samples" / "pool" / "images").glob("*.jpg"))
+    data = pool[0].read_bytes()
+    assert data[2:4] == b"\xff\xe0"  # a real camera JPEG: SOI, then a JFIF APP0
+    app0_end = 4 + int.from_bytes(data[4:6], "big")
+    block = exif_block(6, size=(800, 450))
+    app1 = b"\xff\xe1" + struct.pack(">H", len(block) + 8) + b"Exif\0\0" + block
+    files = {"two-zeros.jpg": data[:app0_end] + b"\0\0" + data[app0_end:],
+             # junk and a stuffed FF 00 before an EXIF APP1 (libjpeg skips both)
+             "before-exif.jpg": data[:app0_end] + b"\x12\x34\xff\x00" + app1 + data[app0_end:]}
+    for name, content in files.items():
+        path = tmp_path / name
+        path.write_bytes(content)
+        # The reference: OpenCV decodes it (libjpeg only warns "extraneous bytes").
+        reference = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        assert reference is not None and reference.shape == (450, 800, 3), name
+        assert np.array_equal(read_image(path), reference), name
+        assert image_size(path) == (reference.shape[1], reference.shape[0]), name
+    # The EXIF after the stray bytes is found: turned as OpenCV turns it, tags kept.
+    photo = read_photo(tmp_path / "before-exif.jpg")
+    upright = cv2.imread(str(tmp_path / "before-exif.jpg"))
+    assert upright.shape == (800, 450, 3) and np.array_equal(photo.image, upright)
+    assert exif.read_tags(photo.exif)["make"] == "UWCam"
+    # Still refused by name: cut-off scan data, a missing end-of-image marker.
+    stray = files["two-zeros.jpg"]
+    for name, content in (("half.jpg", stray[:len(stray) // 2]), ("no-eoi.jpg", stray[:-2])):
+        (tmp_path / name).write_bytes(content)
+        for read in (read_image, image_size):
+            with pytest.raises(ImageError, match=f"{name}: truncated JPEG"):
+                read(tmp_path / name)
+    result = enhance_batch([tmp_path / "two-zeros.jpg"], tmp_path / "out", EnhanceOptions())
+    assert not result.failed and [p.name for p in result.processed] == ["two-zeros.jpg"]
+
+
 # --- EXIF in TIFF output ----------------------------------------------------------------
 
 def tiff_ifd0(data: bytes) -> list:
