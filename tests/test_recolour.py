@@ -241,7 +241,7 @@ def _exr_is_half_on_disk(path):
 @pytest.mark.parametrize("suffix,dtype,channels", [
     (".png", np.uint16, 3), (".tif", np.uint16, 3), (".jpg", np.uint8, 3), (".png", np.uint8, 4),
     (".exr", np.float32, 3)])
-def test_formats_depths_and_alpha_are_kept(tmp_path, suffix, dtype, channels):
+def test_formats_depths_and_alpha_are_kept(tmp_path, monkeypatch, suffix, dtype, channels):
     import os
     os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
     from uw_addon.recolour import RecolourOptions, TexturePage, recolour
@@ -258,9 +258,21 @@ def test_formats_depths_and_alpha_are_kept(tmp_path, suffix, dtype, channels):
     params = [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_HALF] if linear else []
     assert cv2.imwrite(str(path), page, params)
     original = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    original_bytes, synced, fsync = path.read_bytes(), [], os.fsync
+
+    def watch_fsync(fd):  # which file the kernel is asked to flush, and the texture at that moment
+        synced.append((Path(os.readlink(f"/proc/self/fd/{fd}")).name, os.fstat(fd).st_size,
+                       path.read_bytes() == original_bytes))
+        fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", watch_fsync)
     result = recolour([TexturePage(path.name, path=path)], RecolourOptions())
+    monkeypatch.undo()
     new = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert result.written == [path.name] and path.exists()
+    # The new texture was flushed once, complete, while the original was still in place.
+    temp = [(size, before) for name, size, before in synced if name.startswith(f".{path.stem}.") and ".part" in name]
+    assert temp == [(path.stat().st_size, True)], synced
     assert new.dtype == original.dtype and new.shape == original.shape
     mean_ab = lab_of(new[..., :3], linear)[..., 1:].reshape(-1, 2).mean(axis=0)
     assert np.all(np.abs(mean_ab) <= (1.0 if suffix == ".jpg" else 0.5)), mean_ab
@@ -376,3 +388,30 @@ def test_a_texture_changed_after_a_run_gets_a_new_backup_and_the_old_one_stays(t
     restore(folder)
     assert paths[0].read_bytes() == edited_bytes
     assert [p.read_bytes() for p in paths[1:]] == originals[1:]
+
+
+def test_a_stale_lock_is_taken_over_by_one_of_two_processes(tmp_path):
+    """B and C both read a dead PID in the lock; B takes it over first. C, acting on what it
+    saw, must not remove B's fresh lock: it is refused while B holds it (one process plays
+    both, in that order)."""
+    import os
+    import subprocess
+    import sys
+
+    from uw_addon.recolour import LOCK, RecolourError, _locked, _take_over
+    gone = subprocess.Popen([sys.executable, "-c", ""])
+    gone.wait()  # its PID is now dead
+    lock = tmp_path / LOCK
+    lock.write_text(str(gone.pid))
+    with _locked(tmp_path):  # B
+        assert lock.read_text() == str(os.getpid())
+        _take_over(lock, gone.pid)  # C, late
+        assert lock.read_text() == str(os.getpid())  # B's lock is still in place
+        with pytest.raises(RecolourError, match=f"another recolour or restore \\(process {os.getpid()}\\)"):
+            with _locked(tmp_path):  # C goes on: refused
+                pass
+        assert lock.read_text() == str(os.getpid())
+    assert list(tmp_path.iterdir()) == []  # B let go; nothing left aside
+    lock.write_text(str(gone.pid))  # and a lone stale lock is simply taken over
+    _take_over(lock, gone.pid)
+    assert list(tmp_path.iterdir()) == []

@@ -511,6 +511,29 @@ def _lock_owner(lock: Path) -> int | None:
         return None
 
 
+def _take_over(lock: Path, stale: int | None) -> None:
+    """Remove ``lock`` if it still is the stale lock seen (``stale``: what _lock_owner said).
+
+    Two processes may both judge it stale: a plain unlink would let the slower one
+    delete the fresh lock the faster one just made, and both would run. So it is
+    moved aside first (of several renames of one file only one succeeds) and its
+    content checked: a fresh lock moved by mistake is put back. The caller then
+    tries O_EXCL again, and is refused if someone else holds the lock by then.
+    (A third process creating a lock in the microseconds between the two renames
+    would still get in; that needs a crash and three runs at once.)
+    """
+    aside = lock.with_name(f"{lock.name}.stale-{os.getpid()}")
+    try:
+        os.replace(lock, aside)
+    except (FileNotFoundError, PermissionError):
+        return  # someone else moved it first (or, on Windows, has it open: not stale)
+    if _lock_owner(aside) == stale:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(aside)
+    else:
+        os.replace(aside, lock)  # another process's fresh lock: give it back
+
+
 @contextlib.contextmanager
 def _locked(folder: Path | None):
     """Hold ``folder``'s lock file (our PID inside) for the block; a lock of a dead process is stale."""
@@ -529,8 +552,7 @@ def _locked(folder: Path | None):
                 raise RecolourError(
                     f"{folder}: another recolour or restore ({who}) is working on these textures; "
                     f"wait for it to finish (if none is running, delete {lock})") from None
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(lock)  # stale: its process is gone (killed); take it over
+            _take_over(lock, owner)  # stale: its process is gone (killed)
     else:
         raise RecolourError(f"{lock}: cannot take the recolour lock")
     try:
@@ -694,6 +716,10 @@ def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextli
         tmp = commit.enter_context(atomic_path(page.path))
         with open(tmp, "wb") as f:
             f.write(encoded)
+            # On disk before the rename replaces the original (whose backup is fsynced):
+            # after a power cut the texture is the old or the new one, never empty.
+            f.flush()
+            os.fsync(f.fileno())
         shutil.copymode(page.path, tmp)
         # A rename keeps size and mtime: the texture will have these once it is in place.
         written[str(page.path.resolve())] = _stat_pair(tmp)
