@@ -453,7 +453,37 @@ def test_input_folder_is_refused_unless_a_suffix_is_given(tmp_path):
         run = run_cli("enhance", tmp_path, "--out", tmp_path, "--suffix", "_enh", "--json", "--quiet")
         assert run.returncode == 0, run.stderr
         assert [Path(p).name for p in last_json(run.stdout)["processed"]] == ["a_enh.jpg"]
-        assert sorted(p.name for p in tmp_path.iterdir()) == ["a.jpg", "a_enh.jpg"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == [".uw_enhanced.json", "a.jpg", "a_enh.jpg"]
+
+
+def test_a_users_photo_with_an_output_name_is_not_overwritten(tmp_path):
+    """Only files this tool wrote (and that are unchanged since) are taken for earlier outputs;
+    anything else with an output's name is the user's photo: kept, enhanced like the others,
+    and the photo whose output would replace it is skipped by name."""
+    import hashlib
+    digest = lambda path: hashlib.sha256(path.read_bytes()).hexdigest()  # noqa: E731
+    cv2.imwrite(str(tmp_path / "x.jpg"), underwater_like(14))
+    cv2.imwrite(str(tmp_path / "x_enh.jpg"), underwater_like(15))  # the user's own, made elsewhere
+    cv2.imwrite(str(tmp_path / "y.jpg"), underwater_like(16))
+    users = digest(tmp_path / "x_enh.jpg")
+    options = EnhanceOptions(suffix="_enh")
+    result = enhance_batch([tmp_path], tmp_path, options)
+    assert [(Path(f["file"]).name, "would overwrite" in f["error"] and "x_enh.jpg" in f["error"])
+            for f in result.failed] == [("x.jpg", True)], result.failed
+    assert sorted(p.name for p in result.processed) == ["x_enh_enh.jpg", "y_enh.jpg"]
+    assert digest(tmp_path / "x_enh.jpg") == users
+    # Our own y_enh.jpg is made again from y.jpg on a second run (no y_enh_enh.jpg) ...
+    again = enhance_batch([tmp_path], tmp_path, options)
+    assert sorted(p.name for p in again.processed) == ["x_enh_enh.jpg", "y_enh.jpg"]
+    assert [Path(f["file"]).name for f in again.failed] == ["x.jpg"]
+    # ... but once the user has changed it, it is theirs: not overwritten either.
+    cv2.imwrite(str(tmp_path / "y_enh.jpg"), underwater_like(17))
+    edited = digest(tmp_path / "y_enh.jpg")
+    third = enhance_batch([tmp_path], tmp_path, options)
+    assert sorted(Path(f["file"]).name for f in third.failed) == ["x.jpg", "y.jpg"]
+    assert digest(tmp_path / "y_enh.jpg") == edited and digest(tmp_path / "x_enh.jpg") == users
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".uw_enhanced.json", "x.jpg", "x_enh.jpg", "x_enh_enh.jpg", "y.jpg", "y_enh.jpg", "y_enh_enh.jpg"]
 
 
 def test_an_output_folder_inside_the_input_folder_is_not_walked(tmp_path):

@@ -23,6 +23,8 @@ batch below runs either, on N worker processes, with atomic writes and EXIF kept
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import re
 import time
@@ -33,6 +35,7 @@ import numpy as np
 
 from . import color
 from .deps import cv2 as _cv2
+from .fileio import atomic_write_text
 from .imageio import IMAGE_SUFFIXES, ImageError, read_photo, write_photo
 from .progress import Cancelled, Progress, null_progress
 
@@ -384,24 +387,75 @@ def plan_tasks(sources, out_dir, options: EnhanceOptions) -> tuple[list, list]:
                                  "choose another folder or give a suffix")
     planned = _outputs(files, out_dir, options)
     # With a suffix into the input folder, an earlier run's outputs are among the
-    # inputs: leave them out (they are made again from their originals).
+    # inputs: leave them out (they are made again from their originals), but only
+    # those recorded as ours and unchanged since. Any other file with an output's
+    # name is the user's: it stays an input, and the photo whose output would
+    # overwrite it is skipped and named in ``failed`` below.
+    ours = _recorded_outputs(out_dir) if options.suffix else {}
     outputs = {output.resolve() for _, output in planned}
-    originals = [(path, root) for path, root in files if path.resolve() not in outputs]
+    originals = [(path, root) for path, root in files
+                 if not (path.resolve() in outputs and _is_recorded(path, out_dir, ours))]
     if len(originals) < len(files):
         planned = _outputs(originals, out_dir, options)
+    inputs = {path.resolve() for path, _ in originals}
     tasks, seen = [], {}
-    for inputs, output in planned:
+    for group, output in planned:
         key = str(output.resolve())
         if key in seen:
-            failed.append({"file": str(inputs[0]),
-                           "error": f"{inputs[0]}: same output name as {seen[key]} ({output.name}); skipped"})
+            failed.append({"file": str(group[0]),
+                           "error": f"{group[0]}: same output name as {seen[key]} ({output.name}); skipped"})
             continue
-        if any(Path(p).resolve() == output.resolve() for p in inputs):
-            failed.append({"file": str(inputs[0]), "error": f"{inputs[0]}: output would overwrite the input"})
+        if any(Path(p).resolve() == output.resolve() for p in group):
+            failed.append({"file": str(group[0]), "error": f"{group[0]}: output would overwrite the input"})
             continue
-        seen[key] = inputs[0]
-        tasks.append(Task(list(inputs), output))
+        if output.resolve() in inputs:
+            failed.append({"file": str(group[0]),
+                           "error": f"{group[0]}: output would overwrite {output}, a photo this tool did not "
+                                    f"write (or changed since); skipped"})
+            continue
+        seen[key] = group[0]
+        tasks.append(Task(list(group), output))
     return tasks, failed
+
+
+# Beside the outputs of a run with a suffix: which files we wrote (size and mtime), so
+# that a later run can tell its own earlier outputs from the user's photos of that name.
+RECORD = ".uw_enhanced.json"
+
+
+def _stat_pair(path: Path) -> list:
+    status = path.stat()
+    return [status.st_size, status.st_mtime_ns]
+
+
+def _recorded_outputs(out_dir: Path) -> dict:
+    """{relative posix path: [size, mtime_ns]}; an unreadable record counts as empty
+    (the safe side: our outputs are then reported as clashes, not overwritten)."""
+    try:
+        record = json.loads((Path(out_dir) / RECORD).read_text("utf-8"))
+        return {str(k): list(v) for k, v in record["outputs"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _is_recorded(path: Path, out_dir: Path, ours: dict) -> bool:
+    try:
+        relative = path.resolve().relative_to(Path(out_dir).resolve()).as_posix()
+        return ours.get(relative) == _stat_pair(path)
+    except (ValueError, OSError):
+        return False
+
+
+def _record_outputs(out_dir: Path, written) -> None:
+    """Add ``written`` to the record; drop entries whose files are gone or changed."""
+    out_dir = Path(out_dir)
+    ours = {k: v for k, v in _recorded_outputs(out_dir).items() if _is_recorded(out_dir / k, out_dir, {k: v})}
+    for path in written:
+        with contextlib.suppress(OSError, ValueError):
+            ours[Path(path).resolve().relative_to(out_dir.resolve()).as_posix()] = _stat_pair(Path(path))
+    # Failing to record is safe: the next run reports these files as clashes by name.
+    with contextlib.suppress(OSError):
+        atomic_write_text(out_dir / RECORD, json.dumps({"outputs": ours}, indent=0))
 
 
 def _outputs(files, out_dir: Path, options: EnhanceOptions) -> list:
@@ -500,12 +554,16 @@ def enhance_batch(sources, out_dir, options: EnhanceOptions | None = None,
         progress.update(done / max(len(tasks), 1), f"{done}/{len(tasks)} {task.output.name}")
 
     jobs = min(int(options.jobs), max(len(tasks), 1))
-    if jobs <= 1:
-        for done, task in enumerate(tasks, start=1):
-            progress.check()
-            collect(task, run_task(task, options, fpn), done)
-    else:
-        _run_pool(tasks, options, fpn, jobs, collect, progress)
+    try:
+        if jobs <= 1:
+            for done, task in enumerate(tasks, start=1):
+                progress.check()
+                collect(task, run_task(task, options, fpn), done)
+        else:
+            _run_pool(tasks, options, fpn, jobs, collect, progress)
+    finally:  # a cancelled run's outputs are ours too
+        if options.suffix and result.processed:
+            _record_outputs(Path(out_dir), result.processed)
     result.seconds = round(time.perf_counter() - started, 3)
     return result
 
