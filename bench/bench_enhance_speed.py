@@ -10,7 +10,7 @@ so it can come in under that floor. One OpenCV thread
 everywhere, so "one worker" means one core. Targets: end to end <= 1.5x the floor
 with one worker; two workers >= 1.7x the one-worker throughput.
 
-    .venv/bin/python bench/bench_enhance_speed.py [--photos 6] [--megapixels 24]
+    .venv/bin/python bench/bench_enhance_speed.py [--photos 12] [--megapixels 24]
 
 The photos are real underwater frames upscaled (INTER_CUBIC) with a little grain,
 carrying a camera EXIF block. The machine is shared (2 cores): figures move from
@@ -123,7 +123,7 @@ def load_average() -> str:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--photos", type=int, default=6)
+    parser.add_argument("--photos", type=int, default=12)  # 6 per worker: the spawned start amortised as in a batch
     parser.add_argument("--megapixels", type=float, default=24.0)
     parser.add_argument("--repeat", type=int, default=2)
     args = parser.parse_args()
