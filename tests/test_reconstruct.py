@@ -282,3 +282,17 @@ def test_panel_box_draws_only_existing_settings(empty_blend):
 
     box.draw(Layout(), bpy.context)
     assert "uw.reconstruct" in drawn and "max_reproj_error" in drawn
+
+
+def test_global_mapper_reconstructs_the_pool_sample(pool_small, tmp_path):
+    """COLMAP's global mapper (GLOMAP in pycolmap), end to end on real photos."""
+    workspace = tmp_path / "ws"
+    done = run_cli("reconstruct", pool_small, "--workspace", workspace, "--mapper", "global",
+                   "--json", "--no-undistort", *POOL_FAST)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = last_json(done.stdout)
+    assert result["registered"] >= 8
+    model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    assert model.num_reg_images() == result["registered"]
+    assert model.num_points3D() == result["points"] > 300
+    assert colmap_rms(model) == pytest.approx(result["rms_after"], rel=1e-6)
