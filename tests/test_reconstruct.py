@@ -296,3 +296,50 @@ def test_global_mapper_reconstructs_the_pool_sample(pool_small, tmp_path):
     assert model.num_reg_images() == result["registered"]
     assert model.num_points3D() == result["points"] > 300
     assert colmap_rms(model) == pytest.approx(result["rms_after"], rel=1e-6)
+
+
+def _gps_exif(lat: float, lon: float, altitude: float) -> bytes:
+    """A minimal little-endian EXIF block, written by hand as the TIFF spec lays it out:
+    IFD0 with a GPSInfo pointer, the GPS IFD (N/E degrees-minutes-seconds, altitude)."""
+    import struct
+
+    def rationals(values):
+        return b"".join(struct.pack("<II", int(round(v * 10000)), 10000) for v in values)
+
+    def dms(degrees):
+        d, m = int(degrees), int((degrees - int(degrees)) * 60)
+        return [d, m, (degrees - d - m / 60) * 3600]
+
+    gps_at = 8 + 2 + 12 + 4
+    entries = [(1, 2, 2, b"N\0\0\0"), (2, 5, 3, rationals(dms(lat))), (3, 2, 2, b"E\0\0\0"),
+               (4, 5, 3, rationals(dms(lon))), (5, 1, 1, b"\0\0\0\0"), (6, 5, 1, rationals([altitude]))]
+    data_at = gps_at + 2 + 12 * len(entries) + 4
+    table, data = b"", b""
+    for tag, kind, count, value in entries:
+        if len(value) <= 4:
+            table += struct.pack("<HHI", tag, kind, count) + value
+        else:
+            table += struct.pack("<HHII", tag, kind, count, data_at + len(data))
+            data += value
+    ifd0 = struct.pack("<HHHII", 1, 0x8825, 4, 1, gps_at) + struct.pack("<I", 0)
+    return b"II*\0" + struct.pack("<I", 8) + ifd0 + struct.pack("<H", len(entries)) + table + b"\0" * 4 + data
+
+
+def test_spatial_matcher_uses_the_photos_gps(pool_small, tmp_path):
+    """GPS in the EXIF (read by COLMAP itself into pose priors) drives spatial matching;
+    photos without GPS are refused with a sentence before the slow extraction."""
+    from uw_addon import exif
+    photos = tmp_path / "gps"
+    photos.mkdir()
+    for i, path in enumerate(sorted(pool_small.glob("*.jpg"))):  # 1e-5 degrees: about a metre apart
+        (photos / path.name).write_bytes(exif.into_jpeg(path.read_bytes(),
+                                                        _gps_exif(43.0 + i * 1e-5, 5.0 + i * 1e-5, 2.0)))
+    done = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws", "--matcher", "spatial",
+                   "--json", "--no-undistort", "--max-features", "1024")
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = last_json(done.stdout)
+    assert result["registered"] >= 8 and not result["warnings"]
+    refused = run_cli("reconstruct", pool_small, "--workspace", tmp_path / "ws2", "--matcher", "spatial", "--json")
+    assert refused.returncode != 0
+    assert "spatial matching needs GPS" in last_json(refused.stdout)["error"]
+    assert not (tmp_path / "ws2" / "sparse").exists()
