@@ -25,6 +25,10 @@ class UW_PG_trim(bpy.types.PropertyGroup):
         name="Points", type=bpy.types.Object, poll=_points_poll,
         description="Point cloud supporting the mesh (empty: the reconstruction's own, "
                     "a fused cloud first)")
+    cameras: bpy.props.PointerProperty(
+        name="Cameras", type=bpy.types.Collection,
+        description="Collection of the cameras that saw the mesh (empty: the reconstruction's own; "
+                    "cameras without an imported image size take the scene's render size)")
     use_cameras: bpy.props.BoolProperty(
         name="Use Cameras", default=_D.use_cameras,
         description="Keep faces the reconstruction's cameras saw on the observed surface")
@@ -90,7 +94,9 @@ class _TrimJob(JobOperator):
         if self.reuse_preview(obj):
             return self.finish(context, None)
         try:
-            data = blender_trim.gather(obj, points, _settings(context).use_cameras)
+            settings = _settings(context)
+            picked = list(settings.cameras.all_objects) if settings.cameras else None
+            data = blender_trim.gather(obj, points, settings.use_cameras, picked)
         except blender_trim.TrimSceneError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
@@ -195,6 +201,7 @@ classes = (UW_PG_trim, UW_OT_trim_preview, UW_OT_trim_apply, UW_OT_trim_keep_lar
 def draw(layout, context):
     settings = _settings(context)
     layout.prop(settings, "points_object")
+    layout.prop(settings, "cameras")
     row = layout.row(align=True)
     row.prop(settings, "far_spacing")
     row.prop(settings, "use_cameras", text="Cameras")

@@ -336,3 +336,38 @@ def test_geometric_mode_twice_removes_nothing_the_second_time(empty_blend, surve
     assert blender_trim.gather(mesh).reference  # that trim kept its own scale
     mesh.data.vertices[0].co.x += 0.01
     assert blender_trim.gather(mesh).reference == {}
+
+
+def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, tmp_path):
+    """Cameras kept elsewhere (another tool's scene): picked as a collection in the panel or
+    with --cameras; without the importer's size they take the scene's render size."""
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey, with_cameras=False)
+    assert blender_trim.gather(mesh).cameras is None  # nothing found on its own
+    rig = bpy.data.collections.new("dive cameras")
+    bpy.context.scene.collection.children.link(rig)
+    c = survey.cameras
+    for j in range(len(c)):
+        cam = ts.blender_camera(bpy, f"diver{j:03d}", c.R[j], c.t[j], c.fx[j], c.width[j], c.height[j])
+        del cam["colmap_width"], cam["colmap_height"]  # as another tool leaves them
+        rig.objects.link(cam)
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y = int(c.width[0]), int(c.height[0])
+    scene.render.resolution_percentage = 100
+    bpy.context.view_layer.update()
+    picked = blender_trim.gather(mesh, camera_objects=list(rig.all_objects)).cameras
+    assert len(picked) == len(c)
+    np.testing.assert_allclose(picked.fx, c.fx, rtol=1e-5)
+    np.testing.assert_allclose(picked.t, c.t, atol=1e-5)
+    np.testing.assert_allclose(picked.R, c.R, atol=1e-6)
+    bpy.context.scene.uw.trim.cameras = rig
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert blender_trim.classify(blender_trim.gather(mesh, camera_objects=list(rig.all_objects))
+                                 ).summary()["mode"] == "points+cameras"
+    from uw_addon.blender_session import save_blend
+    source = save_blend(tmp_path / "picked.blend")
+    done = run_cli("trim", "--blend", source, "--object", mesh.name, "--cameras", "dive cameras", "--json")
+    assert done.returncode == 0, done.stderr
+    assert last_json(done.stdout)["mode"] == "points+cameras"
+    missing = run_cli("trim", "--blend", source, "--object", mesh.name, "--cameras", "nope", "--json")
+    assert missing.returncode != 0 and "no collection named 'nope'" in last_json(missing.stdout)["error"]

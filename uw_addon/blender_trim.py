@@ -110,17 +110,23 @@ def find_cameras(obj):
             if o.get("uw_role") == "camera" and o.type == "CAMERA" and o.data.type == "PERSP"]
 
 
-def cameras_from_objects(camera_objects) -> trim.Cameras | None:
+def cameras_from_objects(camera_objects, default_size=None) -> trim.Cameras | None:
     """COLMAP-convention pinhole cameras from Blender camera objects.
 
     Blender looks down its local -Z with +Y up; COLMAP down +Z with +Y down. The
-    image size is the ``colmap_width``/``colmap_height`` properties; focal lengths
-    and principal point are the importer's ``colmap_pinhole`` [fx, fy, cx, cy] when
-    present, else follow Blender's lens, sensor fit and shift.
+    image size is the ``colmap_width``/``colmap_height`` properties, else
+    ``default_size`` (the scene's render size, for cameras the user picked; without
+    either the camera is left out); focal lengths and principal point are the
+    importer's ``colmap_pinhole`` [fx, fy, cx, cy] when present, else follow
+    Blender's lens, sensor fit and shift.
     """
     rows = []
     for cam in camera_objects:
+        if cam.type != "CAMERA" or cam.data.type != "PERSP":
+            continue
         width, height = cam.get("colmap_width"), cam.get("colmap_height")
+        if not width or not height:
+            width, height = default_size or (None, None)
         if not width or not height:
             continue
         width, height = float(width), float(height)
@@ -184,8 +190,17 @@ def check_target(obj, selected=()):
     return obj, picked
 
 
-def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
-    """Read the mesh (world space), its point cloud and cameras into arrays."""
+def render_size(scene) -> tuple[int, int]:
+    render = scene.render
+    scale = render.resolution_percentage / 100.0
+    return int(render.resolution_x * scale), int(render.resolution_y * scale)
+
+
+def gather(obj, points_obj=None, use_cameras=True, camera_objects=None) -> TrimInput:
+    """Read the mesh (world space), its point cloud and cameras into arrays.
+
+    ``camera_objects``: the user's pick (cameras without the importer's image size
+    take the scene's render size); None: the reconstruction's own cameras."""
     if obj is None or obj.type != "MESH":
         raise TrimSceneError("the object to trim must be a mesh")
     with object_mode(obj):
@@ -207,7 +222,13 @@ def gather(obj, points_obj=None, use_cameras=True) -> TrimInput:
                      "reconstruction): only geometric criteria were used")
     cameras = None
     if use_cameras and points is not None:
-        cameras = cameras_from_objects(find_cameras(obj))
+        if camera_objects is None:
+            cameras = cameras_from_objects(find_cameras(obj))
+        else:
+            import bpy
+            cameras = cameras_from_objects(camera_objects, render_size(bpy.context.scene))
+            if cameras is None:
+                notes.append("none of the picked objects is a perspective camera: camera support not used")
     return TrimInput(obj.name, vertices, triangles, triangle_polygon, polygon_count,
                      points, points_obj.name if points_obj else None, cameras, density, notes, reference)
 
@@ -450,9 +471,10 @@ def remove_long_faces(obj, max_length: float) -> tuple[int, float]:
     return delete_faces(obj, mask), max_length
 
 
-def trim_object(obj, points_obj=None, options=None, progress=None) -> dict:
+def trim_object(obj, points_obj=None, options=None, progress=None, camera_objects=None) -> dict:
     """Gather, classify, preview and delete: the CLI's one call. Returns the figures."""
-    data = gather(obj, points_obj)
+    use_cameras = options.use_cameras if options is not None else True
+    data = gather(obj, points_obj, use_cameras, camera_objects)
     result = classify(data, options, progress)
     write_preview(obj, result)
     delete_faces(obj, result.cocoon)

@@ -23,6 +23,8 @@ def configure(parser) -> None:
     parser.add_argument("--object", required=True, metavar="MESH", help="name of the mesh object to trim")
     parser.add_argument("--points", metavar="POINTS_OBJECT",
                         help="point cloud object (default: the reconstruction's own, a fused one first)")
+    parser.add_argument("--cameras", metavar="COLLECTION",
+                        help="collection of the cameras that saw the mesh (default: the reconstruction's own)")
     parser.add_argument("--out", metavar="OUT.blend",
                         help="where to save the trimmed scene (default: save nothing, print the figures)")
     parser.add_argument("--far-spacing", type=float, default=_D.far_spacing, metavar="K",
@@ -50,8 +52,15 @@ def run(args, progress) -> dict:
         points = bpy.data.objects.get(args.points)
         if points is None:
             raise CommandError(f"{args.blend or 'the open file'}: no object named '{args.points}'")
+    cameras = None
+    if args.cameras:
+        collection = bpy.data.collections.get(args.cameras)
+        if collection is None:
+            raise CommandError(f"{args.blend or 'the open file'}: no collection named '{args.cameras}'")
+        cameras = list(collection.all_objects)
     try:
-        summary = blender_trim.trim_object(obj, points, options_from_args(args), progress.sub(0, 0.9))
+        summary = blender_trim.trim_object(obj, points, options_from_args(args), progress.sub(0, 0.9),
+                                           camera_objects=cameras)
     except blender_trim.TrimSceneError as error:
         raise CommandError(str(error)) from error
     for warning in summary["warnings"]:
