@@ -10,7 +10,7 @@ def test_child_process_reports_a_failed_stage_as_an_error(extension):
     work = child_process_work(["import", "/nonexistent/model"])
     with pytest.raises(ChildProcessError_) as error:
         work(Progress())
-    assert "/nonexistent/model" in str(error.value) or "not built yet" in str(error.value)
+    assert "/nonexistent/model" in str(error.value)
 
 
 

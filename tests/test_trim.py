@@ -26,7 +26,7 @@ def test_removed_faces_match_the_true_cocoon(which, request):
     assert result.mode == "points+cameras" and not result.warnings
     precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
     assert precision >= 0.97, precision
-    assert recall >= 0.95, recall
+    assert recall >= 0.97, recall
     assert kept >= 0.99, kept
 
 
