@@ -76,7 +76,7 @@ class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):
         self.report({"INFO"}, f"Recoloured {len(result.written)} texture(s): cast a={a:+.2f} b={b:+.2f}, "
                               f"shift a={da:+.2f} b={db:+.2f}, now a={result.cast_after[0]:+.2f} "
                               f"b={result.cast_after[1]:+.2f}. Undo cannot bring the files back: "
-                              f"use Restore Textures (backup: {result.backup or 'in the .blend'})")
+                              f"use Restore Textures (backup: {', '.join(result.backups) or 'in the .blend'})")
         return {"FINISHED"}
 
 

@@ -327,3 +327,56 @@ def test_a_second_concurrent_recolour_is_refused_and_a_dead_runs_lock_is_taken_o
     assert len(result.written) == 4 and not (backup / LOCK).exists()
     restore(backup)
     assert all(p.read_bytes() == originals[p] for p in paths) and not (backup / LOCK).exists()
+
+
+def _two_folder_objects(bpy, tmp_path):
+    """X with two textures in folder A, Y with two in folder B (a different cast, so Y alone still
+    has one after a joint run); returns (x, y, {path: original bytes} of A, of B)."""
+    pages_x, _ = cast_pages(128)
+    pages_y, _ = cast_pages(128, seed=1, cast=(-4.0, -5.0))
+    objects, originals = [], []
+    for name, folder, pages in (("X", tmp_path / "A", pages_x[:2]), ("Y", tmp_path / "B", pages_y[2:])):
+        folder.mkdir()
+        paths, kept = page_files(folder, pages)
+        images = [bpy.data.images.load(str(p)) for p in paths]
+        objects.append(textured_object(bpy, name, images, rects=RECTS[:2], through_group=(False, False)))
+        originals.append(kept)
+    return objects[0], objects[1], originals[0], originals[1]
+
+
+def test_each_texture_is_backed_up_beside_itself_and_restored_per_object(empty_blend, tmp_path):
+    """X (folder A) and Y (folder B) recoloured together: each folder holds its own textures'
+    backups, and Restore of either object alone brings its originals back byte for byte."""
+    import json
+    from uw_addon.blender_textures import recolour_objects, restore_objects
+    x, y, originals_a, originals_b = _two_folder_objects(empty_blend, tmp_path)
+    result, _ = recolour_objects([x, y])
+    assert len(result.written) == 4
+    for folder, originals in (("A", originals_a), ("B", originals_b)):
+        manifest = json.loads((tmp_path / folder / "uw_recolour_backup" / "manifest.json").read_text())
+        assert sorted(e["texture"] for e in manifest["entries"]) == sorted(str(p) for p in originals)
+        assert all(p.read_bytes() != old for p, old in originals.items())
+    assert sorted(result.backups) == [str(tmp_path / f / "uw_recolour_backup") for f in ("A", "B")]
+    summary = restore_objects([y])
+    assert not summary["failed"] and len(summary["restored"]) == 2
+    assert all(p.read_bytes() == old for p, old in originals_b.items())
+    assert all(p.read_bytes() != old for p, old in originals_a.items())  # X's textures left alone
+    restore_objects([x])
+    assert all(p.read_bytes() == old for p, old in originals_a.items())
+
+
+def test_a_rerun_of_one_object_keeps_its_original_backup(empty_blend, tmp_path):
+    """After a joint run, recolouring Y alone must not back up Y's recoloured textures as originals:
+    Restore of Y still gives the files as they were before the first run."""
+    from uw_addon.blender_textures import recolour_objects, restore_objects
+    x, y, originals_a, originals_b = _two_folder_objects(empty_blend, tmp_path)
+    recolour_objects([x, y])
+    second, _ = recolour_objects([y])
+    assert len(second.written) == 2  # Y alone still had a cast: it was rewritten
+    backups = tmp_path / "B" / "uw_recolour_backup"
+    kept = sorted(sha(p) for p in backups.glob("*.png"))
+    assert kept == sorted(hashlib.sha256(b).hexdigest() for b in originals_b.values())  # never a recoloured file
+    restore_objects([y])
+    assert all(p.read_bytes() == old for p, old in originals_b.items())
+    restore_objects([x])
+    assert all(p.read_bytes() == old for p, old in originals_a.items())

@@ -18,14 +18,16 @@ page is in memory (``cache_bytes=0``: one page in memory at a time). While the b
 has room, OpenCV decodes the next page, or encodes the previous one, in a second
 thread during the numpy work on the current page (OpenCV releases the GIL).
 
-File pages are backed up first (hard links beside the textures; manifest before
-anything else), then every new page is written to a temporary file and all are
+File pages are backed up first (hard links in ``uw_recolour_backup/`` beside each
+texture, one folder with its own manifest and lock per folder of textures; manifest
+before anything else), then every new page is written to a temporary file and all are
 moved into place at the very end: a cancel or a kill leaves every texture either
 as it was or fully written, and :func:`restore` brings the originals back byte for byte.
 The manifest notes each new file's size and mtime before any is moved into place
 (a rename keeps both), so a re-run after a kill among the replaces knows them as
 ours; a backup, once made, is never overwritten. One run (or restore) at a time per
-backup folder: ``recolour.lock`` holds the PID, and a dead process's lock is stale.
+backup folder: ``recolour.lock`` holds the PID, and a dead process's lock is stale; a run
+over several folders takes their locks in sorted order.
 
 Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
 histogram (cv2.calcHist) with LAB computed once per colour present, and the
@@ -71,7 +73,7 @@ class RecolourOptions:
     strength: float = 1.0          # 1 moves the global cast all the way to neutral
     use_otsu: bool = False         # also limit the statistics to texels above OTSU of L (as the local stage)
     erode_px: int = 1              # coverage masks are eroded by this many texels
-    backup_dir: str | None = None  # default: uw_recolour_backup/ beside the first texture
+    backup_dir: str | None = None  # default: uw_recolour_backup/ beside each texture
     jpeg_quality: int = 95
     picture: str | None = None     # PNG with before/after swatches and a/b histograms
     dry_run: bool = False          # measure and report only; nothing is written
@@ -132,7 +134,8 @@ class RecolourResult:
     written: list = field(default_factory=list)   # names
     skipped: list = field(default_factory=list)   # (name, reason)
     warnings: list = field(default_factory=list)
-    backup: str | None = None
+    backup: str | None = None                     # the first of ``backups`` (None: no file backed up)
+    backups: list = field(default_factory=list)   # every backup folder this run used, sorted
     picture: str | None = None
 
     def as_dict(self) -> dict:
@@ -150,6 +153,7 @@ class RecolourResult:
             "failed": [{"image": n, "reason": r} for n, r in self.skipped],
             "warnings": list(self.warnings),
             "backup": self.backup,
+            "backups": list(self.backups),
             "picture": self.picture,
         }
 
@@ -743,13 +747,18 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         else:
             usable.append(page)
 
-    file_pages = [page for page in usable if page.path is not None]
-    folder = None
-    if file_pages and not options.dry_run:
-        folder = Path(options.backup_dir) if options.backup_dir else default_backup_dir(file_pages[0].path)
-        folder.mkdir(parents=True, exist_ok=True)
-    with _locked(folder), ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
-        return _recolour(usable, options, progress, result, io, folder)
+    folders = [] if options.dry_run else sorted({_backup_folder(p, options) for p in usable if p.path is not None})
+    with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+        # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
+        for folder in folders:
+            folder.mkdir(parents=True, exist_ok=True)
+            locks.enter_context(_locked(folder))
+        return _recolour(usable, options, progress, result, io)
+
+
+def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
+    """Where ``page``'s original goes: beside it, so Restore of any subset of objects finds it there."""
+    return Path(options.backup_dir) if options.backup_dir else default_backup_dir(page.path)
 
 
 def _read(page: TexturePage):
@@ -761,7 +770,7 @@ def _read(page: TexturePage):
 
 
 def _recolour(usable: list, options: RecolourOptions, progress: Progress, result: RecolourResult,
-              io: ThreadPoolExecutor, folder: Path | None) -> RecolourResult:
+              io: ThreadPoolExecutor) -> RecolourResult:
     # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
     # and while a page of the same size still fits, the next one is decoded during this one's statistics.
     measured, total, last_image = [], _Bins(), None
@@ -811,13 +820,13 @@ def _recolour(usable: list, options: RecolourOptions, progress: Progress, result
         progress.update(1.0, "measured (dry run)")
         return result
 
-    file_pages = [item.page for item in measured if item.page.path is not None]
-    manifest = None
-    if folder is not None and file_pages:
-        manifest = _back_up(file_pages, folder)
-        result.backup = str(folder)
-    else:
-        folder = None
+    groups = {}  # backup folder -> its file pages
+    for item in measured:
+        if item.page.path is not None:
+            groups.setdefault(_backup_folder(item.page, options), []).append(item.page)
+    manifests = {folder: _back_up(pages, folder) for folder, pages in sorted(groups.items())}
+    result.backups = [str(folder) for folder in manifests]
+    result.backup = result.backups[0] if result.backups else None
 
     # Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
     shift = tuple(np.float32(v) for v in result.shift)
@@ -851,7 +860,7 @@ def _recolour(usable: list, options: RecolourOptions, progress: Progress, result
             _write_page(pending[0], pending[1], pending[2].result(), commit, written)
             pending = None
         progress.update(0.99, "moving the new textures into place")
-        if folder is not None:
+        for folder, manifest in manifests.items():
             # Before any texture is replaced: a run killed among the replaces leaves a manifest that
             # knows every new texture as ours, so a re-run keeps the backups of the true originals.
             for entry in manifest["entries"]:
