@@ -2,7 +2,7 @@
 
 import bpy
 
-from ..uw_addon.blender_textures import apply_results, backup_packed, gather, restore_objects, run_core
+from ..uw_addon.blender_textures import apply_results, gather, restore_objects, run_core
 from ..uw_addon.recolour import RecolourError, RecolourOptions
 from .jobs import JobOperator
 
@@ -60,8 +60,7 @@ class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):
             problems = self._gathered.warnings + [f"{n}: {r}" for n, r in self._gathered.skipped]
             self.report({"ERROR"}, "No texture images to recolour: " + "; ".join(problems or ["none found"]))
             return {"CANCELLED"}
-        backup_packed(self._gathered)  # main thread: bpy data
-        gathered = self._gathered
+        gathered = self._gathered  # packed images are backed up in finish (main thread), if written
         return self.start_job(context, lambda progress: run_core(gathered, options, progress),
                               "Recolour textures")
 
@@ -71,6 +70,8 @@ class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):
             self.report({"WARNING"}, warning)
         for name, reason in result.skipped:
             self.report({"WARNING"}, f"skipped {name}: {reason}")
+        if not result.written:  # already neutral: a warning above says so
+            return {"FINISHED"}
         a, b = result.cast_before
         da, db = result.shift
         self.report({"INFO"}, f"Recoloured {len(result.written)} texture(s): cast a={a:+.2f} b={b:+.2f}, "

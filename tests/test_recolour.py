@@ -415,3 +415,28 @@ def test_a_stale_lock_is_taken_over_by_one_of_two_processes(tmp_path):
     lock.write_text(str(gone.pid))  # and a lone stale lock is simply taken over
     _take_over(lock, gone.pid)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_a_second_run_on_neutral_textures_writes_nothing(tmp_path, suffix):
+    """Every JPEG write re-encodes (up to 20 levels of change for a cast shift of 0.3): once the
+    textures are neutral, a second run leaves the files and the backup folder byte for byte."""
+    from uw_addon.recolour import NEUTRAL_DELTA_E, RecolourOptions, TexturePage, recolour
+    pages, _ = cast_pages(256)
+    paths = write_pages(tmp_path, pages, suffix=suffix)
+
+    def items():
+        return [TexturePage(p.name, path=p, coverage=page_mask(r, 256)) for p, r in zip(paths, RECTS)]
+
+    first = recolour(items(), RecolourOptions())
+    assert len(first.written) == 4
+    folder = tmp_path / "uw_recolour_backup"
+    after_first = {p: p.read_bytes() for p in sorted(folder.iterdir()) + paths}
+    second = recolour(items(), RecolourOptions())
+    assert {p: p.read_bytes() for p in sorted(folder.iterdir()) + paths} == after_first
+    assert second.written == [] and second.backup is None and second.backups == []
+    assert 0 < np.hypot(*second.shift) < NEUTRAL_DELTA_E  # the computed shift, not applied
+    assert second.cast_after == second.cast_before  # the files are as they were
+    assert any("already neutral" in w and "nothing written" in w for w in second.warnings)
+    out = second.as_dict()
+    assert out["written"] == [] and sorted(out["images"]) == sorted(p.name for p in paths)

@@ -181,6 +181,9 @@ def test_operators_recolour_then_restore(scene):
     bpy.context.scene.uw.recolour.strength = 1.0
     assert bpy.ops.uw.recolour_textures() == {"FINISHED"}
     assert np.all(np.abs(covered_cast([cv2.imread(str(p)) for p in paths], masks)) <= 0.5)
+    recoloured = {p: p.read_bytes() for p in paths}
+    assert bpy.ops.uw.recolour_textures() == {"FINISHED"}  # already neutral: nothing written
+    assert all(p.read_bytes() == recoloured[p] for p in paths)
     assert bpy.ops.uw.restore_textures() == {"FINISHED"}
     assert all(p.read_bytes() == originals[p] for p in paths)
 
@@ -380,3 +383,24 @@ def test_a_rerun_of_one_object_keeps_its_original_backup(empty_blend, tmp_path):
     assert all(p.read_bytes() == old for p, old in originals_b.items())
     restore_objects([x])
     assert all(p.read_bytes() == old for p, old in originals_a.items())
+
+
+def test_neutral_textures_are_not_written_nor_backed_up(empty_blend, tmp_path):
+    """Textures without a cast (a file and a packed image): nothing is written, no copy is kept in
+    the .blend and no backup folder is left beside the file."""
+    from uw_addon.blender_textures import recolour_objects, restore_objects
+    from uw_addon.recolour import RecolourError
+    bpy = empty_blend
+    pages, _ = cast_pages(128, cast=(0.0, 0.0), tints=((0.0, 0.0),) * 4)
+    paths, originals = page_files(tmp_path, pages[:1])
+    packed, packed_bytes = packed_image(bpy, tmp_path / "packed.png", pages[1])
+    obj = textured_object(bpy, "Calm", [bpy.data.images.load(str(paths[0])), packed], rects=RECTS[:2],
+                          through_group=(False, False))
+    result, _ = recolour_objects([obj])
+    assert result.written == [] and result.backup is None
+    assert any("already neutral" in w and "nothing written" in w for w in result.warnings), result.warnings
+    assert paths[0].read_bytes() == originals[paths[0]] and bytes(packed.packed_file.data) == packed_bytes
+    assert packed.name + ".uw_backup" not in bpy.data.images
+    assert sorted(p.name for p in tmp_path.iterdir()) == [paths[0].name]  # no uw_recolour_backup/ left
+    with pytest.raises(RecolourError, match="no recolour backup found"):
+        restore_objects([obj])  # nothing to restore: nothing was changed

@@ -262,12 +262,15 @@ def _backup_name(image) -> str:
     return image.name + BACKUP_SUFFIX
 
 
-def backup_packed(gathered: Gathered) -> list:
-    """Keep each packed image's original bytes as a fake-user copy (kept when the .blend is saved)."""
+def backup_packed(gathered: Gathered, written=None) -> list:
+    """Keep each packed image's original bytes as a fake-user copy (kept when the .blend is saved).
+
+    ``written``: only these page names (the ones about to be repacked).
+    """
     import bpy
     names = []
     for page in gathered.pages:
-        if page.data is None:
+        if page.data is None or (written is not None and page.name not in written):
             continue
         image, _ = gathered.targets[id(page)]
         backup = bpy.data.images.get(_backup_name(image))
@@ -290,8 +293,10 @@ def _repack(image, data: bytes) -> None:
 
 
 def apply_results(gathered: Gathered, result) -> None:
-    """Main thread: packed images take their new bytes; file images are reloaded from disk."""
+    """Main thread: packed images take their new bytes (after their backup); file images are reloaded."""
     written = set(result.written)
+    # Here, not before the run: a run that writes nothing (already neutral) makes no copy in the .blend.
+    backup_packed(gathered, written)
     reloaded = set()
     for page in gathered.pages:
         if page.name not in written:
@@ -315,8 +320,6 @@ def recolour_objects(objects, options: RecolourOptions | None = None, progress=N
     if not gathered.pages:
         raise RecolourError("no texture images to recolour: " + ("; ".join(
             gathered.warnings + [f"{n}: {r}" for n, r in gathered.skipped]) or "nothing selected"))
-    if not options.dry_run:
-        backup_packed(gathered)
     result = run_core(gathered, options, progress)
     apply_results(gathered, result)
     return result, gathered

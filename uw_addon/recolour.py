@@ -61,6 +61,12 @@ BACKUP_FOLDER = "uw_recolour_backup"
 MANIFEST = "manifest.json"
 LOCK = "recolour.lock"  # beside the manifest: one recolour or restore at a time per backup folder
 LINEAR_SUFFIXES = {".exr", ".hdr"}
+# A LAB shift moves every unclipped colour by its length in ΔE (CIE76); under this length a run writes
+# nothing (and backs nothing up). Measured: a run leaves a cast of about 0.07 on 8-bit PNG and 0.1-0.3
+# on JPEG (its re-encode), and every JPEG re-encode moves texels by up to 20 levels, so a second run
+# would only add loss. Counting levels instead fails: a shift of 0.3 moves 20% of all 8-bit colours by
+# 2 levels or more (up to 12 where a channel is near 0), so such a rule would still rewrite the JPEGs.
+NEUTRAL_DELTA_E = 0.5
 _COLOURS = 1 << 24
 
 
@@ -129,7 +135,7 @@ class RecolourResult:
     pages: list = field(default_factory=list)     # PageStats of the pages recoloured
     cast_before: tuple = (0.0, 0.0)
     cast_after: tuple = (0.0, 0.0)
-    shift: tuple = (0.0, 0.0)
+    shift: tuple = (0.0, 0.0)                     # as computed; not applied when ``written`` is empty
     otsu_l: float | None = None                   # L threshold (0..100) when use_otsu
     written: list = field(default_factory=list)   # names
     skipped: list = field(default_factory=list)   # (name, reason)
@@ -748,12 +754,18 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
             usable.append(page)
 
     folders = [] if options.dry_run else sorted({_backup_folder(p, options) for p in usable if p.path is not None})
-    with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
-        # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
-        for folder in folders:
-            folder.mkdir(parents=True, exist_ok=True)
-            locks.enter_context(_locked(folder))
-        return _recolour(usable, options, progress, result, io)
+    created = [folder for folder in folders if not folder.exists()]
+    try:
+        with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+            # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
+            for folder in folders:
+                folder.mkdir(parents=True, exist_ok=True)
+                locks.enter_context(_locked(folder))
+            return _recolour(usable, options, progress, result, io)
+    finally:
+        for folder in created:  # made for the lock only (nothing written, or an error): not left behind
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # fails on a folder with anything in it: a backup is never removed
 
 
 def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
@@ -818,6 +830,17 @@ def _recolour(usable: list, options: RecolourOptions, progress: Progress, result
     if options.dry_run:
         result.cast_after = result.cast_before
         progress.update(1.0, "measured (dry run)")
+        return result
+    if np.hypot(*result.shift) < NEUTRAL_DELTA_E:  # not worth a write: files, packed data and backups stay
+        a, b = result.cast_before
+        reason = ("the textures are already neutral" if np.hypot(a, b) < NEUTRAL_DELTA_E
+                  else f"at strength {options.strength:g} the shift is too small")
+        result.warnings.append(f"{reason} (cast a={a:+.2f} b={b:+.2f}, shift under {NEUTRAL_DELTA_E} delta E): "
+                               f"nothing written")
+        result.cast_after = result.cast_before  # the files are as they were
+        for item in measured:
+            item.stats.mean_ab_after = item.stats.mean_ab
+        progress.update(1.0, "already neutral: nothing written")
         return result
 
     groups = {}  # backup folder -> its file pages

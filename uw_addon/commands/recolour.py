@@ -57,7 +57,7 @@ def run(args, progress) -> dict:
                                       jpeg_quality=args.jpeg_quality, dry_run=args.dry_run)
             result, gathered = recolour_objects(objects, options, progress)
             out = result.as_dict()
-            if any(p.data is not None for p in gathered.pages) and not args.save and not args.dry_run:
+            if any(p.new_data is not None for p in gathered.pages) and not args.save:  # packed, changed
                 out["warnings"].append("packed images were changed in memory only: use --save to keep them")
     except RecolourError as error:
         raise CommandError(str(error)) from None
