@@ -6,6 +6,8 @@ or another operator (``bpy.ops.uw.import_colmap(directory=...)``) runs
 synchronously; the folder browser runs as a modal job (status bar, Esc cancels).
 """
 
+from pathlib import Path
+
 import bpy
 
 from ..uw_addon import blender_import, model_import
@@ -28,6 +30,14 @@ class UW_PG_import_settings(bpy.types.PropertyGroup):
                                           description="fused.ply, meshed-poisson.ply, meshed-delaunay.ply")
     animate: bpy.props.BoolProperty(name="Camera Path", default=False,
                                     description="A camera flying through the poses, one frame per photo")
+    undistort: bpy.props.BoolProperty(
+        name="Undistort", default=False,
+        description="Undistort a distorted model and its photos with pycolmap first and import the "
+                    "pinhole result (else the pinhole part of the cameras is imported, with a warning)")
+    undistort_dir: bpy.props.StringProperty(
+        name="Undistort Into", subtype="DIR_PATH",
+        description="Folder for the undistorted photos and model (empty: beside the model, "
+                    "'<folder>_undistorted')")
 
 
 Settings = UW_PG_import_settings
@@ -47,6 +57,8 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
     import_points: bpy.props.BoolProperty(name="Points", default=True)
     import_meshes: bpy.props.BoolProperty(name="Meshes", default=True)
     animate: bpy.props.BoolProperty(name="Camera Path", default=False)
+    undistort: bpy.props.BoolProperty(name="Undistort", default=False)
+    undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH")
     # Set by invoke (the folder browser): run as a modal job instead of blocking.
     as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"})
 
@@ -54,6 +66,7 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         settings = context.scene.uw.import_model
         self.images_dir, self.import_photos = settings.images_dir, settings.import_photos
         self.import_meshes, self.animate = settings.import_meshes, settings.animate
+        self.undistort, self.undistort_dir = settings.undistort, settings.undistort_dir
         self.as_job = True
         if self.directory:  # the panel's button, with the folder already chosen
             return self.execute(context)
@@ -61,10 +74,15 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def import_options(self):
+        path = bpy.path.abspath(self.directory)
+        undistort_dir = None
+        if self.undistort:
+            folder = Path(path).resolve()
+            undistort_dir = bpy.path.abspath(self.undistort_dir) or str(folder.parent / f"{folder.name}_undistorted")
         return model_import.ImportOptions(
-            path=bpy.path.abspath(self.directory), images_dir=bpy.path.abspath(self.images_dir) or None,
+            path=path, images_dir=bpy.path.abspath(self.images_dir) or None,
             import_photos=self.import_photos, import_points=self.import_points,
-            import_meshes=self.import_meshes, animate=self.animate)
+            import_meshes=self.import_meshes, animate=self.animate, undistort_dir=undistort_dir)
 
     def execute(self, context):
         if not self.directory:
@@ -129,6 +147,11 @@ def draw(layout, context):
     row.prop(settings, "import_photos")
     row.prop(settings, "import_meshes")
     layout.prop(settings, "animate")
+    row = layout.row(align=True)
+    row.prop(settings, "undistort", toggle=True)
+    sub = row.row()
+    sub.enabled = settings.undistort
+    sub.prop(settings, "undistort_dir", text="")
     op = layout.operator(UW_OT_import_colmap.bl_idname, icon="IMPORT")
     op.directory = settings.directory
     layout.operator(UW_OT_use_colmap_camera.bl_idname, icon="VIEW_CAMERA")

@@ -465,3 +465,20 @@ def test_camera_path_turns_the_short_way(empty_blend, tmp_path):
         quaternions.append(np.array(path.rotation_quaternion))
     quaternions = np.array(quaternions)
     assert (np.einsum("ij,ij->i", quaternions[1:], quaternions[:-1]) > 0).all()
+
+
+def test_import_operator_undistorts_when_asked(empty_blend, tmp_path):
+    """The panel's Undistort: pycolmap undistorts beside the model; the cameras are then
+    the full (pinhole) camera, and without it the pinhole part is imported with a warning."""
+    bpy = empty_blend
+    synthetic_workspace(tmp_path / "dive", "OPENCV", (330.0, 318.0, 203.0, 147.0, -0.1, 0.03, 0.002, -0.001))
+    assert bpy.ops.uw.import_colmap(directory=str(tmp_path / "dive"), undistort=True) == {"FINISHED"}
+    undistorted = tmp_path / "dive_undistorted"
+    reconstruction = pycolmap.Reconstruction(str(undistorted / "sparse"))
+    assert {c.model.name for c in reconstruction.cameras.values()} == {"PINHOLE"}
+    (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
+    xyz = np.array([p.xyz for p in reconstruction.points3D.values()])
+    worst, compared = max_projection_difference(bpy, collection, reconstruction, xyz)
+    assert compared > 1000 and worst < 0.1
+    for obj in cameras_of(collection):
+        assert obj.data.background_images[0].image.filepath == str(undistorted / "images" / obj["colmap_image_name"])
