@@ -65,6 +65,12 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
                     "many pixels, then bundle-adjust (0 turns the filter off)")
     filter_rounds: bpy.props.IntProperty(
         name="Filter Rounds", default=_F.max_rounds, min=1, description="Filter: round limit")
+    filter_min_fraction: bpy.props.FloatProperty(
+        name="Stop Below", default=_F.min_removed_fraction, min=0.0, max=1.0, subtype="FACTOR",
+        description="Filter: stop once a round removes less than this fraction of the points")
+    min_observations: bpy.props.IntProperty(
+        name="Keep per Photo", default=_F.min_observations_per_image, min=0,
+        description="Filter: never take a photo below this many observed points (it would fall out)")
     undistort: bpy.props.BoolProperty(
         name="Undistorted Workspace", default=_D.undistort,
         description="Also write dense/ with undistorted photos")
@@ -83,8 +89,9 @@ def options_from_settings(settings) -> ReconstructOptions:
         max_image_size=settings.max_image_size, max_num_features=settings.max_num_features,
         guided_matching=settings.guided_matching, matcher=settings.matcher,
         sequential_overlap=settings.sequential_overlap, mapper=settings.mapper,
-        filter=FilterOptions(max_error=settings.max_reproj_error,
-                             max_rounds=settings.filter_rounds),
+        filter=FilterOptions(max_error=settings.max_reproj_error, max_rounds=settings.filter_rounds,
+                             min_removed_fraction=settings.filter_min_fraction,
+                             min_observations_per_image=settings.min_observations),
         undistort=settings.undistort)
 
 
@@ -166,6 +173,8 @@ def draw(layout, context):
     col.label(text="Reprojection Filter")
     col.prop(settings, "max_reproj_error")
     col.prop(settings, "filter_rounds")
+    col.prop(settings, "filter_min_fraction")
+    col.prop(settings, "min_observations")
     layout.prop(settings, "undistort")
     if _importer_available():
         layout.prop(settings, "import_after")

@@ -343,3 +343,12 @@ def test_spatial_matcher_uses_the_photos_gps(pool_small, tmp_path):
     assert refused.returncode != 0
     assert "spatial matching needs GPS" in last_json(refused.stdout)["error"]
     assert not (tmp_path / "ws2" / "sparse").exists()
+
+
+def test_panel_settings_reach_every_filter_option(empty_blend):
+    from uw_photogrammetry.operators.reconstruct import options_from_settings
+    settings = empty_blend.context.scene.uw.reconstruct
+    settings.max_reproj_error, settings.filter_rounds = 1.25, 4
+    settings.filter_min_fraction, settings.min_observations = 0.125, 20  # exact in float32
+    assert options_from_settings(settings).filter == FilterOptions(
+        max_error=1.25, max_rounds=4, min_removed_fraction=0.125, min_observations_per_image=20)
