@@ -350,5 +350,6 @@ def test_panel_settings_reach_every_filter_option(empty_blend):
     settings = empty_blend.context.scene.uw.reconstruct
     settings.max_reproj_error, settings.filter_rounds = 1.25, 4
     settings.filter_min_fraction, settings.min_observations = 0.125, 20  # exact in float32
-    assert options_from_settings(settings).filter == FilterOptions(
-        max_error=1.25, max_rounds=4, min_removed_fraction=0.125, min_observations_per_image=20)
+    import dataclasses  # the extension's FilterOptions is its own class (loaded as uw_photogrammetry)
+    assert dataclasses.asdict(options_from_settings(settings).filter) == dataclasses.asdict(FilterOptions(
+        max_error=1.25, max_rounds=4, min_removed_fraction=0.125, min_observations_per_image=20))
