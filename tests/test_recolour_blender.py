@@ -204,10 +204,19 @@ def test_cli_recolour_json_and_restore(scene, tmp_path):
     assert Path(out["backup"]).is_dir() and picture.is_file()
     assert np.all(np.abs(covered_cast([cv2.imread(str(p)) for p in paths], masks)) <= 0.5)
 
+    recoloured = {p: p.read_bytes() for p in paths}
+
     done = run_cli("recolour", "--blend", blend, "--object", "Wreck", "--restore", "--json")
     assert done.returncode == 0, done.stderr
     assert len(last_json(done.stdout)["restored"]) == 4
     assert all(p.read_bytes() == originals[p] for p in paths)
+
+    # One page in memory at a time (each read twice): the same files, byte for byte.
+    done = run_cli("recolour", "--blend", blend, "--object", "Wreck", "--page-cache", "0", "--json")
+    assert done.returncode == 0, done.stderr
+    assert all(p.read_bytes() == recoloured[p] for p in paths)
+    done = run_cli("recolour", "--blend", blend, "--object", "Wreck", "--restore", "--json")
+    assert done.returncode == 0 and all(p.read_bytes() == originals[p] for p in paths)
 
     done = run_cli("recolour", "--blend", blend, "--object", "Nope", "--json")
     assert done.returncode == 1 and "no object named 'Nope'" in done.stderr

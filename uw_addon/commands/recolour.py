@@ -22,6 +22,9 @@ def configure(parser):
     parser.add_argument("--picture", help="write a PNG with before/after swatches and a/b histograms")
     parser.add_argument("--jpeg-quality", type=int, default=95, help="quality for JPEG textures (default 95)")
     parser.add_argument("--dry-run", action="store_true", help="measure and report the cast; write nothing")
+    parser.add_argument("--page-cache", type=int, default=1024, metavar="MB",
+                        help="decoded pages kept between the statistics and the correction pass "
+                             "(default 1024; 0: strictly one page in memory at a time, each read twice)")
 
 
 def _objects(bpy, names):
@@ -54,7 +57,8 @@ def run(args, progress) -> dict:
         else:
             options = RecolourOptions(strength=args.strength, use_otsu=args.otsu, erode_px=args.erode,
                                       backup_dir=args.backup_dir, picture=args.picture,
-                                      jpeg_quality=args.jpeg_quality, dry_run=args.dry_run)
+                                      jpeg_quality=args.jpeg_quality, dry_run=args.dry_run,
+                                      cache_bytes=max(args.page_cache, 0) << 20)
             result, gathered = recolour_objects(objects, options, progress)
             out = result.as_dict()
             if any(p.new_data is not None for p in gathered.pages) and not args.save:  # packed, changed
