@@ -353,3 +353,27 @@ def test_panel_settings_reach_every_filter_option(empty_blend):
     import dataclasses  # the extension's FilterOptions is its own class (loaded as uw_photogrammetry)
     assert dataclasses.asdict(options_from_settings(settings).filter) == dataclasses.asdict(FilterOptions(
         max_error=1.25, max_rounds=4, min_removed_fraction=0.125, min_observations_per_image=20))
+
+
+@pytest.mark.parametrize("sharing, model, cameras", [("per-folder", "PINHOLE", 2), ("per-image", "OPENCV", 10)])
+def test_camera_sharing_and_model_end_to_end(pool_small, tmp_path, sharing, model, cameras):
+    """The photos in two sub-folders (two dives): one camera per folder, or per photo, of the
+    chosen model, as COLMAP's own reader sees the result."""
+    photos = tmp_path / "photos"
+    for i, path in enumerate(sorted(pool_small.glob("*.jpg"))):
+        (photos / f"dive{i // 5}").mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, photos / f"dive{i // 5}" / path.name)
+    done = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws", "--camera-sharing", sharing,
+                   "--camera-model", model, "--json", "--no-undistort", *POOL_FAST)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert last_json(done.stdout)["cameras"] == cameras
+    database = pycolmap.Database.open(str(tmp_path / "ws" / "database.db"))
+    try:
+        found = database.read_all_cameras()
+        by_image = {image.name: image.camera_id for image in database.read_all_images()}
+    finally:
+        database.close()
+    assert len(found) == cameras and {c.model.name for c in found} == {model}
+    if sharing == "per-folder":
+        for folder in ("dive0", "dive1"):
+            assert len({cid for name, cid in by_image.items() if name.startswith(folder + "/")}) == 1
