@@ -416,6 +416,7 @@ def bad_and_odd_inputs(folder: Path):
     if os.geteuid() != 0:  # root reads anything: this case only means something for users
         (folder / "locked.jpg").write_bytes(full)
         os.chmod(folder / "locked.jpg", 0)
+    os.mkfifo(folder / "pipe.jpg")  # unreadable for root too: a read would block for ever
     return good
 
 
@@ -427,7 +428,7 @@ def test_bad_input_is_reported_by_name_and_the_batch_goes_on(tmp_path):
     result = last_json(run.stdout)
     errors = {Path(item["file"]).name: item["error"] for item in result["failed"]}
     expected = {"zero.jpg": "empty", "truncated.jpg": "truncated", "text.jpg": "not a JPEG",
-                "gone.jpg": "no such file"}
+                "gone.jpg": "no such file", "pipe.jpg": "not a regular file"}
     if os.geteuid() != 0:
         expected["locked.jpg"] = "permission"
     assert set(errors) == set(expected)

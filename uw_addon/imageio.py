@@ -9,6 +9,7 @@ paths on Windows).
 from __future__ import annotations
 
 import re
+import stat
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,9 @@ def read_image(path, flags=None) -> np.ndarray:
 
 def _read_bytes(path: Path) -> bytes:
     try:
+        if not stat.S_ISREG(path.stat().st_mode) and not path.is_dir():
+            # A pipe or a device would block the read (a batch that never ends).
+            raise ImageError(f"{path}: not a regular file (a pipe or device), cannot read it as an image")
         return path.read_bytes()
     except FileNotFoundError:
         raise ImageError(f"{path}: no such file") from None
