@@ -10,7 +10,7 @@ def photo(seed):
     return np.dstack([grey * 0.9, grey * 0.8, grey * 0.3]).astype(np.uint8)
 
 
-def test_enhance_operator_runs_the_batch_and_reports_failures(empty_blend, tmp_path):
+def test_enhance_operator_runs_the_batch_and_reports_failures(empty_blend, tmp_path, capfd):
     bpy = empty_blend
     src, out = tmp_path / "in", tmp_path / "out"
     src.mkdir()
@@ -19,8 +19,13 @@ def test_enhance_operator_runs_the_batch_and_reports_failures(empty_blend, tmp_p
     (src / "broken.jpg").write_bytes(b"")
     s = bpy.context.scene.uw.enhance
     s.input_dir, s.output_dir, s.jobs, s.tile, s.clip_limit = str(src), str(out), 1, 8, 2.0
+    capfd.readouterr()
     assert bpy.ops.uw.enhance_images() == {"FINISHED"}
     assert sorted(p.name for p in out.iterdir()) == ["p0.jpg", "p1.jpg"]
+    # the failure is reported by name (Blender prints an operator's reports in background mode)
+    reports = capfd.readouterr().out.splitlines()
+    assert any(line.startswith("Warning: ") and "broken.jpg" in line for line in reports), reports
+    assert any(line.startswith("Warning: Enhance: 2 written, 1 failed") for line in reports), reports
     # the child used the panel's parameters: 8x8 / 2.0 CLAHE on L, checked against OpenCV directly
     l_in = cv2.cvtColor(cv2.imread(str(src / "p0.jpg")), cv2.COLOR_BGR2LAB)[:, :, 0]
     l_ref = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(l_in).astype(int)
