@@ -5,6 +5,7 @@ never freezes, Esc cancels); the preview is one photo, made in-process and shown
 in an Image Editor when there is a UI.
 """
 
+import re
 from pathlib import Path
 
 import bpy
@@ -40,6 +41,8 @@ class UW_PG_enhance(bpy.types.PropertyGroup):
     fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH", description="Fixed-pattern-noise calibration")
     group: EnumProperty(name="Viewpoints", items=[("subfolder", "Sub-folders", ""), ("pattern", "Name Pattern", "")],
                         default=_D.group)
+    group_pattern: StringProperty(name="Pattern", default=_D.group_pattern,
+                                  description="Regular expression on the file stem; group 1 names the viewpoint")
     band: EnumProperty(name="Band", items=[("green", "Green", ""), ("L", "L", "")], default=_D.band)
     window: IntProperty(name="Window", default=_D.window, min=3, max=1001)
     preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH")
@@ -52,11 +55,18 @@ def _abs(path: str) -> str:
     return bpy.path.abspath(path) if path else ""
 
 
+def _uses_pattern(s) -> bool:
+    """Only then is the name pattern drawn, checked and passed (a hidden one never blocks a run)."""
+    return s.method == "noise-aware" and s.group == "pattern"
+
+
 def enhance_argv(s) -> list:
     argv = ["enhance", _abs(s.input_dir), "--out", _abs(s.output_dir), "--method", s.method,
             "--tile", str(s.tile), "--clip-limit", repr(s.clip_limit), "--mask-side", s.mask_side,
             "--strength", repr(s.strength), "--jobs", str(s.jobs), "--group", s.group, "--band", s.band,
             "--window", str(s.window)]
+    if _uses_pattern(s):
+        argv += ["--group-pattern", s.group_pattern]
     if not s.use_mask:
         argv.append("--no-mask")
     if s.suffix:
@@ -82,6 +92,13 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
         if not s.input_dir or not s.output_dir:
             self.report({"ERROR"}, "Enhance: choose the photos folder and the output folder")
             return {"CANCELLED"}
+        if _uses_pattern(s):
+            try:
+                re.compile(s.group_pattern)
+            except re.error as error:
+                self.report({"ERROR"}, f"Enhance: the name pattern {s.group_pattern!r} is not a regular "
+                                       f"expression ({error})")
+                return {"CANCELLED"}
         return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
 
     def invoke(self, context, event):
@@ -160,6 +177,8 @@ def draw(layout, context):
     else:
         col.prop(s, "fpn_file")
         col.prop(s, "group")
+        if s.group == "pattern":
+            col.prop(s, "group_pattern")
         row = col.row(align=True)
         row.prop(s, "band")
         row.prop(s, "window")

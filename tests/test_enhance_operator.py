@@ -1,7 +1,13 @@
 """Issue 3: the enhance operators in real Blender (background mode: synchronous)."""
 
+import re
+
 import cv2
 import numpy as np
+import pytest
+
+from uw_addon import noise_aware as na
+from uw_addon.enhance import EnhanceOptions, enhance_batch
 
 
 def photo(seed):
@@ -43,3 +49,43 @@ def test_preview_operator_writes_the_png_and_loads_it(empty_blend, tmp_path):
     assert png.is_file()
     image = next(im for im in bpy.data.images if bpy.path.abspath(im.filepath) == str(png))
     assert tuple(image.size) == (1600, 600 + 320)
+
+
+def exposure(truth, rng, sigma=0.02):
+    return np.clip(np.rint((truth + rng.normal(0, sigma, truth.shape)) * 255), 0, 255).astype(np.uint8)
+
+
+def test_enhance_operator_groups_by_the_panels_name_pattern_as_the_core_does(empty_blend, tmp_path):
+    bpy = empty_blend
+    s = bpy.context.scene.uw.enhance
+    assert s.group_pattern == EnhanceOptions().group_pattern  # one default, the core's
+    rng = np.random.default_rng(2)
+    src, out = tmp_path / "flat", tmp_path / "out"
+    src.mkdir()
+    truth = cv2.GaussianBlur(rng.random((48, 64)).astype(np.float32), (0, 0), 3) * 0.6 + 0.2
+    for name in ("siteA.1", "siteA.2", "siteA.3", "siteB.1", "siteB.2", "wall_01"):
+        cv2.imwrite(str(src / f"{name}.png"), exposure(truth, rng))
+    pattern = r"^(.*?)\.\d+$"
+    s.input_dir, s.output_dir, s.jobs, s.window = str(src), str(out), 1, 15
+    s.method, s.group, s.group_pattern = "noise-aware", "pattern", pattern
+    from uw_photogrammetry.operators.enhance import enhance_argv
+    argv = enhance_argv(s)
+    assert argv[argv.index("--group") + 1] == "pattern"
+    assert argv[argv.index("--group-pattern") + 1] == pattern
+    assert bpy.ops.uw.enhance_images() == {"FINISHED"}
+    files = [(path, src) for path in sorted(src.iterdir())]
+    expected = {f"{key}.png" for _, key in na.group_exposures(files, "pattern", pattern)}
+    assert expected == {"siteA.png", "siteB.png", "wall_01.png"}
+    # the default pattern would group differently: the test sees which one was used
+    default = EnhanceOptions().group_pattern
+    assert expected != {f"{key}.png" for _, key in na.group_exposures(files, "pattern", default)}
+    assert {p.name for p in out.iterdir() if p.suffix == ".png"} == expected
+    assert cv2.imread(str(out / "siteA.png"), cv2.IMREAD_UNCHANGED).shape == truth.shape  # one band, 8-bit
+    # same exposures per viewpoint as the core's batch with that pattern: the same bytes
+    core = enhance_batch([src], tmp_path / "core", EnhanceOptions(method="noise-aware", group="pattern",
+                                                                  group_pattern=pattern, window=15))
+    assert not core.failed, core.failed
+    assert all((out / name).read_bytes() == (tmp_path / "core" / name).read_bytes() for name in expected)
+    s.group_pattern = r"^(view\d+"
+    with pytest.raises(RuntimeError, match=re.escape(repr(s.group_pattern)) + " is not a regular expression"):
+        bpy.ops.uw.enhance_images()
