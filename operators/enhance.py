@@ -46,6 +46,11 @@ class UW_PG_enhance(bpy.types.PropertyGroup):
     band: EnumProperty(name="Band", items=[("green", "Green", ""), ("L", "L", "")], default=_D.band)
     window: IntProperty(name="Window", default=_D.window, min=3, max=1001)
     preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH")
+    fpn_stops_dir: StringProperty(name="Stops", subtype="DIR_PATH",
+                                  description="Flat-field images of a uniform surface: one sub-folder per exposure "
+                                              "stop, 2 or more stops")
+    fpn_output: StringProperty(name="Write To", subtype="FILE_PATH",
+                               description="The .npz calibration file to write (then used as the FPN File)")
 
 
 Settings = UW_PG_enhance
@@ -74,6 +79,13 @@ def enhance_argv(s) -> list:
     if s.fpn_file:
         argv += ["--fpn", _abs(s.fpn_file)]
     return argv
+
+
+def calibrate_fpn_argv(s) -> list:
+    """The CLI's ``--make-fpn``: no photos, only the calibration. ``--out`` is required by
+    the CLI but unused without photos; it is given the calibration file's folder."""
+    npz = Path(_abs(s.fpn_output))
+    return ["enhance", "--out", str(npz.parent), "--make-fpn", _abs(s.fpn_stops_dir), "--fpn", str(npz)]
 
 
 def options_from_settings(s) -> EnhanceOptions:
@@ -111,6 +123,33 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
         self.report({"WARNING"} if failed else {"INFO"},
                     f"Enhance: {len(result.get('processed', []))} written, {len(failed)} failed "
                     f"({result.get('seconds', 0):.1f} s)")
+        return {"FINISHED"}
+
+
+class UW_OT_enhance_calibrate_fpn(JobOperator, bpy.types.Operator):
+    """Fit the sensor's fixed-pattern noise from flat-field stops and write it as a .npz
+    file, then use it as the FPN File (Esc cancels)"""
+
+    bl_idname = "uw.enhance_calibrate_fpn"
+    bl_label = "Calibrate Sensor Noise"
+
+    def execute(self, context):
+        s = context.scene.uw.enhance
+        if not s.fpn_stops_dir or not s.fpn_output:
+            self.report({"ERROR"}, "Calibrate sensor noise: choose the stops folder and the file to write")
+            return {"CANCELLED"}
+        stops = Path(_abs(s.fpn_stops_dir))
+        if not stops.is_dir():
+            self.report({"ERROR"}, f"Calibrate sensor noise: the stops folder {stops} does not exist")
+            return {"CANCELLED"}
+        return self.start_job(context, child_process_work(calibrate_fpn_argv(s)), "Calibrate sensor noise")
+
+    def invoke(self, context, event):
+        return self.execute(context)
+
+    def finish(self, context, result):
+        context.scene.uw.enhance.fpn_file = result["fpn"]
+        self.report({"INFO"}, f"Sensor noise calibration written to {result['fpn']} (now the FPN File)")
         return {"FINISHED"}
 
 
@@ -154,7 +193,7 @@ def _show_in_image_editor(context, image):
     areas[0].spaces.active.image = image
 
 
-classes = (UW_PG_enhance, UW_OT_enhance_images, UW_OT_enhance_preview)
+classes = (UW_PG_enhance, UW_OT_enhance_images, UW_OT_enhance_calibrate_fpn, UW_OT_enhance_preview)
 
 
 def draw(layout, context):
@@ -182,6 +221,10 @@ def draw(layout, context):
         row = col.row(align=True)
         row.prop(s, "band")
         row.prop(s, "window")
+        calibration = col.column(align=True)
+        calibration.prop(s, "fpn_stops_dir")
+        calibration.prop(s, "fpn_output")
+        calibration.operator("uw.enhance_calibrate_fpn", icon="FILE_TICK")
     layout.prop(s, "jobs")
     row = layout.row(align=True)
     row.prop(s, "preview_photo", text="")

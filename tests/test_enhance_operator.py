@@ -89,3 +89,55 @@ def test_enhance_operator_groups_by_the_panels_name_pattern_as_the_core_does(emp
     s.group_pattern = r"^(view\d+"
     with pytest.raises(RuntimeError, match=re.escape(repr(s.group_pattern)) + " is not a regular expression"):
         bpy.ops.uw.enhance_images()
+
+
+def flat_field_stops(folder, rng, h=48, w=64, levels=(0.2, 0.45, 0.7), per_stop=4):
+    """A uniform surface through a sensor with per-pixel scale and offset, at several stops
+    (16-bit PNGs, one sub-folder per stop), as in tests/test_enhance_noise_aware.py."""
+    scale = (1 + rng.normal(0, 0.05, (h, w))).astype(np.float32)
+    offset = rng.normal(0, 0.01, (h, w)).astype(np.float32)
+    stops = []
+    for k, level in enumerate(levels):
+        stack = []
+        for i in range(per_stop):
+            v = scale * (level + rng.normal(0, 0.01, (h, w))) + offset
+            path = folder / f"stop{k}" / f"{i}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), np.clip(np.rint(v * 65535), 0, 65535).astype(np.uint16))
+            stack.append(path)
+        stops.append(stack)
+    return stops, scale
+
+
+def test_calibrate_sensor_noise_operator_writes_the_cores_calibration_and_uses_it(empty_blend, tmp_path):
+    bpy = empty_blend
+    stops, scale = flat_field_stops(tmp_path / "stops", np.random.default_rng(7))
+    s = bpy.context.scene.uw.enhance
+    s.fpn_stops_dir, s.fpn_output = str(tmp_path / "stops"), str(tmp_path / "cal" / "fpn.npz")
+    assert s.fpn_file == ""
+    assert bpy.ops.uw.enhance_calibrate_fpn() == {"FINISHED"}
+    npz = tmp_path / "cal" / "fpn.npz"
+    assert bpy.path.abspath(s.fpn_file) == str(npz)  # the panel now applies it
+    saved = na.load_fpn(npz)
+    reference = na.calibrate_fpn(stops)
+    assert int(saved["stops"]) == 3
+    assert np.array_equal(saved["scale"], reference["scale"])
+    assert np.array_equal(saved["offset"], reference["offset"])
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.corrcoef(saved["scale"][inner].ravel(), scale[inner].ravel())[0, 1] > 0.9
+
+
+def test_calibrate_sensor_noise_operator_names_a_bad_stops_folder(empty_blend, tmp_path):
+    bpy = empty_blend
+    s = bpy.context.scene.uw.enhance
+    s.fpn_output = str(tmp_path / "fpn.npz")
+    missing = tmp_path / "no_such_stops"
+    s.fpn_stops_dir = str(missing)
+    with pytest.raises(RuntimeError, match=re.escape(str(missing))):  # an ERROR report
+        bpy.ops.uw.enhance_calibrate_fpn()
+    one_stop = tmp_path / "one_stop"  # a folder with a single exposure stop: the CLI refuses it
+    flat_field_stops(one_stop, np.random.default_rng(1), levels=(0.5,))
+    s.fpn_stops_dir = str(one_stop)
+    with pytest.raises(RuntimeError, match=re.escape(str(one_stop)) + ".*2 or more exposure stops"):
+        bpy.ops.uw.enhance_calibrate_fpn()
+    assert not (tmp_path / "fpn.npz").exists() and s.fpn_file == ""
