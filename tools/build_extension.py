@@ -119,6 +119,12 @@ def _staged_source(manifest: dict, platforms: set[str]) -> Path:
             line = "platforms = [" + ", ".join(f'"{p}"' for p in sorted(platforms)) + "]"
         lines.append(line)
     (stage / "blender_manifest.toml").write_text("\n".join(lines) + "\n")
+    # wheels/ may hold every platform's wheels from an earlier build: the zips must carry
+    # only those their manifest lists (the extension tool packs any file it finds).
+    listed = {line.strip().strip('",').rsplit("/", 1)[-1] for line in lines if "./wheels/" in line}
+    for wheel in (stage / "wheels").glob("*.whl"):
+        if wheel.name not in listed:
+            wheel.unlink()
     return stage
 
 
