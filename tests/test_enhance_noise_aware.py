@@ -158,6 +158,20 @@ def test_cli_groups_exposures_per_viewpoint_and_reports_a_bad_one(tmp_path):
     assert [p.split("/")[-1] for p in last_json(run.stdout)["processed"]] == ["wall.png"]
 
 
+def test_viewpoint_names_with_dots_are_kept_whole(tmp_path):
+    """Sub-folders "site.1" and "site.2" are two viewpoints: two outputs, not one clash."""
+    rng = np.random.default_rng(12)
+    src = tmp_path / "dive"
+    for view in ("site.1", "site.2"):
+        (src / view).mkdir(parents=True)
+        for i in range(2):
+            v = scene(64, 96) + rng.normal(0, 0.02, (64, 96))
+            cv2.imwrite(str(src / view / f"shot{i}.png"), np.clip(v * 255, 0, 255).astype(np.uint8))
+    run = run_cli("enhance", src, "--out", tmp_path / "out", "--method", "noise-aware", "--json", "--quiet")
+    assert run.returncode == 0, run.stderr
+    assert sorted(p.split("/")[-1] for p in last_json(run.stdout)["processed"]) == ["site.1.png", "site.2.png"]
+
+
 def test_two_workers_apply_the_fpn_calibration_as_one_does(tmp_path):
     """With --jobs 2 the workers load the calibration themselves (once each): same files."""
     from uw_addon.enhance import EnhanceOptions, enhance_batch

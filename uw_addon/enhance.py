@@ -460,13 +460,13 @@ def _record_outputs(out_dir: Path, written) -> None:
 
 def _outputs(files, out_dir: Path, options: EnhanceOptions) -> list:
     """(inputs, output path) of each task: one photo, or one viewpoint's exposures."""
-    if options.method == "adams":
-        groups = [([path], path.relative_to(root)) for path, root in files]
-    else:
+    if options.method == "adams":  # a photo's path: its name without the extension
+        named = [([path], path.relative_to(root).with_suffix("")) for path, root in files]
+    else:  # a viewpoint's name, used whole ("siteA.1" keeps its ".1")
         from .noise_aware import group_exposures
-        groups = group_exposures(files, options.group, options.group_pattern)
-    return [(inputs, out_dir / Path(relative).parent / f"{Path(relative).stem}{options.suffix}{inputs[0].suffix}")
-            for inputs, relative in groups]
+        named = [(inputs, Path(key)) for inputs, key in group_exposures(files, options.group, options.group_pattern)]
+    return [(inputs, out_dir / name.parent / f"{name.name}{options.suffix}{inputs[0].suffix}")
+            for inputs, name in named]
 
 
 def _write_params(output: Path, options: EnhanceOptions):
