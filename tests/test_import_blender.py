@@ -482,3 +482,25 @@ def test_import_operator_undistorts_when_asked(empty_blend, tmp_path):
     assert compared > 1000 and worst < 0.1
     for obj in cameras_of(collection):
         assert obj.data.background_images[0].image.filepath == str(undistorted / "images" / obj["colmap_image_name"])
+
+
+def test_undistort_never_writes_over_the_photos_or_the_model(empty_blend, tmp_path):
+    """COLMAP's undistorter writes images/ with the photos' names: into the workspace itself it
+    would replace the originals. Refused by name; an earlier undistortion folder is reused."""
+    synthetic_workspace(tmp_path / "dive", "OPENCV", (330.0, 318.0, 203.0, 147.0, -0.1, 0.03, 0.002, -0.001))
+    files = sorted(p for p in (tmp_path / "dive").rglob("*") if p.is_file())
+    before = {p: p.read_bytes() for p in files}
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "diary.txt").write_text("mine")
+    for target, reason in ((tmp_path / "dive", "overlaps the photos"),
+                           (tmp_path / "dive" / "images" / "sub", "overlaps the photos"),
+                           (tmp_path / "notes", "not empty")):
+        with pytest.raises(model_import.ImportError_, match=reason) as error:
+            model_import.load(model_import.ImportOptions(str(tmp_path / "dive"), undistort_dir=str(target)))
+        assert str(target) in str(error.value)
+    assert sorted(p for p in (tmp_path / "dive").rglob("*") if p.is_file()) == files
+    assert all(p.read_bytes() == data for p, data in before.items())
+    for _ in range(2):  # a new folder, then the same one again
+        plan = model_import.load(model_import.ImportOptions(str(tmp_path / "dive"),
+                                                            undistort_dir=str(tmp_path / "undistorted")))
+        assert any("undistorted with pycolmap" in w for w in plan.warnings)

@@ -303,10 +303,25 @@ def _distorted(model) -> bool:
                for c in model.cameras.values())
 
 
+def _check_undistort_folder(output: Path, model_dir: Path, images_dir: Path) -> None:
+    """COLMAP writes ``output/images`` (the photos, same names), ``sparse/`` and ``stereo/``:
+    the folder must be new, empty, or an earlier undistortion, and must not hold or lie
+    inside the model or the photos, which it would overwrite."""
+    out, model_dir, photos = (Path(p).resolve() for p in (output, model_dir, images_dir))
+    for other, what in ((photos, "the photos"), (model_dir, "the model")):
+        if out == other or out in other.parents or other in out.parents or (out / "images") == other:
+            raise ImportError_(f"{output}: cannot undistort into this folder: it overlaps {what} "
+                               f"({other}), which undistortion would overwrite; choose a new folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "stereo").is_dir():
+        raise ImportError_(f"{output}: cannot undistort into this folder: it is not empty and not an earlier "
+                           "undistortion (no stereo/ folder); choose a new or empty folder")
+
+
 def _undistort(model, images_dir, output: Path, warnings):
     """pycolmap's undistortion into ``output`` (a COLMAP dense folder), then that model."""
     if images_dir is None:
         raise ImportError_(f"{model.path}: cannot undistort without the photos (no images folder found)")
+    _check_undistort_folder(output, model.path, Path(images_dir))
     from . import deps
     pycolmap = deps.pycolmap()
     output.mkdir(parents=True, exist_ok=True)
