@@ -487,6 +487,25 @@ def test_a_users_photo_with_an_output_name_is_not_overwritten(tmp_path):
         ".uw_enhanced.json", "x.jpg", "x_enh.jpg", "x_enh_enh.jpg", "y.jpg", "y_enh.jpg", "y_enh_enh.jpg"]
 
 
+def test_with_a_suffix_no_file_of_the_users_is_overwritten_even_when_not_an_input(tmp_path):
+    """The user's a_enh.jpg beside a.jpg when only a.jpg is given, or a b_enh.jpg in a separate
+    output folder: neither is an input, neither is ours, neither is replaced."""
+    (tmp_path / "out").mkdir()
+    cv2.imwrite(str(tmp_path / "a.jpg"), underwater_like(20))
+    cv2.imwrite(str(tmp_path / "a_enh.jpg"), underwater_like(21))
+    cv2.imwrite(str(tmp_path / "b.jpg"), underwater_like(22))
+    cv2.imwrite(str(tmp_path / "out" / "b_enh.jpg"), underwater_like(23))
+    kept = {p: p.read_bytes() for p in (tmp_path / "a_enh.jpg", tmp_path / "out" / "b_enh.jpg")}
+    options = EnhanceOptions(suffix="_enh")
+    first = enhance_batch([tmp_path / "a.jpg"], tmp_path, options)
+    second = enhance_batch([tmp_path / "b.jpg"], tmp_path / "out", options)
+    for result, name in ((first, "a.jpg"), (second, "b.jpg")):
+        assert not result.processed
+        assert [Path(f["file"]).name for f in result.failed] == [name]
+        assert "would overwrite" in result.failed[0]["error"] and "--suffix" in result.failed[0]["error"]
+    assert all(p.read_bytes() == data for p, data in kept.items())
+
+
 def test_an_output_folder_inside_the_input_folder_is_not_walked(tmp_path):
     photos = tmp_path / "photos"
     (photos / "deep").mkdir(parents=True)

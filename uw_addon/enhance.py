@@ -408,10 +408,14 @@ def plan_tasks(sources, out_dir, options: EnhanceOptions) -> tuple[list, list]:
         if any(Path(p).resolve() == output.resolve() for p in group):
             failed.append({"file": str(group[0]), "error": f"{group[0]}: output would overwrite the input"})
             continue
-        if output.resolve() in inputs:
+        # With a suffix the outputs sit among photos: an existing file there that we did not
+        # write (or that changed since) is the user's, whether it is an input or not.
+        if output.resolve() in inputs or (options.suffix and output.exists()
+                                          and not _is_recorded(output, out_dir, ours)):
             failed.append({"file": str(group[0]),
-                           "error": f"{group[0]}: output would overwrite {output}, a photo this tool did not "
-                                    f"write (or changed since); skipped"})
+                           "error": f"{group[0]}: output would overwrite {output}, a file this tool did not "
+                                    f"write (or that changed since); skipped: move that file away or "
+                                    f"choose another --suffix"})
             continue
         seen[key] = group[0]
         tasks.append(Task(list(group), output))
