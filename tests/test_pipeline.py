@@ -1,6 +1,7 @@
 """The whole chain on a small cut of the shipped sample: photos in, .blend and .glb out."""
 
 import json
+from pathlib import Path
 import struct
 
 import pytest
@@ -69,6 +70,8 @@ def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_
     assert roles.count("camera") == 6 and roles.count("points") == 1 and roles.count("mesh") >= 1
     recolour = summary["steps"]["blender"]["recolour"]
     assert len(recolour["images"]) == summary["steps"]["surface"]["texture_pages"]
+    assert sorted(Path(p).name for p in recolour["written"]) == sorted(recolour["images"])
+    assert recolour["backups"] == [str(out / "workspace" / "textured" / "uw_recolour_backup")]
     assert (out / "workspace" / "textured" / "uw_recolour_backup").is_dir()
 
 

@@ -165,8 +165,10 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
         except RecolourError as error:  # the model stands without it; say so
             result["warnings"].append(f"textures not recoloured: {error}")
         else:
-            result["recolour"] = {key: recoloured.as_dict()[key]
-                                  for key in ("images", "cast_before", "cast_after", "shift", "backup")}
+            figures = recoloured.as_dict()
+            result["recolour"] = {key: figures[key] for key in (
+                "images", "cast_before", "cast_after", "shift", "written", "backup", "backups")}
+            result["warnings"] += [f"recolour: {warning}" for warning in figures["warnings"]]
     return result
 
 
