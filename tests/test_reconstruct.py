@@ -339,6 +339,28 @@ def test_spatial_matcher_uses_the_photos_gps(pool_small, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     result = last_json(done.stdout)
     assert result["registered"] >= 8 and not result["warnings"]
+    database = pycolmap.Database.open(str(tmp_path / "ws" / "database.db"))
+    try:  # COLMAP's own reading of the positions we wrote
+        positions = sorted(tuple(p.position) for p in database.read_all_pose_priors())
+    finally:
+        database.close()
+    np.testing.assert_allclose(positions, [(43.0 + i * 1e-5, 5.0 + i * 1e-5, 2.0) for i in range(10)], atol=1e-6)
+
+    # Two dives 110 km apart: spatial matching never pairs photos across them (exhaustive would).
+    far = tmp_path / "far"
+    far.mkdir()
+    for i, path in enumerate(sorted(pool_small.glob("*.jpg"))):
+        (far / path.name).write_bytes(exif.into_jpeg(path.read_bytes(), _gps_exif(43.0 + (i >= 5), 5.0, 2.0)))
+    run_cli("reconstruct", far, "--workspace", tmp_path / "ws_far", "--matcher", "spatial",
+            "--json", "--no-undistort", "--max-features", "1024")
+    database = pycolmap.Database.open(str(tmp_path / "ws_far" / "database.db"))
+    try:
+        dive = {image.image_id: image.name < sorted(p.name for p in far.iterdir())[5]
+                for image in database.read_all_images()}
+        pairs = [pycolmap.pair_id_to_image_pair(pair_id) for pair_id in database.read_all_matches()[0]]
+    finally:
+        database.close()
+    assert pairs and all(dive[a] == dive[b] for a, b in pairs)
     refused = run_cli("reconstruct", pool_small, "--workspace", tmp_path / "ws2", "--matcher", "spatial", "--json")
     assert refused.returncode != 0
     assert "spatial matching needs GPS" in last_json(refused.stdout)["error"]

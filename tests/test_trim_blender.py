@@ -338,7 +338,7 @@ def test_geometric_mode_twice_removes_nothing_the_second_time(empty_blend, surve
     assert blender_trim.gather(mesh).reference == {}
 
 
-def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, tmp_path):
+def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, tmp_path, capfd):
     """Cameras kept elsewhere (another tool's scene): picked as a collection in the panel or
     with --cameras; without the importer's size they take the scene's render size."""
     bpy = empty_blend
@@ -360,10 +360,13 @@ def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, t
     np.testing.assert_allclose(picked.fx, c.fx, rtol=1e-5)
     np.testing.assert_allclose(picked.t, c.t, atol=1e-5)
     np.testing.assert_allclose(picked.R, c.R, atol=1e-6)
+    capfd.readouterr()
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}  # not picked: points only
     bpy.context.scene.uw.trim.cameras = rig
-    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
-    assert blender_trim.classify(blender_trim.gather(mesh, camera_objects=list(rig.all_objects))
-                                 ).summary()["mode"] == "points+cameras"
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}  # picked in the panel
+    reports = [line for line in capfd.readouterr().out.splitlines() if "Marked" in line]
+    assert len(reports) == 2
+    assert "criteria: points)" in reports[0] and "criteria: points+cameras)" in reports[1], reports
     from uw_addon.blender_session import save_blend
     source = save_blend(tmp_path / "picked.blend")
     done = run_cli("trim", "--blend", source, "--object", mesh.name, "--cameras", "dive cameras", "--json")
