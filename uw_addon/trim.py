@@ -155,12 +155,16 @@ def _robust_spread(reference):
     return float(median), float(1.4826 * np.median(np.abs(reference - median)))
 
 
-def _robust_low(values, reference, mads):
-    """Values below median - mads × (scaled MAD) of ``reference``."""
-    median, mad = _robust_spread(reference)
+def _below(values, median, mad, mads):
+    """Values below median - mads × mad; none when there is no spread (quantised values)."""
     if not np.isfinite(mad) or mad <= 0:
         return np.zeros(len(values), bool)
     return values < median - mads * mad
+
+
+def _robust_low(values, reference, mads):
+    """Values below median - mads × (scaled MAD) of ``reference``."""
+    return _below(values, *_robust_spread(reference), mads)
 
 
 def _depth_buffers(points, cameras: Cameras, max_points: int, seed: int = 0):
@@ -387,9 +391,8 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
         if face_density is not None:
             if "density_median" not in reference:
                 reference["density_median"], reference["density_mad"] = _robust_spread(face_density)
-            median, mad = reference["density_median"], reference["density_mad"]
-            low = (face_density < median - options.density_mads * mad if np.isfinite(mad) and mad > 0
-                   else np.zeros(m, bool))  # no spread (quantised density): nothing stands out
+            low = _below(face_density, reference["density_median"], reference["density_mad"],
+                         options.density_mads)
             reasons[low] |= LOW_DENSITY
             cocoon |= low
         allowed = ~cocoon | (score <= 2 * options.long_edge_factor)
