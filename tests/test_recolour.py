@@ -6,6 +6,7 @@ synthetic texture's known cast.
 """
 
 import hashlib
+import re
 from pathlib import Path
 
 import cv2
@@ -440,3 +441,161 @@ def test_a_second_run_on_neutral_textures_writes_nothing(tmp_path, suffix):
     assert any("already neutral" in w and "nothing written" in w for w in second.warnings)
     out = second.as_dict()
     assert out["written"] == [] and sorted(out["images"]) == sorted(p.name for p in paths)
+
+
+def _blocked_scene(tmp_path):
+    """Pages 0-2 in ok/, page 3 (a strong tint of its own) in blocked/, where a FILE named
+    uw_recolour_backup stands in the backup folder's way (mkdir fails there, for root too).
+    Returns (paths, masks, {path: original bytes}, pages)."""
+    pages, _ = cast_pages(128, tints=((0.0, 0.0),) * 3 + ((12.0, 12.0),))
+    masks = [page_mask(r, 128) for r in RECTS]
+    (tmp_path / "ok").mkdir()
+    (tmp_path / "blocked").mkdir()
+    paths = write_pages(tmp_path / "ok", pages[:3]) + write_pages(tmp_path / "blocked", pages[3:], ["odd.png"])
+    (tmp_path / "blocked" / "uw_recolour_backup").write_text("not a folder")
+    return paths, masks, {p: p.read_bytes() for p in paths}, pages
+
+
+def test_a_texture_whose_backup_cannot_be_made_is_skipped_and_the_rest_recoloured(tmp_path):
+    """The backup folder of one texture cannot be created: that texture is skipped and named, with
+    the folder, before anything is written; the others are recoloured with the cast measured over
+    them alone, so together they come out neutral (the skipped page's tint counts in nothing)."""
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    paths, masks, originals, pages = _blocked_scene(tmp_path)
+    blocker = tmp_path / "blocked" / "uw_recolour_backup"
+    _, cast_all = covered_means(pages, masks)
+    _, cast_written = covered_means(pages[:3], masks[:3])
+    assert np.abs(cast_all - cast_written).max() > 2  # measuring the skipped page too would show
+
+    result = recolour([TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)], RecolourOptions())
+
+    assert [name for name, _ in result.skipped] == ["odd.png"]
+    reason = result.skipped[0][1]
+    assert "no backup can be made" in reason and str(blocker) in reason
+    assert "not a folder (a file is in the way)" in reason
+    assert paths[3].read_bytes() == originals[paths[3]] and blocker.read_text() == "not a folder"
+    assert sorted(p.name for p in (tmp_path / "blocked").iterdir()) == ["odd.png", "uw_recolour_backup"]
+    assert sorted(result.written) == sorted(p.name for p in paths[:3])
+    assert np.allclose(result.cast_before, cast_written, atol=0.15)
+    after = [cv2.imread(str(p)) for p in paths[:3]]
+    assert np.all(np.abs(covered_means(after, masks[:3])[1]) <= 0.5)
+    assert result.backups == [str(tmp_path / "ok" / "uw_recolour_backup")]
+    assert result.as_dict()["failed"] == [{"image": "odd.png", "reason": reason}]  # the CLI exits 1
+    assert restore(tmp_path / "ok" / "uw_recolour_backup")["failed"] == []
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+
+def test_a_backup_folder_under_a_file_skips_the_files_and_the_other_pages_go_on(tmp_path):
+    """--backup-dir under a file (mkdir fails with ENOTDIR, for root too): the file page is skipped
+    naming the folder, an array page is still recoloured (alone it decides the cast)."""
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    pages, _ = cast_pages(128)
+    masks = [page_mask(r, 128) for r in RECTS]
+    path, = write_pages(tmp_path, pages[:1])
+    original = path.read_bytes()
+    (tmp_path / "notes.txt").write_text("a file")
+    backups = tmp_path / "notes.txt" / "backups"
+    items = [TexturePage(path.name, path=path, coverage=masks[0]),
+             TexturePage("arr", array=pages[1], coverage=masks[1])]
+    result = recolour(items, RecolourOptions(backup_dir=str(backups)))
+    assert [name for name, _ in result.skipped] == [path.name]
+    assert "no backup can be made" in result.skipped[0][1] and str(backups) in result.skipped[0][1]
+    assert path.read_bytes() == original and result.written == ["arr"]
+    assert np.allclose(result.cast_before, covered_means(pages[1:2], masks[1:2])[1], atol=0.15)
+    assert np.all(np.abs(covered_means([items[1].new_array], masks[1:2])[1]) <= 0.5)
+
+
+def _chmod_stops_writes(folder) -> bool:
+    """False for root (or CAP_DAC_OVERRIDE), where a folder's mode bits do not stop writes."""
+    probe = folder / ".probe"
+    try:
+        probe.write_text("")
+    except PermissionError:
+        return True
+    probe.unlink()
+    return False
+
+
+def test_read_only_folders_are_skipped_by_name(tmp_path):
+    """A texture in a read-only folder, and a texture whose existing backup folder is read-only:
+    both skipped naming the folder, the third page recoloured. Needs mode bits that stop writes."""
+    import os
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    pages, _ = cast_pages(128)
+    masks = [page_mask(r, 128) for r in RECTS]
+    folders = [tmp_path / name for name in ("ro", "ro_backup", "ok")]
+    paths = []
+    for folder, page in zip(folders, pages):
+        folder.mkdir()
+        paths += write_pages(folder, [page])
+    (folders[1] / "uw_recolour_backup").mkdir()
+    originals = {p: p.read_bytes() for p in paths}
+    read_only = [folders[0], folders[1] / "uw_recolour_backup"]
+    for folder in read_only:
+        os.chmod(folder, 0o555)
+    try:
+        if not _chmod_stops_writes(folders[0]):
+            pytest.skip("running as root: chmod does not stop writes (the FILE-in-the-way tests cover "
+                        "a backup folder that cannot be made)")
+        result = recolour([TexturePage(f"{p.parent.name}/{p.name}", path=p, coverage=m)
+                           for p, m in zip(paths, masks)], RecolourOptions())
+    finally:
+        for folder in read_only:
+            os.chmod(folder, 0o755)
+    skipped = dict(result.skipped)
+    assert sorted(skipped) == ["ro/texture_0.png", "ro_backup/texture_0.png"]
+    assert "read-only folder" in skipped["ro/texture_0.png"] and str(folders[0]) in skipped["ro/texture_0.png"]
+    reason = skipped["ro_backup/texture_0.png"]
+    assert "no backup can be made" in reason and str(read_only[1]) in reason
+    assert result.written == ["ok/texture_0.png"]
+    assert [p.read_bytes() == originals[p] for p in paths] == [True, True, False]
+    assert list(read_only[1].iterdir()) == []
+
+
+def test_lock_retries_when_another_run_removes_the_empty_backup_folder(tmp_path, monkeypatch):
+    """Another run removes the empty backup folder it made (its cleanup) between our mkdir and our
+    open of the lock: the mkdir is tried again and the run goes through, no bare FileNotFoundError."""
+    import os
+    import uw_addon.recolour as core
+    pages, masks = _array_pages()
+    paths = write_pages(tmp_path, pages)
+    folder = tmp_path / "uw_recolour_backup"
+    real_open, opens = os.open, []
+
+    def racing_open(path, *args, **kwargs):
+        if Path(path).name == core.LOCK:
+            opens.append(path)
+            if len(opens) == 1:
+                Path(path).parent.rmdir()  # the other run's finally, just in time
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(core.os, "open", racing_open)
+    result = core.recolour([core.TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)],
+                           core.RecolourOptions())
+    assert len(opens) == 2 and len(result.written) == 3 and (folder / "manifest.json").is_file()
+    assert not (folder / core.LOCK).exists()
+
+
+def test_a_lock_that_cannot_be_written_is_a_recolour_error_naming_the_folder(tmp_path, monkeypatch):
+    """Any other OSError from the lock (here EACCES, as on a read-only backup folder): restore raises
+    a RecolourError naming the folder; recolour skips that folder's textures by name."""
+    import errno
+    import os
+    import uw_addon.recolour as core
+    pages, masks = _array_pages()
+    paths = write_pages(tmp_path, pages)
+    items = [core.TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)]
+    core.recolour(items, core.RecolourOptions())
+    folder = tmp_path / "uw_recolour_backup"
+    real_open = os.open
+
+    def refused(path, *args, **kwargs):
+        if Path(path).name == core.LOCK:
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(core.os, "open", refused)
+    with pytest.raises(core.RecolourError, match=re.escape(f"cannot write in the folder {folder} (Permission denied)")):
+        core.restore(folder)
+    with pytest.raises(core.RecolourError, match="nothing to recolour: texture_0.png: no backup can be made"):
+        core.recolour(items, core.RecolourOptions())

@@ -413,3 +413,34 @@ def test_neutral_textures_are_not_written_nor_backed_up(empty_blend, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == [paths[0].name]  # no uw_recolour_backup/ left
     with pytest.raises(RecolourError, match="no recolour backup found"):
         restore_objects([obj])  # nothing to restore: nothing was changed
+
+
+def test_a_folder_where_no_backup_can_be_made_is_skipped_and_the_rest_recoloured(empty_blend, tmp_path):
+    """X (folder A) and Y (folder B, where a FILE named uw_recolour_backup is in the way: mkdir fails,
+    for root too) recoloured together: Y's textures are reported by name with the folder and left
+    as they were, X's are recoloured with the cast measured over X's alone (neutral); the CLI exits 1."""
+    from uw_addon.blender_textures import recolour_objects, restore_objects
+    x, y, originals_a, originals_b = _two_folder_objects(empty_blend, tmp_path)
+    blocker = tmp_path / "B" / "uw_recolour_backup"
+    blocker.write_text("in the way")
+    result, gathered = recolour_objects([x, y])
+    names = {folder: sorted(p.name for p in gathered.pages if p.path.parent.name == folder) for folder in "AB"}
+    skipped = dict(result.skipped)
+    assert sorted(skipped) == names["B"] and len(names["B"]) == 2  # Blender's image names
+    assert all("no backup can be made" in r and str(blocker) in r for r in skipped.values()), skipped
+    assert sorted(result.written) == names["A"]
+    assert all(p.read_bytes() == old for p, old in originals_b.items()) and blocker.read_text() == "in the way"
+    masks = [page_mask(r, 128) for r in RECTS[:2]]
+    assert np.all(np.abs(covered_cast([cv2.imread(str(p)) for p in originals_a], masks)) <= 0.5)
+    restore_objects([x])
+    assert all(p.read_bytes() == old for p, old in originals_a.items())
+
+    blend = tmp_path / "two.blend"
+    empty_blend.ops.wm.save_as_mainfile(filepath=str(blend))
+    done = run_cli("recolour", "--blend", blend, "--object", "X", "--object", "Y", "--json")
+    assert done.returncode == 1, done.stderr
+    out = last_json(done.stdout)
+    assert sorted(f["image"] for f in out["failed"]) == names["B"]
+    assert all(str(blocker) in f["reason"] for f in out["failed"])
+    assert sorted(out["written"]) == names["A"]
+    assert all(p.read_bytes() == old for p, old in originals_b.items())

@@ -74,9 +74,16 @@ class RecolourError(Exception):
     """A failure the user can act on (no covered texels, nothing to recolour...)."""
 
 
+class BackupFolderError(RecolourError):
+    """A backup folder that cannot be created or written: :func:`recolour` skips its textures
+    (each reported by name) and goes on with the others; :func:`restore` raises it."""
+
+
 @dataclass
 class RecolourOptions:
-    strength: float = 1.0          # 1 moves the global cast all the way to neutral
+    # 1 moves the global cast all the way to neutral. A shift (strength x cast) under NEUTRAL_DELTA_E
+    # (0.5 delta E) is not written: a low strength on a small cast writes nothing, with a warning.
+    strength: float = 1.0
     use_otsu: bool = False         # also limit the statistics to texels above OTSU of L (as the local stage)
     erode_px: int = 1              # coverage masks are eroded by this many texels
     backup_dir: str | None = None  # default: uw_recolour_backup/ beside each texture
@@ -383,8 +390,10 @@ def _check_page(page: TexturePage) -> str | None:
         return "cannot be read (permission denied)"
     # Mode bits too: root may write anything, but a file marked read-only means "do not touch".
     no_write_bits = not page.path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH)
-    if no_write_bits or not os.access(page.path, os.W_OK) or not os.access(page.path.parent, os.W_OK):
+    if no_write_bits or not os.access(page.path, os.W_OK):
         return "read-only: cannot be written in place"
+    if not os.access(page.path.parent, os.W_OK):  # the new file is written beside it, then renamed
+        return f"read-only folder {page.path.parent}: the texture cannot be replaced there"
     return None
 
 
@@ -544,27 +553,62 @@ def _take_over(lock: Path, stale: int | None) -> None:
         os.replace(aside, lock)  # another process's fresh lock: give it back
 
 
+def _make_folder(folder: Path) -> bool:
+    """Create ``folder`` (True) or find it there (False); BackupFolderError when neither works."""
+    try:
+        folder.mkdir(parents=True)
+        return True
+    except FileExistsError:
+        if folder.is_dir():
+            return False
+        raise BackupFolderError(f"{folder} is not a folder (a file is in the way)") from None
+    except OSError as error:
+        raise BackupFolderError(f"cannot create the folder {folder} ({error.strerror or error})") from None
+
+
 @contextlib.contextmanager
-def _locked(folder: Path | None):
-    """Hold ``folder``'s lock file (our PID inside) for the block; a lock of a dead process is stale."""
+def _locked(folder: Path | None, create: bool = False):
+    """Hold ``folder``'s lock file (our PID inside) for the block; a lock of a dead process is stale.
+
+    ``create``: make the folder first, and remove it again afterwards if it is still empty (made
+    for the lock only). Another run doing that may remove it between our mkdir and our open: the
+    open then finds no folder, and the mkdir is tried again. A folder that cannot be created or
+    written raises BackupFolderError naming it (never a bare OSError).
+    """
     if folder is None:
         yield
         return
     lock = folder / LOCK
-    for _attempt in range(3):
-        try:
-            fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            break
-        except FileExistsError:
-            owner = _lock_owner(lock)
-            if owner is not None and (owner < 0 or _pid_alive(owner)):
-                who = "another process" if owner < 0 else f"process {owner}"
-                raise RecolourError(
-                    f"{folder}: another recolour or restore ({who}) is working on these textures; "
-                    f"wait for it to finish (if none is running, delete {lock})") from None
-            _take_over(lock, owner)  # stale: its process is gone (killed)
-    else:
-        raise RecolourError(f"{lock}: cannot take the recolour lock")
+    made = False
+    try:
+        for _attempt in range(5):
+            if create:
+                made = _make_folder(folder)
+            try:
+                fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                break
+            except FileNotFoundError:
+                if not create:
+                    raise BackupFolderError(f"the backup folder {folder} is gone") from None
+                continue  # another run removed the empty folder it had made: make it again
+            except FileExistsError:
+                owner = _lock_owner(lock)
+                if owner is not None and (owner < 0 or _pid_alive(owner)):
+                    who = "another process" if owner < 0 else f"process {owner}"
+                    raise RecolourError(
+                        f"{folder}: another recolour or restore ({who}) is working on these textures; "
+                        f"wait for it to finish (if none is running, delete {lock})") from None
+                _take_over(lock, owner)  # stale: its process is gone (killed)
+            except OSError as error:  # not writable (permissions, a read-only disk...)
+                raise BackupFolderError(
+                    f"cannot write in the folder {folder} ({error.strerror or error})") from None
+        else:
+            raise RecolourError(f"{lock}: cannot take the recolour lock (other runs keep taking or removing it)")
+    except BaseException:
+        if made:  # ours and still empty: not left behind
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     try:
         with os.fdopen(fd, "w") as f:
             f.write(str(os.getpid()))
@@ -572,6 +616,9 @@ def _locked(folder: Path | None):
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(lock)
+        if made:  # made for the lock only (nothing written, or an error): not left behind
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # fails on a folder with anything in it: a backup is never removed
 
 
 def default_backup_dir(path) -> Path:
@@ -740,7 +787,13 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
 
     File pages are rewritten in place (after a backup), ``data`` pages get
     ``new_data``, array pages ``new_array``. Pages that cannot be read or written
-    are skipped and listed in ``result.skipped``; the others go on.
+    are skipped and listed in ``result.skipped``; the others go on. That includes a
+    file page whose backup cannot be made (its backup folder cannot be created or
+    written): it is found when the folders are locked, before any page is measured.
+
+    The global cast is measured over the pages that are recoloured only: a skipped page
+    counts in nothing, so the written pages come out neutral together and seamless
+    among themselves (a skipped page keeps its own cast, which it would have kept anyway).
     """
     options = options or RecolourOptions()
     progress = progress or null_progress()
@@ -753,19 +806,20 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
         else:
             usable.append(page)
 
-    folders = [] if options.dry_run else sorted({_backup_folder(p, options) for p in usable if p.path is not None})
-    created = [folder for folder in folders if not folder.exists()]
-    try:
-        with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
-            # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
-            for folder in folders:
-                folder.mkdir(parents=True, exist_ok=True)
-                locks.enter_context(_locked(folder))
-            return _recolour(usable, options, progress, result, io)
-    finally:
-        for folder in created:  # made for the lock only (nothing written, or an error): not left behind
-            with contextlib.suppress(OSError):
-                folder.rmdir()  # fails on a folder with anything in it: a backup is never removed
+    folders = {}  # backup folder -> its file pages
+    for page in usable if not options.dry_run else ():
+        if page.path is not None:
+            folders.setdefault(_backup_folder(page, options), []).append(page)
+    with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+        # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
+        for folder in sorted(folders):
+            try:
+                locks.enter_context(_locked(folder, create=True))
+            except BackupFolderError as error:  # these textures stay as they are; the others go on
+                result.skipped.extend((page.name, f"no backup can be made: {error}") for page in folders[folder])
+                skip = {id(page) for page in folders[folder]}  # dataclass == would compare arrays
+                usable = [page for page in usable if id(page) not in skip]
+        return _recolour(usable, options, progress, result, io)
 
 
 def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
