@@ -599,3 +599,22 @@ def test_a_lock_that_cannot_be_written_is_a_recolour_error_naming_the_folder(tmp
         core.restore(folder)
     with pytest.raises(core.RecolourError, match="nothing to recolour: texture_0.png: no backup can be made"):
         core.recolour(items, core.RecolourOptions())
+
+
+def test_a_low_strength_on_a_small_cast_writes_nothing_and_says_so(tmp_path):
+    """As documented for --strength: strength x cast under 0.5 delta E is not written (a warning
+    names the strength), although the textures are not neutral; strength 1 then writes them."""
+    from uw_addon.recolour import NEUTRAL_DELTA_E, RecolourOptions, TexturePage, recolour
+    pages, _ = cast_pages(128, cast=(-2.0, -2.0), tints=((0.0, 0.0),) * 4)
+    paths = write_pages(tmp_path, pages)
+    originals = [p.read_bytes() for p in paths]
+
+    def items():
+        return [TexturePage(p.name, path=p, coverage=page_mask(r, 128)) for p, r in zip(paths, RECTS)]
+
+    weak = recolour(items(), RecolourOptions(strength=0.1))
+    assert np.hypot(*weak.cast_before) > 2 and 0 < np.hypot(*weak.shift) < NEUTRAL_DELTA_E
+    assert weak.written == [] and [p.read_bytes() for p in paths] == originals
+    assert any("at strength 0.1 the shift is too small" in w and "nothing written" in w for w in weak.warnings)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths)  # no backup folder
+    assert len(recolour(items(), RecolourOptions()).written) == 4

@@ -14,7 +14,9 @@ def configure(parser):
                         help="save the .blend afterwards (needed for packed images; files change in place anyway)")
     parser.add_argument("--restore", action="store_true",
                         help="put the original textures back from the backup, byte for byte")
-    parser.add_argument("--strength", type=float, default=1.0, help="fraction of the cast removed (default 1)")
+    parser.add_argument("--strength", type=float, default=1.0,
+                        help="fraction of the cast removed (default 1); a shift under 0.5 delta E is not "
+                             "written, so a low strength on a small cast writes nothing (with a warning)")
     parser.add_argument("--otsu", action="store_true",
                         help="measure the cast only over texels brighter than OTSU's threshold of L")
     parser.add_argument("--erode", type=int, default=1, help="texels eroded off the UV coverage (default 1)")
