@@ -130,14 +130,19 @@ def test_tone_mapping_follows_the_papers_sorted_sample_formulation(sigma):
         assert ours[8:16, 8:16].std() < 0.5 * plain[8:16, 8:16].std()
 
 
-def test_cli_groups_exposures_per_viewpoint_and_reports_a_bad_one(tmp_path):
-    rng = np.random.default_rng(11)
-    src = tmp_path / "dive"
-    for view in ("view_a", "view_b"):
+def write_viewpoints(src, views, exposures: int, seed: int):
+    """One sub-folder per viewpoint with noisy 8-bit exposures of the same scene."""
+    rng = np.random.default_rng(seed)
+    for view in views:
         (src / view).mkdir(parents=True)
-        for i in range(3):
+        for i in range(exposures):
             v = scene(64, 96) + rng.normal(0, 0.02, (64, 96))
             cv2.imwrite(str(src / view / f"shot{i}.png"), np.clip(v * 255, 0, 255).astype(np.uint8))
+
+
+def test_cli_groups_exposures_per_viewpoint_and_reports_a_bad_one(tmp_path):
+    src = tmp_path / "dive"
+    write_viewpoints(src, ("view_a", "view_b"), 3, seed=11)
     cv2.imwrite(str(src / "view_b" / "shot9.png"), np.zeros((10, 10), np.uint8))  # wrong size
     run = run_cli("enhance", src, "--out", tmp_path / "out", "--method", "noise-aware", "--json", "--quiet")
     result = last_json(run.stdout)
@@ -160,13 +165,8 @@ def test_cli_groups_exposures_per_viewpoint_and_reports_a_bad_one(tmp_path):
 
 def test_viewpoint_names_with_dots_are_kept_whole(tmp_path):
     """Sub-folders "site.1" and "site.2" are two viewpoints: two outputs, not one clash."""
-    rng = np.random.default_rng(12)
     src = tmp_path / "dive"
-    for view in ("site.1", "site.2"):
-        (src / view).mkdir(parents=True)
-        for i in range(2):
-            v = scene(64, 96) + rng.normal(0, 0.02, (64, 96))
-            cv2.imwrite(str(src / view / f"shot{i}.png"), np.clip(v * 255, 0, 255).astype(np.uint8))
+    write_viewpoints(src, ("site.1", "site.2"), 2, seed=12)
     run = run_cli("enhance", src, "--out", tmp_path / "out", "--method", "noise-aware", "--json", "--quiet")
     assert run.returncode == 0, run.stderr
     assert sorted(p.split("/")[-1] for p in last_json(run.stdout)["processed"]) == ["site.1.png", "site.2.png"]
