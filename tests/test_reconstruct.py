@@ -399,3 +399,25 @@ def test_camera_sharing_and_model_end_to_end(pool_small, tmp_path, sharing, mode
     if sharing == "per-folder":
         for folder in ("dive0", "dive1"):
             assert len({cid for name, cid in by_image.items() if name.startswith(folder + "/")}) == 1
+
+
+def test_recoloured_textures_set_aside_restore_where_they_now_are(pool_small, tmp_path):
+    """A re-run moves the old textured/ (recoloured, with its backup) into stale-outputs/: its
+    backup then restores the originals there, and never writes into the new workspace."""
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    workspace = tmp_path / "ws"
+    (workspace / "textured").mkdir(parents=True)
+    texture = workspace / "textured" / "textured_0.png"
+    rng = np.random.default_rng(3)
+    cv2.imwrite(str(texture), np.clip(rng.normal([150, 120, 60], 20, (64, 64, 3)), 0, 255).astype(np.uint8))
+    original = texture.read_bytes()
+    result = recolour([TexturePage("textured_0.png", path=texture)], RecolourOptions())
+    assert result.written and texture.read_bytes() != original
+    done = run_cli("reconstruct", pool_small, "--workspace", workspace, "--json", "--no-undistort", *POOL_FAST)
+    assert done.returncode == 0, done.stderr[-2000:]
+    moved = workspace / "stale-outputs" / "textured" / "textured_0.png"
+    assert moved.is_file() and not (workspace / "textured").exists()
+    out = restore(moved.parent / "uw_recolour_backup")
+    assert [Path(p) for p in out["restored"]] == [moved.resolve()]
+    assert moved.read_bytes() == original
+    assert not (workspace / "textured").exists()

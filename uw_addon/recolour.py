@@ -621,6 +621,26 @@ def _locked(folder: Path | None, create: bool = False):
                 folder.rmdir()  # fails on a folder with anything in it: a backup is never removed
 
 
+def relocate_backups(old: Path, new: Path) -> list:
+    """After a folder of textures moved from ``old`` to ``new`` (a rename keeps sizes and
+    times): the manifests inside it name their textures at the new place, so a restore from
+    them puts the originals back there, not over whatever now sits at the old paths.
+    Returns the manifests rewritten."""
+    old, new = Path(old).resolve(), Path(new).resolve()
+    rewritten = []
+    for manifest_path in sorted(new.rglob(f"{BACKUP_FOLDER}/{MANIFEST}")):
+        folder = manifest_path.parent
+        with _locked(folder):
+            manifest = _read_manifest(folder)
+            for entry in manifest["entries"]:
+                texture = Path(entry["texture"])
+                if texture == old or old in texture.parents:
+                    entry["texture"] = str(new / texture.relative_to(old))
+            _write_manifest(folder, manifest)
+        rewritten.append(manifest_path)
+    return rewritten
+
+
 def default_backup_dir(path) -> Path:
     return Path(path).resolve().parent / BACKUP_FOLDER
 

@@ -377,6 +377,9 @@ def _set_aside_derived(workspace: Path):
         target = aside / path.relative_to(workspace)
         target.parent.mkdir(parents=True, exist_ok=True)
         os.replace(path, target)
+        if target.is_dir():  # recoloured textures: their backups must restore them where they are now
+            from .recolour import relocate_backups
+            relocate_backups(path, target)
     return aside, [str(p.relative_to(workspace)) for p in found]
 
 
