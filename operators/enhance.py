@@ -113,9 +113,6 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
                 return {"CANCELLED"}
         return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
 
-    def invoke(self, context, event):
-        return self.execute(context)
-
     def finish(self, context, result):
         failed = result.get("failed", [])
         for item in failed[:10]:
@@ -143,9 +140,6 @@ class UW_OT_enhance_calibrate_fpn(JobOperator, bpy.types.Operator):
             self.report({"ERROR"}, f"Calibrate sensor noise: the stops folder {stops} does not exist")
             return {"CANCELLED"}
         return self.start_job(context, child_process_work(calibrate_fpn_argv(s)), "Calibrate sensor noise")
-
-    def invoke(self, context, event):
-        return self.execute(context)
 
     def finish(self, context, result):
         context.scene.uw.enhance.fpn_file = result["fpn"]

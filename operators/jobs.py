@@ -123,6 +123,9 @@ class JobOperator:
     _progress = None
     _outcome = None
 
+    def invoke(self, context, event):  # from the UI as from a script: execute starts the job
+        return self.execute(context)
+
     def start_job(self, context, work, title: str):
         self._title = title
         if bpy.app.background or context.window is None:

@@ -43,9 +43,6 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
     bl_label = "Run Whole Pipeline"
     bl_options = {"REGISTER", "UNDO"}
 
-    def invoke(self, context, event):
-        return self.execute(context)
-
     def execute(self, context):
         settings = context.scene.uw.pipeline
         images = bpy.path.abspath(settings.images_dir)

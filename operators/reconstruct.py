@@ -119,9 +119,6 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
     bl_idname = "uw.reconstruct"
     bl_label = "Reconstruct"
 
-    def invoke(self, context, event):
-        return self.execute(context)
-
     def execute(self, context):
         settings = context.scene.uw.reconstruct
         images = bpy.path.abspath(settings.images_dir)

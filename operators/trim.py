@@ -79,9 +79,6 @@ class _TrimJob(JobOperator):
         obj = context.active_object
         return obj is not None and obj.type == "MESH"
 
-    def invoke(self, context, event):
-        return self.execute(context)
-
     def execute(self, context):
         target = _target(self, context)
         if target is None:
