@@ -107,14 +107,9 @@ def poisson_mesh(points, normals, colors, output_ply, options: MeshOptions | Non
     return output_ply
 
 
-def mesh_from_reconstruction(model_dir, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
-    """Poisson mesh of a COLMAP sparse model's points (normals faced towards the cameras)."""
-    from .colmap_io import read_model
-    return mesh_from_model(read_model(model_dir), output_ply, options, progress)
-
-
 def mesh_from_model(model, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
-    """The same from a :class:`uw_addon.colmap_io.Model` already read (its arrays, no per-point loop)."""
+    """Poisson mesh of a COLMAP model's points (:class:`uw_addon.colmap_io.Model`, already read),
+    normals faced towards its cameras."""
     options = options or MeshOptions()
     points = model.points
     if len(points.xyz) < 10:
