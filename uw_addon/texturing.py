@@ -248,16 +248,16 @@ class _PhotoCache:
     """Decoded photos, least recently used dropped first once over ``budget`` bytes."""
 
     def __init__(self, budget: int):
-        self.budget, self.photos, self.decoded = budget, {}, 0
+        self.budget, self.photos, self.bytes = budget, {}, 0
 
     def get(self, path: Path) -> np.ndarray:
         photo = self.photos.pop(path, None)
         if photo is None:
             photo = read_image(path, _cv2().IMREAD_COLOR)
-            self.decoded += 1
+            self.bytes += photo.nbytes
         self.photos[path] = photo  # now the most recent
-        while len(self.photos) > 1 and sum(p.nbytes for p in self.photos.values()) > self.budget:
-            self.photos.pop(next(iter(self.photos)))
+        while len(self.photos) > 1 and self.bytes > self.budget:
+            self.bytes -= self.photos.pop(next(iter(self.photos))).nbytes
         return photo
 
 
@@ -298,14 +298,16 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         points = np.einsum("nk,nkd->nd", bary[texels].astype(np.float64), corners)
         page = np.zeros((size * size, 3), np.uint8)
         cams_of_texels = face_camera[faces_of_texels]
-        used = np.unique(cams_of_texels[cams_of_texels >= 0])
+        # Texels grouped by camera with one sort (not one full comparison per camera).
+        by_camera = np.argsort(cams_of_texels, kind="stable")
+        used, starts, counts = np.unique(cams_of_texels[by_camera], return_index=True, return_counts=True)
+        groups = [(c, by_camera[s:s + n]) for c, s, n in zip(used, starts, counts) if c >= 0]
         if page_index % 2:  # start where the last page ended: those photos are still cached
-            used = used[::-1]
-        for done, camera_index in enumerate(used):
+            groups.reverse()
+        for done, (camera_index, select) in enumerate(groups):
             camera = cameras[camera_index]
-            page_progress.update(0.1 + 0.8 * done / len(used),
+            page_progress.update(0.1 + 0.8 * done / len(groups),
                                  f"page {page_index + 1}: sampling {camera.image_path.name}")
-            select = np.flatnonzero(cams_of_texels == camera_index)
             pixels, _ = camera.project(points[select])
             page[texels[select]] = sample_bilinear(photos.get(camera.image_path), pixels)
         painted = np.zeros(size * size, bool)
