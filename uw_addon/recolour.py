@@ -839,7 +839,7 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
                 result.skipped.extend((page.name, f"no backup can be made: {error}") for page in folders[folder])
                 skip = {id(page) for page in folders[folder]}  # dataclass == would compare arrays
                 usable = [page for page in usable if id(page) not in skip]
-        return _recolour(usable, options, progress, result, io)
+        return _recolour(usable, folders, options, progress, result, io)
 
 
 def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
@@ -855,8 +855,9 @@ def _read(page: TexturePage):
         return None, error
 
 
-def _recolour(usable: list, options: RecolourOptions, progress: Progress, result: RecolourResult,
+def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: Progress, result: RecolourResult,
               io: ThreadPoolExecutor) -> RecolourResult:
+    """``folders``: backup folder -> its file pages (as :func:`recolour` locked them)."""
     # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
     # and while a page of the same size still fits, the next one is decoded during this one's statistics.
     measured, total, last_image = [], _Bins(), None
@@ -917,11 +918,9 @@ def _recolour(usable: list, options: RecolourOptions, progress: Progress, result
         progress.update(1.0, "already neutral: nothing written")
         return result
 
-    groups = {}  # backup folder -> its file pages
-    for item in measured:
-        if item.page.path is not None:
-            groups.setdefault(_backup_folder(item.page, options), []).append(item.page)
-    manifests = {folder: _back_up(pages, folder) for folder, pages in sorted(groups.items())}
+    kept = {id(item.page) for item in measured}  # the pages skipped since the locking get no backup
+    groups = {folder: [page for page in pages if id(page) in kept] for folder, pages in folders.items()}
+    manifests = {folder: _back_up(pages, folder) for folder, pages in sorted(groups.items()) if pages}
     result.backups = [str(folder) for folder in manifests]
     result.backup = result.backups[0] if result.backups else None
 
