@@ -21,27 +21,20 @@ POINTS_MATERIAL = "UW Point Colour"
 def build(plan, options, scene=None) -> dict:
     """Create the plan's collection, cameras, points and meshes; return the figures."""
     import bpy
-    scene = scene or bpy.context.scene
-    created = []
-    try:
-        result = _build(bpy, plan, options, scene, created)
-    except BaseException:
-        bpy.data.batch_remove([c for c in reversed(created) if c is not None])
-        raise
-    return result
+    from .blender_session import removed_on_error
+    with removed_on_error():
+        return _build(bpy, plan, options, scene or bpy.context.scene)
 
 
-def _build(bpy, plan, options, scene, created) -> dict:
+def _build(bpy, plan, options, scene) -> dict:
     from mathutils import Matrix
 
     collection = bpy.data.collections.new(plan.name)
-    created.append(collection)
     collection["uw_source"] = plan.source
     scene.collection.children.link(collection)
 
     def add_object(name, data, role):
         obj = bpy.data.objects.new(name, data)
-        created.append(obj)
         obj["uw_role"] = role
         collection.objects.link(obj)
         return obj
@@ -51,7 +44,6 @@ def _build(bpy, plan, options, scene, created) -> dict:
     camera_objects = []
     for cam in plan.cameras:
         data = bpy.data.cameras.new(cam.name)
-        created.append(data)
         _set_intrinsics(data, cam.intrinsics, extent)
         obj = add_object(cam.name, data, "camera")
         obj.matrix_world = Matrix(cam.matrix_world.tolist())
@@ -67,7 +59,6 @@ def _build(bpy, plan, options, scene, created) -> dict:
             if image is None:
                 # Loading is lazy: pixels are read when the photo is first shown.
                 image = bpy.data.images.load(cam.photo, check_existing=False)
-                created.append(image)
                 known_images[cam.photo] = image
             data.show_background_images = True
             background = data.background_images.new()
@@ -81,8 +72,7 @@ def _build(bpy, plan, options, scene, created) -> dict:
         p = plan.points
         mesh = mesh_from_arrays(f"{plan.name} points", p.xyz, point_colors=p.rgb,
                                 point_attributes={"error": p.error, "track_length": p.track_length})
-        created.append(mesh)
-        _show_points(bpy, add_object(f"{plan.name} points", mesh, "points"), options, extent, created)
+        _show_points(bpy, add_object(f"{plan.name} points", mesh, "points"), options, extent)
         points = len(p)
 
     meshes = []
@@ -91,15 +81,14 @@ def _build(bpy, plan, options, scene, created) -> dict:
         as_points = m.role == "points" or ply.faces is None
         mesh = mesh_from_arrays(m.name, ply.vertices, None if as_points else ply.faces,
                                 point_colors=ply.colors, point_attributes=m.point_attributes)
-        created.append(mesh)
         obj = add_object(m.name, mesh, "points" if as_points else "mesh")
         if as_points:
-            _show_points(bpy, obj, options, extent, created)
+            _show_points(bpy, obj, options, extent)
         meshes.append({"name": m.name, "file": str(ply.path), "vertices": len(ply.vertices),
                        "faces": 0 if as_points else len(ply.faces)})
 
     if options.animate and camera_objects:
-        _camera_path(bpy, plan, camera_objects, collection, created, scene)
+        _camera_path(bpy, plan, camera_objects, collection, scene)
 
     if camera_objects and scene.camera is None:
         use_camera(camera_objects[0], scene)
@@ -131,27 +120,25 @@ def _set_intrinsics(data, intrinsics, extent):
     data["uw_pixel_aspect"] = [intrinsics.pixel_aspect_x, intrinsics.pixel_aspect_y]
 
 
-def _show_points(bpy, obj, options, extent, created):
+def _show_points(bpy, obj, options, extent):
     """Show a vertex-only mesh as coloured points (viewport and render)."""
-    group = bpy.data.node_groups.get(POINTS_NODE_GROUP) or _points_node_group(bpy, created)
+    group = bpy.data.node_groups.get(POINTS_NODE_GROUP) or _points_node_group(bpy)
     modifier = obj.modifiers.new("Point Display", "NODES")
     modifier.node_group = group
     radius_socket = group.interface.items_tree["Radius"].identifier
     modifier[radius_socket] = float(options.point_radius or extent * 1e-3)
 
 
-def _points_node_group(bpy, created):
+def _points_node_group(bpy):
     material = bpy.data.materials.get(POINTS_MATERIAL)
     if material is None:
         material = bpy.data.materials.new(POINTS_MATERIAL)
-        created.append(material)
         nodes = material.node_tree.nodes
         attribute = nodes.new("ShaderNodeAttribute")
         attribute.attribute_name = "Col"
         shader = nodes.get("Principled BSDF")
         material.node_tree.links.new(attribute.outputs["Color"], shader.inputs["Base Color"])
     group = bpy.data.node_groups.new(POINTS_NODE_GROUP, "GeometryNodeTree")
-    created.append(group)
     group.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     radius = group.interface.new_socket("Radius", in_out="INPUT", socket_type="NodeSocketFloat")
     radius.default_value, radius.min_value = 0.01, 0.0
@@ -176,7 +163,7 @@ def _new_fcurve(action, obj, path: str, index: int):
     return action.fcurves.new(path, index=index)
 
 
-def _camera_path(bpy, plan, camera_objects, collection, created, scene):
+def _camera_path(bpy, plan, camera_objects, collection, scene):
     """One camera keyed through every pose in image-name order (one frame per photo).
 
     Keys are quaternions of one continuous sign (so each step turns the short way),
@@ -184,10 +171,8 @@ def _camera_path(bpy, plan, camera_objects, collection, created, scene):
     """
     first = camera_objects[0]
     data = first.data.copy()
-    created.append(data)
     data.background_images.clear()
     obj = bpy.data.objects.new(f"{plan.name} camera path", data)
-    created.append(obj)
     obj["uw_role"] = "camera_path"
     for key in ("colmap_width", "colmap_height"):
         obj[key] = first[key]
@@ -197,7 +182,6 @@ def _camera_path(bpy, plan, camera_objects, collection, created, scene):
     locations = np.array([location for location, _rotation, _scale in poses])
     rotations = continuous_quaternions([rotation for _location, rotation, _scale in poses])
     action = bpy.data.actions.new(f"{plan.name} camera path")
-    created.append(action)
     obj.animation_data_create().action = action
     frames = np.arange(1, len(poses) + 1, dtype=np.float64)
     for path, values in (("location", locations), ("rotation_quaternion", rotations)):

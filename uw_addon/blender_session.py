@@ -8,6 +8,7 @@ where the scene is already loaded and ``--blend`` may be left out.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -16,6 +17,25 @@ from .fileio import atomic_path
 
 class BlendFileError(Exception):
     pass
+
+
+# What our steps create: the importer (cameras, photos, points with their node group and
+# material, meshes, camera path) and Blender's OBJ importer (meshes, materials, images).
+DATA_KINDS = ("collections", "objects", "meshes", "cameras", "images", "materials", "node_groups", "actions")
+
+
+@contextlib.contextmanager
+def removed_on_error():
+    """Every datablock made inside the block is removed again if the block raises (a
+    cancel included): a failed step leaves the file as it was."""
+    import bpy
+    before = {kind: set(getattr(bpy.data, kind)) for kind in DATA_KINDS}
+    try:
+        yield
+    except BaseException:
+        bpy.data.batch_remove([block for kind in DATA_KINDS for block in getattr(bpy.data, kind)
+                               if block not in before[kind]])
+        raise
 
 
 def open_blend(path=None):

@@ -119,21 +119,17 @@ def build_scene(workspace: Path, textured_obj: Path, options: PipelineOptions, p
     """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour."""
     import bpy
     from . import blender_import
+    from .blender_session import removed_on_error
     from .model_import import ImportOptions, load
 
     scene = scene or bpy.context.scene
     progress.update(0.05, "importing cameras and points")
     import_options = ImportOptions(path=str(workspace), import_meshes=False)
     plan = load(import_options, progress.sub(0.05, 0.3))
-    before = _data_snapshot()
-    figures = blender_import.build(plan, import_options, scene)
-    collection = bpy.data.collections[figures["collection"]]
-
-    try:
+    with removed_on_error():  # a cancel included: nothing half-built stays in the user's file
+        figures = blender_import.build(plan, import_options, scene)
+        collection = bpy.data.collections[figures["collection"]]
         result = _add_textured_mesh(textured_obj, collection, figures, options, progress)
-    except BaseException:  # a cancel included: nothing half-built stays in the user's file
-        _remove_new_data(before)
-        raise
     progress.update(1.0, "scene built")
     return result
 
@@ -170,22 +166,6 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
                 "images", "cast_before", "cast_after", "shift", "written", "backup", "backups")}
             result["warnings"] += [f"recolour: {warning}" for warning in figures["warnings"]]
     return result
-
-
-# What an import and the OBJ importer create (photos, point material, node groups included).
-_DATA_KINDS = ("objects", "meshes", "cameras", "materials", "node_groups", "images", "actions", "collections")
-
-
-def _data_snapshot() -> dict:
-    import bpy
-    return {kind: set(getattr(bpy.data, kind)) for kind in _DATA_KINDS}
-
-
-def _remove_new_data(before: dict) -> None:
-    """Remove every datablock made since ``before``."""
-    import bpy
-    bpy.data.batch_remove([block for kind in _DATA_KINDS for block in getattr(bpy.data, kind)
-                           if block not in before[kind]])
 
 
 def export_glb(objects, destination: Path) -> Path:
