@@ -5,13 +5,12 @@ never freezes, Esc cancels); the preview is one photo, made in-process and shown
 in an Image Editor when there is a UI.
 """
 
-import re
 from pathlib import Path
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..uw_addon.enhance import EnhanceOptions, default_jobs
+from ..uw_addon.enhance import EnhanceOptions, check_group_pattern, default_jobs
 from .jobs import JobOperator, child_process_work
 
 LABEL = "Enhance Photos"
@@ -106,10 +105,9 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
             return {"CANCELLED"}
         if _uses_pattern(s):
             try:
-                re.compile(s.group_pattern)
-            except re.error as error:
-                self.report({"ERROR"}, f"Enhance: the name pattern {s.group_pattern!r} is not a regular "
-                                       f"expression ({error})")
+                check_group_pattern(s.group_pattern)
+            except ValueError as error:
+                self.report({"ERROR"}, f"Enhance: {error}")
                 return {"CANCELLED"}
         return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
 

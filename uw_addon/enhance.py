@@ -84,7 +84,15 @@ class EnhanceOptions:
             raise ValueError(f"group must be 'subfolder' or 'pattern', not {self.group!r}")
         if self.band not in ("green", "L"):
             raise ValueError(f"band must be 'green' or 'L', not {self.band!r}")
-        re.compile(self.group_pattern)
+        check_group_pattern(self.group_pattern)
+
+
+def check_group_pattern(pattern: str) -> None:
+    """ValueError naming ``pattern`` when it is not a regular expression."""
+    try:
+        re.compile(pattern)
+    except re.error as error:
+        raise ValueError(f"the name pattern {pattern!r} is not a regular expression ({error})") from None
 
 
 # --- CLAHE on continuous values ---------------------------------------------------------
