@@ -65,10 +65,11 @@ def is_partial(path) -> bool:
     return ".part" in Path(path).name and Path(path).name.startswith(".")
 
 
-def copy_file(source, destination, progress=None, chunk_bytes: int = 8 << 20) -> None:
+def copy_file(source, destination, progress=None, chunk_bytes: int = 8 << 20, fsync: bool = False) -> None:
     """Copy ``source`` to ``destination`` atomically, reporting progress per chunk.
 
     A cancel (``progress.update`` raising) leaves no partial destination file.
+    ``fsync``: the copy is on disk before it takes the destination's name.
     """
     source = Path(source)
     total = max(source.stat().st_size, 1)
@@ -84,3 +85,6 @@ def copy_file(source, destination, progress=None, chunk_bytes: int = 8 << 20) ->
                 if progress is not None:
                     progress.update(done / total, f"copying {source.name}")
         os.utime(tmp, (source.stat().st_atime, source.stat().st_mtime))
+        if fsync:
+            with open(tmp, "rb+") as f:  # "rb+": Windows refuses to flush a read-only handle
+                os.fsync(f.fileno())

@@ -446,9 +446,7 @@ def _keep_original(source: Path, backup: Path) -> None:
     except FileExistsError:
         raise RecolourError(f"{backup}: a backup is already there; it is never overwritten") from None
     except OSError:  # no hard links here (FAT, another device...): a full copy, on disk before we go on
-        copy_file(source, backup)
-        with open(backup, "rb+") as f:
-            os.fsync(f.fileno())
+        copy_file(source, backup, fsync=True)
 
 
 def _is_original(texture: Path, backup: Path) -> bool:
