@@ -48,12 +48,17 @@ def atomic_path(destination, suffix: str | None = None):
         raise
 
 
+def write_synced(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` and wait until it is on disk (before a rename puts it in place)."""
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 def atomic_write_bytes(destination, data: bytes) -> None:
     with atomic_path(destination) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        write_synced(tmp, data)
 
 
 def atomic_write_text(destination, text: str) -> None:

@@ -53,7 +53,7 @@ import numpy as np
 
 from .color import bgr_to_lab_float, grey_world_shift, lab_float_to_bgr, max_value
 from .deps import cv2 as _cv2
-from .fileio import atomic_path, atomic_write_text, copy_file, is_partial
+from .fileio import atomic_path, atomic_write_text, copy_file, is_partial, write_synced
 from .imageio import ImageError, encode_image, read_image
 from .progress import Progress, null_progress
 
@@ -789,12 +789,9 @@ def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextli
     else:
         # The temporary file is moved into place when ``commit`` closes, with all the others.
         tmp = commit.enter_context(atomic_path(page.path))
-        with open(tmp, "wb") as f:
-            f.write(encoded)
-            # On disk before the rename replaces the original (whose backup is fsynced):
-            # after a power cut the texture is the old or the new one, never empty.
-            f.flush()
-            os.fsync(f.fileno())
+        # On disk before the rename replaces the original (whose backup is fsynced):
+        # after a power cut the texture is the old or the new one, never empty.
+        write_synced(tmp, encoded)
         shutil.copymode(page.path, tmp)
         # A rename keeps size and mtime: the texture will have these once it is in place.
         written[str(page.path.resolve())] = _stat_pair(tmp)
