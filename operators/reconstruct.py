@@ -2,7 +2,6 @@
 stays an error message; Blender keeps running). Thin: settings -> options -> the
 ``reconstruct`` command line (:func:`uw_addon.commands.reconstruct.to_argv`)."""
 
-from pathlib import Path
 
 import bpy
 
@@ -104,9 +103,8 @@ def photos_for_import(result) -> str:
         found = model_import.locate(result["workspace"])
     except model_import.ImportError_:
         return ""  # the importer says what is wrong
-    if found.images_dir is not None:
-        return ""
-    return result["images_path"] if found.model_dir == Path(result["model_path"]) else ""
+    # Without photos beside it, the model found is the sparse one this run wrote.
+    return "" if found.images_dir is not None else result["images_path"]
 
 
 def _importer_available() -> bool:

@@ -309,7 +309,7 @@ def _check_undistort_folder(output: Path, model_dir: Path, images_dir: Path) -> 
     inside the model or the photos, which it would overwrite."""
     out, model_dir, photos = (Path(p).resolve() for p in (output, model_dir, images_dir))
     for other, what in ((photos, "the photos"), (model_dir, "the model")):
-        if out == other or out in other.parents or other in out.parents or (out / "images") == other:
+        if out == other or out in other.parents or other in out.parents:  # out/images among them
             raise ImportError_(f"{output}: cannot undistort into this folder: it overlaps {what} "
                                f"({other}), which undistortion would overwrite; choose a new folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "stereo").is_dir():
