@@ -32,6 +32,7 @@ write one after the other).
 
 from __future__ import annotations
 
+import re
 import struct
 import zlib
 
@@ -55,6 +56,7 @@ _TYPE_CODES = {3: "H", 4: "I", 5: "I", 8: "h", 9: "i", 10: "i", 11: "f", 12: "d"
 _DESCRIPTIVE = {0x010E, MAKE, MODEL, ORIENTATION, 0x011A, 0x011B, 0x0128, 0x0131, 0x0132, 0x013B, 0x8298}
 _EXIF_HEADER = b"Exif\x00\x00"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_JPEG_FF = re.compile(rb"\xff")
 
 
 class ExifError(ValueError):
@@ -64,18 +66,27 @@ class ExifError(ValueError):
 # --- finding the block ------------------------------------------------------------------
 
 def _jpeg_segments(data: bytes):
-    """(marker, start, end) of each JPEG header segment before the scan data."""
+    """(marker, start, end) of each JPEG header segment before the scan data.
+
+    Stray bytes between segments are skipped up to the next 0xFF, and a stuffed
+    FF 00 there is passed over, as libjpeg does (it only warns "extraneous bytes
+    before marker"), so an APP1 after them is found as OpenCV finds it.
+    """
     if data[:2] != b"\xff\xd8":
         return
     pos = 2
     while pos + 4 <= len(data):
         if data[pos] != 0xFF:
-            return
+            found = _JPEG_FF.search(data, pos)  # re, not .find: data may be a memoryview
+            if found is None:
+                return
+            pos = found.start()
+            continue
         marker = data[pos + 1]
         if marker == 0xFF:  # fill byte
             pos += 1
             continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
+        if marker in (0xD8, 0x01, 0x00) or 0xD0 <= marker <= 0xD7:  # no length field
             pos += 2
             continue
         length = struct.unpack(">H", data[pos + 2:pos + 4])[0]

@@ -56,13 +56,13 @@ def _read_bytes(path: Path) -> bytes:
         raise ImageError(f"{path}: cannot read ({error.strerror or error})") from None
 
 
-def _decode(path: Path, data: bytes, flags, strays=None) -> np.ndarray:
+def _decode(path: Path, data: bytes, flags) -> np.ndarray:
     cv2 = _cv2()
     if not data:
         raise ImageError(f"{path}: empty file (0 bytes)")
     if path.suffix.lower() in {".jpg", ".jpeg"}:
         # OpenCV decodes a truncated JPEG into a grey-padded image without a word.
-        jpeg_layout(data, path, strays)
+        jpeg_layout(data, path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if image is None:
         raise ImageError(f"{path}: not a readable image (unknown format or corrupt data)")
@@ -81,14 +81,13 @@ _TIFF_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8,
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def jpeg_layout(data, path, strays=None) -> tuple:
+def jpeg_layout(data, path) -> tuple:
     """``((width, height), end)`` of the first picture in a JPEG: ``end`` is just past
     its end-of-image marker. Walks the segments and scans without decoding; data
     after the marker (camera trailers, an appended MPF picture) is allowed, and so
-    are stray bytes between segments (skipped as libjpeg does; their ``(start, end)``
-    ranges are appended to ``strays`` if given). Raises :class:`ImageError` naming
-    ``path`` for a missing start, a cut-off file (no end-of-image marker) or a broken
-    marker structure."""
+    are stray bytes between segments (skipped as libjpeg does). Raises
+    :class:`ImageError` naming ``path`` for a missing start, a cut-off file (no
+    end-of-image marker) or a broken marker structure."""
     # OpenCV takes a file for a JPEG only if a marker follows the SOI at once.
     if not data.startswith(b"\xff\xd8\xff"):
         raise ImageError(f"{path}: not a JPEG (no start-of-image marker; wrong extension or not an image)")
@@ -97,9 +96,8 @@ def jpeg_layout(data, path, strays=None) -> tuple:
     while True:
         # libjpeg skips anything up to the next 0xFF (only a warning: "N extraneous
         # bytes before marker"), so cv2.imread decodes such photos: we must not refuse them.
-        start = pos
         while True:
-            pos = marker_at = data.find(b"\xff", pos)
+            pos = data.find(b"\xff", pos)
             if pos < 0:
                 raise cut_off
             while pos < n and data[pos] == 0xFF:  # fill bytes may precede a marker
@@ -110,8 +108,6 @@ def jpeg_layout(data, path, strays=None) -> tuple:
             pos += 1
             if code != 0x00:  # a stuffed FF 00 outside a scan: libjpeg discards it too
                 break
-        if marker_at > start and strays is not None:
-            strays.append((start, marker_at))
         if code == 0xD9:
             # libjpeg refuses a file without a frame or scan ("no image"); so do we, which
             # also keeps random bytes after an SOI from passing now that strays are skipped.
@@ -276,14 +272,13 @@ def read_photo(path) -> Photo:
     cv2 = _cv2()
     path = Path(path)
     data = _read_bytes(path)
-    strays = []
-    image = _decode(path, data, cv2.IMREAD_UNCHANGED, strays)
+    image = _decode(path, data, cv2.IMREAD_UNCHANGED)
     notes = []
     block = None
     try:
         # A TIFF file is itself a TIFF structure: from_tiff keeps its descriptive
         # IFD0 tags (Orientation among them) and its Exif/GPS IFDs.
-        block = _exif.from_file_bytes(_without(data, strays))
+        block = _exif.from_file_bytes(data)
         value = _exif.orientation(block)
         # OpenCV's TIFF decoder turns the pixels itself, even with IMREAD_UNCHANGED
         # (measured, all 8 orientations, 8 and 16 bits); its JPEG and PNG decoders do not.
@@ -295,20 +290,6 @@ def read_photo(path) -> Photo:
         notes.append(f"EXIF dropped (malformed: {error})")
         block, value = None, 1
     return Photo(image=image, exif=block, orientation=value, notes=tuple(notes))
-
-
-def _without(data: bytes, ranges) -> bytes:
-    """``data`` minus the stray bytes between JPEG segments (rare: a copy only then), so
-    the EXIF reader, which stops at the first non-marker byte, finds an APP1 after them
-    as libjpeg and OpenCV's own EXIF reader do."""
-    if not ranges:
-        return data
-    parts, pos = [], 0
-    for start, end in ranges:
-        parts.append(data[pos:start])
-        pos = end
-    parts.append(data[pos:])
-    return b"".join(parts)
 
 
 def _photo_parts(path, image: np.ndarray, exif: bytes | None, params) -> list:
