@@ -82,10 +82,10 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def jpeg_layout(data, path) -> tuple:
-    """``((width, height), end)`` of the first picture in a JPEG: ``end`` is just past
-    its end-of-image marker. Walks the segments and scans without decoding; data
-    after the marker (camera trailers, an appended MPF picture) is allowed, and so
-    are stray bytes between segments (skipped as libjpeg does). Raises
+    """``(width, height)`` of the first picture in a JPEG, once its end-of-image marker
+    is found. Walks the segments and scans without decoding; data after the marker
+    (camera trailers, an appended MPF picture) is allowed, and so are stray bytes
+    between segments (skipped as libjpeg does). Raises
     :class:`ImageError` naming ``path`` for a missing start, a cut-off file (no
     end-of-image marker) or a broken marker structure."""
     # OpenCV takes a file for a JPEG only if a marker follows the SOI at once.
@@ -113,7 +113,7 @@ def jpeg_layout(data, path) -> tuple:
             # also keeps random bytes after an SOI from passing now that strays are skipped.
             if size is None or not scanned:
                 raise ImageError(f"{path}: corrupt JPEG (no frame header or scan before the end-of-image marker)")
-            return size, pos
+            return size
         if code == 0x01 or 0xD0 <= code <= 0xD7:  # markers without a length
             continue
         if code < 0xC0:  # not a JPEG marker: libjpeg stops with "unsupported marker"
@@ -215,7 +215,7 @@ def image_size(path) -> tuple:
     if not data:
         raise ImageError(f"{path}: empty file (0 bytes)")
     if data.startswith(b"\xff\xd8") or path.suffix.lower() in {".jpg", ".jpeg"}:
-        return jpeg_layout(data, path)[0]
+        return jpeg_layout(data, path)
     if data.startswith(_PNG_SIGNATURE):
         return _png_size(data, path)
     size = _tiff_size(data, path)
