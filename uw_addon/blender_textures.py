@@ -262,28 +262,18 @@ def _backup_name(image) -> str:
     return image.name + BACKUP_SUFFIX
 
 
-def backup_packed(gathered: Gathered, written=None) -> list:
-    """Keep each packed image's original bytes as a fake-user copy (kept when the .blend is saved).
-
-    ``written``: only these page names (the ones about to be repacked).
-    """
+def _back_up_packed(image, original: bytes) -> None:
+    """Keep a packed image's original bytes as a fake-user copy (kept when the .blend is saved)."""
     import bpy
-    names = []
-    for page in gathered.pages:
-        if page.data is None or (written is not None and page.name not in written):
-            continue
-        image, _ = gathered.targets[id(page)]
-        backup = bpy.data.images.get(_backup_name(image))
-        ours = image.get(WRITTEN_KEY) == hashlib.sha1(page.data).hexdigest()
-        if backup is not None and ours:
-            continue  # a second run: the backup holds the true original
-        if backup is not None:
-            bpy.data.images.remove(backup)
-        backup = image.copy()
-        backup.name = _backup_name(image)
-        backup.use_fake_user = True
-        names.append(backup.name)
-    return names
+    backup = bpy.data.images.get(_backup_name(image))
+    ours = image.get(WRITTEN_KEY) == hashlib.sha1(original).hexdigest()
+    if backup is not None and ours:
+        return  # a second run: the backup holds the true original
+    if backup is not None:
+        bpy.data.images.remove(backup)
+    backup = image.copy()
+    backup.name = _backup_name(image)
+    backup.use_fake_user = True
 
 
 def _repack(image, data: bytes) -> None:
@@ -295,14 +285,14 @@ def _repack(image, data: bytes) -> None:
 def apply_results(gathered: Gathered, result) -> None:
     """Main thread: packed images take their new bytes (after their backup); file images are reloaded."""
     written = set(result.written)
-    # Here, not before the run: a run that writes nothing (already neutral) makes no copy in the .blend.
-    backup_packed(gathered, written)
     reloaded = set()
     for page in gathered.pages:
         if page.name not in written:
             continue
         image, _ = gathered.targets[id(page)]
-        if page.new_data is not None:
+        if page.new_data is not None:  # a packed page (one page per image) that was recoloured
+            # Here, not before the run: a run that writes nothing (already neutral) makes no copy in the .blend.
+            _back_up_packed(image, page.data)
             _repack(image, page.new_data)
             image[WRITTEN_KEY] = hashlib.sha1(page.new_data).hexdigest()
         elif image.as_pointer() not in reloaded:
