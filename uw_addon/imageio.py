@@ -76,9 +76,6 @@ _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0
 # In entropy-coded data 0xFF is followed by 0x00 (stuffing) or a restart marker;
 # anything else (but more 0xFF fill) is the next real marker.
 _JPEG_MARKER_IN_SCAN = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
-# Bytes per value of each TIFF field type (BYTE, ASCII, SHORT, LONG, RATIONAL, ...).
-_TIFF_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8, 13: 4}
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def jpeg_layout(data, path) -> tuple:
@@ -184,7 +181,7 @@ def _tiff_size(data, path):
     tags = {}
     for i in range(count):
         tag, kind, values, inline = struct.unpack_from(order + "HHI4s", data, ifd + 2 + 12 * i)
-        size = _TIFF_TYPE_SIZES.get(kind, 0) * values
+        size = _exif._TYPE_SIZES.get(kind, 0) * values  # bytes per value of the field type
         where = ifd + 10 + 12 * i if size <= 4 else struct.unpack(order + "I", inline)[0]
         if where + size > n:  # every tag's values must be in the file, not only ours
             raise ImageError(f"{path}: truncated TIFF (tag {tag} runs to byte {where + size}, "
@@ -216,7 +213,7 @@ def image_size(path) -> tuple:
         raise ImageError(f"{path}: empty file (0 bytes)")
     if data.startswith(b"\xff\xd8") or path.suffix.lower() in {".jpg", ".jpeg"}:
         return jpeg_layout(data, path)
-    if data.startswith(_PNG_SIGNATURE):
+    if data.startswith(_exif._PNG_SIGNATURE):
         return _png_size(data, path)
     size = _tiff_size(data, path)
     if size is not None:
