@@ -147,9 +147,13 @@ class RecolourResult:
     written: list = field(default_factory=list)   # names
     skipped: list = field(default_factory=list)   # (name, reason)
     warnings: list = field(default_factory=list)
-    backup: str | None = None                     # the first of ``backups`` (None: no file backed up)
     backups: list = field(default_factory=list)   # every backup folder this run used, sorted
     picture: str | None = None
+
+    @property
+    def backup(self) -> str | None:
+        """The first of ``backups`` (None: no file backed up)."""
+        return self.backups[0] if self.backups else None
 
     def as_dict(self) -> dict:
         def ab(pair):  # JSON has no NaN: a page without covered texels has no mean
@@ -917,7 +921,6 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
     groups = {folder: [page for page in pages if id(page) in kept] for folder, pages in folders.items()}
     manifests = {folder: _back_up(pages, folder) for folder, pages in sorted(groups.items()) if pages}
     result.backups = [str(folder) for folder in manifests]
-    result.backup = result.backups[0] if result.backups else None
 
     # Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
     shift = tuple(np.float32(v) for v in result.shift)
