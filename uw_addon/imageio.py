@@ -146,20 +146,18 @@ def _png_size(data, path) -> tuple:
     if data[12:16] != b"IHDR" or len(data) < 33:
         raise ImageError(f"{path}: corrupt PNG (no IHDR chunk first)")
     width, height = struct.unpack_from(">II", data, 16)
-    pos, n, has_data = 8, len(data), False
-    while True:
-        if pos + 12 > n:
-            raise ImageError(f"{path}: truncated PNG (cut off before the IEND chunk)")
-        length, kind = struct.unpack_from(">I4s", data, pos)
-        pos += 12 + length
-        if pos > n:
+    n, has_data = len(data), False
+    for kind, start, end in _exif._png_chunks(data):
+        if start + 12 > n:  # fewer bytes left than an empty chunk takes
+            break
+        if end > n:
             raise ImageError(f"{path}: truncated PNG (chunk {kind.decode('latin-1')!r} is cut off)")
         has_data |= kind == b"IDAT"
         if kind == b"IEND":
-            break
-    if not has_data:
-        raise ImageError(f"{path}: corrupt PNG (no image data)")
-    return width, height
+            if not has_data:
+                raise ImageError(f"{path}: corrupt PNG (no image data)")
+            return width, height
+    raise ImageError(f"{path}: truncated PNG (cut off before the IEND chunk)")
 
 
 def _tiff_size(data, path):
