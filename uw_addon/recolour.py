@@ -302,7 +302,7 @@ def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
         mask = None if cover is None else cover[band].view(np.uint8)
         # channels R, G, B: the flat bin index is the little-endian colour word.
         counts += cv2.calcHist([image[band]], [2, 1, 0], mask, [256, 256, 256], [0, 256] * 3).ravel()
-    present = np.flatnonzero(counts)
+    present = np.flatnonzero(counts > 0)  # as above (counts are never negative)
     return present.astype(np.uint32), counts[present]
 
 
