@@ -795,8 +795,7 @@ def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextli
         tmp = commit.enter_context(atomic_path(page.path))
         # On disk before the rename replaces the original (whose backup is fsynced):
         # after a power cut the texture is the old or the new one, never empty.
-        write_synced(tmp, encoded)
-        shutil.copymode(page.path, tmp)
+        write_synced(tmp, encoded)  # atomic_path gave it the texture's mode
         # A rename keeps size and mtime: the texture will have these once it is in place.
         written[str(page.path.resolve())] = _stat_pair(tmp)
 
