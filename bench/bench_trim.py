@@ -149,7 +149,7 @@ def _trim_and_render(bpy, obj, name, after_colour):
         print(f"    warning: {warning}")
     _workbench(bpy, obj, OUT / f"{name}_before.png", after_colour, result.cocoon)
     blender_trim.write_preview(obj, result)
-    blender_trim.delete_faces(obj, result.cocoon)
+    blender_trim.delete_faces(obj, result.cocoon, result.trim_result.reference)
     _workbench(bpy, obj, OUT / f"{name}_after.png", after_colour)
     again = blender_trim.classify(blender_trim.gather(obj))
     print(f"    second run removes {again.summary()['faces_removed']} faces")
@@ -221,7 +221,7 @@ def speed():
     blender_trim.write_preview(obj, polygons)
     times["preview"] = time.perf_counter() - started
     started = time.perf_counter()
-    removed = blender_trim.delete_faces(obj, polygons.cocoon)
+    removed = blender_trim.delete_faces(obj, polygons.cocoon, polygons.trim_result.reference)
     times["delete"] = time.perf_counter() - started
     total = sum(times.values())
     print("  Blender: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items())

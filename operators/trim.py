@@ -144,11 +144,10 @@ class UW_OT_trim_apply(_TrimJob, bpy.types.Operator):
 
     def use_result(self, context, obj, result):
         if result is None:  # the preview's marks
-            count = blender_trim.delete_faces(obj, self._preview)
+            count = blender_trim.delete_faces(obj, self._preview, blender_trim.preview_reference(obj))
             self.report({"INFO"}, f"Deleted the {count} faces of the preview")
             return {"FINISHED"}
-        blender_trim.write_preview(obj, result)
-        blender_trim.delete_faces(obj, result.cocoon)
+        blender_trim.apply_result(obj, result)
         _report_summary(self, result.summary(), "Deleted")
         return {"FINISHED"}
 

@@ -374,3 +374,15 @@ def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, t
     assert last_json(done.stdout)["mode"] == "points+cameras"
     missing = run_cli("trim", "--blend", source, "--object", mesh.name, "--cameras", "nope", "--json")
     assert missing.returncode != 0 and "no collection named 'nope'" in last_json(missing.stdout)["error"]
+
+
+def test_a_pending_preview_does_not_lend_its_scale_to_other_deletions(empty_blend, survey):
+    """Only the trim that measured the scale keeps it: Keep Largest Piece after a geometric
+    preview is another deletion, and the next trim measures afresh."""
+    bpy = empty_blend
+    mesh = ts.blender_scene(bpy, survey, with_points=False)
+    assert bpy.ops.uw.trim_preview() == {"FINISHED"}
+    assert blender_trim.preview_reference(mesh)  # the preview measured one
+    blender_trim.keep_largest_piece(mesh)
+    assert blender_trim.TRIM_REFERENCE not in mesh
+    assert blender_trim.gather(mesh).reference == {}

@@ -68,6 +68,21 @@ def mesh_triangles(mesh) -> tuple[np.ndarray, np.ndarray]:
     return tris.reshape(-1, 3), polys
 
 
+def corner_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """(vertex, edge) index of every face corner. The ``.corner_vert``/``.corner_edge``
+    attributes read in a memcpy; ``loops.foreach_get`` (the fallback) is 100x slower."""
+    arrays = []
+    for attribute_name, loop_name in ((".corner_vert", "vertex_index"), (".corner_edge", "edge_index")):
+        values = np.empty(len(mesh.loops), np.int32)
+        attribute = mesh.attributes.get(attribute_name)
+        if attribute is not None and attribute.data_type == "INT":
+            attribute.data.foreach_get("value", values)
+        else:
+            mesh.loops.foreach_get(loop_name, values)
+        arrays.append(values)
+    return arrays[0], arrays[1]
+
+
 def object_matrix(obj) -> np.ndarray:
     """4x4 world matrix of ``obj`` as float64."""
     return np.array(obj.matrix_world, dtype=np.float64)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import trim
-from .blender_mesh import mesh_triangles, mesh_vertices, object_matrix
+from .blender_mesh import corner_arrays, mesh_triangles, mesh_vertices, object_matrix
 
 PREVIEW_ATTRIBUTE = "uw_cocoon"         # face BOOLEAN: marked as cocoon by the preview
 SCORE_ATTRIBUTE = "uw_cocoon_score"     # face FLOAT: distance to the points in spacings
@@ -106,8 +106,8 @@ def find_points(obj):
 
 
 def find_cameras(obj):
-    return [o for o in reconstruction_objects(obj)
-            if o.get("uw_role") == "camera" and o.type == "CAMERA" and o.data.type == "PERSP"]
+    """The reconstruction's camera objects (cameras_from_objects keeps the perspective ones)."""
+    return [o for o in reconstruction_objects(obj) if o.get("uw_role") == "camera"]
 
 
 def cameras_from_objects(camera_objects, default_size=None) -> trim.Cameras | None:
@@ -208,7 +208,6 @@ def gather(obj, points_obj=None, use_cameras=True, camera_objects=None) -> TrimI
         triangles, triangle_polygon = mesh_triangles(mesh)
         vertices = _world(mesh_vertices(mesh), object_matrix(obj))
         density, polygon_count = _read_density(mesh), len(mesh.polygons)
-        reference = stored_reference(obj)
     notes = []
     if points_obj is None:
         points_obj = find_points(obj)
@@ -220,6 +219,10 @@ def gather(obj, points_obj=None, use_cameras=True, camera_objects=None) -> TrimI
     else:
         notes.append("no point cloud found beside the mesh (pick one, or import the "
                      "reconstruction): only geometric criteria were used")
+    reference = {}
+    if points is None:  # only geometric mode measures against a kept scale
+        with object_mode(obj):
+            reference = stored_reference(obj)
     cameras = None
     if use_cameras and points is not None:
         if camera_objects is None:
@@ -292,18 +295,25 @@ def write_preview(obj, result: PolygonResult) -> None:
         select_faces(mesh, result.cocoon)
 
 
+def apply_result(obj, result: PolygonResult) -> int:
+    """Delete a classification's cocoon at once (no preview labels written to be cleared
+    again); the faces are selected first, as after a preview."""
+    with object_mode(obj):
+        _check_unchanged(obj, len(result.cocoon))
+        select_faces(obj.data, result.cocoon)
+    return delete_faces(obj, result.cocoon, result.trim_result.reference)
+
+
+
 def geometry_fingerprint(mesh) -> str:
     """A digest of the vertex positions and the faces' corners (Object mode): a preview's
     labels hold only for the geometry they were computed on."""
-    co = np.empty(len(mesh.vertices) * 3, np.float32)
-    mesh.vertices.foreach_get("co", co)
-    corners = np.empty(len(mesh.loops), np.int32)
-    mesh.loops.foreach_get("vertex_index", corners)
+    corners, _ = corner_arrays(mesh)
     loop_total = np.empty(len(mesh.polygons), np.int32)
     mesh.polygons.foreach_get("loop_total", loop_total)
     digest = hashlib.blake2b(digest_size=16)
-    for array in (co, corners, loop_total):
-        digest.update(array.tobytes())
+    for array in (mesh_vertices(mesh), corners, loop_total):
+        digest.update(memoryview(array))
     return digest.hexdigest()
 
 
@@ -318,15 +328,21 @@ def clear_preview(mesh) -> None:
             del mesh[name]
 
 
-def _keep_reference(obj) -> None:
-    """After a deletion: the preview's scale (world units), tied to the geometry and the
-    placement it is valid for (Object mode data)."""
-    reference = json.loads(obj.data.get(PREVIEW_REFERENCE) or "{}")
+def preview_reference(obj) -> dict:
+    """The scale the last preview measured (geometric mode), for the deletion that applies it."""
+    return json.loads(obj.data.get(PREVIEW_REFERENCE) or "{}")
+
+
+def _keep_reference(obj, reference) -> None:
+    """After a deletion: the trim's scale (world units), tied to the geometry and the
+    placement it is valid for; any other deletion (largest piece, long faces) drops it."""
     if reference:
+        if obj.mode == "EDIT":
+            obj.update_from_editmode()  # the mesh data as it now is, for the fingerprint
         obj[TRIM_REFERENCE] = json.dumps(dict(reference, geometry=geometry_fingerprint(obj.data),
                                               matrix=np.ravel(object_matrix(obj)).tolist()))
     elif TRIM_REFERENCE in obj:
-        del obj[TRIM_REFERENCE]  # another deletion (largest piece, long faces): no longer this mesh
+        del obj[TRIM_REFERENCE]
 
 
 def stored_reference(obj) -> dict:
@@ -356,10 +372,7 @@ def select_faces(mesh, mask) -> None:
     loop_total = np.empty(len(mesh.polygons), np.int32)
     mesh.polygons.foreach_get("loop_total", loop_total)
     loop_selected = np.repeat(mask, loop_total)
-    corner_vertex = np.empty(len(mesh.loops), np.int32)
-    mesh.loops.foreach_get("vertex_index", corner_vertex)
-    corner_edge = np.empty(len(mesh.loops), np.int32)
-    mesh.loops.foreach_get("edge_index", corner_edge)
+    corner_vertex, corner_edge = corner_arrays(mesh)
     vertex_selected = np.zeros(len(mesh.vertices), bool)
     vertex_selected[corner_vertex[loop_selected]] = True
     edge_selected = np.zeros(len(mesh.edges), bool)
@@ -394,8 +407,11 @@ def preview_mask(obj):
         return values
 
 
-def delete_faces(obj, mask) -> int:
+def delete_faces(obj, mask, reference=None) -> int:
     """Delete the faces in ``mask`` (and the edges and vertices left unused).
+
+    ``reference``: the trim's scale (:attr:`trim.TrimResult.reference`) kept for the mesh
+    left, so a second geometric trim marks nothing; None for other deletions.
 
     One ``bmesh.ops.delete`` in C keeps every attribute, UV map and material. In Edit
     mode it works on the edit BMesh itself (no round trip through the mesh); its face
@@ -413,8 +429,7 @@ def delete_faces(obj, mask) -> int:
         if count:
             bmesh.ops.delete(bm, geom=_masked_faces(bm, mask), context="FACES")
             bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=True)
-        obj.update_from_editmode()  # the mesh data as it now is, for the reference's fingerprint
-        _keep_reference(obj)
+        _keep_reference(obj, reference)
         clear_preview(mesh)
         return count
     _check_unchanged(obj, len(mask))
@@ -427,15 +442,16 @@ def delete_faces(obj, mask) -> int:
         finally:
             bm.free()
         mesh.update()
-    _keep_reference(obj)
+    _keep_reference(obj, reference)
     clear_preview(mesh)
     return count
 
 
 def _masked_faces(bm, mask) -> list:
-    """The BMesh faces where ``mask`` is True (picked by numpy, not a Python loop)."""
-    faces = np.fromiter(bm.faces, dtype=object, count=len(bm.faces))
-    return faces[mask].tolist()
+    """The BMesh faces where ``mask`` is True (only those are wrapped as Python objects)."""
+    bm.faces.ensure_lookup_table()
+    faces = bm.faces
+    return [faces[i] for i in np.flatnonzero(mask).tolist()]
 
 
 def object_triangles(obj):
@@ -476,8 +492,7 @@ def trim_object(obj, points_obj=None, options=None, progress=None, camera_object
     use_cameras = options.use_cameras if options is not None else True
     data = gather(obj, points_obj, use_cameras, camera_objects)
     result = classify(data, options, progress)
-    write_preview(obj, result)
-    delete_faces(obj, result.cocoon)
+    apply_result(obj, result)
     summary = result.summary()
     summary.update(object=obj.name, points_object=data.points_name,
                    cameras=len(data.cameras) if data.cameras is not None else 0)
