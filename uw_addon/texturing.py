@@ -300,8 +300,9 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         cams_of_texels = face_camera[faces_of_texels]
         # Texels grouped by camera with one sort (not one full comparison per camera).
         by_camera = np.argsort(cams_of_texels, kind="stable")
-        used, starts, counts = np.unique(cams_of_texels[by_camera], return_index=True, return_counts=True)
-        groups = [(c, by_camera[s:s + n]) for c, s, n in zip(used, starts, counts) if c >= 0]
+        ordered = cams_of_texels[by_camera]
+        bounds = np.r_[0, np.flatnonzero(np.diff(ordered)) + 1, len(ordered)] if len(ordered) else [0]
+        groups = [(ordered[a], by_camera[a:b]) for a, b in zip(bounds[:-1], bounds[1:]) if ordered[a] >= 0]
         if page_index % 2:  # start where the last page ended: those photos are still cached
             groups.reverse()
         for done, (camera_index, select) in enumerate(groups):
