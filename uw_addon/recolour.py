@@ -627,20 +627,23 @@ def relocate_backups(old: Path, new: Path) -> list:
     """After a folder of textures moved from ``old`` to ``new`` (a rename keeps sizes and
     times): the manifests inside it name their textures at the new place, so a restore from
     them puts the originals back there, not over whatever now sits at the old paths.
-    Returns the manifests rewritten."""
+    Returns the manifests found (each written again only if one of its entries changed)."""
     old, new = Path(old).resolve(), Path(new).resolve()
-    rewritten = []
+    found = []
     for manifest_path in sorted(new.rglob(f"{BACKUP_FOLDER}/{MANIFEST}")):
         folder = manifest_path.parent
         with _locked(folder):
-            manifest = _read_manifest(folder)
+            manifest, changed = _read_manifest(folder), False
             for entry in manifest["entries"]:
                 texture = Path(entry["texture"])
                 if texture == old or old in texture.parents:
-                    entry["texture"] = str(new / texture.relative_to(old))
-            _write_manifest(folder, manifest)
-        rewritten.append(manifest_path)
-    return rewritten
+                    moved = str(new / texture.relative_to(old))
+                    changed |= moved != entry["texture"]
+                    entry["texture"] = moved
+            if changed:
+                _write_manifest(folder, manifest)
+        found.append(manifest_path)
+    return found
 
 
 def default_backup_dir(path) -> Path:
