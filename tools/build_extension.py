@@ -106,8 +106,18 @@ def _staged_source(manifest: dict, platforms: set[str]) -> Path:
     stage = ROOT / "build" / "extension_source"
     if stage.exists():
         shutil.rmtree(stage)
-    ignore = shutil.ignore_patterns(".git", ".venv", "dist", "build", "__pycache__", "tests",
-                                    "bench", "tools", "samples", ".ci", "out")
+    # wheels/ may hold every platform's wheels from an earlier build: copy only those the
+    # staged manifest lists (the extension tool packs any file it finds).
+    listed = {Path(w).name for w in manifest.get("wheels", []) if wheel_platform(Path(w).name) in platforms}
+    skip_dirs = shutil.ignore_patterns(".git", ".venv", "dist", "build", "__pycache__", "tests",
+                                       "bench", "tools", "samples", ".ci", "out")
+
+    def ignore(folder, names):
+        skipped = set(skip_dirs(folder, names))
+        if Path(folder) == ROOT / "wheels":
+            skipped |= {n for n in names if n.endswith(".whl") and n not in listed}
+        return skipped
+
     shutil.copytree(ROOT, stage, ignore=ignore, symlinks=False)
     text = (ROOT / "blender_manifest.toml").read_text()
     lines = []
@@ -119,12 +129,6 @@ def _staged_source(manifest: dict, platforms: set[str]) -> Path:
             line = "platforms = [" + ", ".join(f'"{p}"' for p in sorted(platforms)) + "]"
         lines.append(line)
     (stage / "blender_manifest.toml").write_text("\n".join(lines) + "\n")
-    # wheels/ may hold every platform's wheels from an earlier build: the zips must carry
-    # only those their manifest lists (the extension tool packs any file it finds).
-    listed = {line.strip().strip('",').rsplit("/", 1)[-1] for line in lines if "./wheels/" in line}
-    for wheel in (stage / "wheels").glob("*.whl"):
-        if wheel.name not in listed:
-            wheel.unlink()
     return stage
 
 
