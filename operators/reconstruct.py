@@ -2,7 +2,6 @@
 stays an error message; Blender keeps running). Thin: settings -> options -> the
 ``reconstruct`` command line (:func:`uw_addon.commands.reconstruct.to_argv`)."""
 
-
 import bpy
 
 from ..uw_addon import model_import
