@@ -35,7 +35,7 @@ import numpy as np
 
 from . import color
 from .deps import cv2 as _cv2
-from .fileio import atomic_write_text
+from .fileio import atomic_write_text, stat_pair
 from .imageio import IMAGE_SUFFIXES, ImageError, read_photo, write_photo
 from .progress import Cancelled, Progress, null_progress
 
@@ -435,11 +435,6 @@ def plan_tasks(sources, out_dir, options: EnhanceOptions) -> tuple[list, list]:
 RECORD = ".uw_enhanced.json"
 
 
-def _stat_pair(path: Path) -> list:
-    status = path.stat()
-    return [status.st_size, status.st_mtime_ns]
-
-
 def _recorded_outputs(out_dir: Path) -> dict:
     """{relative posix path: [size, mtime_ns]}; an unreadable record counts as empty
     (the safe side: our outputs are then reported as clashes, not overwritten)."""
@@ -453,7 +448,7 @@ def _recorded_outputs(out_dir: Path) -> dict:
 def _is_recorded(path: Path, out_dir: Path, ours: dict) -> bool:
     try:
         relative = path.resolve().relative_to(Path(out_dir).resolve()).as_posix()
-        return ours.get(relative) == _stat_pair(path)
+        return ours.get(relative) == stat_pair(path)
     except (ValueError, OSError):
         return False
 
@@ -464,7 +459,7 @@ def _record_outputs(out_dir: Path, written) -> None:
     ours = {k: v for k, v in _recorded_outputs(out_dir).items() if _is_recorded(out_dir / k, out_dir, {k: v})}
     for path in written:
         with contextlib.suppress(OSError, ValueError):
-            ours[Path(path).resolve().relative_to(out_dir.resolve()).as_posix()] = _stat_pair(Path(path))
+            ours[Path(path).resolve().relative_to(out_dir.resolve()).as_posix()] = stat_pair(path)
     # Failing to record is safe: the next run reports these files as clashes by name.
     with contextlib.suppress(OSError):
         atomic_write_text(out_dir / RECORD, json.dumps({"outputs": ours}, indent=0))

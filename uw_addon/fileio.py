@@ -65,6 +65,12 @@ def atomic_write_text(destination, text: str) -> None:
     atomic_write_bytes(destination, text.encode("utf-8"))
 
 
+def stat_pair(path) -> list:
+    """[size, mtime in ns]: how a file we wrote is known again (a rename keeps both)."""
+    status = os.stat(path)
+    return [status.st_size, status.st_mtime_ns]
+
+
 def is_partial(path) -> bool:
     """True for the temporary files :func:`atomic_path` makes (for cleanup checks)."""
     return ".part" in Path(path).name and Path(path).name.startswith(".")

@@ -53,7 +53,7 @@ import numpy as np
 
 from .color import bgr_to_lab_float, grey_world_shift, lab_float_to_bgr, max_value
 from .deps import cv2 as _cv2
-from .fileio import atomic_path, atomic_write_text, copy_file, is_partial, write_synced
+from .fileio import atomic_path, atomic_write_text, copy_file, is_partial, stat_pair, write_synced
 from .imageio import ImageError, encode_image, read_image
 from .progress import Progress, null_progress
 
@@ -436,11 +436,6 @@ def _write_manifest(folder: Path, manifest: dict) -> None:
     atomic_write_text(folder / MANIFEST, json.dumps(manifest, indent=1))
 
 
-def _stat_pair(path: Path):
-    st = path.stat()
-    return [st.st_size, st.st_mtime_ns]
-
-
 def _keep_original(source: Path, backup: Path) -> None:
     """Backup by hard link (free; our writes replace the inode), else by copy; never over a backup."""
     if backup.exists():
@@ -471,7 +466,7 @@ def _plan_backups(pages, folder: Path) -> dict:
     for page in pages:
         key = str(page.path.resolve())
         old = entries.get(key)
-        now = _stat_pair(page.path)
+        now = stat_pair(page.path)
         if old and (folder / old["backup"]).is_file():
             if old.get("written") == now or _is_original(page.path, folder / old["backup"]):
                 old["fresh"] = False
@@ -674,7 +669,7 @@ def _restore(folder: Path, progress: Progress, only) -> dict:
         texture, backup = Path(entry["texture"]), folder / entry["backup"]
         if not backup.is_file():
             # Killed between the manifest and the backup: the texture was never written.
-            if texture.is_file() and _stat_pair(texture) == entry["original"]:
+            if texture.is_file() and stat_pair(texture) == entry["original"]:
                 unchanged.append(str(texture))
             else:
                 failed.append({"image": str(texture), "reason": f"backup {backup.name} is missing"})
@@ -800,7 +795,7 @@ def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextli
         # after a power cut the texture is the old or the new one, never empty.
         write_synced(tmp, encoded)  # atomic_path gave it the texture's mode
         # A rename keeps size and mtime: the texture will have these once it is in place.
-        written[str(page.path.resolve())] = _stat_pair(tmp)
+        written[str(page.path.resolve())] = stat_pair(tmp)
 
 
 def recolour(pages: list, options: RecolourOptions | None = None, progress: Progress | None = None) -> RecolourResult:
