@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .recolour import RecolourError, RecolourOptions, TexturePage, default_backup_dir, recolour, restore
+from .recolour import MANIFEST, RecolourError, RecolourOptions, TexturePage, default_backup_dir, recolour, restore
 from .uv_coverage import coverage_mask
 
 COLOUR_SHADERS = {"BSDF_DIFFUSE", "EMISSION", "BSDF_TRANSLUCENT", "SUBSURFACE_SCATTERING", "BACKGROUND"}
@@ -340,7 +340,7 @@ def restore_objects(objects, progress=None, backup_dir=None) -> dict:
             if folder not in folders:
                 folders.append(folder)
     for folder in folders:
-        if not (folder / "manifest.json").is_file():
+        if not (folder / MANIFEST).is_file():
             continue
         done = restore(folder, progress, only=[p.path for p in gathered.pages if p.path is not None])
         for key in ("restored", "unchanged", "failed"):
