@@ -601,19 +601,15 @@ def _locked(folder: Path | None, create: bool = False):
                     f"cannot write in the folder {folder} ({error.strerror or error})") from None
         else:
             raise RecolourError(f"{lock}: cannot take the recolour lock (other runs keep taking or removing it)")
-    except BaseException:
-        if made:  # ours and still empty: not left behind
-            with contextlib.suppress(OSError):
-                folder.rmdir()
-        raise
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(str(os.getpid()))
-        yield
+        try:  # the lock is ours from here on (never removed when taking it failed: someone else's)
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            yield
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(lock)
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(lock)
-        if made:  # made for the lock only (nothing written, or an error): not left behind
+        if made:  # made for the lock only (nothing written, or an error, the lock not taken included)
             with contextlib.suppress(OSError):
                 folder.rmdir()  # fails on a folder with anything in it: a backup is never removed
 
