@@ -161,10 +161,10 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
         except RecolourError as error:  # the model stands without it; say so
             result["warnings"].append(f"textures not recoloured: {error}")
         else:
-            figures = recoloured.as_dict()
-            result["recolour"] = {key: figures[key] for key in (
+            recolour_figures = recoloured.as_dict()
+            result["recolour"] = {key: recolour_figures[key] for key in (
                 "images", "cast_before", "cast_after", "shift", "written", "backup", "backups")}
-            result["warnings"] += [f"recolour: {warning}" for warning in figures["warnings"]]
+            result["warnings"] += [f"recolour: {warning}" for warning in recolour_figures["warnings"]]
     return result
 
 
