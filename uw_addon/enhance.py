@@ -35,7 +35,7 @@ import numpy as np
 
 from . import color
 from .deps import cv2 as _cv2
-from .fileio import atomic_write_text, stat_pair
+from .fileio import atomic_write_text, stat_pair, walk_files
 from .imageio import IMAGE_SUFFIXES, ImageError, read_photo, write_photo
 from .progress import Cancelled, Progress, null_progress
 
@@ -366,15 +366,10 @@ def collect_images(sources, exclude=()) -> tuple[list, list]:
     of ``exclude`` (the output folder: re-running must not enhance the enhanced).
     Each file comes with the folder it was found under, so outputs keep their
     relative paths."""
-    excluded = {Path(e).resolve() for e in exclude}
     files, failed = [], []
     for source in map(Path, sources):
         if source.is_dir():
-            found = []
-            for root, dirs, names in os.walk(source):
-                dirs[:] = [d for d in dirs if (Path(root) / d).resolve() not in excluded]
-                found += [Path(root) / name for name in names
-                          if Path(name).suffix.lower() in IMAGE_SUFFIXES and not name.startswith(".")]
+            found = walk_files(source, IMAGE_SUFFIXES, exclude)
             files += [(path, source) for path in sorted(found)]  # a broken link is listed: reported later
         elif source.exists() or source.is_symlink():
             files.append((source, source.parent))

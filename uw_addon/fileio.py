@@ -99,3 +99,18 @@ def copy_file(source, destination, progress=None, chunk_bytes: int = 8 << 20, fs
         if fsync:
             with open(tmp, "rb+") as f:  # "rb+": Windows refuses to flush a read-only handle
                 os.fsync(f.fileno())
+
+
+def walk_files(folder, suffixes, exclude=(), skip_hidden_folders: bool = False) -> list:
+    """Files under ``folder`` whose suffix (any case) is in ``suffixes``, in walk order;
+    hidden files skipped, and never into a folder of ``exclude`` (an output folder or
+    workspace inside the inputs) or, when asked, a hidden folder."""
+    excluded = {Path(e).resolve() for e in exclude}
+    found = []
+    for root, dirs, names in os.walk(folder):
+        root = Path(root)
+        dirs[:] = sorted(d for d in dirs if not (skip_hidden_folders and d.startswith("."))
+                         and (root / d).resolve() not in excluded)
+        found += [root / name for name in names
+                  if not name.startswith(".") and Path(name).suffix.lower() in suffixes]
+    return found

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .deps import pycolmap as _pycolmap
+from .fileio import walk_files
 from .imageio import ImageError, image_size
 from .progress import Cancelled, Progress, null_progress
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
@@ -119,16 +120,8 @@ class ReconstructResult:
 def list_photos(images_dir: Path, exclude=()) -> list:
     """Photo names under ``images_dir`` (relative, '/'-separated, sorted), skipping
     hidden files and folders and anything under ``exclude`` (the workspace)."""
-    excluded = [Path(e).resolve() for e in exclude]
-    names = []
-    for root, dirs, files in os.walk(images_dir):
-        root_path = Path(root)
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".")
-                         and (root_path / d).resolve() not in excluded)
-        for name in files:
-            if not name.startswith(".") and Path(name).suffix.lower() in PHOTO_SUFFIXES:
-                names.append((root_path / name).relative_to(images_dir).as_posix())
-    return sorted(names)
+    return sorted(path.relative_to(images_dir).as_posix()
+                  for path in walk_files(images_dir, PHOTO_SUFFIXES, exclude, skip_hidden_folders=True))
 
 
 def _check_options(options: ReconstructOptions) -> None:
