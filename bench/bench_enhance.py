@@ -30,8 +30,9 @@ os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's per-image log lines d
 
 import cv2  # noqa: E402,F401  (before anything can load pycolmap)
 
-from uw_addon.enhance import EnhanceOptions, enhance_batch  # noqa: E402
-from uw_addon.feature_eval import EvalOptions, evaluate  # noqa: E402
+from uw_addon.enhance.options import EnhanceOptions
+from uw_addon.enhance.batch import enhance_batch
+from uw_addon.enhance.features import EvalOptions, evaluate
 
 DATASETS = ROOT.parent / "shared" / "datasets" / "underwater"
 VARIANTS = (("16x16/1.0", 16, 1.0), ("8x8/2.0", 8, 2.0))
@@ -46,7 +47,7 @@ SFM_SETTINGS = dict(matcher="sequential", sequential_overlap=10, max_num_feature
 
 def sfm(images: Path, workspace: Path):
     try:
-        from uw_addon.reconstruct import ReconstructOptions, reconstruct
+        from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
     except ImportError:
         return None
     result = reconstruct(images, workspace, ReconstructOptions(**SFM_SETTINGS))

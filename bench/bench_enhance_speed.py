@@ -35,8 +35,9 @@ sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not ex
 import cv2  # noqa: E402  (before anything can load pycolmap)
 import numpy as np  # noqa: E402
 
-from uw_addon import exif  # noqa: E402
-from uw_addon.enhance import EnhanceOptions, enhance_batch  # noqa: E402
+from uw_addon.io import exif
+from uw_addon.enhance.options import EnhanceOptions
+from uw_addon.enhance.batch import enhance_batch
 
 DATASETS = ROOT.parent / "shared" / "datasets"
 
@@ -58,7 +59,7 @@ def make_photos(folder: Path, count: int, megapixels: float) -> list:
         big = cv2.add(big, rng.integers(0, 6, big.shape, np.uint8))  # grain: photo-like entropy
         data = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
         if block:
-            data = exif.into_jpeg(data, block)
+            data = b"".join(exif.jpeg_parts(data, block))
         path = folder / f"photo_{i:02d}.jpg"
         path.write_bytes(data)
         paths.append(path)

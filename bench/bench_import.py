@@ -13,9 +13,10 @@ import sys
 import time
 from pathlib import Path
 
-import bpy  # before pycolmap (NOTES.md: import order)
+import bpy  # before pycolmap (uw_addon/deps.py: import order)
 
-from uw_addon import blender_import, deps, model_import
+from uw_addon import deps, import_model
+from uw_addon.blender import import_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -51,11 +52,11 @@ def ours(folder, repeat):
     runs = []
     for _ in range(repeat):
         bpy.ops.wm.read_factory_settings(use_empty=True)
-        options = model_import.ImportOptions(str(folder), import_photos=False)
+        options = import_model.ImportOptions(str(folder), import_photos=False)
         started = time.perf_counter()
-        plan = model_import.load(options)
+        plan = import_model.load(options)
         read = time.perf_counter() - started
-        blender_import.build(plan, options)
+        import_scene.build(plan, options)
         runs.append((read, time.perf_counter() - started - read))
     return min(runs, key=sum)
 
@@ -81,7 +82,7 @@ def main():
         if not path.is_dir():
             continue
         theirs = best_of(args.repeat, lambda: pycolmap.Reconstruction(
-            model_import.locate(path).model_dir.as_posix()))
+            import_model.locate(path).model_dir.as_posix()))
         read_s, build_s = ours(path, args.repeat)
         print(f"{relative}: pycolmap read {theirs:.3f} s; ours read {read_s:.3f} s + build {build_s:.3f} s "
               "(meshes included)")

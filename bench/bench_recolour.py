@@ -54,7 +54,7 @@ import json, resource, sys, time
 sys.path[:0] = [sys.argv[1], sys.argv[1] + '/tests']
 import cv2, bpy
 from recolour_scene import textured_object
-from uw_addon.blender_textures import recolour_objects
+from uw_addon.blender.textures import recolour_objects
 from uw_addon.progress import Progress
 from uw_addon.recolour import RecolourOptions
 paths = sys.argv[2:]

@@ -28,7 +28,7 @@ import cv2  # noqa: E402,F401  (before anything can load pycolmap)
 
 from uw_addon.deps import pycolmap  # noqa: E402
 from uw_addon.progress import Progress, StderrReporter  # noqa: E402
-from uw_addon.reconstruct import ReconstructOptions, reconstruct  # noqa: E402
+from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
 
 DATASETS = ROOT.parent / "shared" / "datasets"
 CASES = {

@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap: NOTES.md)
+import cv2  # noqa: F401  (before pycolmap: uw_addon/deps.py)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,7 +41,8 @@ def _load(name, path):
 
 
 sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
-from uw_addon import blender_trim, trim  # noqa: E402
+from uw_addon import trim  # noqa: E402
+from uw_addon.blender import trim as blender_trim  # noqa: E402
 
 ts = _load("trim_synthetic", ROOT / "tests" / "trim_synthetic.py")
 
@@ -108,7 +109,7 @@ def _workbench(bpy, obj, path, color_type, cocoon=None):
     if cam is None or cam.get("bench") is None:
         # Frame the bulk of the vertices (stray pieces aside), looking along the
         # surface's normal (PCA), from the reconstruction's cameras' side if known.
-        from uw_addon.blender_mesh import mesh_vertices
+        from uw_addon.blender.mesh import mesh_vertices
         world = blender_trim._world(mesh_vertices(mesh)[::7], np.array(obj.matrix_world))
         low, high = np.percentile(world, [2, 98], axis=0)
         centre, size = (low + high) / 2, (high - low).max()
@@ -159,12 +160,13 @@ def _trim_and_render(bpy, obj, name, after_colour):
 def real_data():
     print("== 2. real data ==")
     import bpy
-    from uw_addon import blender_import, model_import
+    from uw_addon import import_model
+    from uw_addon.blender import import_scene
     workspace = DATASETS / "marychrisgo_colmap_dense_poisson"
     if workspace.is_dir():
         bpy.ops.wm.read_homefile(use_empty=True)
-        plan = model_import.load(model_import.ImportOptions(path=str(workspace), import_photos=False))
-        blender_import.build(plan, model_import.ImportOptions(path=str(workspace), import_photos=False))
+        plan = import_model.load(import_model.ImportOptions(path=str(workspace), import_photos=False))
+        import_scene.build(plan, import_model.ImportOptions(path=str(workspace), import_photos=False))
         meshes = [o for o in bpy.data.objects if o.get("uw_role") == "mesh"]
         _trim_and_render(bpy, meshes[0], "marychrisgo", "VERTEX")
     else:
@@ -202,7 +204,7 @@ def speed():
           f"{result.faces_removed} faces marked")
 
     import bpy
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     bpy.ops.wm.read_homefile(use_empty=True)
     obj = bpy.data.objects.new("big", mesh_from_arrays("big", vertices, triangles))
     cloud = bpy.data.objects.new("big points", mesh_from_arrays("big points", points))

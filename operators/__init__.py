@@ -7,7 +7,7 @@ Bulk data goes in and out of Blender through ``foreach_get``/``foreach_set``;
 the work itself is done by ``uw_addon`` (the core).
 """
 
-from . import common, enhance, import_model, pipeline, reconstruct, recolour, trim
+from . import common, enhance, import_model, pipeline, recolour, reconstruct, trim
 
 STAGE_MODULES = (enhance, reconstruct, import_model, trim, recolour, pipeline)
 

@@ -8,9 +8,16 @@ in an Image Editor when there is a UI.
 from pathlib import Path
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    StringProperty,
+)
 
-from ..uw_addon.enhance import EnhanceOptions, check_group_pattern, default_jobs
+from ..uw_addon.enhance.batch import default_jobs
+from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern
 from .jobs import JobOperator, child_process_work
 
 LABEL = "Enhance Photos"
@@ -152,8 +159,8 @@ class UW_OT_enhance_preview(bpy.types.Operator):
     bl_label = "Preview"
 
     def execute(self, context):
-        from ..uw_addon.enhance import write_preview
-        from ..uw_addon.imageio import ImageError
+        from ..uw_addon.enhance.preview import write_preview
+        from ..uw_addon.io.images import ImageError
         s = context.scene.uw.enhance
         photo = _abs(s.preview_photo)
         if not photo:

@@ -1,6 +1,6 @@
 """Import COLMAP: a folder browser, the panel box, and ``uw.import_colmap``.
 
-The model is read in the worker thread (:func:`model_import.load`, no Blender
+The model is read in the worker thread (:func:`import_model.load`, no Blender
 data); the scene is built in ``finish`` on the main thread. A call from a script
 or another operator (``bpy.ops.uw.import_colmap(directory=...)``) runs
 synchronously; the folder browser runs as a modal job (status bar, Esc cancels).
@@ -10,9 +10,10 @@ from pathlib import Path
 
 import bpy
 
-from ..uw_addon import blender_import, model_import
+from ..uw_addon import import_model
+from ..uw_addon.blender import import_scene
 from ..uw_addon.progress import Cancelled, Progress
-from .jobs import JobOperator
+from .jobs import JobOperator, report_error
 
 LABEL = "Import COLMAP"
 ICON = "IMPORT"
@@ -79,7 +80,7 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         if self.undistort:
             folder = Path(path).resolve()
             undistort_dir = bpy.path.abspath(self.undistort_dir) or str(folder.parent / f"{folder.name}_undistorted")
-        return model_import.ImportOptions(
+        return import_model.ImportOptions(
             path=path, images_dir=bpy.path.abspath(self.images_dir) or None,
             import_photos=self.import_photos, import_points=self.import_points,
             import_meshes=self.import_meshes, animate=self.animate, undistort_dir=undistort_dir)
@@ -92,8 +93,8 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
 
         def work(progress):
             try:
-                return model_import.load(self._options, progress)
-            except model_import.ImportError_ as error:
+                return import_model.load(self._options, progress)
+            except import_model.ImportError_ as error:
                 raise RuntimeError(str(error)) from None
 
         if self.as_job:
@@ -108,9 +109,9 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
 
     def finish(self, context, plan):
         try:
-            result = blender_import.build(plan, self._options, context.scene)
+            result = import_scene.build(plan, self._options, context.scene)
         except Exception as error:  # nothing is left behind: build removes what it made
-            self.report({"ERROR"}, f"Import COLMAP: {error}")
+            report_error(self, "Import COLMAP", error)
             return {"CANCELLED"}
         for warning in result["warnings"]:
             self.report({"WARNING"}, warning)
@@ -132,7 +133,7 @@ class UW_OT_use_colmap_camera(bpy.types.Operator):
         return obj is not None and obj.type == "CAMERA" and "colmap_width" in obj
 
     def execute(self, context):
-        blender_import.use_camera(context.active_object, context.scene)
+        import_scene.use_camera(context.active_object, context.scene)
         return {"FINISHED"}
 
 

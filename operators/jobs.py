@@ -19,6 +19,7 @@ import os
 import subprocess
 import sys
 import threading
+import traceback
 from pathlib import Path
 
 import bpy
@@ -114,6 +115,13 @@ def _is_blender_scripts_path(path: str) -> bool:
     return "scripts" in Path(path).parts
 
 
+def report_error(operator, title: str, error: BaseException) -> None:
+    """One line for the user (the error's own message names the file and the problem); the
+    full traceback on Blender's console (stderr), for a bug report."""
+    traceback.print_exception(error, file=sys.stderr)
+    operator.report({"ERROR"}, f"{title}: {error or type(error).__name__}")
+
+
 class JobOperator:
     """Mixin for a modal operator that runs one job. Subclasses implement
     ``finish(context, result)`` and call ``self.start_job(context, work, title)``."""
@@ -136,7 +144,7 @@ class JobOperator:
                 self.report({"WARNING"}, f"{title}: cancelled")
                 return {"CANCELLED"}
             except Exception as error:  # reported, not raised: Blender keeps running
-                self.report({"ERROR"}, f"{title}: {error}")
+                report_error(self, title, error)
                 return {"CANCELLED"}
             return self.finish(context, result)
 
@@ -177,7 +185,7 @@ class JobOperator:
             self.report({"WARNING"}, f"{self._title}: cancelled")
             return {"CANCELLED"}
         if status == "error":
-            self.report({"ERROR"}, f"{self._title}: {value}")
+            report_error(self, self._title, value)
             return {"CANCELLED"}
         return self.finish(context, value)
 

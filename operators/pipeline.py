@@ -11,9 +11,10 @@ from pathlib import Path
 
 import bpy
 
-from ..uw_addon.pipeline import PipelineOptions, build_scene, export_glb
+from ..uw_addon.blender.scene import build_scene, export_glb
+from ..uw_addon.pipeline import PipelineOptions
 from ..uw_addon.progress import Progress
-from .jobs import JobOperator, child_process_work
+from .jobs import JobOperator, child_process_work, report_error
 
 LABEL = "Whole Pipeline"
 ICON = "PLAY"
@@ -68,15 +69,15 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             scene = build_scene(out / "workspace", Path(surface["textured_mesh"]), options, Progress(),
                                 context.scene)
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
-            self.report({"ERROR"}, f"Pipeline: the model was made in {out} but not imported: {error}")
+            report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
             return {"CANCELLED"}
         for warning in scene["warnings"]:
             self.report({"WARNING"}, f"Pipeline: {warning}")
         try:
             export_glb(scene.pop("mesh_objects"), out / "model.glb")
         except Exception as error:
-            self.report({"ERROR"}, f"Pipeline: the model is in the scene, but {out / 'model.glb'} "
-                                   f"was not written: {error}")
+            report_error(self, f"Pipeline: the model is in the scene, but {out / 'model.glb'} was not written",
+                         error)
             return {"FINISHED"}
         reconstruct = steps["reconstruct"]
         self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "

@@ -2,8 +2,8 @@
 
 import bpy
 
-from ..uw_addon.blender_textures import apply_results, gather, restore_objects, run_core
-from ..uw_addon.recolour import RecolourError, RecolourOptions
+from ..uw_addon.blender.textures import apply_results, gather, restore_objects, run_core
+from ..uw_addon.recolour.options import RecolourError, RecolourOptions
 from .jobs import JobOperator
 
 LABEL = "Recolour Textures"

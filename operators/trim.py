@@ -1,12 +1,12 @@
 """Trim Cocoon: preview the extrapolated faces around a mesh, then delete them.
 
-Thin layer over :mod:`uw_addon.blender_trim`: read the scene on the main thread,
+Thin layer over :mod:`uw_addon.blender.trim`: read the scene on the main thread,
 classify in the worker (:class:`JobOperator`), change the mesh in ``finish``.
 """
 
 import bpy
 
-from ..uw_addon import blender_trim
+from ..uw_addon.blender import trim as blender_trim
 from ..uw_addon.trim import TrimOptions
 from .jobs import JobOperator
 

@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DATASETS = ROOT.parent / "shared" / "datasets"
 EXTENSION_PACKAGE = "uw_photogrammetry"
 
-# cv2 before anything can load pycolmap (NOTES.md: import-order crash).
+# cv2 before anything can load pycolmap (uw_addon/deps.py: the import-order crash).
 import cv2  # noqa: E402,F401
 
 
@@ -82,3 +82,13 @@ def pool_small(tmp_path_factory):
         image = cv2.imread(str(source))
         assert cv2.imwrite(str(folder / source.name), cv2.resize(image, (400, 225), interpolation=cv2.INTER_AREA))
     return folder
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tiers that follow from a test's fixtures: real datasets, the package index."""
+    for item in items:
+        fixtures = getattr(item, "fixturenames", ())
+        if "datasets" in fixtures:
+            item.add_marker(pytest.mark.datasets)
+        if "linux_zip" in fixtures:
+            item.add_marker(pytest.mark.network)

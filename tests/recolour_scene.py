@@ -4,7 +4,7 @@ The synthetic texture is built in float LAB so its true cast is known: a neutral
 (rocks, sand, weed patches; a and b average 0 over the whole texture by
 construction) plus a common underwater cast, plus a small tint per page. Texels
 outside each page's UV rectangle are OpenMVS-orange background, which biases
-any estimate that counts it (NOTES.md). :func:`photo_pages` cuts the same four
+any estimate that counts it (see uw_addon/geometry/raster.py). :func:`photo_pages` cuts the same four
 pages from a real underwater photo instead (its cast is unknown, its look real).
 """
 
@@ -143,7 +143,7 @@ def image_material(bpy, name, image, through_group=False):
 
 def textured_object(bpy, name, images, rects=RECTS, through_group=(False, True, False, False)):
     """A mesh object with one material per image; the faces of slot k have UVs filling rects[k]."""
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     verts, quads, uvs, slots = [], [], [], []
     for k, rect in enumerate(rects[:len(images)]):
         v, q, uv = _grid(rect, float(k))

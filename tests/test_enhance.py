@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 from conftest import last_json, run_cli
-from uw_addon import exif
-from uw_addon.enhance import EnhanceOptions, adams_enhance, clahe_continuous, enhance_batch
-from uw_addon.imageio import read_photo
+from uw_addon.io import exif
+from uw_addon.enhance.options import EnhanceOptions
+from uw_addon.enhance.adams import adams_enhance, clahe_continuous
+from uw_addon.enhance.batch import enhance_batch
+from uw_addon.io.images import read_photo
 from uw_addon.progress import Cancelled, Progress
 
 
@@ -126,8 +128,8 @@ def test_16bit_stays_16bit_and_follows_the_8bit_result():
 @pytest.mark.parametrize("use_mask", [True, False])
 def test_strips_give_the_whole_image_result(monkeypatch, strip_pixels, use_mask):
     """The 8-bit path works strip by strip; it equals the plain whole-image OpenCV calls."""
-    import uw_addon.enhance as enhance
-    monkeypatch.setattr(enhance, "STRIP_PIXELS", strip_pixels)
+    from uw_addon.enhance import adams
+    monkeypatch.setattr(adams, "STRIP_PIXELS", strip_pixels)
     image = underwater_like(14, (101, 67))  # rows not a multiple of any strip height
     options = EnhanceOptions(tile=4, clip_limit=2.0, use_mask=use_mask, strength=0.7)
     lab = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)
@@ -213,7 +215,7 @@ def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
     stored = underwater_like(10)  # stored 192x256, Orientation 6: upright is 256x192 (portrait)
     (src / "turned.jpg").write_bytes(jpeg_with_exif(stored, exif_block(6, size=(256, 192))))
     (src / "plain.jpg").write_bytes(jpeg_with_exif(stored, exif_block(1)))
-    png = exif.into_png(cv2.imencode(".png", stored)[1].tobytes(), exif_block(8, size=(256, 192)))
+    png = b"".join(exif.png_parts(cv2.imencode(".png", stored)[1].tobytes(), exif_block(8, size=(256, 192))))
     (src / "turned.png").write_bytes(png)
     result = enhance_batch([src], out, EnhanceOptions())
     assert not result.failed and len(result.processed) == 3
@@ -238,7 +240,7 @@ def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
 
 
 def test_stray_bytes_between_jpeg_segments_are_read_as_libjpeg_does(tmp_path):
-    from uw_addon.imageio import ImageError, image_size, read_image
+    from uw_addon.io.images import ImageError, image_size, read_image
     pool = sorted((Path(__file__).resolve().parent.parent / "samples" / "pool" / "images").glob("*.jpg"))
     data = pool[0].read_bytes()
     assert data[2:4] == b"\xff\xe0"  # a real camera JPEG: SOI, then a JFIF APP0
@@ -322,7 +324,7 @@ def big_endian_tiff(image: np.ndarray) -> bytes:
 @pytest.mark.parametrize("target", ["opencv", "big-endian"])
 def test_tiff_output_keeps_exif_and_its_pixels(tmp_path, depth, source_order, target):
     import uw_addon.deps as deps
-    from uw_addon.imageio import write_photo
+    from uw_addon.io.images import write_photo
     pycolmap = deps.pycolmap()
     image = underwater_like(30)
     if depth == 16:
@@ -336,7 +338,7 @@ def test_tiff_output_keeps_exif_and_its_pixels(tmp_path, depth, source_order, ta
         plain = cv2.imencode(".tif", image)[1].tobytes()
     else:
         plain = big_endian_tiff(image)
-        tif.write_bytes(exif.into_tiff(plain, block))
+        tif.write_bytes(b"".join(exif.tiff_parts(plain, block)))
     data = tif.read_bytes()
     decoded = cv2.imread(str(tif), cv2.IMREAD_UNCHANGED)
     assert decoded.dtype == image.dtype and np.array_equal(decoded, image)
@@ -363,7 +365,7 @@ def test_tiff_orientation_is_applied_once(tmp_path, orientation, depth):
     if depth == 16:
         stored = stored.astype(np.uint16) * 257
     path = tmp_path / "photo.tif"
-    path.write_bytes(with_orientation(exif.into_tiff(cv2.imencode(".tif", stored)[1].tobytes(), exif_block(1)),
+    path.write_bytes(with_orientation(b"".join(exif.tiff_parts(cv2.imencode(".tif", stored)[1].tobytes(), exif_block(1))),
                                       orientation))
     photo = read_photo(path)
     assert np.array_equal(photo.image, exif.apply_orientation(stored, orientation))
@@ -377,9 +379,9 @@ def test_a_tiff_batch_keeps_the_tiffs_exif_and_turns_it_upright(tmp_path):
     src.mkdir()
     stored = underwater_like(31)  # stored 192x256, Orientation 6 in the TIFF's IFD0
     plain = cv2.imencode(".tif", stored)[1].tobytes()
-    (src / "turned.tif").write_bytes(with_orientation(exif.into_tiff(plain, exif_block(1, size=(256, 192), order=">")), 6))
-    (src / "deep.tif").write_bytes(exif.into_tiff(cv2.imencode(".tif", stored.astype(np.uint16) * 257)[1].tobytes(),
-                                                  exif_block(1)))
+    (src / "turned.tif").write_bytes(with_orientation(b"".join(exif.tiff_parts(plain, exif_block(1, size=(256, 192), order=">"))), 6))
+    (src / "deep.tif").write_bytes(b"".join(exif.tiff_parts(cv2.imencode(".tif", stored.astype(np.uint16) * 257)[1].tobytes(),
+                                                  exif_block(1))))
     (src / "bare.tif").write_bytes(plain)
     result = enhance_batch([src], out, EnhanceOptions())
     assert not result.failed and len(result.processed) == 3

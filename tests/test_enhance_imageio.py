@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from test_enhance import exif_block, jpeg_with_exif
-from uw_addon import exif
-from uw_addon.enhance import EnhanceOptions, enhance_batch
-from uw_addon.imageio import ImageError, image_size, read_image, read_photo
+from uw_addon.io import exif
+from uw_addon.enhance.options import EnhanceOptions
+from uw_addon.enhance.batch import enhance_batch
+from uw_addon.io.images import ImageError, image_size, read_image, read_photo
 
 POOL = Path(__file__).resolve().parent.parent / "samples" / "pool" / "images"
 

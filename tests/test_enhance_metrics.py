@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from conftest import last_json, run_cli
-from uw_addon import quality
-from uw_addon.feature_eval import sift_features, verified_matches
+from uw_addon.enhance import quality
+from uw_addon.enhance.features import sift_features, verified_matches
 
 
 def lab_of(bgr_pixel):

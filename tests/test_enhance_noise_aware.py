@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from conftest import last_json, run_cli
-from uw_addon import noise_aware as na
+from uw_addon.enhance import noise_aware as na
 
 CAP = 10.0 / 255.0
 
@@ -174,7 +174,8 @@ def test_viewpoint_names_with_dots_are_kept_whole(tmp_path):
 
 def test_two_workers_apply_the_fpn_calibration_as_one_does(tmp_path):
     """With --jobs 2 the workers load the calibration themselves (once each): same files."""
-    from uw_addon.enhance import EnhanceOptions, enhance_batch
+    from uw_addon.enhance.options import EnhanceOptions
+    from uw_addon.enhance.batch import enhance_batch
     rng = np.random.default_rng(5)
     h, w = 64, 96
     fpn = {"scale": (1 + rng.normal(0, 0.2, (h, w))).astype(np.float32),

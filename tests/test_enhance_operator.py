@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from uw_addon import noise_aware as na
-from uw_addon.enhance import EnhanceOptions, enhance_batch
+from uw_addon.enhance import noise_aware as na
+from uw_addon.enhance.options import EnhanceOptions
+from uw_addon.enhance.batch import enhance_batch
 
 
 def photo(seed):

@@ -46,6 +46,9 @@ def linux_zip(tmp_path_factory):
     result = subprocess.run([sys.executable, str(ROOT / "tools" / "build_extension.py"),
                              "--platform", "linux-x64", "--output-dir", str(out)],
                             capture_output=True, text=True, timeout=1200)
+    if result.returncode == 3:  # tools/build_extension.py: EXIT_NO_INDEX
+        pytest.skip("the package index cannot be reached to fetch the extension's wheels: "
+                    + result.stderr.strip().splitlines()[-1])
     assert result.returncode == 0, result.stdout + result.stderr
     zips = json.loads(result.stdout.strip().splitlines()[-1])["zips"]
     assert len(zips) == 1

@@ -40,7 +40,7 @@ _PNG_CHECK = """
 
 @pytest.mark.parametrize("load_pycolmap_first", [False, True], ids=["modules only", "then pycolmap"])
 def test_png_write_works_after_importing_every_module(tmp_path, load_pycolmap_first):
-    """NOTES.md: pycolmap loaded before cv2 makes cv2.imwrite(.png) abort (double free).
+    """pycolmap loaded before cv2 makes cv2.imwrite(.png) abort (double free).
     Importing every module must not load pycolmap ahead of cv2; nor must the product's own
     way of loading pycolmap (deps) afterwards."""
     out = tmp_path / "after_import.png"
@@ -75,22 +75,6 @@ def test_help_lists_all_six_stages():
         assert f"    {stage} " in result.stdout or f"    {stage}\n" in result.stdout, stage
 
 
-def test_stage_not_built_fails_with_a_sentence(monkeypatch, capsys):
-    """Every stage is built now; the mechanism still has to hold for the next one."""
-    import types
-    from uw_addon import cli
-    placeholder = types.ModuleType("uw_addon.commands.future_stage")
-    placeholder.HELP = "a stage still being written"
-    placeholder.NOT_BUILT = "tracked in its issue"
-    monkeypatch.setitem(sys.modules, "uw_addon.commands.future_stage", placeholder)
-    monkeypatch.setattr(cli, "TOOLS", cli.TOOLS + (("future-stage", "future_stage"),))
-    code = cli.main(["future-stage", "--some-option", "x", "--json"])
-    out, err = capsys.readouterr()
-    assert code == cli.EXIT_NOT_BUILT
-    assert "the 'future-stage' stage is not built yet (tracked in its issue)." in err
-    assert "not built yet" in last_json(out)["error"]
-
-
 def test_unknown_stage_is_a_usage_error():
     result = run_cli("sharpen")
     assert result.returncode == 2
@@ -113,7 +97,7 @@ def test_progress_advances_and_maps_sub_ranges():
 
 
 def test_cancel_stops_copy_and_leaves_no_partial_file(tmp_path):
-    from uw_addon.fileio import copy_file
+    from uw_addon.io.files import copy_file
     from uw_addon.progress import Cancelled, Progress
     source = tmp_path / "big.bin"
     source.write_bytes(os.urandom(8 << 20))
@@ -139,7 +123,7 @@ def test_cancel_stops_copy_and_leaves_no_partial_file(tmp_path):
 
 
 def test_cancel_from_another_thread_stops_promptly(tmp_path):
-    from uw_addon.fileio import copy_file
+    from uw_addon.io.files import copy_file
     from uw_addon.progress import Cancelled, Progress
     source = tmp_path / "big.bin"
     source.write_bytes(b"\0" * (64 << 20))
@@ -175,7 +159,7 @@ def test_machine_progress_lines_round_trip():
 
 
 def test_atomic_path_keeps_destination_on_error(tmp_path):
-    from uw_addon.fileio import atomic_path
+    from uw_addon.io.files import atomic_path
     destination = tmp_path / "photo.jpg"
     destination.write_bytes(b"original")
     with pytest.raises(RuntimeError):
@@ -200,7 +184,7 @@ def test_main_file_runs_as_a_script_like_blender_python(tmp_path):
 
 
 def test_atomic_writes_get_ordinary_permissions(tmp_path):
-    from uw_addon.fileio import atomic_write_bytes
+    from uw_addon.io.files import atomic_write_bytes
     umask = os.umask(0o022)
     try:
         atomic_write_bytes(tmp_path / "new.txt", b"x")

@@ -7,14 +7,16 @@ import numpy as np
 import pytest
 
 from conftest import last_json, run_cli
-from uw_addon import blender_import, deps, model_import
+from uw_addon import deps, import_model
+from uw_addon.io import ply
+from uw_addon.blender import import_scene
 
 pycolmap = deps.pycolmap()
 
 SCEAUX = "sbcv_colmap_examples_sceaux"
 
 
-def import_model(bpy, path, **options):
+def import_with_operator(bpy, path, **options):
     bpy.ops.uw.import_colmap(directory=str(path), **options)
     (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
     return collection
@@ -33,7 +35,7 @@ def max_projection_difference(bpy, collection, reconstruction, points_xyz) -> tu
     worst, compared = 0.0, 0
     homogeneous = np.c_[points_xyz, np.ones(len(points_xyz))]
     for obj in cameras_of(collection):
-        blender_import.use_camera(obj, scene)  # render size = colmap_width x colmap_height
+        import_scene.use_camera(obj, scene)  # render size = colmap_width x colmap_height
         image = reconstruction.images[obj["colmap_image_id"]]
         camera = reconstruction.cameras[image.camera_id]
         assert (scene.render.resolution_x, scene.render.resolution_y) == (camera.width, camera.height)
@@ -65,8 +67,8 @@ PROJECTION_CASES = [
                          ids=[c[0].split("/")[-1] for c in PROJECTION_CASES])
 def test_projection_equals_colmap(datasets, empty_blend, relative, options, registered):
     bpy = empty_blend
-    collection = import_model(bpy, datasets / relative, **options)
-    plan = model_import.load(model_import.ImportOptions(str(datasets / relative), import_meshes=False))
+    collection = import_with_operator(bpy, datasets / relative, **options)
+    plan = import_model.load(import_model.ImportOptions(str(datasets / relative), import_meshes=False))
     reconstruction = pycolmap.Reconstruction(plan.model_dir)
     assert len(cameras_of(collection)) == registered == reconstruction.num_reg_images()
     worst, compared = max_projection_difference(bpy, collection, reconstruction, plan.points.xyz)
@@ -80,8 +82,8 @@ def test_undistorted_dense_workspace_matches_the_full_camera(datasets, empty_ble
     # workspace's undistorted photos and Poisson mesh come along.
     bpy = empty_blend
     workspace = datasets / "marychrisgo_colmap_dense_poisson"
-    collection = import_model(bpy, workspace)
-    plan = model_import.load(model_import.ImportOptions(str(workspace), import_meshes=False))
+    collection = import_with_operator(bpy, workspace)
+    plan = import_model.load(import_model.ImportOptions(str(workspace), import_meshes=False))
     assert plan.model_dir.endswith("dense/0/sparse")
     reconstruction = pycolmap.Reconstruction(plan.model_dir)
     assert {c.model.name for c in reconstruction.cameras.values()} == {"PINHOLE"}
@@ -98,7 +100,7 @@ def test_undistorted_dense_workspace_matches_the_full_camera(datasets, empty_ble
 
 
 def test_batmobile_warns_about_the_frame_size(datasets, empty_blend):
-    plan = model_import.load(model_import.ImportOptions(str(datasets / "batmobile_colmap312_rigs_frames")))
+    plan = import_model.load(import_model.ImportOptions(str(datasets / "batmobile_colmap312_rigs_frames")))
     assert any("720x1280" in w and "675x1200" in w for w in plan.warnings), plan.warnings
     assert any("SIMPLE_RADIAL" in w and "pinhole part" in w for w in plan.warnings)
 
@@ -119,7 +121,7 @@ def test_synthetic_truth_cameras_and_points(tmp_path, empty_blend, size, params)
     model = tmp_path / "workspace" / "sparse" / "0"
     model.mkdir(parents=True)
     truth.write(str(model))
-    collection = import_model(bpy, tmp_path / "workspace")
+    collection = import_with_operator(bpy, tmp_path / "workspace")
     assert collection.name == "workspace" and collection["uw_source"] == str(tmp_path / "workspace")
     cameras = cameras_of(collection)
     assert len(cameras) == truth.num_reg_images() == 16
@@ -172,29 +174,29 @@ def synthetic_workspace(folder, model_id="PINHOLE", params=(330.0, 320.0, 198.0,
 
 
 def assert_nothing_half_imported(bpy, options):
-    plan = model_import.load(options)
+    plan = import_model.load(options)
     assert any(cam.photo for cam in plan.cameras) and plan.points is not None  # photos and points too
-    plan.meshes.append(model_import.MeshPlan("broken", "mesh", model_import.ply_io.PlyMesh(
+    plan.meshes.append(import_model.MeshPlan("broken", "mesh", ply.PlyMesh(
         path="broken.ply", vertices=np.zeros((4, 2)), faces=np.array([[0, 1, 7]]))))
     before = {name: len(getattr(bpy.data, name)) for name in ("objects", "collections", "meshes",
                                                               "cameras", "images", "node_groups", "materials")}
     with pytest.raises(Exception):
-        blender_import.build(plan, options)
+        import_scene.build(plan, options)
     after = {name: len(getattr(bpy.data, name)) for name in before}
     assert after == before
 
 
 def test_nothing_half_imported_when_building_fails(datasets, empty_blend):
-    assert_nothing_half_imported(empty_blend, model_import.ImportOptions(str(datasets / "statue_of_liberty_colmap")))
+    assert_nothing_half_imported(empty_blend, import_model.ImportOptions(str(datasets / "statue_of_liberty_colmap")))
 
 
 def test_nothing_half_imported_when_building_fails_synthetic(empty_blend, tmp_path):
     synthetic_workspace(tmp_path / "dive", frames=3, points=50)
-    assert_nothing_half_imported(empty_blend, model_import.ImportOptions(str(tmp_path / "dive")))
+    assert_nothing_half_imported(empty_blend, import_model.ImportOptions(str(tmp_path / "dive")))
 
 
 def assert_photos_found_in_subfolders(bpy, model, photos):
-    collection = import_model(bpy, model, images_dir=str(photos))
+    collection = import_with_operator(bpy, model, images_dir=str(photos))
     cameras = cameras_of(collection)
     assert cameras and all("/" in obj["colmap_image_name"] for obj in cameras)
     for obj in cameras:
@@ -320,11 +322,11 @@ def test_cli_import_writes_a_blend(small_model, tmp_path):
 def assert_undistorted_import_is_the_full_camera(bpy, source, undistorted):
     """pycolmap undistorts the photos and the model; the result is PINHOLE, so the pinhole
     projection is the full camera, and no "pinhole part only" warning remains."""
-    options = model_import.ImportOptions(str(source), undistort_dir=str(undistorted))
-    plan = model_import.load(options)
+    options = import_model.ImportOptions(str(source), undistort_dir=str(undistorted))
+    plan = import_model.load(options)
     assert not any("pinhole part" in w for w in plan.warnings)
     assert any("undistorted with pycolmap" in w for w in plan.warnings)
-    blender_import.build(plan, options)
+    import_scene.build(plan, options)
     (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
     reconstruction = pycolmap.Reconstruction(plan.model_dir)
     assert {c.model.name for c in reconstruction.cameras.values()} == {"PINHOLE"}
@@ -348,7 +350,7 @@ def test_undistorted_import_matches_the_full_camera(datasets, empty_blend, tmp_p
 def test_undistorted_import_matches_the_full_camera_synthetic(empty_blend, tmp_path, model_id, params):
     model, _photos = synthetic_workspace(tmp_path / "dive", model_id, params, sub_folders=("a", "b"))
     before = sorted((p.name, p.stat().st_mtime_ns) for p in model.iterdir())
-    plan = model_import.load(model_import.ImportOptions(str(tmp_path / "dive")))
+    plan = import_model.load(import_model.ImportOptions(str(tmp_path / "dive")))
     assert any(model_id in w and "pinhole part" in w for w in plan.warnings)  # distorted before
     plan = assert_undistorted_import_is_the_full_camera(empty_blend, tmp_path / "dive", tmp_path / "undistorted")
     # Undistortion changed the camera (not a pass-through of the distorted one).
@@ -373,7 +375,7 @@ def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, sm
     (workspace / "dense" / "meshed-delaunay.ply").write_text(
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
         "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
-    collection = import_model(bpy, workspace, import_photos=False)
+    collection = import_with_operator(bpy, workspace, import_photos=False)
     by_name = {o.name: o for o in collection.objects}
     fused_obj = by_name["dive fused"]
     assert fused_obj["uw_role"] == "points" and len(fused_obj.data.vertices) == 500
@@ -387,7 +389,7 @@ def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, sm
 
 def test_camera_path_animation(empty_blend, small_model):
     bpy = empty_blend
-    collection = import_model(bpy, small_model / "txt", import_photos=False, animate=True)
+    collection = import_with_operator(bpy, small_model / "txt", import_photos=False, animate=True)
     (path,) = [o for o in collection.objects if o.get("uw_role") == "camera_path"]
     scene = bpy.context.scene
     assert (scene.frame_start, scene.frame_end) == (1, 3)
@@ -399,14 +401,14 @@ def test_camera_path_animation(empty_blend, small_model):
 def test_progress_advances_and_cancel_stops_before_any_data(empty_blend, small_model):
     from uw_addon.progress import Cancelled, Progress
     seen = []
-    plan = model_import.load(model_import.ImportOptions(str(small_model / "bin")),
+    plan = import_model.load(import_model.ImportOptions(str(small_model / "bin")),
                              Progress(lambda fraction, message: seen.append(fraction)))
     assert len(seen) >= 4 and seen == sorted(seen) and seen[-1] == 1.0 and plan.cameras
     progress = Progress()
     progress.cancel()
     before = data_counts(empty_blend)
     with pytest.raises(Cancelled):
-        model_import.load(model_import.ImportOptions(str(small_model / "bin")), progress)
+        import_model.load(import_model.ImportOptions(str(small_model / "bin")), progress)
     assert data_counts(empty_blend) == before
 
 
@@ -445,7 +447,7 @@ def test_camera_path_turns_the_short_way(empty_blend, tmp_path):
     # keep one sign, or the interpolation between two poses 30 degrees apart spins around.
     bpy = empty_blend
     write_orbit_model(tmp_path / "orbit", count=12)
-    collection = import_model(bpy, tmp_path / "orbit", import_photos=False, animate=True)
+    collection = import_with_operator(bpy, tmp_path / "orbit", import_photos=False, animate=True)
     (path,) = [o for o in collection.objects if o.get("uw_role") == "camera_path"]
     assert path.rotation_mode == "QUATERNION"
     cameras = cameras_of(collection)
@@ -495,12 +497,12 @@ def test_undistort_never_writes_over_the_photos_or_the_model(empty_blend, tmp_pa
     for target, reason in ((tmp_path / "dive", "overlaps the photos"),
                            (tmp_path / "dive" / "images" / "sub", "overlaps the photos"),
                            (tmp_path / "notes", "not empty")):
-        with pytest.raises(model_import.ImportError_, match=reason) as error:
-            model_import.load(model_import.ImportOptions(str(tmp_path / "dive"), undistort_dir=str(target)))
+        with pytest.raises(import_model.ImportError_, match=reason) as error:
+            import_model.load(import_model.ImportOptions(str(tmp_path / "dive"), undistort_dir=str(target)))
         assert str(target) in str(error.value)
     assert sorted(p for p in (tmp_path / "dive").rglob("*") if p.is_file()) == files
     assert all(p.read_bytes() == data for p, data in before.items())
     for _ in range(2):  # a new folder, then the same one again
-        plan = model_import.load(model_import.ImportOptions(str(tmp_path / "dive"),
+        plan = import_model.load(import_model.ImportOptions(str(tmp_path / "dive"),
                                                             undistort_dir=str(tmp_path / "undistorted")))
         assert any("undistorted with pycolmap" in w for w in plan.warnings)

@@ -6,7 +6,8 @@ import struct
 import numpy as np
 import pytest
 
-from uw_addon import colmap_io, deps, model_import, ply_io
+from uw_addon import deps, import_model
+from uw_addon.io import colmap, ply
 
 pycolmap = deps.pycolmap()
 
@@ -73,7 +74,7 @@ def assert_same_as_pycolmap(model, rec):
 @pytest.mark.parametrize("fmt", ["bin", "txt"])
 def test_rig_model_matches_pycolmap(rig_model, fmt):
     rec, root = rig_model
-    model = colmap_io.read_model(root / fmt)
+    model = colmap.read_model(root / fmt)
     assert model.format == fmt and len(model.rigs) == 2 and len(model.frames) == 6
     # Non-reference sensors carry a real sensor_from_rig: poses come through frames.
     assert any(pose is not None for rig in model.rigs.values() for pose in rig.sensors.values())
@@ -85,7 +86,7 @@ def test_rig_model_matches_pycolmap(rig_model, fmt):
 def test_every_camera_model_reads_like_pycolmap(tmp_path, model_id):
     rec = synthetic(num_rigs=1, cameras_per_rig=1, frames=2, points=20, model_id=pycolmap.CameraModelId(model_id))
     rec.write_binary(str(tmp_path))
-    model = colmap_io.read_model(tmp_path)
+    model = colmap.read_model(tmp_path)
     (camera,) = model.cameras.values()
     truth = next(iter(rec.cameras.values()))
     assert camera.model == truth.model.name
@@ -98,7 +99,7 @@ def test_every_camera_model_reads_like_pycolmap(tmp_path, model_id):
 def test_real_models_match_pycolmap(datasets):
     for relative in REAL_MODELS:
         path = datasets / relative
-        assert_same_as_pycolmap(colmap_io.read_model(path), pycolmap.Reconstruction(str(path)))
+        assert_same_as_pycolmap(colmap.read_model(path), pycolmap.Reconstruction(str(path)))
 
 
 def test_stored_image_pose_is_cross_checked_against_frames(tmp_path, rig_model):
@@ -111,7 +112,7 @@ def test_stored_image_pose_is_cross_checked_against_frames(tmp_path, rig_model):
     fields[5] = str(float(fields[5]) + 1.0)  # TX
     lines[first] = " ".join(fields)
     (tmp_path / "m" / "images.txt").write_text("\n".join(lines) + "\n")
-    model = colmap_io.read_model(tmp_path / "m")
+    model = colmap.read_model(tmp_path / "m")
     assert_same_as_pycolmap(model, pycolmap.Reconstruction(str(tmp_path / "m")))
     assert any("differs from frames.txt" in w for w in model.warnings)
 
@@ -131,8 +132,8 @@ def txt_model(tmp_path, rig_model):
 
 
 def read_error(folder) -> str:
-    with pytest.raises(colmap_io.ModelError) as info:
-        colmap_io.read_model(folder)
+    with pytest.raises(colmap.ModelError) as info:
+        colmap.read_model(folder)
     return str(info.value)
 
 
@@ -225,13 +226,13 @@ def test_image_with_unknown_camera(txt_model):
 def test_image_names_cannot_leave_the_folder(tmp_path):
     images = tmp_path / "images"
     (images / "sub").mkdir(parents=True)
-    assert model_import.safe_photo_path(images, "sub/a.jpg") == (images / "sub" / "a.jpg").resolve()
+    assert import_model.safe_photo_path(images, "sub/a.jpg") == (images / "sub" / "a.jpg").resolve()
     for name in ("../a.jpg", "sub/../../a.jpg", "/etc/passwd", "..\\a.jpg", "C:/x.jpg", ".."):
         with pytest.raises(ValueError):
-            model_import.safe_photo_path(images, name)
+            import_model.safe_photo_path(images, name)
     (images / "out").symlink_to(tmp_path)
     with pytest.raises(ValueError):
-        model_import.safe_photo_path(images, "out/a.jpg")
+        import_model.safe_photo_path(images, "out/a.jpg")
 
 
 # ----------------------------------------------------------------------------- PLY
@@ -240,7 +241,7 @@ def test_ply_matches_blenders_own_importer(datasets, empty_blend):
     bpy = empty_blend
     for path in (datasets / "marychrisgo_colmap_dense_poisson/dense/0/meshed-poisson.ply",
                  datasets / SCEAUX / "Example.ply"):
-        ours = ply_io.read_ply(path)
+        ours = ply.read_ply(path)
         bpy.ops.wm.ply_import(filepath=str(path))
         mesh = bpy.context.selected_objects[0].data
         co = np.empty(len(mesh.vertices) * 3, np.float32)
@@ -275,14 +276,14 @@ def test_ply_ascii_binary_and_mixed_faces(tmp_path):
     faces = b"\x04" + struct.pack("<4i", 0, 1, 2, 3) + b"\x03" + struct.pack("<3i", 1, 4, 2)
     (tmp_path / "b.ply").write_bytes(head.format(fmt="binary_little_endian").encode() + table.tobytes() + faces)
     for name in ("a.ply", "b.ply"):
-        mesh = ply_io.read_ply(tmp_path / name)
+        mesh = ply.read_ply(tmp_path / name)
         np.testing.assert_array_equal(mesh.vertices, vertices)
         np.testing.assert_array_equal(mesh.colors, colors)
         np.testing.assert_array_equal(mesh.attributes["value"], value)
         assert [f.tolist() for f in mesh.face_lists] == [[0, 1, 2, 3], [1, 4, 2]]
     (tmp_path / "c.ply").write_bytes(head.format(fmt="binary_little_endian").encode() + table.tobytes()[:40])
-    with pytest.raises(ply_io.PlyError, match="c.ply: truncated"):
-        ply_io.read_ply(tmp_path / "c.ply")
+    with pytest.raises(ply.PlyError, match="c.ply: truncated"):
+        ply.read_ply(tmp_path / "c.ply")
 
 
 # ----------------------------------------------------------------------------- rotations
@@ -296,11 +297,11 @@ def assert_quaternions_match_scipy(rotations):
     for reference in rotations:
         x, y, z, w = reference.as_quat()  # scipy is xyzw; ours is COLMAP's wxyz
         expected = np.array([w, x, y, z])
-        q = colmap_io._matrix_to_quaternion(reference.as_matrix())
+        q = colmap._matrix_to_quaternion(reference.as_matrix())
         assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12)
         # q and -q are the same rotation: compare up to that sign.
         assert min(np.abs(q - expected).max(), np.abs(q + expected).max()) < 1e-9, (reference.as_rotvec(), q)
-        np.testing.assert_allclose(colmap_io.quaternion_to_matrix(q), reference.as_matrix(), atol=1e-9)
+        np.testing.assert_allclose(colmap.quaternion_to_matrix(q), reference.as_matrix(), atol=1e-9)
 
 
 def half_turn(axis) -> np.ndarray:
@@ -314,10 +315,10 @@ def half_turn(axis) -> np.ndarray:
 def test_half_turn_quaternion(axis):
     from scipy.spatial.transform import Rotation
     n = np.asarray(axis, float) / np.linalg.norm(axis)
-    q = colmap_io._matrix_to_quaternion(half_turn(n))
+    q = colmap._matrix_to_quaternion(half_turn(n))
     # The truth: (0, n) or (0, -n).
     assert abs(q[0]) < 1e-12 and min(np.abs(q[1:] - n).max(), np.abs(q[1:] + n).max()) < 1e-12, q
-    np.testing.assert_allclose(colmap_io.quaternion_to_matrix(q), half_turn(n), atol=1e-12)
+    np.testing.assert_allclose(colmap.quaternion_to_matrix(q), half_turn(n), atol=1e-12)
     # scipy's half turn, and a hair either side of it (where the largest component changes).
     assert_quaternions_match_scipy(Rotation.from_rotvec(n * angle)
                                    for angle in (np.pi, np.pi - 1e-7, np.pi + 1e-7))
@@ -344,7 +345,7 @@ def test_half_turn_rig_sensor_composes_like_pycolmap(tmp_path):
     quat = Rotation.from_matrix(wanted).as_quat()  # xyzw, as Rotation3d takes it
     rig.set_sensor_from_rig(sensor, pycolmap.Rigid3d(pycolmap.Rotation3d(quat), pose.translation))
     rec.write_text(str(tmp_path))
-    model = colmap_io.read_model(tmp_path)
+    model = colmap.read_model(tmp_path)
     assert_same_as_pycolmap(model, pycolmap.Reconstruction(str(tmp_path)))
     assert model.warnings == []  # images.txt (written by COLMAP) agrees with the composition
 
@@ -355,7 +356,7 @@ def test_continuous_quaternions_keep_one_side():
     angle = np.linspace(0, 4 * np.pi, 50)
     truth = np.c_[np.cos(angle / 2), np.sin(angle / 2)[:, None] * [0.0, 0.6, 0.8]]
     signs = np.random.default_rng(3).choice([-1.0, 1.0], len(truth))
-    fixed = model_import.continuous_quaternions(truth * signs[:, None])
+    fixed = import_model.continuous_quaternions(truth * signs[:, None])
     assert (np.einsum("ij,ij->i", fixed[1:], fixed[:-1]) > 0).all()
     np.testing.assert_allclose(fixed * signs[0], truth, atol=1e-12)  # the truth, up to one sign
 
@@ -399,7 +400,7 @@ def test_ply_faces_with_extra_properties(tmp_path, fmt, sizes):
     texcoords = [rng.random(2 * k).astype(np.float32) for k in corner_counts]
     path = tmp_path / "extras.ply"
     write_faces_with_extras(path, fmt, vertices, faces, flags, colors, texcoords)
-    mesh = ply_io.read_ply(path)
+    mesh = ply.read_ply(path)
     np.testing.assert_array_equal(mesh.vertices, vertices)
     if sizes == "triangles":
         assert mesh.face_lists is None
@@ -426,7 +427,7 @@ def test_ply_faces_with_extras_as_blender_reads_them(tmp_path, empty_blend, fmt)
     path = tmp_path / "extras.ply"
     write_faces_with_extras(path, fmt, vertices, faces, rng.integers(0, 9, 50), rng.integers(0, 256, (50, 3)),
                             [rng.random(6).astype(np.float32) for _ in faces])
-    ours = ply_io.read_ply(path)
+    ours = ply.read_ply(path)
     bpy.ops.wm.ply_import(filepath=str(path))
     theirs = bpy.context.selected_objects[0].data
     assert len(theirs.polygons) == len(ours.faces) == 50
@@ -441,7 +442,7 @@ def test_ply_faces_with_extras_as_blender_reads_them(tmp_path, empty_blend, fmt)
 @pytest.mark.parametrize("ascii_format", [False, True])
 def test_ply_written_by_blenders_exporter(tmp_path, empty_blend, ascii_format):
     bpy = empty_blend
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     rng = np.random.default_rng(8)
     vertices = rng.normal(size=(80, 3))
     triangles = np.array([rng.choice(80, 3, replace=False) for _ in range(100)])
@@ -451,7 +452,7 @@ def test_ply_written_by_blenders_exporter(tmp_path, empty_blend, ascii_format):
     path = tmp_path / "blender.ply"
     bpy.ops.wm.ply_export(filepath=str(path), ascii_format=ascii_format, export_selected_objects=True,
                           export_uv=False, export_normals=False, export_colors="NONE")
-    mesh = ply_io.read_ply(path)
+    mesh = ply.read_ply(path)
     corners = np.empty(len(obj.data.loops), np.int32)
     obj.data.loops.foreach_get("vertex_index", corners)
     np.testing.assert_allclose(mesh.vertices[mesh.faces], vertices[corners.reshape(-1, 3)], atol=1e-6)
@@ -464,16 +465,16 @@ def test_ply_bad_faces_with_extras_are_named(tmp_path):
     binary = tmp_path / "cut.ply"
     write_faces_with_extras(binary, "binary_little_endian", *args)
     binary.write_bytes(binary.read_bytes()[:-5])
-    with pytest.raises(ply_io.PlyError, match="cut.ply: truncated at 'face' 1"):
-        ply_io.read_ply(binary)
+    with pytest.raises(ply.PlyError, match="cut.ply: truncated at 'face' 1"):
+        ply.read_ply(binary)
     text = tmp_path / "short.ply"
     write_faces_with_extras(text, "ascii", *args)
     lines = text.read_text().splitlines()
     lines[-1] = " ".join(lines[-1].split()[:-2])  # the last face lost two texture coordinates
     text.write_text("\n".join(lines) + "\n")
-    with pytest.raises(ply_io.PlyError, match="short.ply: 'face' 1 .* does not match its properties"):
-        ply_io.read_ply(text)
+    with pytest.raises(ply.PlyError, match="short.ply: 'face' 1 .* does not match its properties"):
+        ply.read_ply(text)
     lines[-1] = lines[-1].replace(" 3 ", " x ", 1)
     text.write_text("\n".join(lines) + "\n")
-    with pytest.raises(ply_io.PlyError, match="short.ply: 'face' 1"):
-        ply_io.read_ply(text)
+    with pytest.raises(ply.PlyError, match="short.ply: 'face' 1"):
+        ply.read_ply(text)

@@ -19,7 +19,7 @@ def test_child_process_progress_and_cancel_leave_no_partial_file(extension, tmp_
     parent; cancelling terminates it, and the output folder holds only complete photos."""
     import cv2
     import numpy as np
-    from uw_addon.imageio import read_image
+    from uw_addon.io.images import read_image
     from uw_photogrammetry.operators.jobs import child_process_work
     src = tmp_path / "photos"
     src.mkdir()

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uw_addon.meshing import MeshOptions, estimate_normals, poisson_mesh
+from uw_addon.surface.meshing import MeshOptions, estimate_normals, poisson_mesh
 
 
 def read_ply_vertices(path):
@@ -53,8 +53,8 @@ def test_texturing_cameras_project_like_colmap(tmp_path):
     """The surface stage's cameras (read with our numpy reader, rigs resolved) put every
     observed 3D point where COLMAP's own projection does, and meshing sees the same points."""
     import pycolmap
-    from uw_addon.colmap_io import read_model
-    from uw_addon.surface import pinhole_cameras
+    from uw_addon.io.colmap import read_model
+    from uw_addon.surface.build import pinhole_cameras
     options = pycolmap.SyntheticDatasetOptions()
     options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 2, 2, 3
     options.num_points3D = 200

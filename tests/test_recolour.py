@@ -79,8 +79,8 @@ def four_page_scene(request, empty_blend, tmp_path):
 
 
 def test_four_pages_one_global_cast_equals_literal_procedure(four_page_scene):
-    from uw_addon.blender_textures import recolour_objects, restore_objects
-    from uw_addon.recolour import RecolourOptions
+    from uw_addon.blender.textures import recolour_objects, restore_objects
+    from uw_addon.recolour.options import RecolourOptions
     bpy, obj, pages, neutral, paths, rough_path = four_page_scene
     masks = [page_mask(rect, 256) for rect in RECTS]
     originals = {p: p.read_bytes() for p in paths + [rough_path]}
@@ -148,7 +148,8 @@ def _array_pages(seed=3, size=128):
 
 
 def test_colour_table_path_equals_per_texel_path_and_literal():
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     pages, masks = _array_pages(size=131)  # not a multiple of the lookup's strip of rows
     outputs = []
     for table_min in (0, 1 << 40):  # force the colour table / force the per-texel float path
@@ -166,7 +167,7 @@ def test_colour_table_path_equals_per_texel_path_and_literal():
 
 
 def test_coverage_mask_follows_texel_centres_keeps_overlaps_and_udim_tiles():
-    from uw_addon.uv_coverage import coverage_mask
+    from uw_addon.geometry.raster import coverage_mask
     rect = (0.2, 0.1, 0.7, 0.6)
     u0, v0, u1, v1 = rect
     quad = np.array([[[u0, v0], [u1, v0], [u1, v1]], [[u0, v0], [u1, v1], [u0, v1]]])
@@ -188,7 +189,7 @@ def test_coverage_mask_follows_texel_centres_keeps_overlaps_and_udim_tiles():
 def test_coverage_mask_equals_brute_force_centres_in_triangles():
     """Random overlapping, off-page and degenerate triangles against every texel centre tested
     against every triangle (same-side test of the three edges), in plain numpy."""
-    from uw_addon.uv_coverage import coverage_mask
+    from uw_addon.geometry.raster import coverage_mask
     rng = np.random.default_rng(11)
     width, height = 53, 41
     corners = rng.uniform(-0.2, 1.2, (60, 1, 2))
@@ -215,7 +216,8 @@ def test_coverage_mask_equals_brute_force_centres_in_triangles():
 
 
 def test_otsu_limits_the_estimate_to_bright_texels():
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     rng = np.random.default_rng(5)
     lab = np.zeros((64, 128, 3), np.float32)
     lab[:, :64, 0] = rng.uniform(15, 30, (64, 64))    # shadows with a red cast
@@ -235,7 +237,7 @@ def test_otsu_limits_the_estimate_to_bright_texels():
 
 
 def _exr_is_half_on_disk(path):
-    from uw_addon.recolour import _exr_is_half
+    from uw_addon.recolour.pages import _exr_is_half
     return _exr_is_half(Path(path).read_bytes())
 
 
@@ -245,7 +247,8 @@ def _exr_is_half_on_disk(path):
 def test_formats_depths_and_alpha_are_kept(tmp_path, monkeypatch, suffix, dtype, channels):
     import os
     os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     rng = np.random.default_rng(7)
     linear = suffix == ".exr"
     lab = np.empty((96, 96, 3), np.float32)
@@ -286,7 +289,9 @@ def test_formats_depths_and_alpha_are_kept(tmp_path, monkeypatch, suffix, dtype,
 
 def test_cancel_while_writing_leaves_every_texture_as_it_was(tmp_path):
     from uw_addon.progress import Cancelled, Progress
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     pages, masks = _array_pages()
     paths = write_pages(tmp_path, [p for p in pages])
     before = {p: sha(p) for p in paths}
@@ -310,7 +315,8 @@ def test_cancel_while_writing_leaves_every_texture_as_it_was(tmp_path):
 
 
 def test_picture_has_swatches_and_histograms(tmp_path):
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     pages, masks = _array_pages()
     picture = tmp_path / "recolour.png"
     items = [TexturePage(f"p{k}", array=p, coverage=m) for k, (p, m) in enumerate(zip(pages, masks))]
@@ -326,20 +332,21 @@ def test_picture_has_swatches_and_histograms(tmp_path):
 @pytest.mark.parametrize("table_min", [0, 1 << 40])
 def test_page_cache_decodes_each_file_once_and_changes_nothing(tmp_path, monkeypatch, table_min):
     """cache_bytes keeps pass 1's decoded pages for pass 2; any budget gives the same bytes."""
-    import uw_addon.recolour as core
+    import uw_addon.recolour as recolour_api
+    from uw_addon.recolour import pages as page_io
     pages, masks = _array_pages()
     page_bytes = pages[0].nbytes
     decodes, outputs = [], {}
-    real_read = core.read_image
-    monkeypatch.setattr(core, "read_image", lambda path: decodes.append(Path(path).name) or real_read(path))
+    real_read = page_io.read_image
+    monkeypatch.setattr(page_io, "read_image", lambda path: decodes.append(Path(path).name) or real_read(path))
     for budget in (0, page_bytes, 1 << 30):  # one page at a time, a budget for one page, the default
         folder = tmp_path / str(budget)
         folder.mkdir()
         paths = write_pages(folder, pages)
         originals = [p.read_bytes() for p in paths]
         decodes.clear()
-        items = [core.TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)]
-        core.recolour(items, core.RecolourOptions(cache_bytes=budget, table_min_texels=table_min))
+        items = [recolour_api.TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)]
+        recolour_api.recolour(items, recolour_api.RecolourOptions(cache_bytes=budget, table_min_texels=table_min))
         outputs[budget] = [p.read_bytes() for p in paths]
         counts = {p.name: decodes.count(p.name) for p in paths}
         if budget == 1 << 30:
@@ -348,14 +355,14 @@ def test_page_cache_decodes_each_file_once_and_changes_nothing(tmp_path, monkeyp
             assert counts == {"texture_0.png": 2, "texture_1.png": 2, "texture_2.png": 1}
         else:  # the first page fits the budget, the last is the one in memory
             assert counts == {"texture_0.png": 1, "texture_1.png": 2, "texture_2.png": 1}
-        assert core.restore(folder / "uw_recolour_backup")["failed"] == []
+        assert recolour_api.restore(folder / "uw_recolour_backup")["failed"] == []
         assert [p.read_bytes() for p in paths] == originals
     assert outputs[0] == outputs[page_bytes] == outputs[1 << 30]
 
 
 def test_colour_counts_stay_exact_beyond_float32_bins():
     """One colour on more than 2^24 texels: float32 calcHist would round; the banded fallback is exact."""
-    from uw_addon.recolour import _colour_counts
+    from uw_addon.recolour.cast import _colour_counts
     image = np.full((4097, 4096, 3), (7, 80, 200), np.uint8)
     image[0, 0] = (1, 2, 3)
     words, counts = _colour_counts(image, None)
@@ -371,7 +378,9 @@ def test_a_texture_changed_after_a_run_gets_a_new_backup_and_the_old_one_stays(t
     """Someone edits a recoloured texture: the next run backs the edit up under a new name
     (a backup is never overwritten), so Restore brings back the edit, and the first original remains."""
     import json
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     pages, masks = _array_pages()
     paths = write_pages(tmp_path, pages)
     originals = [p.read_bytes() for p in paths]
@@ -391,38 +400,43 @@ def test_a_texture_changed_after_a_run_gets_a_new_backup_and_the_old_one_stays(t
     assert [p.read_bytes() for p in paths[1:]] == originals[1:]
 
 
-def test_a_stale_lock_is_taken_over_by_one_of_two_processes(tmp_path):
-    """B and C both read a dead PID in the lock; B takes it over first. C, acting on what it
-    saw, must not remove B's fresh lock: it is refused while B holds it (one process plays
-    both, in that order)."""
-    import os
+def test_the_lock_is_refused_while_held_and_free_once_its_holder_is_killed(tmp_path):
+    """The lock is the operating system's (flock): a second holder is refused, naming the first
+    one's PID; a holder killed with SIGKILL (no cleanup ran) leaves a lock that is free at once."""
     import subprocess
     import sys
 
-    from uw_addon.recolour import LOCK, RecolourError, _locked, _take_over
-    gone = subprocess.Popen([sys.executable, "-c", ""])
-    gone.wait()  # its PID is now dead
-    lock = tmp_path / LOCK
-    lock.write_text(str(gone.pid))
-    with _locked(tmp_path):  # B
-        assert lock.read_text() == str(os.getpid())
-        _take_over(lock, gone.pid)  # C, late
-        assert lock.read_text() == str(os.getpid())  # B's lock is still in place
-        with pytest.raises(RecolourError, match=f"another recolour or restore \\(process {os.getpid()}\\)"):
-            with _locked(tmp_path):  # C goes on: refused
+    from conftest import ROOT
+    from uw_addon.recolour.backup import _locked
+    from uw_addon.recolour.options import LOCK, RecolourError
+    code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r})\n"
+            "from pathlib import Path\n"
+            "from uw_addon.recolour.backup import _locked\n"
+            f"with _locked(Path({str(tmp_path)!r})):\n"
+            "    print('HOLDING', flush=True); time.sleep(120)\n")
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "HOLDING"
+        with pytest.raises(RecolourError, match=f"another recolour or restore \\(process {child.pid}\\)"):
+            with _locked(tmp_path):
                 pass
-        assert lock.read_text() == str(os.getpid())
-    assert list(tmp_path.iterdir()) == []  # B let go; nothing left aside
-    lock.write_text(str(gone.pid))  # and a lone stale lock is simply taken over
-    _take_over(lock, gone.pid)
-    assert list(tmp_path.iterdir()) == []
+    finally:
+        child.kill()
+        child.wait()
+    assert (tmp_path / LOCK).is_file()  # the killed holder could not remove it
+    with _locked(tmp_path):
+        with pytest.raises(RecolourError, match="another recolour or restore"):  # one holder, also in-process
+            with _locked(tmp_path):
+                pass
+    assert list(tmp_path.iterdir()) == []  # released: the lock file is gone
 
 
 @pytest.mark.parametrize("suffix", [".jpg", ".png"])
 def test_a_second_run_on_neutral_textures_writes_nothing(tmp_path, suffix):
     """Every JPEG write re-encodes (up to 20 levels of change for a cast shift of 0.3): once the
     textures are neutral, a second run leaves the files and the backup folder byte for byte."""
-    from uw_addon.recolour import NEUTRAL_DELTA_E, RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import NEUTRAL_DELTA_E, RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     pages, _ = cast_pages(256)
     paths = write_pages(tmp_path, pages, suffix=suffix)
 
@@ -460,7 +474,9 @@ def test_a_texture_whose_backup_cannot_be_made_is_skipped_and_the_rest_recoloure
     """The backup folder of one texture cannot be created: that texture is skipped and named, with
     the folder, before anything is written; the others are recoloured with the cast measured over
     them alone, so together they come out neutral (the skipped page's tint counts in nothing)."""
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     paths, masks, originals, pages = _blocked_scene(tmp_path)
     blocker = tmp_path / "blocked" / "uw_recolour_backup"
     _, cast_all = covered_means(pages, masks)
@@ -488,7 +504,8 @@ def test_a_texture_whose_backup_cannot_be_made_is_skipped_and_the_rest_recoloure
 def test_a_backup_folder_under_a_file_skips_the_files_and_the_other_pages_go_on(tmp_path):
     """--backup-dir under a file (mkdir fails with ENOTDIR, for root too): the file page is skipped
     naming the folder, an array page is still recoloured (alone it decides the cast)."""
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     pages, _ = cast_pages(128)
     masks = [page_mask(r, 128) for r in RECTS]
     path, = write_pages(tmp_path, pages[:1])
@@ -520,7 +537,8 @@ def test_read_only_folders_are_skipped_by_name(tmp_path):
     """A texture in a read-only folder, and a texture whose existing backup folder is read-only:
     both skipped naming the folder, the third page recoloured. Needs mode bits that stop writes."""
     import os
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     pages, _ = cast_pages(128)
     masks = [page_mask(r, 128) for r in RECTS]
     folders = [tmp_path / name for name in ("ro", "ro_backup", "ok")]
@@ -569,7 +587,7 @@ def test_lock_retries_when_another_run_removes_the_empty_backup_folder(tmp_path,
                 Path(path).parent.rmdir()  # the other run's finally, just in time
         return real_open(path, *args, **kwargs)
 
-    monkeypatch.setattr(core.os, "open", racing_open)
+    monkeypatch.setattr(os, "open", racing_open)
     result = core.recolour([core.TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)],
                            core.RecolourOptions())
     assert len(opens) == 2 and len(result.written) == 3 and (folder / "manifest.json").is_file()
@@ -594,7 +612,7 @@ def test_a_lock_that_cannot_be_written_is_a_recolour_error_naming_the_folder(tmp
             raise PermissionError(errno.EACCES, "Permission denied", str(path))
         return real_open(path, *args, **kwargs)
 
-    monkeypatch.setattr(core.os, "open", refused)
+    monkeypatch.setattr(os, "open", refused)
     with pytest.raises(core.RecolourError, match=re.escape(f"cannot write in the folder {folder} (Permission denied)")):
         core.restore(folder)
     with pytest.raises(core.RecolourError, match="nothing to recolour: texture_0.png: no backup can be made"):
@@ -604,7 +622,8 @@ def test_a_lock_that_cannot_be_written_is_a_recolour_error_naming_the_folder(tmp
 def test_a_low_strength_on_a_small_cast_writes_nothing_and_says_so(tmp_path):
     """As documented for --strength: strength x cast under 0.5 delta E is not written (a warning
     names the strength), although the textures are not neutral; strength 1 then writes them."""
-    from uw_addon.recolour import NEUTRAL_DELTA_E, RecolourOptions, TexturePage, recolour
+    from uw_addon.recolour.options import NEUTRAL_DELTA_E, RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
     pages, _ = cast_pages(128, cast=(-2.0, -2.0), tints=((0.0, 0.0),) * 4)
     paths = write_pages(tmp_path, pages)
     originals = [p.read_bytes() for p in paths]

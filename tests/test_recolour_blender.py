@@ -57,9 +57,9 @@ def scene(empty_blend, tmp_path):
 
 
 def test_object_without_material_and_material_without_images(empty_blend):
-    from uw_addon.blender_mesh import mesh_from_arrays
-    from uw_addon.blender_textures import recolour_objects
-    from uw_addon.recolour import RecolourError
+    from uw_addon.blender.mesh import mesh_from_arrays
+    from uw_addon.blender.textures import recolour_objects
+    from uw_addon.recolour.options import RecolourError
     bpy = empty_blend
     bare = bpy.data.objects.new("Bare", mesh_from_arrays("Bare", np.eye(3), np.array([[0, 1, 2]])))
     bpy.context.scene.collection.objects.link(bare)
@@ -72,7 +72,7 @@ def test_object_without_material_and_material_without_images(empty_blend):
 
 
 def test_missing_and_read_only_textures_are_skipped_and_the_rest_recoloured(scene):
-    from uw_addon.blender_textures import recolour_objects
+    from uw_addon.blender.textures import recolour_objects
     bpy, obj, paths, masks = scene
     paths[1].unlink()
     os.chmod(paths[2], 0o444)
@@ -92,7 +92,7 @@ def test_missing_and_read_only_textures_are_skipped_and_the_rest_recoloured(scen
 
 
 def test_texture_shared_with_an_unselected_object_warns(scene):
-    from uw_addon.blender_textures import recolour_objects
+    from uw_addon.blender.textures import recolour_objects
     bpy, obj, paths, masks = scene
     other = obj.copy()
     other.name = "Wreck copy"
@@ -122,7 +122,9 @@ def test_killed_half_way_leaves_no_texture_half_written_and_originals_restorable
     leftovers = [p for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert leftovers  # the killed run's temporary files (pages 3 and 2 were encoded)
 
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     summary = restore(tmp_path / "uw_recolour_backup")
     assert not summary["failed"] and sorted(summary["unchanged"]) == sorted(map(str, paths))
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # cleaned up
@@ -134,7 +136,7 @@ def test_killed_half_way_leaves_no_texture_half_written_and_originals_restorable
 
 
 def test_udim_tiles_and_packed_images(empty_blend, tmp_path):
-    from uw_addon.blender_textures import recolour_objects, restore_objects
+    from uw_addon.blender.textures import recolour_objects, restore_objects
     bpy = empty_blend
     pages, _ = cast_pages(128)
     for k, tile in enumerate((1001, 1002)):
@@ -248,7 +250,7 @@ def test_cli_packed_image_saved_in_the_blend_and_restored(empty_blend, tmp_path)
 
 
 def test_restore_touches_only_the_selected_objects_textures(scene):
-    from uw_addon.blender_textures import recolour_objects, restore_objects
+    from uw_addon.blender.textures import recolour_objects, restore_objects
     bpy, obj, paths, masks = scene
     other_path = paths[0].parent / "anchor.png"
     cv2.imwrite(str(other_path), cast_pages(64)[0][3])
@@ -291,7 +293,9 @@ def test_killed_after_the_first_replace_a_rerun_keeps_the_true_originals(tmp_pat
     assert len(changed) == 1  # the kill came after exactly one replace
     assert cv2.imread(str(changed[0])).shape == pages[0].shape  # whole, not half-written
 
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     recolour([TexturePage(p.name, path=p) for p in paths], RecolourOptions())  # the re-run
     assert all(p.read_bytes() != originals[p] for p in paths)
     summary = restore(tmp_path / "uw_recolour_backup")
@@ -303,7 +307,9 @@ def test_killed_after_the_first_replace_a_rerun_keeps_the_true_originals(tmp_pat
 def test_a_second_concurrent_recolour_is_refused_and_a_dead_runs_lock_is_taken_over(tmp_path):
     """A child holds the textures (paused while measuring); a second run and a restore are refused
     while it lives; once it is killed its lock is stale and a new run goes through."""
-    from uw_addon.recolour import LOCK, RecolourError, RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import LOCK, RecolourError, RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     pages, _ = cast_pages(64)
     paths, originals = page_files(tmp_path, pages)
     backup = tmp_path / "uw_recolour_backup"
@@ -360,7 +366,7 @@ def test_each_texture_is_backed_up_beside_itself_and_restored_per_object(empty_b
     """X (folder A) and Y (folder B) recoloured together: each folder holds its own textures'
     backups, and Restore of either object alone brings its originals back byte for byte."""
     import json
-    from uw_addon.blender_textures import recolour_objects, restore_objects
+    from uw_addon.blender.textures import recolour_objects, restore_objects
     x, y, originals_a, originals_b = _two_folder_objects(empty_blend, tmp_path)
     result, _ = recolour_objects([x, y])
     assert len(result.written) == 4
@@ -380,7 +386,7 @@ def test_each_texture_is_backed_up_beside_itself_and_restored_per_object(empty_b
 def test_a_rerun_of_one_object_keeps_its_original_backup(empty_blend, tmp_path):
     """After a joint run, recolouring Y alone must not back up Y's recoloured textures as originals:
     Restore of Y still gives the files as they were before the first run."""
-    from uw_addon.blender_textures import recolour_objects, restore_objects
+    from uw_addon.blender.textures import recolour_objects, restore_objects
     x, y, originals_a, originals_b = _two_folder_objects(empty_blend, tmp_path)
     recolour_objects([x, y])
     second, _ = recolour_objects([y])
@@ -397,8 +403,8 @@ def test_a_rerun_of_one_object_keeps_its_original_backup(empty_blend, tmp_path):
 def test_neutral_textures_are_not_written_nor_backed_up(empty_blend, tmp_path):
     """Textures without a cast (a file and a packed image): nothing is written, no copy is kept in
     the .blend and no backup folder is left beside the file."""
-    from uw_addon.blender_textures import recolour_objects, restore_objects
-    from uw_addon.recolour import RecolourError
+    from uw_addon.blender.textures import recolour_objects, restore_objects
+    from uw_addon.recolour.options import RecolourError
     bpy = empty_blend
     pages, _ = cast_pages(128, cast=(0.0, 0.0), tints=((0.0, 0.0),) * 4)
     paths, originals = page_files(tmp_path, pages[:1])
@@ -419,7 +425,7 @@ def test_a_folder_where_no_backup_can_be_made_is_skipped_and_the_rest_recoloured
     """X (folder A) and Y (folder B, where a FILE named uw_recolour_backup is in the way: mkdir fails,
     for root too) recoloured together: Y's textures are reported by name with the folder and left
     as they were, X's are recoloured with the cast measured over X's alone (neutral); the CLI exits 1."""
-    from uw_addon.blender_textures import recolour_objects, restore_objects
+    from uw_addon.blender.textures import recolour_objects, restore_objects
     x, y, originals_a, originals_b = _two_folder_objects(empty_blend, tmp_path)
     blocker = tmp_path / "B" / "uw_recolour_backup"
     blocker.write_text("in the way")

@@ -17,8 +17,8 @@ from uw_addon.cli import build_parser
 from uw_addon.commands.reconstruct import options_from_args, to_argv
 from uw_addon.deps import pycolmap as _pycolmap
 from uw_addon.progress import Cancelled, Progress
-from uw_addon.reconstruct import ReconstructOptions, reconstruct
-from uw_addon.reproj_filter import FilterOptions
+from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
+from uw_addon.reconstruct.reproj_filter import FilterOptions
 
 pycolmap = _pycolmap()
 cv2 = __import__("cv2")
@@ -238,7 +238,7 @@ def test_operator_imports_the_photos_of_the_imported_model(empty_blend, pool_sma
 
 
 def test_camera_groups_follow_sharing_and_size():
-    from uw_addon.reconstruct import camera_groups
+    from uw_addon.reconstruct.sfm import camera_groups
     sizes = {"a/1.jpg": (640, 480), "a/2.jpg": (640, 480), "b/3.jpg": (640, 480), "b/4.jpg": (320, 240)}
     as_sets = lambda groups: sorted(sorted(g) for g in groups)  # noqa: E731
     assert as_sets(camera_groups(sizes, "single")) == [["a/1.jpg", "a/2.jpg", "b/3.jpg"], ["b/4.jpg"]]
@@ -246,7 +246,7 @@ def test_camera_groups_follow_sharing_and_size():
 
 
 def test_extraction_plan_keeps_native_size_while_memory_allows():
-    from uw_addon.reconstruct import SIFT_BYTES_PER_PIXEL, extraction_plan
+    from uw_addon.reconstruct.sfm import SIFT_BYTES_PER_PIXEL, extraction_plan
     photo = (6000, 4000)  # 24 MP: about 7.2 GB of SIFT memory at native size
     need = 6000 * 4000 * SIFT_BYTES_PER_PIXEL
     assert extraction_plan(photo, 0, 2, None) == (2, 6000, None)
@@ -328,12 +328,12 @@ def _gps_exif(lat: float, lon: float, altitude: float) -> bytes:
 def test_spatial_matcher_uses_the_photos_gps(pool_small, tmp_path):
     """GPS in the EXIF (read by COLMAP itself into pose priors) drives spatial matching;
     photos without GPS are refused with a sentence before the slow extraction."""
-    from uw_addon import exif
+    from uw_addon.io import exif
     photos = tmp_path / "gps"
     photos.mkdir()
     for i, path in enumerate(sorted(pool_small.glob("*.jpg"))):  # 1e-5 degrees: about a metre apart
-        (photos / path.name).write_bytes(exif.into_jpeg(path.read_bytes(),
-                                                        _gps_exif(43.0 + i * 1e-5, 5.0 + i * 1e-5, 2.0)))
+        (photos / path.name).write_bytes(b"".join(exif.jpeg_parts(path.read_bytes(),
+                                                        _gps_exif(43.0 + i * 1e-5, 5.0 + i * 1e-5, 2.0))))
     done = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws", "--matcher", "spatial",
                    "--json", "--no-undistort", "--max-features", "1024")
     assert done.returncode == 0, done.stderr[-2000:]
@@ -350,7 +350,7 @@ def test_spatial_matcher_uses_the_photos_gps(pool_small, tmp_path):
     far = tmp_path / "far"
     far.mkdir()
     for i, path in enumerate(sorted(pool_small.glob("*.jpg"))):
-        (far / path.name).write_bytes(exif.into_jpeg(path.read_bytes(), _gps_exif(43.0 + (i >= 5), 5.0, 2.0)))
+        (far / path.name).write_bytes(b"".join(exif.jpeg_parts(path.read_bytes(), _gps_exif(43.0 + (i >= 5), 5.0, 2.0))))
     run_cli("reconstruct", far, "--workspace", tmp_path / "ws_far", "--matcher", "spatial",
             "--json", "--no-undistort", "--max-features", "1024")
     database = pycolmap.Database.open(str(tmp_path / "ws_far" / "database.db"))
@@ -404,7 +404,9 @@ def test_camera_sharing_and_model_end_to_end(pool_small, tmp_path, sharing, mode
 def test_recoloured_textures_set_aside_restore_where_they_now_are(pool_small, tmp_path):
     """A re-run moves the old textured/ (recoloured, with its backup) into stale-outputs/: its
     backup then restores the originals there, and never writes into the new workspace."""
-    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.backup import restore
     workspace = tmp_path / "ws"
     (workspace / "textured").mkdir(parents=True)
     texture = workspace / "textured" / "textured_0.png"

@@ -9,7 +9,7 @@ import pytest
 
 from uw_addon.deps import pycolmap as _pycolmap
 from uw_addon.progress import Progress
-from uw_addon.reproj_filter import FilterOptions, filter_reconstruction, point_errors
+from uw_addon.reconstruct.reproj_filter import FilterOptions, filter_reconstruction, point_errors
 
 pycolmap = _pycolmap()
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from uw_addon.texturing import Camera, TextureOptions, rasterise_page, texture_mesh, write_obj
+from uw_addon.surface.texture import Camera, TextureOptions, rasterise_page, texture_mesh, write_obj
 
 
 def surface_colour(x, y):
@@ -86,7 +86,7 @@ def test_texels_match_the_surface_seen_by_the_photos(tmp_path):
 def test_hidden_faces_are_not_painted_from_a_camera_that_cannot_see_them(tmp_path):
     """A small plate floating above the plane hides part of it from a camera overhead."""
     import cv2
-    from uw_addon.texturing import choose_cameras
+    from uw_addon.surface.texture import choose_cameras
     K = np.array([[400.0, 0, 200], [0, 400.0, 200], [0, 0, 1]])
     R, t = look_at(np.array([0.0, 0.0, 5.0]), np.zeros(3))
     path = tmp_path / "overhead.png"
@@ -97,7 +97,7 @@ def test_hidden_faces_are_not_painted_from_a_camera_that_cannot_see_them(tmp_pat
     plate[:, 2] = 1.0
     vertices = np.concatenate([ground, plate])
     faces = np.concatenate([ground_faces, plate_faces + len(ground)])
-    from uw_addon.texturing import _face_geometry
+    from uw_addon.surface.texture import _face_geometry
     centres, _, _ = _face_geometry(vertices, faces)
     chosen = choose_cameras(vertices, faces, [camera], TextureOptions())
     # Ground faces right under the plate's centre are hidden; faces far from it are seen.
@@ -133,10 +133,10 @@ def _textured_plane(tmp_path, options, mesh=plane_mesh):
 
 
 def test_each_photo_is_decoded_once_across_pages_when_the_cache_holds_them(tmp_path, monkeypatch):
-    from uw_addon import texturing
+    from uw_addon.surface import texture
     decoded = []
-    real_read = texturing.read_image
-    monkeypatch.setattr(texturing, "read_image", lambda path, *a: decoded.append(path) or real_read(path, *a))
+    real_read = texture.read_image
+    monkeypatch.setattr(texture, "read_image", lambda path, *a: decoded.append(path) or real_read(path, *a))
     textured, cameras = _textured_plane(tmp_path, TextureOptions(page_size=128), plates_mesh)
     assert len(textured.pages) >= 2
     assert len(decoded) == len(set(decoded))  # none twice

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from conftest import last_json, run_cli
-from uw_addon import blender_trim, trim
+from uw_addon import trim
+from uw_addon.blender import trim as blender_trim
 
 import trim_synthetic as ts
 from trim_synthetic import survey  # noqa: F401 (fixture)
@@ -140,7 +141,7 @@ def test_edit_mode_preview_and_apply(empty_blend, survey):
 
 def test_quads_vote_by_area(empty_blend):
     bpy = empty_blend
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     # Two quads: one on the sampled plane, one standing 2 m above it.
     vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
                          [0, 0, 2], [1, 0, 2], [1, 1, 2], [0, 1, 2]], float)
@@ -170,7 +171,7 @@ def test_several_meshes_selected_is_refused(empty_blend, survey):
 def test_selected_cloud_is_the_pick(empty_blend, survey):
     bpy = empty_blend
     mesh = ts.blender_scene(bpy, survey, with_points=False, with_cameras=False)
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     cloud = bpy.data.objects.new("my cloud", mesh_from_arrays("my cloud", survey.points))
     bpy.context.scene.collection.objects.link(cloud)
     cloud.select_set(True)
@@ -200,7 +201,7 @@ def test_empty_mesh_operator_does_nothing(empty_blend):
 def test_keep_largest_piece_and_remove_long_faces(empty_blend, survey):
     bpy = empty_blend
     mesh = ts.blender_scene(bpy, survey)
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     # Add a loose triangle far away: Keep Largest Piece removes exactly it.
     before = len(mesh.data.polygons)
     island = bpy.data.objects.new("island", mesh_from_arrays(
@@ -221,7 +222,7 @@ def test_keep_largest_piece_and_remove_long_faces(empty_blend, survey):
 def test_cli_trims_a_saved_scene_and_a_second_run_removes_nothing(empty_blend, survey, tmp_path):
     bpy = empty_blend
     ts.blender_scene(bpy, survey)
-    from uw_addon.blender_session import save_blend
+    from uw_addon.blender.session import save_blend
     source = save_blend(tmp_path / "in.blend")
     stamp = source.stat().st_mtime_ns
     out = tmp_path / "out.blend"
@@ -243,7 +244,7 @@ def test_cli_wrong_pairing_warns_and_keeps_everything(empty_blend, survey, tmp_p
     bpy = empty_blend
     ts.blender_scene(bpy, survey)
     bpy.data.objects["survey_points"].location = (500.0, 0.0, 0.0)
-    from uw_addon.blender_session import save_blend
+    from uw_addon.blender.session import save_blend
     source = save_blend(tmp_path / "in.blend")
     result = run_cli("trim", "--blend", source, "--object", "survey_mesh", "--json")
     assert result.returncode == 0, result.stderr
@@ -252,7 +253,7 @@ def test_cli_wrong_pairing_warns_and_keeps_everything(empty_blend, survey, tmp_p
 
 
 def test_cli_unknown_object_is_a_plain_error(tmp_path, empty_blend):
-    from uw_addon.blender_session import save_blend
+    from uw_addon.blender.session import save_blend
     source = save_blend(tmp_path / "in.blend")
     result = run_cli("trim", "--blend", source, "--object", "nope", "--json")
     assert result.returncode == 1
@@ -264,7 +265,7 @@ def test_delete_faces_removes_exactly_the_mask(empty_blend, mode):
     # A grid whose faces carry their own index: what is left must be the unmasked faces,
     # in order, with their attributes and UVs, hidden faces included, and no loose vertices.
     bpy = empty_blend
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     n = 30
     grid = np.stack(np.meshgrid(np.arange(n), np.arange(n)), -1).reshape(-1, 2)
     vertices = np.c_[grid, np.zeros(len(grid))].astype(float)
@@ -367,7 +368,7 @@ def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, t
     reports = [line for line in capfd.readouterr().out.splitlines() if "Marked" in line]
     assert len(reports) == 2
     assert "criteria: points)" in reports[0] and "criteria: points+cameras)" in reports[1], reports
-    from uw_addon.blender_session import save_blend
+    from uw_addon.blender.session import save_blend
     source = save_blend(tmp_path / "picked.blend")
     done = run_cli("trim", "--blend", source, "--object", mesh.name, "--cameras", "dive cameras", "--json")
     assert done.returncode == 0, done.stderr

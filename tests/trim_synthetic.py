@@ -81,7 +81,7 @@ class Scene:
 
 def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
     """A lawn-mower pattern of downward cameras over the footprint (COLMAP convention)."""
-    from uw_addon.trim import Cameras
+    from uw_addon.trim.cocoon import Cameras
     xs = np.arange(-RX, RX + 1e-9, step)
     ys = np.arange(-RY, RY + 1e-9, step)
     gx, gy = [g.ravel() for g in np.meshgrid(xs, ys)]
@@ -99,8 +99,8 @@ def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
 
 def poisson(points, normals, workdir, depth):
     """Real screened Poisson (pycolmap, through the project's meshing core), cocoon kept."""
-    from uw_addon.meshing import MeshOptions, poisson_mesh
-    from uw_addon.ply_io import read_ply
+    from uw_addon.surface.meshing import MeshOptions, poisson_mesh
+    from uw_addon.io.ply import read_ply
     path = poisson_mesh(points, normals, None, Path(workdir) / "poisson.ply", MeshOptions(depth=depth))
     ply = read_ply(path)
     return ply.vertices, ply.faces.astype(np.int64), ply.attributes["value"]
@@ -157,7 +157,7 @@ def blender_camera(bpy, name, R, t, focal, width, height):
 
 def blender_scene(bpy, scene: Scene, name="survey", with_points=True, with_cameras=True):
     """The importer's layout: a collection with uw_source, the mesh, the cloud, the cameras."""
-    from uw_addon.blender_mesh import mesh_from_arrays
+    from uw_addon.blender.mesh import mesh_from_arrays
     collection = bpy.data.collections.new(name)
     collection["uw_source"] = f"/data/{name}"
     bpy.context.scene.collection.children.link(collection)

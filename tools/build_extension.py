@@ -41,6 +41,10 @@ def blender_ext_tool() -> Path:
     return Path(found[-1])
 
 
+# Exit status when a wheel cannot be fetched: the tests skip on it, as on no network.
+EXIT_NO_INDEX = 3
+
+
 def wheel_platform(filename: str) -> str:
     plat = filename[:-4].split("-")[-1]
     for blender_platform, fragments in PLATFORM_TAGS.items():
@@ -61,7 +65,10 @@ def fetch_wheel(relative: str, platforms: set[str]) -> None:
         command += ["--platform", tag]
     command.append(f"{dist.replace('_', '-')}=={version}")
     print(f"fetching {path.name}", file=sys.stderr)
-    subprocess.run(command, check=True)
+    if subprocess.run(command).returncode != 0:
+        print(f"build_extension: pip could not fetch {path.name} (is the package index reachable?)",
+              file=sys.stderr)
+        sys.exit(EXIT_NO_INDEX)
     if not path.exists():
         sys.exit(f"build_extension: pip did not produce {path.name}; check the pin in blender_manifest.toml")
 

@@ -1,8 +1,7 @@
 """The one command line: ``python -m uw_addon <stage> ...``.
 
 Each stage lives in ``uw_addon/commands/<stage>.py`` and exposes ``HELP`` (one
-line), ``configure(parser)`` and ``run(args, progress) -> dict``. A module that
-sets ``NOT_BUILT`` instead makes its sub-command fail with a plain sentence.
+line), ``configure(parser)`` and ``run(args, progress) -> dict``.
 ``run`` returns the figures printed as the last stdout line under ``--json``; it
 raises :class:`CommandError` for a failure the user can act on. A non-empty
 ``failed`` list in the result makes the exit status 1 (the batch went on).
@@ -19,7 +18,7 @@ import sys
 import time
 import traceback
 
-from . import __version__
+from . import __version__, log
 from .progress import Cancelled, Progress, StderrReporter
 
 # Pipeline order, then the helpers; (sub-command, module under commands/).
@@ -35,7 +34,7 @@ TOOLS = (
     ("eval-features", "eval_features"),
 )
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_BUILT, EXIT_CANCELLED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CANCELLED = 0, 1, 2, 130
 
 
 class CommandError(Exception):
@@ -58,16 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module_name in STAGES + TOOLS:
         module = _command_module(module_name)
         help_text = getattr(module, "HELP", "")
-        if getattr(module, "NOT_BUILT", None):
-            help_text = f"{help_text} [not built yet]"
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("--json", action="store_true",
                        help="print one JSON object with the figures as the last line of stdout")
         p.add_argument("--progress-lines", action="store_true",
                        help="progress as machine-readable 'PROGRESS <fraction> <message>' lines on stderr")
-        p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-        if not getattr(module, "NOT_BUILT", None):
-            module.configure(p)
+        loudness = p.add_mutually_exclusive_group()
+        loudness.add_argument("--quiet", action="store_true",
+                              help="errors only on stderr: no progress, no warnings, COLMAP's errors only")
+        loudness.add_argument("--verbose", action="store_true",
+                              help="also the project's info messages and COLMAP's own INFO log on stderr")
+        module.configure(p)
         p.set_defaults(_module=module)
     return parser
 
@@ -92,9 +92,7 @@ def main(argv=None) -> int:
     deps.cv2()  # before anything can load pycolmap (see deps.py)
 
     parser = build_parser()
-    args, unknown = parser.parse_known_args(argv)
-    if args.stage and unknown and not getattr(args._module, "NOT_BUILT", None):
-        parser.parse_args(argv)  # reports the unknown arguments and exits 2
+    args = parser.parse_args(argv)
     if not args.stage:
         parser.print_help()
         return EXIT_USAGE
@@ -104,13 +102,7 @@ def main(argv=None) -> int:
         if args.json:
             print(json.dumps(result, default=_json_default), flush=True)
 
-    not_built = getattr(module, "NOT_BUILT", None)
-    if not_built:
-        message = f"the '{args.stage}' stage is not built yet ({not_built})."
-        print(f"uw_addon {args.stage}: {message}", file=sys.stderr)
-        emit({"stage": args.stage, "error": message})
-        return EXIT_NOT_BUILT
-
+    log.configure(log.QUIET if args.quiet else log.VERBOSE if args.verbose else log.NORMAL, args.stage)
     reporter = None if args.quiet else StderrReporter(machine=args.progress_lines)
     progress = Progress(reporter)
     previous = _install_cancel_on_signals(progress)
@@ -125,10 +117,10 @@ def main(argv=None) -> int:
         print(f"uw_addon {args.stage}: error: {error}", file=sys.stderr)
         result, code = {"error": str(error)}, EXIT_FAILED
     except Exception as error:  # the core's own errors name the file; no traceback for users
-        if os.environ.get("UW_DEBUG"):
+        if os.environ.get("UW_DEBUG") or args.verbose:
             traceback.print_exc()
         message = str(error) or type(error).__name__
-        print(f"uw_addon {args.stage}: error: {message} (set UW_DEBUG=1 for the traceback)", file=sys.stderr)
+        print(f"uw_addon {args.stage}: error: {message} (--verbose or UW_DEBUG=1 for the traceback)", file=sys.stderr)
         result, code = {"error": message}, EXIT_FAILED
     finally:
         for sig, handler in previous.items():

@@ -1,6 +1,6 @@
 """Colour-space conversions and the grey-world shift, shared by the local and global stages.
 
-Two LAB forms, as OpenCV defines them (NOTES.md):
+Two LAB forms, as OpenCV defines them (``cvtColor`` refuses 16-bit input):
 - float32 LAB from float RGB in 0..1: L in 0..100, a and b signed, neutral at 0;
 - 8-bit LAB: L scaled to 0..255, a and b offset by 128 (neutral = 128).
 OpenCV images are BGR (or BGRA); these functions take and return OpenCV order.

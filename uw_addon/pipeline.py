@@ -20,7 +20,7 @@ import json
 import time
 from pathlib import Path
 
-from .fileio import atomic_write_text
+from .io.files import atomic_write_text
 from .progress import null_progress
 
 # The sample that ships with the repository (not with the extension zip).
@@ -51,11 +51,12 @@ _STEPS = (("enhance", 0.05), ("reconstruct", 0.55), ("surface", 0.25), ("blender
 
 def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progress=None) -> dict:
     """Run every stage on ``images`` (a folder or files) into ``out_dir``; return the figures."""
-    from .enhance import EnhanceOptions, enhance_batch
-    from .reconstruct import ReconstructOptions, reconstruct
-    from .surface import SurfaceOptions, build_surface
-    from .meshing import MeshOptions
-    from .texturing import TextureOptions
+    from .enhance.batch import enhance_batch
+    from .enhance.options import EnhanceOptions
+    from .reconstruct.sfm import ReconstructOptions, reconstruct
+    from .surface.build import SurfaceOptions, build_surface
+    from .surface.meshing import MeshOptions
+    from .surface.texture import TextureOptions
 
     options = options or PipelineOptions()
     progress = progress or null_progress()
@@ -93,95 +94,10 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     summary["steps"]["surface"] = surface
 
     if options.blender:
+        from .blender.scene import build_blend
         summary["steps"]["blender"] = build_blend(workspace, Path(surface["textured_mesh"]), out_dir,
                                                   options, spans["blender"])
     summary["seconds"] = round(time.perf_counter() - started, 2)
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=str))
     progress.update(1.0, f"done: {out_dir / 'model.blend'}")
     return summary
-
-
-def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options: PipelineOptions, progress) -> dict:
-    """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported."""
-    from . import blender_session
-    blender_session.new_blend()
-    result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85))
-    progress.update(0.85, "saving model.blend")
-    result["blend"] = str(blender_session.save_blend(out_dir / "model.blend"))
-    if options.export_glb:
-        progress.update(0.9, "exporting model.glb")
-        result["glb"] = str(export_glb(result.pop("mesh_objects"), out_dir / "model.glb"))
-    result.pop("mesh_objects", None)
-    return result
-
-
-def build_scene(workspace: Path, textured_obj: Path, options: PipelineOptions, progress, scene=None) -> dict:
-    """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour."""
-    import bpy
-    from . import blender_import
-    from .blender_session import removed_on_error
-    from .model_import import ImportOptions, load
-
-    scene = scene or bpy.context.scene
-    progress.update(0.05, "importing cameras and points")
-    import_options = ImportOptions(path=str(workspace), import_meshes=False)
-    plan = load(import_options, progress.sub(0.05, 0.3))
-    with removed_on_error():  # a cancel included: nothing half-built stays in the user's file
-        figures = blender_import.build(plan, import_options, scene)
-        collection = bpy.data.collections[figures["collection"]]
-        result = _add_textured_mesh(textured_obj, collection, figures, options, progress)
-    progress.update(1.0, "scene built")
-    return result
-
-
-def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> dict:
-    import bpy
-    from . import blender_textures
-    from .recolour import RecolourError, RecolourOptions
-
-    progress.update(0.35, "importing the textured mesh")
-    before = set(bpy.data.objects)
-    bpy.ops.wm.obj_import(filepath=str(textured_obj), forward_axis="Y", up_axis="Z")
-    meshes = [obj for obj in bpy.data.objects if obj not in before and obj.type == "MESH"]
-    for obj in meshes:
-        obj["uw_role"] = "mesh"
-        for parent in list(obj.users_collection):
-            parent.objects.unlink(obj)
-        collection.objects.link(obj)
-    if not meshes:
-        raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
-    result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
-              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes,
-              "warnings": []}
-
-    if options.recolour:
-        progress.update(0.5, "recolouring the textures together")
-        try:
-            recoloured, _ = blender_textures.recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 1.0))
-        except RecolourError as error:  # the model stands without it; say so
-            result["warnings"].append(f"textures not recoloured: {error}")
-        else:
-            recolour_figures = recoloured.as_dict()
-            result["recolour"] = {key: recolour_figures[key] for key in (
-                "images", "cast_before", "cast_after", "shift", "written", "backup", "backups")}
-            result["warnings"] += [f"recolour: {warning}" for warning in recolour_figures["warnings"]]
-    return result
-
-
-def export_glb(objects, destination: Path) -> Path:
-    """The given objects (with their textures) as one binary glTF, written atomically."""
-    import bpy
-    from .fileio import atomic_path
-    view_layer = bpy.context.view_layer
-    selected, active = set(bpy.context.selected_objects), view_layer.objects.active
-    try:
-        for obj in view_layer.objects:
-            obj.select_set(obj in objects)
-        with atomic_path(destination) as tmp:
-            bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
-                                      export_yup=True, export_apply=True)
-    finally:  # the user's selection is theirs
-        for obj in view_layer.objects:
-            obj.select_set(obj in selected)
-        view_layer.objects.active = active
-    return destination

@@ -3,7 +3,7 @@
 Core functions that take time accept ``progress`` (a :class:`Progress`) and call
 ``progress.update(fraction, message)`` now and then. ``update`` raises
 :class:`Cancelled` once somebody called ``cancel()``, so work stops at the next
-update; writers use :func:`uw_addon.fileio.atomic_path`, so a cancel never leaves
+update; writers use :func:`uw_addon.io.files.atomic_path`, so a cancel never leaves
 a half-written file.
 
 The same protocol crosses a process boundary: a child started with

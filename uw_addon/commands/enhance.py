@@ -5,8 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..cli import CommandError
-from ..enhance import METHODS, EnhanceOptions, default_jobs, enhance_batch, write_preview
-from ..imageio import IMAGE_SUFFIXES, ImageError
+from ..enhance.batch import default_jobs, enhance_batch
+from ..enhance.options import METHODS, EnhanceOptions
+from ..enhance.preview import write_preview
+from ..io.images import IMAGE_SUFFIXES, ImageError
 
 HELP = "Enhance photos before reconstruction (Adams local enhancement, or the noise-aware method)"
 
@@ -84,7 +86,7 @@ def run(args, progress):
 
 
 def _make_fpn(args, progress):
-    from ..noise_aware import calibrate_fpn, save_fpn
+    from ..enhance.noise_aware import calibrate_fpn, save_fpn
     if not args.fpn:
         raise CommandError("--make-fpn needs --fpn FILE.npz to write the calibration to")
     root = Path(args.make_fpn)

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..cli import CommandError
-from ..feature_eval import EvalOptions, evaluate, table
+from ..enhance.features import EvalOptions, evaluate, table
 
 HELP = "Count SIFT keypoints and RANSAC-verified matches, original against enhanced"
 

@@ -7,11 +7,14 @@ the collection is added to it (like an import in Blender); otherwise it is creat
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
-from .. import blender_session, model_import
+from .. import import_model
+from ..blender import session
 from ..cli import CommandError
+from ..log import get_logger
+
+logger = get_logger(__name__)
 
 HELP = "Import a COLMAP model or workspace into a .blend: cameras, point cloud, meshes"
 
@@ -36,8 +39,8 @@ def configure(parser):
     parser.add_argument("--name", help="collection name (default: the model or workspace folder name)")
 
 
-def options_from_args(args) -> model_import.ImportOptions:
-    return model_import.ImportOptions(
+def options_from_args(args) -> import_model.ImportOptions:
+    return import_model.ImportOptions(
         path=args.model, images_dir=args.images, import_photos=not args.no_photos,
         import_points=not args.no_points, import_meshes=not args.no_meshes,
         prefer_undistorted=not args.sparse, undistort_dir=args.undistort, animate=args.animate,
@@ -47,32 +50,27 @@ def options_from_args(args) -> model_import.ImportOptions:
 def run(args, progress) -> dict:
     options = options_from_args(args)
     try:  # the whole model is read and checked before Blender is touched
-        plan = model_import.load(options, progress.sub(0.0, 0.7))
-    except model_import.ImportError_ as error:
+        plan = import_model.load(options, progress.sub(0.0, 0.7))
+    except import_model.ImportError_ as error:
         raise CommandError(str(error)) from error
-    try:
-        import bpy
-    except ImportError as error:
-        raise CommandError(f"Blender's bpy module is not available here ({error})") from error
-    if not args.blend and not bpy.data.filepath:
-        raise CommandError("no .blend to import into: give --blend OUT.blend")
-    from .. import blender_import
+    from ..blender import import_scene
     progress.update(0.75, "building the Blender scene")
     try:
+        if not args.blend and not session.open_file_path():
+            raise CommandError("no .blend to import into: give --blend OUT.blend")
         if args.blend and Path(args.blend).is_file():
-            bpy = blender_session.open_blend(args.blend)
+            bpy = session.open_blend(args.blend)
         elif args.blend:
-            bpy = blender_session.new_blend()
+            bpy = session.new_blend()
         else:
-            bpy = blender_session.open_blend(None)
-        result = blender_import.build(plan, options, bpy.context.scene)
+            bpy = session.open_blend(None)
+        result = import_scene.build(plan, options, bpy.context.scene)
         progress.update(0.9, "saving")
-        saved = blender_session.save_blend(args.blend or bpy.data.filepath)
-    except blender_session.BlendFileError as error:
+        saved = session.save_blend(args.blend or bpy.data.filepath)
+    except session.BlendFileError as error:
         raise CommandError(str(error)) from error
     progress.update(1.0, "imported")
     result.update({"blend": str(saved), "model": plan.model_dir, "source": plan.source})
-    if not args.quiet:
-        for warning in result["warnings"]:
-            print(f"uw_addon import: warning: {warning}", file=sys.stderr)
+    for warning in result["warnings"]:
+        logger.warning(warning)
     return result

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
+
+from ..log import get_logger
+
+logger = get_logger(__name__)
 
 HELP = ("Run the whole chain: enhance, reconstruct, mesh and texture, trim, import, recolour; "
         "save .blend and .glb (no IMAGES: the underwater sample in samples/pool)")
@@ -27,7 +30,7 @@ def configure(parser) -> None:
 def run(args, progress) -> dict:
     from ..cli import CommandError
     from ..pipeline import SAMPLE_IMAGES, PipelineError, PipelineOptions, run_pipeline
-    from ..reconstruct import ReconstructOptions
+    from ..reconstruct.sfm import ReconstructOptions
 
     if args.images:
         images = Path(args.images)
@@ -38,7 +41,7 @@ def run(args, progress) -> dict:
             raise CommandError(f"{images}: the sample is not here (it ships with the repository, "
                                "not the extension); give a folder of photos")
         out = Path(args.out) if args.out else Path.cwd() / "out" / "sample"
-        print(f"uw_addon pipeline: running on the shipped sample {images} into {out}", file=sys.stderr, flush=True)
+        logger.info(f"running on the shipped sample {images} into {out}")
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
     options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,

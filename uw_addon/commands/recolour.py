@@ -43,10 +43,10 @@ def _objects(bpy, names):
 
 
 def run(args, progress) -> dict:
-    from ..blender_session import BlendFileError, open_blend, save_blend
-    from ..blender_textures import recolour_objects, restore_objects
+    from ..blender.session import BlendFileError, open_blend, save_blend
+    from ..blender.textures import recolour_objects, restore_objects
     from ..cli import CommandError
-    from ..recolour import RecolourError, RecolourOptions
+    from ..recolour.options import RecolourError, RecolourOptions
 
     try:
         bpy = open_blend(args.blend)

@@ -9,9 +9,18 @@ from __future__ import annotations
 
 import argparse
 
-from ..reconstruct import (CAMERA_SHARING, MAPPERS, MATCHERS, ReconstructError,
-                           ReconstructOptions, reconstruct)
-from ..reproj_filter import FilterOptions
+from ..log import get_logger
+from ..reconstruct.reproj_filter import FilterOptions
+from ..reconstruct.sfm import (
+    CAMERA_SHARING,
+    MAPPERS,
+    MATCHERS,
+    ReconstructError,
+    ReconstructOptions,
+    reconstruct,
+)
+
+logger = get_logger(__name__)
 
 HELP = "Reconstruct photos into a COLMAP workspace (pycolmap), with the iterative reprojection filter"
 
@@ -62,7 +71,6 @@ def configure(parser) -> None:
                         help="do not write the undistorted dense/ workspace")
     parser.add_argument("--threads", type=int, default=_D.num_threads, metavar="N",
                         help="threads for COLMAP (default -1: all cores)")
-    parser.add_argument("--colmap-log", action="store_true", help="show COLMAP's own log on stderr")
 
 
 def options_from_args(args) -> ReconstructOptions:
@@ -100,17 +108,14 @@ def to_argv(images, workspace, options: ReconstructOptions) -> list:
 def run(args, progress) -> dict:
     import sys
 
-    from .. import deps
     from ..cli import CommandError
-    if not args.colmap_log:
-        deps.pycolmap().logging.minloglevel = 2  # errors only: progress lines stay readable
     try:
         result = reconstruct(args.images, args.workspace, options_from_args(args), progress)
     except ReconstructError as error:
         raise CommandError(str(error)) from None
-    if not args.quiet:
-        for line in result.warnings:
-            print(f"uw_addon reconstruct: warning: {line}", file=sys.stderr)
+    for line in result.warnings:
+        logger.warning(line)
+    if not args.quiet:  # the outcome, in a line a person reads (the figures are in --json)
         for r in result.filter_rounds:
             print(f"filter round {r['round']}: removed {r['removed']} of {r['points_before']} points "
                   f"({r['kept_by_guard']} kept to protect sparse photos), RMS "

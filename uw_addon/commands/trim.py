@@ -7,10 +7,11 @@ goes to ``--out``; without it nothing is saved and only the figures are printed.
 
 from __future__ import annotations
 
-import sys
-
 from ..cli import CommandError
+from ..log import get_logger
 from ..trim import TrimOptions
+
+logger = get_logger(__name__)
 
 HELP = "Find and remove the extrapolated cocoon around a reconstructed mesh"
 
@@ -39,7 +40,8 @@ def options_from_args(args) -> TrimOptions:
 
 
 def run(args, progress) -> dict:
-    from .. import blender_session, blender_trim
+    from ..blender import session as blender_session
+    from ..blender import trim as blender_trim
     try:
         bpy = blender_session.open_blend(args.blend)
     except blender_session.BlendFileError as error:
@@ -64,7 +66,7 @@ def run(args, progress) -> dict:
     except blender_trim.TrimSceneError as error:
         raise CommandError(str(error)) from error
     for warning in summary["warnings"]:
-        print(f"uw_addon trim: warning: {warning}", file=sys.stderr)
+        logger.warning(warning)
     if args.out:
         progress.update(0.95, "saving")
         summary["out"] = str(blender_session.save_blend(args.out))

@@ -1,0 +1,196 @@
+"""Building Blender data from an :class:`~uw_addon.import_model.plan.ImportPlan` (main thread only).
+
+Everything goes into one new collection; if anything fails, every datablock made
+so far is removed again, so a failed import leaves the file as it was.
+Points are a vertex-only mesh shown through a Geometry Nodes "Mesh to Points"
+modifier (works in background mode, unlike GPU draw handlers, and renders).
+``bpy`` is imported inside the functions: the core stays importable without it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..import_model.plan import continuous_quaternions
+from .mesh import mesh_from_arrays
+
+POINTS_NODE_GROUP = "UW Point Display"
+POINTS_MATERIAL = "UW Point Colour"
+
+
+def build(plan, options, scene=None) -> dict:
+    """Create the plan's collection, cameras, points and meshes; return the figures."""
+    import bpy
+
+    from .session import removed_on_error
+    with removed_on_error():
+        return _build(bpy, plan, options, scene or bpy.context.scene)
+
+
+def _build(bpy, plan, options, scene) -> dict:
+    from mathutils import Matrix
+
+    collection = bpy.data.collections.new(plan.name)
+    collection["uw_source"] = plan.source
+    scene.collection.children.link(collection)
+
+    def add_object(name, data, role):
+        obj = bpy.data.objects.new(name, data)
+        obj["uw_role"] = role
+        collection.objects.link(obj)
+        return obj
+
+    extent = plan.extent
+    known_images = {img.filepath: img for img in bpy.data.images}
+    camera_objects = []
+    for cam in plan.cameras:
+        data = bpy.data.cameras.new(cam.name)
+        _set_intrinsics(data, cam.intrinsics, extent)
+        obj = add_object(cam.name, data, "camera")
+        obj.matrix_world = Matrix(cam.matrix_world.tolist())
+        obj["colmap_image_name"] = cam.image_name
+        obj["colmap_width"] = cam.width
+        obj["colmap_height"] = cam.height
+        obj["colmap_image_id"] = cam.image_id
+        obj["colmap_camera_id"] = cam.camera_id
+        obj["colmap_model"] = cam.model
+        obj["colmap_pinhole"] = [cam.fx, cam.fy, cam.cx, cam.cy]
+        if cam.photo:
+            image = known_images.get(cam.photo)
+            if image is None:
+                # Loading is lazy: pixels are read when the photo is first shown.
+                image = bpy.data.images.load(cam.photo, check_existing=False)
+                known_images[cam.photo] = image
+            data.show_background_images = True
+            background = data.background_images.new()
+            background.image = image
+            background.frame_method = "STRETCH"  # a resized photo still fills the frame exactly
+            background.alpha = 0.8
+        camera_objects.append(obj)
+
+    points = 0
+    if plan.points is not None:
+        p = plan.points
+        mesh = mesh_from_arrays(f"{plan.name} points", p.xyz, point_colors=p.rgb,
+                                point_attributes={"error": p.error, "track_length": p.track_length})
+        _show_points(bpy, add_object(f"{plan.name} points", mesh, "points"), options, extent)
+        points = len(p)
+
+    meshes = []
+    for m in plan.meshes:
+        ply = m.ply
+        as_points = m.role == "points" or ply.faces is None
+        mesh = mesh_from_arrays(m.name, ply.vertices, None if as_points else ply.faces,
+                                point_colors=ply.colors, point_attributes=m.point_attributes)
+        obj = add_object(m.name, mesh, "points" if as_points else "mesh")
+        if as_points:
+            _show_points(bpy, obj, options, extent)
+        meshes.append({"name": m.name, "file": str(ply.path), "vertices": len(ply.vertices),
+                       "faces": 0 if as_points else len(ply.faces)})
+
+    if options.animate and camera_objects:
+        _camera_path(bpy, plan, camera_objects, collection, scene)
+
+    if camera_objects and scene.camera is None:
+        use_camera(camera_objects[0], scene)
+    return {"collection": collection.name, "cameras": len(camera_objects), "points": points,
+            "meshes": meshes, "warnings": list(plan.warnings)}
+
+
+def use_camera(obj, scene) -> None:
+    """Make ``obj`` the scene camera, with the render size and pixel aspect it needs."""
+    scene.camera = obj
+    scene.render.resolution_x = int(obj["colmap_width"])
+    scene.render.resolution_y = int(obj["colmap_height"])
+    scene.render.resolution_percentage = 100
+    aspect = obj.data.get("uw_pixel_aspect", (1.0, 1.0))
+    scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = aspect[0], aspect[1]
+
+
+def _set_intrinsics(data, intrinsics, extent):
+    data.type = "PERSP"
+    data.sensor_fit = intrinsics.sensor_fit
+    data.sensor_width = intrinsics.sensor_width
+    data.sensor_height = intrinsics.sensor_height
+    data.lens = intrinsics.lens
+    data.shift_x = intrinsics.shift_x
+    data.shift_y = intrinsics.shift_y
+    data.clip_start = extent * 1e-4
+    data.clip_end = extent * 100.0
+    data.display_size = extent * 0.03
+    data["uw_pixel_aspect"] = [intrinsics.pixel_aspect_x, intrinsics.pixel_aspect_y]
+
+
+def _show_points(bpy, obj, options, extent):
+    """Show a vertex-only mesh as coloured points (viewport and render)."""
+    group = bpy.data.node_groups.get(POINTS_NODE_GROUP) or _points_node_group(bpy)
+    modifier = obj.modifiers.new("Point Display", "NODES")
+    modifier.node_group = group
+    radius_socket = group.interface.items_tree["Radius"].identifier
+    modifier[radius_socket] = float(options.point_radius or extent * 1e-3)
+
+
+def _points_node_group(bpy):
+    material = bpy.data.materials.get(POINTS_MATERIAL)
+    if material is None:
+        material = bpy.data.materials.new(POINTS_MATERIAL)
+        nodes = material.node_tree.nodes
+        attribute = nodes.new("ShaderNodeAttribute")
+        attribute.attribute_name = "Col"
+        shader = nodes.get("Principled BSDF")
+        material.node_tree.links.new(attribute.outputs["Color"], shader.inputs["Base Color"])
+    group = bpy.data.node_groups.new(POINTS_NODE_GROUP, "GeometryNodeTree")
+    group.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    radius = group.interface.new_socket("Radius", in_out="INPUT", socket_type="NodeSocketFloat")
+    radius.default_value, radius.min_value = 0.01, 0.0
+    group.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    nodes, links = group.nodes, group.links
+    inputs, outputs = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+    to_points = nodes.new("GeometryNodeMeshToPoints")
+    set_material = nodes.new("GeometryNodeSetMaterial")
+    set_material.inputs["Material"].default_value = material
+    links.new(inputs.outputs["Geometry"], to_points.inputs["Mesh"])
+    links.new(inputs.outputs["Radius"], to_points.inputs["Radius"])
+    links.new(to_points.outputs["Points"], set_material.inputs["Geometry"])
+    links.new(set_material.outputs["Geometry"], outputs.inputs["Geometry"])
+    return group
+
+
+def _new_fcurve(action, obj, path: str, index: int):
+    """An F-curve of ``action`` on ``obj``: slotted actions (Blender 4.4+; 5.0 removed
+    ``action.fcurves``) or the legacy list of 4.2 and 4.3, which the manifest allows."""
+    if hasattr(action, "fcurve_ensure_for_datablock"):
+        return action.fcurve_ensure_for_datablock(obj, path, index=index)
+    return action.fcurves.new(path, index=index)
+
+
+def _camera_path(bpy, plan, camera_objects, collection, scene):
+    """One camera keyed through every pose in image-name order (one frame per photo).
+
+    Keys are quaternions of one continuous sign (so each step turns the short way),
+    written into the F-curves in bulk.
+    """
+    first = camera_objects[0]
+    data = first.data.copy()
+    data.background_images.clear()
+    obj = bpy.data.objects.new(f"{plan.name} camera path", data)
+    obj["uw_role"] = "camera_path"
+    for key in ("colmap_width", "colmap_height"):
+        obj[key] = first[key]
+    collection.objects.link(obj)
+    obj.rotation_mode = "QUATERNION"
+    poses = [cam.matrix_world.decompose() for cam in camera_objects]
+    locations = np.array([location for location, _rotation, _scale in poses])
+    rotations = continuous_quaternions([rotation for _location, rotation, _scale in poses])
+    action = bpy.data.actions.new(f"{plan.name} camera path")
+    obj.animation_data_create().action = action
+    frames = np.arange(1, len(poses) + 1, dtype=np.float64)
+    for path, values in (("location", locations), ("rotation_quaternion", rotations)):
+        for index in range(values.shape[1]):
+            fcurve = _new_fcurve(action, obj, path, index)
+            fcurve.keyframe_points.add(len(frames))
+            fcurve.keyframe_points.foreach_set("co", np.c_[frames, values[:, index]].astype(np.float32).ravel())
+            fcurve.update()  # handles
+    obj.location, obj.rotation_quaternion = locations[0], rotations[0]
+    scene.frame_start, scene.frame_end = 1, len(camera_objects)
+    return obj

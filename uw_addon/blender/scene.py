@@ -1,0 +1,100 @@
+"""The pipeline's scene: the reconstruction and the textured mesh in a new .blend, recoloured, exported.
+
+The same functions serve the CLI (:func:`build_blend` in a fresh file) and the Pipeline
+operator (:func:`build_scene` into the user's open scene).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, progress) -> dict:
+    """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported."""
+    from . import session
+    with session.blender_output_quieted():
+        session.new_blend()
+        result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85))
+        progress.update(0.85, "saving model.blend")
+        result["blend"] = str(session.save_blend(out_dir / "model.blend"))
+        if options.export_glb:
+            progress.update(0.9, "exporting model.glb")
+            result["glb"] = str(export_glb(result.pop("mesh_objects"), out_dir / "model.glb"))
+    result.pop("mesh_objects", None)
+    return result
+
+
+def build_scene(workspace: Path, textured_obj: Path, options, progress, scene=None) -> dict:
+    """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour."""
+    import bpy
+
+    from ..import_model.plan import ImportOptions, load
+    from . import import_scene
+    from .session import removed_on_error
+
+    scene = scene or bpy.context.scene
+    progress.update(0.05, "importing cameras and points")
+    import_options = ImportOptions(path=str(workspace), import_meshes=False)
+    plan = load(import_options, progress.sub(0.05, 0.3))
+    with removed_on_error():  # a cancel included: nothing half-built stays in the user's file
+        figures = import_scene.build(plan, import_options, scene)
+        collection = bpy.data.collections[figures["collection"]]
+        result = _add_textured_mesh(textured_obj, collection, figures, options, progress)
+    progress.update(1.0, "scene built")
+    return result
+
+
+def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> dict:
+    import bpy
+
+    from ..pipeline import PipelineError
+    from ..recolour.options import RecolourError, RecolourOptions
+    from .textures import recolour_objects
+
+    progress.update(0.35, "importing the textured mesh")
+    before = set(bpy.data.objects)
+    bpy.ops.wm.obj_import(filepath=str(textured_obj), forward_axis="Y", up_axis="Z")
+    meshes = [obj for obj in bpy.data.objects if obj not in before and obj.type == "MESH"]
+    for obj in meshes:
+        obj["uw_role"] = "mesh"
+        for parent in list(obj.users_collection):
+            parent.objects.unlink(obj)
+        collection.objects.link(obj)
+    if not meshes:
+        raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
+    result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
+              "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes,
+              "warnings": []}
+
+    if options.recolour:
+        progress.update(0.5, "recolouring the textures together")
+        try:
+            recoloured, _ = recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 1.0))
+        except RecolourError as error:  # the model stands without it; say so
+            result["warnings"].append(f"textures not recoloured: {error}")
+        else:
+            recolour_figures = recoloured.as_dict()
+            result["recolour"] = {key: recolour_figures[key] for key in (
+                "images", "cast_before", "cast_after", "shift", "written", "backup", "backups")}
+            result["warnings"] += [f"recolour: {warning}" for warning in recolour_figures["warnings"]]
+    return result
+
+
+def export_glb(objects, destination: Path) -> Path:
+    """The given objects (with their textures) as one binary glTF, written atomically."""
+    import bpy
+
+    from ..io.files import atomic_path
+    view_layer = bpy.context.view_layer
+    selected, active = set(bpy.context.selected_objects), view_layer.objects.active
+    try:
+        for obj in view_layer.objects:
+            obj.select_set(obj in objects)
+        with atomic_path(destination) as tmp:
+            bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
+                                      export_yup=True, export_apply=True)
+    finally:  # the user's selection is theirs
+        for obj in view_layer.objects:
+            obj.select_set(obj in selected)
+        view_layer.objects.active = active
+    return destination

@@ -1,0 +1,114 @@
+"""Opening and saving .blend files for the CLI stages that need Blender data.
+
+Works in both headless forms: ``python -m uw_addon`` with the ``bpy`` module, and
+inside a Blender binary (``blender -b scene.blend --python .../__main__.py --``),
+where the scene is already loaded and ``--blend`` may be left out.
+``bpy`` is imported inside the functions: the core stays importable without it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+from pathlib import Path
+
+from ..io.files import atomic_path
+from ..log import ROOT_LOGGER
+
+
+class BlendFileError(Exception):
+    pass
+
+
+# What our steps create: the importer (cameras, photos, points with their node group and
+# material, meshes, camera path) and Blender's OBJ importer (meshes, materials, images).
+DATA_KINDS = ("collections", "objects", "meshes", "cameras", "images", "materials", "node_groups", "actions")
+
+
+@contextlib.contextmanager
+def removed_on_error():
+    """Every datablock made inside the block is removed again if the block raises (a
+    cancel included): a failed step leaves the file as it was."""
+    import bpy
+    before = {kind: set(getattr(bpy.data, kind)) for kind in DATA_KINDS}
+    try:
+        yield
+    except BaseException:
+        bpy.data.batch_remove([block for kind in DATA_KINDS for block in getattr(bpy.data, kind)
+                               if block not in before[kind]])
+        raise
+
+
+@contextlib.contextmanager
+def blender_output_quieted():
+    """Blender's own prints on stdout (the OBJ importer's timing, "Info: Saved copy as",
+    the glTF exporter's INFO lines) go nowhere for the block, unless the log is verbose.
+
+    They are written by C code and by add-ons straight to file descriptor 1, so the
+    descriptor itself is redirected; Python's ``sys.stdout`` is flushed first."""
+    if logging.getLogger(ROOT_LOGGER).isEnabledFor(logging.DEBUG):
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def require_bpy():
+    """``bpy``, or a :class:`BlendFileError` saying it is not available here."""
+    try:
+        import bpy
+    except ImportError as error:
+        raise BlendFileError(f"Blender's bpy module is not available here ({error})") from error
+    return bpy
+
+
+def open_file_path() -> str:
+    """The path of the .blend open in this Blender ('' for an unsaved file)."""
+    return require_bpy().data.filepath
+
+
+def open_blend(path=None):
+    """Load ``path`` (or keep the loaded file when None); return ``bpy``."""
+    import bpy
+    if path is None:
+        if not bpy.data.filepath and not bpy.app.background:
+            raise BlendFileError("no .blend given (--blend FILE) and none is open")
+        return bpy
+    path = Path(path)
+    if not path.is_file():
+        raise BlendFileError(f"{path}: no such .blend file")
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path.resolve()))
+    except RuntimeError as error:
+        raise BlendFileError(f"{path}: Blender could not open it ({error})") from error
+    return bpy
+
+
+def new_blend():
+    """An empty scene (factory settings, no default cube); return ``bpy``."""
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy
+
+
+def save_blend(path) -> Path:
+    """Save the current data to ``path`` atomically (a copy: the open file keeps its name)."""
+    import bpy
+    path = Path(path).resolve()
+    with atomic_path(path) as tmp:
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
+    # Blender may leave a "<file>1" backup of the temporary name behind.
+    leftover = Path(str(tmp) + "1")
+    if leftover.exists():
+        os.unlink(leftover)
+    return path

@@ -1,0 +1,1 @@
+"""Geometry shared by the stages: cameras, rasterisation, mesh helpers (numpy only)."""

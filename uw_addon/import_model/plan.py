@@ -1,0 +1,453 @@
+"""Import of a COLMAP model or workspace: everything but the Blender data.
+
+:func:`load` finds the model, reads and validates it fully, and turns it into an
+:class:`ImportPlan` (camera intrinsics as Blender camera settings, camera
+matrices, photo paths, points, meshes, warnings). :mod:`uw_addon.blender.import_scene` then
+builds the scene from the plan. Parsing never touches Blender, so the operator
+runs it in a worker thread and a bad file leaves nothing half-imported.
+
+Conventions (the scene contract shared with trimming and recolouring):
+world space is COLMAP's world (no axis flip); only cameras are converted, from
+COLMAP's camera frame (+Z forward, +Y down) to Blender's (-Z forward, +Y up).
+"""
+
+from __future__ import annotations
+
+import os
+import posixpath
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..io import colmap, ply
+from ..io.colmap import ModelError
+
+PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
+MESH_FILES = (("fused.ply", "points"), ("meshed-poisson.ply", "mesh"), ("meshed-delaunay.ply", "mesh"))
+SENSOR_MM = 36.0
+# COLMAP camera axes (x right, y down, z forward) seen from Blender's (x right, y up, -z forward).
+COLMAP_TO_BLENDER_CAMERA = np.diag([1.0, -1.0, -1.0])
+
+
+class ImportError_(Exception):
+    """A model that cannot be imported; the message names the file or folder."""
+
+
+@dataclass
+class ImportOptions:
+    path: str                        # a model folder (cameras/images/points3D) or a workspace
+    images_dir: str | None = None    # where the photos are (default: found beside the model)
+    import_photos: bool = True       # photos as the cameras' background images
+    import_points: bool = True
+    import_meshes: bool = True       # fused.ply, meshed-poisson.ply, meshed-delaunay.ply
+    prefer_undistorted: bool = True  # a workspace's dense (undistorted, pinhole) model when its photos are there
+    undistort_dir: str | None = None  # undistort a distorted model with pycolmap into this folder first
+    animate: bool = False            # one extra camera flying through the poses (by image name)
+    point_radius: float | None = None  # point display radius (default: from the scene size)
+    name: str | None = None          # collection name (default: the model or workspace folder name)
+
+
+@dataclass
+class Intrinsics:
+    """Blender camera settings that reproduce a pinhole camera exactly."""
+    lens: float
+    sensor_width: float
+    sensor_height: float
+    sensor_fit: str  # "HORIZONTAL" or "VERTICAL"
+    shift_x: float
+    shift_y: float
+    pixel_aspect_x: float  # scene settings: Blender's pixel aspect is per scene
+    pixel_aspect_y: float
+
+
+@dataclass
+class CameraPlan:
+    name: str            # object name (the image name)
+    image_name: str
+    image_id: int
+    camera_id: int
+    model: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    intrinsics: Intrinsics
+    matrix_world: np.ndarray  # 4x4 Blender camera object matrix
+    photo: str | None = None  # absolute path of the photo, when present
+
+
+@dataclass
+class MeshPlan:
+    name: str
+    role: str  # "points" or "mesh"
+    ply: ply.PlyMesh
+    point_attributes: dict = field(default_factory=dict)
+
+
+@dataclass
+class ImportPlan:
+    name: str
+    source: str           # absolute path of the model folder or workspace
+    model_dir: str
+    images_dir: str | None
+    cameras: list
+    points: colmap.Points | None
+    meshes: list
+    extent: float         # size of the scene (for display sizes and clipping)
+    warnings: list = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+def blender_intrinsics(fx, fy, cx, cy, width, height) -> Intrinsics:
+    """Blender camera settings for a pinhole camera in COLMAP pixels.
+
+    Blender's view plane is ``viewfac`` x-pixels across its fitted side (width for
+    HORIZONTAL fit, ``ycor * height`` for VERTICAL, ``ycor = aspect_y / aspect_x``),
+    shifts are in units of ``viewfac``, and fy/fx = aspect_x/aspect_y. COLMAP puts
+    pixel centres at +0.5, so the image spans 0..width, whose centre is width / 2.
+    """
+    if fy >= fx:
+        aspect_x, aspect_y = fy / fx, 1.0
+    else:
+        aspect_x, aspect_y = 1.0, fx / fy
+    ycor = aspect_y / aspect_x
+    # The fitted side spans the sensor: lens / sensor = focal / side, in that side's pixels.
+    if width * aspect_x >= height * aspect_y:
+        fit, viewfac, focal_per_side = "HORIZONTAL", width, fx / width
+    else:
+        fit, viewfac, focal_per_side = "VERTICAL", ycor * height, fy / height
+    sensor = SENSOR_MM
+    lens = focal_per_side * sensor
+    if lens < 1.0:  # Blender's smallest lens: grow the sensor instead
+        sensor, lens = sensor / lens, 1.0
+    return Intrinsics(
+        lens=lens, sensor_width=sensor, sensor_height=sensor, sensor_fit=fit,
+        shift_x=(width / 2.0 - cx) / viewfac,
+        shift_y=(cy - height / 2.0) * ycor / viewfac,
+        pixel_aspect_x=aspect_x, pixel_aspect_y=aspect_y)
+
+
+def camera_matrix_world(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Blender object matrix of a camera whose COLMAP pose is ``x_cam = R x_world + t``."""
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation.T @ COLMAP_TO_BLENDER_CAMERA
+    matrix[:3, 3] = -rotation.T @ translation
+    return matrix
+
+
+def continuous_quaternions(quaternions) -> np.ndarray:
+    """(N,4) quaternions with each one's sign flipped to side with the one before.
+
+    q and -q are the same rotation, but Blender interpolates the components: keys that
+    change sign make the camera spin the long way round between them.
+    """
+    q = np.asarray(quaternions, np.float64).reshape(-1, 4)
+    flips = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
+    # Every flip so far changes the sign once more.
+    odd = np.concatenate([[0], np.cumsum(flips)]) % 2 == 1
+    return np.where(odd[:, None], -q, q)
+
+
+# ----------------------------------------------------------------------------- finding things
+
+@dataclass
+class Location:
+    root: Path          # the folder the user gave, or the workspace around a model folder
+    model_dir: Path
+    images_dir: Path | None
+    mesh_dirs: list
+    notes: list = field(default_factory=list)
+
+
+def locate(path, images_dir=None, prefer_undistorted=True) -> Location:
+    """Find the model, the photos and the meshes in a model folder or a workspace."""
+    given = Path(path).expanduser()
+    if not given.exists():
+        raise ImportError_(f"{given}: no such file or folder")
+    if given.is_file():
+        given = given.parent
+    given = given.resolve()
+    notes = []
+    if colmap.looks_like_model(given):
+        model_dir = given
+        root = given.parent.parent if given.parent.name == "sparse" else (
+            given.parent if given.name == "sparse" else given)
+    else:
+        sparse = [given / "sparse" / "0", given / "sparse"]
+        sparse += sorted(p for p in (given / "sparse").glob("*") if p.is_dir() and p.name != "0")
+        dense = [given / "dense" / "0" / "sparse", given / "dense" / "sparse"]
+        dense = [d for d in dense if colmap.looks_like_model(d)]
+        sparse = [s for s in sparse if colmap.looks_like_model(s)]
+        if prefer_undistorted and dense and (dense[0].parent / "images").is_dir():
+            candidates = dense + sparse
+        else:
+            candidates = sparse + dense
+        if not candidates:
+            raise ImportError_(_no_model_message(given))
+        model_dir, root = candidates[0], given
+        others = [str(c.relative_to(given)) for c in candidates[1:] if c.parent.name == "sparse"]
+        if others:
+            notes.append(f"{given}: also holds the model(s) {', '.join(others)}; imported "
+                         f"{model_dir.relative_to(given)}")
+    if images_dir is not None:
+        photos = Path(images_dir).expanduser().resolve()
+        if not photos.is_dir():
+            raise ImportError_(f"{photos}: no such images folder")
+    else:
+        photos = None
+        if model_dir.name == "sparse" and (model_dir.parent / "images").is_dir():
+            photos = model_dir.parent / "images"  # dense/[0/]images beside dense/[0/]sparse
+        else:
+            for folder in (model_dir, model_dir.parent, model_dir.parent.parent, root):
+                if (folder / "images").is_dir():
+                    photos = folder / "images"
+                    break
+    mesh_dirs = list(dict.fromkeys([model_dir.parent, root / "dense" / "0", root / "dense", root]))
+    return Location(root, model_dir, photos, [d for d in mesh_dirs if d.is_dir()], notes)
+
+
+def _no_model_message(folder: Path) -> str:
+    photos = [p for p in folder.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES] if folder.is_dir() else []
+    looked = "., sparse/0, sparse, dense/0/sparse, dense/sparse"
+    message = (f"{folder}: no COLMAP model found (looked for cameras, images and points3D "
+               f".bin/.txt in {looked})")
+    if photos:
+        message += (f"; it holds {len(photos)} photo(s): reconstruct them first "
+                    "(python -m uw_addon reconstruct)")
+    return message
+
+
+def safe_photo_path(images_dir: Path, name: str) -> Path:
+    """``images_dir / name``, refusing names that leave the folder (``..``, absolute, drive)."""
+    normal = posixpath.normpath(name.replace("\\", "/"))
+    if (posixpath.isabs(normal) or normal == ".." or normal.startswith("../")
+            or (len(normal) > 1 and normal[1] == ":")):
+        raise ValueError(name)
+    candidate = (images_dir / normal).resolve()
+    if images_dir.resolve() not in candidate.parents:
+        raise ValueError(name)  # a symlink inside that points out
+    return candidate
+
+
+def photo_size(path) -> tuple[int, int] | None:
+    """(width, height) from a JPEG or PNG header, without decoding; None if unknown."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(32)
+            if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
+                return struct.unpack(">II", head[16:24])
+            if not head.startswith(b"\xff\xd8"):
+                return None
+            f.seek(2)
+            while True:
+                marker = f.read(2)
+                if len(marker) < 2 or marker[0] != 0xFF:
+                    return None
+                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
+                    continue
+                (length,) = struct.unpack(">H", f.read(2))
+                if marker[1] in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB,
+                                 0xCD, 0xCE, 0xCF):
+                    height, width = struct.unpack(">xHH", f.read(5))
+                    return width, height
+                f.seek(length - 2, os.SEEK_CUR)
+    except (OSError, struct.error):
+        return None
+
+
+# ----------------------------------------------------------------------------- load
+
+def load(options: ImportOptions, progress=None) -> ImportPlan:
+    """Read and check everything; raises :class:`ImportError_` naming the file."""
+    def step(fraction, message):
+        if progress is not None:
+            progress.update(fraction, message)
+
+    step(0.0, "finding the model")
+    location = locate(options.path, options.images_dir, options.prefer_undistorted)
+    warnings = list(location.notes)
+    try:
+        model = colmap.read_model(location.model_dir, progress.sub(0.02, 0.6) if progress else None)
+    except ModelError as error:
+        raise ImportError_(str(error)) from error
+    warnings += model.warnings
+    images_dir = location.images_dir
+    if options.undistort_dir and _distorted(model):
+        model, images_dir = _undistort(model, images_dir, Path(options.undistort_dir), warnings)
+        step(0.6, "undistorted")
+    name = options.name or location.root.name
+    step(0.6, "checking the photos")
+    cameras = _camera_plans(model, images_dir if options.import_photos else None, warnings)
+    points = model.points if options.import_points and len(model.points) else None
+    meshes = []
+    if options.import_meshes:
+        step(0.7, "reading meshes")
+        meshes = _mesh_plans(location, name, warnings)
+    extent = _extent(points, cameras, meshes)
+    if options.import_photos and images_dir is None:
+        warnings.append(f"{location.model_dir}: no images folder found beside the model: the cameras "
+                        "have no background photo (give the photos' folder)")
+    step(1.0, "model read")
+    return ImportPlan(name=name, source=str(location.root), model_dir=str(model.path),
+                      images_dir=str(images_dir) if images_dir else None, cameras=cameras,
+                      points=points, meshes=meshes, extent=extent, warnings=warnings)
+
+
+def _distorted(model) -> bool:
+    return any(c.model not in colmap.PINHOLE_MODELS and np.any(c.distortion != 0)
+               for c in model.cameras.values())
+
+
+def _check_undistort_folder(output: Path, model_dir: Path, images_dir: Path) -> None:
+    """COLMAP writes ``output/images`` (the photos, same names), ``sparse/`` and ``stereo/``:
+    the folder must be new, empty, or an earlier undistortion, and must not hold or lie
+    inside the model or the photos, which it would overwrite."""
+    out, model_dir, photos = (Path(p).resolve() for p in (output, model_dir, images_dir))
+    for other, what in ((photos, "the photos"), (model_dir, "the model")):
+        if out == other or out in other.parents or other in out.parents:  # out/images among them
+            raise ImportError_(f"{output}: cannot undistort into this folder: it overlaps {what} "
+                               f"({other}), which undistortion would overwrite; choose a new folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "stereo").is_dir():
+        raise ImportError_(f"{output}: cannot undistort into this folder: it is not empty and not an earlier "
+                           "undistortion (no stereo/ folder); choose a new or empty folder")
+
+
+def _undistort(model, images_dir, output: Path, warnings):
+    """pycolmap's undistortion into ``output`` (a COLMAP dense folder), then that model."""
+    if images_dir is None:
+        raise ImportError_(f"{model.path}: cannot undistort without the photos (no images folder found)")
+    _check_undistort_folder(output, model.path, Path(images_dir))
+    from .. import deps
+    pycolmap = deps.pycolmap()
+    output.mkdir(parents=True, exist_ok=True)
+    pycolmap.undistort_images(str(output), str(model.path), str(images_dir))
+    try:
+        undistorted = colmap.read_model(output / "sparse")
+    except ModelError as error:
+        raise ImportError_(f"undistortion into {output} gave no readable model: {error}") from error
+    warnings.append(f"{model.path}: undistorted with pycolmap into {output}; imported the "
+                    "undistorted pinhole cameras and photos")
+    return undistorted, output / "images"
+
+
+def _camera_plans(model, images_dir: Path | None, warnings) -> list:
+    images_file = model.path / f"images.{model.format}"
+    plans = []
+    missing, mismatched = [], []
+    for image in sorted(model.images.values(), key=lambda im: im.name):
+        camera = model.cameras[image.camera_id]
+        try:
+            photo = safe_photo_path(images_dir or Path("/nonexistent"), image.name)
+        except ValueError:
+            raise ImportError_(f"{images_file}: image {image.image_id} is named {image.name!r}, which "
+                               "climbs out of the images folder; refusing to import it") from None
+        if camera.model == "EQUIRECTANGULAR":
+            raise ImportError_(f"{model.path / f'cameras.{model.format}'}: camera {camera.camera_id} is "
+                               "EQUIRECTANGULAR: a panorama, not a perspective camera Blender can match")
+        fx, fy = camera.focal
+        cx, cy = camera.principal_point
+        if images_dir is None:
+            photo = None
+        elif not photo.is_file():
+            missing.append(image.name)
+            photo = None
+        else:
+            size = photo_size(photo)
+            if size is not None and tuple(size) != (camera.width, camera.height):
+                mismatched.append((image.name, size, camera))
+        plans.append(CameraPlan(
+            name=image.name, image_name=image.name, image_id=image.image_id, camera_id=camera.camera_id,
+            model=camera.model, width=camera.width, height=camera.height, fx=fx, fy=fy, cx=cx, cy=cy,
+            intrinsics=blender_intrinsics(fx, fy, cx, cy, camera.width, camera.height),
+            matrix_world=camera_matrix_world(image.rotation, image.tvec),
+            photo=str(photo) if photo else None))
+    if missing:
+        warnings.append(f"{images_dir}: {len(missing)} photo(s) named in {images_file.name} are not "
+                        f"there (e.g. {missing[0]}): those cameras have no background photo")
+    if mismatched:
+        name, (w, h), camera = mismatched[0]
+        warnings.append(f"{images_dir}: {len(mismatched)} photo(s) differ in size from their camera "
+                        f"(e.g. {name} is {w}x{h}, camera {camera.camera_id} says "
+                        f"{camera.width}x{camera.height}); imported the cameras' size: the photos "
+                        "were probably resized before reconstruction")
+    _distortion_warnings(model, warnings)
+    _scene_setting_warnings(plans, warnings)
+    return plans
+
+
+def _distortion_warnings(model, warnings):
+    """One warning per camera model that has distortion: the pinhole part is what is imported."""
+    cameras_file = model.path / f"cameras.{model.format}"
+    by_model = {}
+    for camera in model.cameras.values():
+        if camera.model not in colmap.PINHOLE_MODELS and np.any(camera.distortion != 0):
+            by_model.setdefault(camera.model, []).append(camera)
+    for name, cameras in sorted(by_model.items()):
+        kind = "a fisheye model" if name in colmap.FISHEYE_MODELS else "lens distortion"
+        largest = max(float(np.abs(c.distortion).max()) for c in cameras)
+        ids = ", ".join(str(c.camera_id) for c in cameras[:5]) + (" ..." if len(cameras) > 5 else "")
+        warnings.append(f"{cameras_file}: {len(cameras)} camera(s) ({ids}) are {name} ({kind}, largest "
+                        f"parameter {largest:.4g}): imported the pinhole part only, so the photos "
+                        "match the points exactly only near the principal point (undistort to match "
+                        "everywhere)")
+
+
+def _scene_setting_warnings(plans, warnings):
+    sizes = {(p.width, p.height) for p in plans}
+    ratios = {round(p.fy / p.fx, 9) for p in plans}
+    if len(sizes) > 1 and plans:
+        warnings.append(f"the cameras have {len(sizes)} different sizes; Blender's render resolution is "
+                        f"per scene: it is set for {plans[0].name}; each camera keeps its size in "
+                        "colmap_width/colmap_height")
+    if len(ratios) > 1:
+        warnings.append("the cameras have different fy/fx ratios; Blender's pixel aspect is per scene: "
+                        f"it is set for {plans[0].name}")
+
+
+def _mesh_plans(location: Location, name: str, warnings) -> list:
+    plans, seen = [], set()
+    for folder in location.mesh_dirs:
+        for filename, role in MESH_FILES:
+            path = folder / filename
+            if not path.is_file() or filename in seen:
+                continue
+            seen.add(filename)
+            try:
+                mesh = ply.read_ply(path)
+            except ply.PlyError as error:
+                raise ImportError_(str(error)) from error
+            attributes = {}
+            if "value" in mesh.attributes:  # Poisson's per-vertex density
+                attributes["density"] = mesh.attributes["value"]
+            if mesh.face_lists is not None:
+                warnings.append(f"{path}: faces of mixed sizes were triangulated as fans")
+                mesh.faces = _fan_triangulate(mesh.face_lists)
+            label = f"{name} fused" if role == "points" else f"{name} {Path(filename).stem}"
+            if role == "mesh" and mesh.faces is None:
+                warnings.append(f"{path}: has no faces; imported as points")
+            plans.append(MeshPlan(label, role, mesh, attributes))
+    return plans
+
+
+def _fan_triangulate(face_lists) -> np.ndarray:
+    triangles = [np.stack([np.full(len(f) - 2, f[0]), f[1:-1], f[2:]], axis=1)
+                 for f in face_lists if len(f) >= 3]
+    return np.concatenate(triangles).astype(np.int32) if triangles else None
+
+
+def _extent(points, cameras, meshes) -> float:
+    chunks = [p.matrix_world[:3, 3][None] for p in cameras]
+    if points is not None:
+        chunks.append(points.xyz)
+    chunks += [m.ply.vertices for m in meshes]
+    if not chunks:
+        return 1.0
+    xyz = np.concatenate(chunks)
+    xyz = xyz[::max(1, len(xyz) // 200_000)]  # a sample is enough for a size
+    low, high = np.percentile(xyz, [2, 98], axis=0) if len(xyz) > 50 else (xyz.min(0), xyz.max(0))
+    return float(max(np.linalg.norm(high - low), 1e-6))

@@ -1,0 +1,368 @@
+"""Global grey-world recolouring of a set of texture pages (Adams et al., section 3.3).
+
+The paper concatenates all texture pages into one image, removes the grey-world
+cast of the whole, and splits it back. The same numbers come out of two streaming
+passes, one page in memory at a time (four 8K pages are 3 GiB as float):
+
+1. statistics: per page, sums of a and b in float LAB over the covered texels
+   (the mesh's UV triangles, eroded; the atlas background would bias the mean),
+   binned by L so an OTSU threshold of L over all pages can be applied afterwards;
+2. correction: every page's a and b shift by the same amount, L is kept, the
+   whole page (background included) is shifted, so no seams appear.
+
+Decoded pages of the statistics pass are kept for the correction pass while they
+fit in ``RecolourOptions.cache_bytes`` (default 1 GiB: four 8K 8-bit BGR pages are
+768 MiB), so each file is decoded once; pages beyond the budget are streamed as
+before, decoded again in the correction pass, and then at most the budget plus one
+page is in memory (``cache_bytes=0``: one page in memory at a time). While the budget
+has room, OpenCV decodes the next page, or encodes the previous one, in a second
+thread during the numpy work on the current page (OpenCV releases the GIL).
+
+File pages are backed up first (hard links in ``uw_recolour_backup/`` beside each
+texture, one folder with its own manifest and lock per folder of textures; manifest
+before anything else), then every new page is written to a temporary file and all are
+moved into place at the very end: a cancel or a kill leaves every texture either
+as it was or fully written, and :func:`restore` brings the originals back byte for byte.
+The manifest notes each new file's size and mtime before any is moved into place
+(a rename keeps both), so a re-run after a kill among the replaces knows them as
+ours; a backup, once made, is never overwritten. One run (or restore) at a time per
+backup folder: ``recolour.lock`` holds the PID, and a dead process's lock is stale; a run
+over several folders takes their locks in sorted order.
+
+Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
+histogram (cv2.calcHist) with LAB computed once per colour present, and the
+float-LAB result of each of the 2^24 colours is computed once into a table that
+every page is looked up in. The numbers are those of the per-texel float path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..color import grey_world_shift
+from ..io.files import atomic_path, stat_pair, write_synced
+from ..io.images import ImageError
+from ..progress import Progress, null_progress
+from .backup import (
+    _keep_original,
+    _locked,
+    _plan_backups,
+    _remove_partials,
+    _write_manifest,
+    default_backup_dir,
+)
+from .cast import (
+    _apply_table,
+    _Bins,
+    _colour_counts,
+    _l_bin,
+    _lab_of_words,
+    from_lab,
+    otsu_threshold,
+    shifted_colour_table,
+    to_lab,
+)
+from .options import (
+    NEUTRAL_DELTA_E,
+    BackupFolderError,
+    PageStats,
+    RecolourError,
+    RecolourOptions,
+    RecolourResult,
+    TexturePage,
+)
+from .pages import _bands, _check_page, _coverage, _decode, _encode, _thumbnail
+
+# ---------------------------------------------------------------- the two passes
+
+@dataclass
+class _Measured:
+    page: TexturePage
+    stats: PageStats
+    bins: _Bins
+    colours: tuple | None   # (words, counts) on the colour-table path
+    image: np.ndarray | None = None  # the decoded page, kept for the correction pass (cache_bytes)
+
+
+def _add_lab(bins: _Bins, lab: np.ndarray, mask) -> None:
+    pick = (lambda c: c.ravel()) if mask is None else (lambda c: c[mask])
+    bins.add(_l_bin(pick(lab[..., 0])), pick(lab[..., 1]).astype(np.float64),
+             pick(lab[..., 2]).astype(np.float64))
+
+
+def _measure(page: TexturePage, image: np.ndarray, options: RecolourOptions, use_table: bool) -> _Measured:
+    h, w = image.shape[:2]
+    cover = _coverage(page, h, w)
+    bins, colours = _Bins(), None
+    if use_table:
+        colours = _colour_counts(image, cover)
+        lab = _lab_of_words(colours[0])
+        bins.add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64),
+                 weights=colours[1])
+    else:
+        for rows in _bands(h, options.band_rows):
+            _add_lab(bins, to_lab(image[rows, :, :3], page.is_linear), None if cover is None else cover[rows])
+    return _Measured(page, PageStats(page.name, w, h, str(image.dtype), image.shape[2]), bins, colours)
+
+
+def _correct(item: _Measured, image: np.ndarray, shift, table, options: RecolourOptions) -> _Bins:
+    """Shift ``image`` in place; returns the statistics of the result over the same texels."""
+    after = _Bins()
+    if item.colours is not None:
+        _apply_table(image, table)
+        words, counts = item.colours
+        lab = _lab_of_words(table[words])
+        after.add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64), weights=counts)
+        return after
+    page = item.page
+    cover = _coverage(page, *image.shape[:2])
+    for rows in _bands(image.shape[0], options.band_rows):
+        lab = to_lab(image[rows, :, :3], page.is_linear)
+        lab[..., 1] += shift[0]
+        lab[..., 2] += shift[1]
+        out = from_lab(lab, image.dtype, page.is_linear)
+        image[rows, :, :3] = out
+        _add_lab(after, to_lab(out, page.is_linear), None if cover is None else cover[rows])
+    return after
+
+
+def _back_up(pages: list, folder: Path):
+    """Manifest first, then hard links of the originals: restorable whatever happens next."""
+    manifest = _plan_backups(pages, folder)
+    _write_manifest(folder, _public(manifest))
+    by_texture = {e["texture"]: e for e in manifest["entries"]}
+    for page in pages:
+        _remove_partials(page)
+        entry = by_texture[str(page.path.resolve())]
+        if entry.pop("fresh"):
+            _keep_original(page.path, folder / entry["backup"])
+    _sync_folder(folder)
+    return manifest
+
+
+def _sync_folder(folder: Path) -> None:
+    """The backups' directory entries reach the disk before any texture is replaced (POSIX only)."""
+    if os.name == "nt":
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions):
+    """The new bytes of a file or ``data`` page (None for an array page); may run in a worker thread."""
+    if page.array is not None:
+        return None
+    if page.data is not None:
+        return _encode(page, image, options, page.data)
+    return _encode(page, image, options, _head(page.path) if page.suffix == ".exr" else None)
+
+
+def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextlib.ExitStack, written: dict):
+    if page.array is not None:
+        page.new_array = image
+    elif page.data is not None:
+        page.new_data = encoded
+    else:
+        # The temporary file is moved into place when ``commit`` closes, with all the others.
+        tmp = commit.enter_context(atomic_path(page.path))
+        # On disk before the rename replaces the original (whose backup is fsynced):
+        # after a power cut the texture is the old or the new one, never empty.
+        write_synced(tmp, encoded)  # atomic_path gave it the texture's mode
+        # A rename keeps size and mtime: the texture will have these once it is in place.
+        written[str(page.path.resolve())] = stat_pair(tmp)
+
+
+def recolour(pages: list, options: RecolourOptions | None = None, progress: Progress | None = None) -> RecolourResult:
+    """Measure the global cast of ``pages`` (as if concatenated) and shift every page by the same amount.
+
+    File pages are rewritten in place (after a backup), ``data`` pages get
+    ``new_data``, array pages ``new_array``. Pages that cannot be read or written
+    are skipped and listed in ``result.skipped``; the others go on. That includes a
+    file page whose backup cannot be made (its backup folder cannot be created or
+    written): it is found when the folders are locked, before any page is measured.
+
+    The global cast is measured over the pages that are recoloured only: a skipped page
+    counts in nothing, so the written pages come out neutral together and seamless
+    among themselves (a skipped page keeps its own cast, which it would have kept anyway).
+    """
+    options = options or RecolourOptions()
+    progress = progress or null_progress()
+    result = RecolourResult()
+    usable = []
+    for page in pages:
+        reason = _check_page(page)
+        if reason:
+            result.skipped.append((page.name, reason))
+        else:
+            usable.append(page)
+
+    folders = {}  # backup folder -> its file pages
+    for page in usable if not options.dry_run else ():
+        if page.path is not None:
+            folders.setdefault(_backup_folder(page, options), []).append(page)
+    with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+        # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
+        for folder in sorted(folders):
+            try:
+                locks.enter_context(_locked(folder, create=True))
+            except BackupFolderError as error:  # these textures stay as they are; the others go on
+                result.skipped.extend((page.name, f"no backup can be made: {error}") for page in folders[folder])
+                skip = {id(page) for page in folders[folder]}  # dataclass == would compare arrays
+                usable = [page for page in usable if id(page) not in skip]
+        return _recolour(usable, folders, options, progress, result, io)
+
+
+def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
+    """Where ``page``'s original goes: beside it, so Restore of any subset of objects finds it there."""
+    return Path(options.backup_dir) if options.backup_dir else default_backup_dir(page.path)
+
+
+def _read(page: TexturePage):
+    """(image, None) or (None, ImageError): a decode, possibly in the I/O thread."""
+    try:
+        return _decode(page), None
+    except ImageError as error:
+        return None, error
+
+
+def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: Progress, result: RecolourResult,
+              io: ThreadPoolExecutor) -> RecolourResult:
+    """``folders``: backup folder -> its file pages (as :func:`recolour` locked them)."""
+    # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
+    # and while a page of the same size still fits, the next one is decoded during this one's statistics.
+    measured, total, last_image = [], _Bins(), None
+    use_table, cached, ahead = False, 0, None
+    for number, page in enumerate(usable):
+        progress.update(0.4 * number / len(usable), f"measuring {page.name}")
+        last_image = None  # an uncached page is dropped before the next is decoded
+        image, error = ahead.result() if ahead is not None else _read(page)
+        ahead = None
+        if error is not None:
+            result.skipped.append((page.name, str(error).replace(f"{page.path}: ", "")))
+            continue
+        if image.ndim == 2 or image.shape[2] < 3:
+            result.skipped.append((page.name, "grey image: no colour to balance"))
+            continue
+        if number + 1 < len(usable) and cached + 2 * image.nbytes <= options.cache_bytes:
+            ahead = io.submit(_read, usable[number + 1])
+        use_table = _use_table(image, options, use_table)
+        item = _measure(page, image, options, use_table and image.dtype == np.uint8 and not page.is_linear)
+        total += item.bins
+        measured.append(item)
+        if cached + image.nbytes <= options.cache_bytes:
+            item.image, cached = image, cached + image.nbytes
+        else:
+            last_image = image  # still in memory: the correction pass starts with it
+        del image
+    if last_image is not None:
+        measured[-1].image = last_image
+        last_image = None
+    if not measured:
+        raise RecolourError("nothing to recolour: " + ("; ".join(f"{n}: {r}" for n, r in result.skipped)
+                                                      or "no texture images"))
+
+    threshold = -1
+    if options.use_otsu:
+        threshold = otsu_threshold(total.count)
+        result.otsu_l = round(threshold / 2.55, 2)
+    result.cast_before, count = total.mean(threshold)
+    if count == 0:
+        raise RecolourError("no covered texels: the objects' UVs do not cover any texel of their textures")
+    result.shift = grey_world_shift(*result.cast_before, strength=options.strength)
+    for item in measured:
+        item.stats.mean_ab, item.stats.covered = item.bins.mean(threshold)
+    result.pages = [item.stats for item in measured]
+    if options.dry_run:
+        result.cast_after = result.cast_before
+        progress.update(1.0, "measured (dry run)")
+        return result
+    if np.hypot(*result.shift) < NEUTRAL_DELTA_E:  # not worth a write: files, packed data and backups stay
+        a, b = result.cast_before
+        reason = ("the textures are already neutral" if np.hypot(a, b) < NEUTRAL_DELTA_E
+                  else f"at strength {options.strength:g} the shift is too small")
+        result.warnings.append(f"{reason} (cast a={a:+.2f} b={b:+.2f}, shift under {NEUTRAL_DELTA_E} delta E): "
+                               f"nothing written")
+        result.cast_after = result.cast_before  # the files are as they were
+        for item in measured:
+            item.stats.mean_ab_after = item.stats.mean_ab
+        progress.update(1.0, "already neutral: nothing written")
+        return result
+
+    kept = {id(item.page) for item in measured}  # the pages skipped since the locking get no backup
+    groups = {folder: [page for page in pages if id(page) in kept] for folder, pages in folders.items()}
+    manifests = {folder: _back_up(pages, folder) for folder, pages in sorted(groups.items()) if pages}
+    result.backups = [str(folder) for folder in manifests]
+
+    # Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
+    shift = tuple(np.float32(v) for v in result.shift)
+    table = shifted_colour_table(*shift) if any(m.colours is not None for m in measured) else None
+    after_total, swatches, written = _Bins(), {}, {}
+    with contextlib.ExitStack() as commit:
+        order = sorted(reversed(range(len(measured))), key=lambda k: measured[k].image is None)
+        pending = None  # (page, image, encoding): a page being encoded while the next is corrected
+        for step, k in enumerate(order):
+            item = measured[k]
+            progress.update(0.4 + 0.6 * step / len(measured), f"recolouring {item.page.name}")
+            image = item.image if item.image is not None else _decode(item.page)
+            item.image = None
+            before = _thumbnail(image) if options.picture else None
+            after = _correct(item, image, shift, table, options)
+            item.stats.mean_ab_after, _ = after.mean(threshold)
+            after_total += after
+            if options.picture:
+                swatches[k] = (before, _thumbnail(image))
+            if pending is not None:  # every earlier page is in its temporary file before "writing"
+                _write_page(pending[0], pending[1], pending[2].result(), commit, written)
+                pending = None
+            progress.update(0.4 + 0.6 * (step + 0.7) / len(measured), f"writing {item.page.name}")
+            if step + 1 < len(order) and measured[order[step + 1]].image is not None:
+                # The next page is already in memory: encode this one meanwhile (no extra memory).
+                pending = (item.page, image, io.submit(_encode_page, item.page, image, options))
+            else:
+                _write_page(item.page, image, _encode_page(item.page, image, options), commit, written)
+            del image
+        if pending is not None:
+            _write_page(pending[0], pending[1], pending[2].result(), commit, written)
+            pending = None
+        progress.update(0.99, "moving the new textures into place")
+        for folder, manifest in manifests.items():
+            # Before any texture is replaced: a run killed among the replaces leaves a manifest that
+            # knows every new texture as ours, so a re-run keeps the backups of the true originals.
+            for entry in manifest["entries"]:
+                entry["written"] = written.get(entry["texture"], entry.get("written"))
+            _write_manifest(folder, _public(manifest))
+    # Leaving the ExitStack moved every temporary file into place (on an error: removed them all).
+    result.written = [item.page.name for item in measured]
+    result.cast_after, _ = after_total.mean(threshold)
+
+    if options.picture:
+        from .picture import draw_picture
+        result.picture = str(draw_picture(options.picture, [m.page for m in measured], swatches,
+                                          total, after_total, result))
+    progress.update(1.0, "recoloured")
+    return result
+
+
+def _head(path: Path, size: int = 65536) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(size)
+
+
+def _public(manifest: dict) -> dict:
+    return {"version": 1, "entries": [{k: v for k, v in e.items() if k != "fresh"}
+                                      for e in manifest["entries"]]}
+
+
+def _use_table(image: np.ndarray, options: RecolourOptions, built: bool) -> bool:
+    """Once built (about 1 s), the colour table serves every later 8-bit page; worth it for big pages."""
+    texels = image.shape[0] * image.shape[1]
+    return np.little_endian and (built or texels >= options.table_min_texels)

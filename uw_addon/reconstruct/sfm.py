@@ -1,0 +1,502 @@
+"""Photos in, a standard COLMAP workspace out (pycolmap, CPU).
+
+``reconstruct(images, workspace, options, progress)`` runs SIFT extraction,
+matching, mapping and the iterative reprojection filter
+(:mod:`.reproj_filter`), and writes what COLMAP's GUI, OpenMVS and others open::
+
+    workspace/database.db
+    workspace/sparse/0/{cameras,images,points3D}.bin   (the filtered model)
+    workspace/dense/{images,sparse,stereo}             (undistorted, if asked for)
+
+Settings "keep detail" as the Adams paper recommends (section 3.2.1): native
+resolution (as far as memory allows), a high keypoint limit; guided matching is
+an option (off by default: see ReconstructOptions). All the work happens in a
+hidden temporary folder inside the workspace, moved into place only at the end:
+a failed or cancelled run never leaves a workspace that looks complete. In a
+re-used workspace, meshes and textures made from the previous model go to
+``stale-outputs/`` (the warnings say so): they would not match the new one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..deps import pycolmap as _pycolmap
+from ..io.files import walk_files
+from ..io.images import ImageError, image_size
+from ..progress import Cancelled, Progress, null_progress
+from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
+
+# What COLMAP's image reader decodes (EXR is not among them).
+PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+CAMERA_SHARING = ("single", "per-folder", "per-image")
+MATCHERS = ("exhaustive", "sequential", "spatial")
+MAPPERS = ("incremental", "global")
+# Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo (measured:
+# 3.4 GB for two 6 MP photos extracted in parallel at 16384 keypoints).
+SIFT_BYTES_PER_PIXEL = 300
+
+
+class ReconstructError(Exception):
+    """A failure the user can act on; the message names the folder or file."""
+
+
+@dataclass
+class ReconstructOptions:
+    """Options of :func:`reconstruct`; every default is stated here and in the CLI help.
+
+    camera_model: COLMAP camera model for new cameras (default "SIMPLE_RADIAL",
+        COLMAP's own default; "OPENCV" models a housing's distortion more fully).
+    camera_sharing: "single" (default: one camera for all photos), "per-folder"
+        or "per-image". Photos of different sizes never share a camera: "single"
+        then becomes one camera per size, and the result says so.
+    max_image_size: longest side SIFT sees, in pixels; 0 (default) = native
+        resolution, no downscaling (COLMAP alone would downscale to 3200 px). When
+        the free memory cannot hold even one photo's SIFT at that size (about
+        300 bytes per pixel, measured), it is lowered and the result says so;
+        fewer photos are then extracted in parallel first.
+    max_num_features: SIFT keypoint limit per photo (default 16384; COLMAP's is
+        8192). With two orientations per keypoint a 6 MP photo then gives about
+        29,000 keypoints.
+    max_num_matches: match limit per photo pair (default 65536; COLMAP's is 32768).
+    guided_matching: re-match guided by the two-view geometry (default False).
+        The paper uses it "if available"; COLMAP's CPU implementation builds a
+        dense keypoint-by-keypoint table: one 6 MP pair with 29,000 keypoints
+        each took 79 s and 9.5 GB, against 3.4 s and 60 MB without, so it is
+        only practical for small photos or low keypoint limits.
+    matcher: "exhaustive" (default), "sequential" (video-like surveys, overlap
+        ``sequential_overlap``, default 10) or "spatial" (needs GPS in EXIF).
+    mapper: "incremental" (default) or "global" (COLMAP's global mapper, GLOMAP).
+    filter: the reprojection filter's options (:class:`FilterOptions`);
+        ``filter.max_error`` <= 0 turns the filter off.
+    undistort: write the undistorted ``dense/`` workspace (default True).
+    num_threads: threads for COLMAP (default -1: all cores).
+    """
+
+    camera_model: str = "SIMPLE_RADIAL"
+    camera_sharing: str = "single"
+    max_image_size: int = 0
+    max_num_features: int = 16384
+    max_num_matches: int = 65536
+    guided_matching: bool = False
+    matcher: str = "exhaustive"
+    sequential_overlap: int = 10
+    mapper: str = "incremental"
+    filter: FilterOptions = field(default_factory=FilterOptions)
+    undistort: bool = True
+    num_threads: int = -1
+
+
+@dataclass
+class ReconstructResult:
+    registered: int                # photos with a pose in the model
+    images: int                    # photos that went into COLMAP
+    points: int                    # 3D points after the filter
+    rms_before: float              # RMS reprojection error (px) before the filter
+    rms_after: float               # ... and after it
+    filter_rounds: list            # one dict per filter round
+    seconds: float
+    model_path: str                # workspace/sparse/0
+    workspace: str = ""
+    images_path: str = ""
+    cameras: int = 0
+    points_before_filter: int = 0
+    unregistered: list = field(default_factory=list)   # photo names without a pose
+    skipped: list = field(default_factory=list)        # [{"file", "error"}] unreadable photos
+    warnings: list = field(default_factory=list)
+    phase_seconds: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def list_photos(images_dir: Path, exclude=()) -> list:
+    """Photo names under ``images_dir`` (relative, '/'-separated, sorted), skipping
+    hidden files and folders and anything under ``exclude`` (the workspace)."""
+    return sorted(path.relative_to(images_dir).as_posix()
+                  for path in walk_files(images_dir, PHOTO_SUFFIXES, exclude, skip_hidden_folders=True))
+
+
+def _check_options(options: ReconstructOptions) -> None:
+    pycolmap = _pycolmap()
+    for value, allowed, what in ((options.camera_sharing, CAMERA_SHARING, "camera sharing"),
+                                 (options.matcher, MATCHERS, "matcher"),
+                                 (options.mapper, MAPPERS, "mapper")):
+        if value not in allowed:
+            raise ReconstructError(f"unknown {what} '{value}' (choose one of {', '.join(allowed)})")
+    if options.camera_model not in pycolmap.CameraModelId.__members__:
+        models = ", ".join(m for m in pycolmap.CameraModelId.__members__ if m != "INVALID")
+        raise ReconstructError(f"unknown camera model '{options.camera_model}' (COLMAP knows {models})")
+    if options.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
+        raise ReconstructError("this pycolmap has no global mapper; use --mapper incremental")
+
+
+def _scan_photos(images_dir: Path, names, progress: Progress):
+    """Every photo's size from its header: ``({name: (width, height)}, skipped)``.
+
+    The size is as stored (COLMAP ignores EXIF rotation). Unreadable, empty or
+    truncated photos are skipped and named; COLMAP would otherwise drop them with
+    only a log line.
+    """
+    sizes, skipped = {}, []
+    for i, name in enumerate(names):
+        progress.update(i / len(names), f"checking photo {i + 1}/{len(names)}: {name}")
+        try:
+            sizes[name] = image_size(images_dir / name)
+        except ImageError as error:
+            skipped.append({"file": str(images_dir / name), "error": str(error)})
+    return sizes, skipped
+
+
+def camera_groups(sizes: dict, sharing: str):
+    """Photos that share one camera: same folder (for per-folder) and same size."""
+    groups = {}
+    for name, size in sizes.items():
+        folder = name.rpartition("/")[0] if sharing == "per-folder" else ""
+        groups.setdefault((folder, size), []).append(name)
+    return list(groups.values())
+
+
+@contextlib.contextmanager
+def _cancel_token(progress: Progress):
+    """A pycolmap CancellationToken that fires when ``progress`` is cancelled
+    (from another thread), so long native calls stop early; raises Cancelled after."""
+    pycolmap = _pycolmap()
+    token = pycolmap.CancellationToken()
+    done = threading.Event()
+
+    def watch():
+        while not done.wait(0.2):
+            if progress.cancelled:
+                token.cancel()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        yield token
+    except InterruptedError:  # how pycolmap stops on a cancelled token
+        progress.check()
+        raise
+    finally:
+        done.set()
+        watcher.join()
+    progress.check()
+
+
+def _reader_options(options):
+    reader = _pycolmap().ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    return reader
+
+
+def _import(database, images_dir, sizes, options, warnings):
+    """Photos and cameras into the database, one camera per sharing group."""
+    pycolmap = _pycolmap()
+    reader = _reader_options(options)
+    names = sorted(sizes)
+    if options.camera_sharing == "per-image":
+        pycolmap.import_images(database, images_dir, pycolmap.CameraMode.PER_IMAGE, names, reader)
+    else:
+        groups = camera_groups(sizes, options.camera_sharing)
+        distinct_sizes = sorted({sizes[g[0]] for g in groups})
+        if options.camera_sharing == "single" and len(distinct_sizes) > 1:
+            described = ", ".join(f"{w}x{h}" for w, h in distinct_sizes)
+            warnings.append(f"the photos have {len(distinct_sizes)} different sizes ({described}): "
+                            f"one camera per size instead of a single camera")
+        for group in groups:  # each call makes one new camera for its group
+            pycolmap.import_images(database, images_dir, pycolmap.CameraMode.SINGLE, group, reader)
+
+
+def _check_gps(database, images_dir, options, warnings):
+    """Spatial matching needs GPS: say so before the slow extraction starts."""
+    if options.matcher != "spatial":
+        return
+    with contextlib.closing(_pycolmap().Database.open(database)) as db:
+        num_images = db.num_images()
+        with_gps = sum(1 for prior in db.read_all_pose_priors() if prior.has_position())
+    if with_gps == 0:
+        raise ReconstructError(
+            f"{images_dir}: spatial matching needs GPS positions in the photos' EXIF, and none "
+            f"of the {num_images} photos has one; use --matcher exhaustive or sequential")
+    if with_gps < num_images:
+        warnings.append(f"only {with_gps} of {num_images} photos have GPS: "
+                        f"the others get no spatial matches")
+
+
+def available_memory():
+    """Bytes of memory available now (Linux /proc/meminfo), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def extraction_plan(largest, max_image_size, threads, available):
+    """``(threads, max_image_size, note)`` so that the parallel SIFT extractions fit
+    in half the available memory: fewer threads first, then a smaller size."""
+    width, height = largest
+    longest = max(width, height)
+    size = max_image_size if 0 < max_image_size < longest else longest
+    if available is None:
+        return threads, size, None
+    budget = available / 2
+    per_photo = width * height * (size / longest) ** 2 * SIFT_BYTES_PER_PIXEL
+    if per_photo * threads <= budget:
+        return threads, size, None
+    if per_photo <= budget:
+        fit = int(budget // per_photo)
+        return fit, size, (f"SIFT on {fit} photo(s) at a time instead of {threads}: "
+                           f"{available / 2**30:.1f} GB of memory free")
+    smaller = int(size * (budget / per_photo) ** 0.5)
+    return 1, smaller, (f"photos downscaled to {smaller} px for SIFT (native {longest} px "
+                        f"needs about {per_photo / 2**30:.1f} GB; {available / 2**30:.1f} GB free)")
+
+
+def _extract(database, images_dir, names, largest, options, progress, warnings):
+    """SIFT features, a few photos per call, for per-photo progress and cancel."""
+    pycolmap = _pycolmap()
+    reader = _reader_options(options)
+    threads = options.num_threads if options.num_threads > 0 else (os.cpu_count() or 1)
+    threads, size, note = extraction_plan(largest, options.max_image_size, threads,
+                                          available_memory())
+    if note:
+        warnings.append(note)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    extraction.max_image_size = size
+    extraction.sift.max_num_features = options.max_num_features
+    # Batches as large as the thread count keep COLMAP's per-image parallelism
+    # and still give per-photo progress and a prompt cancel.
+    batch = threads
+    for start in range(0, len(names), batch):
+        progress.update(start / len(names),
+                        f"SIFT features: photo {start + 1}/{len(names)} ({names[start]})")
+        with _cancel_token(progress) as token:
+            pycolmap.extract_features(database, images_dir, names[start:start + batch],
+                                      pycolmap.CameraMode.SINGLE, reader, extraction,
+                                      cancellation_token=token)
+
+
+def _match(database, options, num_images, progress):
+    pycolmap = _pycolmap()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    matching.guided_matching = options.guided_matching
+    matching.max_num_matches = options.max_num_matches
+    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
+    with _cancel_token(progress) as token:
+        if options.matcher == "exhaustive":
+            pycolmap.match_exhaustive(database, matching, cancellation_token=token)
+        elif options.matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = options.sequential_overlap
+            pycolmap.match_sequential(database, matching, pairing, cancellation_token=token)
+        else:
+            pycolmap.match_spatial(database, matching, cancellation_token=token)
+
+
+def _map(database, images_dir, output, options, num_images, progress):
+    pycolmap = _pycolmap()
+    output.mkdir(parents=True, exist_ok=True)
+    if options.mapper == "global":
+        progress.update(0.0, f"global mapping of {num_images} photos")
+        pipeline = pycolmap.GlobalPipelineOptions()
+        pipeline.num_threads = options.num_threads
+        models = pycolmap.global_mapping(database, images_dir, output, pipeline)
+        progress.check()
+    else:
+        pipeline = pycolmap.IncrementalPipelineOptions()
+        pipeline.num_threads = options.num_threads
+        registered = [0]
+        with _cancel_token(progress) as token:
+            def next_image():  # called by COLMAP after each registration; never raise in here
+                registered[0] += 1
+                try:
+                    progress.update(min(registered[0] / num_images, 1.0),
+                                    f"incremental mapping: {registered[0]} photos registered")
+                except Cancelled:
+                    token.cancel()
+            models = pycolmap.incremental_mapping(database, images_dir, output, pipeline,
+                                                  next_image_callback=next_image,
+                                                  cancellation_token=token)
+    if not models:
+        return None, 0
+    best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    return best, len(models)
+
+
+@contextlib.contextmanager
+def _phase(phases: dict, name: str, images_dir: Path):
+    """Time one phase; pycolmap's failed checks (ValueError/RuntimeError) become a
+    ReconstructError that says where it stopped."""
+    started = time.perf_counter()
+    try:
+        yield
+    except (ValueError, RuntimeError) as error:
+        raise ReconstructError(f"{images_dir}: COLMAP stopped during '{name}': {error}") from None
+    phases[name] = round(time.perf_counter() - started, 3)
+
+
+# What later stages (or COLMAP's dense steps) make from a model, at the top of a
+# workspace or in dense/: none of it matches a new model.
+DERIVED_OUTPUTS = ("fused.ply", "meshed-poisson.ply", "meshed-delaunay.ply", "textured")
+STALE_FOLDER = "stale-outputs"
+
+
+def _set_aside_derived(workspace: Path):
+    """Move the previous model's meshes and textures into ``workspace/stale-outputs``
+    (out of the importer's and the surface step's way, but not deleted at once:
+    they may have taken hours). Only the latest set is kept there, so re-runs do
+    not pile up copies. Returns that folder and the moved paths, or (None, [])."""
+    found = [folder / name for folder in (workspace, workspace / "dense")
+             for name in DERIVED_OUTPUTS if (folder / name).exists()]
+    if not found:
+        return None, []
+    aside = workspace / STALE_FOLDER
+    shutil.rmtree(aside, ignore_errors=True)
+    for path in found:
+        target = aside / path.relative_to(workspace)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target)
+        if target.is_dir():  # recoloured textures: their backups must restore them where they are now
+            from ..recolour.backup import relocate_backups
+            relocate_backups(path, target)
+    return aside, [str(p.relative_to(workspace)) for p in found]
+
+
+def _move_into_place(staging: Path, workspace: Path, parts, warnings) -> None:
+    """Swap the finished parts into the workspace. The old model goes first, the new
+    model last, so a crash in between never leaves a workspace that looks complete.
+    Old parts this run does not write (dense/ without undistort) go too: they
+    belong to the old model."""
+    aside, moved = _set_aside_derived(workspace)
+    if moved:
+        warnings.append(f"moved the previous model's {', '.join(moved)} to {aside} (replacing "
+                        f"what an earlier run put there): they do not match the new model")
+    trash = staging / ".old"
+    trash.mkdir()
+    order = ["sparse"] + [p for p in parts if p != "sparse"]
+    for part in order:
+        if (workspace / part).exists():
+            if not (staging / part).exists():
+                warnings.append(f"removed the previous model's {workspace / part} "
+                                f"(this run did not make a new one)")
+            os.replace(workspace / part, trash / part)
+    for part in order[1:] + ["sparse"]:
+        if (staging / part).exists():
+            os.replace(staging / part, workspace / part)
+
+
+def reconstruct(images, workspace, options: ReconstructOptions | None = None,
+                progress: Progress | None = None) -> ReconstructResult:
+    """Reconstruct the photos in the folder ``images`` into the COLMAP workspace
+    ``workspace``. Raises :class:`ReconstructError` for bad input (the message
+    names the folder or file) and :class:`Cancelled` after a cancel."""
+    options = options or ReconstructOptions()
+    progress = progress or null_progress()
+    _check_options(options)
+    pycolmap = _pycolmap()
+    started = time.perf_counter()
+    phases = {}
+    images_dir = Path(images).resolve()
+    workspace = Path(workspace).resolve()
+    if not images_dir.is_dir():
+        raise ReconstructError(f"{images_dir}: no such folder of photos")
+    if workspace == images_dir:
+        raise ReconstructError(f"{workspace}: the workspace must not be the photo folder itself")
+
+    names = list_photos(images_dir, exclude=[workspace])
+    if not names:
+        raise ReconstructError(f"{images_dir}: no photos ({', '.join(sorted(PHOTO_SUFFIXES))}) "
+                               f"in this folder or its sub-folders")
+    sizes, skipped = _scan_photos(images_dir, names, progress.sub(0.0, 0.03))
+    if len(sizes) < 2:
+        raise ReconstructError(f"{images_dir}: {len(sizes)} readable photo(s) of {len(names)}; "
+                               f"a reconstruction needs at least two"
+                               + "".join(f"\n  skipped {s['error']}" for s in skipped))
+    warnings = [f"skipped {s['error']}" for s in skipped]
+    phases["check"] = round(time.perf_counter() - started, 3)
+
+    workspace.mkdir(parents=True, exist_ok=True)
+    for stale in workspace.glob(".uw-reconstruct.*.part"):  # left by a killed run
+        shutil.rmtree(stale, ignore_errors=True)
+    staging = Path(tempfile.mkdtemp(prefix=".uw-reconstruct.", suffix=".part", dir=workspace))
+    try:
+        database = staging / "database.db"
+        with _phase(phases, "extract", images_dir):
+            pycolmap.Database.open(database).close()  # import_images wants an existing database
+            _import(database, images_dir, sizes, options, warnings)
+            _check_gps(database, images_dir, options, warnings)
+            with contextlib.closing(pycolmap.Database.open(database)) as db:
+                in_database = {image.name for image in db.read_all_images()}
+                num_cameras = db.num_cameras()
+            for name in sorted(set(sizes) - in_database):
+                warnings.append(f"skipped {images_dir / name}: COLMAP could not read it")
+            largest = max(sizes.values(), key=lambda size: size[0] * size[1])
+            _extract(database, images_dir, sorted(in_database), largest, options,
+                     progress.sub(0.03, 0.45), warnings)
+
+        with _phase(phases, "match", images_dir):
+            _match(database, options, len(in_database), progress.sub(0.45, 0.65))
+
+        with _phase(phases, "map", images_dir):
+            model, num_models = _map(database, images_dir, staging / "mapped", options,
+                                     len(in_database), progress.sub(0.65, 0.85))
+        if model is None or model.num_reg_images() < 2:
+            raise ReconstructError(
+                f"{images_dir}: COLMAP could not build a model from {len(in_database)} photos "
+                f"(too few matches between them); try more overlap, --matcher exhaustive, "
+                f"or enhanced photos")
+        if num_models > 1 and model.num_reg_images() < len(in_database):
+            warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
+                            f"({model.num_reg_images()} of {len(in_database)} photos)")
+
+        points_before = model.num_points3D()
+        with _phase(phases, "filter", images_dir):
+            if options.filter.max_error > 0:
+                filtered = filter_reconstruction(model, options.filter, progress.sub(0.85, 0.92))
+                rms_before, rms_after = filtered.rms_before, filtered.rms_after
+                rounds = [r.as_dict() for r in filtered.rounds]
+            else:
+                rms_before = rms_after = observation_rms(model)
+                rounds = []
+
+        progress.update(0.92, "writing the model")
+        (staging / "sparse" / "0").mkdir(parents=True)
+        model.write(staging / "sparse" / "0")
+        shutil.rmtree(staging / "mapped")
+        if options.undistort:
+            progress.update(0.93, "undistorting photos into dense/")
+            with _phase(phases, "undistort", images_dir), _cancel_token(progress) as token:
+                pycolmap.undistort_images(staging / "dense", staging / "sparse" / "0", images_dir,
+                                          cancellation_token=token)
+
+        progress.check()
+        _move_into_place(staging, workspace, ["database.db", "sparse", "dense"], warnings)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+    registered_names = {model.images[i].name for i in model.reg_image_ids()}
+    result = ReconstructResult(
+        registered=len(registered_names), images=len(in_database), points=model.num_points3D(),
+        rms_before=rms_before, rms_after=rms_after, filter_rounds=rounds,
+        seconds=time.perf_counter() - started, model_path=str(workspace / "sparse" / "0"),
+        workspace=str(workspace), images_path=str(images_dir), cameras=num_cameras,
+        points_before_filter=points_before,
+        unregistered=sorted(in_database - registered_names), skipped=skipped, warnings=warnings,
+        phase_seconds=phases)
+    progress.update(1.0, f"{result.registered}/{result.images} photos registered, "
+                         f"{result.points} points, RMS {rms_after:.3f} px")
+    return result

@@ -1,0 +1,120 @@
+"""A mesh from a sparse or fused point cloud on the CPU: normals, then Poisson.
+
+pycolmap's dense stereo needs CUDA, which these machines do not have; Poisson
+meshing runs on the CPU. Poisson extrapolates (it closes holes), which wraps the
+model in excess geometry: the cocoon that :mod:`uw_addon.trim` removes. We keep
+that on purpose and keep the per-vertex density (PLY property ``value``), with a
+tiny ``trim``: COLMAP's defaults (depth 13, trim 10) gave an EMPTY mesh on a
+15k-point cloud, because ``trim`` is an absolute octree-depth density.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ..deps import pycolmap as _pycolmap
+from ..io.files import atomic_path
+
+
+@dataclasses.dataclass
+class MeshOptions:
+    depth: int = 9                # Poisson octree depth: 2**depth cells across the scene
+    point_weight: float = 1.0     # screening weight (larger follows the points more closely)
+    trim: float = 1e-3            # density trim; tiny on purpose (keeps the extrapolated cocoon)
+    normal_neighbours: int = 16   # neighbours for each point's PCA normal
+    max_threads: int = -1
+
+
+class MeshingError(Exception):
+    pass
+
+
+def estimate_normals(points: np.ndarray, viewpoints: np.ndarray, neighbours: int = 16) -> np.ndarray:
+    """Unit normals from a PCA of each point's neighbours, turned towards the nearest viewpoint.
+
+    ``viewpoints`` are camera centres: a surface seen by a camera faces it, which
+    fixes the sign that PCA leaves open.
+    """
+    from scipy.spatial import cKDTree
+    points = np.asarray(points, np.float64)
+    k = int(min(max(neighbours, 3), len(points)))
+    _, index = cKDTree(points).query(points, k=k)
+    local = points[index] - points[index].mean(axis=1, keepdims=True)
+    covariance = np.einsum("nki,nkj->nij", local, local)
+    _, vectors = np.linalg.eigh(covariance)
+    normals = vectors[:, :, 0]  # smallest eigenvalue's vector
+    _, nearest = cKDTree(np.asarray(viewpoints, np.float64)).query(points)
+    to_camera = viewpoints[nearest] - points
+    flip = np.einsum("ij,ij->i", normals, to_camera) < 0
+    normals[flip] *= -1
+    return normals.astype(np.float32)
+
+
+def write_ply_points(path, points, normals=None, colors=None) -> None:
+    """Binary little-endian PLY of points (with normals and uint8 colours when given)."""
+    points = np.asarray(points, np.float32)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    data = np.empty(len(points), dtype=fields)
+    data["x"], data["y"], data["z"] = points.T
+    if normals is not None:
+        data["nx"], data["ny"], data["nz"] = np.asarray(normals, np.float32).T
+    if colors is not None:
+        colors = np.asarray(colors, np.uint8)
+        data["red"], data["green"], data["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
+    types = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property {types[t]} {name}" for name, t in fields]
+    header.append("end_header")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(data.tobytes())
+
+
+def poisson_mesh(points, normals, colors, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
+    """Poisson-mesh oriented points into ``output_ply`` (vertex colours and density kept)."""
+    options = options or MeshOptions()
+    pycolmap = _pycolmap()
+    output_ply = Path(output_ply)
+    if len(points) < 10:
+        raise MeshingError(f"{output_ply}: only {len(points)} points: too few to mesh")
+    if progress is not None:
+        progress.update(0.05, "writing oriented points")
+    source = output_ply.with_name(output_ply.stem + "-input.ply")
+    write_ply_points(source, points, normals, colors)
+    poisson_options = pycolmap.PoissonMeshingOptions()
+    poisson_options.depth = options.depth
+    poisson_options.point_weight = options.point_weight
+    poisson_options.trim = options.trim
+    poisson_options.num_threads = options.max_threads
+    if progress is not None:
+        progress.update(0.1, f"Poisson meshing (depth {options.depth})")
+    try:
+        with atomic_path(output_ply) as tmp:
+            pycolmap.poisson_meshing(str(source), str(tmp), poisson_options)
+            if not tmp.exists() or tmp.stat().st_size == 0:
+                raise MeshingError(f"{output_ply}: Poisson meshing produced no mesh")
+    finally:
+        source.unlink(missing_ok=True)
+    if progress is not None:
+        progress.update(1.0, "mesh written")
+    return output_ply
+
+
+def mesh_from_model(model, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
+    """Poisson mesh of a COLMAP model's points (:class:`uw_addon.io.colmap.Model`, already read),
+    normals faced towards its cameras."""
+    options = options or MeshOptions()
+    points = model.points
+    if len(points.xyz) < 10:
+        raise MeshingError(f"{model.path}: the model has {len(points.xyz)} points: too few to mesh")
+    centres = np.array([image.center for image in model.images.values()], np.float64)
+    normals = estimate_normals(points.xyz, centres, options.normal_neighbours)
+    return poisson_mesh(points.xyz, normals, points.rgb, output_ply, options, progress)
