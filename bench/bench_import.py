@@ -17,6 +17,7 @@ import bpy  # before pycolmap (uw_addon/deps.py: import order)
 
 from uw_addon import deps, import_model
 from uw_addon.blender import import_scene
+from uw_addon.io.workspace import locate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -82,7 +83,7 @@ def main():
         if not path.is_dir():
             continue
         theirs = best_of(args.repeat, lambda: pycolmap.Reconstruction(
-            import_model.locate(path).model_dir.as_posix()))
+            locate(path).model_dir.as_posix()))
         read_s, build_s = ours(path, args.repeat)
         print(f"{relative}: pycolmap read {theirs:.3f} s; ours read {read_s:.3f} s + build {build_s:.3f} s "
               "(meshes included)")

@@ -43,6 +43,7 @@ def _load(name, path):
 sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
 from uw_addon import trim  # noqa: E402
 from uw_addon.blender import trim as blender_trim  # noqa: E402
+from uw_addon.geometry.mesh import face_geometry  # noqa: E402
 
 ts = _load("trim_synthetic", ROOT / "tests" / "trim_synthetic.py")
 
@@ -54,7 +55,7 @@ def ground_truth():
         started = time.perf_counter()
         scene = ts.make_scene(OUT / f"truth_{noise}", noise=noise, count=150_000, depth=9)
         built = time.perf_counter() - started
-        _, areas, _ = trim.face_geometry(scene.vertices, scene.triangles)
+        areas = face_geometry(scene.vertices, scene.triangles).areas
         print(f"noise {noise * 1000:.0f} mm (spacing {scene.spacing * 1000:.0f} mm): "
               f"{len(scene.triangles)} faces, true cocoon {scene.truth_cocoon.mean():.1%} of faces, "
               f"{areas[scene.truth_cocoon].sum() / areas.sum():.1%} of area (built in {built:.0f} s)")
@@ -160,6 +161,7 @@ def _trim_and_render(bpy, obj, name, after_colour):
 def real_data():
     print("== 2. real data ==")
     import bpy
+
     from uw_addon import import_model
     from uw_addon.blender import import_scene
     workspace = DATASETS / "marychrisgo_colmap_dense_poisson"
@@ -204,6 +206,7 @@ def speed():
           f"{result.faces_removed} faces marked")
 
     import bpy
+
     from uw_addon.blender.mesh import mesh_from_arrays
     bpy.ops.wm.read_homefile(use_empty=True)
     obj = bpy.data.objects.new("big", mesh_from_arrays("big", vertices, triangles))

@@ -8,13 +8,7 @@ in an Image Editor when there is a UI.
 from pathlib import Path
 
 import bpy
-from bpy.props import (
-    BoolProperty,
-    EnumProperty,
-    FloatProperty,
-    IntProperty,
-    StringProperty,
-)
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..uw_addon.enhance.batch import default_jobs
 from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern

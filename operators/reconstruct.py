@@ -4,8 +4,8 @@ stays an error message; Blender keeps running). Thin: settings -> options -> the
 
 import bpy
 
-from ..uw_addon import import_model
 from ..uw_addon.commands.reconstruct import to_argv
+from ..uw_addon.io.workspace import WorkspaceError, locate
 from ..uw_addon.reconstruct.reproj_filter import FilterOptions
 from ..uw_addon.reconstruct.sfm import ReconstructOptions
 from .jobs import JobOperator, child_process_work
@@ -99,8 +99,8 @@ def photos_for_import(result) -> str:
     the undistorted dense/sparse), else the original photos, which are the sparse
     model's (the originals with an undistorted model would not match its cameras)."""
     try:
-        found = import_model.locate(result["workspace"])
-    except import_model.ImportError_:
+        found = locate(result["workspace"])
+    except WorkspaceError:
         return ""  # the importer says what is wrong
     # Without photos beside it, the model found is the sparse one this run wrote.
     return "" if found.images_dir is not None else result["images_path"]

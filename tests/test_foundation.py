@@ -6,10 +6,8 @@ import sys
 import textwrap
 import threading
 
-import numpy as np
 import pytest
-
-from conftest import ROOT, last_json, run_cli
+from conftest import ROOT, run_cli
 
 
 def run_python(code: str):
@@ -148,6 +146,7 @@ def test_cancel_from_another_thread_stops_promptly(tmp_path):
 
 def test_machine_progress_lines_round_trip():
     import io
+
     from uw_addon.progress import Progress, StderrReporter, parse_progress_line
     stream = io.StringIO()
     progress = Progress(StderrReporter(machine=True, interval=0, stream=stream))

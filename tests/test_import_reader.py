@@ -8,6 +8,7 @@ import pytest
 
 from uw_addon import deps, import_model
 from uw_addon.io import colmap, ply
+from uw_addon.io.workspace import safe_photo_path
 
 pycolmap = deps.pycolmap()
 
@@ -226,13 +227,13 @@ def test_image_with_unknown_camera(txt_model):
 def test_image_names_cannot_leave_the_folder(tmp_path):
     images = tmp_path / "images"
     (images / "sub").mkdir(parents=True)
-    assert import_model.safe_photo_path(images, "sub/a.jpg") == (images / "sub" / "a.jpg").resolve()
+    assert safe_photo_path(images, "sub/a.jpg") == (images / "sub" / "a.jpg").resolve()
     for name in ("../a.jpg", "sub/../../a.jpg", "/etc/passwd", "..\\a.jpg", "C:/x.jpg", ".."):
         with pytest.raises(ValueError):
-            import_model.safe_photo_path(images, name)
+            safe_photo_path(images, name)
     (images / "out").symlink_to(tmp_path)
     with pytest.raises(ValueError):
-        import_model.safe_photo_path(images, "out/a.jpg")
+        safe_photo_path(images, "out/a.jpg")
 
 
 # ----------------------------------------------------------------------------- PLY

@@ -53,8 +53,9 @@ def test_texturing_cameras_project_like_colmap(tmp_path):
     """The surface stage's cameras (read with our numpy reader, rigs resolved) put every
     observed 3D point where COLMAP's own projection does, and meshing sees the same points."""
     import pycolmap
+
+    from uw_addon.geometry.camera import cameras_from_model
     from uw_addon.io.colmap import read_model
-    from uw_addon.surface.build import pinhole_cameras
     options = pycolmap.SyntheticDatasetOptions()
     options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 2, 2, 3
     options.num_points3D = 200
@@ -67,7 +68,7 @@ def test_texturing_cameras_project_like_colmap(tmp_path):
         (tmp_path / image.name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / image.name).write_bytes(b"")  # only has to exist
     model = read_model(tmp_path)
-    cameras = {c.image_path.name: c for c in pinhole_cameras(model, tmp_path)}
+    cameras = {c.image_path.name: c for c in cameras_from_model(model, tmp_path)}
     assert len(cameras) == len(truth.images)
     xyz = np.array([p.xyz for p in truth.points3D.values()])
     for image in truth.images.values():
@@ -76,6 +77,6 @@ def test_texturing_cameras_project_like_colmap(tmp_path):
         front = cam_points[:, 2] > 0
         expected = np.array([camera.img_from_cam(p) for p in cam_points[front]])
         ours, depth = cameras[Path(image.name).name].project(xyz[front])
-        np.testing.assert_allclose(ours + 0.5, expected, atol=1e-6)  # ours: pixel centres at 0
+        np.testing.assert_allclose(ours, expected, atol=1e-6)  # both: the first pixel's corner at 0
         np.testing.assert_allclose(depth, cam_points[front, 2], rtol=1e-9)
     np.testing.assert_allclose(np.sort(model.points.xyz, axis=0), np.sort(xyz, axis=0), atol=1e-9)

@@ -1,9 +1,10 @@
 """Texture atlases: texels painted from synthetic photos equal the known surface colours."""
 
 import numpy as np
-import pytest
 
-from uw_addon.surface.texture import Camera, TextureOptions, rasterise_page, texture_mesh, write_obj
+from uw_addon.geometry.camera import Camera
+from uw_addon.geometry.raster import rasterise_page
+from uw_addon.surface.texture import TextureOptions, texture_mesh, write_obj
 
 
 def surface_colour(x, y):
@@ -52,7 +53,7 @@ def test_texels_match_the_surface_seen_by_the_photos(tmp_path):
         R, t = look_at(np.array(centre), np.zeros(3))
         path = tmp_path / f"photo_{i}.png"
         cv2.imwrite(str(path), render_plane_photo(K, R, t, width, height))
-        cameras.append(Camera(K, R, t, width, height, path))
+        cameras.append(Camera(K, R, t, width, height, image_path=path))
     vertices, faces = plane_mesh()
     textured = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=512, max_pages=1))
     assert len(textured.pages) >= 1
@@ -86,19 +87,20 @@ def test_texels_match_the_surface_seen_by_the_photos(tmp_path):
 def test_hidden_faces_are_not_painted_from_a_camera_that_cannot_see_them(tmp_path):
     """A small plate floating above the plane hides part of it from a camera overhead."""
     import cv2
+
     from uw_addon.surface.texture import choose_cameras
     K = np.array([[400.0, 0, 200], [0, 400.0, 200], [0, 0, 1]])
     R, t = look_at(np.array([0.0, 0.0, 5.0]), np.zeros(3))
     path = tmp_path / "overhead.png"
     cv2.imwrite(str(path), np.zeros((400, 400, 3), np.uint8))
-    camera = Camera(K, R, t, 400, 400, path)
+    camera = Camera(K, R, t, 400, 400, image_path=path)
     ground, ground_faces = plane_mesh(30, 2.0)
     plate, plate_faces = plane_mesh(6, 0.5)
     plate[:, 2] = 1.0
     vertices = np.concatenate([ground, plate])
     faces = np.concatenate([ground_faces, plate_faces + len(ground)])
-    from uw_addon.surface.texture import _face_geometry
-    centres, _, _ = _face_geometry(vertices, faces)
+    from uw_addon.geometry.mesh import face_geometry
+    centres = face_geometry(vertices, faces).centroids
     chosen = choose_cameras(vertices, faces, [camera], TextureOptions())
     # Ground faces right under the plate's centre are hidden; faces far from it are seen.
     under = (np.abs(centres[:, 0]) < 0.25) & (np.abs(centres[:, 1]) < 0.25) & (centres[:, 2] == 0)
@@ -127,7 +129,7 @@ def _textured_plane(tmp_path, options, mesh=plane_mesh):
         R, t = look_at(np.array(centre), np.zeros(3))
         path = tmp_path / f"photo_{i}.png"
         cv2.imwrite(str(path), render_plane_photo(K, R, t, 640, 480))
-        cameras.append(Camera(K, R, t, 640, 480, path))
+        cameras.append(Camera(K, R, t, 640, 480, image_path=path))
     vertices, faces = mesh()
     return texture_mesh(vertices, faces, cameras, options), cameras
 

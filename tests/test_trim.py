@@ -2,22 +2,25 @@
 
 import numpy as np
 import pytest
-
-from uw_addon import trim
-from uw_addon.progress import Cancelled, Progress
-
 import trim_synthetic as ts
 from trim_synthetic import noisy_survey, survey  # noqa: F401 (fixtures)
 
+from uw_addon import trim
+from uw_addon.geometry.camera import Camera, intrinsics
+from uw_addon.geometry.mesh import face_geometry
+from uw_addon.progress import Cancelled, Progress
 
+
+@pytest.mark.slow
 def test_the_synthetic_poisson_mesh_has_a_real_cocoon(survey):
     # Guards the reference itself: a bench without a cocoon would prove nothing.
-    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    areas = face_geometry(survey.vertices, survey.triangles).areas
     cocoon_area = areas[survey.truth_cocoon].sum() / areas.sum()
     assert 0.3 < cocoon_area < 0.8
     assert survey.truth_distance.max() > 2.0  # metres away from anything surveyed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["survey", "noisy_survey"])
 def test_removed_faces_match_the_true_cocoon(which, request):
     scene = request.getfixturevalue(which)
@@ -131,8 +134,7 @@ def test_camera_support_sees_the_surface_and_through_free_space():
     R = np.tile(np.diag([1.0, -1.0, -1.0]), (3, 1, 1))
     centres = np.array([[-0.3, 0, 2.0], [0.0, 0.2, 2.0], [0.3, 0, 2.0]])
     t = -np.einsum("nij,nj->ni", R, centres)
-    ones = np.ones(3)
-    cameras = trim.Cameras(R, t, 500 * ones, 500 * ones, 320 * ones, 240 * ones, 640 * ones, 480 * ones)
+    cameras = [Camera(intrinsics(500, 500, 320, 240), r, tt, 640, 480) for r, tt in zip(R, t)]
     queries = np.array([[0.1, 0.1, 0.0],    # on the observed surface
                         [0.1, 0.1, 1.0],    # in the water between cameras and seabed
                         [0.1, 0.1, -1.0],   # below the seabed: hidden

@@ -2,13 +2,12 @@
 
 import numpy as np
 import pytest
-
-from conftest import last_json, run_cli
-from uw_addon import trim
-from uw_addon.blender import trim as blender_trim
-
 import trim_synthetic as ts
+from conftest import last_json, run_cli
 from trim_synthetic import survey  # noqa: F401 (fixture)
+
+from uw_addon.blender import trim as blender_trim
+from uw_addon.geometry.mesh import face_geometry
 
 
 def face_attribute(mesh, name, dtype=bool):
@@ -17,6 +16,7 @@ def face_attribute(mesh, name, dtype=bool):
     return values
 
 
+@pytest.mark.slow
 def test_gather_finds_the_fused_cloud_and_the_cameras(empty_blend, survey):
     bpy = empty_blend
     mesh = ts.blender_scene(bpy, survey)
@@ -56,10 +56,8 @@ def test_camera_intrinsics_match_blenders_own_projection(empty_blend):
     bpy.context.view_layer.update()
     cameras = blender_trim.cameras_from_objects([cam])
     world = np.array([[0.3, 0.2, 0.1], [-0.5, 0.4, -0.2], [0.0, -0.6, 0.3]])
-    xc = world @ cameras.R[0].T + cameras.t[0]
-    u = cameras.fx[0] * xc[:, 0] / xc[:, 2] + cameras.cx[0]
-    v = cameras.fy[0] * xc[:, 1] / xc[:, 2] + cameras.cy[0]
-    for p, uu, vv in zip(world, u, v):
+    pixels, _ = cameras[0].project(world)
+    for p, (uu, vv) in zip(world, pixels):
         ndc = world_to_camera_view(scene, cam, Vector(p))
         assert ndc.z > 0
         assert uu == pytest.approx(ndc.x * 800, abs=1e-3)
@@ -77,7 +75,7 @@ def test_preview_then_apply_in_object_mode(empty_blend, survey):
     mesh.data.polygons.foreach_get("select", selected)
     assert (selected == marked).all()
     # Against the truth: what the preview marks is the cocoon (area-weighted).
-    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    areas = face_geometry(survey.vertices, survey.triangles).areas
     precision, recall, kept = ts.area_scores(survey.truth_cocoon, marked, areas)
     assert precision >= 0.97 and recall >= 0.95 and kept >= 0.99
     assert len(mesh.data.polygons) == before  # a preview deletes nothing
@@ -113,7 +111,6 @@ def test_apply_after_an_edit_does_not_use_the_old_labels(empty_blend, survey):
     mesh.data.attributes[blender_trim.PREVIEW_ATTRIBUTE].data.foreach_set("value", np.ones(before, bool))
     mesh.data.vertices[0].co.z += 1e-3
     assert blender_trim.preview_mask(mesh) is None
-    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
     assert bpy.ops.uw.trim_apply() == {"FINISHED"}
     removed = before - len(mesh.data.polygons)
     truth = int(survey.truth_cocoon.sum())
@@ -214,7 +211,7 @@ def test_keep_largest_piece_and_remove_long_faces(empty_blend, survey):
     assert len(mesh.data.polygons) == before
     # Long faces: every face with an edge longer than 1 m, checked by direct measurement.
     bpy.context.scene.uw.trim.max_edge_length = 1.0
-    _, _, longest = trim.face_geometry(survey.vertices, survey.triangles)
+    longest = face_geometry(survey.vertices, survey.triangles).longest_edges
     assert bpy.ops.uw.trim_long_faces() == {"FINISHED"}
     assert len(mesh.data.polygons) == before - (longest > 1.0).sum()
 
@@ -231,7 +228,7 @@ def test_cli_trims_a_saved_scene_and_a_second_run_removes_nothing(empty_blend, s
     figures = last_json(first.stdout)
     assert figures["faces_before"] == len(survey.triangles)
     assert 0 < figures["faces_removed"] < figures["faces_before"]
-    _, areas, _ = trim.face_geometry(survey.vertices, survey.triangles)
+    areas = face_geometry(survey.vertices, survey.triangles).areas
     truth_fraction = areas[survey.truth_cocoon].sum() / areas.sum()
     assert figures["area_removed_fraction"] == pytest.approx(truth_fraction, abs=0.03)
     assert source.stat().st_mtime_ns == stamp  # the input is never modified
@@ -348,19 +345,19 @@ def test_picked_cameras_are_used_and_take_the_render_size(empty_blend, survey, t
     rig = bpy.data.collections.new("dive cameras")
     bpy.context.scene.collection.children.link(rig)
     c = survey.cameras
-    for j in range(len(c)):
-        cam = ts.blender_camera(bpy, f"diver{j:03d}", c.R[j], c.t[j], c.fx[j], c.width[j], c.height[j])
+    for j, camera in enumerate(c):
+        cam = ts.blender_camera(bpy, f"diver{j:03d}", camera.R, camera.t, camera.fx, camera.width, camera.height)
         del cam["colmap_width"], cam["colmap_height"]  # as another tool leaves them
         rig.objects.link(cam)
     scene = bpy.context.scene
-    scene.render.resolution_x, scene.render.resolution_y = int(c.width[0]), int(c.height[0])
+    scene.render.resolution_x, scene.render.resolution_y = c[0].width, c[0].height
     scene.render.resolution_percentage = 100
     bpy.context.view_layer.update()
     picked = blender_trim.gather(mesh, camera_objects=list(rig.all_objects)).cameras
     assert len(picked) == len(c)
-    np.testing.assert_allclose(picked.fx, c.fx, rtol=1e-5)
-    np.testing.assert_allclose(picked.t, c.t, atol=1e-5)
-    np.testing.assert_allclose(picked.R, c.R, atol=1e-6)
+    np.testing.assert_allclose([p.K for p in picked], [camera.K for camera in c], rtol=1e-5)
+    np.testing.assert_allclose([p.t for p in picked], [camera.t for camera in c], atol=1e-5)
+    np.testing.assert_allclose([p.R for p in picked], [camera.R for camera in c], atol=1e-6)
     capfd.readouterr()
     assert bpy.ops.uw.trim_preview() == {"FINISHED"}  # not picked: points only
     bpy.context.scene.uw.trim.cameras = rig

@@ -74,14 +74,14 @@ class Scene:
     truth_distance: np.ndarray  # per face: centroid distance to the true surface
     truth_cocoon: np.ndarray    # per face: the independent label
     tolerance: float
-    cameras: object        # uw_addon.trim.Cameras
+    cameras: list          # uw_addon.geometry.camera.Camera
     noise: float
     spacing: float
 
 
 def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
     """A lawn-mower pattern of downward cameras over the footprint (COLMAP convention)."""
-    from uw_addon.trim.cocoon import Cameras
+    from uw_addon.geometry.camera import Camera, intrinsics
     xs = np.arange(-RX, RX + 1e-9, step)
     ys = np.arange(-RY, RY + 1e-9, step)
     gx, gy = [g.ravel() for g in np.meshgrid(xs, ys)]
@@ -91,16 +91,14 @@ def survey_cameras(step=2.0, altitude=3.0, size=(1000, 750), focal=800.0):
     # Looking down -z: camera x = world x, camera y = -world y, camera z = -world z.
     R = np.tile(np.diag([1.0, -1.0, -1.0]), (len(gx), 1, 1))
     t = -np.einsum("nij,nj->ni", R, centres)
-    n = len(gx)
-    return Cameras(R=R, t=t, fx=np.full(n, focal), fy=np.full(n, focal),
-                   cx=np.full(n, size[0] / 2), cy=np.full(n, size[1] / 2),
-                   width=np.full(n, size[0]), height=np.full(n, size[1]))
+    K = intrinsics(focal, focal, size[0] / 2, size[1] / 2)
+    return [Camera(K, r, tt, size[0], size[1]) for r, tt in zip(R, t)]
 
 
 def poisson(points, normals, workdir, depth):
     """Real screened Poisson (pycolmap, through the project's meshing core), cocoon kept."""
-    from uw_addon.surface.meshing import MeshOptions, poisson_mesh
     from uw_addon.io.ply import read_ply
+    from uw_addon.surface.meshing import MeshOptions, poisson_mesh
     path = poisson_mesh(points, normals, None, Path(workdir) / "poisson.ply", MeshOptions(depth=depth))
     ply = read_ply(path)
     return ply.vertices, ply.faces.astype(np.int64), ply.attributes["value"]
@@ -171,10 +169,8 @@ def blender_scene(bpy, scene: Scene, name="survey", with_points=True, with_camer
         points["uw_role"] = "points"
         collection.objects.link(points)
     if with_cameras and scene.cameras is not None:
-        c = scene.cameras
-        for j in range(len(c)):
-            collection.objects.link(blender_camera(bpy, f"{name}_cam{j:03d}", c.R[j], c.t[j], c.fx[j],
-                                                   c.width[j], c.height[j]))
+        for j, c in enumerate(scene.cameras):
+            collection.objects.link(blender_camera(bpy, f"{name}_cam{j:03d}", c.R, c.t, c.fx, c.width, c.height))
     bpy.context.view_layer.objects.active = mesh
     for obj in bpy.context.view_layer.objects:
         obj.select_set(obj is mesh)

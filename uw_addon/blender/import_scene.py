@@ -48,13 +48,13 @@ def _build(bpy, plan, options, scene) -> dict:
         _set_intrinsics(data, cam.intrinsics, extent)
         obj = add_object(cam.name, data, "camera")
         obj.matrix_world = Matrix(cam.matrix_world.tolist())
-        obj["colmap_image_name"] = cam.image_name
+        obj["colmap_image_name"] = cam.camera.name
         obj["colmap_width"] = cam.width
         obj["colmap_height"] = cam.height
         obj["colmap_image_id"] = cam.image_id
         obj["colmap_camera_id"] = cam.camera_id
         obj["colmap_model"] = cam.model
-        obj["colmap_pinhole"] = [cam.fx, cam.fy, cam.cx, cam.cy]
+        obj["colmap_pinhole"] = [cam.camera.fx, cam.camera.fy, cam.camera.cx, cam.camera.cy]
         if cam.photo:
             image = known_images.get(cam.photo)
             if image is None:

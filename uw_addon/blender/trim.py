@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import trim
+from ..geometry.camera import Camera, intrinsics
+from ..geometry.mesh import face_geometry
 from .mesh import corner_arrays, mesh_triangles, mesh_vertices, object_matrix
 
 PREVIEW_ATTRIBUTE = "uw_cocoon"         # face BOOLEAN: marked as cocoon by the preview
@@ -47,7 +49,7 @@ class TrimInput:
     polygon_count: int
     points: np.ndarray | None
     points_name: str | None
-    cameras: trim.Cameras | None
+    cameras: list | None  # geometry.camera.Camera
     density: np.ndarray | None
     notes: list = field(default_factory=list)
     reference: dict = field(default_factory=dict)  # the scale of the trim that made this mesh
@@ -110,7 +112,7 @@ def find_cameras(obj):
     return [o for o in reconstruction_objects(obj) if o.get("uw_role") == "camera"]
 
 
-def cameras_from_objects(camera_objects, default_size=None) -> trim.Cameras | None:
+def cameras_from_objects(camera_objects, default_size=None) -> list | None:
     """COLMAP-convention pinhole cameras from Blender camera objects.
 
     Blender looks down its local -Z with +Y up; COLMAP down +Z with +Y down. The
@@ -135,7 +137,7 @@ def cameras_from_objects(camera_objects, default_size=None) -> trim.Cameras | No
         R = np.diag([1.0, -1.0, -1.0]) @ rotation.T
         if "colmap_pinhole" in cam:  # the importer keeps COLMAP's exact numbers
             fx, fy, cx, cy = (float(v) for v in cam["colmap_pinhole"])
-            rows.append((R, -R @ matrix[:3, 3], fx, fy, cx, cy, width, height))
+            rows.append(Camera(intrinsics(fx, fy, cx, cy), R, -R @ matrix[:3, 3], int(width), int(height), cam.name))
             continue
         data = cam.data
         fit = data.sensor_fit
@@ -149,11 +151,9 @@ def cameras_from_objects(camera_objects, default_size=None) -> trim.Cameras | No
         focal = data.lens / sensor * size_px
         cx = width / 2 - data.shift_x * size_px
         cy = height / 2 + data.shift_y * size_px
-        rows.append((R, -R @ matrix[:3, 3], focal, focal, cx, cy, width, height))
-    if not rows:
-        return None
-    R, t, fx, fy, cx, cy, w, h = (np.array(column) for column in zip(*rows))
-    return trim.Cameras(R=R, t=t, fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h)
+        rows.append(Camera(intrinsics(focal, focal, cx, cy), R, -R @ matrix[:3, 3], int(width), int(height),
+                           cam.name))
+    return rows or None
 
 
 def _read_density(mesh):
@@ -468,7 +468,7 @@ def keep_largest_piece(obj) -> int:
     if count == 0:
         return 0
     keep = trim.largest_piece(vertices, triangles)
-    _, area, _ = trim.face_geometry(vertices, triangles)
+    area = face_geometry(vertices, triangles).areas
     mask, _ = polygon_vote(triangle_polygon, count, ~keep, area)
     return delete_faces(obj, mask)
 
@@ -479,7 +479,7 @@ def remove_long_faces(obj, max_length: float) -> tuple[int, float]:
     vertices, triangles, triangle_polygon, count = object_triangles(obj)
     if count == 0:
         return 0, max_length
-    _, area, longest = trim.face_geometry(vertices, triangles)
+    _, _, area, longest = face_geometry(vertices, triangles)
     if max_length <= 0:
         max_length = trim.TrimOptions().long_edge_factor * float(np.median(longest))
     mask = np.zeros(count, bool)

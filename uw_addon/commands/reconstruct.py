@@ -11,14 +11,8 @@ import argparse
 
 from ..log import get_logger
 from ..reconstruct.reproj_filter import FilterOptions
-from ..reconstruct.sfm import (
-    CAMERA_SHARING,
-    MAPPERS,
-    MATCHERS,
-    ReconstructError,
-    ReconstructOptions,
-    reconstruct,
-)
+from ..reconstruct.sfm import (CAMERA_SHARING, MAPPERS, MATCHERS, ReconstructError, ReconstructOptions,
+                               reconstruct)
 
 logger = get_logger(__name__)
 

@@ -1,11 +1,12 @@
 """The import stage: any COLMAP model or workspace, read into a plan of Blender data.
 
-``plan`` finds the model, its photos and meshes and computes exact cameras, with no
-Blender; :mod:`uw_addon.blender.import_scene` builds the plan in a scene.
+``plan`` finds the model (through :mod:`uw_addon.io.workspace`), its photos and meshes and
+computes exact cameras, with no Blender; :mod:`uw_addon.blender.import_scene` builds the plan
+in a scene.
 """
 
-from .plan import (MESH_FILES, CameraPlan, ImportError_, ImportOptions, ImportPlan, Location, MeshPlan,
-                   continuous_quaternions, load, locate, safe_photo_path)
+from .plan import (MESH_FILES, CameraPlan, ImportError_, ImportOptions, ImportPlan, MeshPlan,
+                   continuous_quaternions, load)
 
-__all__ = ["MESH_FILES", "CameraPlan", "ImportError_", "ImportOptions", "ImportPlan", "Location", "MeshPlan",
-           "continuous_quaternions", "load", "locate", "safe_photo_path"]
+__all__ = ["MESH_FILES", "CameraPlan", "ImportError_", "ImportOptions", "ImportPlan", "MeshPlan",
+           "continuous_quaternions", "load"]

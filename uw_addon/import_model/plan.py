@@ -13,18 +13,17 @@ COLMAP's camera frame (+Z forward, +Y down) to Blender's (-Z forward, +Y up).
 
 from __future__ import annotations
 
-import os
-import posixpath
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..geometry.camera import Camera, intrinsics
 from ..io import colmap, ply
 from ..io.colmap import ModelError
+from ..io.images import header_size
+from ..io.workspace import Location, WorkspaceError, locate, safe_photo_path
 
-PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MESH_FILES = (("fused.ply", "points"), ("meshed-poisson.ply", "mesh"), ("meshed-delaunay.ply", "mesh"))
 SENSOR_MM = 36.0
 # COLMAP camera axes (x right, y down, z forward) seen from Blender's (x right, y up, -z forward).
@@ -64,20 +63,23 @@ class Intrinsics:
 
 @dataclass
 class CameraPlan:
+    """One Blender camera: the image's pinhole camera and how Blender reproduces it."""
     name: str            # object name (the image name)
-    image_name: str
     image_id: int
     camera_id: int
-    model: str
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    model: str           # COLMAP's camera model (its distortion is not reproduced)
+    camera: Camera       # the pinhole part, in COLMAP's conventions
     intrinsics: Intrinsics
     matrix_world: np.ndarray  # 4x4 Blender camera object matrix
     photo: str | None = None  # absolute path of the photo, when present
+
+    @property
+    def width(self) -> int:
+        return self.camera.width
+
+    @property
+    def height(self) -> int:
+        return self.camera.height
 
 
 @dataclass
@@ -155,111 +157,6 @@ def continuous_quaternions(quaternions) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- finding things
 
-@dataclass
-class Location:
-    root: Path          # the folder the user gave, or the workspace around a model folder
-    model_dir: Path
-    images_dir: Path | None
-    mesh_dirs: list
-    notes: list = field(default_factory=list)
-
-
-def locate(path, images_dir=None, prefer_undistorted=True) -> Location:
-    """Find the model, the photos and the meshes in a model folder or a workspace."""
-    given = Path(path).expanduser()
-    if not given.exists():
-        raise ImportError_(f"{given}: no such file or folder")
-    if given.is_file():
-        given = given.parent
-    given = given.resolve()
-    notes = []
-    if colmap.looks_like_model(given):
-        model_dir = given
-        root = given.parent.parent if given.parent.name == "sparse" else (
-            given.parent if given.name == "sparse" else given)
-    else:
-        sparse = [given / "sparse" / "0", given / "sparse"]
-        sparse += sorted(p for p in (given / "sparse").glob("*") if p.is_dir() and p.name != "0")
-        dense = [given / "dense" / "0" / "sparse", given / "dense" / "sparse"]
-        dense = [d for d in dense if colmap.looks_like_model(d)]
-        sparse = [s for s in sparse if colmap.looks_like_model(s)]
-        if prefer_undistorted and dense and (dense[0].parent / "images").is_dir():
-            candidates = dense + sparse
-        else:
-            candidates = sparse + dense
-        if not candidates:
-            raise ImportError_(_no_model_message(given))
-        model_dir, root = candidates[0], given
-        others = [str(c.relative_to(given)) for c in candidates[1:] if c.parent.name == "sparse"]
-        if others:
-            notes.append(f"{given}: also holds the model(s) {', '.join(others)}; imported "
-                         f"{model_dir.relative_to(given)}")
-    if images_dir is not None:
-        photos = Path(images_dir).expanduser().resolve()
-        if not photos.is_dir():
-            raise ImportError_(f"{photos}: no such images folder")
-    else:
-        photos = None
-        if model_dir.name == "sparse" and (model_dir.parent / "images").is_dir():
-            photos = model_dir.parent / "images"  # dense/[0/]images beside dense/[0/]sparse
-        else:
-            for folder in (model_dir, model_dir.parent, model_dir.parent.parent, root):
-                if (folder / "images").is_dir():
-                    photos = folder / "images"
-                    break
-    mesh_dirs = list(dict.fromkeys([model_dir.parent, root / "dense" / "0", root / "dense", root]))
-    return Location(root, model_dir, photos, [d for d in mesh_dirs if d.is_dir()], notes)
-
-
-def _no_model_message(folder: Path) -> str:
-    photos = [p for p in folder.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES] if folder.is_dir() else []
-    looked = "., sparse/0, sparse, dense/0/sparse, dense/sparse"
-    message = (f"{folder}: no COLMAP model found (looked for cameras, images and points3D "
-               f".bin/.txt in {looked})")
-    if photos:
-        message += (f"; it holds {len(photos)} photo(s): reconstruct them first "
-                    "(python -m uw_addon reconstruct)")
-    return message
-
-
-def safe_photo_path(images_dir: Path, name: str) -> Path:
-    """``images_dir / name``, refusing names that leave the folder (``..``, absolute, drive)."""
-    normal = posixpath.normpath(name.replace("\\", "/"))
-    if (posixpath.isabs(normal) or normal == ".." or normal.startswith("../")
-            or (len(normal) > 1 and normal[1] == ":")):
-        raise ValueError(name)
-    candidate = (images_dir / normal).resolve()
-    if images_dir.resolve() not in candidate.parents:
-        raise ValueError(name)  # a symlink inside that points out
-    return candidate
-
-
-def photo_size(path) -> tuple[int, int] | None:
-    """(width, height) from a JPEG or PNG header, without decoding; None if unknown."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(32)
-            if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
-                return struct.unpack(">II", head[16:24])
-            if not head.startswith(b"\xff\xd8"):
-                return None
-            f.seek(2)
-            while True:
-                marker = f.read(2)
-                if len(marker) < 2 or marker[0] != 0xFF:
-                    return None
-                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
-                    continue
-                (length,) = struct.unpack(">H", f.read(2))
-                if marker[1] in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB,
-                                 0xCD, 0xCE, 0xCF):
-                    height, width = struct.unpack(">xHH", f.read(5))
-                    return width, height
-                f.seek(length - 2, os.SEEK_CUR)
-    except (OSError, struct.error):
-        return None
-
-
 # ----------------------------------------------------------------------------- load
 
 def load(options: ImportOptions, progress=None) -> ImportPlan:
@@ -269,7 +166,10 @@ def load(options: ImportOptions, progress=None) -> ImportPlan:
             progress.update(fraction, message)
 
     step(0.0, "finding the model")
-    location = locate(options.path, options.images_dir, options.prefer_undistorted)
+    try:
+        location = locate(options.path, options.images_dir, options.prefer_undistorted)
+    except WorkspaceError as error:
+        raise ImportError_(str(error)) from None
     warnings = list(location.notes)
     try:
         model = colmap.read_model(location.model_dir, progress.sub(0.02, 0.6) if progress else None)
@@ -357,15 +257,15 @@ def _camera_plans(model, images_dir: Path | None, warnings) -> list:
             missing.append(image.name)
             photo = None
         else:
-            size = photo_size(photo)
+            size = header_size(photo)
             if size is not None and tuple(size) != (camera.width, camera.height):
                 mismatched.append((image.name, size, camera))
+        pinhole = Camera(intrinsics(fx, fy, cx, cy), image.rotation, np.asarray(image.tvec, np.float64),
+                         camera.width, camera.height, image.name)
         plans.append(CameraPlan(
-            name=image.name, image_name=image.name, image_id=image.image_id, camera_id=camera.camera_id,
-            model=camera.model, width=camera.width, height=camera.height, fx=fx, fy=fy, cx=cx, cy=cy,
-            intrinsics=blender_intrinsics(fx, fy, cx, cy, camera.width, camera.height),
-            matrix_world=camera_matrix_world(image.rotation, image.tvec),
-            photo=str(photo) if photo else None))
+            name=image.name, image_id=image.image_id, camera_id=camera.camera_id, model=camera.model,
+            camera=pinhole, intrinsics=blender_intrinsics(fx, fy, cx, cy, camera.width, camera.height),
+            matrix_world=camera_matrix_world(pinhole.R, pinhole.t), photo=str(photo) if photo else None))
     if missing:
         warnings.append(f"{images_dir}: {len(missing)} photo(s) named in {images_file.name} are not "
                         f"there (e.g. {missing[0]}): those cameras have no background photo")
@@ -399,7 +299,7 @@ def _distortion_warnings(model, warnings):
 
 def _scene_setting_warnings(plans, warnings):
     sizes = {(p.width, p.height) for p in plans}
-    ratios = {round(p.fy / p.fx, 9) for p in plans}
+    ratios = {round(p.camera.fy / p.camera.fx, 9) for p in plans}
     if len(sizes) > 1 and plans:
         warnings.append(f"the cameras have {len(sizes)} different sizes; Blender's render resolution is "
                         f"per scene: it is set for {plans[0].name}; each camera keeps its size in "

@@ -8,6 +8,7 @@ paths on Windows).
 
 from __future__ import annotations
 
+import os
 import re
 import stat
 import struct
@@ -20,7 +21,10 @@ from ..deps import cv2 as _cv2
 from . import exif as _exif
 from .files import atomic_path, atomic_write_bytes
 
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr"}
+# Photos, as COLMAP reconstructs them and the enhance stage writes them.
+PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+# What the enhance stage reads: photos and linear EXR frames.
+IMAGE_SUFFIXES = PHOTO_SUFFIXES | {".exr"}
 
 
 class ImageError(Exception):
@@ -314,3 +318,32 @@ def write_photo(path, image: np.ndarray, exif: bytes | None = None, params=None)
         with open(tmp, "wb") as f:
             for part in parts:
                 f.write(part)
+
+
+def header_size(path) -> tuple[int, int] | None:
+    """(width, height) from the first bytes of a JPEG or PNG header only; None if unknown.
+
+    For hundreds of photos at import: unlike :func:`image_size` it reads a few bytes and checks
+    nothing else."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(32)
+            if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
+                return struct.unpack(">II", head[16:24])
+            if not head.startswith(b"\xff\xd8"):
+                return None
+            f.seek(2)
+            while True:
+                marker = f.read(2)
+                if len(marker) < 2 or marker[0] != 0xFF:
+                    return None
+                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
+                    continue
+                (length,) = struct.unpack(">H", f.read(2))
+                if marker[1] in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB,
+                                 0xCD, 0xCE, 0xCF):
+                    height, width = struct.unpack(">xHH", f.read(5))
+                    return width, height
+                f.seek(length - 2, os.SEEK_CUR)
+    except (OSError, struct.error):
+        return None

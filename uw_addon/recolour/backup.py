@@ -11,14 +11,7 @@ from pathlib import Path
 
 from ..io.files import LockHeld, atomic_write_text, copy_file, exclusive_lock, is_partial, stat_pair
 from ..progress import Progress, null_progress
-from .options import (
-    BACKUP_FOLDER,
-    LOCK,
-    MANIFEST,
-    BackupFolderError,
-    RecolourError,
-    TexturePage,
-)
+from .options import BACKUP_FOLDER, LOCK, MANIFEST, BackupFolderError, RecolourError, TexturePage
 
 # ---------------------------------------------------------------- backup and restore
 

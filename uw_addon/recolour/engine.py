@@ -26,8 +26,9 @@ as it was or fully written, and :func:`restore` brings the originals back byte f
 The manifest notes each new file's size and mtime before any is moved into place
 (a rename keeps both), so a re-run after a kill among the replaces knows them as
 ours; a backup, once made, is never overwritten. One run (or restore) at a time per
-backup folder: ``recolour.lock`` holds the PID, and a dead process's lock is stale; a run
-over several folders takes their locks in sorted order.
+backup folder: ``recolour.lock`` is held with an OS-level lock (a killed run's is free at
+once; the file holds the holder's PID for the message); a run over several folders takes
+their locks in sorted order.
 
 Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
 histogram (cv2.calcHist) with LAB computed once per colour present, and the
@@ -49,34 +50,12 @@ from ..color import grey_world_shift
 from ..io.files import atomic_path, stat_pair, write_synced
 from ..io.images import ImageError
 from ..progress import Progress, null_progress
-from .backup import (
-    _keep_original,
-    _locked,
-    _plan_backups,
-    _remove_partials,
-    _write_manifest,
-    default_backup_dir,
-)
-from .cast import (
-    _apply_table,
-    _Bins,
-    _colour_counts,
-    _l_bin,
-    _lab_of_words,
-    from_lab,
-    otsu_threshold,
-    shifted_colour_table,
-    to_lab,
-)
-from .options import (
-    NEUTRAL_DELTA_E,
-    BackupFolderError,
-    PageStats,
-    RecolourError,
-    RecolourOptions,
-    RecolourResult,
-    TexturePage,
-)
+from .backup import (_keep_original, _locked, _plan_backups, _remove_partials, _write_manifest,
+                     default_backup_dir)
+from .cast import (_apply_table, _Bins, _colour_counts, _l_bin, _lab_of_words, from_lab, otsu_threshold,
+                   shifted_colour_table, to_lab)
+from .options import (NEUTRAL_DELTA_E, BackupFolderError, PageStats, RecolourError, RecolourOptions,
+                      RecolourResult, TexturePage)
 from .pages import _bands, _check_page, _coverage, _decode, _encode, _thumbnail
 
 # ---------------------------------------------------------------- the two passes

@@ -30,12 +30,12 @@ from pathlib import Path
 
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
-from ..io.images import ImageError, image_size
+from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
 from ..progress import Cancelled, Progress, null_progress
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # What COLMAP's image reader decodes (EXR is not among them).
-PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+
 CAMERA_SHARING = ("single", "per-folder", "per-image")
 MATCHERS = ("exhaustive", "sequential", "spatial")
 MAPPERS = ("incremental", "global")

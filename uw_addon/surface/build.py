@@ -18,15 +18,15 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import numpy as np
-
+from ..geometry.camera import cameras_from_model
+from ..geometry.mesh import compact
 from ..io.colmap import read_model
 from ..io.ply import read_ply
+from ..io.workspace import WorkspaceError, locate
 from ..progress import null_progress
-from ..trim.cocoon import Cameras as TrimCameras
 from ..trim.cocoon import TrimOptions, classify
 from .meshing import MeshOptions, mesh_from_model
-from .texture import Camera, TextureOptions, texture_mesh, write_obj
+from .texture import TextureOptions, texture_mesh, write_obj
 
 
 @dataclasses.dataclass
@@ -42,29 +42,14 @@ class SurfaceError(Exception):
 
 
 def find_model(workspace: Path):
-    """(model folder, images folder, undistorted?) of a workspace."""
-    workspace = Path(workspace)
-    for model, images, undistorted in ((workspace / "dense" / "sparse", workspace / "dense" / "images", True),
-                                       (workspace / "sparse" / "0", workspace / "images", False),
-                                       (workspace / "sparse", workspace / "images", False)):
-        if (model / "cameras.bin").is_file() or (model / "cameras.txt").is_file():
-            return model, images, undistorted
-    raise SurfaceError(f"{workspace}: no COLMAP model (dense/sparse or sparse/0) in this workspace")
-
-
-def pinhole_cameras(model, images_dir: Path):
-    """A :class:`Camera` per registered image of a :class:`~uw_addon.io.colmap.Model` with a readable
-    photo (the pinhole part of its camera)."""
-    cameras = []
-    for image in model.images.values():
-        camera = model.cameras[image.camera_id]
-        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        path = Path(images_dir) / image.name
-        if path.is_file():
-            cameras.append(Camera(K, image.rotation, np.asarray(image.tvec, np.float64),
-                                  camera.width, camera.height, path))
-    return cameras
+    """(model folder, images folder, undistorted?) of a workspace: the undistorted dense/ model
+    when it is there with its photos, else the sparse one."""
+    try:
+        location = locate(workspace, prefer_undistorted=True)
+    except WorkspaceError as error:
+        raise SurfaceError(str(error)) from None
+    undistorted = location.model_dir.relative_to(location.root).parts[:1] == ("dense",)
+    return location.model_dir, location.images_dir or Path(workspace) / "images", undistorted
 
 
 def build_surface(workspace, options: SurfaceOptions | None = None, progress=None, images_dir=None) -> dict:
@@ -88,13 +73,13 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
     if not options.texture_mesh:
         progress.update(1.0, "mesh written")
         return result
-    cameras = pinhole_cameras(sparse, images_dir)
+    cameras = cameras_from_model(sparse, images_dir)
     if not cameras:
         raise SurfaceError(f"{images_dir}: none of the model's photos were found here; cannot texture")
     vertices, faces = mesh.vertices, mesh.faces[:, :3]
     if options.trim is not None:
         progress.update(0.3, "trimming the cocoon before texturing")
-        trimmed = classify(vertices, faces, sparse.points.xyz, trim_cameras(cameras), mesh.attributes.get("value"),
+        trimmed = classify(vertices, faces, sparse.points.xyz, cameras, mesh.attributes.get("value"),
                            options.trim, progress.sub(0.3, 0.4))
         result.update(trimmed.summary())
         result["warnings"] += trimmed.warnings
@@ -105,17 +90,3 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
                    "faces_without_photo": int((textured.face_camera < 0).sum())})
     progress.update(1.0, "textured mesh written")
     return result
-
-
-def trim_cameras(cameras) -> TrimCameras:
-    """The texturing cameras in the trimming core's array form."""
-    K = np.array([c.K for c in cameras])
-    return TrimCameras(R=np.array([c.R for c in cameras]), t=np.array([c.t for c in cameras]),
-                       fx=K[:, 0, 0], fy=K[:, 1, 1], cx=K[:, 0, 2], cy=K[:, 1, 2],
-                       width=np.array([c.width for c in cameras]), height=np.array([c.height for c in cameras]))
-
-
-def compact(vertices, faces):
-    """Drop vertices no face uses; renumber the faces."""
-    used, inverse = np.unique(faces.ravel(), return_inverse=True)
-    return vertices[used], inverse.reshape(faces.shape)

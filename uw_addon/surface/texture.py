@@ -24,6 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from ..deps import cv2 as _cv2
+from ..geometry.camera import Camera
+from ..geometry.mesh import face_geometry, sample_faces
+from ..geometry.raster import nearest_depth_grid, rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
 
@@ -41,30 +44,6 @@ class TextureOptions:
 
 
 @dataclasses.dataclass
-class Camera:
-    """A pinhole camera: world -> camera ``x_cam = R @ x + t``; pixels ``K @ x_cam``."""
-    K: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    width: int
-    height: int
-    image_path: Path
-
-    @property
-    def centre(self) -> np.ndarray:
-        return -self.R.T @ self.t
-
-    def project(self, points: np.ndarray):
-        """(pixels (N,2) with (0,0) at the first pixel's centre, depths (N,))."""
-        cam = points @ self.R.T + self.t
-        depth = cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uvw = cam @ self.K.T
-            pixels = uvw[:, :2] / uvw[:, 2:3]
-        return pixels - 0.5, depth  # COLMAP: pixel centres at +0.5
-
-
-@dataclasses.dataclass
 class TexturedMesh:
     vertices: np.ndarray      # (V', 3) float32, duplicated along chart seams
     faces: np.ndarray         # (F', 3) int32 into vertices
@@ -79,19 +58,10 @@ class TexturingError(Exception):
     pass
 
 
-def _face_geometry(vertices, faces):
-    a, b, c = (vertices[faces[:, i]] for i in range(3))
-    cross = np.cross(b - a, c - a)
-    double_area = np.linalg.norm(cross, axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        normals = cross / double_area[:, None]
-    return (a + b + c) / 3.0, normals, 0.5 * double_area
-
-
 def unwrap(vertices, faces, options: TextureOptions):
     """xatlas charts packed on pages: (vmapping, faces, uvs, face_page, page_count)."""
     import xatlas
-    _, _, areas = _face_geometry(vertices, faces)
+    areas = face_geometry(vertices, faces).areas
     total_area = float(areas.sum())
     chart_options = xatlas.ChartOptions()
     chart_options.max_chart_area = total_area / float(np.clip(len(faces) / 160.0, 200.0, 8000.0))
@@ -111,32 +81,19 @@ def unwrap(vertices, faces, options: TextureOptions):
             face_page, int(atlas.atlas_count))
 
 
-def sample_faces(vertices, faces, samples_per_face: int = 4, seed: int = 0):
-    """Points spread over each face (its centre and a few random barycentric points)."""
-    rng = np.random.default_rng(seed)
-    a, b, c = (vertices[faces[:, i]] for i in range(3))
-    out = [(a + b + c) / 3.0]
-    for _ in range(samples_per_face - 1):
-        u, v = rng.random(len(faces)), rng.random(len(faces))
-        flip = u + v > 1
-        u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-        out.append(a + (b - a) * u[:, None] + (c - a) * v[:, None])
-    return np.concatenate(out)
+def _centred_pixels(camera: Camera, points):
+    """Pixels with (0, 0) at the first pixel's centre, as ``cv2.remap`` samples them, and depths."""
+    pixels, depth = camera.project(points)
+    return pixels - 0.5, depth
 
 
 def visibility_buffer(camera: Camera, surface_points, scale: float):
     """Nearest depth per (coarse) pixel, from points splatted into the camera."""
     w, h = max(1, int(camera.width * scale)), max(1, int(camera.height * scale))
     pixels, depth = camera.project(surface_points)
-    front = depth > 0
-    px = np.floor((pixels[front, 0] + 0.5) * scale).astype(np.int64)
-    py = np.floor((pixels[front, 1] + 0.5) * scale).astype(np.int64)
-    inside = (px >= 0) & (px < w) & (py >= 0) & (py < h)
-    zbuf = np.full(w * h, np.inf)
-    np.minimum.at(zbuf, py[inside] * w + px[inside], depth[front][inside])
+    zimg = nearest_depth_grid(pixels, depth, w, h, 1.0 / scale).astype(np.float32)
     # Fill the gaps between splats with the nearest surface in a small neighbourhood.
     cv2 = _cv2()
-    zimg = zbuf.reshape(h, w).astype(np.float32)
     finite = np.isfinite(zimg)
     big = np.float32(np.nanmax(zimg[finite]) * 10 if finite.any() else 1e9)
     zimg[~finite] = big
@@ -147,7 +104,7 @@ def visibility_buffer(camera: Camera, surface_points, scale: float):
 
 def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=None):
     """For each face, the index of the camera that sees it most squarely (or -1)."""
-    centres, normals, areas = _face_geometry(vertices, faces)
+    centres, normals, _areas, _edges = face_geometry(vertices, faces)
     surface = sample_faces(vertices, faces)
     best_score = np.full(len(faces), -np.inf)
     best = np.full(len(faces), -1, np.int64)
@@ -155,7 +112,7 @@ def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=N
         if progress is not None:
             progress.update(index / max(len(cameras), 1), f"visibility in {camera.image_path.name}")
         zimg, big = visibility_buffer(camera, surface, options.zbuffer_scale)
-        pixels, depth = camera.project(centres)
+        pixels, depth = _centred_pixels(camera, centres)
         h, w = zimg.shape
         px = np.floor((pixels[:, 0] + 0.5) * options.zbuffer_scale).astype(np.int64)
         py = np.floor((pixels[:, 1] + 0.5) * options.zbuffer_scale).astype(np.int64)
@@ -175,42 +132,6 @@ def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=N
         best_score[better] = score[better]
         best[better] = index
     return best
-
-
-def rasterise_page(uv_pixels, faces, size: int, chunk: int = 200_000):
-    """Face index (or -1) and barycentric coordinates for every texel of one page.
-
-    ``uv_pixels`` are vertex positions in texel units (x right, y down).
-    """
-    face_id = np.full(size * size, -1, np.int64)
-    bary = np.zeros((size * size, 3), np.float32)
-    for start in range(0, len(faces), chunk):
-        f = faces[start:start + chunk]
-        ids = np.arange(start, start + len(f))
-        p0, p1, p2 = uv_pixels[f[:, 0]], uv_pixels[f[:, 1]], uv_pixels[f[:, 2]]
-        lo = np.floor(np.minimum(np.minimum(p0, p1), p2) - 0.5).astype(np.int64)
-        hi = np.ceil(np.maximum(np.maximum(p0, p1), p2) + 0.5).astype(np.int64)
-        lo, hi = np.clip(lo, 0, size - 1), np.clip(hi, 0, size - 1)
-        wh = hi - lo + 1
-        counts = wh[:, 0] * wh[:, 1]
-        owner = np.repeat(np.arange(len(f)), counts)
-        local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        tx = lo[owner, 0] + local % wh[owner, 0]
-        ty = lo[owner, 1] + local // wh[owner, 0]
-        # Barycentric coordinates of the texel centre.
-        cx, cy = tx + 0.5, ty + 0.5
-        a, b, c = p0[owner], p1[owner], p2[owner]
-        den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            l0 = ((b[:, 1] - c[:, 1]) * (cx - c[:, 0]) + (c[:, 0] - b[:, 0]) * (cy - c[:, 1])) / den
-            l1 = ((c[:, 1] - a[:, 1]) * (cx - c[:, 0]) + (a[:, 0] - c[:, 0]) * (cy - c[:, 1])) / den
-        l2 = 1 - l0 - l1
-        eps = -1e-4
-        inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & np.isfinite(l0)
-        flat = ty[inside] * size + tx[inside]
-        face_id[flat] = ids[owner[inside]]
-        bary[flat] = np.stack([l0[inside], l1[inside], l2[inside]], axis=1)
-    return face_id, bary
 
 
 def sample_bilinear(image, pixels, row: int = 4096):
@@ -269,8 +190,7 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
     progress = progress or null_progress()
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
-    _, _, areas = _face_geometry(vertices, faces)
-    faces = faces[areas > 0]  # xatlas drops degenerate faces (atlas index 0xFFFFFFFF)
+    faces = faces[face_geometry(vertices, faces).areas > 0]  # xatlas drops degenerate faces (atlas index 0xFFFFFFFF)
     if not len(faces) or not cameras:
         raise TexturingError("nothing to texture: the mesh has no faces or there are no cameras")
 
@@ -310,7 +230,7 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
             camera = cameras[camera_index]
             page_progress.update(0.1 + 0.8 * done / len(groups),
                                  f"page {page_index + 1}: sampling {camera.image_path.name}")
-            pixels, _ = camera.project(points[select])
+            pixels, _ = _centred_pixels(camera, points[select])
             page[texels[select]] = sample_bilinear(photos.get(camera.image_path), pixels)
         painted = np.zeros(size * size, bool)
         painted[texels[cams_of_texels >= 0]] = True

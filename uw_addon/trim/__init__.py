@@ -4,8 +4,6 @@
 its pieces; the Blender side (preview, delete) is :mod:`uw_addon.blender.trim`.
 """
 
-from .cocoon import (Cameras, TrimOptions, TrimResult, camera_support, classify, face_geometry,
-                     largest_piece, long_faces)
+from .cocoon import TrimOptions, TrimResult, camera_support, classify, largest_piece, long_faces
 
-__all__ = ["Cameras", "TrimOptions", "TrimResult", "camera_support", "classify", "face_geometry",
-           "largest_piece", "long_faces"]
+__all__ = ["TrimOptions", "TrimResult", "camera_support", "classify", "largest_piece", "long_faces"]

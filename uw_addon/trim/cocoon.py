@@ -31,6 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry.mesh import face_geometry
+from ..geometry.raster import nearest_depth_grid
+
 # Reason bits in ``TrimResult.reasons`` (why a face was called cocoon).
 FAR = 1           # far from the points (in spacings)
 UNSEEN = 2        # no camera sees it on the observed surface
@@ -56,23 +59,6 @@ class TrimOptions:
     min_piece_fraction: float = 0.02  # kept pieces below this × largest piece's area go
     min_surface_fraction: float = 0.1  # less surface area than this near the points: wrong pairing
     depth_points: int = 200_000     # support points projected per camera for its depth buffer
-
-
-@dataclass
-class Cameras:
-    """Pinhole cameras in COLMAP's convention: x_cam = R @ X + t, +z forward, +y down."""
-
-    R: np.ndarray          # (n,3,3) world to camera
-    t: np.ndarray          # (n,3)
-    fx: np.ndarray         # (n,) pixels
-    fy: np.ndarray
-    cx: np.ndarray
-    cy: np.ndarray
-    width: np.ndarray
-    height: np.ndarray
-
-    def __len__(self):
-        return len(self.t)
 
 
 @dataclass
@@ -107,17 +93,6 @@ class TrimResult:
 def _progress(progress, fraction, message):
     if progress is not None:
         progress.update(fraction, message)
-
-
-def face_geometry(vertices, triangles):
-    """(centroids, areas, longest edge lengths) of triangles."""
-    v = np.asarray(vertices, np.float64)
-    a, b, c = v[triangles[:, 0]], v[triangles[:, 1]], v[triangles[:, 2]]
-    centroids = (a + b + c) / 3.0
-    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    edges = np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                      np.linalg.norm(a - c, axis=1)], axis=1)
-    return centroids, areas, edges.max(axis=1)
 
 
 def point_spacing(points, tree=None, neighbours: int = 6, at=None) -> np.ndarray:
@@ -173,7 +148,7 @@ def _robust_low(values, reference, mads):
     return _below(values, *_robust_spread(reference), mads)
 
 
-def _depth_buffers(points, cameras: Cameras, max_points: int, seed: int = 0):
+def _depth_buffers(points, cameras: list, max_points: int, seed: int = 0):
     """Per camera, the nearest observed depth on a coarse image grid.
 
     Cells hold about four points each, so the buffer is dense where the cloud
@@ -183,26 +158,15 @@ def _depth_buffers(points, cameras: Cameras, max_points: int, seed: int = 0):
     if len(points) > max_points:
         points = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
     buffers = []
-    for j in range(len(cameras)):
-        xc = points @ cameras.R[j].T + cameras.t[j]
-        z = xc[:, 2]
-        front = z > 1e-9
-        u = cameras.fx[j] * xc[front, 0] / z[front] + cameras.cx[j]
-        v = cameras.fy[j] * xc[front, 1] / z[front] + cameras.cy[j]
-        w, h = float(cameras.width[j]), float(cameras.height[j])
-        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        u, v, z = u[inside], v[inside], z[front][inside]
+    for camera in cameras:
+        pixels, z = camera.project(points)
+        seen = camera.inside(pixels, z) & (z > 1e-9)
+        pixels, z = pixels[seen], z[seen]
+        w, h = float(camera.width), float(camera.height)
         cells = max(len(z) / 4.0, 1.0)
         cell = max(np.sqrt(w * h / cells), 4.0)  # pixels per cell side
         gw, gh = int(np.ceil(w / cell)), int(np.ceil(h / cell))
-        grid = np.full(gw * gh, np.inf)
-        # Nearest depth per cell: sort by cell then depth, take each cell's first
-        # (much faster than np.minimum.at).
-        cells_of = (v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64)
-        order = np.lexsort((z, cells_of))
-        first = np.flatnonzero(np.diff(cells_of[order], prepend=-1) != 0)
-        grid[cells_of[order][first]] = z[order][first]
-        grid = grid.reshape(gh, gw)
+        grid = nearest_depth_grid(pixels, z, gw, gh, cell)
         # A few cells inside a dense cloud are empty by chance: fill those that are
         # mostly surrounded (not the cloud's rim, beyond which the cocoon hangs).
         padded = np.pad(grid, 1, constant_values=np.inf)
@@ -215,26 +179,24 @@ def _depth_buffers(points, cameras: Cameras, max_points: int, seed: int = 0):
     return buffers
 
 
-def camera_support(centroids, spacing, points, cameras: Cameras, max_points: int = 200_000):
+def camera_support(centroids, spacing, points, cameras: list, max_points: int = 200_000):
     """For each centroid: (cameras that see it on the observed surface, cameras that saw
     through it to a surface behind). Faces behind the observed surface count in neither."""
     buffers = _depth_buffers(np.asarray(points, np.float64), cameras, max_points)
     seen = np.zeros(len(centroids), np.int32)
     through = np.zeros(len(centroids), np.int32)
-    for j, (grid, cell) in enumerate(buffers):
-        xc = centroids @ cameras.R[j].T + cameras.t[j]
-        z = xc[:, 2]
+    for camera, (grid, cell) in zip(cameras, buffers):
+        pixels, z = camera.project(centroids)
         ok = z > 1e-9
         zs = np.where(ok, z, 1.0)
-        u = cameras.fx[j] * xc[:, 0] / zs + cameras.cx[j]
-        v = cameras.fy[j] * xc[:, 1] / zs + cameras.cy[j]
-        ok &= (u >= 0) & (u < cameras.width[j]) & (v >= 0) & (v < cameras.height[j])
+        u, v = np.where(ok, pixels[:, 0], 0.0), np.where(ok, pixels[:, 1], 0.0)
+        ok &= (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
         gi = np.clip((v // cell).astype(np.int64), 0, grid.shape[0] - 1)
         gj = np.clip((u // cell).astype(np.int64), 0, grid.shape[1] - 1)
         observed = grid[gi, gj]
         ok &= np.isfinite(observed)
         # Depth tolerance: the cell's footprint (a sloped surface spans it) plus noise.
-        f = 0.5 * (cameras.fx[j] + cameras.fy[j])
+        f = 0.5 * (camera.fx + camera.fy)
         tol = 2.0 * cell * zs / f + 3.0 * spacing
         seen += ok & (np.abs(z - observed) <= tol)
         through += ok & (z < observed - tol)
@@ -272,7 +234,7 @@ def largest_piece(vertices, triangles, faces_mask=None) -> np.ndarray:
     mask = np.ones(len(triangles), bool) if faces_mask is None else np.asarray(faces_mask, bool)
     if not mask.any():
         return mask.copy()
-    _, areas, _ = face_geometry(vertices, triangles)
+    areas = face_geometry(vertices, triangles).areas
     labels = _vertex_components(triangles, len(vertices), mask)
     piece_area = np.bincount(labels[mask], weights=areas[mask])
     return mask & (labels == int(np.argmax(piece_area)))
@@ -283,7 +245,7 @@ def long_faces(vertices, triangles, max_length: float) -> np.ndarray:
     triangles = np.asarray(triangles, np.int64)
     if len(triangles) == 0:
         return np.zeros(0, bool)
-    return face_geometry(vertices, triangles)[2] > max_length
+    return face_geometry(vertices, triangles).longest_edges > max_length
 
 
 def grow(triangles, vertex_count, kept, allowed, rings):
@@ -299,7 +261,7 @@ def grow(triangles, vertex_count, kept, allowed, rings):
     return kept
 
 
-def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
+def classify(vertices, triangles, points=None, cameras: list | None = None,
              density=None, options: TrimOptions | None = None, progress=None,
              reference: dict | None = None) -> TrimResult:
     """Label each triangle as cocoon (True) or surface.
@@ -319,7 +281,7 @@ def classify(vertices, triangles, points=None, cameras: Cameras | None = None,
         return TrimResult(np.zeros(0, bool), empty, np.zeros(0, np.uint8), empty, "geometric",
                           ["the mesh has no faces: nothing to trim"])
     _progress(progress, 0.02, "measuring faces")
-    centroids, areas, longest = face_geometry(vertices, triangles)
+    centroids, _normals, areas, longest = face_geometry(vertices, triangles)
     face_density = None
     if density is not None and options.use_density:
         density = np.asarray(density, np.float64).ravel()

@@ -1,0 +1,47 @@
+"""Per-face geometry of triangle meshes, shared by texturing and trimming (numpy only)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class FaceGeometry(NamedTuple):
+    centroids: np.ndarray      # (F,3)
+    normals: np.ndarray        # (F,3) unit (NaN for a degenerate face)
+    areas: np.ndarray          # (F,)
+    longest_edges: np.ndarray  # (F,)
+
+
+def face_geometry(vertices, faces) -> FaceGeometry:
+    """Centroids, unit normals (right-handed winding), areas and longest edge lengths of triangles."""
+    v = np.asarray(vertices, np.float64)
+    a, b, c = (v[faces[:, i]] for i in range(3))
+    cross = np.cross(b - a, c - a)
+    double_area = np.linalg.norm(cross, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normals = cross / double_area[:, None]
+    edges = np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
+                      np.linalg.norm(a - c, axis=1)], axis=1)
+    return FaceGeometry((a + b + c) / 3.0, normals, 0.5 * double_area, edges.max(axis=1))
+
+
+def sample_faces(vertices, faces, samples_per_face: int = 4, seed: int = 0) -> np.ndarray:
+    """Points spread over each face: its centroid and ``samples_per_face - 1`` uniform random
+    points (area-uniform barycentrics), face by face in blocks of one sample each."""
+    rng = np.random.default_rng(seed)
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    out = [(a + b + c) / 3.0]
+    for _ in range(samples_per_face - 1):
+        u, v = rng.random(len(faces)), rng.random(len(faces))
+        flip = u + v > 1
+        u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+        out.append(a + (b - a) * u[:, None] + (c - a) * v[:, None])
+    return np.concatenate(out)
+
+
+def compact(vertices, faces):
+    """Drop the vertices no face uses; renumber the faces."""
+    used, inverse = np.unique(faces.ravel(), return_inverse=True)
+    return vertices[used], inverse.reshape(faces.shape)
