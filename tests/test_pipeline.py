@@ -8,6 +8,8 @@ import pytest
 
 from conftest import ROOT, last_json, run_cli
 
+pytestmark = pytest.mark.slow  # the whole chain runs, about 30 s
+
 
 @pytest.fixture(scope="module")
 def pipeline_run(tmp_path_factory):

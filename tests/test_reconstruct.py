@@ -50,6 +50,7 @@ def staging_left(workspace):
     return [p.name for p in workspace.iterdir() if p.name.startswith(".uw-reconstruct")]
 
 
+@pytest.mark.slow
 def test_cli_reconstructs_kermit_into_a_colmap_workspace(kermit, tmp_path):
     workspace = tmp_path / "ws"
     done = run_cli("reconstruct", kermit, "--workspace", workspace, "--json")
@@ -76,6 +77,7 @@ def test_cli_reconstructs_kermit_into_a_colmap_workspace(kermit, tmp_path):
 POOL_FAST = ["--matcher", "sequential", "--sequential-overlap", "3", "--max-features", "1024"]
 
 
+@pytest.mark.slow
 def test_cli_reconstructs_the_pool_sample_and_sets_old_outputs_aside(pool_small, tmp_path):
     """A re-used workspace: the old meshes and dense/ must not stay beside the new model."""
     workspace = tmp_path / "ws"
@@ -198,6 +200,7 @@ def test_unknown_camera_model_is_refused(tmp_path):
     assert done.returncode == 1 and "unknown camera model 'FISHEYE9'" in last_json(done.stdout)["error"]
 
 
+@pytest.mark.slow
 def test_operator_runs_in_a_child_process(empty_blend, kermit, tmp_path):
     bpy = empty_blend
     settings = bpy.context.scene.uw.reconstruct
@@ -216,6 +219,7 @@ def test_operator_runs_in_a_child_process(empty_blend, kermit, tmp_path):
     assert pycolmap.Reconstruction(str(tmp_path / "ws" / "sparse" / "0")).num_reg_images() == 11
 
 
+@pytest.mark.slow
 def test_operator_imports_the_photos_of_the_imported_model(empty_blend, pool_small, tmp_path):
     """Import When Done: undistorted cameras get the undistorted photos, the sparse
     model's cameras the original ones."""
@@ -284,6 +288,7 @@ def test_panel_box_draws_only_existing_settings(empty_blend):
     assert "uw.reconstruct" in drawn and "max_reproj_error" in drawn
 
 
+@pytest.mark.slow
 def test_global_mapper_reconstructs_the_pool_sample(pool_small, tmp_path):
     """COLMAP's global mapper (GLOMAP in pycolmap), end to end on real photos."""
     workspace = tmp_path / "ws"
@@ -325,6 +330,7 @@ def _gps_exif(lat: float, lon: float, altitude: float) -> bytes:
     return b"II*\0" + struct.pack("<I", 8) + ifd0 + struct.pack("<H", len(entries)) + table + b"\0" * 4 + data
 
 
+@pytest.mark.slow
 def test_spatial_matcher_uses_the_photos_gps(pool_small, tmp_path):
     """GPS in the EXIF (read by COLMAP itself into pose priors) drives spatial matching;
     photos without GPS are refused with a sentence before the slow extraction."""
@@ -377,6 +383,7 @@ def test_panel_settings_reach_every_filter_option(empty_blend):
         max_error=1.25, max_rounds=4, min_removed_fraction=0.125, min_observations_per_image=20))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sharing, model, cameras", [("per-folder", "PINHOLE", 2), ("per-image", "OPENCV", 10)])
 def test_camera_sharing_and_model_end_to_end(pool_small, tmp_path, sharing, model, cameras):
     """The photos in two sub-folders (two dives): one camera per folder, or per photo, of the
@@ -401,6 +408,7 @@ def test_camera_sharing_and_model_end_to_end(pool_small, tmp_path, sharing, mode
             assert len({cid for name, cid in by_image.items() if name.startswith(folder + "/")}) == 1
 
 
+@pytest.mark.slow
 def test_recoloured_textures_set_aside_restore_where_they_now_are(pool_small, tmp_path):
     """A re-run moves the old textured/ (recoloured, with its backup) into stale-outputs/: its
     backup then restores the originals there, and never writes into the new workspace."""
