@@ -298,7 +298,7 @@ def assert_quaternions_match_scipy(rotations):
     for reference in rotations:
         x, y, z, w = reference.as_quat()  # scipy is xyzw; ours is COLMAP's wxyz
         expected = np.array([w, x, y, z])
-        q = colmap._matrix_to_quaternion(reference.as_matrix())
+        q = colmap.matrix_to_quaternion(reference.as_matrix())
         assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12)
         # q and -q are the same rotation: compare up to that sign.
         assert min(np.abs(q - expected).max(), np.abs(q + expected).max()) < 1e-9, (reference.as_rotvec(), q)
@@ -316,7 +316,7 @@ def half_turn(axis) -> np.ndarray:
 def test_half_turn_quaternion(axis):
     from scipy.spatial.transform import Rotation
     n = np.asarray(axis, float) / np.linalg.norm(axis)
-    q = colmap._matrix_to_quaternion(half_turn(n))
+    q = colmap.matrix_to_quaternion(half_turn(n))
     # The truth: (0, n) or (0, -n).
     assert abs(q[0]) < 1e-12 and min(np.abs(q[1:] - n).max(), np.abs(q[1:] + n).max()) < 1e-12, q
     np.testing.assert_allclose(colmap.quaternion_to_matrix(q), half_turn(n), atol=1e-12)

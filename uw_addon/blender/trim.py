@@ -479,11 +479,11 @@ def remove_long_faces(obj, max_length: float) -> tuple[int, float]:
     vertices, triangles, triangle_polygon, count = object_triangles(obj)
     if count == 0:
         return 0, max_length
-    _, _, area, longest = face_geometry(vertices, triangles)
     if max_length <= 0:
+        longest = face_geometry(vertices, triangles).longest_edges
         max_length = trim.TrimOptions().long_edge_factor * float(np.median(longest))
     mask = np.zeros(count, bool)
-    np.logical_or.at(mask, triangle_polygon, longest > max_length)
+    np.logical_or.at(mask, triangle_polygon, trim.long_faces(vertices, triangles, max_length))
     return delete_faces(obj, mask), max_length
 
 
