@@ -1,0 +1,1 @@
+"""CPU multi-view stereo for a COLMAP dense workspace (see stage.run_dense)."""
