@@ -1,0 +1,327 @@
+"""CPU multi-view stereo: a plane sweep on OpenCV/numpy, one photo at a time.
+
+How a depth map is made (every step is a whole-image OpenCV/numpy operation; no
+per-pixel Python):
+
+1. The photo and its sources are read as grey float32 (0-1) and resampled by the
+   preset's scale so that map pixel (col, row) is image coordinate (col/s, row/s) of
+   the photo's K. That is COLMAP's MVS convention (patch match and fusion put map
+   pixel (col, row) at coordinate (col, row) of K scaled by the map/photo size ratio,
+   not at the pixel centre +0.5), so fusion reads our maps without a half-pixel
+   shift (with the shift, exact sphere maps fuse 0.5% off the sphere).
+2. Fronto-parallel planes evenly spaced in inverse depth over the sparse depth
+   range; the count is chosen so that neighbouring planes move the widest-baseline
+   source by about ``plane_step_px`` pixels, clipped to the preset's bounds.
+3. For each plane each source is warped into the reference by the plane-induced
+   homography ``K_s (R + t n^T / d) K_r^-1`` (``cv2.warpPerspective``, with a
+   coverage channel saying where the source has no pixel), and matched by zero-mean NCC over a square window
+   (``cv2.boxFilter`` of the images, their squares and products). Cost = 1 - NCC.
+4. Per pixel the cost of a plane is the mean of the ``top_k`` best sources: a
+   surface point hidden in some sources still matches in the others.
+5. Winner-take-all over planes with a running best (no cost volume is kept: at
+   high quality on a 1 MP photo it would be 1 GB), then a parabola through the
+   best plane's neighbours refines the inverse depth below the plane spacing.
+6. Confidence: cost below ``max_cost``, window texture (grey std) above
+   ``min_texture``, best plane not at either end of the range.
+
+Afterwards :func:`consistent` keeps pixels whose depth at least ``min_agree``
+neighbours' maps confirm (within ``depth_tol`` relative depth and ``max_reproj_px``
+forward-backward reprojection), and :func:`normals_from_depth` gives camera-space
+normals facing the camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..deps import cv2 as _cv2
+
+
+@dataclass(frozen=True)
+class StereoParams:
+    scale: float = 0.5          # map side / photo side
+    neighbours: int = 5         # sources per photo
+    min_planes: int = 48
+    max_planes: int = 128
+    plane_step_px: float = 1.0  # source motion between neighbouring planes
+    window: int = 7             # NCC window side, map pixels
+    fine_steps: int = 4         # level-2 hypotheses each side of the level-1 depth
+    top_k: int = 2              # sources averaged per pixel (the best ones)
+    max_cost: float = 0.5       # 1 - NCC
+    min_texture: float = 0.004  # grey std in the window (0-1 images)
+    depth_tol: float = 0.01     # geometric check: relative depth agreement
+    max_reproj_px: float = 1.0  # geometric check: forward-backward reprojection, map pixels
+    min_agree: int = 2          # geometric check: neighbours that must agree
+
+
+# Measured on this project's 2-core machine (bench/bench_dense_speed.py, synthetic
+# textured scene with exact depth); see the report in the commit history for figures.
+PRESETS = {
+    # quarter side: 1/16 of the pixels; coarse but a quick preview
+    "low": StereoParams(scale=0.25, neighbours=4, min_planes=32, max_planes=64, window=5, top_k=2),
+    # half side (as the paper's medium): 1/4 of the pixels
+    "medium": StereoParams(scale=0.5, neighbours=5, min_planes=48, max_planes=128, window=7, top_k=2),
+    # full side: every pixel, finer planes; about 8-10x the time of medium
+    "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=3,
+                         plane_step_px=0.75),
+}
+
+
+def params_for(quality: str, **overrides) -> StereoParams:
+    if quality not in PRESETS:
+        raise ValueError(f"quality must be one of {', '.join(PRESETS)}, not {quality!r}")
+    return replace(PRESETS[quality], **{k: v for k, v in overrides.items() if v is not None})
+
+
+def map_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+
+
+def scaled_K(K, width, height, map_width, map_height) -> np.ndarray:
+    """K of a map, scaled by the map/photo size ratio exactly as COLMAP's fusion does."""
+    sx, sy = map_width / width, map_height / height
+    return np.diag([sx, sy, 1.0]) @ np.asarray(K, float)
+
+
+def prepare_image(image, map_width: int, map_height: int) -> np.ndarray:
+    """Grey float32 0-1 at map size, sampled so that map pixel j is photo coordinate
+    j/s (see the module docstring), with a Gaussian pre-blur against aliasing."""
+    cv2 = _cv2()
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    scale = 255.0 if img.dtype == np.uint8 else (65535.0 if img.dtype == np.uint16 else 1.0)
+    img = img.astype(np.float32) / np.float32(scale)
+    h, w = img.shape
+    sx, sy = map_width / w, map_height / h
+    if abs(sx - 1) < 1e-9 and abs(sy - 1) < 1e-9:
+        return img
+    if sx < 1 or sy < 1:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=0.5 / min(sx, 1.0) if sx < 1 else 0.01,
+                               sigmaY=0.5 / min(sy, 1.0) if sy < 1 else 0.01)
+    M = np.array([[1 / sx, 0, 0], [0, 1 / sy, 0]], np.float64)
+    return cv2.warpAffine(img, M, (map_width, map_height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def relative_pose(R_ref, t_ref, R_src, t_src):
+    """(R, t) with x_src = R x_ref + t, from two cam_from_world poses."""
+    R = R_src @ R_ref.T
+    return R, t_src - R @ t_ref
+
+
+def plane_count(K_ref, sources, depth_range, params: StereoParams) -> int:
+    near, far = depth_range
+    baseline = max(np.linalg.norm(t) for _img, _K, _R, t in sources)
+    span_px = K_ref[0, 0] * baseline * (1.0 / near - 1.0 / far)
+    return int(np.clip(np.ceil(span_px / params.plane_step_px), params.min_planes, params.max_planes))
+
+
+def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress=None):
+    """Depth and cost maps of ``ref`` (grey float32 at map size), coarse to fine.
+
+    ``sources``: [(image, K, R, t)] at map size, with x_src = R x_ref + t.
+    Returns (depth, cost), depth 0 where no confident value; float32.
+
+    Level 1 sweeps fronto-parallel planes over the whole range at half the map size
+    (a quarter of the pixels); level 2, at map size, tries only ``2*fine_steps+1``
+    per-pixel hypotheses around the (nearest-upsampled) level-1 inverse depth, half
+    a level-1 plane apart. A per-pixel hypothesis costs what a plane costs (the warp
+    is a ``cv2.remap`` by maps computed from the depth either way), so this is about
+    4x fewer warps than a full sweep at map size, and the level-2 windows follow the
+    coarse surface instead of a fronto-parallel plane.
+    """
+    cv2 = _cv2()
+    h, w = ref.shape
+    near, far = depth_range
+    n_planes = plane_count(K_ref, sources, depth_range, params)
+    if min(h, w) < 96:  # too small to halve: one full sweep
+        inv = np.linspace(1.0 / far, 1.0 / near, n_planes)
+        return _finish(*_sweep(ref, K_ref, sources, [np.float32(r) for r in inv], params, progress),
+                       ref, params, (1.0 / far, 1.0 / near))
+    ch, cw = (h + 1) // 2, (w + 1) // 2
+    half = np.diag([cw / w, ch / h, 1.0])
+    small = lambda img: prepare_image(img, cw, ch)  # noqa: E731
+    coarse_sources = [(small(img), half @ K, R, t) for img, K, R, t in sources]
+    n_coarse = max(params.min_planes // 2, (n_planes + 1) // 2)
+    inv = np.linspace(1.0 / far, 1.0 / near, n_coarse)
+    step = float(inv[1] - inv[0])
+    sub = None if progress is None else (lambda f: progress(0.5 * f))
+    best, best_i, rho, ok = _sweep(small(ref), half @ K_ref, coarse_sources,
+                                   [np.float32(r) for r in inv], params, sub)
+    # Fill the coarse holes from valid neighbours (normalised box), so level 2 has a
+    # start everywhere; pixels with nothing near stay at the middle of the range.
+    good = ((best < params.max_cost + 0.2) & (best_i >= 0)).astype(np.float32)
+    num = cv2.boxFilter(rho * good, cv2.CV_32F, (9, 9), normalize=False)
+    den = cv2.boxFilter(good, cv2.CV_32F, (9, 9), normalize=False)
+    mid = np.float32(0.5 * (inv[0] + inv[-1]))
+    rho = np.where(good > 0, rho, np.where(den > 0, num / np.maximum(den, 1e-6), mid)).astype(np.float32)
+    centre = cv2.resize(rho, (w, h), interpolation=cv2.INTER_NEAREST)
+    fine = 0.5 * step
+    k = params.fine_steps
+    hyps = [centre + np.float32(j * fine) for j in range(-k, k + 1)]
+    sub = None if progress is None else (lambda f: progress(0.5 + 0.5 * f))
+    best, best_i, rho, ok = _sweep(ref, K_ref, sources, hyps, params, sub, refine_step=fine)
+    return _finish(best, best_i, rho, ok, ref, params, (1.0 / far, 1.0 / near))
+
+
+def _finish(best, best_i, rho, ok, ref, params, inv_range):
+    cv2 = _cv2()
+    win = (params.window, params.window)
+    mu_r = cv2.boxFilter(ref, cv2.CV_32F, win, borderType=cv2.BORDER_REFLECT)
+    var_r = cv2.boxFilter(ref * ref, cv2.CV_32F, win, borderType=cv2.BORDER_REFLECT) - mu_r * mu_r
+    texture = np.sqrt(np.maximum(var_r, 0)) > params.min_texture
+    ok = ok & texture & (best < params.max_cost) & (rho >= inv_range[0]) & (rho <= inv_range[1])
+    depth = np.where(ok, 1.0 / np.where(ok, rho, 1.0), 0.0).astype(np.float32)
+    return depth, np.where(ok, best, 2.0).astype(np.float32)
+
+
+def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=None):
+    """Winner-take-all over ``hypotheses`` (inverse depths: scalars for planes, or
+    per-pixel arrays), with parabolic refinement.
+
+    Returns (best cost, best index, refined inverse depth, ok) where ok says the
+    best hypothesis has a neighbour hypothesis on both sides (so it is a real minimum,
+    not the end of the searched range)."""
+    cv2 = _cv2()
+    h, w = ref.shape
+    win = (params.window, params.window)
+
+    def box(a):
+        return cv2.boxFilter(a, cv2.CV_32F, win, borderType=cv2.BORDER_REFLECT)
+
+    mu_r = box(ref)
+    var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
+    top_k = min(params.top_k, len(sources))
+    u, v = _pixel_grid(h, w)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K_ref).T.astype(np.float32)
+    prepared = []
+    for img, K_src, R, t in sources:
+        # Source pixel of depth 1/rho: (A x + rho e) / (A_3 x + rho e_3).
+        A = (rays @ (K_src @ R).T.astype(np.float32))
+        e = (K_src @ t).astype(np.float32)
+        prepared.append((img, [np.ascontiguousarray(A[..., i]) for i in range(3)], e))
+
+    best = np.full((h, w), np.inf, np.float32)
+    best_i = np.full((h, w), -1, np.int32)
+    c_prev = np.full((h, w), np.nan, np.float32)   # cost at best_i - 1
+    c_next = np.full((h, w), np.nan, np.float32)   # cost at best_i + 1
+    last = np.full((h, w), np.nan, np.float32)     # cost at the previous hypothesis
+    n = len(hypotheses)
+    for p, rho in enumerate(hypotheses):
+        lows = [np.full((h, w), 2.0, np.float32) for _ in range(top_k)]
+        for img, (ax, ay, az), e in prepared:
+            denom = 1.0 / (az + rho * e[2])
+            mx = (ax + rho * e[0]) * denom
+            my = (ay + rho * e[1]) * denom
+            # Border -1 (images are 0-1): a negative sample means "outside the source".
+            warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            outside = (warped < 0) | (denom <= 0)
+            mu_s = box(warped)
+            var_s = box(warped * warped) - mu_s * mu_s
+            cov = box(warped * ref) - mu_r * mu_s
+            cost = 1.0 - cov / np.sqrt(np.maximum(var_r * var_s, 1e-12))
+            np.putmask(cost, outside, 2.0)
+            for j in range(top_k):  # insert into the running k smallest
+                lo = np.minimum(lows[j], cost)
+                cost = np.maximum(lows[j], cost)
+                lows[j] = lo
+        c = lows[0] if top_k == 1 else sum(lows) / np.float32(top_k)
+        just = best_i == p - 1
+        c_next[just] = c[just]
+        better = c < best
+        best[better] = c[better]
+        best_i[better] = p
+        c_prev[better] = last[better]
+        last = c
+        if progress is not None and p % 8 == 7:
+            progress((p + 1) / n)
+
+    # Sub-step refinement: vertex of the parabola through (p-1, p, p+1).
+    denom = c_prev - 2 * best + c_next
+    with np.errstate(invalid="ignore", divide="ignore"):
+        offset = np.where(denom > 1e-6, 0.5 * (c_prev - c_next) / denom, 0.0)
+    offset = np.clip(np.nan_to_num(offset), -0.5, 0.5).astype(np.float32)
+    if refine_step is None:  # planes: scalar hypotheses, evenly spaced
+        inv = np.array(hypotheses, np.float32)
+        rho = inv[np.clip(best_i, 0, n - 1)] + offset * (inv[1] - inv[0] if n > 1 else 0)
+    else:
+        stack = hypotheses[0] + np.float32(refine_step) * (np.clip(best_i, 0, n - 1) + offset)
+        rho = stack.astype(np.float32)
+    ok = (best_i > 0) & (best_i < n - 1) & np.isfinite(c_prev) & np.isfinite(c_next) & (rho > 0)
+    return best, best_i, rho.astype(np.float32), ok
+
+
+def _pixel_grid(h, w):
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return u, v
+
+
+def backproject(depth, K):
+    """Camera-space points (H, W, 3) of a depth map (map pixel (col, row) = K coordinate)."""
+    h, w = depth.shape
+    u, v = _pixel_grid(h, w)
+    x = (u - K[0, 2]) / K[0, 0] * depth
+    y = (v - K[1, 2]) / K[1, 1] * depth
+    return np.stack([x, y, depth], -1).astype(np.float32)
+
+
+def consistent(depth, K, others, params: StereoParams) -> np.ndarray:
+    """Mask of pixels of ``depth`` confirmed by at least ``params.min_agree`` of
+    ``others`` = [(depth_j, K_j, R, t)] (x_j = R x + t, maps at map size)."""
+    cv2 = _cv2()
+    h, w = depth.shape
+    valid = depth > 0
+    X = backproject(depth, K).reshape(-1, 3)
+    u0, v0 = _pixel_grid(h, w)
+    agree = np.zeros((h, w), np.int32)
+    for d_j, K_j, R, t in others:
+        Xj = X @ R.T.astype(np.float32) + t.astype(np.float32)
+        z = Xj[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uj = (K_j[0, 0] * Xj[:, 0] / z + K_j[0, 2]).astype(np.float32).reshape(h, w)
+            vj = (K_j[1, 1] * Xj[:, 1] / z + K_j[1, 2]).astype(np.float32).reshape(h, w)
+        uj = np.nan_to_num(uj, nan=-1e6, posinf=-1e6, neginf=-1e6)
+        vj = np.nan_to_num(vj, nan=-1e6, posinf=-1e6, neginf=-1e6)
+        dj = cv2.remap(d_j, uj, vj, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        z = z.reshape(h, w)
+        ok = (dj > 0) & (z > 0) & (np.abs(z - dj) <= params.depth_tol * dj)
+        # Forward-backward: the source's own point at that pixel, back in this view.
+        Yj = np.stack([(uj - K_j[0, 2]) / K_j[0, 0] * dj, (vj - K_j[1, 2]) / K_j[1, 1] * dj, dj], -1)
+        Y = (Yj.reshape(-1, 3) - t.astype(np.float32)) @ R.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ub = (K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2]).reshape(h, w)
+            vb = (K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2]).reshape(h, w)
+            ok &= (ub - u0) ** 2 + (vb - v0) ** 2 <= params.max_reproj_px ** 2
+        agree += ok
+    return valid & (agree >= min(params.min_agree, len(others)))
+
+
+def normals_from_depth(depth, K, smooth: int = 5) -> np.ndarray:
+    """Camera-space unit normals (H, W, 3) facing the camera; zero where unknown.
+
+    The depth is first smoothed by a normalised box filter over valid pixels
+    (``smooth`` pixels side), so the normals of a plane-sweep map are not its
+    sub-plane quantisation noise; a normal needs all four neighbours valid."""
+    cv2 = _cv2()
+    valid = (depth > 0).astype(np.float32)
+    num = cv2.boxFilter(depth * valid, cv2.CV_32F, (smooth, smooth), normalize=False)
+    den = cv2.boxFilter(valid, cv2.CV_32F, (smooth, smooth), normalize=False)
+    d = np.where(valid > 0, num / np.maximum(den, 1e-6), 0).astype(np.float32)
+    P = backproject(d, K)
+    du = np.zeros_like(P)
+    dv = np.zeros_like(P)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1] = P[2:] - P[:-2]
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0)
+    n *= -np.sign(np.sum(n * P, axis=-1, keepdims=True))  # towards the camera: n . P < 0
+    ok = valid > 0
+    ok[:, 1:-1] &= (valid[:, 2:] > 0) & (valid[:, :-2] > 0)
+    ok[1:-1] &= (valid[2:] > 0) & (valid[:-2] > 0)
+    ok[:, [0, -1]] = False
+    ok[[0, -1]] = False
+    return np.where(ok[..., None], n, 0).astype(np.float32)
