@@ -47,7 +47,8 @@ class StereoParams:
     max_planes: int = 128
     plane_step_px: float = 1.0  # source motion between neighbouring planes
     window: int = 7             # NCC window side, map pixels
-    fine_steps: int = 4         # level-2 hypotheses each side of the level-1 depth
+    fine_steps: int = 6         # level-2 hypotheses each side of the level-1 depth
+    fine_step: float = 0.25     # their spacing, in level-1 plane steps
     top_k: int = 2              # sources averaged per pixel (the best ones)
     max_cost: float = 0.5       # 1 - NCC
     min_texture: float = 0.004  # grey std in the window (0-1 images)
@@ -158,8 +159,9 @@ def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress
     den = cv2.boxFilter(good, cv2.CV_32F, (9, 9), normalize=False)
     mid = np.float32(0.5 * (inv[0] + inv[-1]))
     rho = np.where(good > 0, rho, np.where(den > 0, num / np.maximum(den, 1e-6), mid)).astype(np.float32)
-    centre = cv2.resize(rho, (w, h), interpolation=cv2.INTER_NEAREST)
-    fine = 0.5 * step
+    rho = cv2.medianBlur(rho, 5)
+    centre = cv2.resize(rho, (w, h), interpolation=cv2.INTER_LINEAR)
+    fine = params.fine_step * step
     k = params.fine_steps
     hyps = [centre + np.float32(j * fine) for j in range(-k, k + 1)]
     sub = None if progress is None else (lambda f: progress(0.5 + 0.5 * f))

@@ -1,0 +1,412 @@
+"""The dense stage: depth maps for every photo of a COLMAP dense workspace, then fusion.
+
+``run_dense(dense_dir)`` takes the folder ``pycolmap.undistort_images`` writes
+(``images/``, ``sparse/`` with PINHOLE cameras, ``stereo/``) and leaves what COLMAP's
+own patch match would: ``stereo/{depth,normal}_maps/<photo>.{photometric,geometric}.bin``,
+``stereo/patch-match.cfg``, ``stereo/fusion.cfg`` and ``fused.ply`` (+ ``.vis``).
+
+Order of work:
+
+1. photometric pass: one plane sweep per photo (``stereo.plane_sweep``) in a pool of
+   ``jobs`` 'spawn' processes; a worker reads only its photo and that photo's sources;
+2. geometric pass, once all raw maps exist: each map keeps the pixels its neighbours'
+   raw maps confirm (``stereo.consistent``) and gets normals from the kept depth;
+3. fusion of the geometric maps by COLMAP (``fuse.fuse``).
+
+With CUDA in pycolmap (``pycolmap.has_cuda``) steps 1-2 are COLMAP's own
+``patch_match_stereo`` instead; the CPU path is the default everywhere else.
+
+Resume: ``stereo/uw_dense.json`` records, per photo, a key of everything its maps
+depend on (the photo's and its sources' size+mtime, cameras and poses, the depth
+range and the stereo parameters) and is rewritten after every finished photo; a
+re-run reuses maps whose key is unchanged. Cancel (``progress.cancelled``) is
+checked between photos and, through an event the workers poll, every few planes
+inside a photo, so it stops within about a second; maps are written atomically,
+so a cancelled photo leaves no file.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..deps import cv2 as _cv2, pycolmap as _pycolmap
+from ..fileio import atomic_path, stat_pair, write_synced
+from ..progress import Cancelled, null_progress
+from . import maps, stereo
+from .neighbours import load_views
+
+RECORD = "uw_dense.json"
+# Bytes per map pixel on disk: depth (4) + normal (12), photometric and geometric.
+BYTES_PER_MAP_PIXEL = 2 * (4 + 12)
+# fused.ply: about 27 bytes a point (xyz, normal, rgb) plus the .vis; at most one point
+# per map pixel, and fusion keeps far fewer; this is the upper bound we reserve.
+BYTES_PER_FUSED_PIXEL = 32
+
+
+class DenseError(Exception):
+    """The dense stage cannot run; the message says why and what to do."""
+
+
+@dataclass
+class DenseOptions:
+    """What the dense stage does.
+
+    quality: "low" | "medium" | "high" (see ``stereo.PRESETS`` for the cost of each).
+    jobs: worker processes for the depth maps (0: min(2, CPU count)).
+    max_neighbours: sources per photo (None: the preset's).
+    min_angle_deg: smallest median triangulation angle of a source.
+    fuse: run fusion at the end.
+    use_cuda: None = COLMAP's CUDA patch match when pycolmap has CUDA; False = never.
+    """
+    quality: str = "medium"
+    jobs: int = 0
+    max_neighbours: int | None = None
+    min_angle_deg: float = 3.0
+    fuse: bool = True
+    use_cuda: bool | None = None
+    fusion_min_num_pixels: int = 5   # COLMAP's default
+
+
+@dataclass
+class DenseResult:
+    depth_maps: int = 0
+    fused_points: int = 0
+    seconds: float = 0.0
+    method: str = "cpu"
+    skipped: list = field(default_factory=list)   # [{"image": name, "reason": text}]
+    reused: int = 0
+    fused_ply: str | None = None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------- entry point
+
+def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> DenseResult:
+    """Depth maps, normal maps and ``fused.ply`` for the dense workspace ``dense_dir``."""
+    started = time.perf_counter()
+    options = options or DenseOptions()
+    progress = progress if progress is not None else null_progress()
+    dense = Path(dense_dir)
+    _check_workspace(dense)
+    params = stereo.params_for(options.quality, neighbours=options.max_neighbours)
+    progress.update(0.0, "reading the sparse model")
+    views = load_views(dense / "sparse", max_neighbours=params.neighbours, min_angle_deg=options.min_angle_deg)
+    result = DenseResult()
+    missing = {n for n in views if not (dense / "images" / n).is_file()}
+    for name, view in views.items():
+        if name in missing:
+            view.sources, view.reason = [], f"photo missing from {dense / 'images'}"
+            continue
+        had = bool(view.sources)
+        view.sources = [s for s in view.sources if s not in missing]
+        if had and not view.sources:
+            view.reason = "the photos of all its neighbours are missing"
+    usable = {n: v for n, v in views.items() if v.sources}
+    result.skipped = [{"image": n, "reason": v.reason} for n, v in views.items() if not v.sources]
+    _check_disk(dense, usable.values(), params)
+    for sub in ("depth_maps", "normal_maps"):
+        (dense / "stereo" / sub).mkdir(parents=True, exist_ok=True)
+    maps.write_configs(dense, {n: v.sources for n, v in usable.items()}, fusion_names=[])
+
+    pycolmap = _pycolmap()
+    if pycolmap.has_cuda and options.use_cuda is not False:
+        result.method = "cuda"
+        _cuda_patch_match(dense, usable, params, progress.sub(0.0, 0.9))
+        done = [n for n in usable if maps.map_paths(dense, n, "geometric")[0].is_file()]
+    else:
+        done = _cpu_maps(dense, views, usable, params, options, progress.sub(0.0, 0.9), result)
+    result.depth_maps = len(done)
+    maps.write_configs(dense, {n: v.sources for n, v in usable.items()}, fusion_names=done)
+    if options.fuse and done:
+        progress.update(0.9, "fusing the depth maps")
+        from .fuse import fuse
+        fusion_options = pycolmap.StereoFusionOptions()
+        fusion_options.min_num_pixels = options.fusion_min_num_pixels
+        result.fused_points = fuse(dense, options=fusion_options, progress=progress)
+        result.fused_ply = str(dense / "fused.ply")
+    progress.update(1.0, f"{result.depth_maps} depth maps, {result.fused_points} fused points")
+    result.seconds = round(time.perf_counter() - started, 3)
+    return result
+
+
+def _check_workspace(dense: Path) -> None:
+    missing = [p for p in ("images", "sparse") if not (dense / p).is_dir()]
+    if missing:
+        raise DenseError(f"{dense}: not a dense workspace (no {' or '.join(m + '/' for m in missing)}); "
+                         "run `reconstruct` with undistortion, which makes the dense/ folder")
+    if not any((dense / "sparse" / f"images.{ext}").is_file() for ext in ("bin", "txt")):
+        raise DenseError(f"{dense / 'sparse'}: no sparse model (images.bin); run `reconstruct` with "
+                         "undistortion, which makes the dense/ folder")
+
+
+def _check_disk(dense: Path, views, params) -> None:
+    pixels = sum(np.prod(stereo.map_size(v.width, v.height, params.scale)) for v in views)
+    need = int(pixels * (BYTES_PER_MAP_PIXEL + BYTES_PER_FUSED_PIXEL) * 1.1)
+    free = shutil.disk_usage(dense).free
+    if free < need:
+        raise DenseError(f"{dense}: the depth maps need about {need / 1e9:.2f} GB and only "
+                         f"{free / 1e9:.2f} GB is free on that disk")
+
+
+# ---------------------------------------------------------------- CPU path
+
+def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
+    """Both passes; returns the names that have geometric maps."""
+    record_path = dense / "stereo" / RECORD
+    record = _load_record(record_path)
+    photo_keys = {n: _photo_key(dense, views, v, params) for n, v in usable.items()}
+    jobs = options.jobs or min(2, os.cpu_count() or 1)
+    failed = {}
+
+    def reusable(name, kind, key):
+        return (record.get(name, {}).get(kind) == key
+                and all(p.is_file() for p in maps.map_paths(dense, name, kind)))
+
+    def finished(kind, key):
+        def on_done(name, outcome):
+            if isinstance(outcome, str):
+                failed[name] = outcome
+                return
+            entry = record.setdefault(name, {})
+            if kind == "photometric":
+                entry.clear()
+            entry[kind] = key[name]
+            _save_record(record_path, record)
+        return on_done
+
+    # Pass 1: photometric maps.
+    todo = [n for n in usable if not reusable(n, "photometric", photo_keys[n])]
+    tasks = [(n, (str(dense), usable[n], [views[s] for s in usable[n].sources], params)) for n in todo]
+    pool = _Pool(jobs if len(todo) > 1 else 1)
+    try:
+        _run(_photometric_job, tasks, pool, progress.sub(0.0, 0.85), finished("photometric", photo_keys),
+             "depth map")
+        # Pass 2: geometric maps, from the photometric maps of the photo and its sources.
+        # Cheap (a few remaps per photo): in the pool only if pass 1 already started it.
+        have = [n for n in usable if n not in failed]
+        geo_keys = {n: _hash([photo_keys[n], [photo_keys[s] for s in usable[n].sources if s in have],
+                              asdict(params)]) for n in have}
+        todo2 = [n for n in have if not reusable(n, "geometric", geo_keys[n])]
+        tasks = [(n, (str(dense), usable[n], [views[s] for s in usable[n].sources if s in have], params))
+                 for n in todo2]
+        if pool.executor is None:
+            pool.jobs = 1
+        _run(_geometric_job, tasks, pool, progress.sub(0.85, 1.0), finished("geometric", geo_keys),
+             "consistency check")
+    finally:
+        pool.close()
+    result.reused = len([n for n in have if n not in todo and n not in todo2])
+    result.skipped += [{"image": n, "reason": r} for n, r in failed.items()]
+    return [n for n in usable if n not in failed]
+
+
+class _Pool:
+    """A 'spawn' process pool made on first use (starting one costs about a second:
+    each worker imports numpy and OpenCV), shared by both passes; ``jobs`` <= 1 runs
+    in this process."""
+
+    def __init__(self, jobs):
+        self.jobs = jobs
+        self.executor = None
+        self.stop = None
+
+    def get(self):
+        if self.executor is None:
+            ctx = multiprocessing.get_context("spawn")
+            self.stop = ctx.Event()
+            self.executor = cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
+                                                   initializer=_worker_init, initargs=(self.stop,))
+        return self.executor
+
+    def abort(self):
+        if self.executor is not None:
+            self.stop.set()
+            self.executor.shutdown(wait=True, cancel_futures=True)
+            self.executor = None
+
+    def close(self):
+        if self.executor is not None:
+            self.executor.shutdown(wait=True)
+            self.executor = None
+
+
+def _run(fn, tasks, pool, progress, on_done, what):
+    """Run ``fn(*args)`` for every (name, args) in ``tasks``; ``on_done(name, outcome)``
+    in this process after each. Stops with :class:`Cancelled` within about a second
+    of ``progress.cancelled`` (workers poll a shared event every few planes)."""
+    total = max(len(tasks), 1)
+    if not tasks:
+        return
+    if pool.jobs <= 1:  # in this process: cancel through the plane-sweep callback
+        for i, (name, args) in enumerate(tasks):
+            progress.update(i / total, f"{what} {i + 1}/{len(tasks)}: {name}")
+            on_done(name, fn(*args, cancelled=lambda: progress.cancelled))
+        progress.update(1.0, f"{what}s done")
+        return
+    executor = pool.get()
+    try:
+        futures = {executor.submit(fn, *args): name for name, args in tasks}
+        finished = 0
+        pending = set(futures)
+        while pending:
+            if progress.cancelled:
+                raise Cancelled("cancelled by the user")
+            ready, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+            for future in ready:
+                finished += 1
+                name = futures[future]
+                on_done(name, future.result())
+                progress.update(finished / total, f"{what} {finished}/{len(tasks)}: {name}")
+    except BaseException:
+        pool.abort()
+        raise
+
+
+_STOP = None
+
+
+def _worker_init(stop):
+    global _STOP
+    _STOP = stop
+    _cv2().setNumThreads(1)  # one process per core already
+
+
+def _cancel_check(cancelled):
+    def check(_fraction=None):
+        if (cancelled is not None and cancelled()) or (_STOP is not None and _STOP.is_set()):
+            raise Cancelled("cancelled by the user")
+    return check
+
+
+def _read_grey(dense, view, map_w, map_h):
+    cv2 = _cv2()
+    img = cv2.imread(str(Path(dense) / "images" / view.name), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise OSError(f"cannot read {Path(dense) / 'images' / view.name}")
+    if img.shape != (view.height, view.width):  # a photo not at its camera's size
+        img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    return stereo.prepare_image(img, map_w, map_h)
+
+
+def _map_geometry(view, params):
+    mw, mh = stereo.map_size(view.width, view.height, params.scale)
+    return mw, mh, stereo.scaled_K(view.K, view.width, view.height, mw, mh)
+
+
+def _photometric_job(dense, view, source_views, params, cancelled=None):
+    """Worker: the raw depth map of one photo. Returns seconds, or a reason string."""
+    check = _cancel_check(cancelled)
+    check()
+    mw, mh, K = _map_geometry(view, params)
+    try:
+        ref = _read_grey(dense, view, mw, mh)
+        sources = []
+        for s in source_views:
+            sw, sh, Ks = _map_geometry(s, params)
+            R, t = stereo.relative_pose(view.R, view.t, s.R, s.t)
+            sources.append((_read_grey(dense, s, sw, sh), Ks, R, t))
+    except OSError as exc:
+        return str(exc)
+    started = time.perf_counter()
+    depth, _cost = stereo.plane_sweep(ref, K, sources, view.depth_range, params, progress=check)
+    normal = stereo.normals_from_depth(depth, K)
+    d_path, n_path = maps.map_paths(dense, view.name, "photometric")
+    maps.write_map(n_path, normal)
+    maps.write_map(d_path, depth)
+    return time.perf_counter() - started
+
+
+def _geometric_job(dense, view, source_views, params, cancelled=None):
+    """Worker: keep the pixels of a raw map that its sources' raw maps confirm."""
+    _cancel_check(cancelled)()
+    mw, mh, K = _map_geometry(view, params)
+    depth = maps.read_map(maps.map_paths(dense, view.name, "photometric")[0])
+    others = []
+    for s in source_views:
+        _sw, _sh, Ks = _map_geometry(s, params)
+        R, t = stereo.relative_pose(view.R, view.t, s.R, s.t)
+        others.append((maps.read_map(maps.map_paths(dense, s.name, "photometric")[0]), Ks, R, t))
+    if not others:
+        return "none of its neighbours has a depth map to check it against"
+    keep = stereo.consistent(depth, K, others, params)
+    depth = np.where(keep, depth, 0).astype(np.float32)
+    d_path, n_path = maps.map_paths(dense, view.name, "geometric")
+    maps.write_map(n_path, stereo.normals_from_depth(depth, K))
+    maps.write_map(d_path, depth)
+    return 0.0
+
+
+# ---------------------------------------------------------------- resume record
+
+def _hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=_plain).encode()).hexdigest()
+
+
+def _plain(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def _photo_key(dense, views, view, params) -> str:
+    def one(v):
+        return [v.name, stat_pair(Path(dense) / "images" / v.name), list(v.camera),
+                np.round(v.R, 12), np.round(v.t, 12)]
+    return _hash([one(view), [one(views[s]) for s in view.sources], view.depth_range, asdict(params)])
+
+
+def _load_record(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+        return data.get("photos", {}) if data.get("version") == 1 else {}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+def _save_record(path: Path, record: dict) -> None:
+    with atomic_path(path) as tmp:
+        write_synced(tmp, json.dumps({"version": 1, "photos": record}, indent=1).encode())
+
+
+# ---------------------------------------------------------------- CUDA path
+
+def _cuda_patch_match(dense, usable, params, progress) -> None:
+    """COLMAP's CUDA patch match (photometric then geometric maps), same outputs."""
+    pycolmap = _pycolmap()
+    options = pycolmap.PatchMatchOptions()
+    sizes = [max(v.width, v.height) for v in usable.values()]
+    if sizes:
+        options.max_image_size = int(round(max(sizes) * params.scale))
+    options.geom_consistency = True
+    token = pycolmap.CancellationToken()
+    progress.update(0.0, "COLMAP patch match (CUDA)")
+    import threading
+    done = threading.Event()
+
+    def watch():
+        while not done.wait(0.2):
+            if progress.cancelled:
+                token.cancel()
+                return
+
+    threading.Thread(target=watch, daemon=True).start()
+    try:
+        pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
+                                    options=options, cancellation_token=token)
+    finally:
+        done.set()
+    progress.update(1.0, "patch match done")
