@@ -208,4 +208,5 @@ def test_fusion_of_exact_sphere_maps_lies_on_sphere(tmp_path):
     assert len(xyz) > 3000, len(xyz)
     radius = np.linalg.norm(xyz, axis=1)
     assert np.abs(radius - SPHERE_R).max() < 0.01 * SPHERE_R, np.abs(radius - SPHERE_R).max()
+    assert np.median(np.abs(radius - SPHERE_R)) < 0.001 * SPHERE_R
     assert out.is_file()

@@ -54,8 +54,9 @@ def render(K, R, t, width, height):
     center = -R.T @ t
     rays = pixel_rays(K, R, width, height)
     s, ball = scene_hit(center, rays)
-    X = center + s[..., None] * rays
-    img = np.where(np.isfinite(s), texture(np.nan_to_num(X, posinf=0, neginf=0)), 0.0)
+    hit = np.isfinite(s)
+    X = center + np.where(hit, s, 0.0)[..., None] * rays
+    img = np.where(hit, texture(X), 0.0)
     return (img * 255 + 0.5).astype(np.uint8), np.where(np.isfinite(s), s, 0.0), ball
 
 
@@ -65,10 +66,10 @@ def scene_visible(points, center):
     return s > 1 - 1e-6
 
 
-def make_scene(dense, count=5, poses=None):
+def make_scene(dense, count=6, poses=None):
     K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
     if poses is None:
-        angles = np.radians(np.linspace(-40, 40, count))
+        angles = np.radians(np.linspace(-50, 50, count))
         poses = [look_at((3.2 * np.cos(a), 3.2 * np.sin(a), 2.0), (0, 0, 0.4)) for a in angles]
     images = [render(K, R, t, W, H)[0] for R, t in poses]
     rng = np.random.default_rng(3)
@@ -81,3 +82,146 @@ def make_scene(dense, count=5, poses=None):
     finally:
         VISIBLE["fn"] = None
     return K, poses, names
+
+
+# ---------------------------------------------------------------- fixtures
+
+from uw_addon.dense.stage import DenseError, DenseOptions, run_dense  # noqa: E402
+from uw_addon.fileio import is_partial  # noqa: E402
+from uw_addon.progress import Cancelled, Progress  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scene_template(tmp_path_factory):
+    dense = tmp_path_factory.mktemp("scene") / "dense"
+    K, poses, names = make_scene(dense)
+    return dense, K, poses, names
+
+
+@pytest.fixture
+def scene(scene_template, tmp_path):
+    import shutil
+    dense, K, poses, names = scene_template
+    copy = tmp_path / "dense"
+    shutil.copytree(dense, copy)
+    return copy, K, poses, names
+
+
+def map_error(dense, K, poses, names, kind="geometric"):
+    """Per view (relative depth errors on the ball where the map has a value, ball fill)."""
+    out = []
+    for name, (R, t) in zip(names, poses):
+        depth = maps.read_map(maps.map_paths(dense, name, kind)[0])
+        mh, mw = depth.shape
+        Ks = stereo.scaled_K(K, W, H, mw, mh)
+        _img, truth, ball = render(Ks, R, t, mw, mh)
+        have = depth > 0
+        out.append((np.abs(depth - truth)[have & ball] / truth[have & ball], have[ball].mean()))
+    return out
+
+
+def leftovers(dense):
+    return [p for p in (dense / "stereo").rglob("*") if is_partial(p)] + \
+        [p for p in dense.iterdir() if is_partial(p)]
+
+
+# ---------------------------------------------------------------- stereo quality
+
+def test_medium_depth_error_and_fill(scene):
+    dense, K, poses, names = scene
+    result = run_dense(dense, DenseOptions(quality="medium", jobs=2))
+    assert result.method == "cpu" and result.depth_maps == len(names) and result.skipped == []
+    per_view = map_error(dense, K, poses, names)
+    errors = np.concatenate([e for e, _fill in per_view])
+    assert np.median(errors) <= 0.01, np.median(errors)
+    # Views with neighbours on both sides: the end views see parts of the ball only one
+    # neighbour confirms, and the geometric check asks for two.
+    inner_fill = np.mean([fill for _e, fill in per_view[1:-1]])
+    assert inner_fill >= 0.8, [fill for _e, fill in per_view]
+    # The raw maps are denser than the checked ones and still accurate.
+    raw = map_error(dense, K, poses, names, "photometric")
+    assert np.mean([f for _e, f in raw]) >= 0.85
+    assert np.median(np.concatenate([e for e, _f in raw])) <= 0.01
+    # Fusion: thousands of points, on the ball or the ground.
+    assert result.fused_points > 3000 and Path(result.fused_ply).is_file()
+    pycolmap_points = _read_ply_xyz(Path(result.fused_ply))
+    assert len(pycolmap_points) == result.fused_points
+    off = np.minimum(np.abs(np.linalg.norm(pycolmap_points - BALL_C, axis=1) - BALL_R),
+                     np.abs(pycolmap_points[:, 2]))
+    assert np.median(off) < 0.005 and np.mean(off < 0.02) > 0.95, (np.median(off), np.mean(off < 0.02))
+    # The workspace is one COLMAP accepts: configs name the photos.
+    cfg = (dense / "stereo" / "patch-match.cfg").read_text().splitlines()
+    assert cfg[0::2] == names and all(line for line in cfg[1::2])
+    assert (dense / "stereo" / "fusion.cfg").read_text().split() == names
+    assert json.loads(json.dumps(result.as_dict()))["depth_maps"] == len(names)
+    assert leftovers(dense) == []
+
+
+def _read_ply_xyz(path):
+    from uw_addon import deps
+    pycolmap = deps.pycolmap()
+    rec = pycolmap.Reconstruction()
+    rec.import_PLY(str(path))
+    return np.array([p.xyz for p in rec.points3D.values()])
+
+
+# ---------------------------------------------------------------- stage behaviour
+
+def test_missing_images_is_a_clear_error(tmp_path):
+    (tmp_path / "dense" / "sparse").mkdir(parents=True)
+    with pytest.raises(DenseError) as info:
+        run_dense(tmp_path / "dense")
+    message = str(info.value)
+    assert str(tmp_path / "dense") in message and "images/" in message and "reconstruct" in message
+
+
+def test_photo_without_neighbours_is_skipped_by_name(tmp_path):
+    dense = tmp_path / "dense"
+    angles = np.radians([-20.0, 0.0, 20.0])
+    poses = [look_at((3.2 * np.cos(a), 3.2 * np.sin(a), 2.0), (0, 0, 0.4)) for a in angles]
+    poses.append(look_at((3.2, 0.0, 2.0), (3.2, 0.0, 10.0), up=(1.0, 0.0, 0.0)))  # looks at the sky
+    _K, _poses, names = make_scene(dense, poses=poses)
+    result = run_dense(dense, DenseOptions(quality="low", jobs=1))
+    assert [s["image"] for s in result.skipped] == [names[3]], result.skipped
+    assert "sparse points" in result.skipped[0]["reason"]
+    assert result.depth_maps == 3 and result.fused_points > 0
+    assert not maps.map_paths(dense, names[3], "photometric")[0].exists()
+    assert (dense / "stereo" / "fusion.cfg").read_text().split() == names[:3]
+
+
+def test_cancel_leaves_whole_maps_and_rerun_reuses_them(scene):
+    dense, _K, _poses, names = scene
+    asked = []
+
+    def on_update(fraction, message):
+        if message.startswith("depth map 2/") and not asked:
+            asked.append(time.monotonic())
+            progress.cancel()
+
+    progress = Progress(on_update)
+    with pytest.raises(Cancelled):
+        run_dense(dense, DenseOptions(quality="medium", jobs=2), progress)
+    assert time.monotonic() - asked[0] < 5.0  # stopped within seconds
+    assert leftovers(dense) == []
+    raw = [n for n in names if maps.map_paths(dense, n, "photometric")[0].exists()]
+    assert 1 <= len(raw) < len(names), raw
+    for n in raw:  # every map there is whole, depth and normals alike
+        for p in maps.map_paths(dense, n, "photometric"):
+            maps.read_map(p)
+    assert not (dense / "fused.ply").exists()
+
+    again = run_dense(dense, DenseOptions(quality="medium", jobs=2))
+    assert again.reused == len(raw) and again.depth_maps == len(names)
+    stamps = {p: p.stat().st_mtime_ns for p in (dense / "stereo").rglob("*.bin")}
+    third = run_dense(dense, DenseOptions(quality="medium", jobs=1))
+    assert third.reused == len(names)
+    assert {p: p.stat().st_mtime_ns for p in (dense / "stereo").rglob("*.bin")} == stamps
+    # A changed photo invalidates its own maps and those of the photos using it as a source.
+    photo = dense / "images" / names[0]
+    photo.write_bytes(photo.read_bytes())
+    users = sum(names[0] in line for line in (dense / "stereo" / "patch-match.cfg").read_text().splitlines()[1::2])
+    fourth = run_dense(dense, DenseOptions(quality="medium", jobs=1, fuse=False))
+    assert fourth.reused == len(names) - 1 - users
+    # Other options are other maps.
+    fifth = run_dense(dense, DenseOptions(quality="low", jobs=1, fuse=False))
+    assert fifth.reused == 0

@@ -74,7 +74,7 @@ def load_views(sparse_dir, max_neighbours: int = 5, min_angle_deg: float = 3.0,
     rows = {name: np.array([index[int(i)] for i in s if int(i) in index], np.int64) for name, s in seen.items()}
     _depth_ranges(views, rows, xyz, percentiles, widen)
     _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_deg, min_shared)
-    return views
+    return dict(sorted(views.items()))  # by name: stable configs and progress
 
 
 def _depth_ranges(views, rows, xyz, percentiles, widen):

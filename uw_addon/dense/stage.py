@@ -207,7 +207,7 @@ def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
              "consistency check")
     finally:
         pool.close()
-    result.reused = len([n for n in have if n not in todo and n not in todo2])
+    result.reused = len([n for n in have if n not in todo])  # raw maps reused (the costly part)
     result.skipped += [{"image": n, "reason": r} for n, r in failed.items()]
     return [n for n in usable if n not in failed]
 

@@ -65,7 +65,8 @@ PRESETS = {
     # half side (as the paper's medium): 1/4 of the pixels
     "medium": StereoParams(scale=0.5, neighbours=5, min_planes=48, max_planes=128, window=7, top_k=2),
     # full side: every pixel, finer planes; about 8-10x the time of medium
-    "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=3,
+    "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=2,
+                         max_reproj_px=2.0,
                          plane_step_px=0.75),
 }
 
