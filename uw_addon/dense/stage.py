@@ -321,7 +321,7 @@ def _photometric_job(dense, view, source_views, params, cancelled=None):
         return str(exc)
     started = time.perf_counter()
     depth, _cost = stereo.plane_sweep(ref, K, sources, view.depth_range, params, progress=check)
-    normal = stereo.normals_from_depth(depth, K)
+    normal = stereo.normals_from_depth(depth, K, params.normal_window)
     d_path, n_path = maps.map_paths(dense, view.name, "photometric")
     maps.write_map(n_path, normal)
     maps.write_map(d_path, depth)
@@ -343,7 +343,7 @@ def _geometric_job(dense, view, source_views, params, cancelled=None):
     keep = stereo.consistent(depth, K, others, params)
     depth = np.where(keep, depth, 0).astype(np.float32)
     d_path, n_path = maps.map_paths(dense, view.name, "geometric")
-    maps.write_map(n_path, stereo.normals_from_depth(depth, K))
+    maps.write_map(n_path, stereo.normals_from_depth(depth, K, params.normal_window))
     maps.write_map(d_path, depth)
     return 0.0
 

@@ -55,19 +55,20 @@ class StereoParams:
     depth_tol: float = 0.01     # geometric check: relative depth agreement
     max_reproj_px: float = 1.0  # geometric check: forward-backward reprojection, map pixels
     min_agree: int = 2          # geometric check: neighbours that must agree
+    normal_window: int = 15     # plane-fit window of the normals, map pixels
 
 
 # Measured on this project's 2-core machine (bench/bench_dense_speed.py, synthetic
 # textured scene with exact depth); see the report in the commit history for figures.
 PRESETS = {
     # quarter side: 1/16 of the pixels; coarse but a quick preview
-    "low": StereoParams(scale=0.25, neighbours=4, min_planes=32, max_planes=64, window=5, top_k=2),
+    "low": StereoParams(scale=0.25, neighbours=4, min_planes=32, max_planes=64, window=5, top_k=2,
+                        normal_window=11),
     # half side (as the paper's medium): 1/4 of the pixels
     "medium": StereoParams(scale=0.5, neighbours=5, min_planes=48, max_planes=128, window=7, top_k=2),
     # full side: every pixel, finer planes; about 8-10x the time of medium
     "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=2,
-                         max_reproj_px=2.0,
-                         plane_step_px=0.75),
+                         max_reproj_px=2.0, normal_window=21, plane_step_px=0.75),
 }
 
 
@@ -302,29 +303,56 @@ def consistent(depth, K, others, params: StereoParams) -> np.ndarray:
     return valid & (agree >= min(params.min_agree, len(others)))
 
 
-def normals_from_depth(depth, K, smooth: int = 5) -> np.ndarray:
+def normals_from_depth(depth, K, window: int = 9, min_fraction: float = 0.5) -> np.ndarray:
     """Camera-space unit normals (H, W, 3) facing the camera; zero where unknown.
 
-    The depth is first smoothed by a normalised box filter over valid pixels
-    (``smooth`` pixels side), so the normals of a plane-sweep map are not its
-    sub-plane quantisation noise; a normal needs all four neighbours valid."""
+    For a plane, inverse depth is exactly linear in the pixel coordinates: with
+    n.X = h, 1/z = m.(u, v, 1) where m = K^-T n / h. So a weighted least-squares fit
+    of rho = a du + b dv + c over a ``window`` around each pixel (valid pixels only,
+    sums by separable filters) gives m, and n = -K^T m (negated to face the camera).
+    Measured on the ball-and-ground test scene at medium (exact maps give 0.01
+    degrees): window 9 -> median error 4.5 degrees, 15 -> 2.3 (98% under 10), 21 ->
+    1.3 but smeared over depth edges; finite differences of a 5x5-smoothed depth gave
+    6.6. It matters: COLMAP's fusion drops pixels whose normals differ by more than 10
+    degrees (on a real 5-photo set: 24k points at 10 degrees, 66k with no limit).
+    A normal needs the pixel valid and ``min_fraction`` of its window valid.
+    """
     cv2 = _cv2()
-    valid = (depth > 0).astype(np.float32)
-    num = cv2.boxFilter(depth * valid, cv2.CV_32F, (smooth, smooth), normalize=False)
-    den = cv2.boxFilter(valid, cv2.CV_32F, (smooth, smooth), normalize=False)
-    d = np.where(valid > 0, num / np.maximum(den, 1e-6), 0).astype(np.float32)
-    P = backproject(d, K)
-    du = np.zeros_like(P)
-    dv = np.zeros_like(P)
-    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dv[1:-1] = P[2:] - P[:-2]
-    n = np.cross(du, dv)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0)
-    n *= -np.sign(np.sum(n * P, axis=-1, keepdims=True))  # towards the camera: n . P < 0
-    ok = valid > 0
-    ok[:, 1:-1] &= (valid[:, 2:] > 0) & (valid[:, :-2] > 0)
-    ok[1:-1] &= (valid[2:] > 0) & (valid[:-2] > 0)
-    ok[:, [0, -1]] = False
-    ok[[0, -1]] = False
-    return np.where(ok[..., None], n, 0).astype(np.float32)
+    h, w = depth.shape
+    valid = depth > 0
+    wgt = valid.astype(np.float32)
+    rho = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0).astype(np.float32) * wgt
+    r = window // 2
+    k = np.arange(-r, r + 1, dtype=np.float32)
+    one = np.ones_like(k)
+
+    def sums(img, kx, ky):  # sum over the window of img * kx(du) * ky(dv)
+        return cv2.sepFilter2D(img, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+
+    S, Su, Sv = sums(wgt, one, one), sums(wgt, k, one), sums(wgt, one, k)
+    Suu, Svv, Suv = sums(wgt, k * k, one), sums(wgt, one, k * k), sums(wgt, k, k)
+    Sr, Sur, Svr = sums(rho, one, one), sums(rho, k, one), sums(rho, one, k)
+    ok = valid & (S >= min_fraction * window * window)
+    # Solve the symmetric 3x3 normal equations per pixel by the adjugate (float64,
+    # elementwise: 10x faster than np.linalg.solve on a stack of matrices).
+    a11, a12, a13, a22, a23, a33 = (x.astype(np.float64) for x in (Suu, Suv, Su, Svv, Sv, S))
+    b1, b2, b3 = (x.astype(np.float64) for x in (Sur, Svr, Sr))
+    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    ok &= det > 1e-6 * np.maximum(a11 * a22 * a33, 1e-30)
+    inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    a_ = (c11 * b1 + c12 * b2 + c13 * b3) * inv_det
+    b_ = (c12 * b1 + c22 * b2 + c23 * b3) * inv_det
+    c_ = (c13 * b1 + c23 * b2 + c33 * b3) * inv_det
+    u, v = _pixel_grid(h, w)
+    m0, m1 = a_.astype(np.float32), b_.astype(np.float32)
+    m2 = (c_ - a_ * u - b_ * v).astype(np.float32)    # rho = m . (u, v, 1)
+    K = np.asarray(K, np.float32)                       # PINHOLE: no skew
+    nx, ny = -K[0, 0] * m0, -K[1, 1] * m1               # n = -(K^T m)
+    nz = -(K[0, 2] * m0 + K[1, 2] * m1 + m2)
+    with np.errstate(divide="ignore"):
+        inv_norm = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
+    ok &= np.isfinite(inv_norm)
+    scale = np.where(ok, inv_norm, 0).astype(np.float32)
+    return _cv2().merge([nx * scale, ny * scale, nz * scale])
