@@ -74,7 +74,10 @@ class DenseOptions:
     min_angle_deg: float = 3.0
     fuse: bool = True
     use_cuda: bool | None = None
-    fusion_min_num_pixels: int = 5   # COLMAP's default
+    # COLMAP defaults to 5; with few photos that is strict (5-photo real set: 64k points
+    # at 5, 116k at 3) and on the test scene 3 keeps as large a share of points near the
+    # surface (87% vs 88% within 0.3% of the camera distance).
+    fusion_min_num_pixels: int = 3
 
 
 @dataclass
