@@ -210,3 +210,22 @@ def test_fusion_of_exact_sphere_maps_lies_on_sphere(tmp_path):
     assert np.abs(radius - SPHERE_R).max() < 0.01 * SPHERE_R, np.abs(radius - SPHERE_R).max()
     assert np.median(np.abs(radius - SPHERE_R)) < 0.001 * SPHERE_R
     assert out.is_file()
+
+
+def test_fuse_writes_ply_atomically_and_cancel_keeps_the_old_one(tmp_path):
+    from uw_addon.dense.fuse import fuse
+    from uw_addon.progress import Cancelled, Progress
+    dense = tmp_path / "dense"
+    sphere_scene(dense)
+    count = fuse(dense)
+    ply = dense / "fused.ply"
+    assert count > 3000 and ply.is_file() and (dense / "fused.ply.vis").is_file()
+    header = ply.read_bytes()[:400].decode("ascii", "replace")
+    assert f"element vertex {count}\n" in header
+    before = ply.read_bytes()
+    cancelled = Progress()
+    cancelled.cancel()
+    with pytest.raises(Cancelled):
+        fuse(dense, progress=cancelled)
+    assert ply.read_bytes() == before
+    assert sorted(p.name for p in dense.iterdir()) == ["fused.ply", "fused.ply.vis", "images", "sparse", "stereo"]

@@ -18,12 +18,14 @@ from pathlib import Path
 
 from ..deps import pycolmap as _pycolmap
 from ..fileio import atomic_path
+from ..progress import Cancelled
 
 
 def fuse(dense_dir, output=None, input_type: str = "geometric", options=None, progress=None) -> int:
     """Fuse ``dense_dir``'s maps into ``output`` (default ``dense_dir/fused.ply``);
     return the number of points. ``options``: a ``pycolmap.StereoFusionOptions``.
-    ``progress.cancelled`` is watched while COLMAP runs and cancels it."""
+    ``progress.cancelled`` is watched while COLMAP runs and cancels it (pycolmap then
+    raises InterruptedError, turned into :class:`Cancelled`)."""
     pycolmap = _pycolmap()
     dense_dir = Path(dense_dir)
     output = Path(output) if output is not None else dense_dir / "fused.ply"
@@ -48,15 +50,26 @@ def fuse(dense_dir, output=None, input_type: str = "geometric", options=None, pr
                                          cancellation_token=token)
             done.set()
             if progress is not None and progress.cancelled:
-                from ..progress import Cancelled
                 raise Cancelled("cancelled by the user")
             count = rec.num_points3D()
+        except InterruptedError:  # what pycolmap raises once the token is cancelled
+            _remove_leftovers(tmp)
+            raise Cancelled("cancelled by the user") from None
         except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(vis_tmp)
+            _remove_leftovers(tmp)
             raise
         finally:
             done.set()
     if vis_tmp.exists():
         os.replace(vis_tmp, str(output) + ".vis")
     return count
+
+
+def _remove_leftovers(tmp: Path) -> None:
+    """Files COLMAP made beside the temporary PLY: its .vis, and the
+    ``<stem>.partial.ply`` (+ ``.vis``) it writes first and leaves when cancelled.
+    The temporary name is unique (mkstemp), so everything starting with it is ours."""
+    for path in tmp.parent.glob(tmp.stem + "*"):
+        if path != tmp:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)

@@ -410,6 +410,8 @@ def _cuda_patch_match(dense, usable, params, progress) -> None:
     try:
         pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                     options=options, cancellation_token=token)
+    except InterruptedError:  # pycolmap's answer to a cancelled token
+        raise Cancelled("cancelled by the user") from None
     finally:
         done.set()
     progress.update(1.0, "patch match done")
