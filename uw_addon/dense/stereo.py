@@ -198,7 +198,7 @@ def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=N
 
     mu_r = box(ref)
     var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
-    top_k = min(params.top_k, len(sources))
+    top_k = min(params.top_k, max(1, len(sources) - 1))  # with 2 sources: the better one
     u, v = _pixel_grid(h, w)
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K_ref).T.astype(np.float32)
     prepared = []
