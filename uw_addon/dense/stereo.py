@@ -48,7 +48,7 @@ class StereoParams:
     plane_step_px: float = 1.0  # source motion between neighbouring planes
     window: int = 7             # NCC window side, map pixels
     fine_steps: int = 6         # level-2 hypotheses each side of the level-1 depth
-    fine_step: float = 0.25     # their spacing, in level-1 plane steps
+    fine_step_px: float = 1.0   # their spacing, pixels of source motion at their level
     top_k: int = 2              # sources averaged per pixel (the best ones)
     max_cost: float = 0.5       # 1 - NCC
     min_texture: float = 0.004  # grey std in the window (0-1 images)
@@ -115,11 +115,23 @@ def relative_pose(R_ref, t_ref, R_src, t_src):
     return R, t_src - R @ t_ref
 
 
-def plane_count(K_ref, sources, depth_range, params: StereoParams) -> int:
+def span_px(K_ref, sources, depth_range) -> float:
+    """How far (pixels at K_ref's size) the depth range moves the widest-baseline source."""
     near, far = depth_range
     baseline = max(np.linalg.norm(t) for _img, _K, _R, t in sources)
-    span_px = K_ref[0, 0] * baseline * (1.0 / near - 1.0 / far)
-    return int(np.clip(np.ceil(span_px / params.plane_step_px), params.min_planes, params.max_planes))
+    return float(K_ref[0, 0] * baseline * (1.0 / near - 1.0 / far))
+
+
+def pyramid_levels(shape, span: float, params: StereoParams) -> int:
+    """Halvings below the map size: at least one, more until the coarsest level's span
+    fits ``max_planes`` planes, while its shorter side keeps 40 pixels."""
+    side = min(shape)
+    if side < 80:
+        return 0
+    levels = 1
+    while span / 2 ** levels > params.max_planes * params.plane_step_px and side / 2 ** (levels + 1) >= 40:
+        levels += 1
+    return levels
 
 
 def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress=None):
@@ -128,47 +140,66 @@ def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress
     ``sources``: [(image, K, R, t)] at map size, with x_src = R x_ref + t.
     Returns (depth, cost), depth 0 where no confident value; float32.
 
-    Level 1 sweeps fronto-parallel planes over the whole range at half the map size
-    (a quarter of the pixels); level 2, at map size, tries only ``2*fine_steps+1``
-    per-pixel hypotheses around the (nearest-upsampled) level-1 inverse depth, half
-    a level-1 plane apart. A per-pixel hypothesis costs what a plane costs (the warp
-    is a ``cv2.remap`` by maps computed from the depth either way), so this is about
-    4x fewer warps than a full sweep at map size, and the level-2 windows follow the
-    coarse surface instead of a fronto-parallel plane.
+    The coarsest level of an image pyramid (halved until the depth range spans at
+    most ``max_planes`` pixels of source motion) sweeps fronto-parallel planes over
+    the whole range, about ``plane_step_px`` apart. Each finer level tries only
+    ``2*fine_steps+1`` per-pixel hypotheses around the upsampled depth of the level
+    below, ``fine_step_px`` of source motion apart (at least a quarter of the level
+    below's spacing, so together they cover 1.5 of its steps either side). A per-pixel
+    hypothesis costs what a plane costs (the warp is a ``cv2.remap`` by maps computed
+    from the depth either way); the finer levels' windows follow the coarse surface
+    instead of a fronto-parallel plane; and the work no longer grows with the depth
+    range. Measured on the real 5-photo set at medium (range 8-27 m, 570-820 px of
+    source motion at map size): two levels with 128 planes had 6 px between planes
+    and filled 32% of the pixels; with the pyramid the planes are ~1 px apart.
     """
     cv2 = _cv2()
     h, w = ref.shape
     near, far = depth_range
-    n_planes = plane_count(K_ref, sources, depth_range, params)
-    if min(h, w) < 96:  # too small to halve: one full sweep
-        inv = np.linspace(1.0 / far, 1.0 / near, n_planes)
-        return _finish(*_sweep(ref, K_ref, sources, [np.float32(r) for r in inv], params, progress),
-                       ref, params, (1.0 / far, 1.0 / near))
-    ch, cw = (h + 1) // 2, (w + 1) // 2
-    half = np.diag([cw / w, ch / h, 1.0])
-    small = lambda img: prepare_image(img, cw, ch)  # noqa: E731
-    coarse_sources = [(small(img), half @ K, R, t) for img, K, R, t in sources]
-    n_coarse = max(params.min_planes // 2, (n_planes + 1) // 2)
-    inv = np.linspace(1.0 / far, 1.0 / near, n_coarse)
-    step = float(inv[1] - inv[0])
-    sub = None if progress is None else (lambda f: progress(0.5 * f))
-    best, best_i, rho, ok = _sweep(small(ref), half @ K_ref, coarse_sources,
-                                   [np.float32(r) for r in inv], params, sub)
-    # Fill the coarse holes from valid neighbours (normalised box), so level 2 has a
-    # start everywhere; pixels with nothing near stay at the middle of the range.
-    good = ((best < params.max_cost + 0.2) & (best_i >= 0)).astype(np.float32)
-    num = cv2.boxFilter(rho * good, cv2.CV_32F, (9, 9), normalize=False)
-    den = cv2.boxFilter(good, cv2.CV_32F, (9, 9), normalize=False)
-    mid = np.float32(0.5 * (inv[0] + inv[-1]))
-    rho = np.where(good > 0, rho, np.where(den > 0, num / np.maximum(den, 1e-6), mid)).astype(np.float32)
-    rho = cv2.medianBlur(rho, 5)
-    centre = cv2.resize(rho, (w, h), interpolation=cv2.INTER_LINEAR)
-    fine = params.fine_step * step
-    k = params.fine_steps
-    hyps = [centre + np.float32(j * fine) for j in range(-k, k + 1)]
-    sub = None if progress is None else (lambda f: progress(0.5 + 0.5 * f))
-    best, best_i, rho, ok = _sweep(ref, K_ref, sources, hyps, params, sub, refine_step=fine)
-    return _finish(best, best_i, rho, ok, ref, params, (1.0 / far, 1.0 / near))
+    lo, hi = 1.0 / far, 1.0 / near
+    span = span_px(K_ref, sources, depth_range)
+    levels = pyramid_levels((h, w), span, params)
+    sizes = [(w, h)]
+    for _ in range(levels):
+        sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+
+    def at(level):
+        lw, lh = sizes[level]
+        if level == 0:
+            return ref, K_ref, sources
+        S = np.diag([lw / w, lh / h, 1.0])
+        return (prepare_image(ref, lw, lh), S @ K_ref,
+                [(prepare_image(img, lw, lh), S @ K, R, t) for img, K, R, t in sources])
+
+    n_planes = int(np.clip(np.ceil(span * sizes[-1][0] / w / params.plane_step_px),
+                           params.min_planes, params.max_planes))
+    n_hyps = 2 * params.fine_steps + 1
+    work = [n_planes * sizes[-1][0] * sizes[-1][1]] + [n_hyps * sw * sh for sw, sh in reversed(sizes[:-1])]
+    done = np.cumsum([0] + work) / sum(work)
+
+    def sub(i):
+        return None if progress is None else (lambda f: progress(done[i] + f * (done[i + 1] - done[i])))
+
+    r, K, srcs = at(levels)
+    inv = np.linspace(lo, hi, n_planes)
+    spacing = float(inv[1] - inv[0]) if n_planes > 1 else hi - lo
+    best, best_i, rho, ok = _sweep(r, K, srcs, [np.float32(x) for x in inv], params, sub(0))
+    for i, level in enumerate(range(levels - 1, -1, -1), start=1):
+        # Start everywhere: coarse holes filled from valid neighbours (normalised box),
+        # pixels with nothing near at the middle of the range; a median against spikes.
+        good = ((best < params.max_cost + 0.2) & (best_i >= 0)).astype(np.float32)
+        num = cv2.boxFilter(rho * good, cv2.CV_32F, (9, 9), normalize=False)
+        den = cv2.boxFilter(good, cv2.CV_32F, (9, 9), normalize=False)
+        rho = np.where(good > 0, rho, np.where(den > 0, num / np.maximum(den, 1e-6), 0.5 * (lo + hi)))
+        rho = cv2.medianBlur(rho.astype(np.float32), 5)
+        r, K, srcs = at(level)
+        centre = cv2.resize(rho, sizes[level], interpolation=cv2.INTER_LINEAR)
+        per_px = (hi - lo) / max(span_px(K, srcs, depth_range), 1e-9)  # inverse depth per pixel of motion
+        spacing = max(params.fine_step_px * per_px, 0.25 * spacing)
+        k = params.fine_steps
+        hyps = [centre + np.float32(j * spacing) for j in range(-k, k + 1)]
+        best, best_i, rho, ok = _sweep(r, K, srcs, hyps, params, sub(i), refine_step=spacing)
+    return _finish(best, best_i, rho, ok, ref, params, (lo, hi))
 
 
 def _finish(best, best_i, rho, ok, ref, params, inv_range):
