@@ -47,13 +47,15 @@ class StereoParams:
     max_planes: int = 128
     plane_step_px: float = 1.0  # source motion between neighbouring planes
     window: int = 7             # NCC window side, map pixels
-    fine_steps: int = 6         # level-2 hypotheses each side of the level-1 depth
+    fine_steps: int = 6         # finer levels: hypotheses each side of the coarser depth
     fine_step_px: float = 1.0   # their spacing, pixels of source motion at their level
     top_k: int = 2              # sources averaged per pixel (the best ones)
     max_cost: float = 0.5       # 1 - NCC
     min_texture: float = 0.004  # grey std in the window (0-1 images)
     depth_tol: float = 0.01     # geometric check: relative depth agreement
-    max_reproj_px: float = 1.0  # geometric check: forward-backward reprojection, map pixels
+    # Geometric check: forward-backward reprojection, map pixels. On the test scene at
+    # medium, 1 px kept 74% of the ball, 2 px 78%, at the same median error (0.09%).
+    max_reproj_px: float = 2.0
     min_agree: int = 2          # geometric check: neighbours that must agree
     normal_window: int = 15     # plane-fit window of the normals, map pixels
 
@@ -63,12 +65,12 @@ class StereoParams:
 PRESETS = {
     # quarter side: 1/16 of the pixels; coarse but a quick preview
     "low": StereoParams(scale=0.25, neighbours=4, min_planes=32, max_planes=64, window=5, top_k=2,
-                        normal_window=11),
+                        normal_window=11, max_reproj_px=1.0),
     # half side (as the paper's medium): 1/4 of the pixels
     "medium": StereoParams(scale=0.5, neighbours=5, min_planes=48, max_planes=128, window=7, top_k=2),
     # full side: every pixel, finer planes; about 8-10x the time of medium
     "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=2,
-                         max_reproj_px=2.0, normal_window=21, plane_step_px=0.75),
+                         normal_window=21, plane_step_px=0.75),
 }
 
 
