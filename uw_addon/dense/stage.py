@@ -105,7 +105,10 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
     _check_workspace(dense)
     params = stereo.params_for(options.quality, neighbours=options.max_neighbours)
     progress.update(0.0, "reading the sparse model")
-    views = load_views(dense / "sparse", max_neighbours=params.neighbours, min_angle_deg=options.min_angle_deg)
+    try:
+        views = load_views(dense / "sparse", max_neighbours=params.neighbours, min_angle_deg=options.min_angle_deg)
+    except ValueError as exc:  # pycolmap's unreadable model, or a camera that is not PINHOLE
+        raise DenseError(f"{dense / 'sparse'}: {exc}") from None
     result = DenseResult()
     missing = {n for n in views if not (dense / "images" / n).is_file()}
     for name, view in views.items():
