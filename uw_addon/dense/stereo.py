@@ -1,4 +1,4 @@
-"""CPU multi-view stereo: a plane sweep on OpenCV/numpy, one photo at a time.
+"""CPU multi-view stereo: a coarse-to-fine plane sweep on OpenCV/numpy, one photo at a time.
 
 How a depth map is made (every step is a whole-image OpenCV/numpy operation; no
 per-pixel Python):
@@ -7,27 +7,36 @@ per-pixel Python):
    preset's scale so that map pixel (col, row) is image coordinate (col/s, row/s) of
    the photo's K. That is COLMAP's MVS convention (patch match and fusion put map
    pixel (col, row) at coordinate (col, row) of K scaled by the map/photo size ratio,
-   not at the pixel centre +0.5), so fusion reads our maps without a half-pixel
-   shift (with the shift, exact sphere maps fuse 0.5% off the sphere).
-2. Fronto-parallel planes evenly spaced in inverse depth over the sparse depth
-   range; the count is chosen so that neighbouring planes move the widest-baseline
-   source by about ``plane_step_px`` pixels, clipped to the preset's bounds.
-3. For each plane each source is warped into the reference by the plane-induced
-   homography ``K_s (R + t n^T / d) K_r^-1`` (``cv2.warpPerspective``, with a
-   coverage channel saying where the source has no pixel), and matched by zero-mean NCC over a square window
+   not at the pixel centre +0.5 the sparse model uses), so fusion reads our maps as
+   it reads COLMAP's (exact sphere maps made with the +0.5 fuse 0.5% off the
+   sphere). Like COLMAP's own maps, this is half an original pixel off the sparse
+   model's convention; every view shares the shift, so depths barely change.
+2. An image pyramid (``plane_sweep``): at the coarsest level, fronto-parallel planes
+   evenly spaced in inverse depth over the photo's sparse depth range, about
+   ``plane_step_px`` of source motion apart; at each finer level, 13 per-pixel
+   hypotheses around the coarser result.
+3. For each hypothesis each source is warped into the reference by the plane
+   (``cv2.remap`` by maps from ``(A x + rho e) / (A_3 x + rho e_3)``, the plane-induced
+   homography ``K_s (R + t n^T rho) K_r^-1`` written per pixel; a border of -1 marks
+   where the source has no pixel) and matched by zero-mean NCC over a square window
    (``cv2.boxFilter`` of the images, their squares and products). Cost = 1 - NCC.
-4. Per pixel the cost of a plane is the mean of the ``top_k`` best sources: a
+   A 320x240 warp costs 0.7 ms (10 ns a pixel) here, 1.2 ms with warpPerspective.
+4. Per pixel the cost of a hypothesis is the mean of the ``top_k`` best sources: a
    surface point hidden in some sources still matches in the others.
-5. Winner-take-all over planes with a running best (no cost volume is kept: at
-   high quality on a 1 MP photo it would be 1 GB), then a parabola through the
-   best plane's neighbours refines the inverse depth below the plane spacing.
+5. Winner-take-all with a running best (no cost volume is kept: at high quality on a
+   3 MP photo it would be GBs), then a parabola through the best hypothesis'
+   neighbours refines the inverse depth below their spacing.
 6. Confidence: cost below ``max_cost``, window texture (grey std) above
-   ``min_texture``, best plane not at either end of the range.
+   ``min_texture``, best hypothesis not at either end of the searched range.
 
 Afterwards :func:`consistent` keeps pixels whose depth at least ``min_agree``
 neighbours' maps confirm (within ``depth_tol`` relative depth and ``max_reproj_px``
 forward-backward reprojection), and :func:`normals_from_depth` gives camera-space
-normals facing the camera.
+normals facing the camera by a plane fit.
+
+Anchor (bench/bench_dense_speed.py --anchor): pyarchinit-photogrammetry-core 0.5.0's
+CPU PatchMatch on the test scene's middle view at 320x240 took 14.7 s for 0.14%
+median error and 99.9% of the ball; ``plane_sweep`` 0.9 s for 0.105% and 97%.
 """
 
 from __future__ import annotations
