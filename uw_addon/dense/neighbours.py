@@ -89,20 +89,33 @@ def _depth_ranges(views, rows, xyz, percentiles, widen):
         view.depth_range = (float(near * (1 - widen)), float(far * (1 + widen)))
 
 
-def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_deg, min_shared):
+def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_deg, min_shared,
+                    candidates_per_image: int = 30):
+    """Shared-point counts of all pairs at once (a sparse image x point matrix times
+    its transpose), then the median angle only for each photo's
+    ``candidates_per_image`` best-overlapping others: the number of angle
+    computations grows with the photos, not with their pairs."""
+    from scipy import sparse
+
     names = list(views)
-    sets = {n: set(rows[n].tolist()) for n in names}
-    for name in names:
+    unique = {n: np.unique(rows[n]) for n in names}
+    lengths = [len(unique[n]) for n in names]
+    indices = np.concatenate([unique[n] for n in names]) if names else np.zeros(0, np.int64)
+    incidence = sparse.csr_matrix((np.ones(len(indices), np.float32), indices, np.r_[0, np.cumsum(lengths)]),
+                                  shape=(len(names), max(len(xyz), 1)))
+    counts = (incidence @ incidence.T).toarray()
+    np.fill_diagonal(counts, 0)
+    for i, name in enumerate(names):
         ref = views[name]
         if ref.depth_range is None:
             continue
+        order = np.argsort(-counts[i], kind="stable")[:candidates_per_image]
         scored = []
-        for other in names:
-            if other == name:
-                continue
-            shared = np.fromiter(sets[name] & sets[other], np.int64)
-            if len(shared) < min_shared:
-                continue
+        for j in order:
+            if counts[i, j] < min_shared:
+                break
+            other = names[j]
+            shared = np.intersect1d(unique[name], unique[other], assume_unique=True)
             p = xyz[shared]
             a = p - ref.center
             b = p - views[other].center
