@@ -82,6 +82,12 @@ class DenseOptions:
 
 @dataclass
 class DenseResult:
+    """What ``run_dense`` did; ``as_dict()`` is the JSON the CLI prints.
+
+    depth_maps: photos with a geometric map; fused_points: points in fused.ply;
+    method: "cpu" or "cuda"; skipped: photos without maps, by name, with the reason;
+    reused: photos whose raw map a previous run had made for the same inputs.
+    """
     depth_maps: int = 0
     fused_points: int = 0
     seconds: float = 0.0
