@@ -103,7 +103,13 @@ class DenseResult:
 # ---------------------------------------------------------------- entry point
 
 def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> DenseResult:
-    """Depth maps, normal maps and ``fused.ply`` for the dense workspace ``dense_dir``."""
+    """Depth maps, normal maps and ``fused.ply`` for the dense workspace ``dense_dir``.
+
+    Raises :class:`DenseError` (naming the folder) when ``images/`` or ``sparse/`` is
+    missing or unreadable, or the disk lacks room for the maps; :class:`Cancelled`
+    after ``progress.cancel()``. Photos without usable neighbours are skipped by name
+    (``DenseResult.skipped``); the others go on.
+    """
     started = time.perf_counter()
     options = options or DenseOptions()
     progress = progress if progress is not None else null_progress()
