@@ -1,0 +1,413 @@
+"""CPU multi-view stereo: a coarse-to-fine plane sweep on OpenCV/numpy, one photo at a time.
+
+How a depth map is made (every step is a whole-image OpenCV/numpy operation; no
+per-pixel Python):
+
+1. The photo and its sources are read as grey float32 (0-1) and resampled by the
+   preset's scale so that map pixel (col, row) is image coordinate (col/s, row/s) of
+   the photo's K. That is COLMAP's MVS convention (patch match and fusion put map
+   pixel (col, row) at coordinate (col, row) of K scaled by the map/photo size ratio,
+   not at the pixel centre +0.5 the sparse model uses), so fusion reads our maps as
+   it reads COLMAP's (exact sphere maps made with the +0.5 fuse 0.5% off the
+   sphere). Like COLMAP's own maps, this is half an original pixel off the sparse
+   model's convention; every view shares the shift, so depths barely change.
+2. An image pyramid (``plane_sweep``): at the coarsest level, fronto-parallel planes
+   evenly spaced in inverse depth over the photo's sparse depth range, about
+   ``plane_step_px`` of source motion apart; at each finer level, 13 per-pixel
+   hypotheses around the coarser result.
+3. For each hypothesis each source is warped into the reference by the plane
+   (``cv2.remap`` by maps from ``(A x + rho e) / (A_3 x + rho e_3)``, the plane-induced
+   homography ``K_s (R + t n^T rho) K_r^-1`` written per pixel; a border of -1 marks
+   where the source has no pixel) and matched by zero-mean NCC over a square window
+   (``cv2.boxFilter`` of the images, their squares and products). Cost = 1 - NCC.
+   A 320x240 warp costs 0.7 ms (10 ns a pixel) here, 1.2 ms with warpPerspective.
+4. Per pixel the cost of a hypothesis is the mean of the ``top_k`` best sources: a
+   surface point hidden in some sources still matches in the others.
+5. Winner-take-all with a running best (no cost volume is kept: at high quality on a
+   3 MP photo it would be GBs), then a parabola through the best hypothesis'
+   neighbours refines the inverse depth below their spacing.
+6. Confidence: cost below ``max_cost``, window texture (grey std) above
+   ``min_texture``, best hypothesis not at either end of the searched range.
+
+Afterwards :func:`consistent` keeps pixels whose depth at least ``min_agree``
+neighbours' maps confirm (within ``depth_tol`` relative depth and ``max_reproj_px``
+forward-backward reprojection), and :func:`normals_from_depth` gives camera-space
+normals facing the camera by a plane fit.
+
+Anchor (bench/bench_dense_speed.py --anchor): pyarchinit-photogrammetry-core 0.5.0's
+CPU PatchMatch on the test scene's middle view at 320x240 took 14.7 s for 0.14%
+median error and 99.9% of the ball; ``plane_sweep`` 0.9 s for 0.105% and 97%.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..deps import cv2 as _cv2
+
+
+@dataclass(frozen=True)
+class StereoParams:
+    scale: float = 0.5          # map side / photo side
+    neighbours: int = 5         # sources per photo
+    min_planes: int = 48
+    max_planes: int = 128
+    plane_step_px: float = 1.0  # source motion between neighbouring planes
+    window: int = 7             # NCC window side, map pixels
+    fine_steps: int = 6         # finer levels: hypotheses each side of the coarser depth
+    fine_step_px: float = 1.0   # their spacing, pixels of source motion at their level
+    top_k: int = 2              # sources averaged per pixel (the best ones)
+    max_cost: float = 0.5       # 1 - NCC
+    min_texture: float = 0.004  # grey std in the window (0-1 images)
+    depth_tol: float = 0.01     # geometric check: relative depth agreement
+    # Geometric check: forward-backward reprojection, map pixels. On the test scene at
+    # medium, 1 px kept 74% of the ball, 2 px 78%, at the same median error (0.09%).
+    max_reproj_px: float = 2.0
+    min_agree: int = 2          # geometric check: neighbours that must agree
+    normal_window: int = 15     # plane-fit window of the normals, map pixels
+
+
+# Measured with bench/bench_dense_speed.py on this project's shared 2-core machine
+# (2 workers; "s/MP" = wall seconds of run_dense per megapixel of the ORIGINAL photos,
+# CPU seconds in brackets since another job shared the machine). Synthetic = the
+# analytic ball-on-ground scene (6 views of 640x480, exact depth): median relative
+# depth error where the checked map has a value, share of the ball filled (all views
+# / the 4 inner views). Real = 5 photos of 3.2 MP (marychrisgo), no ground truth:
+# share of the image kept after the geometric check (a textureless wall fills much of
+# it) and fused points.
+#   low:    synthetic 1.4 s/MP (0.9), 0.14% error, fill 0.75 / 0.83;
+#           real 0.7 s/MP (0.5), image fill 0.48, 37k points
+#   medium: synthetic 3.2 s/MP (2.1, of which ~1.5 s is starting the 2 workers),
+#           0.10% error, fill 0.78 / 0.86; real 2.2 s/MP (1.5), image fill 0.40, 122k points
+#   high:   synthetic 7.3 s/MP (4.9), 0.06% error, fill 0.74 / 0.83;
+#           real 9.2 s/MP (6.2), image fill 0.26 (the full-size windows see less
+#           texture on real photos), 336k points
+PRESETS = {
+    # quarter side: 1/16 of the pixels; a quick preview
+    "low": StereoParams(scale=0.25, neighbours=4, min_planes=32, max_planes=64, window=5, top_k=2,
+                        normal_window=11, max_reproj_px=1.0),
+    # half side (as the paper's medium): 1/4 of the pixels; the default
+    "medium": StereoParams(scale=0.5, neighbours=5, min_planes=48, max_planes=128, window=7, top_k=2),
+    # full side: every pixel, one more source, finer planes; about 4x the time of medium
+    "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=2,
+                         normal_window=21, plane_step_px=0.75),
+}
+
+
+def params_for(quality: str, **overrides) -> StereoParams:
+    if quality not in PRESETS:
+        raise ValueError(f"quality must be one of {', '.join(PRESETS)}, not {quality!r}")
+    return replace(PRESETS[quality], **{k: v for k, v in overrides.items() if v is not None})
+
+
+def map_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+
+
+def scaled_K(K, width, height, map_width, map_height) -> np.ndarray:
+    """K of a map, scaled by the map/photo size ratio exactly as COLMAP's fusion does."""
+    sx, sy = map_width / width, map_height / height
+    return np.diag([sx, sy, 1.0]) @ np.asarray(K, float)
+
+
+def prepare_image(image, map_width: int, map_height: int) -> np.ndarray:
+    """Grey float32 0-1 at map size, sampled so that map pixel j is photo coordinate
+    j/s (see the module docstring), with a Gaussian pre-blur against aliasing."""
+    cv2 = _cv2()
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    scale = 255.0 if img.dtype == np.uint8 else (65535.0 if img.dtype == np.uint16 else 1.0)
+    img = img.astype(np.float32) / np.float32(scale)
+    h, w = img.shape
+    sx, sy = map_width / w, map_height / h
+    if abs(sx - 1) < 1e-9 and abs(sy - 1) < 1e-9:
+        return img
+    if sx < 1 or sy < 1:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=0.5 / min(sx, 1.0) if sx < 1 else 0.01,
+                               sigmaY=0.5 / min(sy, 1.0) if sy < 1 else 0.01)
+    M = np.array([[1 / sx, 0, 0], [0, 1 / sy, 0]], np.float64)
+    return cv2.warpAffine(img, M, (map_width, map_height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def relative_pose(R_ref, t_ref, R_src, t_src):
+    """(R, t) with x_src = R x_ref + t, from two cam_from_world poses."""
+    R = R_src @ R_ref.T
+    return R, t_src - R @ t_ref
+
+
+def span_px(K_ref, sources, depth_range) -> float:
+    """How far (pixels at K_ref's size) the depth range moves the widest-baseline source."""
+    near, far = depth_range
+    baseline = max(np.linalg.norm(t) for _img, _K, _R, t in sources)
+    return float(K_ref[0, 0] * baseline * (1.0 / near - 1.0 / far))
+
+
+def pyramid_levels(shape, span: float, params: StereoParams) -> int:
+    """Halvings below the map size: at least one, more until the coarsest level's span
+    fits ``max_planes`` planes, while its shorter side keeps 40 pixels."""
+    side = min(shape)
+    if side < 80:
+        return 0
+    levels = 1
+    while span / 2 ** levels > params.max_planes * params.plane_step_px and side / 2 ** (levels + 1) >= 40:
+        levels += 1
+    return levels
+
+
+def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress=None):
+    """Depth and cost maps of ``ref`` (grey float32 at map size), coarse to fine.
+
+    ``sources``: [(image, K, R, t)] at map size, with x_src = R x_ref + t.
+    Returns (depth, cost), depth 0 where no confident value; float32.
+
+    The coarsest level of an image pyramid (halved until the depth range spans at
+    most ``max_planes`` pixels of source motion) sweeps fronto-parallel planes over
+    the whole range, about ``plane_step_px`` apart. Each finer level tries only
+    ``2*fine_steps+1`` per-pixel hypotheses around the upsampled depth of the level
+    below, ``fine_step_px`` of source motion apart (at least a quarter of the level
+    below's spacing, so together they cover 1.5 of its steps either side). A per-pixel
+    hypothesis costs what a plane costs (the warp is a ``cv2.remap`` by maps computed
+    from the depth either way); the finer levels' windows follow the coarse surface
+    instead of a fronto-parallel plane; and the work no longer grows with the depth
+    range. Measured on the real 5-photo set at medium (range 8-27 m, 570-820 px of
+    source motion at map size): two levels with 128 planes had 6 px between planes
+    and filled 32% of the pixels; with the pyramid the planes are ~1 px apart.
+    """
+    cv2 = _cv2()
+    h, w = ref.shape
+    near, far = depth_range
+    lo, hi = 1.0 / far, 1.0 / near
+    span = span_px(K_ref, sources, depth_range)
+    levels = pyramid_levels((h, w), span, params)
+    sizes = [(w, h)]
+    for _ in range(levels):
+        sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+
+    def at(level):
+        lw, lh = sizes[level]
+        if level == 0:
+            return ref, K_ref, sources
+        S = np.diag([lw / w, lh / h, 1.0])
+        return (prepare_image(ref, lw, lh), S @ K_ref,
+                [(prepare_image(img, lw, lh), S @ K, R, t) for img, K, R, t in sources])
+
+    n_planes = int(np.clip(np.ceil(span * sizes[-1][0] / w / params.plane_step_px),
+                           params.min_planes, params.max_planes))
+    n_hyps = 2 * params.fine_steps + 1
+    work = [n_planes * sizes[-1][0] * sizes[-1][1]] + [n_hyps * sw * sh for sw, sh in reversed(sizes[:-1])]
+    done = np.cumsum([0] + work) / sum(work)
+
+    def sub(i):
+        return None if progress is None else (lambda f: progress(done[i] + f * (done[i + 1] - done[i])))
+
+    r, K, srcs = at(levels)
+    inv = np.linspace(lo, hi, n_planes)
+    spacing = float(inv[1] - inv[0]) if n_planes > 1 else hi - lo
+    best, best_i, rho, ok = _sweep(r, K, srcs, [np.float32(x) for x in inv], params, sub(0))
+    for i, level in enumerate(range(levels - 1, -1, -1), start=1):
+        # Start everywhere: coarse holes filled from valid neighbours (normalised box),
+        # pixels with nothing near at the middle of the range; a median against spikes.
+        good = ((best < params.max_cost + 0.2) & (best_i >= 0)).astype(np.float32)
+        num = cv2.boxFilter(rho * good, cv2.CV_32F, (9, 9), normalize=False)
+        den = cv2.boxFilter(good, cv2.CV_32F, (9, 9), normalize=False)
+        rho = np.where(good > 0, rho, np.where(den > 0, num / np.maximum(den, 1e-6), 0.5 * (lo + hi)))
+        rho = cv2.medianBlur(rho.astype(np.float32), 5)
+        r, K, srcs = at(level)
+        centre = cv2.resize(rho, sizes[level], interpolation=cv2.INTER_LINEAR)
+        per_px = (hi - lo) / max(span_px(K, srcs, depth_range), 1e-9)  # inverse depth per pixel of motion
+        spacing = max(params.fine_step_px * per_px, 0.25 * spacing)
+        k = params.fine_steps
+        hyps = [centre + np.float32(j * spacing) for j in range(-k, k + 1)]
+        best, best_i, rho, ok = _sweep(r, K, srcs, hyps, params, sub(i), refine_step=spacing)
+    return _finish(best, best_i, rho, ok, ref, params, (lo, hi))
+
+
+def _finish(best, best_i, rho, ok, ref, params, inv_range):
+    cv2 = _cv2()
+    win = (params.window, params.window)
+    mu_r = cv2.boxFilter(ref, cv2.CV_32F, win, borderType=cv2.BORDER_REFLECT)
+    var_r = cv2.boxFilter(ref * ref, cv2.CV_32F, win, borderType=cv2.BORDER_REFLECT) - mu_r * mu_r
+    texture = np.sqrt(np.maximum(var_r, 0)) > params.min_texture
+    ok = ok & texture & (best < params.max_cost) & (rho >= inv_range[0]) & (rho <= inv_range[1])
+    depth = np.where(ok, 1.0 / np.where(ok, rho, 1.0), 0.0).astype(np.float32)
+    return depth, np.where(ok, best, 2.0).astype(np.float32)
+
+
+def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=None):
+    """Winner-take-all over ``hypotheses`` (inverse depths: scalars for planes, or
+    per-pixel arrays), with parabolic refinement.
+
+    Returns (best cost, best index, refined inverse depth, ok) where ok says the
+    best hypothesis has a neighbour hypothesis on both sides (so it is a real minimum,
+    not the end of the searched range)."""
+    cv2 = _cv2()
+    h, w = ref.shape
+    win = (params.window, params.window)
+
+    def box(a):
+        return cv2.boxFilter(a, cv2.CV_32F, win, borderType=cv2.BORDER_REFLECT)
+
+    mu_r = box(ref)
+    var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
+    top_k = min(params.top_k, max(1, len(sources) - 1))  # with 2 sources: the better one
+    u, v = _pixel_grid(h, w)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K_ref).T.astype(np.float32)
+    prepared = []
+    for img, K_src, R, t in sources:
+        # Source pixel of depth 1/rho: (A x + rho e) / (A_3 x + rho e_3).
+        A = (rays @ (K_src @ R).T.astype(np.float32))
+        e = (K_src @ t).astype(np.float32)
+        prepared.append((img, [np.ascontiguousarray(A[..., i]) for i in range(3)], e))
+
+    best = np.full((h, w), np.inf, np.float32)
+    best_i = np.full((h, w), -1, np.int32)
+    c_prev = np.full((h, w), np.nan, np.float32)   # cost at best_i - 1
+    c_next = np.full((h, w), np.nan, np.float32)   # cost at best_i + 1
+    last = np.full((h, w), np.nan, np.float32)     # cost at the previous hypothesis
+    n = len(hypotheses)
+    for p, rho in enumerate(hypotheses):
+        lows = [np.full((h, w), 2.0, np.float32) for _ in range(top_k)]
+        for img, (ax, ay, az), e in prepared:
+            denom = 1.0 / (az + rho * e[2])
+            mx = (ax + rho * e[0]) * denom
+            my = (ay + rho * e[1]) * denom
+            # Border -1 (images are 0-1): a negative sample means "outside the source".
+            warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            outside = (warped < 0) | (denom <= 0)
+            mu_s = box(warped)
+            var_s = box(warped * warped) - mu_s * mu_s
+            cov = box(warped * ref) - mu_r * mu_s
+            cost = 1.0 - cov / np.sqrt(np.maximum(var_r * var_s, 1e-12))
+            np.putmask(cost, outside, 2.0)
+            for j in range(top_k):  # insert into the running k smallest
+                lo = np.minimum(lows[j], cost)
+                cost = np.maximum(lows[j], cost)
+                lows[j] = lo
+        c = lows[0] if top_k == 1 else sum(lows) / np.float32(top_k)
+        just = best_i == p - 1
+        c_next[just] = c[just]
+        better = c < best
+        best[better] = c[better]
+        best_i[better] = p
+        c_prev[better] = last[better]
+        last = c
+        if progress is not None and p % 8 == 7:
+            progress((p + 1) / n)
+
+    # Sub-step refinement: vertex of the parabola through (p-1, p, p+1).
+    denom = c_prev - 2 * best + c_next
+    with np.errstate(invalid="ignore", divide="ignore"):
+        offset = np.where(denom > 1e-6, 0.5 * (c_prev - c_next) / denom, 0.0)
+    offset = np.clip(np.nan_to_num(offset), -0.5, 0.5).astype(np.float32)
+    if refine_step is None:  # planes: scalar hypotheses, evenly spaced
+        inv = np.array(hypotheses, np.float32)
+        rho = inv[np.clip(best_i, 0, n - 1)] + offset * (inv[1] - inv[0] if n > 1 else 0)
+    else:
+        stack = hypotheses[0] + np.float32(refine_step) * (np.clip(best_i, 0, n - 1) + offset)
+        rho = stack.astype(np.float32)
+    ok = (best_i > 0) & (best_i < n - 1) & np.isfinite(c_prev) & np.isfinite(c_next) & (rho > 0)
+    return best, best_i, rho.astype(np.float32), ok
+
+
+def _pixel_grid(h, w):
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return u, v
+
+
+def backproject(depth, K):
+    """Camera-space points (H, W, 3) of a depth map (map pixel (col, row) = K coordinate)."""
+    h, w = depth.shape
+    u, v = _pixel_grid(h, w)
+    x = (u - K[0, 2]) / K[0, 0] * depth
+    y = (v - K[1, 2]) / K[1, 1] * depth
+    return np.stack([x, y, depth], -1).astype(np.float32)
+
+
+def consistent(depth, K, others, params: StereoParams) -> np.ndarray:
+    """Mask of pixels of ``depth`` confirmed by at least ``params.min_agree`` of
+    ``others`` = [(depth_j, K_j, R, t)] (x_j = R x + t, maps at map size)."""
+    cv2 = _cv2()
+    h, w = depth.shape
+    valid = depth > 0
+    X = backproject(depth, K).reshape(-1, 3)
+    u0, v0 = _pixel_grid(h, w)
+    agree = np.zeros((h, w), np.int32)
+    for d_j, K_j, R, t in others:
+        Xj = X @ R.T.astype(np.float32) + t.astype(np.float32)
+        z = Xj[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uj = (K_j[0, 0] * Xj[:, 0] / z + K_j[0, 2]).astype(np.float32).reshape(h, w)
+            vj = (K_j[1, 1] * Xj[:, 1] / z + K_j[1, 2]).astype(np.float32).reshape(h, w)
+        uj = np.nan_to_num(uj, nan=-1e6, posinf=-1e6, neginf=-1e6)
+        vj = np.nan_to_num(vj, nan=-1e6, posinf=-1e6, neginf=-1e6)
+        dj = cv2.remap(d_j, uj, vj, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        z = z.reshape(h, w)
+        ok = (dj > 0) & (z > 0) & (np.abs(z - dj) <= params.depth_tol * dj)
+        # Forward-backward: the source's own point at that pixel, back in this view.
+        Yj = np.stack([(uj - K_j[0, 2]) / K_j[0, 0] * dj, (vj - K_j[1, 2]) / K_j[1, 1] * dj, dj], -1)
+        Y = (Yj.reshape(-1, 3) - t.astype(np.float32)) @ R.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ub = (K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2]).reshape(h, w)
+            vb = (K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2]).reshape(h, w)
+            ok &= (ub - u0) ** 2 + (vb - v0) ** 2 <= params.max_reproj_px ** 2
+        agree += ok
+    return valid & (agree >= min(params.min_agree, len(others)))
+
+
+def normals_from_depth(depth, K, window: int = 9, min_fraction: float = 0.5) -> np.ndarray:
+    """Camera-space unit normals (H, W, 3) facing the camera; zero where unknown.
+
+    For a plane, inverse depth is exactly linear in the pixel coordinates: with
+    n.X = h, 1/z = m.(u, v, 1) where m = K^-T n / h. So a weighted least-squares fit
+    of rho = a du + b dv + c over a ``window`` around each pixel (valid pixels only,
+    sums by separable filters) gives m, and n = -K^T m (negated to face the camera).
+    Measured on the ball-and-ground test scene at medium (exact maps give 0.01
+    degrees): window 9 -> median error 4.5 degrees, 15 -> 2.3 (98% under 10), 21 ->
+    1.3 but smeared over depth edges; finite differences of a 5x5-smoothed depth gave
+    6.6. It matters: COLMAP's fusion drops pixels whose normals differ by more than 10
+    degrees (on a real 5-photo set: 24k points at 10 degrees, 66k with no limit).
+    A normal needs the pixel valid and ``min_fraction`` of its window valid.
+    """
+    cv2 = _cv2()
+    h, w = depth.shape
+    valid = depth > 0
+    wgt = valid.astype(np.float32)
+    rho = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0).astype(np.float32) * wgt
+    r = window // 2
+    k = np.arange(-r, r + 1, dtype=np.float32)
+    one = np.ones_like(k)
+
+    def sums(img, kx, ky):  # sum over the window of img * kx(du) * ky(dv)
+        return cv2.sepFilter2D(img, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+
+    S, Su, Sv = sums(wgt, one, one), sums(wgt, k, one), sums(wgt, one, k)
+    Suu, Svv, Suv = sums(wgt, k * k, one), sums(wgt, one, k * k), sums(wgt, k, k)
+    Sr, Sur, Svr = sums(rho, one, one), sums(rho, k, one), sums(rho, one, k)
+    ok = valid & (S >= min_fraction * window * window)
+    # Solve the symmetric 3x3 normal equations per pixel by the adjugate (float64,
+    # elementwise: 10x faster than np.linalg.solve on a stack of matrices).
+    a11, a12, a13, a22, a23, a33 = (x.astype(np.float64) for x in (Suu, Suv, Su, Svv, Sv, S))
+    b1, b2, b3 = (x.astype(np.float64) for x in (Sur, Svr, Sr))
+    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    ok &= det > 1e-6 * np.maximum(a11 * a22 * a33, 1e-30)
+    inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    a_ = (c11 * b1 + c12 * b2 + c13 * b3) * inv_det
+    b_ = (c12 * b1 + c22 * b2 + c23 * b3) * inv_det
+    c_ = (c13 * b1 + c23 * b2 + c33 * b3) * inv_det
+    u, v = _pixel_grid(h, w)
+    m0, m1 = a_.astype(np.float32), b_.astype(np.float32)
+    m2 = (c_ - a_ * u - b_ * v).astype(np.float32)    # rho = m . (u, v, 1)
+    K = np.asarray(K, np.float32)                       # PINHOLE: no skew
+    nx, ny = -K[0, 0] * m0, -K[1, 1] * m1               # n = -(K^T m)
+    nz = -(K[0, 2] * m0 + K[1, 2] * m1 + m2)
+    with np.errstate(divide="ignore"):
+        inv_norm = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
+    ok &= np.isfinite(inv_norm)
+    scale = np.where(ok, inv_norm, 0).astype(np.float32)
+    return _cv2().merge([nx * scale, ny * scale, nz * scale])
