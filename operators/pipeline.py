@@ -15,6 +15,7 @@ from ..uw_addon.blender.scene import build_scene, export_glb
 from ..uw_addon.pipeline import PipelineOptions
 from ..uw_addon.progress import Progress
 from .jobs import JobOperator, child_process_work, report_error
+from .reconstruct import DENSE_QUALITIES
 
 LABEL = "Whole Pipeline"
 ICON = "PLAY"
@@ -26,6 +27,11 @@ class UW_PG_pipeline(bpy.types.PropertyGroup):
     out_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
                                       description="Folder for enhanced photos, the workspace, model.blend and model.glb")
     enhance: bpy.props.BoolProperty(name="Enhance", default=True, description="Adams local enhancement first")
+    dense: bpy.props.BoolProperty(
+        name="Dense Surface", default=True,
+        description="Depth maps per photo, fused: the mesh gets the scene's real shape (off: the sparse points)")
+    dense_quality: bpy.props.EnumProperty(name="Dense Quality", default="medium", items=DENSE_QUALITIES,
+                                          description="Image scale and effort of the depth maps")
     trim: bpy.props.BoolProperty(name="Trim Cocoon", default=True)
     recolour: bpy.props.BoolProperty(name="Recolour Textures", default=True)
     mesh_depth: bpy.props.IntProperty(name="Mesh Depth", default=9, min=5, max=13,
@@ -53,7 +59,9 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         out = bpy.path.abspath(settings.out_dir) or str(Path(images).resolve().parent / "uw_out")
         argv = ["pipeline", images, "--out", out, "--mesh-depth", str(settings.mesh_depth),
                 "--page-size", settings.page_size, "--no-blender"]
-        argv += [flag for flag, on in (("--no-enhance", settings.enhance), ("--no-trim", settings.trim)) if not on]
+        argv += [flag for flag, on in (("--no-enhance", settings.enhance), ("--no-trim", settings.trim),
+                                       ("--no-dense", settings.dense)) if not on]
+        argv += ["--dense-quality", settings.dense_quality]
         return self.start_job(context, child_process_work(argv), "Pipeline")
 
     def finish(self, context, result):
@@ -94,6 +102,11 @@ def draw(layout, context):
     row.prop(settings, "enhance", toggle=True)
     row.prop(settings, "trim", toggle=True)
     row.prop(settings, "recolour", toggle=True)
+    row = layout.row(align=True)
+    row.prop(settings, "dense")
+    sub = row.row()
+    sub.enabled = settings.dense
+    sub.prop(settings, "dense_quality", text="")
     row = layout.row(align=True)
     row.prop(settings, "mesh_depth")
     row.prop(settings, "page_size", text="")

@@ -4,7 +4,7 @@ stays an error message; Blender keeps running). Thin: settings -> options -> the
 
 import bpy
 
-from ..uw_addon.commands.reconstruct import to_argv
+from ..uw_addon.commands.reconstruct import dense_argv, to_argv
 from ..uw_addon.io.workspace import WorkspaceError, locate
 from ..uw_addon.reconstruct.reproj_filter import FilterOptions
 from ..uw_addon.reconstruct.sfm import ReconstructOptions
@@ -15,6 +15,12 @@ ICON = "CAMERA_DATA"
 
 _D = ReconstructOptions()
 _F = FilterOptions()
+
+
+DENSE_QUALITIES = [
+    ("low", "Low", "Quarter-side images: the fastest, for a first look (about 1 s per megapixel here)"),
+    ("medium", "Medium", "Half the side, as the Adams workflow (about 2-3 s per megapixel on 2 cores)"),
+    ("high", "High", "Full resolution: finest depth, about 3x medium's time")]
 
 
 def _items(*pairs):
@@ -72,6 +78,12 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     undistort: bpy.props.BoolProperty(
         name="Undistorted Workspace", default=_D.undistort,
         description="Also write dense/ with undistorted photos")
+    dense: bpy.props.BoolProperty(
+        name="Dense Surface", default=True,
+        description="Then depth maps per photo, fused into a dense cloud, and its Poisson mesh "
+                    "(needs Undistort; the surface's real shape, at minutes per hundred photos)")
+    dense_quality: bpy.props.EnumProperty(name="Dense Quality", default="medium", items=DENSE_QUALITIES,
+                                          description="Image scale and effort of the depth maps")
     import_after: bpy.props.BoolProperty(
         name="Import When Done", default=True,
         description="Import the model into the scene when the reconstruction finishes")
@@ -124,6 +136,8 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
             self.report({"ERROR"}, "Reconstruct: choose a photo folder and a workspace folder")
             return {"CANCELLED"}
         argv = to_argv(images, workspace, options_from_settings(settings))
+        if settings.dense and settings.undistort:
+            argv += dense_argv(settings.dense_quality)
         return self.start_job(context, child_process_work(argv), "Reconstruct")
 
     def finish(self, context, result):
@@ -131,6 +145,9 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         summary = (f"{result['registered']}/{result['images']} photos registered, "
                    f"{result['points']} points, RMS {result['rms_before']:.2f} -> "
                    f"{result['rms_after']:.2f} px")
+        dense = result.get("dense")
+        if dense:
+            summary += f"; {dense['depth_maps']} depth maps, {dense['fused_points']:,} dense points"
         settings.last_summary = summary
         for warning in result.get("warnings", []):
             self.report({"WARNING"}, f"Reconstruct: {warning}")
@@ -170,6 +187,12 @@ def draw(layout, context):
     col.prop(settings, "filter_min_fraction")
     col.prop(settings, "min_observations")
     layout.prop(settings, "undistort")
+    row = layout.row(align=True)
+    row.enabled = settings.undistort
+    row.prop(settings, "dense")
+    sub = row.row()
+    sub.enabled = settings.dense
+    sub.prop(settings, "dense_quality", text="")
     if _importer_available():
         layout.prop(settings, "import_after")
     layout.operator(UW_OT_reconstruct.bl_idname, icon="CAMERA_DATA")

@@ -25,6 +25,7 @@ from .progress import Cancelled, Progress, StderrReporter
 STAGES = (
     ("enhance", "enhance"),
     ("reconstruct", "reconstruct"),
+    ("dense", "dense"),
     ("import", "import_model"),
     ("trim", "trim"),
     ("recolour", "recolour"),
@@ -49,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m uw_addon",
         description="Underwater photogrammetry: dive photos to an exhibition-ready 3D model. "
-                    "Stages, in pipeline order: enhance, reconstruct, import, trim, recolour; "
+                    "Stages, in pipeline order: enhance, reconstruct, dense, import, trim, recolour; "
                     "'pipeline' runs them all.",
     )
     parser.add_argument("--version", action="version", version=f"uw_addon {__version__}")

@@ -1,8 +1,9 @@
 """The whole chain, headless: photos in, ``model.blend`` and ``model.glb`` out.
 
     out/enhanced/         enhanced photos (same names, EXIF kept)
-    out/workspace/        a standard COLMAP workspace (database, sparse/0, dense/,
-                          meshed-poisson.ply, textured/ mesh and atlas pages)
+    out/workspace/        a standard COLMAP workspace (database, sparse/0, dense/ with the
+                          depth maps and fused.ply, meshed-poisson.ply, textured/ mesh and
+                          atlas pages)
     out/model.blend       cameras, point cloud and the trimmed, recoloured textured mesh
     out/model.glb         the textured mesh for the exhibition
     out/summary.json      every stage's figures
@@ -34,6 +35,8 @@ class PipelineError(Exception):
 @dataclasses.dataclass
 class PipelineOptions:
     enhance: bool = True
+    dense: bool = True                  # depth maps and fusion; False: mesh the sparse points
+    dense_options: object = None        # dense.DenseOptions (defaults when None)
     trim: bool = True
     recolour: bool = True
     mesh_depth: int = 9
@@ -46,11 +49,12 @@ class PipelineOptions:
 
 
 # Share of the progress bar each step takes (measured on the sample, roughly).
-_STEPS = (("enhance", 0.05), ("reconstruct", 0.55), ("surface", 0.25), ("blender", 0.15))
+_STEPS = (("enhance", 0.05), ("reconstruct", 0.35), ("dense", 0.3), ("surface", 0.18), ("blender", 0.12))
 
 
 def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progress=None) -> dict:
     """Run every stage on ``images`` (a folder or files) into ``out_dir``; return the figures."""
+    from .dense.stage import DenseOptions, run_dense
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
     from .reconstruct.sfm import ReconstructOptions, reconstruct
@@ -85,7 +89,11 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     summary["steps"]["reconstruct"] = {key: reconstruction.as_dict()[key] for key in (
         "registered", "images", "points", "rms_before", "rms_after", "seconds")}
 
-    surface_options = SurfaceOptions(mesh=MeshOptions(depth=options.mesh_depth),
+    if options.dense:
+        dense = run_dense(workspace / "dense", options.dense_options or DenseOptions(), spans["dense"])
+        summary["steps"]["dense"] = dense.as_dict()  # no fused points: the surface says it fell back
+
+    surface_options = SurfaceOptions(mesh=MeshOptions(depth=options.mesh_depth), use_dense=options.dense,
                                      texture=TextureOptions(page_size=options.page_size,
                                                             max_pages=options.max_pages))
     if not options.trim:

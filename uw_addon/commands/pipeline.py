@@ -5,10 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..log import get_logger
+from .dense import add_dense_options
+from .dense import options_from_args as dense_options_from_args
 
 logger = get_logger(__name__)
 
-HELP = ("Run the whole chain: enhance, reconstruct, mesh and texture, trim, import, recolour; "
+HELP = ("Run the whole chain: enhance, reconstruct, dense, mesh, trim and texture, import, recolour; "
         "save .blend and .glb (no IMAGES: the underwater sample in samples/pool)")
 
 
@@ -16,6 +18,9 @@ def configure(parser) -> None:
     parser.add_argument("images", nargs="?", help="folder of survey photos (default: the shipped sample)")
     parser.add_argument("--out", help="output folder (default: out/sample for the sample, else IMAGES/../uw_out)")
     parser.add_argument("--no-enhance", action="store_true", help="reconstruct from the original photos")
+    parser.add_argument("--no-dense", action="store_true",
+                        help="mesh the sparse points instead of dense depth maps (fast, but without the real shape)")
+    add_dense_options(parser, prefix="dense-")
     parser.add_argument("--no-trim", action="store_true", help="keep the extrapolated cocoon")
     parser.add_argument("--no-recolour", action="store_true", help="leave the textures' colours alone")
     parser.add_argument("--no-glb", action="store_true", help="save the .blend only")
@@ -45,6 +50,7 @@ def run(args, progress) -> dict:
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
     options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,
+                              dense=not args.no_dense, dense_options=dense_options_from_args(args),
                               recolour=not args.no_recolour, export_glb=not args.no_glb, blender=not args.no_blender,
                               mesh_depth=args.mesh_depth, page_size=args.page_size, max_pages=args.pages,
                               reconstruct_options=ReconstructOptions(matcher=args.matcher))

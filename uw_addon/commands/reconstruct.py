@@ -13,6 +13,8 @@ from ..log import get_logger
 from ..reconstruct.reproj_filter import FilterOptions
 from ..reconstruct.sfm import (CAMERA_SHARING, MAPPERS, MATCHERS, ReconstructError, ReconstructOptions,
                                reconstruct)
+from .dense import add_dense_options
+from .dense import run_on as run_dense_on
 
 logger = get_logger(__name__)
 
@@ -65,6 +67,9 @@ def configure(parser) -> None:
                         help="do not write the undistorted dense/ workspace")
     parser.add_argument("--threads", type=int, default=_D.num_threads, metavar="N",
                         help="threads for COLMAP (default -1: all cores)")
+    parser.add_argument("--dense", action="store_true",
+                        help="then the dense stage: depth maps, fusion and the dense mesh (see 'dense --help')")
+    add_dense_options(parser, prefix="dense-")
 
 
 def options_from_args(args) -> ReconstructOptions:
@@ -99,12 +104,20 @@ def to_argv(images, workspace, options: ReconstructOptions) -> list:
     return argv
 
 
+def dense_argv(quality: str, jobs: int = 0) -> list:
+    """``reconstruct``'s extra arguments that run the dense stage after it (for a child process)."""
+    return ["--dense", "--dense-quality", quality, "--dense-jobs", str(int(jobs))]
+
+
 def run(args, progress) -> dict:
     import sys
 
     from ..cli import CommandError
+    if args.dense and not args.undistort:
+        raise CommandError("--dense needs the undistorted dense/ folder: leave out --no-undistort")
     try:
-        result = reconstruct(args.images, args.workspace, options_from_args(args), progress)
+        result = reconstruct(args.images, args.workspace, options_from_args(args),
+                             progress.sub(0.0, 0.6) if args.dense else progress)
     except ReconstructError as error:
         raise CommandError(str(error)) from None
     for line in result.warnings:
@@ -119,4 +132,6 @@ def run(args, progress) -> dict:
               file=sys.stderr)
     figures = result.as_dict()
     figures["failed"] = result.skipped  # unreadable photos: the run went on without them
+    if args.dense:
+        figures["dense"] = run_dense_on(args.workspace, args, progress.sub(0.6, 1.0))
     return figures

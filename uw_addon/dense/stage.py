@@ -430,3 +430,28 @@ def _cuda_patch_match(dense, usable, params, progress) -> None:
     finally:
         done.set()
     progress.update(1.0, "patch match done")
+
+
+# ---------------------------------------------------------------- on a workspace
+
+def dense_workspace(workspace, options: DenseOptions | None = None, mesh_options=None, progress=None) -> dict:
+    """The dense stage on a COLMAP workspace: depth maps and fusion in ``workspace/dense``, then
+    (unless ``mesh_options`` is False) the Poisson mesh of the fused points into
+    ``workspace/meshed-poisson.ply``. Returns the figures the CLI prints: ``depth_maps``,
+    ``fused_points``, ``faces``, ``seconds``, ``method`` ("cpu" or "cuda"), ``skipped``...
+    """
+    from ..surface.build import mesh_workspace  # the surface stage's meshing, shared
+    started = time.perf_counter()
+    progress = progress if progress is not None else null_progress()
+    workspace = Path(workspace)
+    dense = workspace / "dense" if (workspace / "dense").is_dir() or not (workspace / "images").is_dir() \
+        else workspace  # the dense folder itself may be given
+    meshing = mesh_options is not False
+    result = run_dense(dense, options, progress.sub(0.0, 0.8 if meshing else 1.0)).as_dict()
+    result["faces"] = 0
+    if meshing and result["fused_points"]:
+        root = dense.parent if dense.name == "dense" else dense
+        mesh = mesh_workspace(root, mesh_options, use_dense=True, progress=progress.sub(0.8, 1.0))
+        result.update(faces=mesh["mesh_faces"], mesh=mesh["mesh"])
+    result["seconds"] = round(time.perf_counter() - started, 3)
+    return result

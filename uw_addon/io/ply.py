@@ -315,3 +315,40 @@ def _ascii_records(path, chunk, element, first_line):
                            f"({', '.join(name for name, _t in properties)})") from None
     return {name: (values if isinstance(t, tuple) else np.array(values).astype(t))
             for (name, t), values in zip(properties, columns.values())}
+
+
+def write_ply(path, vertices, faces=None, normals=None, colors=None) -> Path:
+    """Binary little-endian PLY, written atomically: float32 positions, optional normals,
+    uint8 colours and triangles (``vertex_indices`` as uchar count + int32 indices, as
+    COLMAP and Blender write them)."""
+    from .files import atomic_path
+    vertices = np.asarray(vertices, np.float32)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    data = np.empty(len(vertices), dtype=fields)
+    data["x"], data["y"], data["z"] = vertices.T
+    if normals is not None:
+        data["nx"], data["ny"], data["nz"] = np.asarray(normals, np.float32).T
+    if colors is not None:
+        colors = np.asarray(colors, np.uint8)
+        data["red"], data["green"], data["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
+    types = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}"]
+    header += [f"property {types[t]} {name}" for name, t in fields]
+    if faces is not None:
+        faces = np.asarray(faces)
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+        records = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+        records["n"], records["v"] = 3, faces[:, :3]
+    header.append("end_header")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(data.tobytes())
+            if faces is not None:
+                f.write(records.tobytes())
+    return path

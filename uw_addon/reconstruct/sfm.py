@@ -351,7 +351,8 @@ def _phase(phases: dict, name: str, images_dir: Path):
 
 # What later stages (or COLMAP's dense steps) make from a model, at the top of a
 # workspace or in dense/: none of it matches a new model.
-DERIVED_OUTPUTS = ("fused.ply", "meshed-poisson.ply", "meshed-delaunay.ply", "textured")
+DERIVED_OUTPUTS = ("fused.ply", "meshed-poisson.ply", "meshed-delaunay.ply", "meshed-trimmed.ply",
+                   "meshed-simplified.ply", "textured")
 STALE_FOLDER = "stale-outputs"
 
 

@@ -4,9 +4,14 @@
                                       for trimming), vertex colours, density "value"
     workspace/textured/textured.obj   the mesh with UVs, .mtl and atlas pages
 
-The textured mesh is trimmed first (:mod:`uw_addon.trim`, against the model's
-points and cameras), so no atlas space is spent on the cocoon; the untrimmed
-Poisson mesh stays in the workspace for anyone who wants to trim by hand.
+The mesh is made from the fused dense cloud (``dense/fused.ply``, the dense stage's
+output) when the workspace has one, else from the sparse points, and the result says
+which (``mesh_source``): a sparse cloud has a few thousand points per photo where a
+depth map has hundreds of thousands, and only the dense one has the scene's shape.
+
+The textured mesh is trimmed first (:mod:`uw_addon.trim`, against the same points and
+the cameras), so no atlas space is spent on the cocoon; the untrimmed Poisson mesh
+stays in the workspace for anyone who wants to trim by hand.
 
 The undistorted model (``dense/sparse`` + ``dense/images``, pinhole cameras) is
 preferred when the workspace has it, because texturing samples photos through a
@@ -21,11 +26,11 @@ from pathlib import Path
 from ..geometry.camera import cameras_from_model
 from ..geometry.mesh import compact
 from ..io.colmap import read_model
-from ..io.ply import read_ply
+from ..io.ply import read_ply, write_ply
 from ..io.workspace import WorkspaceError, locate
 from ..progress import null_progress
 from ..trim.cocoon import TrimOptions, classify
-from .meshing import MeshOptions, mesh_from_model
+from .meshing import MeshOptions, mesh_from_fused, mesh_from_model, simplify
 from .texture import TextureOptions, texture_mesh, write_obj
 
 
@@ -35,6 +40,8 @@ class SurfaceOptions:
     texture: TextureOptions = dataclasses.field(default_factory=TextureOptions)
     texture_mesh: bool = True
     trim: TrimOptions | None = dataclasses.field(default_factory=TrimOptions)  # None: keep the cocoon
+    use_dense: bool = True          # mesh the fused dense cloud when the workspace has one
+    max_faces: int | None = None    # simplify the trimmed mesh to about this many faces (None: keep all)
 
 
 class SurfaceError(Exception):
@@ -52,38 +59,78 @@ def find_model(workspace: Path):
     return location.model_dir, location.images_dir or Path(workspace) / "images", undistorted
 
 
+def fused_cloud(workspace) -> Path | None:
+    """The workspace's fused dense cloud (COLMAP's place for it: ``dense/fused.ply``), if any."""
+    workspace = Path(workspace)
+    for path in (workspace / "dense" / "fused.ply", workspace / "dense" / "0" / "fused.ply",
+                 workspace / "fused.ply"):
+        if path.is_file():
+            return path
+    return None
+
+
+def mesh_workspace(workspace, options: MeshOptions | None = None, use_dense: bool = True,
+                   progress=None) -> dict:
+    """Poisson-mesh the workspace into ``meshed-poisson.ply``: its fused dense cloud when it has
+    one (and ``use_dense``), else its sparse points. The figures say which (``mesh_source``)."""
+    options = options or MeshOptions()
+    progress = progress or null_progress()
+    workspace = Path(workspace)
+    mesh_path = workspace / "meshed-poisson.ply"
+    fused = fused_cloud(workspace) if use_dense else None
+    warnings = []
+    if fused is not None:
+        progress.update(0.0, f"meshing the fused dense points (Poisson, depth {options.depth})")
+        mesh_from_fused(fused, mesh_path, options, progress)
+    else:
+        model, _images, _undistorted = find_model(workspace)
+        progress.update(0.0, "meshing the sparse points (Poisson)")
+        mesh_from_model(read_model(model), mesh_path, options, progress)
+        if use_dense:
+            warnings.append(f"{workspace}: no fused dense cloud (dense/fused.ply); meshed the sparse points, "
+                            "which lack the scene's shape: run the dense stage first")
+    mesh = read_ply(mesh_path)
+    return {"mesh": str(mesh_path), "mesh_source": "dense" if fused is not None else "sparse",
+            "fused_ply": str(fused) if fused is not None else None, "mesh_vertices": int(len(mesh.vertices)),
+            "mesh_faces": int(len(mesh.faces) if mesh.faces is not None else 0), "warnings": warnings}
+
+
 def build_surface(workspace, options: SurfaceOptions | None = None, progress=None, images_dir=None) -> dict:
-    """Mesh the workspace's points with Poisson and texture the mesh from its photos."""
+    """Mesh the workspace's points with Poisson, trim and texture the mesh from its photos."""
     options = options or SurfaceOptions()
     progress = progress or null_progress()
     workspace = Path(workspace)
     model, found_images, undistorted = find_model(workspace)
     images_dir = Path(images_dir) if images_dir and not undistorted else found_images
-    mesh_path = workspace / "meshed-poisson.ply"
-    progress.update(0.0, "meshing the reconstructed points (Poisson)")
-    sparse = read_model(model)
-    mesh_from_model(sparse, mesh_path, options.mesh, progress.sub(0.0, 0.3))
-    mesh = read_ply(mesh_path)
-    result = {"mesh": str(mesh_path), "mesh_vertices": int(len(mesh.vertices)),
-              "mesh_faces": int(len(mesh.faces) if mesh.faces is not None else 0),
-              "undistorted": undistorted, "warnings": []}
+    result = mesh_workspace(workspace, options.mesh, options.use_dense, progress.sub(0.0, 0.3))
+    result["undistorted"] = undistorted
+    mesh = read_ply(result["mesh"])
     if not undistorted:
         result["warnings"].append(
             f"{model}: no undistorted model; texturing uses the cameras' pinhole part only")
     if not options.texture_mesh:
         progress.update(1.0, "mesh written")
         return result
+    sparse = read_model(model)
     cameras = cameras_from_model(sparse, images_dir)
     if not cameras:
         raise SurfaceError(f"{images_dir}: none of the model's photos were found here; cannot texture")
     vertices, faces = mesh.vertices, mesh.faces[:, :3]
     if options.trim is not None:
         progress.update(0.3, "trimming the cocoon before texturing")
-        trimmed = classify(vertices, faces, sparse.points.xyz, cameras, mesh.attributes.get("value"),
+        support = read_ply(result["fused_ply"]).vertices if result["fused_ply"] else sparse.points.xyz
+        trimmed = classify(vertices, faces, support, cameras, mesh.attributes.get("value"),
                            options.trim, progress.sub(0.3, 0.4))
         result.update(trimmed.summary())
         result["warnings"] += trimmed.warnings
         vertices, faces = compact(vertices, faces[~trimmed.cocoon])
+    if options.max_faces and len(faces) > options.max_faces:
+        progress.update(0.4, f"simplifying {len(faces):,} faces to about {options.max_faces:,}")
+        trimmed_ply = write_ply(workspace / "meshed-trimmed.ply", vertices, faces)
+        simplified = read_ply(simplify(trimmed_ply, workspace / "meshed-simplified.ply", options.max_faces,
+                                       len(faces)))
+        vertices, faces = simplified.vertices, simplified.faces[:, :3]
+        result["simplified_faces"] = int(len(faces))
     textured = texture_mesh(vertices, faces, cameras, options.texture, progress.sub(0.4, 0.95))
     obj = write_obj(textured, workspace / "textured", "textured", options.texture.image_format)
     result.update({"textured_mesh": str(obj), "texture_pages": len(textured.pages),

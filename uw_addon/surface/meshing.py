@@ -17,6 +17,7 @@ import numpy as np
 
 from ..deps import pycolmap as _pycolmap
 from ..io.files import atomic_path
+from ..io.ply import write_ply
 
 
 @dataclasses.dataclass
@@ -53,31 +54,6 @@ def estimate_normals(points: np.ndarray, viewpoints: np.ndarray, neighbours: int
     return normals.astype(np.float32)
 
 
-def write_ply_points(path, points, normals=None, colors=None) -> None:
-    """Binary little-endian PLY of points (with normals and uint8 colours when given)."""
-    points = np.asarray(points, np.float32)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if normals is not None:
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-    if colors is not None:
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    data = np.empty(len(points), dtype=fields)
-    data["x"], data["y"], data["z"] = points.T
-    if normals is not None:
-        data["nx"], data["ny"], data["nz"] = np.asarray(normals, np.float32).T
-    if colors is not None:
-        colors = np.asarray(colors, np.uint8)
-        data["red"], data["green"], data["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
-    types = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
-    header += [f"property {types[t]} {name}" for name, t in fields]
-    header.append("end_header")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(("\n".join(header) + "\n").encode("ascii"))
-            f.write(data.tobytes())
-
-
 def poisson_mesh(points, normals, colors, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
     """Poisson-mesh oriented points into ``output_ply`` (vertex colours and density kept)."""
     options = options or MeshOptions()
@@ -88,7 +64,7 @@ def poisson_mesh(points, normals, colors, output_ply, options: MeshOptions | Non
     if progress is not None:
         progress.update(0.05, "writing oriented points")
     source = output_ply.with_name(output_ply.stem + "-input.ply")
-    write_ply_points(source, points, normals, colors)
+    write_ply(source, points, normals=normals, colors=colors)
     poisson_options = pycolmap.PoissonMeshingOptions()
     poisson_options.depth = options.depth
     poisson_options.point_weight = options.point_weight
@@ -118,3 +94,34 @@ def mesh_from_model(model, output_ply, options: MeshOptions | None = None, progr
     centres = np.array([image.center for image in model.images.values()], np.float64)
     normals = estimate_normals(points.xyz, centres, options.normal_neighbours)
     return poisson_mesh(points.xyz, normals, points.rgb, output_ply, options, progress)
+
+
+def mesh_from_fused(fused_ply, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
+    """Poisson mesh of a fused dense cloud (COLMAP's ``fused.ply``: positions, normals, colours).
+
+    Fusion writes each point's normal from the depth maps' normals, oriented towards the
+    cameras that saw it, so no normal estimation is needed; a cloud without normals (another
+    tool's) has them estimated, turned away from the cloud's centre."""
+    from ..io.ply import read_ply
+    options = options or MeshOptions()
+    cloud = read_ply(fused_ply)
+    if len(cloud.vertices) < 10:
+        raise MeshingError(f"{fused_ply}: {len(cloud.vertices)} fused points: too few to mesh")
+    normals = cloud.normals
+    if normals is None or not np.isfinite(normals).all():
+        centre = cloud.vertices.mean(axis=0)
+        viewpoints = centre + 10 * (cloud.vertices - centre)
+        normals = estimate_normals(cloud.vertices, viewpoints, options.normal_neighbours)
+    colors = cloud.colors[:, :3] if cloud.colors is not None else None
+    return poisson_mesh(cloud.vertices, normals, colors, output_ply, options, progress)
+
+
+def simplify(input_ply, output_ply, max_faces: int, faces: int) -> Path:
+    """COLMAP's quadric-error decimation of a PLY mesh down to about ``max_faces`` (colours
+    interpolated); the per-vertex density does not survive it, so trim first."""
+    pycolmap = _pycolmap()
+    options = pycolmap.MeshSimplificationOptions()
+    options.target_face_ratio = float(min(1.0, max_faces / max(faces, 1)))
+    with atomic_path(output_ply) as tmp:
+        pycolmap.simplify_mesh(str(input_ply), str(tmp), options)
+    return Path(output_ply)
