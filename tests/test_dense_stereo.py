@@ -225,3 +225,19 @@ def test_cancel_leaves_whole_maps_and_rerun_reuses_them(scene):
     # Other options are other maps.
     fifth = run_dense(dense, DenseOptions(quality="low", jobs=1, fuse=False))
     assert fifth.reused == 0
+
+
+def test_too_little_disk_is_said_before_any_map_is_written(scene, monkeypatch):
+    """The maps' size is estimated from the photos and the preset; a disk with less free room
+    is refused with both figures, before a single map exists."""
+    import shutil
+    from collections import namedtuple
+
+    from uw_addon.dense import stage
+    dense, _K, _poses, _names = scene
+    real = shutil.disk_usage
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(stage.shutil, "disk_usage", lambda path: usage(real(path).total, real(path).total, 1000))
+    with pytest.raises(DenseError, match=r"the depth maps need about [0-9.]+ GB and only 0\.00 GB is free"):
+        run_dense(dense, DenseOptions(quality="low", jobs=1))
+    assert not any((dense / "stereo").rglob("*.bin"))
