@@ -194,6 +194,21 @@ def test_cli_options_round_trip():
     assert defaults == ReconstructOptions()
 
 
+def test_sparse_quality_presets_and_explicit_limits_on_top():
+    from uw_addon.reconstruct.sfm import SPARSE_QUALITIES
+    parse = build_parser().parse_args
+    detail = options_from_args(parse(["reconstruct", "p", "--workspace", "w", "--sparse-quality", "detail"]))
+    assert (detail.max_image_size, detail.max_num_features, detail.max_num_matches) == (0, 16384, 65536)
+    colmap = options_from_args(parse(["reconstruct", "p", "--workspace", "w", "--sparse-quality", "colmap"]))
+    assert (colmap.max_image_size, colmap.max_num_features, colmap.max_num_matches) == (3200, 8192, 32768)
+    mixed = options_from_args(parse(["reconstruct", "p", "--workspace", "w", "--sparse-quality", "detail",
+                                     "--max-features", "5000"]))
+    assert (mixed.max_image_size, mixed.max_num_features) == (0, 5000)
+    assert set(SPARSE_QUALITIES) == {"colmap", "detail"}
+    with pytest.raises(ValueError, match="sparse quality must be one of"):
+        ReconstructOptions.for_quality("ultra")
+
+
 def test_unknown_camera_model_is_refused(tmp_path):
     done = run_cli("reconstruct", tmp_path, "--workspace", tmp_path / "ws", "--camera-model", "FISHEYE9",
                    "--json")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..log import get_logger
 from .dense import add_dense_options
+from .reconstruct import add_sparse_quality
 from .dense import options_from_args as dense_options_from_args
 
 logger = get_logger(__name__)
@@ -30,6 +31,7 @@ def configure(parser) -> None:
     parser.add_argument("--page-size", type=int, default=4096, help="texture page size in texels (default 4096)")
     parser.add_argument("--pages", type=int, default=4, help="texture pages to fill, about (default 4)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential", "spatial"), default="exhaustive")
+    add_sparse_quality(parser)
 
 
 def run(args, progress) -> dict:
@@ -53,7 +55,8 @@ def run(args, progress) -> dict:
                               dense=not args.no_dense, dense_options=dense_options_from_args(args),
                               recolour=not args.no_recolour, export_glb=not args.no_glb, blender=not args.no_blender,
                               mesh_depth=args.mesh_depth, page_size=args.page_size, max_pages=args.pages,
-                              reconstruct_options=ReconstructOptions(matcher=args.matcher))
+                              reconstruct_options=ReconstructOptions.for_quality(args.sparse_quality,
+                                                                                  matcher=args.matcher))
     try:
         return run_pipeline(images, out, options, progress)
     except PipelineError as error:

@@ -11,8 +11,8 @@ import argparse
 
 from ..log import get_logger
 from ..reconstruct.reproj_filter import FilterOptions
-from ..reconstruct.sfm import (CAMERA_SHARING, MAPPERS, MATCHERS, ReconstructError, ReconstructOptions,
-                               reconstruct)
+from ..reconstruct.sfm import (CAMERA_SHARING, DEFAULT_SPARSE_QUALITY, MAPPERS, MATCHERS, SPARSE_QUALITIES,
+                               ReconstructError, ReconstructOptions, reconstruct)
 from .dense import add_dense_options
 from .dense import run_on as run_dense_on
 
@@ -40,13 +40,13 @@ def configure(parser) -> None:
     parser.add_argument("--camera-sharing", choices=CAMERA_SHARING, default=_D.camera_sharing,
                         help=f"one camera for all photos, per folder, or per photo (default "
                              f"{_D.camera_sharing}); photos of different sizes never share one")
-    parser.add_argument("--max-image-size", type=int, default=_D.max_image_size, metavar="PX",
-                        help="longest side SIFT sees; 0 = native resolution (default 0; "
-                             "COLMAP alone downscales to 3200)")
-    parser.add_argument("--max-features", type=int, default=_D.max_num_features, metavar="N",
-                        help=f"SIFT keypoints per photo (default {_D.max_num_features}; COLMAP's 8192)")
-    parser.add_argument("--max-matches", type=int, default=_D.max_num_matches, metavar="N",
-                        help=f"matches per photo pair (default {_D.max_num_matches}; COLMAP's 32768)")
+    add_sparse_quality(parser)
+    parser.add_argument("--max-image-size", type=int, default=None, metavar="PX",
+                        help="longest side SIFT sees; 0 = native resolution (default: the sparse quality's)")
+    parser.add_argument("--max-features", type=int, default=None, metavar="N",
+                        help="SIFT keypoints per photo (default: the sparse quality's)")
+    parser.add_argument("--max-matches", type=int, default=None, metavar="N",
+                        help="matches per photo pair (default: the sparse quality's)")
     parser.add_argument("--guided-matching", action=argparse.BooleanOptionalAction,
                         default=_D.guided_matching,
                         help="re-match guided by the two-view geometry (default off: on the "
@@ -72,11 +72,23 @@ def configure(parser) -> None:
     add_dense_options(parser, prefix="dense-")
 
 
+def add_sparse_quality(parser) -> None:
+    """``--sparse-quality``, also offered by ``pipeline``."""
+    described = "; ".join(f"{name}: {q['max_num_features']} keypoints at "
+                          f"{'native size' if not q['max_image_size'] else str(q['max_image_size']) + ' px'}"
+                          for name, q in SPARSE_QUALITIES.items())
+    parser.add_argument("--sparse-quality", choices=tuple(SPARSE_QUALITIES), default=DEFAULT_SPARSE_QUALITY,
+                        help=f"what SIFT sees and keeps ({described}; default %(default)s)")
+
+
 def options_from_args(args) -> ReconstructOptions:
-    return ReconstructOptions(
+    given = {key: value for key, value in (("max_image_size", args.max_image_size),
+                                           ("max_num_features", args.max_features),
+                                           ("max_num_matches", args.max_matches)) if value is not None}
+    return ReconstructOptions.for_quality(
+        args.sparse_quality, **given,
         camera_model=args.camera_model, camera_sharing=args.camera_sharing,
-        max_image_size=args.max_image_size, max_num_features=args.max_features,
-        max_num_matches=args.max_matches, guided_matching=args.guided_matching,
+        guided_matching=args.guided_matching,
         matcher=args.matcher, sequential_overlap=args.sequential_overlap, mapper=args.mapper,
         filter=FilterOptions(max_error=args.max_reproj_error, max_rounds=args.filter_rounds,
                              min_removed_fraction=args.filter_min_fraction,

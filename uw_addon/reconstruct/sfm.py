@@ -48,6 +48,19 @@ class ReconstructError(Exception):
     """A failure the user can act on; the message names the folder or file."""
 
 
+# What SIFT sees and keeps, by sparse quality. "colmap" is COLMAP's own defaults; "detail"
+# native resolution and twice the keypoints and matches. Once the dense stage carries the
+# surface's detail, the sparse model only has to register the photos and give good poses:
+# bench/bench_sparse_quality.py measures what "detail" buys (registration, pose error against
+# a known truth, the dense F-score) and what it costs.
+SPARSE_QUALITIES = {
+    "colmap": {"max_image_size": 3200, "max_num_features": 8192, "max_num_matches": 32768},
+    "detail": {"max_image_size": 0, "max_num_features": 16384, "max_num_matches": 65536},
+}
+DEFAULT_SPARSE_QUALITY = "colmap"
+_DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
+
+
 @dataclass
 class ReconstructOptions:
     """Options of :func:`reconstruct`; every default is stated here and in the CLI help.
@@ -57,15 +70,15 @@ class ReconstructOptions:
     camera_sharing: "single" (default: one camera for all photos), "per-folder"
         or "per-image". Photos of different sizes never share a camera: "single"
         then becomes one camera per size, and the result says so.
-    max_image_size: longest side SIFT sees, in pixels; 0 (default) = native
-        resolution, no downscaling (COLMAP alone would downscale to 3200 px). When
-        the free memory cannot hold even one photo's SIFT at that size (about
-        300 bytes per pixel, measured), it is lowered and the result says so;
-        fewer photos are then extracted in parallel first.
-    max_num_features: SIFT keypoint limit per photo (default 16384; COLMAP's is
-        8192). With two orientations per keypoint a 6 MP photo then gives about
-        29,000 keypoints.
-    max_num_matches: match limit per photo pair (default 65536; COLMAP's is 32768).
+    max_image_size: longest side SIFT sees, in pixels; 0 = native resolution, no
+        downscaling. When the free memory cannot hold even one photo's SIFT at that
+        size (about 300 bytes per pixel, measured), it is lowered and the result says
+        so; fewer photos are then extracted in parallel first.
+    max_num_features: SIFT keypoint limit per photo. At 16384, with two orientations
+        per keypoint, a 6 MP photo gives about 29,000 keypoints.
+    max_num_matches: match limit per photo pair.
+        These three default to the sparse quality DEFAULT_SPARSE_QUALITY
+        (:data:`SPARSE_QUALITIES`; :meth:`for_quality` gives the others).
     guided_matching: re-match guided by the two-view geometry (default False).
         The paper uses it "if available"; COLMAP's CPU implementation builds a
         dense keypoint-by-keypoint table: one 6 MP pair with 29,000 keypoints
@@ -82,9 +95,9 @@ class ReconstructOptions:
 
     camera_model: str = "SIMPLE_RADIAL"
     camera_sharing: str = "single"
-    max_image_size: int = 0
-    max_num_features: int = 16384
-    max_num_matches: int = 65536
+    max_image_size: int = _DEFAULT["max_image_size"]
+    max_num_features: int = _DEFAULT["max_num_features"]
+    max_num_matches: int = _DEFAULT["max_num_matches"]
     guided_matching: bool = False
     matcher: str = "exhaustive"
     sequential_overlap: int = 10
@@ -92,6 +105,13 @@ class ReconstructOptions:
     filter: FilterOptions = field(default_factory=FilterOptions)
     undistort: bool = True
     num_threads: int = -1
+
+    @classmethod
+    def for_quality(cls, quality: str, **overrides) -> "ReconstructOptions":
+        """The options of a sparse quality (:data:`SPARSE_QUALITIES`), with ``overrides`` on top."""
+        if quality not in SPARSE_QUALITIES:
+            raise ValueError(f"sparse quality must be one of {', '.join(SPARSE_QUALITIES)}, not {quality!r}")
+        return cls(**{**SPARSE_QUALITIES[quality], **overrides})
 
 
 @dataclass
