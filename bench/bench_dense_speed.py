@@ -16,9 +16,10 @@ Seconds per megapixel are of the ORIGINAL photos: wall time of run_dense over th
 photos' total pixels. CPU seconds (this process and its workers) are printed as
 well, because the 2-core machine is shared and wall times move from run to run.
 
-Optional anchor: ``--anchor DIR`` with ``pyarchinit-photogrammetry-core==0.5.0``
-installed there (``pip install --target DIR --no-deps ...``) runs its
-``patchmatch_depth`` on the synthetic middle view at the same map size.
+Anchor: ``pyarchinit-photogrammetry-core==0.5.0`` (``bench/requirements.txt``; or ``--anchor
+DIR`` with it installed there) runs its ``patchmatch_depth`` on the synthetic middle view at
+the medium map size, beside our plane sweep on the same view. Growth: the medium run on
+10 and 40 photos (``--growth``), seconds per photo and the ratio.
 
     .venv/bin/python bench/bench_dense_speed.py [--quality low,medium,high] [--real] [--anchor DIR]
 """
@@ -102,9 +103,30 @@ def real(quality, jobs, work):
             "fused_points": result.fused_points, "geometric_fill_of_image": round(float(np.mean(fills)), 3)}
 
 
+def growth(counts, quality, jobs, work):
+    """Wall time per photo for surveys of ``counts`` photos (the ball scene on a wider arc):
+    neighbours are bounded, so the time must grow linearly with the photos."""
+    import test_dense_stereo as T
+    rows = []
+    for count in counts:
+        dense = work / f"growth_{count}"
+        poses = [T.look_at((3.2 * np.cos(a), 3.2 * np.sin(a), 2.0), (0, 0, 0.4))
+                 for a in np.radians(np.linspace(-80, 80, count))]
+        _K, _poses, names = T.make_scene(dense, poses=poses)
+        result, wall, cpu = timed_run(dense, quality, jobs)
+        rows.append({"photos": len(names), "seconds": round(wall, 2), "s_per_photo": round(wall / len(names), 3),
+                     "cpu_s_per_photo": round(cpu / len(names), 3), "depth_maps": result.depth_maps})
+        shutil.rmtree(dense, ignore_errors=True)
+    first, last = rows[0], rows[-1]
+    return {"workload": "growth", "quality": quality, "runs": rows,
+            "time_ratio": round(last["seconds"] / first["seconds"], 2),
+            "photo_ratio": round(last["photos"] / first["photos"], 2)}
+
+
 def anchor(anchor_dir, work):
     """pyarchinit's patchmatch_depth on the synthetic middle view, medium map size."""
-    sys.path.insert(0, anchor_dir)
+    if anchor_dir:
+        sys.path.insert(0, anchor_dir)
     import ppg_core
     import test_dense_stereo as T
     from uw_addon.dense import neighbours, stereo
@@ -147,7 +169,9 @@ def main():
     parser.add_argument("--quality", default="low,medium,high")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--real", action="store_true", help="also the real 5-photo workspace")
-    parser.add_argument("--anchor", help="folder with ppg_core installed")
+    parser.add_argument("--anchor", help="folder with ppg_core installed (default: the venv's, from "
+                                         "bench/requirements.txt)")
+    parser.add_argument("--growth", default="10,40", help="photo counts for the growth run ('' to skip)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_dense_") as tmp:
         work = Path(tmp)
@@ -155,8 +179,14 @@ def main():
             print(json.dumps(synthetic(quality, args.jobs, work)), flush=True)
             if args.real and REAL.is_dir():
                 print(json.dumps(real(quality, args.jobs, work)), flush=True)
-        if args.anchor:
+        if args.growth:
+            print(json.dumps(growth([int(n) for n in args.growth.split(",")], "medium", args.jobs, work)),
+                  flush=True)
+        try:
             print(json.dumps(anchor(args.anchor, work)), flush=True)
+        except ImportError:
+            print(json.dumps({"workload": "anchor", "skipped": "ppg_core is not installed: "
+                              ".venv/bin/pip install -r bench/requirements.txt"}), flush=True)
 
 
 if __name__ == "__main__":
