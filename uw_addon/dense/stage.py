@@ -74,10 +74,11 @@ class DenseOptions:
     min_angle_deg: float = 3.0
     fuse: bool = True
     use_cuda: bool | None = None
-    # COLMAP defaults to 5; with few photos that is strict (5-photo real set: 64k points
-    # at 5, 116k at 3) and on the test scene 3 keeps as large a share of points near the
-    # surface (87% vs 88% within 0.3% of the camera distance).
-    fusion_min_num_pixels: int = 3
+    # Views that must agree on a fused point. COLMAP defaults to 5: with few photos that is
+    # strict (5-photo real set: 64k points at 5, 116k at 3); a surface only two photos see
+    # needs 2. On the rendered survey of tests/dense_truth.py, 3 -> 2 raised the trimmed
+    # mesh's F-score from 0.771 to 0.798 at a higher precision (0.881 -> 0.924).
+    fusion_min_num_pixels: int = 2
 
 
 @dataclass

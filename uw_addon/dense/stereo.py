@@ -65,7 +65,11 @@ class StereoParams:
     # Geometric check: forward-backward reprojection, map pixels. On the test scene at
     # medium, 1 px kept 74% of the ball, 2 px 78%, at the same median error (0.09%).
     max_reproj_px: float = 2.0
-    min_agree: int = 2          # geometric check: neighbours that must agree
+    # Geometric check: neighbours that must agree. With 2, a surface only two photos see (a
+    # survey's rim, an object's side) is never kept: on the rendered survey 97% of what two
+    # views saw was missing. With 1, the median error stayed 0.14% and fusion still asks that
+    # two views agree (DenseOptions.fusion_min_num_pixels).
+    min_agree: int = 1
     normal_window: int = 15     # plane-fit window of the normals, map pixels
 
 
@@ -282,7 +286,11 @@ def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=N
             var_s = box(warped * warped) - mu_s * mu_s
             cov = box(warped * ref) - mu_r * mu_s
             cost = 1.0 - cov / np.sqrt(np.maximum(var_r * var_s, 1e-12))
-            np.putmask(cost, outside, 2.0)
+            # A source that cannot see the pixel (outside its image) counts as a just-acceptable
+            # match, not a failure: a pixel only one source sees then keeps that source's match
+            # instead of averaging in a worst case. On the rendered survey of tests/dense_truth.py
+            # this raised the object pixels filled from 73% to 78% at the same median error.
+            np.putmask(cost, outside, np.float32(params.max_cost))
             for j in range(top_k):  # insert into the running k smallest
                 lo = np.minimum(lows[j], cost)
                 cost = np.maximum(lows[j], cost)
