@@ -73,14 +73,17 @@ class StereoParams:
     normal_window: int = 15     # plane-fit window of the normals, map pixels
 
 
-# Measured with bench/bench_dense_speed.py on this project's shared 2-core machine
-# (2 workers; "s/MP" = wall seconds of run_dense per megapixel of the ORIGINAL photos,
-# CPU seconds in brackets since another job shared the machine). Synthetic = the
-# analytic ball-on-ground scene (6 views of 640x480, exact depth): median relative
-# depth error where the checked map has a value, share of the ball filled (all views
-# / the 4 inner views). Real = 5 photos of 3.2 MP (marychrisgo), no ground truth:
-# share of the image kept after the geometric check (a textureless wall fills much of
-# it) and fused points.
+# Sources per photo: on the rendered survey of tests/dense_truth.py (24 views, medium),
+# the trimmed mesh's F-score at 4 ground pixels was 0.819 with 5 or 6 sources, 0.863 with
+# 8 and 0.869 with 10 (1.3x, 1.6x and 2.1x the time of 5): 8 for medium; objects filled
+# 79% -> 80%, median depth error 0.13-0.14% throughout.
+# Speed, bench/bench_dense_speed.py on this project's shared 2-core machine with 5 sources
+# (2 workers; "s/MP" = wall seconds of run_dense per megapixel of the ORIGINAL photos, CPU
+# seconds in brackets since another job shared the machine). Synthetic = the analytic
+# ball-on-ground scene (6 views of 640x480, exact depth): median relative depth error where
+# the checked map has a value, share of the ball filled (all views / the 4 inner views).
+# Real = 5 photos of 3.2 MP (marychrisgo), no ground truth: share of the image kept after
+# the geometric check (a textureless wall fills much of it) and fused points.
 #   low:    synthetic 1.4 s/MP (0.9), 0.14% error, fill 0.75 / 0.83;
 #           real 0.7 s/MP (0.5), image fill 0.48, 37k points
 #   medium: synthetic 3.2 s/MP (2.1, of which ~1.5 s is starting the 2 workers),
@@ -88,14 +91,15 @@ class StereoParams:
 #   high:   synthetic 7.3 s/MP (4.9), 0.06% error, fill 0.74 / 0.83;
 #           real 9.2 s/MP (6.2), image fill 0.26 (the full-size windows see less
 #           texture on real photos), 336k points
+# (bench/bench_dense_speed.py prints the figures of the presets as they are now.)
 PRESETS = {
     # quarter side: 1/16 of the pixels; a quick preview
-    "low": StereoParams(scale=0.25, neighbours=4, min_planes=32, max_planes=64, window=5, top_k=2,
+    "low": StereoParams(scale=0.25, neighbours=6, min_planes=32, max_planes=64, window=5, top_k=2,
                         normal_window=11, max_reproj_px=1.0),
     # half side (as the paper's medium): 1/4 of the pixels; the default
-    "medium": StereoParams(scale=0.5, neighbours=5, min_planes=48, max_planes=128, window=7, top_k=2),
-    # full side: every pixel, one more source, finer planes; about 4x the time of medium
-    "high": StereoParams(scale=1.0, neighbours=6, min_planes=64, max_planes=256, window=9, top_k=2,
+    "medium": StereoParams(scale=0.5, neighbours=8, min_planes=48, max_planes=128, window=7, top_k=2),
+    # full side: every pixel, finer planes; about 4x the time of medium
+    "high": StereoParams(scale=1.0, neighbours=8, min_planes=64, max_planes=256, window=9, top_k=2,
                          normal_window=21, plane_step_px=0.75),
 }
 
