@@ -254,6 +254,10 @@ def test_operator_imports_the_photos_of_the_imported_model(empty_blend, pool_sma
             assert photo.parent == photos, (undistort, photo)
             height, width = cv2.imread(str(photo)).shape[:2]
             assert (width, height) == (obj["colmap_width"], obj["colmap_height"])
+        # Dense Surface (on by default) runs with Undistort: its fused cloud and mesh come in too.
+        roles = {o.get("uw_role") for o in bpy.data.objects if o not in before}
+        assert ("depth maps" in settings.last_summary) == undistort, settings.last_summary
+        assert ({"points", "mesh"} <= roles) == undistort, roles
 
 
 def test_camera_groups_follow_sharing_and_size():
@@ -296,11 +300,15 @@ def test_panel_box_draws_only_existing_settings(empty_blend):
         def column(self, **kw):
             return self
 
+        def row(self, **kw):
+            return self
+
         def label(self, **kw):
             pass
 
     box.draw(Layout(), bpy.context)
     assert "uw.reconstruct" in drawn and "max_reproj_error" in drawn
+    assert "dense" in drawn and "dense_quality" in drawn
 
 
 @pytest.mark.slow
