@@ -50,10 +50,10 @@ def umeyama(source, target):
 def pose_errors(model, truth, transform):
     """(RMS centre error in world units, median rotation error in degrees, registered names)."""
     scale, rotation, shift = transform
-    true = {c.name: c for c in truth.cameras}
+    true = {Path(c.name).stem: c for c in truth.cameras}
     centre_errors, angle_errors = [], []
     for image in model.images.values():
-        camera = true.get(Path(image.name).stem) or true.get(image.name)
+        camera = true.get(Path(image.name).stem)
         if camera is None:
             continue
         centre = scale * rotation @ image.center + shift
@@ -70,7 +70,7 @@ def run_quality(quality, truth, work, dense_quality):
     result = reconstruct(truth.images_dir, workspace, ReconstructOptions.for_quality(quality))
     sfm_seconds = time.perf_counter() - started
     model = read_model(workspace / "sparse" / "0")
-    true = {c.name: -c.R.T @ c.t for c in truth.cameras}
+    true = {Path(c.name).stem: -c.R.T @ c.t for c in truth.cameras}
     names = [im.name for im in model.images.values() if Path(im.name).stem in true]
     estimated = np.array([im.center for im in model.images.values() if Path(im.name).stem in true])
     target = np.array([true[Path(n).stem] for n in names])

@@ -153,6 +153,10 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
         from .fuse import fuse
         fusion_options = pycolmap.StereoFusionOptions()
         fusion_options.min_num_pixels = options.fusion_min_num_pixels
+        # COLMAP checks each pixel against up to 50 overlapping photos: where every photo sees
+        # the whole scene (an object shot all round) fusion grows with the square of the photos.
+        # Twice the sources per photo bounds it, as the depth maps themselves are bounded.
+        fusion_options.check_num_images = max(2 * params.neighbours, 10)
         result.fused_points = fuse(dense, options=fusion_options, progress=progress)
         result.fused_ply = str(dense / "fused.ply")
     progress.update(1.0, f"{result.depth_maps} depth maps, {result.fused_points} fused points")
