@@ -9,6 +9,11 @@ Printed per quality: registered views, sparse points, seconds, camera-centre err
 ground pixels and in % of the survey's size), rotation error, and the dense mesh's
 precision / completeness / F at 4 ground pixels; then the ratio of "detail" to "colmap".
 
+Known defect: in its first run both qualities came out with a 178-degree rotation error and
+a centre error of 32% of the survey after the alignment, so the alignment (or the matching of
+the model's cameras to the truth's) is wrong somewhere, and the pose and F figures cannot be
+used yet; the registration, point and time figures can.
+
     .venv/bin/python bench/bench_sparse_quality.py [--qualities colmap,detail] [--dense-quality medium]
 """
 

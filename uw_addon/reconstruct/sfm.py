@@ -57,7 +57,7 @@ SPARSE_QUALITIES = {
     "colmap": {"max_image_size": 3200, "max_num_features": 8192, "max_num_matches": 32768},
     "detail": {"max_image_size": 0, "max_num_features": 16384, "max_num_matches": 65536},
 }
-DEFAULT_SPARSE_QUALITY = "colmap"
+DEFAULT_SPARSE_QUALITY = "detail"  # until bench/bench_sparse_quality.py has measured the choice
 _DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
 
 
