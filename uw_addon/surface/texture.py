@@ -37,8 +37,13 @@ class TextureOptions:
     max_pages: int = 4           # the atlas' scale is chosen to fill about this many pages
     fill: float = 0.55           # expected fraction of a page that charts cover
     gutter: int = 4              # texels of colour pushed outwards around charts
-    zbuffer_scale: float = 0.25  # visibility buffer resolution relative to each photo
-    depth_tolerance: float = 0.02  # relative depth difference still counted as visible
+    # Visibility buffer resolution relative to each photo, and the relative depth difference
+    # still counted as visible. On the sample's dense mesh (282k faces after trimming) 2% left
+    # 29% of the faces without a photo (black), mostly floor seen at a grazing angle, whose
+    # depth changes by more than 2% across a coarse pixel; 5% left 14% (8%: 12.5%). A finer
+    # buffer (0.5) lets hidden faces show through the gaps between the splats.
+    zbuffer_scale: float = 0.25
+    depth_tolerance: float = 0.05
     image_format: str = "png"    # png or jpg for the pages
     photo_cache_bytes: int = 1 << 30  # decoded photos kept between pages (a photo often feeds several)
 
