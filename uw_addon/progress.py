@@ -14,6 +14,7 @@ operator), and the parent cancels by terminating the child.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
@@ -128,3 +129,30 @@ def parse_progress_line(line: str):
         return float(number), message
     except ValueError:
         return None
+
+
+@contextlib.contextmanager
+def cancellation_token(progress: Progress):
+    """A pycolmap CancellationToken that fires when ``progress`` is cancelled
+    (from another thread), so long native calls stop early; raises Cancelled after."""
+    from .deps import pycolmap
+    token = pycolmap().CancellationToken()
+    done = threading.Event()
+
+    def watch():
+        while not done.wait(0.2):
+            if progress.cancelled:
+                token.cancel()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        yield token
+    except InterruptedError:  # how pycolmap stops on a cancelled token
+        progress.check()
+        raise
+    finally:
+        done.set()
+        watcher.join()
+    progress.check()

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..deps import cv2 as _cv2, pycolmap as _pycolmap
 from ..io.files import atomic_path, stat_pair, write_synced
-from ..progress import Cancelled, null_progress
+from ..progress import Cancelled, cancellation_token, null_progress
 from . import maps, stereo
 from .neighbours import load_views
 
@@ -415,25 +415,10 @@ def _cuda_patch_match(dense, usable, params, progress) -> None:
     if sizes:
         options.max_image_size = int(round(max(sizes) * params.scale))
     options.geom_consistency = True
-    token = pycolmap.CancellationToken()
     progress.update(0.0, "COLMAP patch match (CUDA)")
-    import threading
-    done = threading.Event()
-
-    def watch():
-        while not done.wait(0.2):
-            if progress.cancelled:
-                token.cancel()
-                return
-
-    threading.Thread(target=watch, daemon=True).start()
-    try:
+    with cancellation_token(progress) as token:
         pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                     options=options, cancellation_token=token)
-    except InterruptedError:  # pycolmap's answer to a cancelled token
-        raise Cancelled("cancelled by the user") from None
-    finally:
-        done.set()
     progress.update(1.0, "patch match done")
 
 

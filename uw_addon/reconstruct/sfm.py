@@ -23,7 +23,6 @@ import contextlib
 import os
 import shutil
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,7 @@ from pathlib import Path
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..progress import Cancelled, Progress, null_progress
+from ..progress import Cancelled, Progress, cancellation_token, null_progress
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # What COLMAP's image reader decodes (EXR is not among them).
@@ -184,33 +183,6 @@ def camera_groups(sizes: dict, sharing: str):
     return list(groups.values())
 
 
-@contextlib.contextmanager
-def _cancel_token(progress: Progress):
-    """A pycolmap CancellationToken that fires when ``progress`` is cancelled
-    (from another thread), so long native calls stop early; raises Cancelled after."""
-    pycolmap = _pycolmap()
-    token = pycolmap.CancellationToken()
-    done = threading.Event()
-
-    def watch():
-        while not done.wait(0.2):
-            if progress.cancelled:
-                token.cancel()
-                return
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
-    try:
-        yield token
-    except InterruptedError:  # how pycolmap stops on a cancelled token
-        progress.check()
-        raise
-    finally:
-        done.set()
-        watcher.join()
-    progress.check()
-
-
 def _reader_options(options):
     reader = _pycolmap().ImageReaderOptions()
     reader.camera_model = options.camera_model
@@ -303,7 +275,7 @@ def _extract(database, images_dir, names, largest, options, progress, warnings):
     for start in range(0, len(names), batch):
         progress.update(start / len(names),
                         f"SIFT features: photo {start + 1}/{len(names)} ({names[start]})")
-        with _cancel_token(progress) as token:
+        with cancellation_token(progress) as token:
             pycolmap.extract_features(database, images_dir, names[start:start + batch],
                                       pycolmap.CameraMode.SINGLE, reader, extraction,
                                       cancellation_token=token)
@@ -316,7 +288,7 @@ def _match(database, options, num_images, progress):
     matching.guided_matching = options.guided_matching
     matching.max_num_matches = options.max_num_matches
     progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
-    with _cancel_token(progress) as token:
+    with cancellation_token(progress) as token:
         if options.matcher == "exhaustive":
             pycolmap.match_exhaustive(database, matching, cancellation_token=token)
         elif options.matcher == "sequential":
@@ -340,7 +312,7 @@ def _map(database, images_dir, output, options, num_images, progress):
         pipeline = pycolmap.IncrementalPipelineOptions()
         pipeline.num_threads = options.num_threads
         registered = [0]
-        with _cancel_token(progress) as token:
+        with cancellation_token(progress) as token:
             def next_image():  # called by COLMAP after each registration; never raise in here
                 registered[0] += 1
                 try:
@@ -500,7 +472,7 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
         shutil.rmtree(staging / "mapped")
         if options.undistort:
             progress.update(0.93, "undistorting photos into dense/")
-            with _phase(phases, "undistort", images_dir), _cancel_token(progress) as token:
+            with _phase(phases, "undistort", images_dir), cancellation_token(progress) as token:
                 pycolmap.undistort_images(staging / "dense", staging / "sparse" / "0", images_dir,
                                           cancellation_token=token)
 
