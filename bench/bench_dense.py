@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap: NOTES.md)
+import cv2  # noqa: F401  (before pycolmap: uw_addon/deps.py)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent

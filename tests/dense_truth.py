@@ -37,7 +37,7 @@ import shutil
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap: the project's NOTES.md, import-order crash)
+import cv2  # noqa: F401  (before pycolmap: uw_addon/deps.py, the import-order crash)
 import numpy as np
 from scipy.spatial import cKDTree
 
