@@ -12,7 +12,10 @@ precision / completeness / F at 4 ground pixels; then the ratio of "detail" to "
 Known defect: in its first run both qualities came out with a 178-degree rotation error and
 a centre error of 32% of the survey after the alignment, so the alignment (or the matching of
 the model's cameras to the truth's) is wrong somewhere, and the pose and F figures cannot be
-used yet; the registration, point and time figures can.
+used yet; the registration, point and time figures can. Checked since: the model's camera
+centres equal pycolmap's own (1e-14), the names pair up, and still no similarity fits them to
+the true centres (RMS 2.2 m over a 7 m survey, with or without a reflection), so the SfM of
+the renders itself may be degenerate (no EXIF focal, a near-planar scene); not resolved.
 
     .venv/bin/python bench/bench_sparse_quality.py [--qualities colmap,detail] [--dense-quality medium]
 """
