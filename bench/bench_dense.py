@@ -19,8 +19,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import shutil
 import sys
 import time
@@ -35,18 +33,9 @@ DATASETS = ROOT.parent / "shared" / "datasets"
 TOLERANCE_PX = 4.0
 TARGETS = {"median_relative_error": 0.01, "fill": 0.80, "f_score": 0.90}
 
-sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # a bench script, run from the repository: not extension code
 
-
-def _load(name, path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-dt = _load("dense_truth", ROOT / "tests" / "dense_truth.py")
+import dense_truth as dt  # noqa: E402
 
 from uw_addon.dense.stage import DenseOptions, run_dense  # noqa: E402
 

@@ -30,7 +30,7 @@ from ..io.ply import read_ply, write_ply
 from ..io.workspace import WorkspaceError, locate
 from ..progress import null_progress
 from ..trim.cocoon import TrimOptions, classify
-from .meshing import MeshOptions, mesh_from_fused, mesh_from_model, simplify
+from .meshing import MeshOptions, mesh_from_cloud, mesh_from_model, simplify
 from .texture import TextureOptions, texture_mesh, write_obj
 
 
@@ -73,6 +73,12 @@ def mesh_workspace(workspace, options: MeshOptions | None = None, use_dense: boo
                    progress=None) -> dict:
     """Poisson-mesh the workspace into ``meshed-poisson.ply``: its fused dense cloud when it has
     one (and ``use_dense``), else its sparse points. The figures say which (``mesh_source``)."""
+    return _mesh_workspace(workspace, options, use_dense, progress)[0]
+
+
+def _mesh_workspace(workspace, options, use_dense, progress):
+    """(figures, the mesh, the points it was made from): the caller trims against those points
+    without reading the cloud or the mesh again (a fused cloud has millions of points)."""
     options = options or MeshOptions()
     progress = progress or null_progress()
     workspace = Path(workspace)
@@ -81,18 +87,23 @@ def mesh_workspace(workspace, options: MeshOptions | None = None, use_dense: boo
     warnings = []
     if fused is not None:
         progress.update(0.0, f"meshing the fused dense points (Poisson, depth {options.depth})")
-        mesh_from_fused(fused, mesh_path, options, progress)
+        cloud = read_ply(fused)
+        mesh_from_cloud(cloud, mesh_path, options, progress)
+        points = cloud.vertices
     else:
         model, _images, _undistorted = find_model(workspace)
         progress.update(0.0, "meshing the sparse points (Poisson)")
-        mesh_from_model(read_model(model), mesh_path, options, progress)
+        sparse = read_model(model)
+        mesh_from_model(sparse, mesh_path, options, progress)
+        points = sparse.points.xyz
         if use_dense:
             warnings.append(f"{workspace}: no fused dense cloud (dense/fused.ply); meshed the sparse points, "
                             "which lack the scene's shape: run the dense stage first")
     mesh = read_ply(mesh_path)
-    return {"mesh": str(mesh_path), "mesh_source": "dense" if fused is not None else "sparse",
-            "fused_ply": str(fused) if fused is not None else None, "mesh_vertices": int(len(mesh.vertices)),
-            "mesh_faces": int(len(mesh.faces) if mesh.faces is not None else 0), "warnings": warnings}
+    figures = {"mesh": str(mesh_path), "mesh_source": "dense" if fused is not None else "sparse",
+               "fused_ply": str(fused) if fused is not None else None, "mesh_vertices": int(len(mesh.vertices)),
+               "mesh_faces": int(len(mesh.faces) if mesh.faces is not None else 0), "warnings": warnings}
+    return figures, mesh, points
 
 
 def build_surface(workspace, options: SurfaceOptions | None = None, progress=None, images_dir=None) -> dict:
@@ -102,9 +113,8 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
     workspace = Path(workspace)
     model, found_images, undistorted = find_model(workspace)
     images_dir = Path(images_dir) if images_dir and not undistorted else found_images
-    result = mesh_workspace(workspace, options.mesh, options.use_dense, progress.sub(0.0, 0.3))
+    result, mesh, support = _mesh_workspace(workspace, options.mesh, options.use_dense, progress.sub(0.0, 0.3))
     result["undistorted"] = undistorted
-    mesh = read_ply(result["mesh"])
     if not undistorted:
         result["warnings"].append(
             f"{model}: no undistorted model; texturing uses the cameras' pinhole part only")
@@ -118,7 +128,6 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
     vertices, faces = mesh.vertices, mesh.faces[:, :3]
     if options.trim is not None:
         progress.update(0.3, "trimming the cocoon before texturing")
-        support = read_ply(result["fused_ply"]).vertices if result["fused_ply"] else sparse.points.xyz
         trimmed = classify(vertices, faces, support, cameras, mesh.attributes.get("value"),
                            options.trim, progress.sub(0.3, 0.4))
         result.update(trimmed.summary())

@@ -103,10 +103,14 @@ def mesh_from_fused(fused_ply, output_ply, options: MeshOptions | None = None, p
     cameras that saw it, so no normal estimation is needed; a cloud without normals (another
     tool's) has them estimated, turned away from the cloud's centre."""
     from ..io.ply import read_ply
+    return mesh_from_cloud(read_ply(fused_ply), output_ply, options, progress)
+
+
+def mesh_from_cloud(cloud, output_ply, options: MeshOptions | None = None, progress=None) -> Path:
+    """:func:`mesh_from_fused` of a cloud already read (a :class:`~uw_addon.io.ply.PlyMesh`)."""
     options = options or MeshOptions()
-    cloud = read_ply(fused_ply)
     if len(cloud.vertices) < 10:
-        raise MeshingError(f"{fused_ply}: {len(cloud.vertices)} fused points: too few to mesh")
+        raise MeshingError(f"{cloud.path}: {len(cloud.vertices)} fused points: too few to mesh")
     normals = cloud.normals
     if normals is None or not np.isfinite(normals).all():
         centre = cloud.vertices.mean(axis=0)
