@@ -371,8 +371,10 @@ def test_each_texture_is_backed_up_beside_itself_and_restored_per_object(empty_b
     result, _ = recolour_objects([x, y])
     assert len(result.written) == 4
     for folder, originals in (("A", originals_a), ("B", originals_b)):
-        manifest = json.loads((tmp_path / folder / "uw_recolour_backup" / "manifest.json").read_text())
-        assert sorted(e["texture"] for e in manifest["entries"]) == sorted(str(p) for p in originals)
+        backup = tmp_path / folder / "uw_recolour_backup"
+        manifest = json.loads((backup / "manifest.json").read_text())
+        # Stored relative to the manifest (a copied folder restores its own files).
+        assert sorted(e["texture"] for e in manifest["entries"]) == sorted(f"../{p.name}" for p in originals)
         assert all(p.read_bytes() != old for p, old in originals.items())
     assert sorted(result.backups) == [str(tmp_path / f / "uw_recolour_backup") for f in ("A", "B")]
     summary = restore_objects([y])
@@ -450,3 +452,59 @@ def test_a_folder_where_no_backup_can_be_made_is_skipped_and_the_rest_recoloured
     assert all(str(blocker) in f["reason"] for f in out["failed"])
     assert sorted(out["written"]) == names["A"]
     assert all(p.read_bytes() == old for p, old in originals_b.items())
+
+
+def _big_scene(bpy, folder, relative=False):
+    """Object "Big" using four 128-texel textures in ``folder``, saved as folder/scene.blend
+    (texture paths relative to it when asked). Returns (blend, paths, {path: original bytes})."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    folder.mkdir()
+    pages, _ = cast_pages(128)
+    paths, originals = page_files(folder, pages)
+    textured_object(bpy, "Big", [bpy.data.images.load(str(p)) for p in paths])
+    blend = folder / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    if relative:
+        bpy.ops.file.make_paths_relative()
+        bpy.ops.wm.save_mainfile()
+    return blend, paths, originals
+
+
+def _cli(capsys, *argv) -> tuple:
+    """``python -m uw_addon ARGV --json`` in this process (the CLI's own code, without a second bpy
+    start-up): (exit code, its JSON, stderr)."""
+    from uw_addon.cli import main
+    capsys.readouterr()
+    code = main([*map(str, argv), "--json"])
+    captured = capsys.readouterr()
+    return code, last_json(captured.out), captured.err
+
+
+def test_a_copied_folder_restores_its_own_textures(empty_blend, tmp_path, capsys):
+    """A recoloured folder (textures, .blend with relative paths, backup) copied elsewhere: --restore
+    in the copy restores the copy's textures and leaves the first folder's alone (the manifest names
+    its textures relative to itself). A manifest of the old format (absolute paths) still restores."""
+    import json
+    import shutil
+    blend, paths, originals = _big_scene(empty_blend, tmp_path / "first", relative=True)
+    code, out, err = _cli(capsys, "recolour", "--blend", blend, "--object", "Big")
+    assert code == 0 and len(out["written"]) == 4, err
+    recoloured = {p: p.read_bytes() for p in paths}
+    shutil.copytree(tmp_path / "first", tmp_path / "copy")
+    copies = [tmp_path / "copy" / p.name for p in paths]
+
+    code, out, err = _cli(capsys, "recolour", "--blend", tmp_path / "copy" / "scene.blend", "--object", "Big",
+                          "--restore")
+
+    assert code == 0 and sorted(out["restored"]) == sorted(map(str, copies)), (out, err)
+    assert all(copy.read_bytes() == originals[p] for copy, p in zip(copies, paths))
+    assert all(p.read_bytes() == recoloured[p] for p in paths)  # the first folder: still recoloured
+    # The old format: absolute paths, no run record.
+    manifest_path = tmp_path / "first" / "uw_recolour_backup" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    old = {"version": 1, "entries": [{**e, "texture": str((manifest_path.parent / e["texture"]).resolve())}
+                                     for e in manifest["entries"]]}
+    manifest_path.write_text(json.dumps(old))
+    from uw_addon.recolour import restore
+    assert sorted(restore(manifest_path.parent)["restored"]) == sorted(map(str, paths))
+    assert all(p.read_bytes() == originals[p] for p in paths)

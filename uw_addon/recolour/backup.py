@@ -13,18 +13,45 @@ from ..io.files import LockHeld, atomic_write_text, copy_file, exclusive_lock, i
 from ..progress import Progress, null_progress
 from .options import BACKUP_FOLDER, LOCK, MANIFEST, BackupFolderError, RecolourError, TexturePage
 
-# ---------------------------------------------------------------- backup and restore
+# ---------------------------------------------------------------- the manifest
+#
+# {"version": 2, "entries": [{"texture", "backup", "original", "written"}]}. Paths are stored
+# relative to the manifest's folder, so a copied or moved folder restores its own textures
+# (version 1 stored absolute ones: read as they are); in memory they are absolute and resolved, as
+# the pages' keys are.
+
+
+def _absolute(stored: str, base: Path) -> str:
+    return str((base / stored).resolve())  # an absolute ``stored`` (version 1) stays itself
+
+
+def _relative(path, base: Path) -> str:
+    try:
+        return os.path.relpath(path, base)
+    except ValueError:  # Windows: a texture on another drive has no relative path
+        return str(path)
+
 
 def _read_manifest(folder: Path) -> dict:
     try:
-        return json.loads((folder / MANIFEST).read_text("utf-8"))
+        manifest = json.loads((folder / MANIFEST).read_text("utf-8"))
     except FileNotFoundError:
-        return {"version": 1, "entries": []}
+        return {"version": 2, "entries": []}
+    base = folder.resolve()
+    for entry in manifest["entries"]:
+        entry["texture"] = _absolute(entry["texture"], base)
+    return manifest
 
 
 def _write_manifest(folder: Path, manifest: dict) -> None:
-    atomic_write_text(folder / MANIFEST, json.dumps(manifest, indent=1))
+    base = folder.resolve()
+    out = {"version": 2, "entries": [
+        {**{k: v for k, v in e.items() if k != "fresh"}, "texture": _relative(e["texture"], base)}
+        for e in manifest["entries"]]}
+    atomic_write_text(folder / MANIFEST, json.dumps(out, indent=1))
 
+
+# ---------------------------------------------------------------- backup and restore
 
 def _keep_original(source: Path, backup: Path) -> None:
     """Backup by hard link (free; our writes replace the inode), else by copy; never over a backup."""

@@ -114,7 +114,7 @@ def _correct(item: _Measured, image: np.ndarray, shift, table, options: Recolour
 def _back_up(pages: list, folder: Path):
     """Manifest first, then hard links of the originals: restorable whatever happens next."""
     manifest = _plan_backups(pages, folder)
-    _write_manifest(folder, _public(manifest))
+    _write_manifest(folder, manifest)
     by_texture = {e["texture"]: e for e in manifest["entries"]}
     for page in pages:
         _remove_partials(page)
@@ -318,7 +318,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
             # knows every new texture as ours, so a re-run keeps the backups of the true originals.
             for entry in manifest["entries"]:
                 entry["written"] = written.get(entry["texture"], entry.get("written"))
-            _write_manifest(folder, _public(manifest))
+            _write_manifest(folder, manifest)
     # Leaving the ExitStack moved every temporary file into place (on an error: removed them all).
     result.written = [item.page.name for item in measured]
     result.cast_after, _ = after_total.mean(threshold)
@@ -334,11 +334,6 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
 def _head(path: Path, size: int = 65536) -> bytes:
     with open(path, "rb") as f:
         return f.read(size)
-
-
-def _public(manifest: dict) -> dict:
-    return {"version": 1, "entries": [{k: v for k, v in e.items() if k != "fresh"}
-                                      for e in manifest["entries"]]}
 
 
 def _use_table(image: np.ndarray, options: RecolourOptions, built: bool) -> bool:
