@@ -98,6 +98,8 @@ class UW_OT_restore_textures(bpy.types.Operator):
         except (RecolourError, OSError) as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
+        for warning in summary["warnings"]:
+            self.report({"WARNING"}, warning)
         for failure in summary["failed"]:
             self.report({"WARNING"}, f"{failure['image']}: {failure['reason']}")
         self.report({"INFO"}, f"Restored {len(summary['restored'])} texture(s), "

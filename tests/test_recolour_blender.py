@@ -454,6 +454,37 @@ def test_a_folder_where_no_backup_can_be_made_is_skipped_and_the_rest_recoloured
     assert all(p.read_bytes() == old for p, old in originals_b.items())
 
 
+# ---------------------------------------------------------------- a run killed among its replaces
+
+def _kill_after_replace(textures, kill_after: int, run_code: str):
+    """Run ``run_code`` in a child that SIGKILLs itself right after the ``kill_after``-th texture of
+    ``textures`` is moved into place (its os.replace is wrapped in the child only: a real kill at
+    the exact step, and no hook in the product)."""
+    head = f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        textures, kill_after = {sorted(map(str, textures))!r}, {kill_after}
+        real_replace, replaced = os.replace, []
+        def replace(source, destination, *args, **kwargs):
+            real_replace(source, destination, *args, **kwargs)
+            if os.path.abspath(destination) in textures:
+                replaced.append(destination)
+                if len(replaced) == kill_after:
+                    os.kill(os.getpid(), signal.SIGKILL)
+        os.replace = replace
+    """
+    return _run_killed_child(textwrap.dedent(head) + textwrap.dedent(run_code))
+
+
+def _core_run(paths, strength=1.0) -> str:
+    """Child code: recolour ``paths`` (no coverage: every texel counts) with the core function."""
+    return f"""
+        from uw_addon.recolour import RecolourOptions, TexturePage, recolour
+        paths = {[str(p) for p in paths]!r}
+        recolour([TexturePage(os.path.basename(p), path=p) for p in paths], RecolourOptions(strength={strength}))
+    """
+
+
 def _big_scene(bpy, folder, relative=False):
     """Object "Big" using four 128-texel textures in ``folder``, saved as folder/scene.blend
     (texture paths relative to it when asked). Returns (blend, paths, {path: original bytes})."""
@@ -478,6 +509,104 @@ def _cli(capsys, *argv) -> tuple:
     code = main([*map(str, argv), "--json"])
     captured = capsys.readouterr()
     return code, last_json(captured.out), captured.err
+
+
+@pytest.mark.parametrize("kill_after", [1, 2, 3, 4])
+def test_a_cli_run_killed_after_each_replace_is_settled_by_a_plain_rerun(empty_blend, tmp_path, capsys, kill_after):
+    """The CLI recolouring four textures gets SIGKILL right after the k-th is moved into place; a plain
+    re-run then gives the pages of one uninterrupted run (within one level), its cast measured on the
+    original pixels, and says in one line what it did first; Restore gives the originals back."""
+    from uw_addon.blender.textures import recolour_objects
+    from uw_addon.recolour.backup import restore
+    bpy = empty_blend
+    _, reference, _ = _big_scene(bpy, tmp_path / "uninterrupted")
+    uninterrupted, _ = recolour_objects([bpy.data.objects["Big"]])
+    expected = [cv2.imread(str(p)).astype(int) for p in reference]
+    blend, paths, originals = _big_scene(bpy, tmp_path / "killed")
+    argv = ["recolour", "--blend", str(blend), "--object", "Big"]
+    _kill_after_replace(paths, kill_after, f"""
+        import runpy
+        sys.argv = ["uw_addon", *{argv!r}]
+        runpy.run_module("uw_addon", run_name="__main__", alter_sys=True)
+    """)
+    changed = sorted(str(p) for p in paths if p.read_bytes() != originals[p])
+    assert len(changed) == kill_after  # the kill came right after the k-th replace
+
+    code, out, err = _cli(capsys, *argv)
+
+    assert code == 0, err
+    got = [cv2.imread(str(p)).astype(int) for p in paths]
+    assert max(np.abs(a - b).max() for a, b in zip(got, expected)) <= 1
+    lines = [line for line in err.splitlines() if "an interrupted recolour" in line]
+    assert len(lines) == 1 and lines[0].startswith("uw_addon recolour: warning: "), err
+    if kill_after < len(paths):  # undone from the backup first, then one whole run on the originals
+        assert f"undone first: {kill_after} of its 4 textures put back" in lines[0]
+        assert sorted(out["undone"]) == changed and len(out["written"]) == 4
+        assert np.allclose(out["cast_before"], uninterrupted.cast_before, atol=0.01)
+    else:  # every texture had been replaced: the run counts as finished, and this one finds them neutral
+        assert "had replaced all 4 of its textures: kept as finished" in lines[0]
+        assert out["undone"] == [] and out["written"] == []
+    backup = tmp_path / "killed" / "uw_recolour_backup"
+    assert not list(backup.glob("before_*")) and not [p for p in paths[0].parent.iterdir() if p.name.startswith(".")]
+    assert not restore(backup)["failed"]
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+
+def test_an_interrupted_second_run_is_undone_to_the_first_runs_output(tmp_path):
+    """After a complete run at strength 0.5, a second one is killed after two of four replaces: the
+    re-run puts back the first run's output (not the originals), so it equals an uninterrupted
+    second run; Restore still gives the true originals."""
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    pages, _ = cast_pages(128)
+    results = {}
+    for name in ("uninterrupted", "killed"):
+        (tmp_path / name).mkdir()
+        paths, originals = page_files(tmp_path / name, pages)
+        recolour([TexturePage(p.name, path=p) for p in paths], RecolourOptions(strength=0.5))
+        first = {p: p.read_bytes() for p in paths}
+        if name == "killed":
+            _kill_after_replace(paths, 2, _core_run(paths, strength=0.5))
+            assert sum(p.read_bytes() != first[p] for p in paths) == 2
+        result = recolour([TexturePage(p.name, path=p) for p in paths], RecolourOptions(strength=0.5))
+        results[name] = result, [cv2.imread(str(p)).astype(int) for p in paths]
+    (clean, expected), (rerun, got) = results["uninterrupted"], results["killed"]
+    assert np.allclose(rerun.cast_before, clean.cast_before, atol=0.01)
+    assert max(np.abs(a - b).max() for a, b in zip(got, expected)) <= 1
+    assert len(rerun.undone) == 2 and any("undone first: 2 of its 4" in w for w in rerun.warnings)
+    restore(tmp_path / "killed" / "uw_recolour_backup")
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+
+def test_a_run_over_two_folders_killed_is_undone_in_both_by_a_run_over_one(tmp_path):
+    """Textures in folders A and B recoloured in one run (one backup folder each), killed after the
+    first replace (a texture in A): a later run over B's textures alone settles the whole run, so
+    A's replaced texture is put back too; a dry run before it measures the original pixels."""
+    from uw_addon.recolour import RecolourOptions, TexturePage, recolour, restore
+    pages, _ = cast_pages(128)
+    (tmp_path / "A").mkdir()
+    (tmp_path / "B").mkdir()
+    paths_a, originals = page_files(tmp_path / "A", pages[:2])
+    paths_b, originals_b = page_files(tmp_path / "B", pages[2:])
+    originals.update(originals_b)
+    everything = paths_a + paths_b
+    _kill_after_replace(everything, 1, _core_run(everything))
+    assert [p for p in everything if p.read_bytes() != originals[p]] == [paths_a[0]]  # replaced last to first
+
+    dry = recolour([TexturePage(p.name, path=p) for p in everything], RecolourOptions(dry_run=True))
+    clean = recolour([TexturePage(f"p{k}", array=page) for k, page in enumerate(pages)], RecolourOptions(dry_run=True))
+    mixed = recolour([TexturePage(p.name, array=cv2.imread(str(p))) for p in everything], RecolourOptions(dry_run=True))
+    assert np.allclose(dry.cast_before, clean.cast_before, atol=0.01)
+    assert not np.allclose(mixed.cast_before, clean.cast_before, atol=0.5)  # the files as they are now
+    assert any("left 1 of its 4 textures recoloured" in w and "measured as they were before it" in w
+               for w in dry.warnings)
+    assert paths_a[0].read_bytes() != originals[paths_a[0]]  # a dry run writes nothing
+
+    result = recolour([TexturePage(p.name, path=p) for p in paths_b], RecolourOptions())
+    assert result.undone == [str(paths_a[0])] and len(result.written) == 2
+    assert all(p.read_bytes() == originals[p] for p in paths_a)  # A: as before the killed run
+    for folder in ("A", "B"):
+        assert restore(tmp_path / folder / "uw_recolour_backup")["failed"] == []
+    assert all(p.read_bytes() == originals[p] for p in everything)
 
 
 def test_a_copied_folder_restores_its_own_textures(empty_blend, tmp_path, capsys):

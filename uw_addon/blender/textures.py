@@ -285,9 +285,19 @@ def _repack(image, data: bytes) -> None:
 
 
 def apply_results(gathered: Gathered, result) -> None:
-    """Main thread: packed images take their new bytes (after their backup); file images are reloaded."""
+    """Main thread: packed images take their new bytes (after their backup); file images are reloaded,
+    those an interrupted run had changed and this one put back included."""
+    import bpy
     written = set(result.written)
     reloaded = set()
+    undone = {Path(p) for p in result.undone}
+    for image in bpy.data.images if undone else ():
+        if image.packed_file is not None or image.source not in ("FILE", "TILED"):
+            continue
+        path = Path(bpy.path.abspath(image.filepath, library=image.library)).resolve()
+        if path in undone or (image.source == "TILED" and path.parent in {u.parent for u in undone}):
+            image.reload()
+            reloaded.add(image.as_pointer())
     for page in gathered.pages:
         if page.name not in written:
             continue
@@ -334,7 +344,7 @@ def restore_objects(objects, progress=None, backup_dir=None) -> dict:
     images from their copies in the .blend. Returns restored/unchanged/failed lists."""
     import bpy
     gathered = gather(objects)
-    summary = {"restored": [], "unchanged": [], "failed": [], "backup": []}
+    summary = {"restored": [], "unchanged": [], "failed": [], "backup": [], "warnings": []}
     folders = [Path(backup_dir)] if backup_dir else []
     for page in gathered.pages if not backup_dir else ():
         if page.path is not None:
@@ -345,7 +355,7 @@ def restore_objects(objects, progress=None, backup_dir=None) -> dict:
         if not (folder / MANIFEST).is_file():
             continue
         done = restore(folder, progress, only=[p.path for p in gathered.pages if p.path is not None])
-        for key in ("restored", "unchanged", "failed"):
+        for key in ("restored", "unchanged", "failed", "warnings"):
             summary[key] += done[key]
         summary["backup"].append(str(folder))
     reloaded = set()

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from ..log import get_logger
+
+logger = get_logger(__name__)
+
 HELP = "Global grey-world recolouring of an object's texture images, in place (with backup and --restore)"
 
 
@@ -67,6 +71,8 @@ def run(args, progress) -> dict:
                 out["warnings"].append("packed images were changed in memory only: use --save to keep them")
     except RecolourError as error:
         raise CommandError(str(error)) from None
+    for warning in out["warnings"]:  # an interrupted run settled first, already neutral, packed images...
+        logger.warning(warning)
     out["objects"] = [o.name for o in objects]
     if args.save and not args.dry_run:
         target = args.blend or bpy.data.filepath

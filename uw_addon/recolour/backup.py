@@ -15,10 +15,16 @@ from .options import BACKUP_FOLDER, LOCK, MANIFEST, BackupFolderError, RecolourE
 
 # ---------------------------------------------------------------- the manifest
 #
-# {"version": 2, "entries": [{"texture", "backup", "original", "written"}]}. Paths are stored
-# relative to the manifest's folder, so a copied or moved folder restores its own textures
+# {"version": 2, "entries": [{"texture", "backup", "original", "written"}], "run": {...}}. Paths are
+# stored relative to the manifest's folder, so a copied or moved folder restores its own textures
 # (version 1 stored absolute ones: read as they are); in memory they are absolute and resolved, as
-# the pages' keys are.
+# the pages' keys are. "run" records the last run: while it is "started", each of its textures has a
+# file here with its bytes from before the run ("before": its backup, or a before_* hard link when
+# it was an earlier run's output) and "folders" names every backup folder of the run, so the next
+# run can settle the whole of it first (:func:`settle_interrupted`).
+
+RUN_STARTED, RUN_COMPLETE, RUN_UNDONE = "started", "complete", "undone"
+BEFORE_PREFIX = "before_"  # backups are named NNN_<texture name>: never the same name
 
 
 def _absolute(stored: str, base: Path) -> str:
@@ -40,14 +46,25 @@ def _read_manifest(folder: Path) -> dict:
     base = folder.resolve()
     for entry in manifest["entries"]:
         entry["texture"] = _absolute(entry["texture"], base)
+    run = manifest.get("run")
+    if run:
+        for item in run.get("textures", ()):
+            item["texture"] = _absolute(item["texture"], base)
+        run["folders"] = [Path(_absolute(f, base)) for f in run.get("folders", ())]
     return manifest
 
 
 def _write_manifest(folder: Path, manifest: dict) -> None:
     base = folder.resolve()
     out = {"version": 2, "entries": [
-        {**{k: v for k, v in e.items() if k != "fresh"}, "texture": _relative(e["texture"], base)}
+        {**{k: v for k, v in e.items() if k not in ("fresh", "before")}, "texture": _relative(e["texture"], base)}
         for e in manifest["entries"]]}
+    run = manifest.get("run")
+    if run and run["state"] == RUN_STARTED:
+        out["run"] = {**run, "folders": [_relative(f, base) for f in run["folders"]],
+                      "textures": [{**item, "texture": _relative(item["texture"], base)} for item in run["textures"]]}
+    elif run:  # a settled run: nothing of it is needed any more
+        out["run"] = {"state": run["state"], "id": run["id"]}
     atomic_write_text(folder / MANIFEST, json.dumps(out, indent=1))
 
 
@@ -76,7 +93,10 @@ def _is_original(texture: Path, backup: Path) -> bool:
 def _plan_backups(pages, folder: Path) -> dict:
     """The manifest after this run's backups. An existing backup is never replaced: it is kept while
     the texture is our output ("written", noted before it was moved into place) or still the original;
-    a texture changed by someone else since gets a new backup under a new name."""
+    a texture changed by someone else since gets a new backup under a new name.
+
+    Each entry of a page also gets "before": the file that will hold the page's bytes from before
+    this run (its backup, or a before_* link to make when the page is an earlier run's output)."""
     manifest = _read_manifest(folder)
     entries = {e["texture"]: e for e in manifest["entries"]}
     used = {e["backup"] for e in manifest["entries"]} | {p.name for p in folder.iterdir()}
@@ -85,20 +105,145 @@ def _plan_backups(pages, folder: Path) -> dict:
         old = entries.get(key)
         now = stat_pair(page.path)
         if old and (folder / old["backup"]).is_file():
-            if old.get("written") == now or _is_original(page.path, folder / old["backup"]):
-                old["fresh"] = False
+            if old.get("written") == now:
+                old.update(fresh=False, before=BEFORE_PREFIX + old["backup"])
+                continue
+            if _is_original(page.path, folder / old["backup"]):
+                old.update(fresh=False, before=old["backup"], written=None)
                 continue
         elif old:  # killed between the manifest and the backup: the texture was never replaced
-            old.update(original=now, written=None, fresh=True)
+            old.update(original=now, written=None, fresh=True, before=old["backup"])
             continue
         number = len(used)
         while f"{number:03d}_{page.path.name}" in used:
             number += 1
         name = f"{number:03d}_{page.path.name}"
         used.add(name)
-        entries[key] = {"texture": key, "backup": name, "original": now, "written": None, "fresh": True}
+        entries[key] = {"texture": key, "backup": name, "original": now, "written": None, "fresh": True,
+                        "before": name}
     manifest["entries"] = list(entries.values())
     return manifest
+
+
+def _remove_before_copies(folder: Path) -> None:
+    for leftover in folder.glob(f"{BEFORE_PREFIX}*"):
+        with contextlib.suppress(OSError):
+            os.unlink(leftover)
+
+
+def _close_run(folder: Path, manifest: dict, state: str) -> None:
+    """The run is settled (``state``): the manifest says so first, then the before_* copies go."""
+    manifest["run"] = {"state": state, "id": manifest["run"]["id"]}
+    _write_manifest(folder, manifest)
+    _remove_before_copies(folder)
+
+
+# ---------------------------------------------------------------- an interrupted run
+
+def _started_run(folder: Path) -> dict | None:
+    """``folder``'s manifest when it records a run that never finished, else None."""
+    if not (folder / MANIFEST).is_file():
+        return None
+    manifest = _read_manifest(folder)
+    return manifest if (manifest.get("run") or {}).get("state") == RUN_STARTED else None
+
+
+def _replaced(entries: dict, item: dict) -> bool:
+    """The run moved its new file over this texture: "written" was changed to the new file's size
+    and mtime (after every copy from before was made, before any replace), and the texture has
+    them (a rename keeps both)."""
+    entry = entries.get(item["texture"])
+    if entry is None or entry.get("written") in (None, item["written"]):
+        return False  # killed before the new files were noted: nothing was replaced
+    try:
+        return stat_pair(item["texture"]) == entry["written"]
+    except OSError:  # the texture is gone
+        return False
+
+
+def interrupted_run(folder, lock=None) -> dict:
+    """{backup folder: manifest} of the unfinished run recorded in ``folder``, with the run's other
+    folders that still record it; empty when there is none. ``lock(other)`` is called before an
+    other folder is read (None: read without its lock, as a dry run does)."""
+    folder = Path(folder).resolve()
+    manifest = _started_run(folder)
+    if manifest is None:
+        return {}
+    group = {folder: manifest}
+    for other in manifest["run"]["folders"]:
+        if other in group or not (other / MANIFEST).is_file():
+            continue
+        if lock is not None:
+            lock(other)
+        found = _started_run(other)
+        if found is not None and found["run"]["id"] == manifest["run"]["id"]:
+            group[other] = found
+    return group
+
+
+def _every_texture_replaced(group: dict) -> bool:
+    return all(_replaced({e["texture"]: e for e in manifest["entries"]}, item)
+               for manifest in group.values() for item in manifest["run"]["textures"])
+
+
+def replaced_textures(group: dict) -> dict:
+    """{texture: its file from before the run} of every texture the run replaced."""
+    found = {}
+    for folder, manifest in group.items():
+        entries = {e["texture"]: e for e in manifest["entries"]}
+        found.update((item["texture"], folder / item["before"]) for item in manifest["run"]["textures"]
+                     if _replaced(entries, item))
+    return found
+
+
+def settle_interrupted(folder, lock=None) -> tuple:
+    """Settle a run recorded in ``folder`` that never finished (killed, or a failure among its
+    replaces), with all its folders, before anything else: kept as finished when it had replaced
+    every texture, else every texture it replaced gets its bytes from before the run back. So no
+    run measures a mix of recoloured and not recoloured pages, and none is left after it.
+
+    Call with ``folder``'s lock held; ``lock(other)`` takes the lock of another folder of the run.
+    Returns (a line saying what was done, or None; the textures put back).
+    """
+    group = interrupted_run(folder, lock)
+    if not group:
+        return None, []
+    total = sum(len(m["run"]["textures"]) for m in group.values())
+    where = ", ".join(map(str, group))
+    if _every_texture_replaced(group):
+        for other, manifest in group.items():
+            _close_run(other, manifest, RUN_COMPLETE)
+        return (f"an interrupted recolour had replaced all {total} of its textures: kept as finished "
+                f"({where})"), []
+    put_back = []
+    for other, manifest in group.items():
+        put_back += _undo(other, manifest)
+    return (f"an interrupted recolour was undone first: {len(put_back)} of its {total} textures put back "
+            f"as they were before it ({where})"), put_back
+
+
+def _undo(folder: Path, manifest: dict) -> list:
+    entries = {e["texture"]: e for e in manifest["entries"]}
+    put_back = []
+    for item in manifest["run"]["textures"]:
+        texture, before, entry = Path(item["texture"]), folder / item["before"], entries.get(item["texture"])
+        if entry is None or not before.is_file():
+            continue  # killed before this texture's copy was made: it was never replaced
+        _remove_partials(TexturePage(texture.name, path=texture))
+        if _replaced(entries, item):
+            try:
+                copy_file(before, texture)
+                shutil.copymode(before, texture)
+            except OSError as error:
+                raise RecolourError(f"{texture}: cannot put back its state from before an interrupted "
+                                    f"recolour ({error.strerror or error})") from None
+            put_back.append(str(texture))
+        if item["written"] is None:  # the original: known by its backup's bytes
+            entry["written"] = None
+        else:  # an earlier run's output, known again by its size and mtime (new ones once copied back)
+            entry["written"] = stat_pair(texture) if _is_original(texture, before) else item["written"]
+    _close_run(folder, manifest, RUN_UNDONE)
+    return put_back
 
 
 def _remove_partials(page: TexturePage) -> None:
@@ -199,14 +344,26 @@ def restore(backup_dir, progress: Progress | None = None, only=None) -> dict:
     """Put the originals listed in ``backup_dir``'s manifest back, byte for byte.
 
     ``only``: restore just these texture paths (other objects' textures may share the folder).
-    Returns ``{"restored": [...], "unchanged": [...], "failed": [{"image", "reason"}]}``.
+    An interrupted run recorded there is settled first (:func:`settle_interrupted`), so the
+    textures left out of ``only`` are not left half recoloured.
+    Returns ``{"restored": [...], "unchanged": [...], "failed": [{"image", "reason"}], "warnings": [...]}``.
     """
     progress = progress or null_progress()
     folder = Path(backup_dir)
     if not (folder / MANIFEST).is_file():
         raise RecolourError(f"{folder}: no recolour backup here (no {MANIFEST})")
-    with _locked(folder):
-        return _restore(folder, progress, only)
+    with _locked(folder), contextlib.ExitStack() as others:
+        held = {folder.resolve()}
+
+        def lock(other: Path):
+            if other not in held:
+                others.enter_context(_locked(other))
+                held.add(other)
+
+        line, _ = settle_interrupted(folder, lock)
+        summary = _restore(folder, progress, only)
+        summary["warnings"] = [line] if line else []
+        return summary
 
 
 def _restore(folder: Path, progress: Progress, only) -> dict:

@@ -30,6 +30,15 @@ backup folder: ``recolour.lock`` is held with an OS-level lock (a killed run's i
 once; the file holds the holder's PID for the message); a run over several folders takes
 their locks in sorted order.
 
+A run is atomic as a whole: the manifest records it as "started", with a file holding each
+texture's bytes from before it, before any texture is replaced, and as "complete" once all are.
+A run killed in between (say after two of four replaces) is settled by the next run or restore
+before anything is measured (:func:`~.backup.settle_interrupted`): undone from those files, or
+kept when it had replaced everything. Measuring the mix instead would take the recoloured pages
+into the shared cast (a quarter of the cast gone after one of four) and push them the other way.
+A re-run after a complete run measures the recoloured pages as they are: at strength 1 their
+cast is about 0, so it writes nothing; at a lower strength it removes part of what is left.
+
 Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
 histogram (cv2.calcHist) with LAB computed once per colour present, and the
 float-LAB result of each of the 2^24 colours is computed once into a table that
@@ -39,7 +48,9 @@ every page is looked up in. The numbers are those of the per-texel float path.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,8 +61,10 @@ from ..color import grey_world_shift
 from ..io.files import atomic_path, stat_pair, write_synced
 from ..io.images import ImageError
 from ..progress import Progress, null_progress
-from .backup import (_keep_original, _locked, _plan_backups, _remove_partials, _write_manifest,
-                     default_backup_dir)
+from .backup import (BEFORE_PREFIX, RUN_COMPLETE, RUN_STARTED, _close_run, _every_texture_replaced,
+                     _keep_original, _locked, _plan_backups, _remove_before_copies, _remove_partials,
+                     _write_manifest, default_backup_dir, interrupted_run, replaced_textures,
+                     settle_interrupted)
 from .cast import (_apply_table, _Bins, _colour_counts, _l_bin, _lab_of_words, from_lab, otsu_threshold,
                    shifted_colour_table, to_lab)
 from .options import (NEUTRAL_DELTA_E, BackupFolderError, PageStats, RecolourError, RecolourOptions,
@@ -111,16 +124,28 @@ def _correct(item: _Measured, image: np.ndarray, shift, table, options: Recolour
     return after
 
 
-def _back_up(pages: list, folder: Path):
-    """Manifest first, then hard links of the originals: restorable whatever happens next."""
+def _back_up(pages: list, folder: Path, run: dict):
+    """Manifest first (the run "started"), then hard links of the originals and of each page as it
+    is before this run: restorable, and the run undoable, whatever happens next."""
     manifest = _plan_backups(pages, folder)
-    _write_manifest(folder, manifest)
     by_texture = {e["texture"]: e for e in manifest["entries"]}
+    items = {}
+    for page in pages:
+        entry = by_texture[str(page.path.resolve())]
+        ours = entry["before"].startswith(BEFORE_PREFIX)  # an earlier run's output, known by "written"
+        items[entry["texture"]] = {"texture": entry["texture"], "before": entry["before"],
+                                   "written": entry["written"] if ours else None}
+    manifest["run"] = {"state": RUN_STARTED, **run, "textures": list(items.values())}
+    _remove_before_copies(folder)  # left by a kill just after an earlier run was settled
+    _write_manifest(folder, manifest)
     for page in pages:
         _remove_partials(page)
         entry = by_texture[str(page.path.resolve())]
-        if entry.pop("fresh"):
+        if entry.pop("fresh", False):
             _keep_original(page.path, folder / entry["backup"])
+        before = entry.pop("before", entry["backup"])
+        if before != entry["backup"]:
+            _keep_original(page.path, folder / before)
     _sync_folder(folder)
     return manifest
 
@@ -185,19 +210,67 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
             usable.append(page)
 
     folders = {}  # backup folder -> its file pages
-    for page in usable if not options.dry_run else ():
+    for page in usable:
         if page.path is not None:
             folders.setdefault(_backup_folder(page, options), []).append(page)
+    if options.dry_run:  # no lock, nothing written: an interrupted run is measured as it was before
+        sources = _sources_before_interrupted_runs(folders, result)
+        with ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+            return _recolour(usable, {}, options, progress, result, io, sources)
+
+    def skip(folder, reason):  # these textures stay as they are; the others go on
+        nonlocal usable
+        result.skipped.extend((page.name, reason) for page in folders[folder])
+        gone = {id(page) for page in folders[folder]}  # dataclass == would compare arrays
+        usable = [page for page in usable if id(page) not in gone]
+        folders[folder] = []
+
     with contextlib.ExitStack() as locks, ThreadPoolExecutor(1, thread_name_prefix="uw_recolour_io") as io:
+        held = set()
+
+        def lock(folder: Path):  # another folder of an interrupted run
+            if folder.resolve() not in held:
+                locks.enter_context(_locked(folder))
+                held.add(folder.resolve())
+
         # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
         for folder in sorted(folders):
             try:
                 locks.enter_context(_locked(folder, create=True))
-            except BackupFolderError as error:  # these textures stay as they are; the others go on
-                result.skipped.extend((page.name, f"no backup can be made: {error}") for page in folders[folder])
-                skip = {id(page) for page in folders[folder]}  # dataclass == would compare arrays
-                usable = [page for page in usable if id(page) not in skip]
+                held.add(folder.resolve())
+            except BackupFolderError as error:
+                skip(folder, f"no backup can be made: {error}")
+        for folder in sorted(folders):
+            if not folders[folder]:
+                continue
+            try:  # before anything is measured: never a mix of recoloured and not recoloured pages
+                line, put_back = settle_interrupted(folder, lock)
+            except RecolourError as error:
+                skip(folder, f"an interrupted recolour could not be settled: {error}")
+                continue
+            if line:
+                result.warnings.append(line)
+                result.undone += put_back
         return _recolour(usable, folders, options, progress, result, io)
+
+
+def _sources_before_interrupted_runs(folders: dict, result: RecolourResult) -> dict:
+    """For a dry run: {id(page): the page read from its file from before an interrupted run} for
+    the pages that run replaced, unless it had replaced them all (then it counts as finished)."""
+    before, runs = {}, {}
+    for folder in folders:
+        group = interrupted_run(folder)
+        if group and not _every_texture_replaced(group):
+            runs[next(iter(group.values()))["run"]["id"]] = group
+    for group in runs.values():
+        replaced = replaced_textures(group)
+        before.update(replaced)
+        total = sum(len(m["run"]["textures"]) for m in group.values())
+        result.warnings.append(f"an interrupted recolour left {len(replaced)} of its {total} textures recoloured "
+                               f"({', '.join(map(str, group))}): measured as they were before it, as a real "
+                               "run puts them back first")
+    return {id(page): dataclasses.replace(page, path=before[str(page.path.resolve())])
+            for pages in folders.values() for page in pages if str(page.path.resolve()) in before}
 
 
 def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
@@ -214,8 +287,14 @@ def _read(page: TexturePage):
 
 
 def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: Progress, result: RecolourResult,
-              io: ThreadPoolExecutor) -> RecolourResult:
-    """``folders``: backup folder -> its file pages (as :func:`recolour` locked them)."""
+              io: ThreadPoolExecutor, sources: dict | None = None) -> RecolourResult:
+    """``folders``: backup folder -> its file pages (as :func:`recolour` locked them).
+    ``sources``: {id(page): the page to read instead} (a dry run after an interrupted run)."""
+    sources = sources or {}
+
+    def read(page):
+        return _read(sources.get(id(page), page))
+
     # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
     # and while a page of the same size still fits, the next one is decoded during this one's statistics.
     measured, total, last_image = [], _Bins(), None
@@ -223,7 +302,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
     for number, page in enumerate(usable):
         progress.update(0.4 * number / len(usable), f"measuring {page.name}")
         last_image = None  # an uncached page is dropped before the next is decoded
-        image, error = ahead.result() if ahead is not None else _read(page)
+        image, error = ahead.result() if ahead is not None else read(page)
         ahead = None
         if error is not None:
             result.skipped.append((page.name, str(error).replace(f"{page.path}: ", "")))
@@ -232,7 +311,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
             result.skipped.append((page.name, "grey image: no colour to balance"))
             continue
         if number + 1 < len(usable) and cached + 2 * image.nbytes <= options.cache_bytes:
-            ahead = io.submit(_read, usable[number + 1])
+            ahead = io.submit(read, usable[number + 1])
         use_table = _use_table(image, options, use_table)
         item = _measure(page, image, options, use_table and image.dtype == np.uint8 and not page.is_linear)
         total += item.bins
@@ -278,11 +357,37 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
 
     kept = {id(item.page) for item in measured}  # the pages skipped since the locking get no backup
     groups = {folder: [page for page in pages if id(page) in kept] for folder, pages in folders.items()}
-    manifests = {folder: _back_up(pages, folder) for folder, pages in sorted(groups.items()) if pages}
+    run = {"id": uuid.uuid4().hex, "folders": [folder.resolve() for folder, pages in groups.items() if pages]}
+    manifests = {}
+    try:
+        for folder, pages in sorted(groups.items()):
+            if pages:
+                manifests[folder] = _back_up(pages, folder, run)
+        after_total, swatches = _correct_and_write(measured, manifests, result.shift, threshold, options, progress, io)
+    except BaseException:  # a cancel, or a failure among the replaces: put back what was replaced
+        for folder in run["folders"]:
+            with contextlib.suppress(Exception):  # else the next run does it
+                settle_interrupted(folder)
+        raise
+    for folder, manifest in manifests.items():  # every new texture is in place: the run is complete
+        _close_run(folder, manifest, RUN_COMPLETE)
     result.backups = [str(folder) for folder in manifests]
+    result.written = [item.page.name for item in measured]
+    result.cast_after, _ = after_total.mean(threshold)
 
-    # Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
-    shift = tuple(np.float32(v) for v in result.shift)
+    if options.picture:
+        from .picture import draw_picture
+        result.picture = str(draw_picture(options.picture, [m.page for m in measured], swatches,
+                                          total, after_total, result))
+    progress.update(1.0, "recoloured")
+    return result
+
+
+def _correct_and_write(measured: list, manifests: dict, shift, threshold: int, options: RecolourOptions,
+                       progress: Progress, io: ThreadPoolExecutor):
+    """Pass 2: correction; pages still in memory first (so they are freed before others are decoded).
+    Returns the statistics after, and the before/after swatches for the picture."""
+    shift = tuple(np.float32(v) for v in shift)
     table = shifted_colour_table(*shift) if any(m.colours is not None for m in measured) else None
     after_total, swatches, written = _Bins(), {}, {}
     with contextlib.ExitStack() as commit:
@@ -315,20 +420,13 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
         progress.update(0.99, "moving the new textures into place")
         for folder, manifest in manifests.items():
             # Before any texture is replaced: a run killed among the replaces leaves a manifest that
-            # knows every new texture as ours, so a re-run keeps the backups of the true originals.
+            # knows every new texture as ours, so the next run knows which ones to put back, and
+            # keeps the backups of the true originals.
             for entry in manifest["entries"]:
                 entry["written"] = written.get(entry["texture"], entry.get("written"))
             _write_manifest(folder, manifest)
-    # Leaving the ExitStack moved every temporary file into place (on an error: removed them all).
-    result.written = [item.page.name for item in measured]
-    result.cast_after, _ = after_total.mean(threshold)
-
-    if options.picture:
-        from .picture import draw_picture
-        result.picture = str(draw_picture(options.picture, [m.page for m in measured], swatches,
-                                          total, after_total, result))
-    progress.update(1.0, "recoloured")
-    return result
+    # Leaving the ExitStack moved every temporary file into place (on an error, the rest are removed).
+    return after_total, swatches
 
 
 def _head(path: Path, size: int = 65536) -> bytes:

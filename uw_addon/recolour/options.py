@@ -97,6 +97,7 @@ class RecolourResult:
     skipped: list = field(default_factory=list)   # (name, reason)
     warnings: list = field(default_factory=list)
     backups: list = field(default_factory=list)   # every backup folder this run used, sorted
+    undone: list = field(default_factory=list)    # textures an interrupted run had replaced, put back first
     picture: str | None = None
 
     @property
@@ -120,5 +121,6 @@ class RecolourResult:
             "warnings": list(self.warnings),
             "backup": self.backup,
             "backups": list(self.backups),
+            "undone": list(self.undone),
             "picture": self.picture,
         }
