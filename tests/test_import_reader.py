@@ -227,13 +227,13 @@ def test_image_with_unknown_camera(txt_model):
 def test_image_names_cannot_leave_the_folder(tmp_path):
     images = tmp_path / "images"
     (images / "sub").mkdir(parents=True)
-    assert safe_photo_path(images, "sub/a.jpg") == (images / "sub" / "a.jpg").resolve()
+    assert safe_photo_path(images, "sub/a.jpg") == images / "sub" / "a.jpg"
     for name in ("../a.jpg", "sub/../../a.jpg", "/etc/passwd", "..\\a.jpg", "C:/x.jpg", ".."):
         with pytest.raises(ValueError):
             safe_photo_path(images, name)
+    # The name is judged, not a link's target: a linked folder inside is the user's own.
     (images / "out").symlink_to(tmp_path)
-    with pytest.raises(ValueError):
-        safe_photo_path(images, "out/a.jpg")
+    assert safe_photo_path(images, "out/a.jpg") == images / "out" / "a.jpg"
 
 
 # ----------------------------------------------------------------------------- PLY

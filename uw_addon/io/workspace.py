@@ -88,12 +88,13 @@ def _no_model_message(folder: Path) -> str:
 
 
 def safe_photo_path(images_dir: Path, name: str) -> Path:
-    """``images_dir / name``, refusing names that leave the folder (``..``, absolute, drive)."""
+    """``images_dir / name``, refusing names that leave the folder (``..``, absolute, drive).
+
+    The name is judged as the model writes it, not where a symbolic link of that name
+    leads: photos linked in from a shared store are the user's own choice, while a name
+    with ``..`` in the model could point anywhere on any machine that imports it."""
     normal = posixpath.normpath(name.replace("\\", "/"))
-    if (posixpath.isabs(normal) or normal == ".." or normal.startswith("../")
+    if (normal == "." or posixpath.isabs(normal) or normal == ".." or normal.startswith("../")
             or (len(normal) > 1 and normal[1] == ":")):
         raise ValueError(name)
-    candidate = (images_dir / normal).resolve()
-    if images_dir.resolve() not in candidate.parents:
-        raise ValueError(name)  # a symlink inside that points out
-    return candidate
+    return images_dir / normal
