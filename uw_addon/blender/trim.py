@@ -248,8 +248,11 @@ def polygon_vote(triangle_polygon, polygon_count, triangle_mask, triangle_area):
 def classify(data: TrimInput, options: trim.TrimOptions | None = None, progress=None) -> PolygonResult:
     """Pure numpy (safe in a worker thread): the cocoon per polygon."""
     result = trim.classify(data.vertices, data.triangles, data.points, data.cameras,
-                           data.density, options, progress, data.reference)
+                           data.density, options, None if progress is None else progress.sub(0.0, 0.95),
+                           data.reference)
     cocoon, area = polygon_vote(data.triangle_polygon, data.polygon_count, result.cocoon, result.area)
+    if progress is not None:  # the mesh's own faces, as the summary and the CLI count them
+        progress.update(1.0, f"{int(cocoon.sum())} of {data.polygon_count} faces are cocoon")
     weight = np.bincount(data.triangle_polygon, weights=result.area, minlength=data.polygon_count)
     score = np.bincount(data.triangle_polygon, weights=result.area * result.score,
                         minlength=data.polygon_count) / np.maximum(weight, 1e-300)

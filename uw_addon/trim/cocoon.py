@@ -373,6 +373,6 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
     reasons[kept & ~pieces_kept] |= LOOSE
     cocoon = ~pieces_kept
     reasons[~cocoon] = 0
-    _progress(progress, 1.0, f"{cocoon.sum()} of {m} faces are cocoon")
+    _progress(progress, 1.0, f"{cocoon.sum()} of {m} triangles are cocoon")  # a caller with polygons says faces
     return TrimResult(cocoon, score, reasons, areas, mode, warnings, views,
                       reference if mode == "geometric" else {})
