@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..deps import cv2 as _cv2, pycolmap as _pycolmap
+from ..io import colmap
 from ..io.files import atomic_path, stat_pair, write_synced
 from ..progress import Cancelled, cancellation_token, null_progress
 from . import maps, stereo
@@ -122,6 +123,8 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
         views = load_views(dense / "sparse", max_neighbours=params.neighbours, min_angle_deg=options.min_angle_deg)
     except ValueError as exc:  # pycolmap's unreadable model, or a camera that is not PINHOLE
         raise DenseError(f"{dense / 'sparse'}: {exc}") from None
+    except (RuntimeError, IndexError) as exc:
+        raise DenseError(_unreadable_model(dense / "sparse", exc)) from None
     result = DenseResult()
     missing = {n for n in views if not (dense / "images" / n).is_file()}
     for name, view in views.items():
@@ -162,6 +165,16 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
     progress.update(1.0, f"{result.depth_maps} depth maps, {result.fused_points} fused points")
     result.seconds = round(time.perf_counter() - started, 3)
     return result
+
+
+def _unreadable_model(sparse: Path, error: Exception) -> str:
+    """What is wrong with a model pycolmap refused: pycolmap says only, for a truncated
+    images.bin, "unordered_map::at"; the project's own reader names the file and the offset."""
+    try:
+        colmap.read_model(sparse)
+    except colmap.ModelError as problem:
+        return str(problem)
+    return f"{sparse}: pycolmap cannot read the model ({error})"
 
 
 def _check_workspace(dense: Path) -> None:
@@ -434,6 +447,8 @@ def dense_workspace(workspace, options: DenseOptions | None = None, mesh_options
     started = time.perf_counter()
     progress = progress if progress is not None else null_progress()
     workspace = Path(workspace)
+    if not workspace.is_dir():
+        raise DenseError(f"{workspace}: {'not a folder' if workspace.exists() else 'no such folder'}")
     dense = workspace / "dense" if (workspace / "dense").is_dir() or not (workspace / "images").is_dir() \
         else workspace  # the dense folder itself may be given
     meshing = mesh_options is not False
