@@ -226,7 +226,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
         image, error = ahead.result() if ahead is not None else _read(page)
         ahead = None
         if error is not None:
-            result.skipped.append((page.name, str(error).replace(f"{page.path}: ", "")))
+            result.skipped.append((page.name, str(error)))  # the image's name, then its file's path
             continue
         if image.ndim == 2 or image.shape[2] < 3:
             result.skipped.append((page.name, "grey image: no colour to balance"))

@@ -67,7 +67,7 @@ def _check_page(page: TexturePage) -> str | None:
     if page.path is None:
         return None
     if not page.path.is_file():
-        return "missing on disk"
+        return f"missing on disk: expected at {page.path}"
     if not os.access(page.path, os.R_OK):
         return "cannot be read (permission denied)"
     # Mode bits too: root may write anything, but a file marked read-only means "do not touch".
