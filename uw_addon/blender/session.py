@@ -105,10 +105,10 @@ def save_blend(path) -> Path:
     """Save the current data to ``path`` atomically (a copy: the open file keeps its name)."""
     import bpy
     path = Path(path).resolve()
-    with atomic_path(path) as tmp:
+    with contextlib.ExitStack() as cleanup:
+        tmp = cleanup.enter_context(atomic_path(path))
+        # Blender keeps the file it saves over (the empty temporary one) as "<file>1":
+        # removed whether the save succeeds or not.
+        cleanup.callback(lambda: Path(str(tmp) + "1").unlink(missing_ok=True))
         bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
-    # Blender may leave a "<file>1" backup of the temporary name behind.
-    leftover = Path(str(tmp) + "1")
-    if leftover.exists():
-        os.unlink(leftover)
     return path

@@ -17,14 +17,52 @@ _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
 
+class OutputPathError(ValueError):
+    """An output path that cannot be written as asked (a folder where a file goes, or the
+    reverse); the message names the path in the way."""
+
+
+def _file_above(path: Path) -> Path | None:
+    """The nearest existing path at or above ``path`` when it is not a folder (None if it is)."""
+    while not path.exists() and path.parent != path:
+        path = path.parent
+    return None if path.is_dir() or not path.exists() else path
+
+
+def check_output_folder(path) -> Path:
+    """``path`` as a folder to write into (made later if need be), or :class:`OutputPathError`
+    when it, or a folder above it, is a file: checked before any work, so nothing is made."""
+    path = Path(path)
+    in_the_way = _file_above(path)
+    if in_the_way == path:
+        raise OutputPathError(f"{path}: is a file, not a folder")
+    if in_the_way is not None:
+        raise OutputPathError(f"{path}: {in_the_way} is a file, not a folder")
+    return path
+
+
+def check_output_file(path) -> Path:
+    """``path`` as a file to write, or :class:`OutputPathError` when it is a folder, or a
+    folder above it is a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(f"{path}: is a folder, not a file")
+    in_the_way = _file_above(path.parent)
+    if in_the_way is not None:
+        raise OutputPathError(f"{path}: {in_the_way} is a file, not a folder")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(destination, suffix: str | None = None):
     """Yield a temporary path beside ``destination``; move it into place on success.
 
     The temporary name keeps the destination's extension (OpenCV picks the
-    encoder from it), unless ``suffix`` says otherwise.
+    encoder from it), unless ``suffix`` says otherwise. A destination that is a
+    folder is refused before the temporary file is made (``os.replace`` would
+    only refuse it at the end, with the work done).
     """
-    destination = Path(destination)
+    destination = check_output_file(destination)
     destination.parent.mkdir(parents=True, exist_ok=True)
     if suffix is None:
         suffix = destination.suffix
