@@ -6,11 +6,13 @@ from ..dense.stage import DenseError, DenseOptions, dense_workspace
 from ..dense.stereo import PRESETS
 from ..log import get_logger
 from ..surface.meshing import MeshOptions
+from . import number_in
 
 logger = get_logger(__name__)
 
 HELP = "depth maps per photo (CPU; COLMAP's PatchMatch with CUDA), fused by COLMAP, and their Poisson mesh"
 QUALITIES = tuple(PRESETS)
+MESH_DEPTH = number_in(int, 1, 16, "Poisson octree depth")
 
 
 def configure(parser) -> None:
@@ -18,7 +20,7 @@ def configure(parser) -> None:
                                           "(reconstruct makes it), or the dense/ folder itself")
     add_dense_options(parser)
     parser.add_argument("--no-mesh", action="store_true", help="stop after fusion (no Poisson mesh)")
-    parser.add_argument("--mesh-depth", type=int, default=MeshOptions().depth,
+    parser.add_argument("--mesh-depth", type=MESH_DEPTH, default=MeshOptions().depth,
                         help="Poisson octree depth (2^depth cells across the scene; default %(default)s)")
 
 
@@ -27,7 +29,7 @@ def add_dense_options(parser, prefix: str = "") -> None:
     parser.add_argument(f"--{prefix}quality", dest="dense_quality", choices=QUALITIES, default="medium",
                         help="low: quarter-side images, fastest; medium (default): half the side, as "
                              "the Adams workflow; high: full resolution, about 3x medium's time")
-    parser.add_argument(f"--{prefix}jobs", dest="dense_jobs", type=int, default=0, metavar="N",
+    parser.add_argument(f"--{prefix}jobs", dest="dense_jobs", type=number_in(int, 0), default=0, metavar="N",
                         help="worker processes for the depth maps (default: up to 2)")
 
 

@@ -9,6 +9,7 @@ from ..enhance.batch import default_jobs, enhance_batch
 from ..enhance.options import METHODS, EnhanceOptions
 from ..enhance.preview import write_preview
 from ..io.images import IMAGE_SUFFIXES, ImageError
+from . import JPEG_QUALITY, number_in, output_file, output_folder
 
 HELP = "Enhance photos before reconstruction (Adams local enhancement, or the noise-aware method)"
 
@@ -30,7 +31,8 @@ def configure(parser):
     parser.add_argument("--suffix", default=d.suffix,
                         help="append to output names; needed to write into the input folder")
     parser.add_argument("--jobs", type=int, default=1, help=f"worker processes (this machine: up to {default_jobs()})")
-    parser.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
+    parser.add_argument("--jpeg-quality", type=JPEG_QUALITY, default=d.jpeg_quality,
+                        help=f"quality of JPEG outputs, 1..100 (default {d.jpeg_quality})")
     parser.add_argument("--preview", metavar="PHOTO",
                         help="write before/after and the L histograms of PHOTO as a PNG (Adams method)")
     parser.add_argument("--preview-png", metavar="PNG", help="where the preview goes (default: beside --out)")
@@ -44,7 +46,8 @@ def configure(parser):
     group.add_argument("--group-pattern", default=d.group_pattern,
                        help="regular expression on the file stem; group 1 names the viewpoint")
     group.add_argument("--band", choices=("green", "L"), default=d.band)
-    group.add_argument("--window", type=int, default=d.window, help="sliding window side in pixels")
+    group.add_argument("--window", type=number_in(int, 3, what="pixels"), default=d.window,
+                       help="sliding window side in pixels (3 or more)")
 
 
 def options_from_args(args) -> EnhanceOptions:
@@ -61,6 +64,11 @@ def run(args, progress):
         options.validate()
     except ValueError as error:
         raise CommandError(str(error)) from None
+    output_folder(args.out, "--out")  # before any work: a file there would fail every photo
+    if args.preview_png:
+        output_file(args.preview_png, "--preview-png")
+    if args.make_fpn and args.fpn:
+        output_file(args.fpn, "--fpn")
     result = {}
     if args.make_fpn:
         result["fpn"] = _make_fpn(args, progress)

@@ -13,6 +13,7 @@ from .. import import_model
 from ..blender import session
 from ..cli import CommandError
 from ..log import get_logger
+from . import number_in, output_file, output_folder
 
 logger = get_logger(__name__)
 
@@ -35,7 +36,8 @@ def configure(parser):
                              "then import the exact pinhole result")
     parser.add_argument("--animate", action="store_true",
                         help="add a camera that flies through the poses, one frame per photo")
-    parser.add_argument("--point-radius", type=float, help="point display radius (default: from the scene size)")
+    parser.add_argument("--point-radius", type=number_in(float, 0.0),
+                        help="point display radius (default: from the scene size)")
     parser.add_argument("--name", help="collection name (default: the model or workspace folder name)")
 
 
@@ -49,6 +51,10 @@ def options_from_args(args) -> import_model.ImportOptions:
 
 def run(args, progress) -> dict:
     options = options_from_args(args)
+    if args.blend:  # before the model is read: the .blend is written last
+        output_file(args.blend, "--blend")
+    if args.undistort:
+        output_folder(args.undistort, "--undistort")
     try:  # the whole model is read and checked before Blender is touched
         plan = import_model.load(options, progress.sub(0.0, 0.7))
     except import_model.ImportError_ as error:

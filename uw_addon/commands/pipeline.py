@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..log import get_logger
-from .dense import add_dense_options
+from . import number_in, output_folder
+from .dense import MESH_DEPTH, add_dense_options
 from .reconstruct import add_sparse_quality
 from .dense import options_from_args as dense_options_from_args
 
@@ -27,9 +28,10 @@ def configure(parser) -> None:
     parser.add_argument("--no-glb", action="store_true", help="save the .blend only")
     parser.add_argument("--no-blender", action="store_true",
                         help="stop after the textured mesh (no .blend, .glb or recolouring; needs no bpy)")
-    parser.add_argument("--mesh-depth", type=int, default=9, help="Poisson octree depth (default 9)")
-    parser.add_argument("--page-size", type=int, default=4096, help="texture page size in texels (default 4096)")
-    parser.add_argument("--pages", type=int, default=4, help="texture pages to fill, about (default 4)")
+    parser.add_argument("--mesh-depth", type=MESH_DEPTH, default=9, help="Poisson octree depth (default 9)")
+    parser.add_argument("--page-size", type=number_in(int, 64, 16384, "texels"), default=4096,
+                        help="texture page size in texels (default 4096)")
+    parser.add_argument("--pages", type=number_in(int, 1), default=4, help="texture pages to fill, about (default 4)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential", "spatial"), default="exhaustive")
     add_sparse_quality(parser)
 
@@ -51,6 +53,7 @@ def run(args, progress) -> dict:
         logger.info(f"running on the shipped sample {images} into {out}")
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
+    output_folder(out, "--out")
     options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,
                               dense=not args.no_dense, dense_options=dense_options_from_args(args),
                               recolour=not args.no_recolour, export_glb=not args.no_glb, blender=not args.no_blender,

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from ..log import get_logger
+from . import JPEG_QUALITY, number_in, output_file, output_folder
+
+logger = get_logger(__name__)
+
 HELP = "Global grey-world recolouring of an object's texture images, in place (with backup and --restore)"
 
 
@@ -14,17 +19,19 @@ def configure(parser):
                         help="save the .blend afterwards (needed for packed images; files change in place anyway)")
     parser.add_argument("--restore", action="store_true",
                         help="put the original textures back from the backup, byte for byte")
-    parser.add_argument("--strength", type=float, default=1.0,
+    parser.add_argument("--strength", type=number_in(float, 0.0, 1.0), default=1.0,
                         help="fraction of the cast removed (default 1); a shift under 0.5 delta E is not "
                              "written, so a low strength on a small cast writes nothing (with a warning)")
     parser.add_argument("--otsu", action="store_true",
                         help="measure the cast only over texels brighter than OTSU's threshold of L")
-    parser.add_argument("--erode", type=int, default=1, help="texels eroded off the UV coverage (default 1)")
+    parser.add_argument("--erode", type=number_in(int, 0), default=1,
+                        help="texels eroded off the UV coverage (default 1)")
     parser.add_argument("--backup-dir", help="backup folder (default: uw_recolour_backup/ beside the textures)")
     parser.add_argument("--picture", help="write a PNG with before/after swatches and a/b histograms")
-    parser.add_argument("--jpeg-quality", type=int, default=95, help="quality for JPEG textures (default 95)")
+    parser.add_argument("--jpeg-quality", type=JPEG_QUALITY, default=95,
+                        help="quality for JPEG textures, 1..100 (default 95)")
     parser.add_argument("--dry-run", action="store_true", help="measure and report the cast; write nothing")
-    parser.add_argument("--page-cache", type=int, default=1024, metavar="MB",
+    parser.add_argument("--page-cache", type=number_in(int, 0), default=1024, metavar="MB",
                         help="decoded pages kept between the statistics and the correction pass "
                              "(default 1024; 0: strictly one page in memory at a time, each read twice)")
 
@@ -48,6 +55,10 @@ def run(args, progress) -> dict:
     from ..cli import CommandError
     from ..recolour.options import RecolourError, RecolourOptions
 
+    if args.picture:
+        output_file(args.picture, "--picture")
+    if args.backup_dir and not args.restore:
+        output_folder(args.backup_dir, "--backup-dir")
     try:
         bpy = open_blend(args.blend)
     except BlendFileError as error:
@@ -68,6 +79,8 @@ def run(args, progress) -> dict:
     except RecolourError as error:
         raise CommandError(str(error)) from None
     out["objects"] = [o.name for o in objects]
+    for failed in out.get("failed", []):  # the exit status says 1: each reason on stderr, not only in --json
+        logger.error(f"{failed['image']}: {failed['reason']}")
     if args.save and not args.dry_run:
         target = args.blend or bpy.data.filepath
         if not target:

@@ -13,6 +13,7 @@ from ..log import get_logger
 from ..reconstruct.reproj_filter import FilterOptions
 from ..reconstruct.sfm import (CAMERA_SHARING, DEFAULT_SPARSE_QUALITY, MAPPERS, MATCHERS, SPARSE_QUALITIES,
                                ReconstructError, ReconstructOptions, reconstruct)
+from . import number_in, output_folder
 from .dense import add_dense_options
 from .dense import run_on as run_dense_on
 
@@ -31,7 +32,7 @@ def configure(parser) -> None:
     parser.add_argument("--matcher", choices=MATCHERS, default=_D.matcher,
                         help=f"photo pairs to match (default {_D.matcher}; sequential for "
                              f"video-like surveys; spatial needs GPS in the EXIF)")
-    parser.add_argument("--sequential-overlap", type=int, default=_D.sequential_overlap, metavar="N",
+    parser.add_argument("--sequential-overlap", type=number_in(int, 1), default=_D.sequential_overlap, metavar="N",
                         help=f"sequential matcher: neighbours per photo (default {_D.sequential_overlap})")
     parser.add_argument("--mapper", choices=MAPPERS, default=_D.mapper,
                         help=f"incremental or COLMAP's global mapper (default {_D.mapper})")
@@ -41,26 +42,26 @@ def configure(parser) -> None:
                         help=f"one camera for all photos, per folder, or per photo (default "
                              f"{_D.camera_sharing}); photos of different sizes never share one")
     add_sparse_quality(parser)
-    parser.add_argument("--max-image-size", type=int, default=None, metavar="PX",
+    parser.add_argument("--max-image-size", type=number_in(int, 0), default=None, metavar="PX",
                         help="longest side SIFT sees; 0 = native resolution (default: the sparse quality's)")
-    parser.add_argument("--max-features", type=int, default=None, metavar="N",
+    parser.add_argument("--max-features", type=number_in(int, 1), default=None, metavar="N",
                         help="SIFT keypoints per photo (default: the sparse quality's)")
-    parser.add_argument("--max-matches", type=int, default=None, metavar="N",
+    parser.add_argument("--max-matches", type=number_in(int, 1), default=None, metavar="N",
                         help="matches per photo pair (default: the sparse quality's)")
     parser.add_argument("--guided-matching", action=argparse.BooleanOptionalAction,
                         default=_D.guided_matching,
                         help="re-match guided by the two-view geometry (default off: on the "
                              "CPU it costs about 20x the time and GBs of memory per pair "
                              "at high keypoint counts)")
-    parser.add_argument("--max-reproj-error", type=float, default=_F.max_error, metavar="PX",
+    parser.add_argument("--max-reproj-error", type=number_in(float, 0.0), default=_F.max_error, metavar="PX",
                         help=f"filter: delete points whose RMS reprojection error exceeds this "
                              f"(default {_F.max_error}); 0 turns the filter off")
-    parser.add_argument("--filter-rounds", type=int, default=_F.max_rounds, metavar="N",
+    parser.add_argument("--filter-rounds", type=number_in(int, 0), default=_F.max_rounds, metavar="N",
                         help=f"filter: at most N delete-then-bundle-adjust rounds (default {_F.max_rounds})")
-    parser.add_argument("--filter-min-fraction", type=float, default=_F.min_removed_fraction,
+    parser.add_argument("--filter-min-fraction", type=number_in(float, 0.0, 1.0), default=_F.min_removed_fraction,
                         metavar="F", help=f"filter: stop when a round removes less than this "
                                           f"fraction of the points (default {_F.min_removed_fraction})")
-    parser.add_argument("--min-observations", type=int, default=_F.min_observations_per_image,
+    parser.add_argument("--min-observations", type=number_in(int, 0), default=_F.min_observations_per_image,
                         metavar="N", help=f"filter: keep at least N observations in every photo "
                                           f"(default {_F.min_observations_per_image})")
     parser.add_argument("--no-undistort", dest="undistort", action="store_false",
@@ -127,6 +128,7 @@ def run(args, progress) -> dict:
     from ..cli import CommandError
     if args.dense and not args.undistort:
         raise CommandError("--dense needs the undistorted dense/ folder: leave out --no-undistort")
+    output_folder(args.workspace, "--workspace")
     try:
         result = reconstruct(args.images, args.workspace, options_from_args(args),
                              progress.sub(0.0, 0.6) if args.dense else progress)

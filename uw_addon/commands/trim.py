@@ -10,6 +10,7 @@ from __future__ import annotations
 from ..cli import CommandError
 from ..log import get_logger
 from ..trim import TrimOptions
+from . import number_in, output_file
 
 logger = get_logger(__name__)
 
@@ -28,7 +29,7 @@ def configure(parser) -> None:
                         help="collection of the cameras that saw the mesh (default: the reconstruction's own)")
     parser.add_argument("--out", metavar="OUT.blend",
                         help="where to save the trimmed scene (default: save nothing, print the figures)")
-    parser.add_argument("--far-spacing", type=float, default=_D.far_spacing, metavar="K",
+    parser.add_argument("--far-spacing", type=number_in(float, 0.0), default=_D.far_spacing, metavar="K",
                         help=f"faces farther than K point spacings go unless a camera sees them on "
                              f"the surface (default {_D.far_spacing})")
     parser.add_argument("--no-cameras", dest="use_cameras", action="store_false",
@@ -42,6 +43,8 @@ def options_from_args(args) -> TrimOptions:
 def run(args, progress) -> dict:
     from ..blender import session as blender_session
     from ..blender import trim as blender_trim
+    if args.out:  # before the work: the trimmed scene is saved last
+        output_file(args.out, "--out")
     try:
         bpy = blender_session.open_blend(args.blend)
     except blender_session.BlendFileError as error:
