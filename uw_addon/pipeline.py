@@ -16,12 +16,13 @@ this run's own files, and a backup is kept all the same).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
 from pathlib import Path
 
-from .io.files import atomic_write_text
+from .io.files import OutputPathError, atomic_write_text, check_output_folder
 from .progress import null_progress
 
 # The sample that ships with the repository (not with the extension zip).
@@ -53,7 +54,31 @@ _STEPS = (("enhance", 0.05), ("reconstruct", 0.35), ("dense", 0.3), ("surface", 
 
 
 def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progress=None) -> dict:
-    """Run every stage on ``images`` (a folder or files) into ``out_dir``; return the figures."""
+    """Run every stage on ``images`` (a folder or files) into ``out_dir``; return the figures.
+
+    Bad input (no photos, an output folder that is a file) is refused before anything is
+    written; a run that fails leaves no empty output folder of its own making behind."""
+    from .io.images import PHOTO_SUFFIXES
+    from .reconstruct.sfm import list_photos
+
+    out_dir = Path(out_dir).resolve()
+    try:
+        check_output_folder(out_dir)
+    except OutputPathError as error:
+        raise PipelineError(str(error)) from None
+    if Path(images).is_dir() and not list_photos(Path(images).resolve(), exclude=[out_dir]):
+        raise PipelineError(f"no photos ({', '.join(sorted(PHOTO_SUFFIXES))}) in {images} or its sub-folders")
+    made = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
+    try:
+        return _run_steps(images, out_dir, options or PipelineOptions(), progress or null_progress())
+    except BaseException:
+        for folder in made:  # innermost first; a folder with anything in it stays
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+
+
+def _run_steps(images, out_dir: Path, options: PipelineOptions, progress) -> dict:
     from .dense.stage import DenseOptions, run_dense
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
@@ -62,9 +87,6 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     from .surface.meshing import MeshOptions
     from .surface.texture import TextureOptions
 
-    options = options or PipelineOptions()
-    progress = progress or null_progress()
-    out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     spans, start = {}, 0.0
     for name, share in _STEPS:
@@ -80,7 +102,9 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         summary["steps"]["enhance"] = {"processed": len(result.processed), "failed": result.failed,
                                        "seconds": round(result.seconds, 2)}
         if not result.processed:
-            raise PipelineError(f"{images}: no photo could be enhanced")
+            first = result.failed[0]["error"] if result.failed else "none found"
+            raise PipelineError(f"{images}: no photo could be enhanced ({len(result.failed)} failed; "
+                                f"first: {first})")
         photos = out_dir / "enhanced"
 
     workspace = out_dir / "workspace"
