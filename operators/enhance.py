@@ -104,6 +104,12 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
         if not s.input_dir or not s.output_dir:
             self.report({"ERROR"}, "Enhance: choose the photos folder and the output folder")
             return {"CANCELLED"}
+        photos = Path(_abs(s.input_dir))
+        if not photos.is_dir():
+            problem = "is not a folder" if photos.exists() else "does not exist"
+            self.report({"ERROR"}, f"Enhance: the photos folder {photos} {problem}")
+            return {"CANCELLED"}
+        self._photos = photos
         if _uses_pattern(s):
             try:
                 check_group_pattern(s.group_pattern)
@@ -113,12 +119,14 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
         return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
 
     def finish(self, context, result):
-        failed = result.get("failed", [])
+        failed, written = result.get("failed", []), len(result.get("processed", []))
         for item in failed[:10]:
             self.report({"WARNING"}, item["error"])
+        if not written:  # an error, as an empty folder is: nothing to reconstruct from
+            self.report({"ERROR"}, f"Enhance: no photo written from {self._photos} ({len(failed)} failed)")
+            return {"CANCELLED"}
         self.report({"WARNING"} if failed else {"INFO"},
-                    f"Enhance: {len(result.get('processed', []))} written, {len(failed)} failed "
-                    f"({result.get('seconds', 0):.1f} s)")
+                    f"Enhance: {written} written, {len(failed)} failed ({result.get('seconds', 0):.1f} s)")
         return {"FINISHED"}
 
 

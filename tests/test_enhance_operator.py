@@ -40,6 +40,30 @@ def test_enhance_operator_runs_the_batch_and_reports_failures(empty_blend, tmp_p
     assert np.abs(l_out - l_ref).mean() < 2.5  # JPEG re-encoding on top of the 8-bit round trip
 
 
+def test_enhance_operator_fails_when_no_photo_is_written(empty_blend, tmp_path):
+    # A missing folder, an empty one and one of unreadable photos are all errors (an ERROR
+    # report raises here) naming the folder; no output folder is made for them.
+    bpy = empty_blend
+    s = bpy.context.scene.uw.enhance
+    out = tmp_path / "out"
+    missing, empty, broken = tmp_path / "no_such_photos", tmp_path / "empty", tmp_path / "broken"
+    empty.mkdir()
+    broken.mkdir()
+    for name in ("a.jpg", "b.jpg"):
+        (broken / name).write_bytes(b"")
+    s.output_dir, s.jobs = str(out), 1
+    for folder, message in ((missing, f"the photos folder {missing} does not exist"),
+                            (empty, f"no photos .* found in {empty}"),
+                            (broken, f"no photo written from {broken} \\(2 failed\\)")):
+        s.input_dir = str(folder)
+        with pytest.raises(RuntimeError, match=message):
+            bpy.ops.uw.enhance_images()
+        assert not out.exists()
+    s.input_dir = str(broken / "a.jpg")
+    with pytest.raises(RuntimeError, match=re.escape(f"the photos folder {broken / 'a.jpg'} is not a folder")):
+        bpy.ops.uw.enhance_images()
+
+
 def test_preview_operator_writes_the_png_and_loads_it(empty_blend, tmp_path):
     bpy = empty_blend
     cv2.imwrite(str(tmp_path / "a.jpg"), photo(5))
