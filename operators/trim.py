@@ -153,30 +153,69 @@ class UW_OT_trim_apply(_TrimJob, bpy.types.Operator):
 
 
 class _DeleteOperator:
-    """A direct deletion on the active mesh: subclasses give ``delete(obj, settings)``."""
+    """A direct deletion on the active mesh: subclasses give ``plan(obj, settings)`` (a
+    :class:`blender_trim.FaceDeletion` and the report's words). One that would take more
+    than half of the mesh asks first from the panel, and from a script deletes only with
+    ``allow_large_removal``."""
 
     bl_options = {"REGISTER", "UNDO"}
+
+    allow_large_removal: bpy.props.BoolProperty(
+        name="Allow Large Removal", default=False, options={"SKIP_SAVE"},
+        description="Delete even when more than half of the mesh's faces or area would go "
+                    "(the panel asks first)")
 
     @classmethod
     def poll(cls, context):
         return _TrimJob.poll(context)
 
-    def execute(self, context):
+    def _planned(self, context):
+        """(object, deletion, words), or None after reporting the problem."""
         target = _target(self, context)
         if target is None:
+            return None
+        obj = target[0]
+        deletion, words = self.plan(obj, _settings(context))
+        return obj, deletion, words
+
+    def invoke(self, context, event):
+        planned = self._planned(context)
+        if planned is None:
             return {"CANCELLED"}
-        self.report({"INFO"}, self.delete(target[0], _settings(context)))
+        obj, deletion, words = planned
+        if deletion.is_large and not self.allow_large_removal:
+            self.allow_large_removal = True  # confirming is the permission
+            return context.window_manager.invoke_confirm(
+                self, event, title=f"{self.bl_label}: more than half of '{obj.name}'",
+                message=f"Delete {deletion.describe()} {words}?", confirm_text="Delete", icon="WARNING")
+        return self._delete(obj, deletion, words)
+
+    def execute(self, context):
+        planned = self._planned(context)
+        if planned is None:
+            return {"CANCELLED"}
+        return self._delete(*planned)
+
+    def _delete(self, obj, deletion, words):
+        if deletion.is_large and not self.allow_large_removal:
+            self.report({"ERROR"}, f"{self.bl_label}: nothing deleted: it would delete {deletion.describe()} "
+                                   f"of '{obj.name}' {words}, more than half (confirm it in the panel, or "
+                                   "run it with allow_large_removal=True)")
+            return {"CANCELLED"}
+        count = blender_trim.delete_faces(obj, deletion.mask)
+        self.report({"INFO"}, f"Deleted {count} faces {words}")
         return {"FINISHED"}
 
 
 class UW_OT_trim_keep_largest(_DeleteOperator, bpy.types.Operator):
-    """Delete every face outside the largest connected piece of the active mesh"""
+    """Delete every face outside the largest connected piece of the active mesh (pieces are
+    connected where they touch in space, across UV seams)"""
 
     bl_idname = "uw.trim_keep_largest"
     bl_label = "Keep Largest Piece"
 
-    def delete(self, obj, settings):
-        return f"Deleted {blender_trim.keep_largest_piece(obj)} faces outside the largest piece"
+    def plan(self, obj, settings):
+        return blender_trim.outside_largest_piece(obj), "outside the largest piece"
 
 
 class UW_OT_trim_long_faces(_DeleteOperator, bpy.types.Operator):
@@ -185,9 +224,9 @@ class UW_OT_trim_long_faces(_DeleteOperator, bpy.types.Operator):
     bl_idname = "uw.trim_long_faces"
     bl_label = "Remove Long Faces"
 
-    def delete(self, obj, settings):
-        count, length = blender_trim.remove_long_faces(obj, settings.max_edge_length)
-        return f"Deleted {count} faces with an edge longer than {length:.4g}"
+    def plan(self, obj, settings):
+        deletion, length = blender_trim.long_polygons(obj, settings.max_edge_length)
+        return deletion, f"with an edge longer than {length:.4g}"
 
 
 classes = (UW_PG_trim, UW_OT_trim_preview, UW_OT_trim_apply, UW_OT_trim_keep_largest,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import trim_synthetic as ts
-from trim_synthetic import noisy_survey, survey  # noqa: F401 (fixtures)
+from trim_synthetic import grid, noisy_survey, seam_split_model, survey  # noqa: F401 (fixtures)
 
 from uw_addon import trim
 from uw_addon.geometry.camera import Camera, intrinsics
@@ -101,14 +101,6 @@ def test_empty_mesh():
     assert "no faces" in result.warnings[0]
 
 
-def grid(n, size=1.0, z=0.0):
-    xs, ys = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
-    vertices = np.stack([xs.ravel(), ys.ravel(), np.full(n * n, z)], 1)
-    idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
-    return vertices, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-
-
 def test_non_manifold_mesh_is_classified():
     # A sampled plane, plus a fin of three faces on one edge rising 1 m (non-manifold),
     # plus a duplicated face: the fin is far from the points, the plane is not.
@@ -154,6 +146,25 @@ def test_largest_piece_and_long_faces():
     # The big grid's edges are 0.1 (diagonals 0.141); the small one's 0.1 too.
     assert not trim.long_faces(vertices, triangles, 0.15).any()
     assert trim.long_faces(vertices, triangles, 0.12).sum() == len(triangles)
+
+
+def test_pieces_are_connected_by_position_across_uv_seams():
+    vertices, triangles, square = seam_split_model()
+    assert len(vertices) > 21 * 21 + 2 * 9  # the seams' vertices are duplicated
+    keep = trim.largest_piece(vertices, triangles)
+    assert keep[:square].all() and not keep[square:].any()  # the whole square, not one chart
+    # The cocoon test's rings and loose pieces go by position too: on this flat regular
+    # mesh nothing is cocoon: not the tiny chart, nor the islands (4% of the square's area).
+    result = trim.classify(vertices, triangles)
+    assert result.mode == "geometric" and not result.cocoon.any(), np.flatnonzero(result.cocoon)
+
+
+def test_weld_positions_joins_copies_and_keeps_neighbours_apart():
+    from uw_addon.geometry.mesh import weld_positions
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 1e-3, 0], [1, 1e-9, 0], [0, 1, 0]], float)
+    assert weld_positions(vertices).tolist() == [0, 1, 0, 3, 1, 5]
+    assert weld_positions(np.zeros((3, 3))).tolist() == [0, 0, 0]
+    assert weld_positions(np.zeros((0, 3))).tolist() == []
 
 
 def test_cancel_stops_classification(survey):

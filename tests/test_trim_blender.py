@@ -216,6 +216,54 @@ def test_keep_largest_piece_and_remove_long_faces(empty_blend, survey):
     assert len(mesh.data.polygons) == before - (longest > 1.0).sum()
 
 
+def textured_object(bpy, vertices, triangles, name="textured"):
+    """A mesh object with a UV map from arrays, active and alone selected."""
+    from uw_addon.blender.mesh import mesh_from_arrays
+    mesh = mesh_from_arrays(name, vertices, triangles)
+    mesh.uv_layers.new(name="UVMap").data.foreach_set(
+        "uv", np.ascontiguousarray(vertices[triangles.ravel(), :2], np.float32).ravel())
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    for other in bpy.context.view_layer.objects:
+        other.select_set(other is obj)
+    return obj
+
+
+def test_keep_largest_piece_keeps_a_textured_mesh_split_at_its_uv_seams(empty_blend):
+    # The pipeline's textured mesh has one vertex copy per UV chart: by vertex index its
+    # largest "piece" is one chart (a quarter here), by position it is the whole square.
+    bpy = empty_blend
+    vertices, triangles, square = ts.seam_split_model()
+    obj = textured_object(bpy, vertices, triangles)
+    assert len(obj.data.vertices) == len(vertices)  # no merging on the way in
+    assert bpy.ops.uw.trim_keep_largest() == {"FINISHED"}
+    assert len(obj.data.polygons) == square  # the two islands went, every chart stayed
+    assert len(obj.data.vertices) == len(vertices) - 2 * 9 and "UVMap" in obj.data.uv_layers
+
+
+def test_a_deletion_of_more_than_half_of_the_mesh_needs_a_confirmation(empty_blend, capfd):
+    # Five equal squares apart: the largest piece is a fifth of the mesh. From a script
+    # (no confirmation dialog) the operator refuses, names the figures and deletes nothing.
+    bpy = empty_blend
+    parts = [ts.grid(3, size=0.2, z=2.0 * k) for k in range(5)]
+    vertices = np.vstack([v for v, _ in parts])
+    triangles = np.vstack([t + 9 * k for k, (_, t) in enumerate(parts)])
+    obj = textured_object(bpy, vertices, triangles)
+    with pytest.raises(RuntimeError, match="would delete 32 of 40 faces .80% of the area. of 'textured'"
+                                           ".*more than half"):
+        bpy.ops.uw.trim_keep_largest()
+    assert len(obj.data.polygons) == 40
+    bpy.context.scene.uw.trim.max_edge_length = 0.01  # every face: Remove Long Faces asks too
+    with pytest.raises(RuntimeError, match="would delete 40 of 40 faces"):
+        bpy.ops.uw.trim_long_faces()
+    assert len(obj.data.polygons) == 40
+    assert bpy.ops.uw.trim_keep_largest(allow_large_removal=True) == {"FINISHED"}
+    assert len(obj.data.polygons) == 8
+    # (The panel's path, invoke and its confirmation, needs a window: background bpy calls
+    # execute even for INVOKE_DEFAULT, so it refuses there as above.)
+
+
 def test_cli_trims_a_saved_scene_and_a_second_run_removes_nothing(empty_blend, survey, tmp_path):
     bpy = empty_blend
     ts.blender_scene(bpy, survey)

@@ -133,6 +133,39 @@ def area_scores(truth_cocoon, removed, areas):
     return float(precision), float(recall), float(kept_surface)
 
 
+def grid(n, size=1.0, z=0.0):
+    """A flat square of (n-1)² quads as triangles."""
+    xs, ys = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    vertices = np.stack([xs.ravel(), ys.ravel(), np.full(n * n, z)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    return vertices, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def split_at_seams(vertices, triangles, chart):
+    """The mesh as a texture atlas leaves it: one copy of a vertex per chart using it
+    (``chart`` a chart number per triangle), so charts share positions, not indices."""
+    keys = np.stack([triangles.ravel(), np.repeat(chart, 3)], 1)
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    return vertices[unique[:, 0]], inverse.reshape(triangles.shape)
+
+
+def seam_split_model():
+    """A 20x20-quad square cut into four charts of a quarter each (and one chart of two
+    triangles), split at the seams as a textured mesh is, plus two small islands far away.
+    Returns (vertices, triangles, number of the square's triangles)."""
+    big_v, big_t = grid(21)
+    centroids = big_v[big_t].mean(axis=1)
+    chart = 2 * (centroids[:, 0] > 0.5) + (centroids[:, 1] > 0.5)
+    chart[:2] = 4  # a tiny chart: not a loose piece either
+    vertices, triangles = split_at_seams(big_v, big_t, chart)
+    for offset in (5.0, 7.0):
+        small_v, small_t = grid(3, size=0.2, z=offset)
+        triangles = np.vstack([triangles, small_t + len(vertices)])
+        vertices = np.vstack([vertices, small_v])
+    return vertices, triangles, len(big_t)
+
+
 def blender_camera(bpy, name, R, t, focal, width, height):
     """A Blender camera object with the COLMAP pose/intrinsics and the importer's properties."""
     data = bpy.data.cameras.new(name)

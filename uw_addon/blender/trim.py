@@ -462,29 +462,66 @@ def object_triangles(obj):
         return vertices, triangles, triangle_polygon, len(obj.data.polygons)
 
 
-def keep_largest_piece(obj) -> int:
-    """Delete every face outside the largest connected piece; returns the count deleted."""
+@dataclass
+class FaceDeletion:
+    """The polygons a deletion would take (``mask``) and every polygon's world area."""
+
+    mask: np.ndarray
+    area: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.mask.sum())
+
+    @property
+    def area_share(self) -> float:
+        total = float(self.area.sum())
+        return float(self.area[self.mask].sum()) / total if total > 0 else 0.0
+
+    @property
+    def is_large(self) -> bool:
+        """More than half of the faces or of the area: the operators ask before that."""
+        return len(self.mask) > 0 and (self.count > 0.5 * len(self.mask) or self.area_share > 0.5)
+
+    def describe(self) -> str:
+        return f"{self.count:,} of {len(self.mask):,} faces ({self.area_share:.0%} of the area)"
+
+
+def outside_largest_piece(obj) -> FaceDeletion:
+    """The polygons outside the largest connected piece, connected by position: a textured
+    mesh split at its UV seams is still one piece (:func:`trim.largest_piece`)."""
     vertices, triangles, triangle_polygon, count = object_triangles(obj)
     if count == 0:
-        return 0
+        return FaceDeletion(np.zeros(0, bool), np.zeros(0))
     keep = trim.largest_piece(vertices, triangles)
     area = face_geometry(vertices, triangles).areas
-    mask, _ = polygon_vote(triangle_polygon, count, ~keep, area)
-    return delete_faces(obj, mask)
+    return FaceDeletion(*polygon_vote(triangle_polygon, count, ~keep, area))
+
+
+def keep_largest_piece(obj) -> int:
+    """Delete every face outside the largest connected piece; returns the count deleted."""
+    return delete_faces(obj, outside_largest_piece(obj).mask)
+
+
+def long_polygons(obj, max_length: float) -> tuple[FaceDeletion, float]:
+    """The polygons with an edge longer than ``max_length`` (world units; 0 means
+    automatic: the long-face factor × the median longest edge), and that length."""
+    vertices, triangles, triangle_polygon, count = object_triangles(obj)
+    if count == 0:
+        return FaceDeletion(np.zeros(0, bool), np.zeros(0)), max_length
+    geometry = face_geometry(vertices, triangles)
+    if max_length <= 0:
+        max_length = trim.TrimOptions().long_edge_factor * float(np.median(geometry.longest_edges))
+    mask = np.zeros(count, bool)
+    np.logical_or.at(mask, triangle_polygon, geometry.longest_edges > max_length)
+    area = np.bincount(triangle_polygon, weights=geometry.areas, minlength=count)
+    return FaceDeletion(mask, area), max_length
 
 
 def remove_long_faces(obj, max_length: float) -> tuple[int, float]:
-    """Delete faces with an edge longer than ``max_length`` (world units; 0 means
-    automatic: the long-face factor × the median longest edge). Returns (count, length)."""
-    vertices, triangles, triangle_polygon, count = object_triangles(obj)
-    if count == 0:
-        return 0, max_length
-    if max_length <= 0:
-        longest = face_geometry(vertices, triangles).longest_edges
-        max_length = trim.TrimOptions().long_edge_factor * float(np.median(longest))
-    mask = np.zeros(count, bool)
-    np.logical_or.at(mask, triangle_polygon, trim.long_faces(vertices, triangles, max_length))
-    return delete_faces(obj, mask), max_length
+    """Delete the faces :func:`long_polygons` finds. Returns (count, length)."""
+    deletion, max_length = long_polygons(obj, max_length)
+    return delete_faces(obj, deletion.mask), max_length
 
 
 def trim_object(obj, points_obj=None, options=None, progress=None, camera_objects=None) -> dict:

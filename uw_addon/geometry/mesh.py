@@ -45,3 +45,29 @@ def compact(vertices, faces):
     """Drop the vertices no face uses; renumber the faces."""
     used, inverse = np.unique(faces.ravel(), return_inverse=True)
     return vertices[used], inverse.reshape(faces.shape)
+
+
+def weld_positions(vertices, tolerance: float = 1e-6) -> np.ndarray:
+    """One index per position: vertices that coincide share the index of the first of them.
+
+    A textured mesh duplicates its vertices along the UV seams (one copy per chart), so
+    faces that touch in space need not share a vertex index; connectivity by this index
+    is connectivity by position. Positions are snapped to a grid of ``tolerance`` × the
+    bounding box's largest side: copies of one float coordinate are equal and always weld;
+    two positions closer than a grid step weld unless they fall on either side of a step
+    (a step is far above float round-off, so for copies that is a negligible chance)."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    if len(v) == 0:
+        return np.zeros(0, np.int64)
+    low = v.min(axis=0)
+    step = tolerance * float((v.max(axis=0) - low).max())
+    if not step > 0:  # every vertex in one place
+        return np.zeros(len(v), np.int64)
+    cells = np.floor((v - low) / step).astype(np.int64)
+    side = int(cells.max()) + 1
+    if side ** 3 < 2 ** 63:  # one integer per cell: np.unique over rows is 6x slower
+        _, first, inverse = np.unique((cells[:, 0] * side + cells[:, 1]) * side + cells[:, 2],
+                                      return_index=True, return_inverse=True)
+    else:
+        _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    return first[inverse.ravel()]

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry.mesh import face_geometry
+from ..geometry.mesh import face_geometry, weld_positions
 from ..geometry.raster import nearest_depth_grid
 
 # Reason bits in ``TrimResult.reasons`` (why a face was called cocoon).
@@ -229,13 +229,14 @@ def drop_small_pieces(triangles, vertex_count, areas, kept, min_fraction):
 
 
 def largest_piece(vertices, triangles, faces_mask=None) -> np.ndarray:
-    """Mask of the faces in the largest (by area) connected piece."""
+    """Mask of the faces in the largest (by area) connected piece; faces are connected
+    where they touch in space (:func:`weld_positions`), whatever their vertex indices."""
     triangles = np.asarray(triangles, np.int64)
     mask = np.ones(len(triangles), bool) if faces_mask is None else np.asarray(faces_mask, bool)
     if not mask.any():
         return mask.copy()
     areas = face_geometry(vertices, triangles).areas
-    labels = _vertex_components(triangles, len(vertices), mask)
+    labels = _vertex_components(weld_positions(vertices)[triangles], len(vertices), mask)
     piece_area = np.bincount(labels[mask], weights=areas[mask])
     return mask & (labels == int(np.argmax(piece_area)))
 
@@ -366,9 +367,12 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         allowed = ~cocoon | (score <= 2 * options.long_edge_factor)
 
     _progress(progress, 0.80, "growing the kept region")
-    kept = grow(triangles, len(vertices), ~cocoon, allowed, options.grow_rings)
+    # Rings and pieces by position: a textured mesh is split at its UV seams, and its
+    # charts are not loose pieces.
+    welded = weld_positions(vertices)[triangles]
+    kept = grow(welded, len(vertices), ~cocoon, allowed, options.grow_rings)
     _progress(progress, 0.88, "dropping loose pieces")
-    pieces_kept = drop_small_pieces(triangles, len(vertices), areas, kept,
+    pieces_kept = drop_small_pieces(welded, len(vertices), areas, kept,
                                     options.min_piece_fraction)
     reasons[kept & ~pieces_kept] |= LOOSE
     cocoon = ~pieces_kept
