@@ -1,18 +1,19 @@
 """Whole pipeline from the panel: photos to a textured, trimmed, recoloured model.
 
 The native part of the chain (enhance, COLMAP, meshing, texturing: code that can
-crash) runs as ``python -m uw_addon pipeline --no-blender`` in a child process;
-a child has no Blender data, so the import into the open scene and the
-recolouring then run here, on the main thread (the same ``build_scene`` the CLI
-uses), and the textured model is exported as ``model.glb``.
+crash) runs as ``python -m uw_addon pipeline --no-blender`` in a child process
+(Blender's Python, which has no ``bpy``); the scene, the recolouring and the files
+the CLI writes after it (``model.blend``, ``model.glb``, ``summary.json``) then
+come from here, on the main thread (``add_model``: the CLI's ``build_scene``),
+without saving the user's open file.
 """
 
 from pathlib import Path
 
 import bpy
 
-from ..uw_addon.blender.scene import build_scene, export_glb
-from ..uw_addon.pipeline import PipelineOptions
+from ..uw_addon.blender.scene import add_model
+from ..uw_addon.pipeline import PipelineOptions, write_summary
 from ..uw_addon.progress import Progress
 from .jobs import JobOperator, child_process_work, report_error
 from .reconstruct import DENSE_QUALITIES
@@ -74,23 +75,22 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         out = Path(result["out"])
         options = PipelineOptions(recolour=settings.recolour)
         try:
-            scene = build_scene(out / "workspace", Path(surface["textured_mesh"]), options, Progress(),
-                                context.scene)
+            scene = add_model(out / "workspace", Path(surface["textured_mesh"]), out, options, Progress(),
+                              context.scene)
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
             report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
             return {"CANCELLED"}
         for warning in scene["warnings"]:
             self.report({"WARNING"}, f"Pipeline: {warning}")
-        try:
-            export_glb(scene.pop("mesh_objects"), out / "model.glb")
-        except Exception as error:
-            report_error(self, f"Pipeline: the model is in the scene, but {out / 'model.glb'} was not written",
-                         error)
-            return {"FINISHED"}
+        for path, error in scene.pop("errors"):
+            report_error(self, f"Pipeline: the model is in the scene, but {path} was not written", error)
+        steps["blender"] = scene
+        # The child's figures with this step added: the summary.json the CLI writes.
+        write_summary(out, {key: value for key, value in result.items() if key != "stage"})
         reconstruct = steps["reconstruct"]
+        files = ", ".join(scene[key] for key in ("blend", "glb") if key in scene) or "no file written"
         self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "
-                              f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; "
-                              f"{out / 'model.glb'}")
+                              f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; {files}")
         return {"FINISHED"}
 
 

@@ -82,9 +82,13 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
     (Reuses the photos of the CLI run; the child writes its own output folder.)"""
     out, summary = pipeline_run
     bpy = empty_blend
+    user_file = tmp_path / "user.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(user_file))
+    saved = user_file.read_bytes()
     settings = bpy.context.scene.uw.pipeline
     settings.images_dir = str(out / "enhanced")
-    settings.out_dir = str(tmp_path / "ui_out")
+    ui_out = tmp_path / "ui_out"
+    settings.out_dir = str(ui_out)
     settings.enhance = False
     settings.recolour = False
     settings.mesh_depth = 6
@@ -92,7 +96,21 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
     assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
     roles = [obj.get("uw_role") for obj in bpy.context.scene.objects]
     assert roles.count("camera") == 6 and roles.count("mesh") >= 1
-    assert (tmp_path / "ui_out" / "model.glb").is_file()
+    assert bpy.context.scene.camera is not None and len(bpy.data.scenes) == 1
+    # The CLI's files, and the user's own file neither saved nor renamed.
+    assert sorted(p.name for p in ui_out.iterdir() if p.is_file()) == ["model.blend", "model.glb", "summary.json"]
+    assert bpy.data.filepath == str(user_file) and user_file.read_bytes() == saved
+    written = json.loads((ui_out / "summary.json").read_text())
+    assert written["steps"]["blender"]["blend"] == str(ui_out / "model.blend")
+    assert written["steps"]["blender"]["cameras"] == 6 and written["steps"]["surface"]["textured_mesh"]
+    # model.blend holds the model alone, with its camera, and finds its textures from where it is.
+    bpy.ops.wm.open_mainfile(filepath=str(ui_out / "model.blend"))
+    roles = [obj.get("uw_role") for obj in bpy.data.objects]
+    assert roles.count("camera") == 6 and roles.count("points") == 1 and roles.count("mesh") >= 1
+    assert len(bpy.data.objects) == len(bpy.context.scene.objects) and bpy.context.scene.camera is not None
+    pages = [image for image in bpy.data.images if Path(image.filepath).name.startswith("textured")]
+    assert len(pages) == written["steps"]["surface"]["texture_pages"]
+    assert all(Path(bpy.path.abspath(image.filepath)).is_file() for image in bpy.data.images)
 
 
 def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_blend, tmp_path):

@@ -106,6 +106,11 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         summary["steps"]["blender"] = build_blend(workspace, Path(surface["textured_mesh"]), out_dir,
                                                   options, spans["blender"])
     summary["seconds"] = round(time.perf_counter() - started, 2)
-    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=str))
-    progress.update(1.0, f"done: {out_dir / 'model.blend'}")
+    write_summary(out_dir, summary)
+    progress.update(1.0, f"done: {out_dir / 'model.blend' if options.blender else surface['textured_mesh']}")
     return summary
+
+
+def write_summary(out_dir, summary: dict) -> None:
+    """``summary.json``: every stage's figures."""
+    atomic_write_text(Path(out_dir) / "summary.json", json.dumps(summary, indent=2, default=str))

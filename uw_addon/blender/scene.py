@@ -1,7 +1,7 @@
 """The pipeline's scene: the reconstruction and the textured mesh in a new .blend, recoloured, exported.
 
 The same functions serve the CLI (:func:`build_blend` in a fresh file) and the Pipeline
-operator (:func:`build_scene` into the user's open scene).
+operator (:func:`add_model`: the same files, and the model in the user's open scene).
 """
 
 from __future__ import annotations
@@ -22,6 +22,64 @@ def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, pro
             result["glb"] = str(export_glb(result.pop("mesh_objects"), out_dir / "model.glb"))
     result.pop("mesh_objects", None)
     return result
+
+
+def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, scene) -> dict:
+    """What :func:`build_blend` writes (``model.blend``, ``model.glb``), from a session whose
+    own file is open; the model's collection then joins ``scene``.
+
+    The model is built in a scene of its own, as :func:`build_blend` builds it in a new file
+    (its camera and render size included); that scene alone is written as ``model.blend``
+    (``bpy.data.libraries.write``: the open file is neither saved nor renamed, and none of
+    its other data goes in); then the collection moves into ``scene`` (which gets the model's
+    camera if it has none) and the scene of its own goes. Raises if the model could not be
+    built (nothing is left of it); a file that could not be written is in the figures'
+    ``"errors"`` as (file, exception), and the model stays in ``scene``.
+    """
+    import bpy
+
+    from .import_scene import use_camera
+    own = bpy.data.scenes.new("uw model")
+    errors = []
+    try:
+        result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85), own)
+        own.name = result["collection"]
+        progress.update(0.85, "saving model.blend")
+        try:
+            result["blend"] = str(save_scene_blend(own, out_dir / "model.blend"))
+        except Exception as error:  # the model stands in the scene without it; say so
+            errors.append((out_dir / "model.blend", error))
+        scene.collection.children.link(bpy.data.collections[result["collection"]])
+        if scene.camera is None and own.camera is not None:
+            use_camera(own.camera, scene)
+    finally:
+        bpy.data.scenes.remove(own)
+    mesh_objects = result.pop("mesh_objects")
+    if options.export_glb:
+        progress.update(0.9, "exporting model.glb")
+        try:
+            result["glb"] = str(export_glb(mesh_objects, out_dir / "model.glb"))
+        except Exception as error:
+            errors.append((out_dir / "model.glb", error))
+    result["errors"] = errors
+    return result
+
+
+def save_scene_blend(scene, path: Path) -> Path:
+    """``scene`` and the data it uses, alone, as the .blend ``path`` (atomically).
+
+    Paths go in as "RELATIVE" remaps them (bpy 5.0.1, measured): a relative path is
+    rebased onto the new file, an absolute one stays absolute, unless the open file was
+    never saved, when all become relative to the new file. "RELATIVE_ALL" would leave a
+    relative path relative to the open file, wrong from the new one. The file holds no UI
+    data; opening it, Blender says "Library file, loading empty scene" and loads this scene."""
+    import bpy
+
+    from ..io.files import atomic_path
+    path = Path(path).resolve()
+    with atomic_path(path) as tmp:
+        bpy.data.libraries.write(str(tmp), {scene}, path_remap="RELATIVE")
+    return path
 
 
 def build_scene(workspace: Path, textured_obj: Path, options, progress, scene=None) -> dict:
