@@ -102,16 +102,21 @@ def real(quality, jobs, work):
             "seconds": round(wall, 2), "s_per_mp": round(wall / mp, 2), "cpu_s_per_mp": round(cpu / mp, 2),
             "fused_points": result.fused_points, "geometric_fill_of_image": round(float(np.mean(fills)), 3)}
 
+GROWTH_SPACING_DEG = 4.0
+
 
 def growth(counts, quality, jobs, work):
-    """Wall time per photo for surveys of ``counts`` photos (the ball scene on a wider arc):
-    neighbours are bounded, so the time must grow linearly with the photos."""
+    """Wall time per photo for surveys of ``counts`` photos of the ball scene, 4 degrees
+    apart on an arc that grows with the count (a survey grows in extent, not in density):
+    neighbours are bounded, so the time must grow linearly with the photos. (Spreading a
+    fixed arc over more photos instead changes each photo's work: at 10 photos 18 degrees
+    apart a photo has 2-4 usable sources, at 40 it has the preset's 8.)"""
     import test_dense_stereo as T
     rows = []
     for count in counts:
         dense = work / f"growth_{count}"
-        poses = [T.look_at((3.2 * np.cos(a), 3.2 * np.sin(a), 2.0), (0, 0, 0.4))
-                 for a in np.radians(np.linspace(-80, 80, count))]
+        angles = np.radians(GROWTH_SPACING_DEG * (np.arange(count) - (count - 1) / 2))
+        poses = [T.look_at((3.2 * np.cos(a), 3.2 * np.sin(a), 2.0), (0, 0, 0.4)) for a in angles]
         _K, _poses, names = T.make_scene(dense, poses=poses)
         result, wall, cpu = timed_run(dense, quality, jobs)
         rows.append({"photos": len(names), "seconds": round(wall, 2), "s_per_photo": round(wall / len(names), 3),
@@ -175,7 +180,7 @@ def main():
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_dense_") as tmp:
         work = Path(tmp)
-        for quality in args.quality.split(","):
+        for quality in filter(None, args.quality.split(",")):  # --quality "" runs none
             print(json.dumps(synthetic(quality, args.jobs, work)), flush=True)
             if args.real and REAL.is_dir():
                 print(json.dumps(real(quality, args.jobs, work)), flush=True)

@@ -9,13 +9,13 @@ Printed per quality: registered views, sparse points, seconds, camera-centre err
 ground pixels and in % of the survey's size), rotation error, and the dense mesh's
 precision / completeness / F at 4 ground pixels; then the ratio of "detail" to "colmap".
 
-Known defect: in its first run both qualities came out with a 178-degree rotation error and
-a centre error of 32% of the survey after the alignment, so the alignment (or the matching of
-the model's cameras to the truth's) is wrong somewhere, and the pose and F figures cannot be
-used yet; the registration, point and time figures can. Checked since: the model's camera
-centres equal pycolmap's own (1e-14), the names pair up, and still no similarity fits them to
-the true centres (RMS 2.2 m over a 7 m survey, with or without a reflection), so the SfM of
-the renders itself may be degenerate (no EXIF focal, a near-planar scene); not resolved.
+The renders are given to SfM as a camera would give them: JPEG (quality 95) with the EXIF
+focal length (FocalLength 28 mm, FocalLengthIn35mmFilm 27, from which pycolmap 4.2 takes its
+prior over the diagonals, 27 / 43.27 x 800 = 499 px, as its database shows; the truth 498 px). Without it COLMAP starts from 1.2 x 640 = 768 px,
+54% off, and on this near-planar survey the focal length is not recoverable: in this bench's
+first runs the PNG renders gave models with a 178-degree rotation error and no similarity
+fitting them to the true centres (RMS 2.2 m over a 7 m survey), and a mapper that ran for
+over 40 minutes.
 
     .venv/bin/python bench/bench_sparse_quality.py [--qualities colmap,detail] [--dense-quality medium]
 """
@@ -72,10 +72,23 @@ def pose_errors(model, truth, transform):
     return float(np.sqrt(np.mean(np.square(centre_errors)))), float(np.median(angle_errors))
 
 
-def run_quality(quality, truth, work, dense_quality):
+def photos_with_exif(truth, folder) -> Path:
+    """The renders as JPEG photos with the EXIF focal length of the rendering camera."""
+    from test_enhance import exif_block, jpeg_with_exif
+    folder.mkdir(parents=True, exist_ok=True)
+    focal_35mm = int(round(dt.LENS_MM / dt.SENSOR_MM * 35))
+    block = exif_block(make="Blender", model="survey camera", focal=(int(dt.LENS_MM), 1),
+                       size=(dt.WIDTH, dt.HEIGHT), focal_35mm=focal_35mm)
+    for camera in truth.cameras:
+        image = cv2.imread(str(truth.images_dir / camera.name), cv2.IMREAD_COLOR)
+        (folder / (Path(camera.name).stem + ".jpg")).write_bytes(jpeg_with_exif(image, block))
+    return folder
+
+
+def run_quality(quality, truth, photos, work, dense_quality):
     workspace = work / f"ws-{quality}"
     started = time.perf_counter()
-    result = reconstruct(truth.images_dir, workspace, ReconstructOptions.for_quality(quality))
+    result = reconstruct(photos, workspace, ReconstructOptions.for_quality(quality))
     sfm_seconds = time.perf_counter() - started
     model = read_model(workspace / "sparse" / "0")
     true = {Path(c.name).stem: -c.R.T @ c.t for c in truth.cameras}
@@ -112,9 +125,11 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_sparse_"))
     try:
         truth = dt.make_scene(work / "scene")
-        rows = [run_quality(q, truth, work, args.dense_quality) for q in args.qualities.split(",")]
-        for row in rows:
-            print(json.dumps(row), flush=True)
+        photos = photos_with_exif(truth, work / "photos")
+        rows = []
+        for quality in args.qualities.split(","):
+            rows.append(run_quality(quality, truth, photos, work, args.dense_quality))
+            print(json.dumps(rows[-1]), flush=True)
         by = {row["quality"]: row for row in rows}
         if {"colmap", "detail"} <= set(by):
             c, d = by["colmap"], by["detail"]

@@ -158,12 +158,13 @@ def test_grey_is_clahe_only_and_rgba_keeps_its_alpha():
 
 # --- EXIF and orientation ---------------------------------------------------------------
 
-def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10), size=(256, 192), order="<"):
+def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10), size=(256, 192), order="<",
+               focal_35mm=35):
     """An EXIF block built by hand (independent of uw_addon.exif), in either byte order."""
     o = order
     entries0 = [(0x010F, 2, make.encode() + b"\0"), (0x0110, 2, model.encode() + b"\0"),
                 (0x0112, 3, struct.pack(o + "HH", orientation, 0))]
-    exif_entries = [(0x920A, 5, struct.pack(o + "II", *focal)), (0xA405, 3, struct.pack(o + "HH", 35, 0)),
+    exif_entries = [(0x920A, 5, struct.pack(o + "II", *focal)), (0xA405, 3, struct.pack(o + "HH", focal_35mm, 0)),
                     (0xA002, 4, struct.pack(o + "I", size[0])), (0xA003, 4, struct.pack(o + "I", size[1])),
                     (0x9000, 7, b"0232")]
     ifd0_at = 8
