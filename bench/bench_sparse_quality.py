@@ -14,8 +14,11 @@ focal length (FocalLength 28 mm, FocalLengthIn35mmFilm 27, from which pycolmap 4
 prior over the diagonals, 27 / 43.27 x 800 = 499 px, as its database shows; the truth 498 px). Without it COLMAP starts from 1.2 x 640 = 768 px,
 54% off, and on this near-planar survey the focal length is not recoverable: in this bench's
 first runs the PNG renders gave models with a 178-degree rotation error and no similarity
-fitting them to the true centres (RMS 2.2 m over a 7 m survey), and a mapper that ran for
-over 40 minutes.
+fitting them to the true centres (RMS 2.2 m over a 7 m survey). Not yet seen to finish with
+the EXIF either: on the shared machine at a load of 15, the incremental mapper of the
+"colmap" quality spent over 16 minutes in COLMAP's track merging
+(IncrementalMapper::CompleteAndMergeTracks, single-threaded) and was stopped; the seabed
+and objects share one noise texture repeated by their UVs, which may make long false tracks.
 
     .venv/bin/python bench/bench_sparse_quality.py [--qualities colmap,detail] [--dense-quality medium]
 """
