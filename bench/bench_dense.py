@@ -14,6 +14,18 @@
    uw_addon.reconstruct, meshed sparse (today) and dense (when available), trimmed,
    and rendered with Workbench from a viewpoint halfway between two registered
    cameras, under bench/out/dense/.
+
+Where the truth scene's completeness is lost (measured 2026-12-17 on the medium preset: F 0.863,
+precision 0.921, completeness 0.812; fused points alone 0.766): by the number of cameras that see
+a true surface sample, the fused points reach 14% of what exactly 2 cameras see (13% of the
+surface), 58% at 3 (16%), 72% at 4-5 (14%), 91% at 6-8 and 98-100% above. Of the 2-camera
+surface, 42% lies in photo pairs that are not each other's sources, because the truth
+workspace matches only pairs sharing 25% of their view (tests/dense_truth.py), so they share no
+sparse point; in the linked pairs 21% is reached: grazing far-field seabed, where the
+photometric maps have a value on 43% of the pixels and a right one (within 1%) on 23%. Tried on
+the same run, none moving F by more than 0.01: fusion's normal tolerance 10 -> 25 degrees and its
+depth tolerance 1% -> 2%; a pixel that one source alone sees costing that source's cost plus
+0.1 instead of the mean of the two best (F 0.867, 20% slower).
 """
 
 from __future__ import annotations
