@@ -85,6 +85,34 @@ def cast_pages(size: int = 256, seed: int = 0, cast=CAST, tints=TINTS):
     return pages, np.array(neutral)
 
 
+def _smooth(rng, size, low, high, cells):
+    grid = rng.uniform(low, high, (cells, cells)).astype(np.float32)
+    return cv2.resize(grid, (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+def clipping_pages(size: int = 256, seed: int = 0, glare: float = 0.35, black: float = 0.0):
+    """Four 8-bit BGR pages that clip when their blue-green cast is shifted away: saturated water
+    (red at 0, the gamut edge), sand, blown-out glare (blue and green at 255, red 225-255: L near
+    100, where no shift fits in sRGB) on about ``glare`` of the texels, and pure black texels (faces
+    without a photo, as the sample's pages have) on about ``black``; orange background outside each rect."""
+    rng = np.random.default_rng(seed)
+    pages = []
+    for rect in RECTS:
+        zero = np.zeros((size, size), np.float32)
+        water = np.dstack([_smooth(rng, size, 150, 255, 8), _smooth(rng, size, 60, 200, 8), zero])
+        sand = np.dstack([_smooth(rng, size, 120, 200, 16), _smooth(rng, size, 120, 190, 16),
+                          _smooth(rng, size, 70, 140, 16)])
+        blown = np.dstack([np.full_like(zero, 255), np.full_like(zero, 255), _smooth(rng, size, 225, 255, 8)])
+        page = np.where((_smooth(rng, size, 0, 1, 6) < 0.45)[..., None], water, sand)
+        page = np.where((_smooth(rng, size, 0, 1, 10) < glare)[..., None], blown, page)
+        page = np.clip(np.rint(page + rng.normal(0, 3, page.shape)), 0, 255).astype(np.uint8)
+        if black:
+            page[_smooth(rng, size, 0, 1, 12) < black] = 0
+        page[~page_mask(rect, size, erode=0)] = BACKGROUND_BGR
+        pages.append(page)
+    return pages
+
+
 def photo_pages(path, size: int = 256, tints=TINTS):
     """Four 8-bit BGR pages cut from the centre of a real underwater photo (its own cast is the
     common one), each with its tint; orange background outside its rect. Returns the pages."""

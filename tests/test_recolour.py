@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from recolour_scene import CAST, RECTS, TINTS, bgr_of, cast_pages, lab_of, page_mask, photo_pages, textured_object
+from recolour_scene import (CAST, RECTS, TINTS, bgr_of, cast_pages, clipping_pages, lab_of, page_mask, photo_pages,
+                            textured_object)
 
 REAL_PHOTO = "underwater/single/uieb_waternet_616.png"  # 1280x720 reef, strong blue cast (b about -17)
 
@@ -100,7 +101,8 @@ def test_four_pages_one_global_cast_equals_literal_procedure(four_page_scene):
     assert np.all(np.abs(after_all) <= 0.5), after_all
     assert np.all(np.abs((after_pages - after_pages[0]) - (before_pages - before_pages[0])) <= 0.5)
     assert np.allclose(result.cast_before, before_all, atol=0.15)
-    assert np.allclose(result.shift, -np.array(result.cast_before))
+    # Minus the cast, but for what the texels that clip cannot follow (a real photo's: 0.1 here).
+    assert np.allclose(result.shift, -np.array(result.cast_before), atol=0.2)
     assert np.all(np.abs(result.cast_after) <= 0.5)
 
     literal, literal_cast = literal_grey_world(pages, masks)
@@ -164,6 +166,35 @@ def test_colour_table_path_equals_per_texel_path_and_literal():
         assert new.shape == page.shape
         assert np.abs(new[..., :3].astype(int) - ref.astype(int)).max() <= 1
     assert np.array_equal(outputs[0][1][..., 3], pages[1][..., 3])
+
+
+@pytest.mark.parametrize("black, table_min", [(0.0, 1 << 40), (0.15, 0)], ids=["glare", "glare+black-table"])
+def test_the_cast_reaches_its_target_after_clipping(tmp_path, black, table_min):
+    """Minus the cast stops short where texels clip (blown-out glare cannot move at L near 100, black
+    at L 0): the paper's literal procedure leaves (-1.12, -0.40) on the glare pages and (-1.34, -0.89)
+    with black texels too. The shift is solved for the mean after clipping: measured here in the
+    written files with cv2 alone, within 0.5 of neutral at strength 1, and within 0.5 of half the
+    cast at strength 0.5 (strength keeps its meaning: the fraction of the cast removed)."""
+    from uw_addon.recolour.engine import recolour
+    from uw_addon.recolour.options import RecolourOptions, TexturePage
+    pages, masks = clipping_pages(black=black), [page_mask(rect, 256) for rect in RECTS]
+    literal, cast = literal_grey_world(pages, masks)
+    assert np.hypot(*covered_means(literal, masks)[1]) > 1  # what today's shift left (the figures above)
+    for strength in (1.0, 0.5):
+        folder = tmp_path / f"strength_{strength}"
+        folder.mkdir()
+        paths = write_pages(folder, pages)
+        items = [TexturePage(p.name, path=p, coverage=m) for p, m in zip(paths, masks)]
+        dry = recolour(items, RecolourOptions(strength=strength, table_min_texels=table_min, dry_run=True))
+        result = recolour(items, RecolourOptions(strength=strength, table_min_texels=table_min))
+        assert result.shift == dry.shift
+        after = covered_means([cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in paths], masks)[1]
+        target = (1 - strength) * np.array(cast)
+        assert np.hypot(*(after - target)) <= 0.5, (strength, after, target)
+        assert np.allclose(result.residual_cast, after - target, atol=0.05)  # as reported
+        assert np.allclose(dry.residual_cast, after - target, atol=0.1)  # as a dry run predicts it
+        assert np.allclose(result.target_cast, target, atol=0.01)
+        assert not result.warnings
 
 
 def test_coverage_mask_follows_texel_centres_keeps_overlaps_and_udim_tiles():

@@ -75,7 +75,7 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
         else:
             recolour_figures = recoloured.as_dict()
             result["recolour"] = {key: recolour_figures[key] for key in (
-                "images", "cast_before", "cast_after", "shift", "written", "backup", "backups")}
+                "images", "cast_before", "cast_after", "shift", "residual_cast", "written", "backup", "backups")}
             result["warnings"] += [f"recolour: {warning}" for warning in recolour_figures["warnings"]]
     return result
 

@@ -19,8 +19,9 @@ def configure(parser):
     parser.add_argument("--restore", action="store_true",
                         help="put the original textures back from the backup, byte for byte")
     parser.add_argument("--strength", type=float, default=1.0,
-                        help="fraction of the cast removed (default 1); a shift under 0.5 delta E is not "
-                             "written, so a low strength on a small cast writes nothing (with a warning)")
+                        help="fraction of the cast removed (default 1), measured after clipping; a shift under "
+                             "0.5 delta E is not written, so a low strength on a small cast writes nothing "
+                             "(with a warning)")
     parser.add_argument("--otsu", action="store_true",
                         help="measure the cast only over texels brighter than OTSU's threshold of L")
     parser.add_argument("--erode", type=int, default=1, help="texels eroded off the UV coverage (default 1)")

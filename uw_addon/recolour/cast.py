@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..color import bgr_to_lab_float, lab_float_to_bgr, max_value
@@ -169,3 +171,84 @@ def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 32) -> None:
         else:
             view &= np.uint32(0xFF000000)
             view |= words[:n]
+
+
+# ---------------------------------------------------------------- the shift that survives clipping
+
+def sample_positions(cover, height: int, width: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Flat indices of up to ``count`` texels drawn at random (with replacement) among the covered
+    ones; all of them when there are no more. Rejection in bounded draws: no index array of the page."""
+    total = height * width if cover is None else int(np.count_nonzero(cover))
+    if total <= count:
+        return np.arange(total) if cover is None else np.flatnonzero(cover)
+    if cover is None:
+        return rng.integers(0, total, count)
+    picks, got = [], 0
+    while got < count:
+        draw = rng.integers(0, height * width, min(1 << 22, int((count - got) * height * width / total * 1.2) + 64))
+        keep = draw[cover[draw // width, draw % width]]
+        picks.append(keep)
+        got += len(keep)
+    return np.concatenate(picks)[:count]
+
+
+@dataclass
+class ClipSample:
+    """Texels drawn from one page, as LAB (1, n, 3), standing for ``weight`` texels each."""
+    lab: np.ndarray
+    weight: float
+    dtype: np.dtype
+    linear: bool
+
+    def moved(self, shift32) -> np.ndarray:
+        """Weighted sum of (a, b) after - before, the page's way: shift, to its type (clipped), back to LAB."""
+        shifted = self.lab.copy()
+        shifted[..., 1] += shift32[0]
+        shifted[..., 2] += shift32[1]
+        back = to_lab(from_lab(shifted, self.dtype, self.linear), self.linear)
+        return self.weight * (back[0, :, 1:] - self.lab[0, :, 1:]).sum(axis=0, dtype=np.float64)
+
+
+def clipped_shift(samples: list, cast, target, tolerance: float = 0.1, iterations: int = 8):
+    """The shift whose result, after the conversion back to each page's type and its clipping, has the
+    mean (a, b) ``target``: (shift, predicted residual, evaluations).
+
+    A texel that clips (at L 0 or 100 nothing moves; near the gamut edge part of the shift is cut) moves
+    less than the shift, so ``-cast`` alone stops short. The predicted mean after is the exact ``cast``
+    plus the samples' mean move (their own mean is not used: no sampling error on the cast itself).
+    Broyden's method from ``target - cast`` (what an unclipped world needs): the Jacobian is learnt from
+    the steps, so a world where only half the texels move converges in a few steps, not in a slow
+    fixed-point series. Shifts are float32, as every page is shifted.
+    """
+    cast, target = np.asarray(cast, np.float64), np.asarray(target, np.float64)
+    weight = sum(s.weight * s.lab.shape[1] for s in samples)
+
+    def residual(shift):
+        moved = sum((s.moved(shift.astype(np.float32)) for s in samples), np.zeros(2))
+        return cast + moved / weight - target
+
+    shift = (target - cast).astype(np.float32).astype(np.float64)
+    if weight <= 0:
+        return shift, cast + shift - target, 0
+    r = residual(shift)
+    best, evaluations, jacobian = (shift, r), 1, np.eye(2)
+    while np.hypot(*r) >= tolerance and evaluations <= iterations:
+        try:
+            step = -np.linalg.solve(jacobian, r)
+        except np.linalg.LinAlgError:
+            step = -r
+        # A Jacobian learnt from a flat stretch may ask for a huge step: no more than 10x the residual.
+        limit = 10 * np.hypot(*r)
+        if np.hypot(*step) > limit:
+            step *= limit / np.hypot(*step)
+        new = (shift + step).astype(np.float32).astype(np.float64)
+        if np.array_equal(new, shift):  # float32 resolution reached
+            break
+        r_new = residual(new)
+        evaluations += 1
+        ds, dr = new - shift, r_new - r
+        jacobian += np.outer(dr - jacobian @ ds, ds) / (ds @ ds)
+        shift, r = new, r_new
+        if np.hypot(*r) < np.hypot(*best[1]):
+            best = (shift, r)
+    return best[0], best[1], evaluations

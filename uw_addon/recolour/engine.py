@@ -10,6 +10,14 @@ passes, one page in memory at a time (four 8K pages are 3 GiB as float):
 2. correction: every page's a and b shift by the same amount, L is kept, the
    whole page (background included) is shifted, so no seams appear.
 
+The shift is not simply minus the cast: texels that clip when converted back to the page's
+type move less than the shift (black and white ones hardly at all, saturated ones near the
+gamut edge in part), so the mean would stop short of neutral (the sample's pages, whose covered
+texels are 45% black, kept 40% of their cast). Between the passes the shift is solved for on a fixed random
+sample of the covered texels (``RecolourOptions.solve_texels`` over all pages, each page's part
+weighted by its texels), converted back and clipped as the pages will be, until the predicted
+mean after is within 0.1 of the target; ``residual_cast`` reports what is left over all texels.
+
 Decoded pages of the statistics pass are kept for the correction pass while they
 fit in ``RecolourOptions.cache_bytes`` (default 1 GiB: four 8K 8-bit BGR pages are
 768 MiB), so each file is decoded once; pages beyond the budget are streamed as
@@ -57,7 +65,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..color import grey_world_shift
 from ..io.files import atomic_path, stat_pair, write_synced
 from ..io.images import ImageError
 from ..progress import Progress, null_progress
@@ -65,8 +72,8 @@ from .backup import (BEFORE_PREFIX, RUN_COMPLETE, RUN_STARTED, _close_run, _ever
                      _keep_original, _locked, _plan_backups, _remove_before_copies, _remove_partials,
                      _write_manifest, default_backup_dir, interrupted_run, replaced_textures,
                      settle_interrupted)
-from .cast import (_apply_table, _Bins, _colour_counts, _l_bin, _lab_of_words, from_lab, otsu_threshold,
-                   shifted_colour_table, to_lab)
+from .cast import (ClipSample, _apply_table, _Bins, _colour_counts, _l_bin, _lab_of_words, clipped_shift, from_lab,
+                   otsu_threshold, sample_positions, shifted_colour_table, to_lab)
 from .options import (NEUTRAL_DELTA_E, BackupFolderError, PageStats, RecolourError, RecolourOptions,
                       RecolourResult, TexturePage)
 from .pages import _bands, _check_page, _coverage, _decode, _encode, _thumbnail
@@ -79,6 +86,7 @@ class _Measured:
     stats: PageStats
     bins: _Bins
     colours: tuple | None   # (words, counts) on the colour-table path
+    sample: np.ndarray      # LAB (1, n, 3) of covered texels drawn at random, for the clipping solve
     image: np.ndarray | None = None  # the decoded page, kept for the correction pass (cache_bytes)
 
 
@@ -88,9 +96,12 @@ def _add_lab(bins: _Bins, lab: np.ndarray, mask) -> None:
              pick(lab[..., 2]).astype(np.float64))
 
 
-def _measure(page: TexturePage, image: np.ndarray, options: RecolourOptions, use_table: bool) -> _Measured:
+def _measure(page: TexturePage, image: np.ndarray, options: RecolourOptions, use_table: bool,
+             sample_size: int, seed: int) -> _Measured:
     h, w = image.shape[:2]
     cover = _coverage(page, h, w)
+    flat = sample_positions(cover, h, w, sample_size, np.random.default_rng(seed))  # fixed: runs repeat
+    sample = to_lab(image[flat // w, flat % w, :3][None], page.is_linear)
     bins, colours = _Bins(), None
     if use_table:
         colours = _colour_counts(image, cover)
@@ -100,7 +111,7 @@ def _measure(page: TexturePage, image: np.ndarray, options: RecolourOptions, use
     else:
         for rows in _bands(h, options.band_rows):
             _add_lab(bins, to_lab(image[rows, :, :3], page.is_linear), None if cover is None else cover[rows])
-    return _Measured(page, PageStats(page.name, w, h, str(image.dtype), image.shape[2]), bins, colours)
+    return _Measured(page, PageStats(page.name, w, h, str(image.dtype), image.shape[2]), bins, colours, sample)
 
 
 def _correct(item: _Measured, image: np.ndarray, shift, table, options: RecolourOptions) -> _Bins:
@@ -299,6 +310,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
     # and while a page of the same size still fits, the next one is decoded during this one's statistics.
     measured, total, last_image = [], _Bins(), None
     use_table, cached, ahead = False, 0, None
+    sample_size = -(-options.solve_texels // max(1, len(usable)))  # per page; weighted by its texels later
     for number, page in enumerate(usable):
         progress.update(0.4 * number / len(usable), f"measuring {page.name}")
         last_image = None  # an uncached page is dropped before the next is decoded
@@ -313,7 +325,8 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
         if number + 1 < len(usable) and cached + 2 * image.nbytes <= options.cache_bytes:
             ahead = io.submit(read, usable[number + 1])
         use_table = _use_table(image, options, use_table)
-        item = _measure(page, image, options, use_table and image.dtype == np.uint8 and not page.is_linear)
+        item = _measure(page, image, options, use_table and image.dtype == np.uint8 and not page.is_linear,
+                        sample_size, seed=number)
         total += item.bins
         measured.append(item)
         if cached + image.nbytes <= options.cache_bytes:
@@ -335,12 +348,16 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
     result.cast_before, count = total.mean(threshold)
     if count == 0:
         raise RecolourError("no covered texels: the objects' UVs do not cover any texel of their textures")
-    result.shift = grey_world_shift(*result.cast_before, strength=options.strength)
     for item in measured:
         item.stats.mean_ab, item.stats.covered = item.bins.mean(threshold)
     result.pages = [item.stats for item in measured]
+    # Strength s leaves (1 - s) of the cast: the target of the mean after, clipping included.
+    result.target_cast = tuple((1 - options.strength) * np.asarray(result.cast_before))
+    progress.update(0.4, "solving the shift that survives clipping")
+    result.shift, predicted = _solve_shift(measured, threshold, result)
     if options.dry_run:
         result.cast_after = result.cast_before
+        result.residual_cast = tuple(predicted)  # what a run would leave (from the sample)
         progress.update(1.0, "measured (dry run)")
         return result
     if np.hypot(*result.shift) < NEUTRAL_DELTA_E:  # not worth a write: files, packed data and backups stay
@@ -350,6 +367,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
         result.warnings.append(f"{reason} (cast a={a:+.2f} b={b:+.2f}, shift under {NEUTRAL_DELTA_E} delta E): "
                                f"nothing written")
         result.cast_after = result.cast_before  # the files are as they were
+        result.residual_cast = tuple(np.subtract(result.cast_before, result.target_cast))
         for item in measured:
             item.stats.mean_ab_after = item.stats.mean_ab
         progress.update(1.0, "already neutral: nothing written")
@@ -374,6 +392,11 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
     result.backups = [str(folder) for folder in manifests]
     result.written = [item.page.name for item in measured]
     result.cast_after, _ = after_total.mean(threshold)
+    result.residual_cast = tuple(np.subtract(result.cast_after, result.target_cast))
+    if np.hypot(*result.residual_cast) >= NEUTRAL_DELTA_E:
+        a, b = result.residual_cast
+        result.warnings.append(f"the shift could not bring the cast to its target: {a:+.2f},{b:+.2f} from it "
+                               f"(too many texels clip)")
 
     if options.picture:
         from .picture import draw_picture
@@ -381,6 +404,23 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
                                           total, after_total, result))
     progress.update(1.0, "recoloured")
     return result
+
+
+def _solve_shift(measured: list, threshold: int, result: RecolourResult):
+    """(shift, predicted residual): the shift that brings the mean after (clipped) to the target.
+
+    Each page's sample stands for its counted texels (over the OTSU threshold when asked),
+    so a small page weighs as much as its texels, not as its share of the sample."""
+    samples = []
+    for item in measured:
+        keep = _l_bin(item.sample[0, :, 0]) > threshold
+        drawn = int(np.count_nonzero(keep))
+        if drawn and item.stats.covered:
+            samples.append(ClipSample(item.sample[:, keep], item.stats.covered / drawn,
+                                      np.dtype(item.stats.dtype), item.page.is_linear))
+        item.sample = None  # not needed any more
+    shift, residual, _ = clipped_shift(samples, result.cast_before, result.target_cast)
+    return tuple(float(v) for v in shift), residual
 
 
 def _correct_and_write(measured: list, manifests: dict, shift, threshold: int, options: RecolourOptions,

@@ -30,8 +30,10 @@ class BackupFolderError(RecolourError):
 
 @dataclass
 class RecolourOptions:
-    # 1 moves the global cast all the way to neutral. A shift (strength x cast) under NEUTRAL_DELTA_E
-    # (0.5 delta E) is not written: a low strength on a small cast writes nothing, with a warning.
+    # 1 moves the global cast all the way to neutral, s leaves (1 - s) of it: measured after the
+    # conversion back and its clipping (the shift is solved for that; about strength x cast where
+    # nothing clips). A shift under NEUTRAL_DELTA_E (0.5 delta E) is not written: a low strength on a
+    # small cast writes nothing, with a warning.
     strength: float = 1.0
     use_otsu: bool = False         # also limit the statistics to texels above OTSU of L (as the local stage)
     erode_px: int = 1              # coverage masks are eroded by this many texels
@@ -42,6 +44,7 @@ class RecolourOptions:
     band_rows: int = 1024          # rows per band on the float path (memory)
     cache_bytes: int = 1 << 30     # decoded pages kept between the two passes (0: one page at a time)
     table_min_texels: int = 1 << 24  # 8-bit pages of at least this many texels use the exact colour table
+    solve_texels: int = 1 << 20    # texels drawn over all pages to find the shift that survives clipping
 
 
 @dataclass
@@ -92,6 +95,9 @@ class RecolourResult:
     cast_before: tuple = (0.0, 0.0)
     cast_after: tuple = (0.0, 0.0)
     shift: tuple = (0.0, 0.0)                     # as computed; not applied when ``written`` is empty
+    target_cast: tuple = (0.0, 0.0)               # (1 - strength) x cast_before: where the shift aims
+    # cast_after - target_cast over every counted texel (predicted from the sample on a dry run)
+    residual_cast: tuple = (0.0, 0.0)
     otsu_l: float | None = None                   # L threshold (0..100) when use_otsu
     written: list = field(default_factory=list)   # names
     skipped: list = field(default_factory=list)   # (name, reason)
@@ -113,6 +119,8 @@ class RecolourResult:
             "cast_before": ab(self.cast_before),
             "cast_after": ab(self.cast_after),
             "shift": ab(self.shift),
+            "target_cast": ab(self.target_cast),
+            "residual_cast": ab(self.residual_cast),
             "otsu_l": self.otsu_l,
             "pages": [{"name": p.name, "size": [p.width, p.height], "dtype": p.dtype, "covered": p.covered,
                        "mean_ab": ab(p.mean_ab), "mean_ab_after": ab(p.mean_ab_after)} for p in self.pages],
