@@ -4,7 +4,8 @@ End to end = what the Recolour operator does: gather the images and UVs, read,
 statistics, shift, write (with backup), and Blender reloading the new files
 (forced: ``image.size`` decodes the file). The floor = ``cv2.imread`` +
 ``cv2.imwrite`` of the same four files. Each measurement runs in a fresh child
-process, so its peak memory (ru_maxrss) is its own. Target: ratio <= 3, peak <= 2 GiB.
+process, so its peak memory (ru_maxrss) is its own. Target: ratio <= 3, peak <= 2 GiB,
+the cast left within 0.5 of neutral (after clipping; the solve's time is the "solving" phase).
 
     .venv/bin/python bench/bench_recolour.py [--size 8192] [--format png|jpg] [--keep DIR]
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -80,7 +82,8 @@ assert all(image.has_data for image in images) and len(result.written) == len(pa
 print(json.dumps({"seconds": seconds, "cpu": time.process_time() - cpu, "phases": phases,
                   "baseline_kib": baseline,
                   "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                  "cast_before": result.cast_before, "cast_after": result.cast_after}))
+                  "cast_before": result.cast_before, "cast_after": result.cast_after, "shift": result.shift,
+                  "residual_cast": result.residual_cast}))
 """
 
 
@@ -125,8 +128,12 @@ def main(argv=None):
     print(f"  CPU time: floor {floor['cpu']:.1f} s, recolour {run['cpu']:.1f} s, ratio {cpu_ratio:.2f}")
     print(f"  ratio {ratio:.2f} (target <= 3), peak {'within' if run['peak_kib'] <= 2 * gib else 'OVER'} 2 GiB; "
           f"cast a,b {run['cast_before'][0]:+.2f},{run['cast_before'][1]:+.2f} -> "
-          f"{run['cast_after'][0]:+.2f},{run['cast_after'][1]:+.2f}")
-    return 0 if ratio <= 3 and run["peak_kib"] <= 2 * gib else 1
+          f"{run['cast_after'][0]:+.2f},{run['cast_after'][1]:+.2f}; "
+          f"shift {run['shift'][0]:+.2f},{run['shift'][1]:+.2f} "
+          f"(minus the cast where nothing clips), residual {run['residual_cast'][0]:+.2f},"
+          f"{run['residual_cast'][1]:+.2f} (target: within 0.5)")
+    residual_ok = math.hypot(*run["residual_cast"]) <= 0.5
+    return 0 if ratio <= 3 and run["peak_kib"] <= 2 * gib and residual_ok else 1
 
 
 if __name__ == "__main__":
