@@ -352,7 +352,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
         item.stats.mean_ab, item.stats.covered = item.bins.mean(threshold)
     result.pages = [item.stats for item in measured]
     # Strength s leaves (1 - s) of the cast: the target of the mean after, clipping included.
-    result.target_cast = tuple((1 - options.strength) * np.asarray(result.cast_before))
+    result.target_cast = tuple(float(v) + 0.0 for v in (1 - options.strength) * np.asarray(result.cast_before))  # no -0
     progress.update(0.4, "solving the shift that survives clipping")
     result.shift, predicted = _solve_shift(measured, threshold, result)
     if options.dry_run:
