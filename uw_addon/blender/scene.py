@@ -127,7 +127,8 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
     if options.recolour:
         progress.update(0.5, "recolouring the textures together")
         try:
-            recoloured, _ = recolour_objects(meshes, RecolourOptions(), progress.sub(0.5, 1.0))
+            recoloured, _ = recolour_objects(meshes, getattr(options, "recolour_options", None) or RecolourOptions(),
+                                              progress.sub(0.5, 1.0))
         except RecolourError as error:  # the model stands without it; say so
             result["warnings"].append(f"textures not recoloured: {error}")
         else:

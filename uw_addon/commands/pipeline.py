@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .. import config
 from ..log import get_logger
-from . import number_in, output_folder
+from ..blender.web import WebOptions
+from ..pipeline import STAGE_NAMES
+from . import number_in, output_file, output_folder
 from .dense import MESH_DEPTH, add_dense_options
 from .reconstruct import add_sparse_quality
-from .dense import options_from_args as dense_options_from_args
 
 logger = get_logger(__name__)
 
@@ -34,13 +36,35 @@ def configure(parser) -> None:
     parser.add_argument("--pages", type=number_in(int, 1), default=4, help="texture pages to fill, about (default 4)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential", "spatial"), default="exhaustive")
     add_sparse_quality(parser)
+    parser.add_argument("--web", action="store_true",
+                        help="also model_web.glb for a web viewer: a face budget, smaller pages, Draco geometry")
+    parser.add_argument("--web-faces", type=number_in(int, 100), default=WebOptions().max_faces, metavar="N",
+                        help="face budget of model_web.glb (default %(default)s)")
+    parser.add_argument("--web-page-size", type=number_in(int, 64, 16384, "texels"), default=WebOptions().page_size,
+                        help="longest side of model_web.glb's pages in texels (default %(default)s)")
+    parser.add_argument("--from", dest="from_stage", choices=STAGE_NAMES,
+                        help="run this stage and every later one even when their records in OUT/stage_records "
+                             "say they are up to date (default: skip the stages that are)")
+    parser.add_argument("--config", metavar="FILE.toml",
+                        help="every stage's options from this file (--write-config makes one); "
+                             "options given here override it")
+    parser.add_argument("--write-config", metavar="FILE.toml",
+                        help="write every option of every stage (the defaults, with --config and the options "
+                             "given here on top) to this file, with a comment each, and stop")
+    config.track_given(parser)  # last: marks the defaults of the options above
 
 
 def run(args, progress) -> dict:
     from ..cli import CommandError
-    from ..pipeline import SAMPLE_IMAGES, PipelineError, PipelineOptions, run_pipeline
-    from ..reconstruct.sfm import ReconstructOptions
+    from ..pipeline import SAMPLE_IMAGES, PipelineError, run_pipeline
 
+    try:
+        settings = config.settings_from_args(args)
+    except config.ConfigError as error:
+        raise CommandError(str(error)) from None
+    if args.write_config:
+        output_file(args.write_config, "--write-config")
+        return {"config": str(config.write_config(args.write_config, settings, args._pipeline_parser))}
     if args.images:
         images = Path(args.images)
         out = Path(args.out) if args.out else images.resolve().parent / "uw_out"
@@ -54,12 +78,8 @@ def run(args, progress) -> dict:
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
     output_folder(out, "--out")
-    options = PipelineOptions(enhance=not args.no_enhance, trim=not args.no_trim,
-                              dense=not args.no_dense, dense_options=dense_options_from_args(args),
-                              recolour=not args.no_recolour, export_glb=not args.no_glb, blender=not args.no_blender,
-                              mesh_depth=args.mesh_depth, page_size=args.page_size, max_pages=args.pages,
-                              reconstruct_options=ReconstructOptions.for_quality(args.sparse_quality,
-                                                                                  matcher=args.matcher))
+    options = config.options_from_settings(settings)
+    options.from_stage = args.from_stage
     try:
         return run_pipeline(images, out, options, progress)
     except PipelineError as error:

@@ -1,0 +1,241 @@
+"""Resume: stage records in the output folder; a re-run skips what is up to date.
+
+The first tests drive uw_addon.resume with stages that write plain files (fast); the
+others run the real pipeline on six small photos, stop it with SIGKILL inside a stage
+and check that the re-run ends with what an uninterrupted run made."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, last_json, run_cli
+from uw_addon.resume import RECORDS, Resume, snapshot, source_stats
+
+
+# ------------------------------------------------------------------ the records themselves
+
+def run_fake(out, photo, options=None, from_stage=None, rewrite_first=False):
+    """Three stages: a -> a.txt, b -> b.txt; c -> c.txt and rewrites a.txt in place (as the
+    recolouring rewrites the surface's pages). Returns the stages that ran."""
+    options = options or {}
+    stages = [(name, options.get(name, {"k": 1}), ()) for name in ("enhance", "reconstruct", "surface")]
+    resume = Resume(out, stages, source_stats([photo]), from_stage)
+    ran = []
+    for name, _, _ in stages:
+        if resume.skip(name):
+            continue
+        resume.start(name)
+        (out / f"{name}.txt").write_text(f"{name} of {photo.read_text()}")
+        if name == "surface" and rewrite_first:
+            (out / "enhance.txt").write_text("rewritten by a later stage")
+        resume.finish(name, {"stage": name})
+        ran.append(name)
+    return ran
+
+
+@pytest.fixture
+def fake(tmp_path):
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert run_fake(out, photo, rewrite_first=True) == ["enhance", "reconstruct", "surface"]
+    return out, photo
+
+
+def bump(path):
+    stat = os.stat(path)
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+
+
+def test_nothing_changed_runs_nothing_even_with_a_file_a_later_stage_rewrote(fake):
+    out, photo = fake
+    assert run_fake(out, photo, rewrite_first=True) == []
+    assert sorted(p.name for p in (out / RECORDS).iterdir()) == ["enhance.json", "reconstruct.json", "surface.json"]
+
+
+def test_touching_an_input_or_an_output_reruns_from_that_stage(tmp_path):
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert run_fake(out, photo) == ["enhance", "reconstruct", "surface"]
+    bump(out / "reconstruct.txt")
+    assert run_fake(out, photo) == ["reconstruct", "surface"]
+    bump(photo)
+    assert run_fake(out, photo) == ["enhance", "reconstruct", "surface"]
+    (out / "surface.txt").unlink()
+    assert run_fake(out, photo) == ["surface"]
+    assert run_fake(out, photo) == []
+
+
+def test_options_version_and_from(tmp_path, monkeypatch):
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert run_fake(out, photo) == ["enhance", "reconstruct", "surface"]
+    assert run_fake(out, photo, {"reconstruct": {"k": 2}}) == ["reconstruct", "surface"]
+    assert run_fake(out, photo, {"reconstruct": {"k": 2}}) == []
+    assert run_fake(out, photo, {"reconstruct": {"k": 2}}, from_stage="surface") == ["surface"]
+    assert run_fake(out, photo, {"reconstruct": {"k": 2}}, from_stage="enhance") == ["enhance", "reconstruct",
+                                                                                    "surface"]
+    import uw_addon.resume
+    monkeypatch.setattr(uw_addon.resume, "__version__", "9.9")
+    assert run_fake(out, photo, {"reconstruct": {"k": 2}}) == ["enhance", "reconstruct", "surface"]
+
+
+def test_a_stage_that_rewrote_an_earlier_ones_file_reruns_it_too(fake):
+    """surface rewrote enhance.txt: surface running again must start from enhance's own file,
+    and a change the later stage did not make is still seen."""
+    out, photo = fake
+    assert run_fake(out, photo, {"surface": {"k": 2}}, rewrite_first=True) == ["enhance", "reconstruct", "surface"]
+    (out / "enhance.txt").write_text("someone else's")
+    assert run_fake(out, photo, {"surface": {"k": 2}}, rewrite_first=True) == ["enhance", "reconstruct", "surface"]
+
+
+def test_a_killed_stage_has_no_record_and_its_leftovers_go(fake):
+    out, photo = fake
+    (out / RECORDS / "reconstruct.json").unlink()  # as after a kill before the record
+    leftover = out / ".reconstruct.a1b2c3d4.part.txt"
+    leftover.write_text("half")
+    assert run_fake(out, photo, rewrite_first=True) == ["enhance", "reconstruct", "surface"]  # see above
+    assert not leftover.exists()
+
+
+# ------------------------------------------------------------------ the real pipeline
+
+pipeline_args = ("--page-size", "256", "--pages", "1", "--mesh-depth", "6", "--dense-quality", "low",
+                 "--sparse-quality", "colmap", "--web", "--web-faces", "2000", "--web-page-size", "128", "--json")
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    import cv2
+    folder = tmp_path_factory.mktemp("resume") / "images"
+    folder.mkdir()
+    for path in sorted((ROOT / "samples" / "pool" / "images").glob("*.jpg"))[:6]:
+        photo = cv2.imread(str(path))
+        cv2.imwrite(str(folder / path.name), cv2.resize(photo, (400, 225), interpolation=cv2.INTER_AREA))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def finished(photos):
+    """An uninterrupted run: its output folder, summary and files."""
+    out = photos.parent / "out"
+    result = run_cli("pipeline", photos, "--out", out, *pipeline_args, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = last_json(result.stdout)
+    assert summary["steps"]["web"]["faces"] <= 2000 * 1.05 and (out / "model_web.glb").is_file()
+    return out, comparable(summary), set(snapshot(out))
+
+
+# What depends on the texture atlas: xatlas packs the same mesh into 2 or 3 pages from one run
+# to the next (measured here: three runs of the surface stage on the same mesh gave 3, 2, 3), so
+# the page count and everything measured on the pages is not a figure two runs share.
+TEXTURE_DEPENDENT = {"texture_pages", "faces_without_photo", "recolour", "bytes", "pages", "faces"}
+# How the dense stage got its maps (computed, or kept from its stopped run), not what they are.
+HOW = {"seconds", "skipped", "reused"}
+
+
+def comparable(summary):
+    """A summary's figures, without the times and what depends on the texture atlas."""
+    def strip(value):
+        if isinstance(value, dict):
+            return {k: strip(v) for k, v in value.items() if k not in HOW | TEXTURE_DEPENDENT}
+        if isinstance(value, list):
+            return [strip(v) for v in value]
+        return value
+    return strip(json.loads(json.dumps(summary, default=str)))
+
+
+pytestmark_slow = pytest.mark.slow  # the real pipeline, about a minute each
+
+
+@pytestmark_slow
+def test_a_rerun_with_nothing_changed_runs_no_stage(finished, photos):
+    out, summary, files = finished
+    before = snapshot(out)
+    started = time.monotonic()
+    result = run_cli("pipeline", photos, "--out", out, *pipeline_args, timeout=300)
+    seconds = time.monotonic() - started
+    assert result.returncode == 0, result.stderr[-3000:]
+    rerun = last_json(result.stdout)
+    assert rerun["skipped"] == ["enhance", "reconstruct", "dense", "surface", "blender", "web"]
+    assert "enhance: skipped, up to date" in result.stderr
+    assert comparable(rerun) == summary and snapshot(out) == before  # not a file rewritten
+    assert seconds < 30, seconds  # the import of the CLI and a stat of each file (6 s here, loaded)
+
+
+# Progress fractions inside each stage (pipeline._STEPS: enhance 0-0.05, reconstruct -0.40,
+# dense -0.70, surface -0.88, blender -0.97, web -1.0).
+INSIDE = {"dense": (0.45, 0.69), "surface": (0.72, 0.87), "blender": (0.9, 0.96)}
+
+
+@pytestmark_slow
+@pytest.mark.parametrize("stage", ["dense", "surface", "blender"])
+def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finished, photos, stage):
+    out, summary, files = finished
+    recorded = comparable(json.loads((out / "summary.json").read_text()))  # earlier tests re-ran stages
+    low, high = INSIDE[stage]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    child = subprocess.Popen([sys.executable, "-m", "uw_addon", "pipeline", str(photos), "--out", str(out),
+                              *pipeline_args, "--progress-lines", "--from", stage],
+                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+    killed_at = None
+    for line in child.stderr:
+        if line.startswith("PROGRESS ") and low <= float(line.split()[1]) <= high:
+            child.send_signal(signal.SIGKILL)
+            killed_at = line.strip()
+            break
+    child.wait(timeout=600)
+    assert killed_at, f"no progress line of {stage} seen"
+    assert not (out / RECORDS / f"{stage}.json").exists()
+    result = run_cli("pipeline", photos, "--out", out, *pipeline_args, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rerun = last_json(result.stdout)
+    order = ["enhance", "reconstruct", "dense", "surface", "blender", "web"]
+    assert rerun["skipped"] == order[:order.index(stage)], killed_at
+    # The stages before: their figures as recorded, exactly; the stage killed and those after
+    # ran again: their figures as an uninterrupted run's, to within run-to-run variation.
+    figures = comparable(rerun)
+    for name in order:
+        same = figures["steps"][name] == recorded["steps"][name] if name in rerun["skipped"] else \
+            close(figures["steps"][name], summary["steps"][name])
+        assert same, (killed_at, name, differences(figures["steps"][name], summary["steps"][name]))
+    pages = rerun["steps"]["surface"]["texture_pages"]
+    assert set(snapshot(out)) - page_files(files) == files - page_files(files), killed_at
+    names = [Path(path).name for path in page_files(set(snapshot(out)))]
+    assert sum(bool(re.fullmatch(r"textured_\d+\.png", name)) for name in names) == pages, killed_at  # none stale
+
+
+def differences(a, b, path=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{path}/{k}")]
+    return [] if a == b else [f"{path}: {a!r:.200} != {b!r:.200}"]
+
+
+def close(a, b, relative=0.01):
+    """The same figures, numbers within ``relative`` of each other. Two runs of a stage on
+    the same input differ a little here, resumed or not: the same six depth maps fused twice
+    meshed into 6845 and 6841 faces; the same Poisson mesh trimmed twice lost 1726 and 1727."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(close(a[k], b[k], relative) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(close(x, y, relative) for x, y in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return abs(a - b) <= relative * max(abs(a), abs(b), 1e-9)
+    return a == b
+
+
+def page_files(files):
+    """The texture pages (and their recolour backups), as many as the atlas had pages."""
+    return {path for path in files if re.search(r"textured_\d+\.png$", path)}

@@ -1,0 +1,95 @@
+"""The web variant of the model: ``model_web.glb``, with a face budget, smaller pages and
+Draco-compressed geometry, for a viewer in a browser.
+
+It is made from the saved ``model.blend`` (the trimmed, recoloured model), which is left
+as it is: the faces are cut by Blender's Decimate modifier (collapse, applied by the
+glTF exporter only), and the pages are JPEG copies at most ``page_size`` texels on a side
+in a temporary folder the exporter reads and that goes afterwards.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class WebOptions:
+    max_faces: int = 200_000   # face budget of the web model (Blender's Decimate modifier)
+    page_size: int = 2048      # longest side of its texture pages, in texels
+    jpeg_quality: int = 85     # its pages are JPEG at this quality
+    draco_level: int = 6       # Draco compression level, 0 (fastest) .. 10 (smallest)
+
+
+class WebExportError(Exception):
+    pass
+
+
+def _triangles(objects) -> int:
+    """Faces as a viewer draws them (and as the budget counts them): triangles."""
+    count = 0
+    for obj in objects:
+        obj.data.calc_loop_triangles()
+        count += len(obj.data.loop_triangles)
+    return count
+
+
+def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress) -> dict:
+    """``destination`` (a .glb) from the textured meshes (uw_role='mesh') of ``blend``."""
+    import bpy
+    import cv2
+    import numpy as np
+
+    from ..io.files import atomic_path
+    from ..io.images import read_image, write_image
+    from . import session
+
+    with session.blender_output_quieted():
+        session.open_blend(str(blend))
+        meshes = [obj for obj in bpy.data.objects if obj.type == "MESH" and obj.get("uw_role") == "mesh"]
+        if not meshes:
+            raise WebExportError(f"{blend}: no textured mesh (uw_role='mesh') to export")
+        faces = _triangles(meshes)
+        ratio = min(1.0, options.max_faces / max(faces, 1))
+        for obj in meshes:
+            if ratio < 1.0:
+                modifier = obj.modifiers.new("uw web face budget", "DECIMATE")
+                modifier.decimate_type = "COLLAPSE"
+                modifier.ratio = ratio
+        images = {node.image for obj in meshes for slot in obj.material_slots if slot.material
+                  and slot.material.node_tree for node in slot.material.node_tree.nodes
+                  if node.type == "TEX_IMAGE" and node.image is not None}
+        progress.update(0.2, f"pages at most {options.page_size} texels, {len(images)} of them")
+        with tempfile.TemporaryDirectory(prefix=".uw_web_pages.", dir=destination.parent) as pages:
+            sizes = []
+            for index, image in enumerate(sorted(images, key=lambda i: i.name)):
+                source = Path(bpy.path.abspath(image.filepath))
+                pixels = read_image(source)
+                height, width = pixels.shape[:2]
+                scale = min(1.0, options.page_size / max(height, width))
+                if scale < 1.0:
+                    pixels = cv2.resize(pixels, (max(1, round(width * scale)), max(1, round(height * scale))),
+                                        interpolation=cv2.INTER_AREA)
+                page = Path(pages) / f"{source.stem}.jpg"
+                if pixels.dtype != np.uint8:  # 16-bit pages: JPEG holds 8 bits
+                    pixels = (pixels / (np.iinfo(pixels.dtype).max / 255.0)).round().astype(np.uint8)
+                write_image(page, pixels[..., :3] if pixels.ndim == 3 else pixels,
+                            [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality])
+                image.filepath = str(page)
+                image.reload()
+                sizes.append(int(max(pixels.shape[:2])))
+            progress.update(0.5, f"exporting {destination.name} (Draco)")
+            view_layer = bpy.context.view_layer
+            for obj in view_layer.objects:
+                obj.select_set(obj in meshes)
+            with atomic_path(destination) as tmp:
+                bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
+                                          export_yup=True, export_apply=True, export_image_format="AUTO",
+                                          export_draco_mesh_compression_enable=True,
+                                          export_draco_mesh_compression_level=options.draco_level)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        web_faces = _triangles([obj.evaluated_get(depsgraph) for obj in meshes])
+    progress.update(1.0, f"{destination.name}: {web_faces} faces, {destination.stat().st_size >> 10} KiB")
+    return {"glb": str(destination), "faces_before": faces, "faces": web_faces, "pages": len(sizes),
+            "page_size": max(sizes, default=0), "bytes": destination.stat().st_size}
