@@ -18,6 +18,7 @@ def register():
     from . import panel, properties
     for module in (common,) + STAGE_MODULES:
         for cls in module.classes:
+            _one_line_description(cls)
             bpy.utils.register_class(cls)
     properties.register(STAGE_MODULES)
     panel.register(STAGE_MODULES)
@@ -32,3 +33,10 @@ def unregister():
     for module in reversed((common,) + STAGE_MODULES):
         for cls in reversed(module.classes):
             bpy.utils.unregister_class(cls)
+
+
+def _one_line_description(cls):
+    """Blender takes an operator's tooltip from its docstring as written: a docstring wrapped
+    over lines would show its newlines and indentation. Its words on one line instead."""
+    if "bl_description" not in cls.__dict__ and cls.__doc__:
+        cls.bl_description = " ".join(cls.__doc__.split())

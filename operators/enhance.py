@@ -23,29 +23,45 @@ _D = EnhanceOptions()
 class UW_PG_enhance(bpy.types.PropertyGroup):
     input_dir: StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of dive photos (never modified)")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", description="Folder for the enhanced copies")
-    method: EnumProperty(name="Method", items=[
+    method: EnumProperty(name="Method", description="How each photo is enhanced", items=[
         ("adams", "Adams (CLAHE + grey world)", "Local enhancement of each photo"),
         ("noise-aware", "Noise-aware (multi-exposure)", "Aldeeb & Hellwich: average exposures per viewpoint, "
                                                          "noise-limited tone mapping, one band")],
         default=_D.method)
-    tile: IntProperty(name="Tile Grid", default=_D.tile, min=1, max=64, description="CLAHE tiles per side")
-    clip_limit: FloatProperty(name="Clip Limit", default=_D.clip_limit, min=0.0, max=40.0)
+    tile: IntProperty(name="Tile Grid", default=_D.tile, min=1, max=64,
+                      description="CLAHE tiles per side of the photo (1-64; more tiles: more local contrast)")
+    clip_limit: FloatProperty(name="Clip Limit", default=_D.clip_limit, min=0.0, max=40.0,
+                              description="CLAHE contrast limit, a multiple of the mean histogram bin "
+                                          "(0-40; higher: stronger contrast and noise)")
     use_mask: BoolProperty(name="OTSU Mask", default=_D.use_mask,
                            description="Grey-world statistics inside the OTSU mask only")
-    mask_side: EnumProperty(name="Mask Side", items=[("bright", "Bright", ""), ("dark", "Dark", "")],
-                            default=_D.mask_side)
-    strength: FloatProperty(name="Colour Shift", default=_D.strength, min=0.0, max=2.0)
+    mask_side: EnumProperty(name="Mask Side", default=_D.mask_side,
+                            description="Which side of the OTSU threshold of L the grey-world statistics use",
+                            items=[("bright", "Bright", "Pixels brighter than the threshold (a lit subject)"),
+                                   ("dark", "Dark", "Pixels darker than the threshold (a dark subject)")])
+    strength: FloatProperty(name="Colour Shift", default=_D.strength, min=0.0, max=2.0,
+                            description="Grey-world colour correction: 0 none, 1 channel means moved to "
+                                        "neutral, up to 2 beyond")
     suffix: StringProperty(name="Suffix", default="", description="Appended to names; needed to write "
                                                                     "into the photos' own folder")
-    jobs: IntProperty(name="Workers", default=default_jobs(), min=1, max=64)
-    fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH", description="Fixed-pattern-noise calibration")
-    group: EnumProperty(name="Viewpoints", items=[("subfolder", "Sub-folders", ""), ("pattern", "Name Pattern", "")],
-                        default=_D.group)
+    jobs: IntProperty(name="Workers", default=default_jobs(), min=1, max=64,
+                      description="Photos enhanced at once, one process each (1-64)")
+    fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH",
+                             description="Fixed-pattern-noise calibration (.npz, made by Calibrate Sensor Noise; "
+                                         "empty: none subtracted)")
+    group: EnumProperty(name="Viewpoints", default=_D.group,
+                        description="How the exposures of one viewpoint are found",
+                        items=[("subfolder", "Sub-folders", "One sub-folder of photos per viewpoint"),
+                               ("pattern", "Name Pattern", "Photos whose names match the pattern's group 1")])
     group_pattern: StringProperty(name="Pattern", default=_D.group_pattern,
                                   description="Regular expression on the file stem; group 1 names the viewpoint")
-    band: EnumProperty(name="Band", items=[("green", "Green", ""), ("L", "L", "")], default=_D.band)
-    window: IntProperty(name="Window", default=_D.window, min=3, max=1001)
-    preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH")
+    band: EnumProperty(name="Band", default=_D.band, description="The one band the tone mapping is measured on",
+                       items=[("green", "Green", "The green channel (least attenuated under water)"),
+                              ("L", "L", "Lightness of CIE L*a*b*")])
+    window: IntProperty(name="Window", default=_D.window, min=3, max=1001,
+                        description="Side of the sliding tone-mapping window, in pixels (3-1001)")
+    preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH",
+                                  description="One photo to show before/after with its histograms")
     fpn_stops_dir: StringProperty(name="Stops", subtype="DIR_PATH",
                                   description="Flat-field images of a uniform surface: one sub-folder per exposure "
                                               "stop, 2 or more stops")

@@ -19,26 +19,31 @@ LABEL = "Import COLMAP"
 ICON = "IMPORT"
 
 
+PHOTOS_HELP = "Each camera shows its photo as the background seen through it"
+POINTS_HELP = "The model's sparse points, coloured, as a point cloud"
+MESHES_HELP = "The workspace's fused.ply, meshed-poisson.ply and meshed-delaunay.ply"
+IMAGES_HELP = "The photos' folder (empty: found beside the model)"
+ANIMATE_HELP = "A camera flying through the poses, one frame per photo"
+UNDISTORT_HELP = ("Undistort a distorted model and its photos with pycolmap first and import the "
+                  "pinhole result (else the pinhole part of the cameras is imported, with a warning)")
+UNDISTORT_DIR_HELP = ("Folder for the undistorted photos and model (empty: beside the model, "
+                      "'<folder>_undistorted')")
+
+
 class UW_PG_import_settings(bpy.types.PropertyGroup):
     directory: bpy.props.StringProperty(
         name="Model", subtype="DIR_PATH",
         description="A COLMAP model folder or a workspace (sparse/0, dense/0/sparse, meshes)")
     images_dir: bpy.props.StringProperty(
         name="Photos", subtype="DIR_PATH",
-        description="The photos' folder (empty: found beside the model)")
-    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True)
-    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True,
-                                          description="fused.ply, meshed-poisson.ply, meshed-delaunay.ply")
-    animate: bpy.props.BoolProperty(name="Camera Path", default=False,
-                                    description="A camera flying through the poses, one frame per photo")
-    undistort: bpy.props.BoolProperty(
-        name="Undistort", default=False,
-        description="Undistort a distorted model and its photos with pycolmap first and import the "
-                    "pinhole result (else the pinhole part of the cameras is imported, with a warning)")
-    undistort_dir: bpy.props.StringProperty(
-        name="Undistort Into", subtype="DIR_PATH",
-        description="Folder for the undistorted photos and model (empty: beside the model, "
-                    "'<folder>_undistorted')")
+        description=IMAGES_HELP)
+    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True,
+                                          description=PHOTOS_HELP)
+    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
+    animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
+    undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
+    undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
+                                            description=UNDISTORT_DIR_HELP)
 
 
 Settings = UW_PG_import_settings
@@ -51,17 +56,22 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
     bl_label = "Import COLMAP"
     bl_options = {"REGISTER", "UNDO"}
 
-    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"SKIP_SAVE"})
-    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"})
-    images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH")
-    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True)
-    import_points: bpy.props.BoolProperty(name="Points", default=True)
-    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True)
-    animate: bpy.props.BoolProperty(name="Camera Path", default=False)
-    undistort: bpy.props.BoolProperty(name="Undistort", default=False)
-    undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH")
+    directory: bpy.props.StringProperty(
+        name="Model", subtype="DIR_PATH", options={"SKIP_SAVE"},
+        description="A COLMAP model folder or a workspace (sparse/0, dense/0/sparse, meshes)")
+    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"},
+                                          description="The file browser shows folders only")
+    images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH", description=IMAGES_HELP)
+    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True, description=PHOTOS_HELP)
+    import_points: bpy.props.BoolProperty(name="Points", default=True, description=POINTS_HELP)
+    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
+    animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
+    undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
+    undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
+                                            description=UNDISTORT_DIR_HELP)
     # Set by invoke (the folder browser): run as a modal job instead of blocking.
-    as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"})
+    as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"},
+                                   description="Run in the background with progress (set by the file browser)")
 
     def invoke(self, context, event):
         settings = context.scene.uw.import_model

@@ -33,12 +33,17 @@ class UW_PG_pipeline(bpy.types.PropertyGroup):
         description="Depth maps per photo, fused: the mesh gets the scene's real shape (off: the sparse points)")
     dense_quality: bpy.props.EnumProperty(name="Dense Quality", default="medium", items=DENSE_QUALITIES,
                                           description="Image scale and effort of the depth maps")
-    trim: bpy.props.BoolProperty(name="Trim Cocoon", default=True)
-    recolour: bpy.props.BoolProperty(name="Recolour Textures", default=True)
+    trim: bpy.props.BoolProperty(name="Trim Cocoon", default=True,
+                                 description="Delete the mesh's extrapolated faces far from the points")
+    recolour: bpy.props.BoolProperty(name="Recolour Textures", default=True,
+                                     description="Remove the global colour cast of the textures (grey world)")
     mesh_depth: bpy.props.IntProperty(name="Mesh Depth", default=9, min=5, max=13,
-                                      description="Poisson octree depth (detail of the mesh)")
-    page_size: bpy.props.EnumProperty(name="Texture Size", default="4096", items=[
-        ("2048", "2K", ""), ("4096", "4K", ""), ("8192", "8K", "")])
+                                      description="Poisson octree depth, 5-13 (detail of the mesh; "
+                                                  "each step about 4x the faces)")
+    page_size: bpy.props.EnumProperty(
+        name="Texture Size", default="4096", description="Side of each texture page, in pixels",
+        items=[("2048", "2K", "2048 x 2048 pixels"), ("4096", "4K", "4096 x 4096 pixels"),
+               ("8192", "8K", "8192 x 8192 pixels")])
 
 
 Settings = UW_PG_pipeline

@@ -11,11 +11,12 @@ def register(stage_modules):
     for module in stage_modules:
         if module.Settings is not None:
             annotations[module.__name__.rsplit(".", 1)[-1]] = bpy.props.PointerProperty(
-                type=module.Settings)
+                type=module.Settings, description=f"Settings of the {module.LABEL} stage")
     _settings_class = type("UW_PG_settings", (bpy.types.PropertyGroup,),
                            {"__annotations__": annotations})
     bpy.utils.register_class(_settings_class)
-    bpy.types.Scene.uw = bpy.props.PointerProperty(type=_settings_class)
+    bpy.types.Scene.uw = bpy.props.PointerProperty(
+        type=_settings_class, description="Underwater Photogrammetry settings, one group per stage")
 
 
 def unregister():

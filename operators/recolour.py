@@ -12,12 +12,12 @@ ICON = "COLOR"
 
 class UW_PG_recolour(bpy.types.PropertyGroup):
     strength: bpy.props.FloatProperty(name="Strength", default=1.0, min=0.0, max=1.0,
-                                      description="Fraction of the global colour cast removed")
+                                      description="Fraction of the global colour cast removed (0-1)")
     use_otsu: bpy.props.BoolProperty(name="OTSU Mask", default=False,
                                      description="Measure the cast only over texels brighter than OTSU's "
                                                  "threshold of L (as the local enhancement does)")
     erode_px: bpy.props.IntProperty(name="Erode", default=1, min=0, max=8,
-                                    description="Texels eroded off the UV coverage before measuring")
+                                    description="Texels eroded off the UV coverage before measuring (0-8)")
     picture: bpy.props.StringProperty(name="Picture", subtype="FILE_PATH", default="",
                                       description="Optional PNG with before/after swatches and a/b histograms")
 

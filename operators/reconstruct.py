@@ -33,23 +33,29 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     workspace_dir: bpy.props.StringProperty(
         name="Workspace", subtype="DIR_PATH",
         description="COLMAP workspace to write (database.db, sparse/0, dense/)")
-    matcher: bpy.props.EnumProperty(name="Matcher", default=_D.matcher, items=_items(
+    matcher: bpy.props.EnumProperty(name="Matcher", default=_D.matcher,
+                                   description="Which photo pairs are matched", items=_items(
         ("exhaustive", "Exhaustive", "Every pair of photos"),
         ("sequential", "Sequential", "Neighbours in file order (video-like surveys)"),
         ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)")))
     sequential_overlap: bpy.props.IntProperty(
         name="Overlap", default=_D.sequential_overlap, min=1,
-        description="Sequential matcher: neighbours matched per photo")
-    mapper: bpy.props.EnumProperty(name="Mapper", default=_D.mapper, items=_items(
+        description="Sequential matcher: neighbours matched per photo (1 or more)")
+    mapper: bpy.props.EnumProperty(name="Mapper", default=_D.mapper,
+                                  description="How the cameras and points are solved", items=_items(
         ("incremental", "Incremental", "COLMAP's incremental mapper"),
         ("global", "Global", "COLMAP's global mapper (GLOMAP)")))
-    camera_model: bpy.props.EnumProperty(name="Camera Model", default=_D.camera_model, items=_items(
+    camera_model: bpy.props.EnumProperty(
+        name="Camera Model", default=_D.camera_model,
+        description="COLMAP lens model fitted to the photos (its parameters)", items=_items(
         ("SIMPLE_PINHOLE", "Simple Pinhole", "f, cx, cy"),
         ("PINHOLE", "Pinhole", "fx, fy, cx, cy"),
         ("SIMPLE_RADIAL", "Simple Radial", "f, cx, cy, k (COLMAP's default)"),
         ("RADIAL", "Radial", "f, cx, cy, k1, k2"),
         ("OPENCV", "OpenCV", "fx, fy, cx, cy, k1, k2, p1, p2")))
-    camera_sharing: bpy.props.EnumProperty(name="Cameras", default=_D.camera_sharing, items=_items(
+    camera_sharing: bpy.props.EnumProperty(
+        name="Cameras", default=_D.camera_sharing,
+        description="Which photos share one set of lens parameters", items=_items(
         ("single", "Single", "One camera for all photos (one per photo size)"),
         ("per-folder", "Per Folder", "One camera per sub-folder"),
         ("per-image", "Per Photo", "One camera per photo")))
@@ -58,7 +64,7 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
         description="Longest side SIFT sees, in pixels; 0 = native resolution")
     max_num_features: bpy.props.IntProperty(
         name="Max Keypoints", default=_D.max_num_features, min=256,
-        description="SIFT keypoints per photo")
+        description="SIFT keypoints kept per photo (256 or more)")
     guided_matching: bpy.props.BoolProperty(
         name="Guided Matching", default=_D.guided_matching,
         description="Re-match guided by the two-view geometry (slow and memory-hungry "
@@ -68,10 +74,11 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
         description="Filter: delete points whose RMS reprojection error exceeds this "
                     "many pixels, then bundle-adjust (0 turns the filter off)")
     filter_rounds: bpy.props.IntProperty(
-        name="Filter Rounds", default=_F.max_rounds, min=1, description="Filter: round limit")
+        name="Filter Rounds", default=_F.max_rounds, min=1,
+        description="Filter: most rounds of deleting and bundle-adjusting (1 or more)")
     filter_min_fraction: bpy.props.FloatProperty(
         name="Stop Below", default=_F.min_removed_fraction, min=0.0, max=1.0, subtype="FACTOR",
-        description="Filter: stop once a round removes less than this fraction of the points")
+        description="Filter: stop once a round removes less than this fraction of the points (0-1)")
     min_observations: bpy.props.IntProperty(
         name="Keep per Photo", default=_F.min_observations_per_image, min=0,
         description="Filter: never take a photo below this many observed points (it would fall out)")
@@ -87,7 +94,8 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     import_after: bpy.props.BoolProperty(
         name="Import When Done", default=True,
         description="Import the model into the scene when the reconstruction finishes")
-    last_summary: bpy.props.StringProperty(name="Last Result", default="")
+    last_summary: bpy.props.StringProperty(name="Last Result", default="",
+                                           description="Figures of the last reconstruction (read only)")
 
 
 Settings = UW_PG_reconstruct
