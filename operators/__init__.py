@@ -2,7 +2,8 @@
 
 Each stage has one module here (pipeline order below). A stage module provides
 ``LABEL`` (its box heading), ``Settings`` (a PropertyGroup or None), ``classes``
-(registered in order) and ``draw(layout, context)`` for its box in the panel.
+(registered in order), ``draw(layout, context)`` for its main options in its panel and,
+optionally, ``draw_advanced(layout, context)`` for the rest (a closed sub-panel).
 Bulk data goes in and out of Blender through ``foreach_get``/``foreach_set``;
 the work itself is done by ``uw_addon`` (the core).
 """

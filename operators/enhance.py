@@ -217,33 +217,41 @@ def draw(layout, context):
     s = context.scene.uw.enhance
     layout.prop(s, "input_dir")
     layout.prop(s, "output_dir")
-    layout.prop(s, "suffix")
     layout.prop(s, "method")
     col = layout.column(align=True)
     if s.method == "adams":
         row = col.row(align=True)
         row.prop(s, "tile")
         row.prop(s, "clip_limit")
-        row = col.row(align=True)
-        row.prop(s, "use_mask")
-        sub = row.row(align=True)
-        sub.enabled = s.use_mask
-        sub.prop(s, "mask_side", text="")
         col.prop(s, "strength")
     else:
         col.prop(s, "fpn_file")
         col.prop(s, "group")
         if s.group == "pattern":
             col.prop(s, "group_pattern")
-        row = col.row(align=True)
-        row.prop(s, "band")
-        row.prop(s, "window")
-        calibration = col.column(align=True)
-        calibration.prop(s, "fpn_stops_dir")
-        calibration.prop(s, "fpn_output")
-        calibration.operator("uw.enhance_calibrate_fpn", icon="FILE_TICK")
-    layout.prop(s, "jobs")
     row = layout.row(align=True)
     row.prop(s, "preview_photo", text="")
     row.operator("uw.enhance_preview", icon="IMAGE_DATA")
     layout.operator("uw.enhance_images", icon="PLAY")
+
+
+def draw_advanced(layout, context):
+    s = context.scene.uw.enhance
+    layout.prop(s, "suffix")
+    layout.prop(s, "jobs")
+    col = layout.column(align=True)
+    if s.method == "adams":
+        row = col.row(align=True)
+        row.prop(s, "use_mask")
+        sub = row.row(align=True)
+        sub.enabled = s.use_mask
+        sub.prop(s, "mask_side", text="")
+    else:
+        row = col.row(align=True)
+        row.prop(s, "band")
+        row.prop(s, "window")
+        calibration = layout.column(align=True)
+        calibration.label(text="Sensor Noise Calibration")
+        calibration.prop(s, "fpn_stops_dir")
+        calibration.prop(s, "fpn_output")
+        calibration.operator("uw.enhance_calibrate_fpn", icon="FILE_TICK")

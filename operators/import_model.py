@@ -157,12 +157,16 @@ def draw(layout, context):
     row = layout.row()
     row.prop(settings, "import_photos")
     row.prop(settings, "import_meshes")
+    op = layout.operator(UW_OT_import_colmap.bl_idname, icon="IMPORT")
+    op.directory = settings.directory
+    layout.operator(UW_OT_use_colmap_camera.bl_idname, icon="VIEW_CAMERA")
+
+
+def draw_advanced(layout, context):
+    settings = context.scene.uw.import_model
     layout.prop(settings, "animate")
     row = layout.row(align=True)
     row.prop(settings, "undistort", toggle=True)
     sub = row.row()
     sub.enabled = settings.undistort
     sub.prop(settings, "undistort_dir", text="")
-    op = layout.operator(UW_OT_import_colmap.bl_idname, icon="IMPORT")
-    op.directory = settings.directory
-    layout.operator(UW_OT_use_colmap_camera.bl_idname, icon="VIEW_CAMERA")

@@ -112,12 +112,16 @@ classes = (UW_PG_recolour, UW_OT_recolour_textures, UW_OT_restore_textures)
 
 def draw(layout, context):
     settings = context.scene.uw.recolour
-    column = layout.column(align=True)
-    column.prop(settings, "strength")
-    column.prop(settings, "erode_px")
-    column.prop(settings, "use_otsu")
-    column.prop(settings, "picture")
+    layout.prop(settings, "strength")
     row = layout.row(align=True)
     row.operator(UW_OT_recolour_textures.bl_idname, icon="COLOR")
     row.operator(UW_OT_restore_textures.bl_idname, icon="LOOP_BACK")
     layout.label(text="Files change in place; Undo cannot restore them", icon="INFO")
+
+
+def draw_advanced(layout, context):
+    settings = context.scene.uw.recolour
+    column = layout.column(align=True)
+    column.prop(settings, "erode_px")
+    column.prop(settings, "use_otsu")
+    column.prop(settings, "picture")

@@ -178,22 +178,9 @@ def draw(layout, context):
     layout.prop(settings, "workspace_dir")
     col = layout.column(align=True)
     col.prop(settings, "camera_model")
-    col.prop(settings, "camera_sharing")
     col.prop(settings, "matcher")
     if settings.matcher == "sequential":
         col.prop(settings, "sequential_overlap")
-    col.prop(settings, "mapper")
-    col = layout.column(align=True)
-    col.label(text="Detail")
-    col.prop(settings, "max_image_size")
-    col.prop(settings, "max_num_features")
-    col.prop(settings, "guided_matching")
-    col = layout.column(align=True)
-    col.label(text="Reprojection Filter")
-    col.prop(settings, "max_reproj_error")
-    col.prop(settings, "filter_rounds")
-    col.prop(settings, "filter_min_fraction")
-    col.prop(settings, "min_observations")
     layout.prop(settings, "undistort")
     row = layout.row(align=True)
     row.enabled = settings.undistort
@@ -206,3 +193,21 @@ def draw(layout, context):
     layout.operator(UW_OT_reconstruct.bl_idname, icon="CAMERA_DATA")
     if settings.last_summary:
         layout.label(text=settings.last_summary)
+
+
+def draw_advanced(layout, context):
+    settings = context.scene.uw.reconstruct
+    col = layout.column(align=True)
+    col.prop(settings, "camera_sharing")
+    col.prop(settings, "mapper")
+    col = layout.column(align=True)
+    col.label(text="Detail")
+    col.prop(settings, "max_image_size")
+    col.prop(settings, "max_num_features")
+    col.prop(settings, "guided_matching")
+    col = layout.column(align=True)
+    col.label(text="Reprojection Filter")
+    col.prop(settings, "max_reproj_error")
+    col.prop(settings, "filter_rounds")
+    col.prop(settings, "filter_min_fraction")
+    col.prop(settings, "min_observations")

@@ -235,8 +235,6 @@ classes = (UW_PG_trim, UW_OT_trim_preview, UW_OT_trim_apply, UW_OT_trim_keep_lar
 
 def draw(layout, context):
     settings = _settings(context)
-    layout.prop(settings, "points_object")
-    layout.prop(settings, "cameras")
     row = layout.row(align=True)
     row.prop(settings, "far_spacing")
     row.prop(settings, "use_cameras", text="Cameras")
@@ -247,3 +245,9 @@ def draw(layout, context):
     row = layout.row(align=True)
     row.operator(UW_OT_trim_long_faces.bl_idname, icon="FULLSCREEN_EXIT")
     row.prop(settings, "max_edge_length", text="")
+
+
+def draw_advanced(layout, context):
+    settings = _settings(context)
+    layout.prop(settings, "points_object")
+    layout.prop(settings, "cameras")

@@ -57,3 +57,114 @@ def test_every_property_and_operator_has_a_one_line_tooltip(extension):
                 problems.append(f"{where}: a number without its unit or range: {prop.description!r}")
     assert seen > 60
     assert not problems, "\n".join(problems)
+
+
+class RecordingLayout:
+    """Stands in for ``UILayout`` in background Blender: records what a panel draws."""
+
+    def __init__(self, rows):
+        self.rows = rows
+
+    def _add(self, kind, **what):
+        self.rows.append(dict(kind=kind, **what))
+
+    def prop(self, data, identifier, **options):
+        prop = data.bl_rna.properties[identifier]
+        text = options.get("text", prop.name)
+        self._add("prop", owner=type(data).__name__, identifier=identifier,
+                  text=text or f"({prop.name}, no label)")
+
+    def operator(self, idname, **options):
+        self._add("operator", identifier=idname, text=options.get("text", ""))
+        return type("OperatorProperties", (), {})()
+
+    def label(self, **options):
+        self._add("label", text=options.get("text", ""))
+
+    def _sub(self, *args, **options):
+        return RecordingLayout(self.rows)
+
+    row = column = box = split = column_flow = grid_flow = _sub
+
+    def separator(self, **options):
+        pass
+
+
+def panel_tree():
+    """The extension's panels, parents before children, as (class, depth)."""
+    import bpy
+    panels = {cls.bl_idname: cls for cls in bpy.types.Panel.__subclasses__()
+              if getattr(cls, "bl_idname", "").startswith("UW_PT") and getattr(bpy.types, cls.bl_idname, None)}
+    children = {}
+    for cls in sorted(panels.values(), key=lambda c: getattr(c, "bl_order", 0)):
+        children.setdefault(getattr(cls, "bl_parent_id", ""), []).append(cls)
+    tree = []
+
+    def walk(parent, depth):
+        for cls in children.get(parent, ()):
+            tree.append((cls, depth))
+            walk(cls.bl_idname, depth + 1)
+
+    walk("", 0)
+    return tree
+
+
+def drawn(cls, context):
+    rows = []
+    cls.draw(type("Panel", (), {"layout": RecordingLayout(rows)})(), context)
+    return rows
+
+
+def described(row):
+    import bpy
+    if row["kind"] == "label":
+        return f'"{row["text"]}"'
+    if row["kind"] == "operator":
+        category, name = row["identifier"].split(".")
+        label = row["text"] or getattr(getattr(bpy.ops, category), name).get_rna_type().name
+        return f"[{label}] `{row['identifier']}`"
+    return f"{row['text']} `{row['identifier']}`"
+
+
+def test_sub_panels_per_stage_in_pipeline_order_with_closed_advanced(empty_blend):
+    import bpy
+
+    from uw_photogrammetry import operators
+    from conftest import ROOT
+    context = bpy.context
+    tree = panel_tree()
+    (root, _), *rest = tree
+    assert root.bl_idname == "UW_PT_main" and root.bl_label == "Underwater"
+    stages = [cls for cls, depth in rest if depth == 1]
+    assert [cls.bl_idname for cls in stages] == [f"UW_PT_{m.__name__.rsplit('.', 1)[-1]}"
+                                                 for m in operators.STAGE_MODULES]
+    advanced = [cls for cls, depth in rest if depth == 2]
+    assert advanced and all(cls.bl_label == "Advanced" and "DEFAULT_CLOSED" in cls.bl_options for cls in advanced)
+
+    lines = ["# The sidebar's panels", "",
+             "Written by `tests/test_blender_ux.py` (background Blender, default settings): the panel tree",
+             "and what each panel draws, in order. Closed panels are marked.", ""]
+    main_props = 0
+    for cls, depth in tree:
+        closed = " (closed)" if "DEFAULT_CLOSED" in getattr(cls, "bl_options", ()) else ""
+        lines.append(f"{'  ' * depth}- **{cls.bl_label}**{closed} `{cls.bl_idname}`")
+        for row in drawn(cls, context):
+            lines.append(f"{'  ' * (depth + 1)}- {described(row)}")
+            main_props += row["kind"] == "prop" and not closed
+    (ROOT / "docs" / "panel.md").write_text("\n".join(lines) + "\n")
+    assert main_props <= 35  # the single panel of six boxes drew 55 at once with these settings
+
+    # Every setting is drawn somewhere, with the alternative branches switched on too.
+    settings = context.scene.uw
+    shown = set()
+    for switch in (lambda: None, lambda: (setattr(settings.enhance, "method", "noise-aware"),
+                                          setattr(settings.enhance, "group", "pattern"),
+                                          setattr(settings.reconstruct, "matcher", "sequential"),
+                                          setattr(settings.reconstruct, "last_summary", "x"))):
+        switch()
+        for cls, _ in tree:
+            shown |= {(row["owner"], row["identifier"]) for row in drawn(cls, context) if row["kind"] == "prop"}
+    for module in operators.STAGE_MODULES:
+        for prop in module.Settings.bl_rna.properties:
+            if prop.identifier not in ("rna_type", "name", "last_summary"):
+                assert (module.Settings.__name__, prop.identifier) in shown, prop.identifier
