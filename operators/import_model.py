@@ -24,6 +24,7 @@ POINTS_HELP = "The model's sparse points, coloured, as a point cloud"
 MESHES_HELP = "The workspace's fused.ply, meshed-poisson.ply and meshed-delaunay.ply"
 IMAGES_HELP = "The photos' folder (empty: found beside the model)"
 ANIMATE_HELP = "A camera flying through the poses, one frame per photo"
+POINT_SIZE_HELP = "Half the side of each point's little cube (0: a thousandth of the model's size)"
 UNDISTORT_HELP = ("Undistort a distorted model and its photos with pycolmap first and import the "
                   "pinhole result (else the pinhole part of the cameras is imported, with a warning)")
 UNDISTORT_DIR_HELP = ("Folder for the undistorted photos and model (empty: beside the model, "
@@ -40,6 +41,8 @@ class UW_PG_import_settings(bpy.types.PropertyGroup):
     import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True,
                                           description=PHOTOS_HELP)
     import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
+    point_size: bpy.props.FloatProperty(name="Point Size", default=0.0, min=0.0, unit="LENGTH",
+                                        description=POINT_SIZE_HELP)
     animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
     undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
     undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
@@ -65,6 +68,8 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
     import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True, description=PHOTOS_HELP)
     import_points: bpy.props.BoolProperty(name="Points", default=True, description=POINTS_HELP)
     import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
+    point_size: bpy.props.FloatProperty(name="Point Size", default=0.0, min=0.0, unit="LENGTH",
+                                        description=POINT_SIZE_HELP)
     animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
     undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
     undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
@@ -77,6 +82,7 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         settings = context.scene.uw.import_model
         self.images_dir, self.import_photos = settings.images_dir, settings.import_photos
         self.import_meshes, self.animate = settings.import_meshes, settings.animate
+        self.point_size = settings.point_size
         self.undistort, self.undistort_dir = settings.undistort, settings.undistort_dir
         self.as_job = True
         if self.directory:  # the panel's button, with the folder already chosen
@@ -93,7 +99,8 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
         return import_model.ImportOptions(
             path=path, images_dir=bpy.path.abspath(self.images_dir) or None,
             import_photos=self.import_photos, import_points=self.import_points,
-            import_meshes=self.import_meshes, animate=self.animate, undistort_dir=undistort_dir)
+            import_meshes=self.import_meshes, animate=self.animate, undistort_dir=undistort_dir,
+            point_radius=self.point_size or None)
 
     def execute(self, context):
         if not self.directory:
@@ -157,6 +164,7 @@ def draw(layout, context):
     row = layout.row()
     row.prop(settings, "import_photos")
     row.prop(settings, "import_meshes")
+    layout.prop(settings, "point_size")
     op = layout.operator(UW_OT_import_colmap.bl_idname, icon="IMPORT")
     op.directory = settings.directory
     layout.operator(UW_OT_use_colmap_camera.bl_idname, icon="VIEW_CAMERA")

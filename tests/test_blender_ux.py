@@ -168,3 +168,52 @@ def test_sub_panels_per_stage_in_pipeline_order_with_closed_advanced(empty_blend
         for prop in module.Settings.bl_rna.properties:
             if prop.identifier not in ("rna_type", "name", "last_summary"):
                 assert (module.Settings.__name__, prop.identifier) in shown, prop.identifier
+
+
+POINT_RGB = (230, 40, 20)
+
+
+@pytest.fixture
+def red_model(tmp_path):
+    """A small synthetic COLMAP model (pycolmap) whose points are all POINT_RGB."""
+    from uw_addon import deps
+    pycolmap = deps.pycolmap()
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_frames_per_rig, options.num_points3D = 1, 3, 400
+    reconstruction = pycolmap.synthesize_dataset(options)
+    for point in reconstruction.points3D.values():
+        point.color = POINT_RGB
+    reconstruction.write_binary(str(tmp_path))
+    return tmp_path
+
+
+def test_points_are_coloured_in_solid_view_and_in_sub_collections(empty_blend, red_model, tmp_path):
+    import numpy as np
+    bpy = empty_blend
+    assert bpy.ops.uw.import_colmap(directory=str(red_model), point_size=0.05) == {"FINISHED"}
+    (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
+    children = {child.name: child for child in collection.children}
+    cameras, points = children[f"{collection.name} cameras"], children[f"{collection.name} points"]
+    assert {o.get("uw_role") for o in cameras.objects} == {"camera"} and len(cameras.objects) == 3
+    (cloud,) = points.objects
+    colours = cloud.data.color_attributes
+    assert colours.active_color_name == "Col"
+    assert colours[colours.render_color_index].name == "Col"
+    shading = bpy.context.scene.display.shading
+    assert shading.color_type == "VERTEX"  # "Attribute" in Solid view's menu
+
+    # Workbench (what Solid view draws) renders the points in their colour.
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_WORKBENCH"
+    shading.light = "FLAT"
+    scene.view_settings.view_transform = "Standard"
+    scene.render.film_transparent = True
+    scene.render.resolution_percentage = 10
+    scene.render.filepath = str(tmp_path / "solid.png")
+    bpy.ops.render.render(write_still=True)
+    image = bpy.data.images.load(str(tmp_path / "solid.png"))
+    pixels = np.array(image.pixels[:], np.float32).reshape(-1, 4)
+    covered = pixels[pixels[:, 3] > 0.99, :3]
+    assert len(covered) > 20, len(covered)
+    expected = np.array(POINT_RGB) / 255.0
+    assert np.abs(np.median(covered, axis=0) - expected).max() < 0.03, np.median(covered, axis=0)

@@ -23,7 +23,7 @@ def import_with_operator(bpy, path, **options):
 
 
 def cameras_of(collection):
-    return sorted((o for o in collection.objects if o.get("uw_role") == "camera"), key=lambda o: o.name)
+    return sorted((o for o in collection.all_objects if o.get("uw_role") == "camera"), key=lambda o: o.name)
 
 
 def max_projection_difference(bpy, collection, reconstruction, points_xyz) -> tuple[float, int]:
@@ -91,7 +91,7 @@ def test_undistorted_dense_workspace_matches_the_full_camera(datasets, empty_ble
     assert compared > 1000 and worst < 0.1
     for obj in cameras_of(collection):
         assert obj.data.background_images[0].image.filepath.endswith(f"dense/0/images/{obj['colmap_image_name']}")
-    (mesh,) = [o for o in collection.objects if o.get("uw_role") == "mesh"]
+    (mesh,) = [o for o in collection.all_objects if o.get("uw_role") == "mesh"]
     assert len(mesh.data.polygons) == 122532
     density = np.empty(len(mesh.data.vertices), np.float32)
     mesh.data.attributes["density"].data.foreach_get("value", density)
@@ -139,7 +139,7 @@ def test_synthetic_truth_cameras_and_points(tmp_path, empty_blend, size, params)
         np.testing.assert_allclose(-matrix[:3, 2], image.viewing_direction(), atol=1e-6)
     print(f"synthetic: max centre error {worst_centre:.2e}, max axis error {worst_axes:.2e}")
     assert worst_centre < 1e-6 and worst_axes < 1e-6
-    (points,) = [o for o in collection.objects if o.get("uw_role") == "points"]
+    (points,) = [o for o in collection.all_objects if o.get("uw_role") == "points"]
     mesh = points.data
     assert len(mesh.vertices) == truth.num_points3D()
     assert {"Col", "error", "track_length"} <= set(mesh.attributes.keys())
@@ -376,7 +376,7 @@ def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, sm
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
         "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     collection = import_with_operator(bpy, workspace, import_photos=False)
-    by_name = {o.name: o for o in collection.objects}
+    by_name = {o.name: o for o in collection.all_objects}
     fused_obj = by_name["dive fused"]
     assert fused_obj["uw_role"] == "points" and len(fused_obj.data.vertices) == 500
     colors = np.empty(500 * 4, np.float32)
@@ -390,7 +390,7 @@ def test_workspace_with_fused_points_and_delaunay_mesh(tmp_path, empty_blend, sm
 def test_camera_path_animation(empty_blend, small_model):
     bpy = empty_blend
     collection = import_with_operator(bpy, small_model / "txt", import_photos=False, animate=True)
-    (path,) = [o for o in collection.objects if o.get("uw_role") == "camera_path"]
+    (path,) = [o for o in collection.all_objects if o.get("uw_role") == "camera_path"]
     scene = bpy.context.scene
     assert (scene.frame_start, scene.frame_end) == (1, 3)
     for frame, cam in enumerate(cameras_of(collection), start=1):  # one frame per photo, by name
@@ -448,7 +448,7 @@ def test_camera_path_turns_the_short_way(empty_blend, tmp_path):
     bpy = empty_blend
     write_orbit_model(tmp_path / "orbit", count=12)
     collection = import_with_operator(bpy, tmp_path / "orbit", import_photos=False, animate=True)
-    (path,) = [o for o in collection.objects if o.get("uw_role") == "camera_path"]
+    (path,) = [o for o in collection.all_objects if o.get("uw_role") == "camera_path"]
     assert path.rotation_mode == "QUATERNION"
     cameras = cameras_of(collection)
     assert [c["colmap_image_name"] for c in cameras] == [f"orbit_{k:02d}.jpg" for k in range(12)]

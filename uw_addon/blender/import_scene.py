@@ -1,9 +1,14 @@
 """Building Blender data from an :class:`~uw_addon.import_model.plan.ImportPlan` (main thread only).
 
-Everything goes into one new collection; if anything fails, every datablock made
-so far is removed again, so a failed import leaves the file as it was.
-Points are a vertex-only mesh shown through a Geometry Nodes "Mesh to Points"
-modifier (works in background mode, unlike GPU draw handlers, and renders).
+Everything goes into one new collection (cameras and points in sub-collections of
+it); if anything fails, every datablock made so far is removed again, so a failed
+import leaves the file as it was.
+Points are a vertex-only mesh shown through a Geometry Nodes modifier that extrudes
+each vertex into a small cube (works in background mode, unlike GPU draw handlers,
+and renders). Cubes, not "Mesh to Points": Solid view (Workbench) colours only
+meshes by their colour attribute, a point cloud stays grey (bpy 5.0.1, measured);
+and extrusion keeps the mesh's active colour attribute, which instancing or
+realizing drops (the evaluated mesh then has none and shows black).
 ``bpy`` is imported inside the functions: the core stays importable without it.
 """
 
@@ -14,7 +19,7 @@ import numpy as np
 from ..import_model.plan import continuous_quaternions
 from .mesh import mesh_from_arrays
 
-POINTS_NODE_GROUP = "UW Point Display"
+POINTS_NODE_GROUP = "UW Point Cubes"
 POINTS_MATERIAL = "UW Point Colour"
 
 
@@ -33,11 +38,19 @@ def _build(bpy, plan, options, scene) -> dict:
     collection = bpy.data.collections.new(plan.name)
     collection["uw_source"] = plan.source
     scene.collection.children.link(collection)
+    parts = {}
 
     def add_object(name, data, role):
         obj = bpy.data.objects.new(name, data)
         obj["uw_role"] = role
-        collection.objects.link(obj)
+        holder = collection
+        part = {"camera": "cameras", "points": "points"}.get(role)
+        if part:  # one sub-collection each: hidden or shown at once
+            holder = parts.get(part)
+            if holder is None:
+                holder = parts[part] = bpy.data.collections.new(f"{plan.name} {part}")
+                collection.children.link(holder)
+        holder.objects.link(obj)
         return obj
 
     extent = plan.extent
@@ -93,6 +106,8 @@ def _build(bpy, plan, options, scene) -> dict:
 
     if camera_objects and scene.camera is None:
         use_camera(camera_objects[0], scene)
+    if "points" in parts:
+        show_colour_attributes(scene)
     return {"collection": collection.name, "cameras": len(camera_objects), "points": points,
             "meshes": meshes, "warnings": list(plan.warnings)}
 
@@ -105,6 +120,20 @@ def use_camera(obj, scene) -> None:
     scene.render.resolution_percentage = 100
     aspect = obj.data.get("uw_pixel_aspect", (1.0, 1.0))
     scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = aspect[0], aspect[1]
+
+
+def show_colour_attributes(scene) -> None:
+    """Solid shading by colour attribute ("Attribute" in the UI, ``'VERTEX'`` in the API), in
+    the scene's own display settings (Workbench renders) and every 3D viewport open: the
+    points show their colours in Solid view. Meshes without a colour attribute show black
+    there; Material Preview still shows textures."""
+    import bpy
+    scene.display.shading.color_type = "VERTEX"
+    window_manager = bpy.context.window_manager
+    for window in window_manager.windows if window_manager else ():
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.spaces.active.shading.color_type = "VERTEX"
 
 
 def _set_intrinsics(data, intrinsics, extent):
@@ -122,7 +151,11 @@ def _set_intrinsics(data, intrinsics, extent):
 
 
 def _show_points(bpy, obj, options, extent):
-    """Show a vertex-only mesh as coloured points (viewport and render)."""
+    """Show a vertex-only mesh as coloured points (viewport and render), its colour
+    attribute the active and the rendered one (what Solid view's Attribute colour shows)."""
+    colours = obj.data.color_attributes
+    if colours.active_color is not None:
+        colours.render_color_index = colours.active_color_index
     group = bpy.data.node_groups.get(POINTS_NODE_GROUP) or _points_node_group(bpy)
     modifier = obj.modifiers.new("Point Display", "NODES")
     modifier.node_group = group
@@ -146,12 +179,40 @@ def _points_node_group(bpy):
     group.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
     nodes, links = group.nodes, group.links
     inputs, outputs = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
-    to_points = nodes.new("GeometryNodeMeshToPoints")
+    # A cube of side 2 x Radius centred on each point: shift to a corner, then extrude
+    # the vertex along X (an edge), that edge along Y (a square), the square along Z
+    # (five faces: the extruded square moves, its bottom stays open).
+    side = nodes.new("ShaderNodeMath")
+    side.operation = "MULTIPLY"
+    side.inputs[1].default_value = 2.0
+    links.new(inputs.outputs["Radius"], side.inputs[0])
+    corner = nodes.new("ShaderNodeMath")
+    corner.operation = "MULTIPLY"
+    corner.inputs[1].default_value = -1.0
+    links.new(inputs.outputs["Radius"], corner.inputs[0])
+    shift = nodes.new("ShaderNodeCombineXYZ")
+    for axis in "XYZ":
+        links.new(corner.outputs[0], shift.inputs[axis])
+    to_corner = nodes.new("GeometryNodeSetPosition")
+    links.new(inputs.outputs["Geometry"], to_corner.inputs["Geometry"])
+    links.new(shift.outputs[0], to_corner.inputs["Offset"])
+    geometry, selection = to_corner.outputs["Geometry"], None
+    for mode, axis, new_part in (("VERTICES", "X", "Side"), ("EDGES", "Y", "Side"), ("FACES", "Z", None)):
+        extrude = nodes.new("GeometryNodeExtrudeMesh")
+        extrude.mode = mode
+        offset = nodes.new("ShaderNodeCombineXYZ")
+        links.new(side.outputs[0], offset.inputs[axis])
+        links.new(geometry, extrude.inputs["Mesh"])
+        links.new(offset.outputs[0], extrude.inputs["Offset"])
+        if selection is not None:
+            links.new(selection, extrude.inputs["Selection"])
+        if "Individual" in extrude.inputs:
+            extrude.inputs["Individual"].default_value = False
+        geometry = extrude.outputs["Mesh"]
+        selection = extrude.outputs[new_part] if new_part else None
     set_material = nodes.new("GeometryNodeSetMaterial")
     set_material.inputs["Material"].default_value = material
-    links.new(inputs.outputs["Geometry"], to_points.inputs["Mesh"])
-    links.new(inputs.outputs["Radius"], to_points.inputs["Radius"])
-    links.new(to_points.outputs["Points"], set_material.inputs["Geometry"])
+    links.new(geometry, set_material.inputs["Geometry"])
     links.new(set_material.outputs["Geometry"], outputs.inputs["Geometry"])
     return group
 
