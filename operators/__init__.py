@@ -23,12 +23,16 @@ def register():
             bpy.utils.register_class(cls)
     properties.register(STAGE_MODULES)
     panel.register(STAGE_MODULES)
+    for menu, draw in _menus():
+        getattr(bpy.types, menu).append(draw)
 
 
 def unregister():
     import bpy
 
     from . import panel, properties
+    for menu, draw in _menus():
+        getattr(bpy.types, menu).remove(draw)
     panel.unregister()
     properties.unregister()
     for module in reversed((common,) + STAGE_MODULES):
@@ -41,3 +45,8 @@ def _one_line_description(cls):
     over lines would show its newlines and indentation. Its words on one line instead."""
     if "bl_description" not in cls.__dict__ and cls.__doc__:
         cls.bl_description = " ".join(cls.__doc__.split())
+
+
+def _menus():
+    """(menu class name, draw function) pairs the stage modules add to Blender's menus."""
+    return [pair for module in STAGE_MODULES for pair in getattr(module, "MENUS", ())]

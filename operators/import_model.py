@@ -1,4 +1,6 @@
-"""Import COLMAP: a folder browser, the panel box, and ``uw.import_colmap``.
+"""Import COLMAP: the panel box, ``uw.import_colmap`` (a folder) and File > Import >
+COLMAP Model, ``uw.import_colmap_file`` (a file of the model; its options in the file
+browser's side panel).
 
 The model is read in the worker thread (:func:`import_model.load`, no Blender
 data); the scene is built in ``finish`` on the main thread. A call from a script
@@ -9,10 +11,12 @@ synchronously; the folder browser runs as a modal job (status bar, Esc cancels).
 from pathlib import Path
 
 import bpy
+from bpy_extras.io_utils import ImportHelper
 
 from ..uw_addon import import_model
 from ..uw_addon.blender import import_scene
 from ..uw_addon.progress import Cancelled, Progress
+from .arguments import fill_from_settings
 from .jobs import JobOperator, report_error
 
 LABEL = "Import COLMAP"
@@ -25,6 +29,9 @@ MESHES_HELP = "The workspace's fused.ply, meshed-poisson.ply and meshed-delaunay
 IMAGES_HELP = "The photos' folder (empty: found beside the model)"
 ANIMATE_HELP = "A camera flying through the poses, one frame per photo"
 POINT_SIZE_HELP = "Half the side of each point's little cube (0: a thousandth of the model's size)"
+CAMERAS_HELP = "One camera per registered photo, its pose and lens as COLMAP solved them"
+PLANES_HELP = "Each photo on a plane in front of its camera, filling its view (seen in every shading mode)"
+PLANE_DEPTH_HELP = "Distance of the image planes in front of their cameras (0: a tenth of the model's size)"
 UNDISTORT_HELP = ("Undistort a distorted model and its photos with pycolmap first and import the "
                   "pinhole result (else the pinhole part of the cameras is imported, with a warning)")
 UNDISTORT_DIR_HELP = ("Folder for the undistorted photos and model (empty: beside the model, "
@@ -43,6 +50,9 @@ class UW_PG_import_settings(bpy.types.PropertyGroup):
     import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
     point_size: bpy.props.FloatProperty(name="Point Size", default=0.0, min=0.0, unit="LENGTH",
                                         description=POINT_SIZE_HELP)
+    image_planes: bpy.props.BoolProperty(name="Image Planes", default=False, description=PLANES_HELP)
+    image_plane_depth: bpy.props.FloatProperty(name="Plane Depth", default=0.0, min=0.0, unit="LENGTH",
+                                               description=PLANE_DEPTH_HELP)
     animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
     undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
     undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
@@ -50,22 +60,24 @@ class UW_PG_import_settings(bpy.types.PropertyGroup):
 
 
 Settings = UW_PG_import_settings
+# The panel's settings an import operator starts from.
+SHARED_SETTINGS = ("images_dir", "import_photos", "import_meshes", "point_size", "image_planes",
+                   "image_plane_depth", "animate", "undistort", "undistort_dir")
 
 
-class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
-    """Import a COLMAP model or workspace: cameras with photos, point cloud, meshes"""
+class _ImportOptions:
+    """The import options as operator properties, and the import itself: shared by the
+    sidebar's ``uw.import_colmap`` (a folder) and File > Import's ``uw.import_colmap_file``
+    (a file of the model). Subclasses give ``model_path()``."""
 
-    bl_idname = "uw.import_colmap"
-    bl_label = "Import COLMAP"
     bl_options = {"REGISTER", "UNDO"}
 
-    directory: bpy.props.StringProperty(
-        name="Model", subtype="DIR_PATH", options={"SKIP_SAVE"},
-        description="A COLMAP model folder or a workspace (sparse/0, dense/0/sparse, meshes)")
-    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"},
-                                          description="The file browser shows folders only")
     images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH", description=IMAGES_HELP)
+    import_cameras: bpy.props.BoolProperty(name="Cameras", default=True, description=CAMERAS_HELP)
     import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True, description=PHOTOS_HELP)
+    image_planes: bpy.props.BoolProperty(name="Image Planes", default=False, description=PLANES_HELP)
+    image_plane_depth: bpy.props.FloatProperty(name="Plane Depth", default=0.0, min=0.0, unit="LENGTH",
+                                               description=PLANE_DEPTH_HELP)
     import_points: bpy.props.BoolProperty(name="Points", default=True, description=POINTS_HELP)
     import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
     point_size: bpy.props.FloatProperty(name="Point Size", default=0.0, min=0.0, unit="LENGTH",
@@ -74,39 +86,36 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
     undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
     undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
                                             description=UNDISTORT_DIR_HELP)
-    # Set by invoke (the folder browser): run as a modal job instead of blocking.
+    # Set by invoke (the file browser): run as a modal job instead of blocking.
     as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"},
                                    description="Run in the background with progress (set by the file browser)")
 
-    def invoke(self, context, event):
-        settings = context.scene.uw.import_model
-        self.images_dir, self.import_photos = settings.images_dir, settings.import_photos
-        self.import_meshes, self.animate = settings.import_meshes, settings.animate
-        self.point_size = settings.point_size
-        self.undistort, self.undistort_dir = settings.undistort, settings.undistort_dir
-        self.as_job = True
-        if self.directory:  # the panel's button, with the folder already chosen
-            return self.execute(context)
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
+    argument_names = SHARED_SETTINGS
 
-    def import_options(self):
-        path = bpy.path.abspath(self.directory)
+    def options_from_settings(self, context):
+        settings = context.scene.uw.import_model
+        for name in SHARED_SETTINGS:
+            setattr(self, name, getattr(settings, name))
+
+    def import_options(self, path):
         undistort_dir = None
         if self.undistort:
             folder = Path(path).resolve()
             undistort_dir = bpy.path.abspath(self.undistort_dir) or str(folder.parent / f"{folder.name}_undistorted")
         return import_model.ImportOptions(
             path=path, images_dir=bpy.path.abspath(self.images_dir) or None,
-            import_photos=self.import_photos, import_points=self.import_points,
-            import_meshes=self.import_meshes, animate=self.animate, undistort_dir=undistort_dir,
-            point_radius=self.point_size or None)
+            import_cameras=self.import_cameras, import_photos=self.import_photos,
+            image_planes=self.image_planes, image_plane_depth=self.image_plane_depth or None,
+            import_points=self.import_points, import_meshes=self.import_meshes, animate=self.animate,
+            undistort_dir=undistort_dir, point_radius=self.point_size or None)
 
     def execute(self, context):
-        if not self.directory:
+        fill_from_settings(self, context.scene.uw.import_model)  # what a script did not give
+        path = self.model_path()
+        if not path:
             self.report({"ERROR"}, "Import COLMAP: choose a model or workspace folder")
             return {"CANCELLED"}
-        self._options = self.import_options()
+        self._options = self.import_options(path)
 
         def work(progress):
             try:
@@ -115,7 +124,7 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
                 raise RuntimeError(str(error)) from None
 
         if self.as_job:
-            context.scene.uw.import_model.directory = self.directory
+            context.scene.uw.import_model.directory = path
             return self.start_job(context, work, "Import COLMAP")
         try:  # scripts and other operators: synchronous, errors reported (Blender keeps running)
             plan = work(Progress())
@@ -136,6 +145,88 @@ class UW_OT_import_colmap(JobOperator, bpy.types.Operator):
                               f"{len(result['meshes'])} mesh(es) into '{result['collection']}'")
         return {"FINISHED"}
 
+    def draw(self, context):
+        """The file browser's side panel, in sections as Blender's own importers have them."""
+        layout = self.layout
+        layout.use_property_split = True
+        header, body = layout.panel("UW_import_include", default_closed=False)
+        header.label(text="Include")
+        if body:
+            body.prop(self, "import_cameras")
+            column = body.column()
+            column.enabled = self.import_cameras
+            column.prop(self, "import_photos")
+            column.prop(self, "image_planes")
+            sub = column.column()
+            sub.enabled = self.image_planes
+            sub.prop(self, "image_plane_depth")
+            column.prop(self, "animate")
+            body.prop(self, "import_points")
+            sub = body.column()
+            sub.enabled = self.import_points or self.import_meshes
+            sub.prop(self, "point_size")
+            body.prop(self, "import_meshes")
+        header, body = layout.panel("UW_import_photos", default_closed=True)
+        header.label(text="Photos and Lens")
+        if body:
+            body.prop(self, "images_dir")
+            body.prop(self, "undistort")
+            sub = body.column()
+            sub.enabled = self.undistort
+            sub.prop(self, "undistort_dir")
+
+
+class UW_OT_import_colmap(_ImportOptions, JobOperator, bpy.types.Operator):
+    """Import a COLMAP model or workspace folder: cameras with photos, point cloud, meshes"""
+
+    bl_idname = "uw.import_colmap"
+    bl_label = "Import COLMAP"
+
+    directory: bpy.props.StringProperty(
+        name="Model", subtype="DIR_PATH", options={"SKIP_SAVE"},
+        description="A COLMAP model folder or a workspace (sparse/0, dense/0/sparse, meshes)")
+    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"},
+                                          description="The file browser shows folders only")
+
+    def invoke(self, context, event):
+        self.options_from_settings(context)
+        self.as_job = True
+        if self.directory:  # the panel's button, with the folder already chosen
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def model_path(self):
+        return bpy.path.abspath(self.directory) if self.directory else ""
+
+
+class UW_OT_import_colmap_file(_ImportOptions, ImportHelper, JobOperator, bpy.types.Operator):
+    """Import a COLMAP model (.bin or .txt: pick any file of the model folder, or the folder of
+    a workspace): cameras with photos, points, meshes"""
+
+    bl_idname = "uw.import_colmap_file"
+    bl_label = "Import COLMAP Model"
+
+    filename_ext = ".bin"
+    filter_glob: bpy.props.StringProperty(default="*.bin;*.txt", options={"HIDDEN"},
+                                          description="The files the browser shows")
+
+    def invoke(self, context, event):
+        self.options_from_settings(context)
+        self.as_job = True
+        return ImportHelper.invoke(self, context, event)
+
+    def model_path(self):
+        """The chosen file's folder (cameras.bin, images.txt...), or the chosen folder."""
+        if not self.filepath:
+            return ""
+        path = Path(bpy.path.abspath(self.filepath))
+        return str(path if path.is_dir() else path.parent)
+
+
+def menu_import(self, context):
+    self.layout.operator(UW_OT_import_colmap_file.bl_idname, text="COLMAP Model (.bin/.txt)")
+
 
 class UW_OT_use_colmap_camera(bpy.types.Operator):
     """Look through the active imported camera, with its render size and pixel aspect"""
@@ -154,7 +245,8 @@ class UW_OT_use_colmap_camera(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (UW_PG_import_settings, UW_OT_import_colmap, UW_OT_use_colmap_camera)
+classes = (UW_PG_import_settings, UW_OT_import_colmap, UW_OT_import_colmap_file, UW_OT_use_colmap_camera)
+MENUS = (("TOPBAR_MT_file_import", menu_import),)
 
 
 def draw(layout, context):
@@ -172,6 +264,11 @@ def draw(layout, context):
 
 def draw_advanced(layout, context):
     settings = context.scene.uw.import_model
+    row = layout.row(align=True)
+    row.prop(settings, "image_planes")
+    sub = row.row()
+    sub.enabled = settings.image_planes
+    sub.prop(settings, "image_plane_depth", text="")
     layout.prop(settings, "animate")
     row = layout.row(align=True)
     row.prop(settings, "undistort", toggle=True)

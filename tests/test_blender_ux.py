@@ -86,6 +86,10 @@ class RecordingLayout:
 
     row = column = box = split = column_flow = grid_flow = _sub
 
+    def panel(self, idname, **options):
+        self._add("label", text=f"[section {idname}]")
+        return RecordingLayout(self.rows), RecordingLayout(self.rows)
+
     def separator(self, **options):
         pass
 
@@ -217,3 +221,64 @@ def test_points_are_coloured_in_solid_view_and_in_sub_collections(empty_blend, r
     assert len(covered) > 20, len(covered)
     expected = np.array(POINT_RGB) / 255.0
     assert np.abs(np.median(covered, axis=0) - expected).max() < 0.03, np.median(covered, axis=0)
+
+
+def test_file_import_menu_imports_a_real_model_with_its_options(empty_blend, datasets):
+    import bpy as _bpy
+    bpy = empty_blend
+    from uw_photogrammetry.operators import import_model
+    context = bpy.context
+    ours = [draw for draw in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+            if getattr(draw, "__module__", "").startswith("uw_photogrammetry")]
+    assert len(ours) == 1
+    rows = []
+    ours[0](type("Menu", (), {"layout": RecordingLayout(rows)})(), context)
+    assert [(r["identifier"], r["text"]) for r in rows] == [("uw.import_colmap_file", "COLMAP Model (.bin/.txt)")]
+
+    # The file browser's side panel draws every import option.
+    operator_type = bpy.ops.uw.import_colmap_file.get_rna_type()
+    defaults = {p.identifier: getattr(p, "default", "") for p in operator_type.properties}
+    rows = []
+    fake = type("Operator", (), dict(defaults, layout=RecordingLayout(rows), bl_rna=operator_type))()
+    import_model.UW_OT_import_colmap_file.draw(fake, context)
+    drawn_options = {r["identifier"] for r in rows if r["kind"] == "prop"}
+    assert drawn_options == {"import_cameras", "import_photos", "image_planes", "image_plane_depth", "animate",
+                             "import_points", "point_size", "import_meshes", "images_dir", "undistort",
+                             "undistort_dir"}
+
+    # A binary model, picked by one of its files: cameras with photos on planes 0.5 in front, no points.
+    model = datasets / "sbcv_colmap_examples_sceaux" / "colmap_example_model_bin"
+    assert bpy.ops.uw.import_colmap_file(filepath=str(model / "cameras.bin"), import_points=False,
+                                         images_dir=str(datasets / "sceaux_castle" / "images"),
+                                         image_planes=True, image_plane_depth=0.5) == {"FINISHED"}
+    (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
+    objects = list(collection.all_objects)
+    cameras = [o for o in objects if o.get("uw_role") == "camera"]
+    planes = [o for o in objects if o.get("uw_role") == "image_plane"]
+    assert len(cameras) == 11 and not [o for o in objects if o.get("uw_role") == "points"]
+    assert len(planes) == 11 and {p.parent.name for p in planes} == {c.name for c in cameras}
+    for plane in planes:
+        local = [plane.parent.matrix_world.inverted() @ (plane.matrix_world @ v.co) for v in plane.data.vertices]
+        assert all(abs(v.z + 0.5) < 1e-5 for v in local), local
+        assert plane.active_material.node_tree.nodes["Image Texture"].image is not None
+    # Planes fill the camera's view: its corners project onto the frame's corners.
+    from bpy_extras.object_utils import world_to_camera_view
+    from uw_addon.blender.import_scene import use_camera
+    camera = cameras[0]
+    (plane,) = [p for p in planes if p.parent == camera]
+    use_camera(camera, context.scene)
+    projected = sorted((round(v.x, 4), round(v.y, 4)) for v in (
+        world_to_camera_view(context.scene, camera, plane.matrix_world @ w.co) for w in plane.data.vertices))
+    assert projected == [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)], projected
+
+    # A text model: points only, at the point size asked.
+    bpy.ops.wm.read_homefile(use_empty=True)
+    text_file = datasets / "statue_of_liberty_colmap" / "sparse" / "0" / "cameras.txt"
+    assert bpy.ops.uw.import_colmap_file(filepath=str(text_file), import_cameras=False,
+                                         point_size=0.02) == {"FINISHED"}
+    (collection,) = [c for c in _bpy.data.collections if "uw_source" in c]
+    roles = [o.get("uw_role") for o in collection.all_objects]
+    assert roles == ["points"], roles
+    (cloud,) = collection.all_objects
+    modifier = cloud.modifiers["Point Display"]
+    assert modifier[modifier.node_group.interface.items_tree["Radius"].identifier] == pytest.approx(0.02)

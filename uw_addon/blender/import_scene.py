@@ -44,7 +44,7 @@ def _build(bpy, plan, options, scene) -> dict:
         obj = bpy.data.objects.new(name, data)
         obj["uw_role"] = role
         holder = collection
-        part = {"camera": "cameras", "points": "points"}.get(role)
+        part = {"camera": "cameras", "image_plane": "cameras", "points": "points"}.get(role)
         if part:  # one sub-collection each: hidden or shown at once
             holder = parts.get(part)
             if holder is None:
@@ -56,7 +56,7 @@ def _build(bpy, plan, options, scene) -> dict:
     extent = plan.extent
     known_images = {img.filepath: img for img in bpy.data.images}
     camera_objects = []
-    for cam in plan.cameras:
+    for cam in plan.cameras if getattr(options, "import_cameras", True) else ():
         data = bpy.data.cameras.new(cam.name)
         _set_intrinsics(data, cam.intrinsics, extent)
         obj = add_object(cam.name, data, "camera")
@@ -79,6 +79,9 @@ def _build(bpy, plan, options, scene) -> dict:
             background.image = image
             background.frame_method = "STRETCH"  # a resized photo still fills the frame exactly
             background.alpha = 0.8
+            if getattr(options, "image_planes", False):
+                depth = getattr(options, "image_plane_depth", None) or extent * 0.1
+                _image_plane(bpy, cam, image, depth, obj, add_object)
         camera_objects.append(obj)
 
     points = 0
@@ -122,11 +125,43 @@ def use_camera(obj, scene) -> None:
     scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = aspect[0], aspect[1]
 
 
+def _image_plane(bpy, cam, image, depth, camera_object, add_object):
+    """The photo on a plane ``depth`` in front of its camera, filling the camera's view
+    exactly (pinhole: the image corners through fx, fy, cx, cy), parented to the camera."""
+    c = cam.camera
+    # Camera-local corners: Blender cameras look down -Z with +Y up; image rows go down.
+    left, right = -c.cx / c.fx * depth, (cam.width - c.cx) / c.fx * depth
+    top, bottom = c.cy / c.fy * depth, -(cam.height - c.cy) / c.fy * depth
+    corners = np.array([[left, bottom, -depth], [right, bottom, -depth],
+                        [right, top, -depth], [left, top, -depth]], np.float32)
+    mesh = mesh_from_arrays(f"{cam.name} photo", corners, np.array([[0, 1, 2, 3]]))
+    mesh.uv_layers.new(name="UVMap").data.foreach_set(
+        "uv", np.array([0, 0, 1, 0, 1, 1, 0, 1], np.float32))
+    mesh.materials.append(_photo_material(bpy, image))
+    obj = add_object(f"{cam.name} photo", mesh, "image_plane")
+    obj.parent = camera_object  # the plane follows its camera
+    return obj
+
+
+def _photo_material(bpy, image):
+    """An unlit material showing ``image`` (the photo looks as taken, whatever the lights)."""
+    material = bpy.data.materials.new(f"UW Photo {image.name}")
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    nodes.clear()
+    texture = nodes.new("ShaderNodeTexImage")
+    texture.image = image
+    emission = nodes.new("ShaderNodeEmission")
+    output = nodes.new("ShaderNodeOutputMaterial")
+    links.new(texture.outputs["Color"], emission.inputs["Color"])
+    links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    return material
+
+
 def show_colour_attributes(scene) -> None:
     """Solid shading by colour attribute ("Attribute" in the UI, ``'VERTEX'`` in the API), in
     the scene's own display settings (Workbench renders) and every 3D viewport open: the
-    points show their colours in Solid view. Meshes without a colour attribute show black
-    there; Material Preview still shows textures."""
+    points show their colours in Solid view. Meshes without a colour attribute stay grey
+    there (measured); Material Preview still shows textures."""
     import bpy
     scene.display.shading.color_type = "VERTEX"
     window_manager = bpy.context.window_manager

@@ -45,6 +45,9 @@ class ImportOptions:
     undistort_dir: str | None = None  # undistort a distorted model with pycolmap into this folder first
     animate: bool = False            # one extra camera flying through the poses (by image name)
     point_radius: float | None = None  # point display radius (default: from the scene size)
+    import_cameras: bool = True      # one camera object per registered image
+    image_planes: bool = False       # each photo on a plane in front of its camera
+    image_plane_depth: float | None = None  # distance of those planes (default: a tenth of the scene size)
     name: str | None = None          # collection name (default: the model or workspace folder name)
 
 
