@@ -8,16 +8,18 @@ Bulk data goes in and out of Blender through ``foreach_get``/``foreach_set``;
 the work itself is done by ``uw_addon`` (the core).
 """
 
-from . import common, enhance, import_model, pipeline, recolour, reconstruct, trim
+from . import common, enhance, import_model, pipeline, preferences, recolour, reconstruct, trim
 
 STAGE_MODULES = (enhance, reconstruct, import_model, trim, recolour, pipeline)
+SHARED_MODULES = (common, preferences)
+EXTRA_CLASSES = preferences.classes
 
 
 def register():
     import bpy
 
     from . import panel, properties
-    for module in (common,) + STAGE_MODULES:
+    for module in SHARED_MODULES + STAGE_MODULES:
         for cls in module.classes:
             _one_line_description(cls)
             bpy.utils.register_class(cls)
@@ -35,7 +37,7 @@ def unregister():
         getattr(bpy.types, menu).remove(draw)
     panel.unregister()
     properties.unregister()
-    for module in reversed((common,) + STAGE_MODULES):
+    for module in reversed(SHARED_MODULES + STAGE_MODULES):
         for cls in reversed(module.classes):
             bpy.utils.unregister_class(cls)
 

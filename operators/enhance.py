@@ -12,10 +12,13 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 
 from ..uw_addon.enhance.batch import default_jobs
 from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work
+from .preferences import default_output, log_path, preferences
 
 LABEL = "Enhance Photos"
 ICON = "IMAGE_DATA"
+OUTPUT_SETTING = "output_dir"  # the panel's "open output folder" button
 
 _D = EnhanceOptions()
 
@@ -44,8 +47,8 @@ class UW_PG_enhance(bpy.types.PropertyGroup):
                                         "neutral, up to 2 beyond")
     suffix: StringProperty(name="Suffix", default="", description="Appended to names; needed to write "
                                                                     "into the photos' own folder")
-    jobs: IntProperty(name="Workers", default=default_jobs(), min=1, max=64,
-                      description="Photos enhanced at once, one process each (1-64)")
+    jobs: IntProperty(name="Workers", default=0, min=0, max=64,
+                      description="Photos enhanced at once, one process each (1-64; 0: the preferences' Workers)")
     fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH",
                              description="Fixed-pattern-noise calibration (.npz, made by Calibrate Sensor Noise; "
                                          "empty: none subtracted)")
@@ -81,10 +84,12 @@ def _uses_pattern(s) -> bool:
     return s.method == "noise-aware" and s.group == "pattern"
 
 
-def enhance_argv(s) -> list:
+def enhance_argv(s, workers=None) -> list:
+    """The CLI's command line for settings ``s``; Workers 0 is ``workers`` (the preferences')."""
+    jobs = s.jobs or workers or default_jobs()
     argv = ["enhance", _abs(s.input_dir), "--out", _abs(s.output_dir), "--method", s.method,
             "--tile", str(s.tile), "--clip-limit", repr(s.clip_limit), "--mask-side", s.mask_side,
-            "--strength", repr(s.strength), "--jobs", str(s.jobs), "--group", s.group, "--band", s.band,
+            "--strength", repr(s.strength), "--jobs", str(jobs), "--group", s.group, "--band", s.band,
             "--window", str(s.window)]
     if _uses_pattern(s):
         argv += ["--group-pattern", s.group_pattern]
@@ -114,9 +119,12 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
 
     bl_idname = "uw.enhance_images"
     bl_label = "Enhance Photos"
+    bl_options = {"REGISTER"}
 
     def execute(self, context):
-        s = context.scene.uw.enhance
+        s = fill_from_settings(self, context.scene.uw.enhance)
+        if not s.output_dir:
+            s.output_dir = default_output(context, "enhanced")
         if not s.input_dir or not s.output_dir:
             self.report({"ERROR"}, "Enhance: choose the photos folder and the output folder")
             return {"CANCELLED"}
@@ -132,7 +140,9 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
             except ValueError as error:
                 self.report({"ERROR"}, f"Enhance: {error}")
                 return {"CANCELLED"}
-        return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
+        argv = enhance_argv(s, preferences(context).workers)
+        log = log_path(context, _abs(s.output_dir), "enhance")
+        return self.start_job(context, child_process_work(argv, log), "Enhance photos")
 
     def finish(self, context, result):
         failed, written = result.get("failed", []), len(result.get("processed", []))
@@ -152,9 +162,10 @@ class UW_OT_enhance_calibrate_fpn(JobOperator, bpy.types.Operator):
 
     bl_idname = "uw.enhance_calibrate_fpn"
     bl_label = "Calibrate Sensor Noise"
+    bl_options = {"REGISTER"}
 
     def execute(self, context):
-        s = context.scene.uw.enhance
+        s = fill_from_settings(self, context.scene.uw.enhance)
         if not s.fpn_stops_dir or not s.fpn_output:
             self.report({"ERROR"}, "Calibrate sensor noise: choose the stops folder and the file to write")
             return {"CANCELLED"}
@@ -175,11 +186,12 @@ class UW_OT_enhance_preview(bpy.types.Operator):
 
     bl_idname = "uw.enhance_preview"
     bl_label = "Preview"
+    bl_options = {"REGISTER"}
 
     def execute(self, context):
         from ..uw_addon.enhance.preview import write_preview
         from ..uw_addon.io.images import ImageError
-        s = context.scene.uw.enhance
+        s = fill_from_settings(self, context.scene.uw.enhance)
         photo = _abs(s.preview_photo)
         if not photo:
             self.report({"ERROR"}, "Enhance preview: choose a photo")
@@ -196,6 +208,13 @@ class UW_OT_enhance_preview(bpy.types.Operator):
         _show_in_image_editor(context, image)
         self.report({"INFO"}, f"Preview written to {png}")
         return {"FINISHED"}
+
+
+_ADAMS = ("method", "tile", "clip_limit", "use_mask", "mask_side", "strength")
+with_arguments(UW_OT_enhance_images, UW_PG_enhance, ("input_dir", "output_dir", *_ADAMS, "suffix", "jobs",
+                                                     "fpn_file", "group", "group_pattern", "band", "window"))
+with_arguments(UW_OT_enhance_calibrate_fpn, UW_PG_enhance, ("fpn_stops_dir", "fpn_output"))
+with_arguments(UW_OT_enhance_preview, UW_PG_enhance, ("preview_photo", "output_dir", *_ADAMS))
 
 
 def _show_in_image_editor(context, image):

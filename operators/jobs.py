@@ -33,12 +33,16 @@ class ChildProcessError_(RuntimeError):
     pass
 
 
-def child_process_work(stage_argv):
-    """A ``work`` function that runs ``python -m uw_addon <stage_argv> --json`` in a child."""
+def child_process_work(stage_argv, log_file=None):
+    """A ``work`` function that runs ``python -m uw_addon <stage_argv> --json`` in a child.
+    With ``log_file``, the child runs ``--verbose`` (COLMAP's INFO lines too) and its whole
+    log goes into that file, an error's included."""
 
     def work(progress: Progress):
         argv = [sys.executable, "-m", "uw_addon", *stage_argv, "--json", "--progress-lines"]
-        result = run_child(argv, progress, name=stage_argv[0])
+        if log_file is not None:
+            argv.append("--verbose")
+        result = run_child(argv, progress, name=stage_argv[0], log_file=log_file)
         if result.get("cancelled"):
             raise Cancelled("cancelled")
         if "error" in result:
@@ -48,7 +52,7 @@ def child_process_work(stage_argv):
     return work
 
 
-def run_child(argv, progress: Progress, name: str) -> dict:
+def run_child(argv, progress: Progress, name: str, log_file=None) -> dict:
     """Run ``argv``, feed its ``PROGRESS`` lines to ``progress``, return the last JSON object
     it printed on stdout. A cancel terminates the child at once, even while it prints
     nothing (one COLMAP phase can be silent for minutes), and raises :class:`Cancelled`."""
@@ -82,7 +86,10 @@ def run_child(argv, progress: Progress, name: str) -> dict:
                threading.Thread(target=terminate_on_cancel, daemon=True)]
     for thread in threads:
         thread.start()
+    log_lines = []
     for line in child.stderr:
+        if log_file is not None:
+            log_lines.append(line)  # all of it, progress included: what happened when
         parsed = parse_progress_line(line)
         if parsed is None:
             stderr_tail = (stderr_tail + [line.rstrip()])[-20:]
@@ -94,6 +101,8 @@ def run_child(argv, progress: Progress, name: str) -> dict:
     child.wait()
     for thread in threads:
         thread.join(timeout=15)
+    if log_file is not None:
+        _write_log(Path(log_file), log_lines)
     if terminated.is_set():
         progress.check()  # raises Cancelled (the caller's own class)
     detail = "\n".join(stderr_tail[-5:]) or "no message"
@@ -107,6 +116,14 @@ def run_child(argv, progress: Progress, name: str) -> dict:
             except json.JSONDecodeError:
                 pass
     raise ChildProcessError_(f"'{name}' stopped (exit status {child.returncode}): {detail}")
+
+
+def _write_log(path: Path, lines) -> None:
+    """The child's log as ``path`` (its folder made if the run did not make it), atomically."""
+    from ..uw_addon.io.files import atomic_path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text("".join(lines))
 
 
 def _is_blender_scripts_path(path: str) -> bool:

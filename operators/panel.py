@@ -8,6 +8,8 @@ one per stage module, so a new stage only needs its module.
 
 import bpy
 
+from .preferences import draw_output_buttons
+
 
 class UW_PT_main(bpy.types.Panel):
     bl_label = "Underwater"
@@ -28,6 +30,10 @@ def stage_panel(number, module):
     """The child panel of one stage module."""
     def draw(self, context):
         module.draw(self.layout, context)
+        output = getattr(module, "OUTPUT_SETTING", None)
+        if output:
+            folder = getattr(getattr(context.scene.uw, _stage_name(module)), output)
+            draw_output_buttons(self.layout, folder, _stage_name(module))
 
     def draw_header(self, context):
         self.layout.label(icon=getattr(module, "ICON", "NONE"))

@@ -20,6 +20,7 @@ from .reconstruct import DENSE_QUALITIES
 
 LABEL = "Whole Pipeline"
 ICON = "PLAY"
+OUTPUT_SETTING = "out_dir"  # the panel's "open output folder" button
 
 
 class UW_PG_pipeline(bpy.types.PropertyGroup):

@@ -4,6 +4,7 @@ import bpy
 
 from ..uw_addon.blender.textures import apply_results, gather, restore_objects, run_core
 from ..uw_addon.recolour.options import RecolourError, RecolourOptions
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator
 
 LABEL = "Recolour Textures"
@@ -29,8 +30,7 @@ def _selected_meshes(context):
     return [o for o in context.selected_objects if o.type == "MESH"]
 
 
-def _options(context) -> RecolourOptions:
-    settings = context.scene.uw.recolour
+def _options(settings) -> RecolourOptions:
     picture = bpy.path.abspath(settings.picture) if settings.picture else None
     return RecolourOptions(strength=settings.strength, use_otsu=settings.use_otsu,
                            erode_px=settings.erode_px, picture=picture)
@@ -50,7 +50,7 @@ class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):
         return bool(_selected_meshes(context))
 
     def execute(self, context):
-        options = _options(context)
+        options = _options(fill_from_settings(self, context.scene.uw.recolour))
         try:
             self._gathered = gather(_selected_meshes(context), options)
         except RecolourError as error:
@@ -107,6 +107,7 @@ class UW_OT_restore_textures(bpy.types.Operator):
         return {"FINISHED"} if not summary["failed"] else {"CANCELLED"}
 
 
+with_arguments(UW_OT_recolour_textures, UW_PG_recolour, ("strength", "use_otsu", "erode_px", "picture"))
 classes = (UW_PG_recolour, UW_OT_recolour_textures, UW_OT_restore_textures)
 
 

@@ -8,10 +8,13 @@ from ..uw_addon.commands.reconstruct import dense_argv, to_argv
 from ..uw_addon.io.workspace import WorkspaceError, locate
 from ..uw_addon.reconstruct.reproj_filter import FilterOptions
 from ..uw_addon.reconstruct.sfm import ReconstructOptions
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work
+from .preferences import default_output, log_path
 
 LABEL = "Reconstruct"
 ICON = "CAMERA_DATA"
+OUTPUT_SETTING = "workspace_dir"  # the panel's "open output folder" button
 
 _D = ReconstructOptions()
 _F = FilterOptions()
@@ -135,9 +138,12 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
 
     bl_idname = "uw.reconstruct"
     bl_label = "Reconstruct"
+    bl_options = {"REGISTER", "UNDO"}  # Import When Done adds the model to the scene
 
     def execute(self, context):
-        settings = context.scene.uw.reconstruct
+        settings = fill_from_settings(self, context.scene.uw.reconstruct)
+        if not settings.workspace_dir:
+            settings.workspace_dir = default_output(context, "workspace")
         images = bpy.path.abspath(settings.images_dir)
         workspace = bpy.path.abspath(settings.workspace_dir)
         if not settings.images_dir or not settings.workspace_dir:
@@ -146,17 +152,18 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         argv = to_argv(images, workspace, options_from_settings(settings))
         if settings.dense and settings.undistort:
             argv += dense_argv(settings.dense_quality)
-        return self.start_job(context, child_process_work(argv), "Reconstruct")
+        return self.start_job(context, child_process_work(argv, log_path(context, workspace, "reconstruct")),
+                              "Reconstruct")
 
     def finish(self, context, result):
-        settings = context.scene.uw.reconstruct
+        settings = self
         summary = (f"{result['registered']}/{result['images']} photos registered, "
                    f"{result['points']} points, RMS {result['rms_before']:.2f} -> "
                    f"{result['rms_after']:.2f} px")
         dense = result.get("dense")
         if dense:
             summary += f"; {dense['depth_maps']} depth maps, {dense['fused_points']:,} dense points"
-        settings.last_summary = summary
+        context.scene.uw.reconstruct.last_summary = summary
         for warning in result.get("warnings", []):
             self.report({"WARNING"}, f"Reconstruct: {warning}")
         self.report({"INFO"}, f"Reconstruct: {summary}; model in {result['model_path']}")
@@ -169,6 +176,8 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         return {"FINISHED"}
 
 
+with_arguments(UW_OT_reconstruct, UW_PG_reconstruct,
+               [name for name in UW_PG_reconstruct.__annotations__ if name != "last_summary"])
 classes = (UW_PG_reconstruct, UW_OT_reconstruct)
 
 

@@ -8,6 +8,7 @@ import bpy
 
 from ..uw_addon.blender import trim as blender_trim
 from ..uw_addon.trim import TrimOptions
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator
 
 LABEL = "Trim Cocoon"
@@ -53,14 +54,25 @@ def _options(settings) -> TrimOptions:
     return TrimOptions(far_spacing=settings.far_spacing, use_cameras=settings.use_cameras)
 
 
-def _target(operator, context):
+def _target(operator, context, points=None):
     """(mesh object, points object or None), or None after reporting the problem."""
     try:
         obj, picked = blender_trim.check_target(context.active_object, context.selected_objects)
     except blender_trim.TrimSceneError as error:
         operator.report({"ERROR"}, str(error))
         return None
-    return obj, picked or _settings(context).points_object
+    return obj, picked or points or _settings(context).points_object
+
+
+def _named(operator, kind, name):
+    """``bpy.data.<kind>[name]``; None for no name; False after reporting a missing one."""
+    if not name:
+        return None
+    found = getattr(bpy.data, kind).get(name)
+    if found is None:
+        operator.report({"ERROR"}, f"{operator.bl_label}: there is no {kind[:-1]} named '{name}'")
+        return False
+    return found
 
 
 def _report_summary(operator, summary, verb):
@@ -74,13 +86,26 @@ def _report_summary(operator, summary, verb):
 class _TrimJob(JobOperator):
     """Shared by Preview and Apply: classify in the worker, then ``use_result``."""
 
+    points_name: bpy.props.StringProperty(
+        name="Points Object", options={"SKIP_SAVE"},
+        description="Name of the point cloud supporting the mesh (empty: the panel's Points, else the "
+                    "reconstruction's own)")
+    cameras_name: bpy.props.StringProperty(
+        name="Cameras Collection", options={"SKIP_SAVE"},
+        description="Name of the collection of the cameras that saw the mesh (empty: the panel's Cameras, "
+                    "else the reconstruction's own)")
+
     @classmethod
     def poll(cls, context):
         obj = context.active_object
         return obj is not None and obj.type == "MESH"
 
     def execute(self, context):
-        target = _target(self, context)
+        settings = fill_from_settings(self, _settings(context))
+        points, cameras = _named(self, "objects", self.points_name), _named(self, "collections", self.cameras_name)
+        if points is False or cameras is False:
+            return {"CANCELLED"}
+        target = _target(self, context, points)
         if target is None:
             return {"CANCELLED"}
         obj, points = target
@@ -91,13 +116,13 @@ class _TrimJob(JobOperator):
         if self.reuse_preview(obj):
             return self.finish(context, None)
         try:
-            settings = _settings(context)
-            picked = list(settings.cameras.all_objects) if settings.cameras else None
+            cameras = cameras or _settings(context).cameras
+            picked = list(cameras.all_objects) if cameras else None
             data = blender_trim.gather(obj, points, settings.use_cameras, picked)
         except blender_trim.TrimSceneError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
-        options = _options(_settings(context))
+        options = _options(settings)
         return self.start_job(context, lambda progress: blender_trim.classify(data, options, progress),
                               self.bl_label)
 
@@ -159,6 +184,7 @@ class _DeleteOperator:
     ``allow_large_removal``."""
 
     bl_options = {"REGISTER", "UNDO"}
+    argument_names = ()
 
     allow_large_removal: bpy.props.BoolProperty(
         name="Allow Large Removal", default=False, options={"SKIP_SAVE"},
@@ -175,7 +201,7 @@ class _DeleteOperator:
         if target is None:
             return None
         obj = target[0]
-        deletion, words = self.plan(obj, _settings(context))
+        deletion, words = self.plan(obj, fill_from_settings(self, _settings(context)))
         return obj, deletion, words
 
     def invoke(self, context, event):
@@ -229,6 +255,9 @@ class UW_OT_trim_long_faces(_DeleteOperator, bpy.types.Operator):
         return deletion, f"with an edge longer than {length:.4g}"
 
 
+for _operator in (UW_OT_trim_preview, UW_OT_trim_apply):
+    with_arguments(_operator, UW_PG_trim, ("far_spacing", "use_cameras"))
+with_arguments(UW_OT_trim_long_faces, UW_PG_trim, ("max_edge_length",))
 classes = (UW_PG_trim, UW_OT_trim_preview, UW_OT_trim_apply, UW_OT_trim_keep_largest,
            UW_OT_trim_long_faces)
 

@@ -34,6 +34,8 @@ def extension_classes():
 def test_every_property_and_operator_has_a_one_line_tooltip(extension):
     import bpy
     problems, seen = [], 0
+    builtin = {p.identifier for base in (bpy.types.PropertyGroup, bpy.types.AddonPreferences)
+               for p in base.bl_rna.properties}  # Blender's own (name, bl_idname)
 
     def check(where, text):
         if not text.strip():
@@ -45,7 +47,7 @@ def test_every_property_and_operator_has_a_one_line_tooltip(extension):
         if owner.startswith("uw."):
             check(owner, rna.description)
         for prop in rna.properties:
-            if prop.identifier in ("rna_type", "name") or (owner == "Scene" and prop.identifier != "uw"):
+            if prop.identifier in builtin or (owner == "Scene" and prop.identifier != "uw"):
                 continue
             seen += 1
             where = f"{owner}.{prop.identifier}"
@@ -282,3 +284,41 @@ def test_file_import_menu_imports_a_real_model_with_its_options(empty_blend, dat
     (cloud,) = collection.all_objects
     modifier = cloud.modifiers["Point Display"]
     assert modifier[modifier.node_group.interface.items_tree["Radius"].identifier] == pytest.approx(0.02)
+
+
+def test_preferences_give_the_output_folder_workers_and_the_kept_log(empty_blend, tmp_path):
+    import cv2
+    import numpy as np
+    bpy = empty_blend
+    from uw_photogrammetry.operators import preferences as prefs_module
+    assert prefs_module.preferences().output_dir == ""  # registered by hand: the defaults
+    addon = bpy.context.preferences.addons.new()  # what enabling the extension makes
+    addon.module = prefs_module.ROOT_PACKAGE
+    try:
+        prefs = addon.preferences
+        assert prefs is not None and prefs_module.preferences() == prefs
+        prefs.output_dir, prefs.workers, prefs.keep_colmap_log = str(tmp_path / "out"), 1, True
+        photos = tmp_path / "photos"
+        photos.mkdir()
+        rng = np.random.default_rng(0)
+        cv2.imwrite(str(photos / "a.jpg"), (rng.random((60, 80, 3)) * 255).astype(np.uint8))
+        # No output folder and Workers 0: the preferences' folder and number.
+        assert bpy.context.scene.uw.enhance.jobs == 0
+        assert bpy.ops.uw.enhance_images(input_dir=str(photos)) == {"FINISHED"}
+        enhanced = tmp_path / "out" / "enhanced"
+        assert (enhanced / "a.jpg").is_file()
+        log = (enhanced / "enhance.log").read_text()
+        assert "1/1 a.jpg" in log, log  # the child's whole log, its progress included
+        from uw_photogrammetry.operators.enhance import enhance_argv
+        argv = enhance_argv(bpy.context.scene.uw.enhance, prefs_module.preferences().workers)
+        assert argv[argv.index("--jobs") + 1] == "1"
+
+        # The stage's panel offers its output folder and, now that there is one, its log.
+        bpy.context.scene.uw.enhance.output_dir = str(enhanced)
+        stage = next(cls for cls, _ in panel_tree() if cls.bl_idname == "UW_PT_enhance")
+        buttons = [(r["identifier"], r["text"]) for r in drawn(stage, bpy.context) if r["kind"] == "operator"]
+        assert ("uw.open_folder", "") in buttons and ("uw.open_folder", "Log") in buttons
+    finally:
+        bpy.context.preferences.addons.remove(addon)
+    with pytest.raises(RuntimeError, match="does not exist"):
+        bpy.ops.uw.open_folder(path=str(tmp_path / "nothing"))
