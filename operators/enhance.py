@@ -12,10 +12,13 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 
 from ..uw_addon.enhance.batch import default_jobs
 from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work
+from .preferences import default_output, log_path, preferences
 
 LABEL = "Enhance Photos"
 ICON = "IMAGE_DATA"
+OUTPUT_SETTING = "output_dir"  # the panel's "open output folder" button
 
 _D = EnhanceOptions()
 
@@ -23,29 +26,45 @@ _D = EnhanceOptions()
 class UW_PG_enhance(bpy.types.PropertyGroup):
     input_dir: StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of dive photos (never modified)")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", description="Folder for the enhanced copies")
-    method: EnumProperty(name="Method", items=[
+    method: EnumProperty(name="Method", description="How each photo is enhanced", items=[
         ("adams", "Adams (CLAHE + grey world)", "Local enhancement of each photo"),
         ("noise-aware", "Noise-aware (multi-exposure)", "Aldeeb & Hellwich: average exposures per viewpoint, "
                                                          "noise-limited tone mapping, one band")],
         default=_D.method)
-    tile: IntProperty(name="Tile Grid", default=_D.tile, min=1, max=64, description="CLAHE tiles per side")
-    clip_limit: FloatProperty(name="Clip Limit", default=_D.clip_limit, min=0.0, max=40.0)
+    tile: IntProperty(name="Tile Grid", default=_D.tile, min=1, max=64,
+                      description="CLAHE tiles per side of the photo (1-64; more tiles: more local contrast)")
+    clip_limit: FloatProperty(name="Clip Limit", default=_D.clip_limit, min=0.0, max=40.0,
+                              description="CLAHE contrast limit, a multiple of the mean histogram bin "
+                                          "(0-40; higher: stronger contrast and noise)")
     use_mask: BoolProperty(name="OTSU Mask", default=_D.use_mask,
                            description="Grey-world statistics inside the OTSU mask only")
-    mask_side: EnumProperty(name="Mask Side", items=[("bright", "Bright", ""), ("dark", "Dark", "")],
-                            default=_D.mask_side)
-    strength: FloatProperty(name="Colour Shift", default=_D.strength, min=0.0, max=2.0)
+    mask_side: EnumProperty(name="Mask Side", default=_D.mask_side,
+                            description="Which side of the OTSU threshold of L the grey-world statistics use",
+                            items=[("bright", "Bright", "Pixels brighter than the threshold (a lit subject)"),
+                                   ("dark", "Dark", "Pixels darker than the threshold (a dark subject)")])
+    strength: FloatProperty(name="Colour Shift", default=_D.strength, min=0.0, max=2.0,
+                            description="Grey-world colour correction: 0 none, 1 channel means moved to "
+                                        "neutral, up to 2 beyond")
     suffix: StringProperty(name="Suffix", default="", description="Appended to names; needed to write "
                                                                     "into the photos' own folder")
-    jobs: IntProperty(name="Workers", default=default_jobs(), min=1, max=64)
-    fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH", description="Fixed-pattern-noise calibration")
-    group: EnumProperty(name="Viewpoints", items=[("subfolder", "Sub-folders", ""), ("pattern", "Name Pattern", "")],
-                        default=_D.group)
+    jobs: IntProperty(name="Workers", default=0, min=0, max=64,
+                      description="Photos enhanced at once, one process each (1-64; 0: the preferences' Workers)")
+    fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH",
+                             description="Fixed-pattern-noise calibration (.npz, made by Calibrate Sensor Noise; "
+                                         "empty: none subtracted)")
+    group: EnumProperty(name="Viewpoints", default=_D.group,
+                        description="How the exposures of one viewpoint are found",
+                        items=[("subfolder", "Sub-folders", "One sub-folder of photos per viewpoint"),
+                               ("pattern", "Name Pattern", "Photos whose names match the pattern's group 1")])
     group_pattern: StringProperty(name="Pattern", default=_D.group_pattern,
                                   description="Regular expression on the file stem; group 1 names the viewpoint")
-    band: EnumProperty(name="Band", items=[("green", "Green", ""), ("L", "L", "")], default=_D.band)
-    window: IntProperty(name="Window", default=_D.window, min=3, max=1001)
-    preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH")
+    band: EnumProperty(name="Band", default=_D.band, description="The one band the tone mapping is measured on",
+                       items=[("green", "Green", "The green channel (least attenuated under water)"),
+                              ("L", "L", "Lightness of CIE L*a*b*")])
+    window: IntProperty(name="Window", default=_D.window, min=3, max=1001,
+                        description="Side of the sliding tone-mapping window, in pixels (3-1001)")
+    preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH",
+                                  description="One photo to show before/after with its histograms")
     fpn_stops_dir: StringProperty(name="Stops", subtype="DIR_PATH",
                                   description="Flat-field images of a uniform surface: one sub-folder per exposure "
                                               "stop, 2 or more stops")
@@ -65,10 +84,12 @@ def _uses_pattern(s) -> bool:
     return s.method == "noise-aware" and s.group == "pattern"
 
 
-def enhance_argv(s) -> list:
+def enhance_argv(s, workers=None) -> list:
+    """The CLI's command line for settings ``s``; Workers 0 is ``workers`` (the preferences')."""
+    jobs = s.jobs or workers or default_jobs()
     argv = ["enhance", _abs(s.input_dir), "--out", _abs(s.output_dir), "--method", s.method,
             "--tile", str(s.tile), "--clip-limit", repr(s.clip_limit), "--mask-side", s.mask_side,
-            "--strength", repr(s.strength), "--jobs", str(s.jobs), "--group", s.group, "--band", s.band,
+            "--strength", repr(s.strength), "--jobs", str(jobs), "--group", s.group, "--band", s.band,
             "--window", str(s.window)]
     if _uses_pattern(s):
         argv += ["--group-pattern", s.group_pattern]
@@ -98,9 +119,12 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
 
     bl_idname = "uw.enhance_images"
     bl_label = "Enhance Photos"
+    bl_options = {"REGISTER"}
 
     def execute(self, context):
-        s = context.scene.uw.enhance
+        s = fill_from_settings(self, context.scene.uw.enhance)
+        if not s.output_dir:
+            s.output_dir = default_output(context, "enhanced")
         if not s.input_dir or not s.output_dir:
             self.report({"ERROR"}, "Enhance: choose the photos folder and the output folder")
             return {"CANCELLED"}
@@ -116,7 +140,9 @@ class UW_OT_enhance_images(JobOperator, bpy.types.Operator):
             except ValueError as error:
                 self.report({"ERROR"}, f"Enhance: {error}")
                 return {"CANCELLED"}
-        return self.start_job(context, child_process_work(enhance_argv(s)), "Enhance photos")
+        argv = enhance_argv(s, preferences(context).workers)
+        log = log_path(context, _abs(s.output_dir), "enhance")
+        return self.start_job(context, child_process_work(argv, log), "Enhance photos")
 
     def finish(self, context, result):
         failed, written = result.get("failed", []), len(result.get("processed", []))
@@ -136,9 +162,10 @@ class UW_OT_enhance_calibrate_fpn(JobOperator, bpy.types.Operator):
 
     bl_idname = "uw.enhance_calibrate_fpn"
     bl_label = "Calibrate Sensor Noise"
+    bl_options = {"REGISTER"}
 
     def execute(self, context):
-        s = context.scene.uw.enhance
+        s = fill_from_settings(self, context.scene.uw.enhance)
         if not s.fpn_stops_dir or not s.fpn_output:
             self.report({"ERROR"}, "Calibrate sensor noise: choose the stops folder and the file to write")
             return {"CANCELLED"}
@@ -159,11 +186,12 @@ class UW_OT_enhance_preview(bpy.types.Operator):
 
     bl_idname = "uw.enhance_preview"
     bl_label = "Preview"
+    bl_options = {"REGISTER"}
 
     def execute(self, context):
         from ..uw_addon.enhance.preview import write_preview
         from ..uw_addon.io.images import ImageError
-        s = context.scene.uw.enhance
+        s = fill_from_settings(self, context.scene.uw.enhance)
         photo = _abs(s.preview_photo)
         if not photo:
             self.report({"ERROR"}, "Enhance preview: choose a photo")
@@ -180,6 +208,13 @@ class UW_OT_enhance_preview(bpy.types.Operator):
         _show_in_image_editor(context, image)
         self.report({"INFO"}, f"Preview written to {png}")
         return {"FINISHED"}
+
+
+_ADAMS = ("method", "tile", "clip_limit", "use_mask", "mask_side", "strength")
+with_arguments(UW_OT_enhance_images, UW_PG_enhance, ("input_dir", "output_dir", *_ADAMS, "suffix", "jobs",
+                                                     "fpn_file", "group", "group_pattern", "band", "window"))
+with_arguments(UW_OT_enhance_calibrate_fpn, UW_PG_enhance, ("fpn_stops_dir", "fpn_output"))
+with_arguments(UW_OT_enhance_preview, UW_PG_enhance, ("preview_photo", "output_dir", *_ADAMS))
 
 
 def _show_in_image_editor(context, image):
@@ -201,33 +236,41 @@ def draw(layout, context):
     s = context.scene.uw.enhance
     layout.prop(s, "input_dir")
     layout.prop(s, "output_dir")
-    layout.prop(s, "suffix")
     layout.prop(s, "method")
     col = layout.column(align=True)
     if s.method == "adams":
         row = col.row(align=True)
         row.prop(s, "tile")
         row.prop(s, "clip_limit")
-        row = col.row(align=True)
-        row.prop(s, "use_mask")
-        sub = row.row(align=True)
-        sub.enabled = s.use_mask
-        sub.prop(s, "mask_side", text="")
         col.prop(s, "strength")
     else:
         col.prop(s, "fpn_file")
         col.prop(s, "group")
         if s.group == "pattern":
             col.prop(s, "group_pattern")
-        row = col.row(align=True)
-        row.prop(s, "band")
-        row.prop(s, "window")
-        calibration = col.column(align=True)
-        calibration.prop(s, "fpn_stops_dir")
-        calibration.prop(s, "fpn_output")
-        calibration.operator("uw.enhance_calibrate_fpn", icon="FILE_TICK")
-    layout.prop(s, "jobs")
     row = layout.row(align=True)
     row.prop(s, "preview_photo", text="")
     row.operator("uw.enhance_preview", icon="IMAGE_DATA")
     layout.operator("uw.enhance_images", icon="PLAY")
+
+
+def draw_advanced(layout, context):
+    s = context.scene.uw.enhance
+    layout.prop(s, "suffix")
+    layout.prop(s, "jobs")
+    col = layout.column(align=True)
+    if s.method == "adams":
+        row = col.row(align=True)
+        row.prop(s, "use_mask")
+        sub = row.row(align=True)
+        sub.enabled = s.use_mask
+        sub.prop(s, "mask_side", text="")
+    else:
+        row = col.row(align=True)
+        row.prop(s, "band")
+        row.prop(s, "window")
+        calibration = layout.column(align=True)
+        calibration.label(text="Sensor Noise Calibration")
+        calibration.prop(s, "fpn_stops_dir")
+        calibration.prop(s, "fpn_output")
+        calibration.operator("uw.enhance_calibrate_fpn", icon="FILE_TICK")

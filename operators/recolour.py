@@ -4,6 +4,7 @@ import bpy
 
 from ..uw_addon.blender.textures import apply_results, gather, restore_objects, run_core
 from ..uw_addon.recolour.options import RecolourError, RecolourOptions
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator
 
 LABEL = "Recolour Textures"
@@ -12,12 +13,12 @@ ICON = "COLOR"
 
 class UW_PG_recolour(bpy.types.PropertyGroup):
     strength: bpy.props.FloatProperty(name="Strength", default=1.0, min=0.0, max=1.0,
-                                      description="Fraction of the global colour cast removed")
+                                      description="Fraction of the global colour cast removed (0-1)")
     use_otsu: bpy.props.BoolProperty(name="OTSU Mask", default=False,
                                      description="Measure the cast only over texels brighter than OTSU's "
                                                  "threshold of L (as the local enhancement does)")
     erode_px: bpy.props.IntProperty(name="Erode", default=1, min=0, max=8,
-                                    description="Texels eroded off the UV coverage before measuring")
+                                    description="Texels eroded off the UV coverage before measuring (0-8)")
     picture: bpy.props.StringProperty(name="Picture", subtype="FILE_PATH", default="",
                                       description="Optional PNG with before/after swatches and a/b histograms")
 
@@ -29,8 +30,7 @@ def _selected_meshes(context):
     return [o for o in context.selected_objects if o.type == "MESH"]
 
 
-def _options(context) -> RecolourOptions:
-    settings = context.scene.uw.recolour
+def _options(settings) -> RecolourOptions:
     picture = bpy.path.abspath(settings.picture) if settings.picture else None
     return RecolourOptions(strength=settings.strength, use_otsu=settings.use_otsu,
                            erode_px=settings.erode_px, picture=picture)
@@ -50,7 +50,7 @@ class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):
         return bool(_selected_meshes(context))
 
     def execute(self, context):
-        options = _options(context)
+        options = _options(fill_from_settings(self, context.scene.uw.recolour))
         try:
             self._gathered = gather(_selected_meshes(context), options)
         except RecolourError as error:
@@ -107,17 +107,22 @@ class UW_OT_restore_textures(bpy.types.Operator):
         return {"FINISHED"} if not summary["failed"] else {"CANCELLED"}
 
 
+with_arguments(UW_OT_recolour_textures, UW_PG_recolour, ("strength", "use_otsu", "erode_px", "picture"))
 classes = (UW_PG_recolour, UW_OT_recolour_textures, UW_OT_restore_textures)
 
 
 def draw(layout, context):
     settings = context.scene.uw.recolour
-    column = layout.column(align=True)
-    column.prop(settings, "strength")
-    column.prop(settings, "erode_px")
-    column.prop(settings, "use_otsu")
-    column.prop(settings, "picture")
+    layout.prop(settings, "strength")
     row = layout.row(align=True)
     row.operator(UW_OT_recolour_textures.bl_idname, icon="COLOR")
     row.operator(UW_OT_restore_textures.bl_idname, icon="LOOP_BACK")
     layout.label(text="Files change in place; Undo cannot restore them", icon="INFO")
+
+
+def draw_advanced(layout, context):
+    settings = context.scene.uw.recolour
+    column = layout.column(align=True)
+    column.prop(settings, "erode_px")
+    column.prop(settings, "use_otsu")
+    column.prop(settings, "picture")

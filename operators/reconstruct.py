@@ -8,10 +8,13 @@ from ..uw_addon.commands.reconstruct import dense_argv, to_argv
 from ..uw_addon.io.workspace import WorkspaceError, locate
 from ..uw_addon.reconstruct.reproj_filter import FilterOptions
 from ..uw_addon.reconstruct.sfm import ReconstructOptions
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work
+from .preferences import default_output, log_path
 
 LABEL = "Reconstruct"
 ICON = "CAMERA_DATA"
+OUTPUT_SETTING = "workspace_dir"  # the panel's "open output folder" button
 
 _D = ReconstructOptions()
 _F = FilterOptions()
@@ -33,23 +36,29 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     workspace_dir: bpy.props.StringProperty(
         name="Workspace", subtype="DIR_PATH",
         description="COLMAP workspace to write (database.db, sparse/0, dense/)")
-    matcher: bpy.props.EnumProperty(name="Matcher", default=_D.matcher, items=_items(
+    matcher: bpy.props.EnumProperty(name="Matcher", default=_D.matcher,
+                                   description="Which photo pairs are matched", items=_items(
         ("exhaustive", "Exhaustive", "Every pair of photos"),
         ("sequential", "Sequential", "Neighbours in file order (video-like surveys)"),
         ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)")))
     sequential_overlap: bpy.props.IntProperty(
         name="Overlap", default=_D.sequential_overlap, min=1,
-        description="Sequential matcher: neighbours matched per photo")
-    mapper: bpy.props.EnumProperty(name="Mapper", default=_D.mapper, items=_items(
+        description="Sequential matcher: neighbours matched per photo (1 or more)")
+    mapper: bpy.props.EnumProperty(name="Mapper", default=_D.mapper,
+                                  description="How the cameras and points are solved", items=_items(
         ("incremental", "Incremental", "COLMAP's incremental mapper"),
         ("global", "Global", "COLMAP's global mapper (GLOMAP)")))
-    camera_model: bpy.props.EnumProperty(name="Camera Model", default=_D.camera_model, items=_items(
+    camera_model: bpy.props.EnumProperty(
+        name="Camera Model", default=_D.camera_model,
+        description="COLMAP lens model fitted to the photos (its parameters)", items=_items(
         ("SIMPLE_PINHOLE", "Simple Pinhole", "f, cx, cy"),
         ("PINHOLE", "Pinhole", "fx, fy, cx, cy"),
         ("SIMPLE_RADIAL", "Simple Radial", "f, cx, cy, k (COLMAP's default)"),
         ("RADIAL", "Radial", "f, cx, cy, k1, k2"),
         ("OPENCV", "OpenCV", "fx, fy, cx, cy, k1, k2, p1, p2")))
-    camera_sharing: bpy.props.EnumProperty(name="Cameras", default=_D.camera_sharing, items=_items(
+    camera_sharing: bpy.props.EnumProperty(
+        name="Cameras", default=_D.camera_sharing,
+        description="Which photos share one set of lens parameters", items=_items(
         ("single", "Single", "One camera for all photos (one per photo size)"),
         ("per-folder", "Per Folder", "One camera per sub-folder"),
         ("per-image", "Per Photo", "One camera per photo")))
@@ -58,7 +67,7 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
         description="Longest side SIFT sees, in pixels; 0 = native resolution")
     max_num_features: bpy.props.IntProperty(
         name="Max Keypoints", default=_D.max_num_features, min=256,
-        description="SIFT keypoints per photo")
+        description="SIFT keypoints kept per photo (256 or more)")
     guided_matching: bpy.props.BoolProperty(
         name="Guided Matching", default=_D.guided_matching,
         description="Re-match guided by the two-view geometry (slow and memory-hungry "
@@ -68,10 +77,11 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
         description="Filter: delete points whose RMS reprojection error exceeds this "
                     "many pixels, then bundle-adjust (0 turns the filter off)")
     filter_rounds: bpy.props.IntProperty(
-        name="Filter Rounds", default=_F.max_rounds, min=1, description="Filter: round limit")
+        name="Filter Rounds", default=_F.max_rounds, min=1,
+        description="Filter: most rounds of deleting and bundle-adjusting (1 or more)")
     filter_min_fraction: bpy.props.FloatProperty(
         name="Stop Below", default=_F.min_removed_fraction, min=0.0, max=1.0, subtype="FACTOR",
-        description="Filter: stop once a round removes less than this fraction of the points")
+        description="Filter: stop once a round removes less than this fraction of the points (0-1)")
     min_observations: bpy.props.IntProperty(
         name="Keep per Photo", default=_F.min_observations_per_image, min=0,
         description="Filter: never take a photo below this many observed points (it would fall out)")
@@ -87,7 +97,8 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     import_after: bpy.props.BoolProperty(
         name="Import When Done", default=True,
         description="Import the model into the scene when the reconstruction finishes")
-    last_summary: bpy.props.StringProperty(name="Last Result", default="")
+    last_summary: bpy.props.StringProperty(name="Last Result", default="",
+                                           description="Figures of the last reconstruction (read only)")
 
 
 Settings = UW_PG_reconstruct
@@ -127,9 +138,12 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
 
     bl_idname = "uw.reconstruct"
     bl_label = "Reconstruct"
+    bl_options = {"REGISTER", "UNDO"}  # Import When Done adds the model to the scene
 
     def execute(self, context):
-        settings = context.scene.uw.reconstruct
+        settings = fill_from_settings(self, context.scene.uw.reconstruct)
+        if not settings.workspace_dir:
+            settings.workspace_dir = default_output(context, "workspace")
         images = bpy.path.abspath(settings.images_dir)
         workspace = bpy.path.abspath(settings.workspace_dir)
         if not settings.images_dir or not settings.workspace_dir:
@@ -138,17 +152,18 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         argv = to_argv(images, workspace, options_from_settings(settings))
         if settings.dense and settings.undistort:
             argv += dense_argv(settings.dense_quality)
-        return self.start_job(context, child_process_work(argv), "Reconstruct")
+        return self.start_job(context, child_process_work(argv, log_path(context, workspace, "reconstruct")),
+                              "Reconstruct")
 
     def finish(self, context, result):
-        settings = context.scene.uw.reconstruct
+        settings = self
         summary = (f"{result['registered']}/{result['images']} photos registered, "
                    f"{result['points']} points, RMS {result['rms_before']:.2f} -> "
                    f"{result['rms_after']:.2f} px")
         dense = result.get("dense")
         if dense:
             summary += f"; {dense['depth_maps']} depth maps, {dense['fused_points']:,} dense points"
-        settings.last_summary = summary
+        context.scene.uw.reconstruct.last_summary = summary
         for warning in result.get("warnings", []):
             self.report({"WARNING"}, f"Reconstruct: {warning}")
         self.report({"INFO"}, f"Reconstruct: {summary}; model in {result['model_path']}")
@@ -161,6 +176,8 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
         return {"FINISHED"}
 
 
+with_arguments(UW_OT_reconstruct, UW_PG_reconstruct,
+               [name for name in UW_PG_reconstruct.__annotations__ if name != "last_summary"])
 classes = (UW_PG_reconstruct, UW_OT_reconstruct)
 
 
@@ -170,22 +187,9 @@ def draw(layout, context):
     layout.prop(settings, "workspace_dir")
     col = layout.column(align=True)
     col.prop(settings, "camera_model")
-    col.prop(settings, "camera_sharing")
     col.prop(settings, "matcher")
     if settings.matcher == "sequential":
         col.prop(settings, "sequential_overlap")
-    col.prop(settings, "mapper")
-    col = layout.column(align=True)
-    col.label(text="Detail")
-    col.prop(settings, "max_image_size")
-    col.prop(settings, "max_num_features")
-    col.prop(settings, "guided_matching")
-    col = layout.column(align=True)
-    col.label(text="Reprojection Filter")
-    col.prop(settings, "max_reproj_error")
-    col.prop(settings, "filter_rounds")
-    col.prop(settings, "filter_min_fraction")
-    col.prop(settings, "min_observations")
     layout.prop(settings, "undistort")
     row = layout.row(align=True)
     row.enabled = settings.undistort
@@ -198,3 +202,21 @@ def draw(layout, context):
     layout.operator(UW_OT_reconstruct.bl_idname, icon="CAMERA_DATA")
     if settings.last_summary:
         layout.label(text=settings.last_summary)
+
+
+def draw_advanced(layout, context):
+    settings = context.scene.uw.reconstruct
+    col = layout.column(align=True)
+    col.prop(settings, "camera_sharing")
+    col.prop(settings, "mapper")
+    col = layout.column(align=True)
+    col.label(text="Detail")
+    col.prop(settings, "max_image_size")
+    col.prop(settings, "max_num_features")
+    col.prop(settings, "guided_matching")
+    col = layout.column(align=True)
+    col.label(text="Reprojection Filter")
+    col.prop(settings, "max_reproj_error")
+    col.prop(settings, "filter_rounds")
+    col.prop(settings, "filter_min_fraction")
+    col.prop(settings, "min_observations")

@@ -1,9 +1,14 @@
 """Building Blender data from an :class:`~uw_addon.import_model.plan.ImportPlan` (main thread only).
 
-Everything goes into one new collection; if anything fails, every datablock made
-so far is removed again, so a failed import leaves the file as it was.
-Points are a vertex-only mesh shown through a Geometry Nodes "Mesh to Points"
-modifier (works in background mode, unlike GPU draw handlers, and renders).
+Everything goes into one new collection (cameras and points in sub-collections of
+it); if anything fails, every datablock made so far is removed again, so a failed
+import leaves the file as it was.
+Points are a vertex-only mesh shown through a Geometry Nodes modifier that extrudes
+each vertex into a small cube (works in background mode, unlike GPU draw handlers,
+and renders). Cubes, not "Mesh to Points": Solid view (Workbench) colours only
+meshes by their colour attribute, a point cloud stays grey (bpy 5.0.1, measured);
+and extrusion keeps the mesh's active colour attribute, which instancing or
+realizing drops (the evaluated mesh then has none and shows black).
 ``bpy`` is imported inside the functions: the core stays importable without it.
 """
 
@@ -14,7 +19,7 @@ import numpy as np
 from ..import_model.plan import continuous_quaternions
 from .mesh import mesh_from_arrays
 
-POINTS_NODE_GROUP = "UW Point Display"
+POINTS_NODE_GROUP = "UW Point Cubes"
 POINTS_MATERIAL = "UW Point Colour"
 
 
@@ -33,17 +38,25 @@ def _build(bpy, plan, options, scene) -> dict:
     collection = bpy.data.collections.new(plan.name)
     collection["uw_source"] = plan.source
     scene.collection.children.link(collection)
+    parts = {}
 
     def add_object(name, data, role):
         obj = bpy.data.objects.new(name, data)
         obj["uw_role"] = role
-        collection.objects.link(obj)
+        holder = collection
+        part = {"camera": "cameras", "image_plane": "cameras", "points": "points"}.get(role)
+        if part:  # one sub-collection each: hidden or shown at once
+            holder = parts.get(part)
+            if holder is None:
+                holder = parts[part] = bpy.data.collections.new(f"{plan.name} {part}")
+                collection.children.link(holder)
+        holder.objects.link(obj)
         return obj
 
     extent = plan.extent
     known_images = {img.filepath: img for img in bpy.data.images}
     camera_objects = []
-    for cam in plan.cameras:
+    for cam in plan.cameras if getattr(options, "import_cameras", True) else ():
         data = bpy.data.cameras.new(cam.name)
         _set_intrinsics(data, cam.intrinsics, extent)
         obj = add_object(cam.name, data, "camera")
@@ -66,6 +79,9 @@ def _build(bpy, plan, options, scene) -> dict:
             background.image = image
             background.frame_method = "STRETCH"  # a resized photo still fills the frame exactly
             background.alpha = 0.8
+            if getattr(options, "image_planes", False):
+                depth = getattr(options, "image_plane_depth", None) or extent * 0.1
+                _image_plane(bpy, cam, image, depth, obj, add_object)
         camera_objects.append(obj)
 
     points = 0
@@ -93,6 +109,8 @@ def _build(bpy, plan, options, scene) -> dict:
 
     if camera_objects and scene.camera is None:
         use_camera(camera_objects[0], scene)
+    if "points" in parts:
+        show_colour_attributes(scene)
     return {"collection": collection.name, "cameras": len(camera_objects), "points": points,
             "meshes": meshes, "warnings": list(plan.warnings)}
 
@@ -105,6 +123,52 @@ def use_camera(obj, scene) -> None:
     scene.render.resolution_percentage = 100
     aspect = obj.data.get("uw_pixel_aspect", (1.0, 1.0))
     scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = aspect[0], aspect[1]
+
+
+def _image_plane(bpy, cam, image, depth, camera_object, add_object):
+    """The photo on a plane ``depth`` in front of its camera, filling the camera's view
+    exactly (pinhole: the image corners through fx, fy, cx, cy), parented to the camera."""
+    c = cam.camera
+    # Camera-local corners: Blender cameras look down -Z with +Y up; image rows go down.
+    left, right = -c.cx / c.fx * depth, (cam.width - c.cx) / c.fx * depth
+    top, bottom = c.cy / c.fy * depth, -(cam.height - c.cy) / c.fy * depth
+    corners = np.array([[left, bottom, -depth], [right, bottom, -depth],
+                        [right, top, -depth], [left, top, -depth]], np.float32)
+    mesh = mesh_from_arrays(f"{cam.name} photo", corners, np.array([[0, 1, 2, 3]]))
+    mesh.uv_layers.new(name="UVMap").data.foreach_set(
+        "uv", np.array([0, 0, 1, 0, 1, 1, 0, 1], np.float32))
+    mesh.materials.append(_photo_material(bpy, image))
+    obj = add_object(f"{cam.name} photo", mesh, "image_plane")
+    obj.parent = camera_object  # the plane follows its camera
+    return obj
+
+
+def _photo_material(bpy, image):
+    """An unlit material showing ``image`` (the photo looks as taken, whatever the lights)."""
+    material = bpy.data.materials.new(f"UW Photo {image.name}")
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    nodes.clear()
+    texture = nodes.new("ShaderNodeTexImage")
+    texture.image = image
+    emission = nodes.new("ShaderNodeEmission")
+    output = nodes.new("ShaderNodeOutputMaterial")
+    links.new(texture.outputs["Color"], emission.inputs["Color"])
+    links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    return material
+
+
+def show_colour_attributes(scene) -> None:
+    """Solid shading by colour attribute ("Attribute" in the UI, ``'VERTEX'`` in the API), in
+    the scene's own display settings (Workbench renders) and every 3D viewport open: the
+    points show their colours in Solid view. Meshes without a colour attribute stay grey
+    there (measured); Material Preview still shows textures."""
+    import bpy
+    scene.display.shading.color_type = "VERTEX"
+    window_manager = bpy.context.window_manager
+    for window in window_manager.windows if window_manager else ():
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.spaces.active.shading.color_type = "VERTEX"
 
 
 def _set_intrinsics(data, intrinsics, extent):
@@ -122,7 +186,11 @@ def _set_intrinsics(data, intrinsics, extent):
 
 
 def _show_points(bpy, obj, options, extent):
-    """Show a vertex-only mesh as coloured points (viewport and render)."""
+    """Show a vertex-only mesh as coloured points (viewport and render), its colour
+    attribute the active and the rendered one (what Solid view's Attribute colour shows)."""
+    colours = obj.data.color_attributes
+    if colours.active_color is not None:
+        colours.render_color_index = colours.active_color_index
     group = bpy.data.node_groups.get(POINTS_NODE_GROUP) or _points_node_group(bpy)
     modifier = obj.modifiers.new("Point Display", "NODES")
     modifier.node_group = group
@@ -146,12 +214,40 @@ def _points_node_group(bpy):
     group.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
     nodes, links = group.nodes, group.links
     inputs, outputs = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
-    to_points = nodes.new("GeometryNodeMeshToPoints")
+    # A cube of side 2 x Radius centred on each point: shift to a corner, then extrude
+    # the vertex along X (an edge), that edge along Y (a square), the square along Z
+    # (five faces: the extruded square moves, its bottom stays open).
+    side = nodes.new("ShaderNodeMath")
+    side.operation = "MULTIPLY"
+    side.inputs[1].default_value = 2.0
+    links.new(inputs.outputs["Radius"], side.inputs[0])
+    corner = nodes.new("ShaderNodeMath")
+    corner.operation = "MULTIPLY"
+    corner.inputs[1].default_value = -1.0
+    links.new(inputs.outputs["Radius"], corner.inputs[0])
+    shift = nodes.new("ShaderNodeCombineXYZ")
+    for axis in "XYZ":
+        links.new(corner.outputs[0], shift.inputs[axis])
+    to_corner = nodes.new("GeometryNodeSetPosition")
+    links.new(inputs.outputs["Geometry"], to_corner.inputs["Geometry"])
+    links.new(shift.outputs[0], to_corner.inputs["Offset"])
+    geometry, selection = to_corner.outputs["Geometry"], None
+    for mode, axis, new_part in (("VERTICES", "X", "Side"), ("EDGES", "Y", "Side"), ("FACES", "Z", None)):
+        extrude = nodes.new("GeometryNodeExtrudeMesh")
+        extrude.mode = mode
+        offset = nodes.new("ShaderNodeCombineXYZ")
+        links.new(side.outputs[0], offset.inputs[axis])
+        links.new(geometry, extrude.inputs["Mesh"])
+        links.new(offset.outputs[0], extrude.inputs["Offset"])
+        if selection is not None:
+            links.new(selection, extrude.inputs["Selection"])
+        if "Individual" in extrude.inputs:
+            extrude.inputs["Individual"].default_value = False
+        geometry = extrude.outputs["Mesh"]
+        selection = extrude.outputs[new_part] if new_part else None
     set_material = nodes.new("GeometryNodeSetMaterial")
     set_material.inputs["Material"].default_value = material
-    links.new(inputs.outputs["Geometry"], to_points.inputs["Mesh"])
-    links.new(inputs.outputs["Radius"], to_points.inputs["Radius"])
-    links.new(to_points.outputs["Points"], set_material.inputs["Geometry"])
+    links.new(geometry, set_material.inputs["Geometry"])
     links.new(set_material.outputs["Geometry"], outputs.inputs["Geometry"])
     return group
 
