@@ -15,6 +15,7 @@ import bpy
 from ..uw_addon.blender.scene import add_model
 from ..uw_addon.pipeline import PipelineOptions, write_summary
 from ..uw_addon.progress import Progress
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
 from .reconstruct import DENSE_QUALITIES
 
@@ -58,7 +59,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        settings = context.scene.uw.pipeline
+        settings = fill_from_settings(self, context.scene.uw.pipeline)
         images = bpy.path.abspath(settings.images_dir)
         if not images or not Path(images).is_dir():
             self.report({"ERROR"}, f"Photos: '{settings.images_dir}' is not a folder")
@@ -72,7 +73,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         return self.start_job(context, child_process_work(argv), "Pipeline")
 
     def finish(self, context, result):
-        settings = context.scene.uw.pipeline
+        settings = self  # the options of this run (execute filled what the call did not give)
         steps = result.get("steps", {})
         surface = steps.get("surface", {})
         if not surface.get("textured_mesh"):
@@ -118,5 +119,9 @@ def draw(layout, context):
     row.prop(settings, "page_size", text="")
     layout.operator(UW_OT_run_pipeline.bl_idname, icon="PLAY")
 
+
+with_arguments(UW_OT_run_pipeline, UW_PG_pipeline,
+               ("images_dir", "out_dir", "enhance", "dense", "dense_quality", "trim", "recolour", "mesh_depth",
+                "page_size"))
 
 classes = (UW_PG_pipeline, UW_OT_run_pipeline)

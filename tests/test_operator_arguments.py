@@ -38,7 +38,9 @@ def test_every_stage_operator_declares_its_options(extension):
                 "trim_preview": {"far_spacing", "use_cameras", "points_name", "cameras_name"},
                 "trim_apply": {"far_spacing", "use_cameras", "points_name", "cameras_name"},
                 "trim_long_faces": {"max_edge_length"},
-                "recolour_textures": {"strength", "use_otsu", "erode_px", "picture"}}
+                "recolour_textures": {"strength", "use_otsu", "erode_px", "picture"},
+                "run_pipeline": {"images_dir", "out_dir", "enhance", "dense", "dense_quality", "trim", "recolour",
+                                 "mesh_depth", "page_size"}}
     for name, options in expected.items():
         declared = {p.identifier for p in getattr(bpy.ops.uw, name).get_rna_type().properties}
         assert options <= declared, (name, options - declared)

@@ -77,6 +77,10 @@ def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_
     assert (out / "workspace" / "textured" / "uw_recolour_backup").is_dir()
 
 
+UW_OT_run_pipeline_arguments = ("images_dir", "out_dir", "enhance", "dense", "dense_quality", "trim", "recolour",
+                                "mesh_depth", "page_size")
+
+
 def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, empty_blend, tmp_path):
     """The panel's operator: same chain, in a child process, result appended to the open scene.
     (Reuses the photos of the CLI run; the child writes its own output folder.)"""
@@ -86,14 +90,12 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
     bpy.ops.wm.save_as_mainfile(filepath=str(user_file))
     saved = user_file.read_bytes()
     settings = bpy.context.scene.uw.pipeline
-    settings.images_dir = str(out / "enhanced")
+    before = {name: getattr(settings, name) for name in UW_OT_run_pipeline_arguments}
     ui_out = tmp_path / "ui_out"
-    settings.out_dir = str(ui_out)
-    settings.enhance = False
-    settings.recolour = False
-    settings.mesh_depth = 6
-    settings.page_size = "2048"
-    assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
+    # Options as arguments only (issue 15): the panel's settings stay as they were.
+    assert bpy.ops.uw.run_pipeline(images_dir=str(out / "enhanced"), out_dir=str(ui_out), enhance=False,
+                                   recolour=False, mesh_depth=6, page_size="2048") == {"FINISHED"}
+    assert {name: getattr(settings, name) for name in UW_OT_run_pipeline_arguments} == before
     roles = [obj.get("uw_role") for obj in bpy.context.scene.objects]
     assert roles.count("camera") == 6 and roles.count("mesh") >= 1
     assert bpy.context.scene.camera is not None and len(bpy.data.scenes) == 1
