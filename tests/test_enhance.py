@@ -447,6 +447,23 @@ def test_bad_input_is_reported_by_name_and_the_batch_goes_on(tmp_path):
     assert {"file", "error"} <= set(result["failed"][0]) and "seconds" in result
 
 
+@pytest.mark.parametrize("flags", [[], ["--json"], ["--json", "--quiet"]], ids=["plain", "json", "json quiet"])
+def test_every_failed_photo_is_named_on_stderr_with_its_reason(tmp_path, flags):
+    """Without --json the reasons were nowhere (exit 1, progress lines only): one line per
+    failed photo, at every loudness."""
+    bad_and_odd_inputs(tmp_path / "in")
+    run = run_cli("enhance", tmp_path / "in", "--out", tmp_path / "out", *flags)
+    assert run.returncode == 1, run.stderr
+    lines = [line for line in run.stderr.splitlines() if line.startswith("uw_addon enhance: error: ")]
+    expected = {"zero.jpg": "empty", "truncated.jpg": "truncated", "text.jpg": "not a JPEG",
+                "gone.jpg": "no such file", "pipe.jpg": "not a regular file"}
+    if os.geteuid() != 0:
+        expected["locked.jpg"] = "permission"
+    assert len(lines) == len(expected), run.stderr
+    for name, reason in expected.items():
+        assert [line for line in lines if name in line and reason in line], (name, run.stderr)
+
+
 def test_input_folder_is_refused_unless_a_suffix_is_given(tmp_path):
     cv2.imwrite(str(tmp_path / "a.jpg"), underwater_like(12))
     run = run_cli("enhance", tmp_path, "--out", tmp_path, "--json", "--quiet")

@@ -9,6 +9,9 @@ from ..enhance.batch import default_jobs, enhance_batch
 from ..enhance.options import METHODS, EnhanceOptions
 from ..enhance.preview import write_preview
 from ..io.images import IMAGE_SUFFIXES, ImageError
+from ..log import get_logger
+
+logger = get_logger(__name__)
 
 HELP = "Enhance photos before reconstruction (Adams local enhancement, or the noise-aware method)"
 
@@ -80,6 +83,8 @@ def run(args, progress):
     except ValueError as error:
         raise CommandError(str(error)) from None
     result.update(batch.as_dict())
+    for failure in batch.failed:  # each reason on stderr, at every loudness (also in --json's figures)
+        logger.error(failure["error"])
     if not batch.processed and not batch.failed:
         raise CommandError(f"no photos ({', '.join(sorted(IMAGE_SUFFIXES))}) found in {' '.join(args.sources)}")
     return result

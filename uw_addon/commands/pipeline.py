@@ -58,6 +58,9 @@ def run(args, progress) -> dict:
                               reconstruct_options=ReconstructOptions.for_quality(args.sparse_quality,
                                                                                   matcher=args.matcher))
     try:
-        return run_pipeline(images, out, options, progress)
+        summary = run_pipeline(images, out, options, progress)
     except PipelineError as error:
         raise CommandError(str(error)) from None
+    for failure in summary["steps"].get("enhance", {}).get("failed", []):  # the chain went on without them
+        logger.warning(f"not enhanced, left out: {failure['error']}")
+    return summary
