@@ -1,5 +1,6 @@
 """Shared fixtures. Tests run against the real bpy module and the real pycolmap."""
 
+import contextlib
 import importlib.util
 import os
 import subprocess
@@ -92,3 +93,72 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.datasets)
         if "linux_zip" in fixtures:
             item.add_marker(pytest.mark.network)
+
+
+def interrupt_cli(*args, when: str, delay=0.0, signals=("SIGINT",), to_group=True, gap=0.2, deadline=2.0,
+                  wait=600):
+    """Run ``python -m uw_addon ARGS`` in a session of its own, wait for a stderr line
+    containing ``when`` and ``delay`` seconds more, then send ``signals`` (names, ``gap``
+    seconds apart): to the
+    whole process group as a terminal's Ctrl-C does, or (``to_group=False``) to the
+    process alone as the panel's cancel does. Returns ``(returncode, stdout, stderr,
+    seconds from the first signal to the exit, pids left in the group)``; whatever still
+    runs ``deadline`` seconds after the last signal is killed (returncode -9)."""
+    import signal
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    full_env = dict(os.environ)
+    full_env["PYTHONPATH"] = os.pathsep.join([str(ROOT), full_env.get("PYTHONPATH", "")])
+    child = subprocess.Popen([sys.executable, "-m", "uw_addon", *map(str, args)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=full_env, cwd=ROOT, start_new_session=True)
+    lines, stdout, seen = [], [], threading.Event()
+
+    def read_stderr():
+        for line in child.stderr:
+            lines.append(line)
+            if when in line:
+                seen.set()
+        seen.set()
+
+    readers = [threading.Thread(target=read_stderr), threading.Thread(target=lambda: stdout.append(child.stdout.read()))]
+    for reader in readers:
+        reader.start()
+    try:
+        seen.wait(wait)
+        time.sleep(delay)
+        assert child.poll() is None, f"ended before {when!r} was seen: {''.join(lines)[-2000:]}"
+        sent = time.monotonic()
+        for i, name in enumerate(signals):
+            time.sleep(gap if i else 0)
+            with contextlib.suppress(ProcessLookupError):  # already gone after the first
+                (os.killpg if to_group else os.kill)(child.pid, getattr(signal, name))
+        try:
+            child.wait(deadline)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+        seconds = time.monotonic() - sent - gap * (len(signals) - 1)
+        time.sleep(0.2)  # a child process of the CLI that outlives it, had it no reason to exit
+        left = _group_members(child.pid)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGKILL)
+        for reader in readers:
+            reader.join(30)
+    return SimpleNamespace(returncode=child.returncode, stdout="".join(stdout), stderr="".join(lines),
+                           seconds=seconds, left=left)
+
+
+def _group_members(pgid):
+    """The live processes (not zombies) still in process group ``pgid`` (Linux /proc)."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                # /proc/PID/stat: "pid (comm) state ppid pgrp ..."; comm may hold spaces
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                if int(fields[2]) == pgid and fields[0] != "Z":
+                    members.append(int(entry.name))
+    return members

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
+from conftest import interrupt_cli, last_json, run_cli
 from uw_addon.cli import build_parser
 from uw_addon.commands.reconstruct import options_from_args, to_argv
 from uw_addon.deps import pycolmap as _pycolmap
 from uw_addon.progress import Cancelled, Progress
-from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
+from uw_addon.reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
 from uw_addon.reconstruct.reproj_filter import FilterOptions
 
 pycolmap = _pycolmap()
@@ -178,6 +178,30 @@ def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
     assert (workspace / "sparse" / "0" / "marker").read_text() == "previous model"
     assert not (workspace / "database.db").exists()
     assert staging_left(workspace) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signals, to_group", [(("SIGINT",), True), (("SIGINT", "SIGINT"), True),
+                                               (("SIGTERM",), False)],
+                         ids=["ctrl-c", "ctrl-c twice", "panel cancel"])
+def test_a_cancel_stops_matching_within_two_seconds_and_leaves_nothing(pool_small, tmp_path, signals, to_group):
+    """COLMAP's matcher checks its cancel token only between blocks of 50 x 50 photos: a
+    cancel waited for the whole matching (15-22 s measured), longer than the panel waits
+    before it kills the child (10 s), which left the hidden staging folder behind; a
+    second Ctrl-C printed a traceback. Guided matching makes this matching last well over
+    2 s; Ctrl-C goes to the whole process group (the matcher's child process too), the
+    panel's cancel (operators/jobs.py) is a SIGTERM to the CLI alone."""
+    workspace = tmp_path / "ws"
+    run = interrupt_cli("reconstruct", pool_small, "--workspace", workspace, "--guided-matching",
+                        "--no-undistort", "--json", when="matching of", delay=1.5, signals=signals,
+                        to_group=to_group)
+    assert run.returncode == 130 and run.seconds < 2.0, (run.seconds, run.stderr[-2000:])
+    assert "Traceback" not in run.stderr and "KeyboardInterrupt" not in run.stderr, run.stderr
+    assert [line for line in run.stderr.splitlines() if "cancelled" in line] == [
+        "uw_addon reconstruct: cancelled; nothing half-written was left behind."]
+    assert last_json(run.stdout)["cancelled"] is True
+    assert staging_left(workspace) == [] and not (workspace / "database.db").exists()
+    assert run.left == []  # the matcher's child process is gone too
 
 
 def test_cli_options_round_trip():

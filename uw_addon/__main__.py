@@ -20,13 +20,13 @@ if __package__ in (None, ""):
         sys.modules["uw_addon"] = _module
         _spec.loader.exec_module(_module)
     # The one absolute import of the package: run as a script, there is no parent package.
-    from uw_addon.cli import blender_argv, main
+    from uw_addon.cli import blender_argv, exit_quietly, main
 
     # Inside Blender, our arguments come after "--"; as a plain script, all of them.
     _argv = blender_argv(sys.argv) if "--" in sys.argv else sys.argv[1:]
-    sys.exit(main(_argv))
+    exit_quietly(main(_argv))
 else:
-    from .cli import main
+    from .cli import exit_quietly, main
 
     if __name__ == "__main__":
-        sys.exit(main())
+        exit_quietly(main())

@@ -10,11 +10,13 @@ raises :class:`CommandError` for a failure the user can act on. A non-empty
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
 import signal
 import sys
+import threading
 import time
 import traceback
 
@@ -73,9 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _install_cancel_on_signals(progress: Progress):
-    """SIGTERM (a parent cancelling) and Ctrl-C become a cooperative cancel."""
+def _install_cancel_on_signals(progress: Progress, reported: threading.Event):
+    """SIGTERM (a parent cancelling) and Ctrl-C become a cooperative cancel. A second
+    one stops at once with KeyboardInterrupt, which :func:`main` reports as a cancel
+    (the stages' ``finally`` blocks still remove their temporary files). Once the stage
+    is over (``reported`` set) they change nothing: its outcome is being printed."""
     def handler(signum, frame):
+        if reported.is_set():
+            return
         if progress.cancelled:  # second signal: stop now
             raise KeyboardInterrupt
         progress.cancel()
@@ -89,6 +96,14 @@ def _install_cancel_on_signals(progress: Progress):
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C before the stage's own handling (while importing)
+        print("uw_addon: cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
+
+
+def _main(argv) -> int:
     from . import deps
     deps.cv2()  # before anything can load pycolmap (see deps.py)
 
@@ -106,12 +121,13 @@ def main(argv=None) -> int:
     log.configure(log.QUIET if args.quiet else log.VERBOSE if args.verbose else log.NORMAL, args.stage)
     reporter = None if args.quiet else StderrReporter(machine=args.progress_lines)
     progress = Progress(reporter)
-    previous = _install_cancel_on_signals(progress)
+    reported = threading.Event()
+    previous = _install_cancel_on_signals(progress, reported)
     started = time.perf_counter()
     try:
         result = module.run(args, progress) or {}
         code = EXIT_FAILED if result.get("failed") else EXIT_OK
-    except Cancelled:
+    except (Cancelled, KeyboardInterrupt):
         print(f"uw_addon {args.stage}: cancelled; nothing half-written was left behind.", file=sys.stderr)
         result, code = {"cancelled": True}, EXIT_CANCELLED
     except CommandError as error:
@@ -124,12 +140,23 @@ def main(argv=None) -> int:
         print(f"uw_addon {args.stage}: error: {message} (--verbose or UW_DEBUG=1 for the traceback)", file=sys.stderr)
         result, code = {"error": message}, EXIT_FAILED
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        reported.set()
     result.setdefault("stage", args.stage)
     result.setdefault("seconds", round(time.perf_counter() - started, 3))
     emit(result)
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
     return code
+
+
+def exit_quietly(code: int):
+    """End the process with ``code``. The outcome is printed: a late Ctrl-C or SIGTERM
+    must neither print a traceback nor, arriving while the interpreter shuts down
+    (Python's handlers reset to the default), kill it with another exit status."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(sig, signal.SIG_IGN)
+    sys.exit(code)
 
 
 def _json_default(value):

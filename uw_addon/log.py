@@ -77,6 +77,11 @@ def set_colmap_level(verbosity: int = NORMAL) -> None:
         apply_colmap_level(sys.modules["pycolmap"])
 
 
+def verbosity() -> int:
+    """The level last set for COLMAP (QUIET, NORMAL or VERBOSE): a child process gets it too."""
+    return _verbosity
+
+
 def apply_colmap_level(pycolmap) -> None:
     pycolmap.logging.minloglevel = _COLMAP_LEVEL[_verbosity]
 

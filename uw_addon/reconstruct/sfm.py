@@ -30,7 +30,7 @@ from pathlib import Path
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..progress import Cancelled, Progress, cancellation_token, null_progress
+from ..progress import Cancelled, Progress, cancellation_token, null_progress, run_in_child
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # What COLMAP's image reader decodes (EXR is not among them).
@@ -282,21 +282,29 @@ def _extract(database, images_dir, names, largest, options, progress, warnings):
 
 
 def _match(database, options, num_images, progress):
+    """Match in a child process, which a cancel kills at once: COLMAP's matcher checks its
+    cancellation token only between blocks of up to 50 x 50 photos, so a cancel waited for
+    the whole matching of a survey of 10 to 50 photos (15-22 s measured, minutes at 24 MP);
+    one photo pair alone can take seconds. A killed matcher leaves the staging database
+    half-written, which the caller deletes with the rest of the staging folder."""
+    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
+    run_in_child(_match_in_child, (str(database), options), progress)
+
+
+def _match_in_child(database, options):
     pycolmap = _pycolmap()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.guided_matching = options.guided_matching
     matching.max_num_matches = options.max_num_matches
-    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
-    with cancellation_token(progress) as token:
-        if options.matcher == "exhaustive":
-            pycolmap.match_exhaustive(database, matching, cancellation_token=token)
-        elif options.matcher == "sequential":
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = options.sequential_overlap
-            pycolmap.match_sequential(database, matching, pairing, cancellation_token=token)
-        else:
-            pycolmap.match_spatial(database, matching, cancellation_token=token)
+    if options.matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, matching)
+    elif options.matcher == "sequential":
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = options.sequential_overlap
+        pycolmap.match_sequential(database, matching, pairing)
+    else:
+        pycolmap.match_spatial(database, matching)
 
 
 def _map(database, images_dir, output, options, num_images, progress):
