@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
+from conftest import interrupt_cli, last_json, run_cli
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
 from uw_addon.enhance.adams import adams_enhance, clahe_continuous
@@ -578,6 +578,29 @@ def test_cancel_stops_the_batch_and_leaves_no_partial_file(tmp_path, jobs):
     for path in written:  # every file there is a whole, readable photo
         assert not path.name.startswith(".") and cv2.imread(str(path)) is not None
     assert max(seen) < 1.0
+
+
+def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path):
+    """Ctrl-C reaches the whole process group: pool workers still importing printed a
+    KeyboardInterrupt traceback each, and the JSON line was lost. Now they ignore it,
+    the parent cancels: one line, exit 130, the JSON says cancelled, only whole photos."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(12):
+        cv2.imwrite(str(src / f"p{i:02d}.jpg"), underwater_like(i, size=(1080, 1920)))
+    out = tmp_path / "out"
+    # The parent's own first photo is done before its worker has imported OpenCV.
+    run = interrupt_cli("enhance", src, "--out", out, "--jobs", "2", "--json", when="1/12", deadline=20)
+    assert run.returncode == 130, run.stderr
+    assert "Traceback" not in run.stderr and "KeyboardInterrupt" not in run.stderr, run.stderr
+    assert [line for line in run.stderr.splitlines() if "cancelled" in line] == [
+        "uw_addon enhance: cancelled; nothing half-written was left behind."]
+    assert last_json(run.stdout)["cancelled"] is True
+    assert run.left == []  # the workers are gone with the parent
+    written = list(out.iterdir()) if out.exists() else []
+    assert len(written) < 12
+    for path in written:
+        assert not path.name.startswith(".") and cv2.imread(str(path)) is not None
 
 
 def test_preview_picture_is_a_png_with_both_images_and_the_histograms(tmp_path):

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..deps import cv2 as _cv2, pycolmap as _pycolmap
 from ..io.files import atomic_path, stat_pair, write_synced
-from ..progress import Cancelled, cancellation_token, null_progress
+from ..progress import Cancelled, WorkerPool, cancellation_token, null_progress
 from . import maps, stereo
 from .neighbours import load_views
 
@@ -247,10 +247,9 @@ class _Pool:
 
     def get(self):
         if self.executor is None:
-            ctx = multiprocessing.get_context("spawn")
-            self.stop = ctx.Event()
-            self.executor = cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
-                                                   initializer=_worker_init, initargs=(self.stop,))
+            self.stop = multiprocessing.get_context("spawn").Event()
+            # Its workers ignore Ctrl-C: this process cancels them through ``stop``.
+            self.executor = WorkerPool(self.jobs, initializer=_worker_init, initargs=(self.stop,))
         return self.executor
 
     def abort(self):

@@ -17,7 +17,7 @@ from pathlib import Path
 from ..deps import cv2 as _cv2
 from ..io.files import atomic_write_text, stat_pair, walk_files
 from ..io.images import IMAGE_SUFFIXES, ImageError, read_photo, write_photo
-from ..progress import Cancelled, Progress, null_progress
+from ..progress import Cancelled, Progress, WorkerPool, null_progress
 from .adams import adams_enhance
 from .noise_aware import enhance_viewpoint, group_exposures, load_fpn
 from .options import EnhanceOptions
@@ -260,15 +260,13 @@ def _run_pool(tasks, options, fpn, jobs, collect, progress):
     this one gets its own thread count back afterwards.
     """
     import concurrent.futures as futures
-    import multiprocessing
 
     cv2 = _cv2()
-    # spawn, not fork: the parent may be Blender or hold threads; a forked copy of
-    # either is not safe.
-    context = multiprocessing.get_context("spawn")
     workers = jobs - 1
-    pool = futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
-                                       initargs=(options.fpn_file if fpn is not None else None,))
+    # Its workers ignore Ctrl-C: a cancel reaches them through this process, which
+    # stops handing out photos and shuts the pool down.
+    pool = WorkerPool(workers, initializer=_worker_init,
+                      initargs=(options.fpn_file if fpn is not None else None,))
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
