@@ -122,7 +122,8 @@ def interrupt_cli(*args, when: str, delay=0.0, signals=("SIGINT",), to_group=Tru
                 seen.set()
         seen.set()
 
-    readers = [threading.Thread(target=read_stderr), threading.Thread(target=lambda: stdout.append(child.stdout.read()))]
+    readers = [threading.Thread(target=read_stderr),
+               threading.Thread(target=lambda: stdout.append(child.stdout.read()))]
     for reader in readers:
         reader.start()
     try:

@@ -167,6 +167,60 @@ def test_no_photos_is_a_clear_error_and_writes_nothing(tmp_path):
     assert "at least two" in error and "one.jpg" in error
 
 
+def _photo_set(folder, pool_small, kind):
+    """Two consecutive frames of the pool video, one second apart (672 verified matches at
+    400x225, a median triangulation angle of about 4 degrees), three copies of one frame, or
+    a frame and blurred noise (nothing to match)."""
+    folder.mkdir()
+    first, second = sorted(pool_small.glob("*.jpg"))[:2]
+    if kind == "close frames":
+        shutil.copy(first, folder / first.name)
+        shutil.copy(second, folder / second.name)
+    elif kind == "copies":
+        for i in range(3):
+            shutil.copy(first, folder / f"copy{i}.jpg")
+    else:
+        shutil.copy(first, folder / first.name)
+        noise = np.random.default_rng(0).integers(0, 256, cv2.imread(str(first)).shape, dtype=np.uint8)
+        cv2.imwrite(str(folder / "noise.jpg"), cv2.GaussianBlur(noise, (0, 0), 3))
+    return folder
+
+
+@pytest.mark.parametrize("kind, says", [
+    ("close frames", ["too little baseline", "verified matches", "triangulation angle of only",
+                      "degrees", "further apart"]),
+    ("copies", ["the photos are the same view", "no baseline", "median shift of 0.0 px"]),
+    ("unrelated", ["too few matches", "no two photos have verified matches", "needs 25",
+                   "more overlap"]),
+])
+def test_a_failed_mapping_says_why_from_the_figures(pool_small, tmp_path, kind, says):
+    """The message was always "too few matches", also for two frames with thousands of
+    verified matches and too little baseline, and for identical copies."""
+    photos = _photo_set(tmp_path / "photos", pool_small, kind)
+    workspace = tmp_path / "ws"
+    with pytest.raises(ReconstructError) as failure:
+        reconstruct(photos, workspace, ReconstructOptions(max_num_features=2048, undistort=False))
+    message = str(failure.value)
+    for words in says:
+        assert words in message, message
+    if kind != "unrelated":
+        assert "too few matches" not in message and "exhaustive" not in message, message
+        matches = int(message.split(" verified matches" if kind == "close frames" else " matches at")[0]
+                      .rsplit(" ", 1)[1].replace(",", ""))
+        assert matches > 100, message  # far above the mapper's needs: not the matches' fault
+    assert staging_left(workspace) == [] and not (workspace / "database.db").exists()
+
+
+def test_the_pipeline_does_not_advise_what_it_already_does(pool_small, tmp_path):
+    """The pipeline matches exhaustively and enhances first: its failure must not advise it."""
+    photos = _photo_set(tmp_path / "photos", pool_small, "copies")
+    done = run_cli("pipeline", photos, "--out", tmp_path / "out", "--no-blender", "--json")
+    assert done.returncode == 1, done.stderr
+    error = last_json(done.stdout)["error"]
+    assert "the photos are the same view" in error and "no baseline" in error, error
+    assert "exhaustive" not in error and "enhanced photos" not in error and "traceback" not in error, error
+
+
 def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
     workspace = tmp_path / "ws"
     (workspace / "sparse" / "0").mkdir(parents=True)

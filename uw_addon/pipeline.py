@@ -57,7 +57,7 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     from .dense.stage import DenseOptions, run_dense
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
-    from .reconstruct.sfm import ReconstructOptions, reconstruct
+    from .reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
     from .surface.build import SurfaceOptions, build_surface
     from .surface.meshing import MeshOptions
     from .surface.texture import TextureOptions
@@ -84,8 +84,13 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         photos = out_dir / "enhanced"
 
     workspace = out_dir / "workspace"
-    reconstruction = reconstruct(photos, workspace, options.reconstruct_options or ReconstructOptions(),
-                                 spans["reconstruct"])
+    try:
+        reconstruction = reconstruct(photos, workspace, options.reconstruct_options or ReconstructOptions(),
+                                     spans["reconstruct"])
+    except ReconstructError as error:  # its advice, and ours: enhancing is the pipeline's first step
+        advice = "; enhancing the photos may give more matches (leave enhancing on)" if (
+            error.reason == "matches" and not options.enhance) else ""
+        raise PipelineError(f"{error}{advice}") from None
     summary["steps"]["reconstruct"] = {key: reconstruction.as_dict()[key] for key in (
         "registered", "images", "points", "rms_before", "rms_after", "seconds")}
 

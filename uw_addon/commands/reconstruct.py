@@ -131,7 +131,9 @@ def run(args, progress) -> dict:
         result = reconstruct(args.images, args.workspace, options_from_args(args),
                              progress.sub(0.0, 0.6) if args.dense else progress)
     except ReconstructError as error:
-        raise CommandError(str(error)) from None
+        # Enhancing is a stage of its own here (the pipeline runs it first).
+        hint = "; enhanced photos may match better (uw_addon enhance)" if error.reason == "matches" else ""
+        raise CommandError(f"{error}{hint}") from None
     for line in result.warnings:
         logger.warning(line)
     if not args.quiet:  # the outcome, in a line a person reads (the figures are in --json)

@@ -31,6 +31,7 @@ from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
 from ..progress import Cancelled, Progress, cancellation_token, null_progress, run_in_child
+from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # What COLMAP's image reader decodes (EXR is not among them).
@@ -44,7 +45,13 @@ SIFT_BYTES_PER_PIXEL = 300
 
 
 class ReconstructError(Exception):
-    """A failure the user can act on; the message names the folder or file."""
+    """A failure the user can act on; the message names the folder or file. ``reason``
+    says why mapping gave no model (:func:`.mapping_failure.explain`), for callers that
+    add their own advice: "matches", "same-view", "baseline" or "other"."""
+
+    def __init__(self, message: str, reason: str | None = None):
+        super().__init__(message)
+        self.reason = reason
 
 
 # What SIFT sees and keeps, by sparse quality. "colmap" is COLMAP's own defaults; "detail"
@@ -456,10 +463,9 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
             model, num_models = _map(database, images_dir, staging / "mapped", options,
                                      len(in_database), progress.sub(0.65, 0.85))
         if model is None or model.num_reg_images() < 2:
-            raise ReconstructError(
-                f"{images_dir}: COLMAP could not build a model from {len(in_database)} photos "
-                f"(too few matches between them); try more overlap, --matcher exhaustive, "
-                f"or enhanced photos")
+            progress.update(0.85, "no model: measuring why")
+            reason, message = explain_mapping_failure(database, images_dir, len(in_database), options.matcher)
+            raise ReconstructError(message, reason)
         if num_models > 1 and model.num_reg_images() < len(in_database):
             warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
                             f"({model.num_reg_images()} of {len(in_database)} photos)")
