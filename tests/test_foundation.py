@@ -144,6 +144,26 @@ def test_cancel_from_another_thread_stops_promptly(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["big.bin"]
 
 
+def test_work_in_a_child_process_returns_raises_crashes_and_is_killed_on_cancel():
+    """run_in_child: what the function returns or raises comes back; a crash is an error
+    naming the signal; a cancel kills the child at once (COLMAP's matcher runs there)."""
+    import os
+    import time
+
+    from uw_addon.progress import Cancelled, Progress, run_in_child
+    assert run_in_child(pow, (2, 10), Progress()) == 1024
+    with pytest.raises(ValueError, match="x.jpg"):
+        run_in_child(int, ("x.jpg",), Progress())
+    with pytest.raises(RuntimeError, match="signal 6"):
+        run_in_child(os.abort, (), Progress())
+    progress = Progress()
+    threading.Timer(1.0, progress.cancel).start()
+    started = time.monotonic()
+    with pytest.raises(Cancelled):
+        run_in_child(time.sleep, (60,), progress)
+    assert time.monotonic() - started < 3
+
+
 def test_machine_progress_lines_round_trip():
     import io
 

@@ -235,21 +235,26 @@ def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signals, to_group", [(("SIGINT",), True), (("SIGINT", "SIGINT"), True),
-                                               (("SIGTERM",), False)],
-                         ids=["ctrl-c", "ctrl-c twice", "panel cancel"])
-def test_a_cancel_stops_matching_within_two_seconds_and_leaves_nothing(pool_small, tmp_path, signals, to_group):
+@pytest.mark.parametrize("signals, to_group, when, limit", [
+    (("SIGINT",), True, "matching of", 2.0),
+    (("SIGINT", "SIGINT"), True, "matching of", 2.0),
+    (("SIGTERM",), False, "matching of", 2.0),
+    (("SIGTERM",), False, "SIFT features: photo 3/", 10.0),
+], ids=["ctrl-c", "ctrl-c twice", "panel cancel", "panel cancel while extracting"])
+def test_a_cancel_stops_matching_within_two_seconds_and_leaves_nothing(pool_small, tmp_path, signals, to_group,
+                                                                       when, limit):
     """COLMAP's matcher checks its cancel token only between blocks of 50 x 50 photos: a
-    cancel waited for the whole matching (15-22 s measured), longer than the panel waits
-    before it kills the child (10 s), which left the hidden staging folder behind; a
-    second Ctrl-C printed a traceback. Guided matching makes this matching last well over
-    2 s; Ctrl-C goes to the whole process group (the matcher's child process too), the
-    panel's cancel (operators/jobs.py) is a SIGTERM to the CLI alone."""
+    cancel waited for the whole matching (15-22 s measured); a second Ctrl-C printed a
+    traceback; the panel's cancel (operators/jobs.py: a SIGTERM to the CLI alone, killed
+    after 10 s) met glog's signal handler, which printed a stack trace and killed the
+    process, leaving the hidden staging folder behind. Guided matching makes this
+    matching last well over 2 s; Ctrl-C goes to the whole process group (the matcher's
+    child process too)."""
     workspace = tmp_path / "ws"
     run = interrupt_cli("reconstruct", pool_small, "--workspace", workspace, "--guided-matching",
-                        "--no-undistort", "--json", when="matching of", delay=1.5, signals=signals,
-                        to_group=to_group)
-    assert run.returncode == 130 and run.seconds < 2.0, (run.seconds, run.stderr[-2000:])
+                        "--no-undistort", "--json", when=when, delay=1.5 if "matching" in when else 0.0,
+                        signals=signals, to_group=to_group, deadline=limit)
+    assert run.returncode == 130 and run.seconds < limit, (run.seconds, run.stderr[-2000:])
     assert "Traceback" not in run.stderr and "KeyboardInterrupt" not in run.stderr, run.stderr
     assert [line for line in run.stderr.splitlines() if "cancelled" in line] == [
         "uw_addon reconstruct: cancelled; nothing half-written was left behind."]

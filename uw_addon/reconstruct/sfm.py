@@ -407,6 +407,20 @@ def _move_into_place(staging: Path, workspace: Path, parts, warnings) -> None:
             os.replace(staging / part, workspace / part)
 
 
+def _remove_staging(staging: Path) -> None:
+    """Remove the staging folder, also when a second Ctrl-C (KeyboardInterrupt, the CLI's
+    "stop now") lands in the middle of it: raised again once the folder is gone."""
+    interrupted = None
+    while True:
+        try:
+            shutil.rmtree(staging, ignore_errors=True)
+            break
+        except KeyboardInterrupt as error:
+            interrupted = error
+    if interrupted is not None:
+        raise interrupted
+
+
 def reconstruct(images, workspace, options: ReconstructOptions | None = None,
                 progress: Progress | None = None) -> ReconstructResult:
     """Reconstruct the photos in the folder ``images`` into the COLMAP workspace
@@ -493,7 +507,7 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
         progress.check()
         _move_into_place(staging, workspace, ["database.db", "sparse", "dense"], warnings)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        _remove_staging(staging)
 
     registered_names = {model.images[i].name for i in model.reg_image_ids()}
     result = ReconstructResult(
