@@ -6,7 +6,6 @@ those a call does not give are filled from the scene's settings, the panel's
 the redo panel shows what was used.
 """
 
-import bpy
 
 
 def settings_arguments(settings_class, names) -> dict:

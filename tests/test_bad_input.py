@@ -163,20 +163,19 @@ class Case:
 
 
 # Being fixed on branch fix10-msgs; once merged these cases pass, and their known= goes.
-DEFECT_5 = "issue 10 defect 5: enhance prints no reason for a failed photo without --json"
 
 CASES = [
     # enhance
     Case("enhance-missing-folder", lambda r, t: ["enhance", r / "nope", "--out", r / "out"],
-         1, "{r}/nope: no such file or folder", known=DEFECT_5),
+         1, "{r}/nope: no such file or folder"),
     Case("enhance-empty-folder", lambda r, t: ["enhance", empty_folder(r), "--out", r / "out"],
          1, "no photos (.exr, .jpeg, .jpg, .png, .tif, .tiff) found in {r}/empty"),
     Case("enhance-0-byte-photo", lambda r, t: ["enhance", only(r, t, zero_bytes), "--out", r / "out"],
-         1, "{r}/bad/p0.jpg: empty file", known=DEFECT_5),
+         1, "{r}/bad/p0.jpg: empty file"),
     Case("enhance-truncated-photo", lambda r, t: ["enhance", only(r, t, cut), "--out", r / "out"],
-         1, "{r}/bad/p0.jpg", known=DEFECT_5),
+         1, "{r}/bad/p0.jpg"),
     Case("enhance-not-an-image", lambda r, t: ["enhance", only(r, t, not_an_image), "--out", r / "out"],
-         1, "{r}/bad/p0.jpg", known=DEFECT_5),
+         1, "{r}/bad/p0.jpg"),
     Case("enhance-out-is-a-file", lambda r, t: ["enhance", put(r, t, "photos"), "--out", existing_file(r / "out")],
          1, "--out {r}/out: is a file, not a folder"),
     Case("enhance-out-under-a-file", lambda r, t: ["enhance", put(r, t, "photos"), "--out",

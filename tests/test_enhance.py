@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
+from conftest import interrupt_cli, last_json, run_cli
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
 from uw_addon.enhance.adams import adams_enhance, clahe_continuous
@@ -448,6 +448,23 @@ def test_bad_input_is_reported_by_name_and_the_batch_goes_on(tmp_path):
     assert {"file", "error"} <= set(result["failed"][0]) and "seconds" in result
 
 
+@pytest.mark.parametrize("flags", [[], ["--json"], ["--json", "--quiet"]], ids=["plain", "json", "json quiet"])
+def test_every_failed_photo_is_named_on_stderr_with_its_reason(tmp_path, flags):
+    """Without --json the reasons were nowhere (exit 1, progress lines only): one line per
+    failed photo, at every loudness."""
+    bad_and_odd_inputs(tmp_path / "in")
+    run = run_cli("enhance", tmp_path / "in", "--out", tmp_path / "out", *flags)
+    assert run.returncode == 1, run.stderr
+    lines = [line for line in run.stderr.splitlines() if line.startswith("uw_addon enhance: error: ")]
+    expected = {"zero.jpg": "empty", "truncated.jpg": "truncated", "text.jpg": "not a JPEG",
+                "gone.jpg": "no such file", "pipe.jpg": "not a regular file"}
+    if os.geteuid() != 0:
+        expected["locked.jpg"] = "permission"
+    assert len(lines) == len(expected), run.stderr
+    for name, reason in expected.items():
+        assert [line for line in lines if name in line and reason in line], (name, run.stderr)
+
+
 def test_input_folder_is_refused_unless_a_suffix_is_given(tmp_path):
     cv2.imwrite(str(tmp_path / "a.jpg"), underwater_like(12))
     run = run_cli("enhance", tmp_path, "--out", tmp_path, "--json", "--quiet")
@@ -562,6 +579,29 @@ def test_cancel_stops_the_batch_and_leaves_no_partial_file(tmp_path, jobs):
     for path in written:  # every file there is a whole, readable photo
         assert not path.name.startswith(".") and cv2.imread(str(path)) is not None
     assert max(seen) < 1.0
+
+
+def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path):
+    """Ctrl-C reaches the whole process group: pool workers still importing printed a
+    KeyboardInterrupt traceback each, and the JSON line was lost. Now they ignore it,
+    the parent cancels: one line, exit 130, the JSON says cancelled, only whole photos."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(12):
+        cv2.imwrite(str(src / f"p{i:02d}.jpg"), underwater_like(i, size=(1080, 1920)))
+    out = tmp_path / "out"
+    # The parent's own first photo is done before its worker has imported OpenCV.
+    run = interrupt_cli("enhance", src, "--out", out, "--jobs", "2", "--json", when="1/12", deadline=20)
+    assert run.returncode == 130, run.stderr
+    assert "Traceback" not in run.stderr and "KeyboardInterrupt" not in run.stderr, run.stderr
+    assert [line for line in run.stderr.splitlines() if "cancelled" in line] == [
+        "uw_addon enhance: cancelled; nothing half-written was left behind."]
+    assert last_json(run.stdout)["cancelled"] is True
+    assert run.left == []  # the workers are gone with the parent
+    written = list(out.iterdir()) if out.exists() else []
+    assert len(written) < 12
+    for path in written:
+        assert not path.name.startswith(".") and cv2.imread(str(path)) is not None
 
 
 def test_preview_picture_is_a_png_with_both_images_and_the_histograms(tmp_path):

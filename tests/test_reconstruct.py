@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
+from conftest import interrupt_cli, last_json, run_cli
 from uw_addon.cli import build_parser
 from uw_addon.commands.reconstruct import options_from_args, to_argv
 from uw_addon.deps import pycolmap as _pycolmap
 from uw_addon.progress import Cancelled, Progress
-from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
+from uw_addon.reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
 from uw_addon.reconstruct.reproj_filter import FilterOptions
 
 pycolmap = _pycolmap()
@@ -167,6 +167,60 @@ def test_no_photos_is_a_clear_error_and_writes_nothing(tmp_path):
     assert "at least two" in error and "one.jpg" in error
 
 
+def _photo_set(folder, pool_small, kind):
+    """Two consecutive frames of the pool video, one second apart (672 verified matches at
+    400x225, a median triangulation angle of about 4 degrees), three copies of one frame, or
+    a frame and blurred noise (nothing to match)."""
+    folder.mkdir()
+    first, second = sorted(pool_small.glob("*.jpg"))[:2]
+    if kind == "close frames":
+        shutil.copy(first, folder / first.name)
+        shutil.copy(second, folder / second.name)
+    elif kind == "copies":
+        for i in range(3):
+            shutil.copy(first, folder / f"copy{i}.jpg")
+    else:
+        shutil.copy(first, folder / first.name)
+        noise = np.random.default_rng(0).integers(0, 256, cv2.imread(str(first)).shape, dtype=np.uint8)
+        cv2.imwrite(str(folder / "noise.jpg"), cv2.GaussianBlur(noise, (0, 0), 3))
+    return folder
+
+
+@pytest.mark.parametrize("kind, says", [
+    ("close frames", ["too little baseline", "verified matches", "triangulation angle of only",
+                      "degrees", "further apart"]),
+    ("copies", ["the photos are the same view", "no baseline", "median shift of 0.0 px"]),
+    ("unrelated", ["too few matches", "no two photos have verified matches", "needs 25",
+                   "more overlap"]),
+])
+def test_a_failed_mapping_says_why_from_the_figures(pool_small, tmp_path, kind, says):
+    """The message was always "too few matches", also for two frames with thousands of
+    verified matches and too little baseline, and for identical copies."""
+    photos = _photo_set(tmp_path / "photos", pool_small, kind)
+    workspace = tmp_path / "ws"
+    with pytest.raises(ReconstructError) as failure:
+        reconstruct(photos, workspace, ReconstructOptions(max_num_features=2048, undistort=False))
+    message = str(failure.value)
+    for words in says:
+        assert words in message, message
+    if kind != "unrelated":
+        assert "too few matches" not in message and "exhaustive" not in message, message
+        matches = int(message.split(" verified matches" if kind == "close frames" else " matches at")[0]
+                      .rsplit(" ", 1)[1].replace(",", ""))
+        assert matches > 100, message  # far above the mapper's needs: not the matches' fault
+    assert staging_left(workspace) == [] and not (workspace / "database.db").exists()
+
+
+def test_the_pipeline_does_not_advise_what_it_already_does(pool_small, tmp_path):
+    """The pipeline matches exhaustively and enhances first: its failure must not advise it."""
+    photos = _photo_set(tmp_path / "photos", pool_small, "copies")
+    done = run_cli("pipeline", photos, "--out", tmp_path / "out", "--no-blender", "--json")
+    assert done.returncode == 1, done.stderr
+    error = last_json(done.stdout)["error"]
+    assert "the photos are the same view" in error and "no baseline" in error, error
+    assert "exhaustive" not in error and "enhanced photos" not in error and "traceback" not in error, error
+
+
 def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
     workspace = tmp_path / "ws"
     (workspace / "sparse" / "0").mkdir(parents=True)
@@ -178,6 +232,35 @@ def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
     assert (workspace / "sparse" / "0" / "marker").read_text() == "previous model"
     assert not (workspace / "database.db").exists()
     assert staging_left(workspace) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signals, to_group, when, limit", [
+    (("SIGINT",), True, "matching of", 2.0),
+    (("SIGINT", "SIGINT"), True, "matching of", 2.0),
+    (("SIGTERM",), False, "matching of", 2.0),
+    (("SIGTERM",), False, "SIFT features: photo 3/", 10.0),
+], ids=["ctrl-c", "ctrl-c twice", "panel cancel", "panel cancel while extracting"])
+def test_a_cancel_stops_matching_within_two_seconds_and_leaves_nothing(pool_small, tmp_path, signals, to_group,
+                                                                       when, limit):
+    """COLMAP's matcher checks its cancel token only between blocks of 50 x 50 photos: a
+    cancel waited for the whole matching (15-22 s measured); a second Ctrl-C printed a
+    traceback; the panel's cancel (operators/jobs.py: a SIGTERM to the CLI alone, killed
+    after 10 s) met glog's signal handler, which printed a stack trace and killed the
+    process, leaving the hidden staging folder behind. Guided matching makes this
+    matching last well over 2 s; Ctrl-C goes to the whole process group (the matcher's
+    child process too)."""
+    workspace = tmp_path / "ws"
+    run = interrupt_cli("reconstruct", pool_small, "--workspace", workspace, "--guided-matching",
+                        "--no-undistort", "--json", when=when, delay=1.5 if "matching" in when else 0.0,
+                        signals=signals, to_group=to_group, deadline=limit)
+    assert run.returncode == 130 and run.seconds < limit, (run.seconds, run.stderr[-2000:])
+    assert "Traceback" not in run.stderr and "KeyboardInterrupt" not in run.stderr, run.stderr
+    assert [line for line in run.stderr.splitlines() if "cancelled" in line] == [
+        "uw_addon reconstruct: cancelled; nothing half-written was left behind."]
+    assert last_json(run.stdout)["cancelled"] is True
+    assert staging_left(workspace) == [] and not (workspace / "database.db").exists()
+    assert run.left == []  # the matcher's child process is gone too
 
 
 def test_cli_options_round_trip():

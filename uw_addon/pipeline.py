@@ -96,7 +96,7 @@ def _run_steps(images, out_dir: Path, options: PipelineOptions, progress) -> dic
     from .dense.stage import DenseOptions, run_dense
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
-    from .reconstruct.sfm import ReconstructOptions, list_photos, reconstruct
+    from .reconstruct.sfm import ReconstructError, ReconstructOptions, list_photos, reconstruct
     from .resume import Resume, source_stats
     from .surface.build import SurfaceOptions, build_surface
     from .surface.meshing import MeshOptions
@@ -130,7 +130,12 @@ def _run_steps(images, out_dir: Path, options: PipelineOptions, progress) -> dic
         return {"processed": len(result.processed), "failed": result.failed, "seconds": round(result.seconds, 2)}
 
     def run_reconstruct(span):
-        reconstruction = reconstruct(photos, workspace, reconstruct_options, span)
+        try:
+            reconstruction = reconstruct(photos, workspace, reconstruct_options, span)
+        except ReconstructError as error:  # its advice, and ours: enhancing is the pipeline's first step
+            advice = "; enhancing the photos may give more matches (leave enhancing on)" if (
+                error.reason == "matches" and not options.enhance) else ""
+            raise PipelineError(f"{error}{advice}") from None
         return {key: reconstruction.as_dict()[key] for key in (
             "registered", "images", "points", "rms_before", "rms_after", "seconds")}
 

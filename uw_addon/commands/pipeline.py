@@ -81,6 +81,9 @@ def run(args, progress) -> dict:
     options = config.options_from_settings(settings)
     options.from_stage = args.from_stage
     try:
-        return run_pipeline(images, out, options, progress)
+        summary = run_pipeline(images, out, options, progress)
     except PipelineError as error:
         raise CommandError(str(error)) from None
+    for failure in summary["steps"].get("enhance", {}).get("failed", []):  # the chain went on without them
+        logger.warning(f"not enhanced, left out: {failure['error']}")
+    return summary

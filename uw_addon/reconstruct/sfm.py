@@ -30,7 +30,8 @@ from pathlib import Path
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..progress import Cancelled, Progress, cancellation_token, null_progress
+from ..progress import Cancelled, Progress, cancellation_token, null_progress, run_in_child
+from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # What COLMAP's image reader decodes (EXR is not among them).
@@ -44,7 +45,13 @@ SIFT_BYTES_PER_PIXEL = 300
 
 
 class ReconstructError(Exception):
-    """A failure the user can act on; the message names the folder or file."""
+    """A failure the user can act on; the message names the folder or file. ``reason``
+    says why mapping gave no model (:func:`.mapping_failure.explain`), for callers that
+    add their own advice: "matches", "same-view", "baseline" or "other"."""
+
+    def __init__(self, message: str, reason: str | None = None):
+        super().__init__(message)
+        self.reason = reason
 
 
 # What SIFT sees and keeps, by sparse quality. "colmap" is COLMAP's own defaults; "detail"
@@ -282,21 +289,29 @@ def _extract(database, images_dir, names, largest, options, progress, warnings):
 
 
 def _match(database, options, num_images, progress):
+    """Match in a child process, which a cancel kills at once: COLMAP's matcher checks its
+    cancellation token only between blocks of up to 50 x 50 photos, so a cancel waited for
+    the whole matching of a survey of 10 to 50 photos (15-22 s measured, minutes at 24 MP);
+    one photo pair alone can take seconds. A killed matcher leaves the staging database
+    half-written, which the caller deletes with the rest of the staging folder."""
+    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
+    run_in_child(_match_in_child, (str(database), options), progress)
+
+
+def _match_in_child(database, options):
     pycolmap = _pycolmap()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.guided_matching = options.guided_matching
     matching.max_num_matches = options.max_num_matches
-    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
-    with cancellation_token(progress) as token:
-        if options.matcher == "exhaustive":
-            pycolmap.match_exhaustive(database, matching, cancellation_token=token)
-        elif options.matcher == "sequential":
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = options.sequential_overlap
-            pycolmap.match_sequential(database, matching, pairing, cancellation_token=token)
-        else:
-            pycolmap.match_spatial(database, matching, cancellation_token=token)
+    if options.matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, matching)
+    elif options.matcher == "sequential":
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = options.sequential_overlap
+        pycolmap.match_sequential(database, matching, pairing)
+    else:
+        pycolmap.match_spatial(database, matching)
 
 
 def _map(database, images_dir, output, options, num_images, progress):
@@ -392,6 +407,20 @@ def _move_into_place(staging: Path, workspace: Path, parts, warnings) -> None:
             os.replace(staging / part, workspace / part)
 
 
+def _remove_staging(staging: Path) -> None:
+    """Remove the staging folder, also when a second Ctrl-C (KeyboardInterrupt, the CLI's
+    "stop now") lands in the middle of it: raised again once the folder is gone."""
+    interrupted = None
+    while True:
+        try:
+            shutil.rmtree(staging, ignore_errors=True)
+            break
+        except KeyboardInterrupt as error:
+            interrupted = error
+    if interrupted is not None:
+        raise interrupted
+
+
 def reconstruct(images, workspace, options: ReconstructOptions | None = None,
                 progress: Progress | None = None) -> ReconstructResult:
     """Reconstruct the photos in the folder ``images`` into the COLMAP workspace
@@ -448,10 +477,9 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
             model, num_models = _map(database, images_dir, staging / "mapped", options,
                                      len(in_database), progress.sub(0.65, 0.85))
         if model is None or model.num_reg_images() < 2:
-            raise ReconstructError(
-                f"{images_dir}: COLMAP could not build a model from {len(in_database)} photos "
-                f"(too few matches between them); try more overlap, --matcher exhaustive, "
-                f"or enhanced photos")
+            progress.update(0.85, "no model: measuring why")
+            reason, message = explain_mapping_failure(database, images_dir, len(in_database), options.matcher)
+            raise ReconstructError(message, reason)
         if num_models > 1 and model.num_reg_images() < len(in_database):
             warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
                             f"({model.num_reg_images()} of {len(in_database)} photos)")
@@ -479,7 +507,7 @@ def reconstruct(images, workspace, options: ReconstructOptions | None = None,
         progress.check()
         _move_into_place(staging, workspace, ["database.db", "sparse", "dense"], warnings)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        _remove_staging(staging)
 
     registered_names = {model.images[i].name for i in model.reg_image_ids()}
     result = ReconstructResult(
