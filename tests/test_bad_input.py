@@ -162,8 +162,6 @@ class Case:
     known: str = ""      # a defect another branch fixes: expected to fail here (strict: a pass fails)
 
 
-# Being fixed on branch fix10-msgs; once merged these cases pass, and their known= goes.
-
 CASES = [
     # enhance
     Case("enhance-missing-folder", lambda r, t: ["enhance", r / "nope", "--out", r / "out"],
