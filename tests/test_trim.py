@@ -1,9 +1,9 @@
-"""Issue 5, the core: cocoon classification against a synthetic ground truth (real Poisson)."""
+"""Issues 5 and 13, the core: cocoon classification against synthetic ground truths (real Poisson)."""
 
 import numpy as np
 import pytest
 import trim_synthetic as ts
-from trim_synthetic import noisy_survey, survey  # noqa: F401 (fixtures)
+from trim_synthetic import noisy_survey, sheets_survey, survey  # noqa: F401 (fixtures)
 
 from uw_addon import trim
 from uw_addon.geometry.camera import Camera, intrinsics
@@ -41,6 +41,24 @@ def test_points_alone_keep_the_surface(survey):
     assert recall >= 0.9, recall
 
 
+@pytest.mark.parametrize("with_cameras", [False, True])
+def test_sheets_between_hull_and_seabed_go_with_points_alone(sheets_survey, with_cameras):
+    """Issue 13: Poisson bridges a hull standing over a gap with the seabed by sheets, and
+    hangs a curtain from the surveyed rim. Judged by each face's whole area against the
+    true surfaces, points alone must remove them as well as points and cameras (the
+    centroid rule with a ring grown back left 12% of the spurious area: recall 0.88)."""
+    scene = sheets_survey
+    result = trim.classify(scene.vertices, scene.triangles, scene.points,
+                           scene.cameras if with_cameras else None)
+    assert result.mode == ("points+cameras" if with_cameras else "points") and not result.warnings
+    precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
+    assert precision >= 0.98, precision
+    assert recall >= 0.98, recall
+    again = trim.classify(scene.vertices, scene.triangles[~result.cocoon], scene.points,
+                          scene.cameras if with_cameras else None)
+    assert again.faces_removed == 0
+
+
 def test_second_run_removes_nothing(survey):
     first = trim.classify(survey.vertices, survey.triangles, survey.points, survey.cameras,
                           survey.density)
@@ -61,6 +79,35 @@ def test_geometric_second_run_removes_nothing_on_the_first_runs_scale(survey):
     assert remeasured.faces_removed > 0  # what the kept scale is for
     second = trim.classify(survey.vertices, kept, density=survey.density, reference=first.reference)
     assert second.faces_removed == 0
+
+
+def test_geometric_mode_keeps_a_stretched_wall_and_trims_a_stretched_border():
+    """Issue 13: without points, long faces are not enough. A plateau on a plane whose
+    walls are single rows of long faces (enclosed by ordinary faces: real surface, and
+    taking them off would open a hole) is kept; a flap of long faces on the mesh's open
+    border goes. The old rule (longest edge above 4x the median, grown back up to 8x)
+    cut the walls."""
+    n = 30
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    plateau = (np.abs(x - 14.5) < 5) & (np.abs(y - 14.5) < 5)
+    vertices = np.c_[x.ravel(), y.ravel(), np.where(plateau, 15.0, 0.0).ravel()]
+    i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
+    triangles = np.concatenate([np.stack([i, i + 1, i + n + 1], -1).reshape(-1, 3),
+                                np.stack([i, i + n + 1, i + n], -1).reshape(-1, 3)])
+    # A flap along the border y = 0: each border edge joined to a far vertex below it.
+    far = len(vertices) + np.arange(n)
+    vertices = np.vstack([vertices, np.c_[np.arange(n, dtype=float), np.full(n, -20.0), np.zeros(n)]])
+    row = np.arange(n - 1)
+    flap = np.concatenate([np.stack([row, far[:-1], row + 1], 1), np.stack([row + 1, far[:-1], far[1:]], 1)])
+    triangles = np.vstack([triangles, flap])
+    z = vertices[triangles, 2]
+    wall = z.max(axis=1) - z.min(axis=1) > 1
+    assert wall.sum() > 60
+    result = trim.classify(vertices, triangles)
+    assert result.mode == "geometric"
+    assert not result.cocoon[wall].any()          # the walls stay: no hole
+    assert result.cocoon[-len(flap):].all()        # the flap on the border goes
+    assert result.cocoon.sum() == len(flap)
 
 
 def test_geometric_density_without_spread_marks_nothing_by_density():

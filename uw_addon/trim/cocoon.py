@@ -1,28 +1,34 @@
 """Cocoon trimming: find the extrapolated faces that Poisson meshing wraps around a model.
 
 Arrays in, a per-face label and score out; no ``bpy`` here (:mod:`uw_addon.blender.trim`
-is the scene side). Measured on a synthetic survey (seabed and dome, 25 cameras, Poisson
-closing the surface): spurious faces were 8% of the faces but 35% of the area; the
-area-weighted F1 of the removed faces was 0.99 for "distance above 2x the median point
-spacing" at 0.2% and 1% depth noise, 0.96 for depth-map support below one view, 0.90 for
-a longest edge above 2x the median, and at best 0.97 for a density quantile, whose best
-value moved from 0.10 to 0.05 when only the noise changed (not robust). Hence the order
-of the criteria:
+is the scene side).
 
-1. distance from the face to the nearest support point, in units of the local
-   point spacing (robust: the main criterion);
-2. camera support: the face is inside a camera's image, in front of it, and at
-   the depth the camera observed there (a face in front of the observed surface
-   is free space the camera saw through; one behind it was never seen);
-3. Poisson density below its own distribution (taken over the faces that are
-   surely surface, so that a second run sees the same statistics);
-4. face size: a longest edge far above the surface faces' median.
+With a point cloud, distance decides, measured over each face's whole area: the
+distance to the nearest point at the face's vertices, edge midpoints and centroid,
+in units of the local point spacing, and the face goes when more than half of its
+area (the weighted median of those seven) lies beyond ``far_spacing``. The spacing is
+smoothed over a few hundred neighbouring points, because one point's own spacing
+varies by about 10% and is inflated at the cloud's rim, where the cocoon starts.
+Cameras can keep a face a little beyond that (up to ``certain_spacing``) if they saw it
+on the observed surface. Then kept pieces much smaller than the largest one go.
 
-Distance decides alone far from the points; in the band just beyond the points,
-a face goes when the weaker criteria agree. Then the kept region grows by a
-ring of faces (the surface's own border faces stay) and kept pieces much
-smaller than the largest one are dropped. Without a point cloud only criteria
-3 and 4 apply, and the result says so.
+Measured (bench/bench_trim.py, area-weighted precision/recall of the removed faces
+against distance to the true surfaces): on a hull standing on a seabed, whose Poisson
+mesh bridges the two with sheets, the centroid-only rule with a ring of faces grown
+back kept 6% of the spurious area (recall 0.94); the rule above removes it (0.99+).
+What did not help there, and is not used with points: the count of points per face
+area (zero on every face more than two spacings from the points, spurious or not),
+the Poisson density (it flags almost every face in the band between near and far,
+spurious or not), growing the kept region back by a ring (it re-adds the fringe of
+sheets and curtains), and cutting thin bridges by a mesh opening (on these cases it
+traded precision for recall one for one).
+
+Without a point cloud (geometric mode) the criteria are the mesh's own: Poisson
+density below its own distribution, and face size. A stretched face is not enough:
+a steep wall meshed with long faces is real surface. Stretched faces go only as a
+region (edge-connected long faces) that reaches the mesh's open border or the
+low-density cocoon; a stretched region enclosed by ordinary faces lies on the
+surface its neighbours continue, and removing it would open a hole.
 """
 
 from __future__ import annotations
@@ -35,27 +41,31 @@ from ..geometry.mesh import face_geometry
 from ..geometry.raster import nearest_depth_grid
 
 # Reason bits in ``TrimResult.reasons`` (why a face was called cocoon).
-FAR = 1           # far from the points (in spacings)
-UNSEEN = 2        # no camera sees it on the observed surface
-LOW_DENSITY = 4   # Poisson density low for this mesh
-LONG = 8          # longest edge long for this mesh
+FAR = 1           # most of its area far from the points (in spacings)
+UNSEEN = 2        # just beyond far, and no camera saw it on the observed surface
+LOW_DENSITY = 4   # Poisson density low for this mesh (geometric mode)
+LONG = 8          # in a region of long faces that reaches the border (geometric mode)
 LOOSE = 16        # in a small piece cut off from the model
+
+# Where a face's distance is measured, and the weight of each place in its area
+# (the degree-3 quadrature on a triangle): 3 vertices, 3 edge midpoints, the centroid.
+_SAMPLE_WEIGHTS = np.array([1 / 20] * 3 + [2 / 15] * 3 + [9 / 20])
 
 
 @dataclass
 class TrimOptions:
     """Thresholds of the cocoon test; the defaults are meant to work untuned."""
 
-    near_spacing: float = 2.0       # closer than this (in point spacings): surface
-    far_spacing: float = 3.0        # beyond: cocoon unless a camera sees it on the surface
-    certain_spacing: float = 8.0    # beyond: cocoon whatever the cameras say
-    spacing_neighbours: int = 6     # local spacing = mean distance to this many neighbours
+    near_spacing: float = 2.0       # closer than this (in point spacings): surely surface
+    far_spacing: float = 4.25       # more than half of the area beyond: cocoon, unless a camera sees it
+    certain_spacing: float = 5.0    # beyond: cocoon whatever the cameras say
+    spacing_neighbours: int = 6     # a point's spacing = mean distance to this many neighbours
     use_cameras: bool = True
     min_views: int = 1              # cameras that must see a face on the surface to keep it
     use_density: bool = True
     density_mads: float = 4.0       # low density: this many MADs below the surface's median
-    long_edge_factor: float = 4.0   # long face: longest edge above this × the surface's median
-    grow_rings: int = 1             # rings of faces added back around the kept region
+    long_edge_factor: float = 4.0   # long face: longest edge above this × the median
+    grow_rings: int = 0             # unused (kept for callers that still pass it)
     min_piece_fraction: float = 0.02  # kept pieces below this × largest piece's area go
     min_surface_fraction: float = 0.1  # less surface area than this near the points: wrong pairing
     depth_points: int = 200_000     # support points projected per camera for its depth buffer
@@ -64,7 +74,8 @@ class TrimOptions:
 @dataclass
 class TrimResult:
     cocoon: np.ndarray      # (M,) bool: the face is extrapolated geometry
-    score: np.ndarray       # (M,) distance to the points in spacings (geometric mode: edge ratio)
+    score: np.ndarray       # (M,) distance to the points in spacings, over the face's area
+    #                         (its weighted median); geometric mode: longest edge / median
     reasons: np.ndarray     # (M,) uint8 bit set of FAR, UNSEEN, LOW_DENSITY, LONG, LOOSE
     area: np.ndarray        # (M,) face areas
     mode: str               # "points+cameras", "points" or "geometric"
@@ -83,6 +94,10 @@ class TrimResult:
     def area_removed_fraction(self) -> float:
         total = float(self.area.sum())
         return float(self.area[self.cocoon].sum()) / total if total > 0 else 0.0
+
+    @property
+    def area_removed(self) -> float:
+        return float(self.area[self.cocoon].sum())
 
     def summary(self) -> dict:
         return {"faces_before": int(len(self.cocoon)), "faces_removed": self.faces_removed,
@@ -113,21 +128,77 @@ def point_spacing(points, tree=None, neighbours: int = 6, at=None) -> np.ndarray
     return np.where(spacing > 0, spacing, median)
 
 
-def distance_in_spacings(centroids, points, tree, neighbours, certain):
-    """Distance from each centroid to its nearest point, over that point's spacing.
+def smoothed_spacing(points, tree, neighbours: int = 6, every: int = 8, smooth: int = 16):
+    """The local spacing as a smooth field: ``(sample tree, spacing at each sample)``.
 
-    Far queries are slow in a KD-tree and need no exact answer: the search stops
-    at ``certain`` × (a generous spacing), beyond which the score is 1e6.
-    Spacing is only measured at the points that are someone's nearest.
+    One point in ``every`` (at least a thousand) is a sample; its value is the median
+    point spacing over its ``smooth`` nearest samples, about ``every`` × ``smooth``
+    points around it. Unsmoothed, the spacing varies by some 10% from point to point
+    and a rim point's is inflated (half its neighbourhood is empty), which moved the
+    far threshold by a face or two exactly where the cocoon starts. Samples are taken
+    in the tree's own order (``tree.indices``): evenly spread, and queries in that order
+    run three times faster than in random order.
     """
-    sample = np.random.default_rng(0).choice(len(points), min(len(points), 20_000), replace=False)
-    generous = 2.0 * np.quantile(point_spacing(points, tree, neighbours, at=sample), 0.999)
-    dist, nearest = tree.query(centroids, k=1, workers=-1, distance_upper_bound=certain * generous)
+    from scipy.spatial import cKDTree
+    step = int(max(1, min(every, len(points) // 1000)))
+    sample = tree.indices[::step]
+    spacing = point_spacing(points, tree, neighbours, at=sample)
+    sample_tree = cKDTree(points[sample])
+    _, near = sample_tree.query(points[sample], k=min(smooth, len(sample)), workers=-1)
+    return sample_tree, np.median(spacing[near.reshape(len(sample), -1)], axis=1)
+
+
+def _edges(triangles):
+    """Unique undirected edges: (their vertex pairs (E,2), each face's three edge ids (M,3),
+    the number of faces on each edge (E,))."""
+    m = len(triangles)
+    ends = np.stack([triangles, np.roll(triangles, -1, axis=1)], -1).reshape(-1, 2)  # 01, 12, 20
+    ends.sort(axis=1)
+    key = ends[:, 0] * (int(triangles.max()) + 1) + ends[:, 1]
+    unique, first, inverse, count = np.unique(key, return_index=True, return_inverse=True,
+                                              return_counts=True)
+    return ends[first], inverse.reshape(m, 3), count
+
+
+def face_distances(vertices, triangles, points, tree, options: TrimOptions):
+    """Distance to the points, in local spacings, at each face's vertices, edge midpoints
+    and centroid: ``(M,7)``; and the spacing at each centroid ``(M,)``.
+
+    Vertices and midpoints are shared by neighbouring faces, so 1M faces cost about
+    3M queries, not 7M. Far queries are slow in a KD-tree and need no exact answer:
+    the search stops at ``certain_spacing`` × a generous spacing (score 1e6 beyond).
+    """
+    n, m = len(vertices), len(triangles)
+    edges, face_edges, _ = _edges(triangles)
+    queries = np.concatenate([vertices, 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]]),
+                              vertices[triangles].mean(axis=1)])
+    sample_tree, sample_spacing = smoothed_spacing(points, tree, options.spacing_neighbours)
+    generous = 2.0 * np.quantile(sample_spacing, 0.999)
+    dist, nearest = tree.query(queries, k=1, workers=-1,
+                               distance_upper_bound=options.certain_spacing * generous)
     found = np.isfinite(dist)
     used, inverse = np.unique(nearest[found], return_inverse=True)
-    spacing = np.full(len(centroids), generous)
-    spacing[found] = point_spacing(points, tree, neighbours, at=used)[inverse]
-    return np.minimum(dist / spacing, 1e6), spacing  # finite, for attributes and averages
+    # The nearest sample of each point used, asked in the tree's (spatial) order.
+    rank = np.empty(len(points), np.int64)
+    rank[tree.indices] = np.arange(len(points))
+    by_place = np.argsort(rank[used])
+    sample_of = np.empty(len(used), np.int64)
+    sample_of[by_place] = sample_tree.query(points[used[by_place]], k=1, workers=-1)[1]
+    spacing = np.full(len(queries), generous)
+    spacing[found] = sample_spacing[sample_of][inverse]
+    r = np.minimum(dist / spacing, 1e6)  # finite, for attributes and averages
+    at_vertex, at_edge, at_centroid = r[:n], r[n:n + len(edges)], r[n + len(edges):]
+    per_face = np.concatenate([at_vertex[triangles], at_edge[face_edges], at_centroid[:, None]], axis=1)
+    return per_face, spacing[n + len(edges):]
+
+
+def area_median(values, weights=_SAMPLE_WEIGHTS):
+    """Per row of ``values`` (M,K): the value below which half the weight lies."""
+    order = np.argsort(values, axis=1)
+    ranked = np.take_along_axis(values, order, axis=1)
+    below = np.cumsum(weights[order], axis=1)
+    pick = np.minimum((below < 0.5 - 1e-9).sum(axis=1), values.shape[1] - 1)
+    return ranked[np.arange(len(values)), pick]
 
 
 def _robust_spread(reference):
@@ -248,17 +319,32 @@ def long_faces(vertices, triangles, max_length: float) -> np.ndarray:
     return face_geometry(vertices, triangles).longest_edges > max_length
 
 
-def grow(triangles, vertex_count, kept, allowed, rings):
-    """Add to ``kept`` the ``allowed`` faces within ``rings`` vertex rings of it."""
-    kept = kept.copy()
-    for _ in range(rings):
-        touched = np.zeros(vertex_count, bool)
-        touched[triangles[kept].ravel()] = True
-        added = touched[triangles].any(axis=1) & allowed & ~kept
-        if not added.any():
-            break
-        kept |= added
-    return kept
+def stretched_regions_at_border(triangles, long, removed):
+    """The ``long`` faces whose region (long faces sharing edges) reaches the mesh's open
+    border (an edge of one face only) or a ``removed`` face: taking such a region off
+    moves the border; taking off a region enclosed by other faces would open a hole."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    m = len(triangles)
+    if not long.any():
+        return long.copy()
+    _, face_edges, count = _edges(triangles)
+    # Faces on the same edge, one pair per consecutive two (a non-manifold edge chains them).
+    edge_of = face_edges.ravel()
+    face_of = np.repeat(np.arange(m), 3)
+    order = np.argsort(edge_of, kind="stable")
+    edge_of, face_of = edge_of[order], face_of[order]
+    same = edge_of[1:] == edge_of[:-1]
+    a, b = face_of[:-1][same], face_of[1:][same]
+    inside = long[a] & long[b]
+    graph = coo_matrix((np.ones(int(inside.sum()), np.int8), (a[inside], b[inside])), shape=(m, m))
+    _, region = connected_components(graph, directed=False)
+    reaches = np.zeros(m, bool)  # by region label
+    reaches[region[long & (count[face_edges] == 1).any(axis=1)]] = True
+    for p, q in ((a, b), (b, a)):
+        touching = long[p] & removed[q]
+        reaches[region[p[touching]]] = True
+    return long & reaches[region]
 
 
 def classify(vertices, triangles, points=None, cameras: list | None = None,
@@ -268,8 +354,9 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
 
     ``vertices`` (N,3), ``triangles`` (M,3) in the points' coordinates;
     ``points`` (K,3) the supporting cloud (None: geometric criteria only);
-    ``cameras`` optional; ``density`` optional (N,) Poisson density per vertex;
-    ``reference`` the :attr:`TrimResult.reference` of the run that trimmed this mesh.
+    ``cameras`` optional; ``density`` optional (N,) Poisson density per vertex (used in
+    geometric mode); ``reference`` the :attr:`TrimResult.reference` of the run that
+    trimmed this mesh (geometric mode).
     """
     options = options or TrimOptions()
     vertices = np.asarray(vertices, np.float64).reshape(-1, 3)
@@ -282,14 +369,6 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
                           ["the mesh has no faces: nothing to trim"])
     _progress(progress, 0.02, "measuring faces")
     centroids, _normals, areas, longest = face_geometry(vertices, triangles)
-    face_density = None
-    if density is not None and options.use_density:
-        density = np.asarray(density, np.float64).ravel()
-        if len(density) == len(vertices) and np.isfinite(density).all():
-            face_density = density[triangles].mean(axis=1)
-        else:
-            warnings.append("the density attribute does not match the vertices: not used")
-
     reasons = np.zeros(m, np.uint8)
     views = None
     have_points = points is not None and len(points) >= 4
@@ -301,9 +380,9 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         points = np.asarray(points, np.float64).reshape(-1, 3)
         _progress(progress, 0.05, "indexing the point cloud")
         tree = cKDTree(points)
-        _progress(progress, 0.15, "distance from faces to points, in point spacings")
-        score, spacing = distance_in_spacings(centroids, points, tree, options.spacing_neighbours,
-                                              options.certain_spacing)
+        _progress(progress, 0.15, "distance from faces to points, over their area, in point spacings")
+        distances, spacing = face_distances(vertices, triangles, points, tree, options)
+        score = area_median(distances)
         surface = score <= options.near_spacing
         surface_area = areas[surface].sum() / max(areas.sum(), 1e-300)
         if surface_area < options.min_surface_fraction:
@@ -312,66 +391,55 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
                 "and the points do not belong together (or are in different coordinates); "
                 "nothing was marked")
             return TrimResult(np.zeros(m, bool), score, reasons, areas, "points", warnings)
-        candidate = ~surface
-        reasons[candidate & (score > options.far_spacing)] |= FAR
-        weak_votes = np.zeros(m, np.int8)
-        supported = np.zeros(m, bool)
+        cocoon = score > options.far_spacing
+        reasons[cocoon] |= FAR
         mode = "points"
         if cameras is not None and len(cameras) and options.use_cameras:
             mode = "points+cameras"
             _progress(progress, 0.60, "camera support")
-            # Beyond certain_spacing the cameras cannot change the label: skip those.
-            idx = np.flatnonzero(candidate & (score <= options.certain_spacing))
+            # Only just beyond far can the cameras change the label.
+            idx = np.flatnonzero(cocoon & (score <= options.certain_spacing))
             seen, through = camera_support(centroids[idx], spacing[idx], points, cameras,
                                            options.depth_points)
             views = np.full(m, -1, np.int32)
             views[idx] = seen
-            supported[idx] = (seen >= options.min_views) & (seen > through)
-            unseen = candidate & ~supported
-            reasons[unseen] |= UNSEEN
-            weak_votes += unseen
+            supported = (seen >= options.min_views) & (seen > through)
+            cocoon[idx[supported]] = False
+            reasons[idx[~supported]] |= UNSEEN
         elif cameras is not None and options.use_cameras:
             warnings.append("no cameras found: camera support not used")
-        if face_density is not None:
-            low = _robust_low(face_density, face_density[surface], options.density_mads)
-            reasons[candidate & low] |= LOW_DENSITY
-            weak_votes += candidate & low
-        long = longest > options.long_edge_factor * np.median(longest[surface])
-        reasons[candidate & long] |= LONG
-        weak_votes += candidate & long
-        # Far: cocoon unless a camera sees it on the surface; certain: cocoon.
-        # In the band between near and far, two weak criteria must agree.
-        cocoon = ((score > options.certain_spacing)
-                  | ((score > options.far_spacing) & ~supported)
-                  | (candidate & (weak_votes >= 2)))
-        # Growing back only into faces that are not certainly far.
-        allowed = score <= options.certain_spacing
     else:
         mode = "geometric"
+        face_density = None
+        if density is not None and options.use_density:
+            density = np.asarray(density, np.float64).ravel()
+            if len(density) == len(vertices) and np.isfinite(density).all():
+                face_density = density[triangles].mean(axis=1)
+            else:
+                warnings.append("the density attribute does not match the vertices: not used")
         warnings.append("no point cloud: geometric criteria only (face size"
                         + (", Poisson density" if face_density is not None else "")
                         + "); distance and camera support were not used")
         reference = dict(reference or {})
         edge = reference.setdefault("median_edge", float(np.median(longest)))
         score = longest / edge
-        cocoon = score > options.long_edge_factor
-        reasons[cocoon] |= LONG
+        cocoon = np.zeros(m, bool)
         if face_density is not None:
             if "density_median" not in reference:
                 reference["density_median"], reference["density_mad"] = _robust_spread(face_density)
-            low = _below(face_density, reference["density_median"], reference["density_mad"],
-                         options.density_mads)
-            reasons[low] |= LOW_DENSITY
-            cocoon |= low
-        allowed = ~cocoon | (score <= 2 * options.long_edge_factor)
+            cocoon = _below(face_density, reference["density_median"], reference["density_mad"],
+                            options.density_mads)
+            reasons[cocoon] |= LOW_DENSITY
+        _progress(progress, 0.50, "regions of long faces")
+        long = stretched_regions_at_border(triangles, (score > options.long_edge_factor) & ~cocoon,
+                                           cocoon)
+        reasons[long] |= LONG
+        cocoon |= long
 
-    _progress(progress, 0.80, "growing the kept region")
-    kept = grow(triangles, len(vertices), ~cocoon, allowed, options.grow_rings)
     _progress(progress, 0.88, "dropping loose pieces")
-    pieces_kept = drop_small_pieces(triangles, len(vertices), areas, kept,
-                                    options.min_piece_fraction)
-    reasons[kept & ~pieces_kept] |= LOOSE
-    cocoon = ~pieces_kept
+    kept = drop_small_pieces(triangles, len(vertices), areas, ~cocoon, options.min_piece_fraction)
+    reasons[~cocoon & ~kept] |= LOOSE
+    cocoon = ~kept
     reasons[~cocoon] = 0
     _progress(progress, 1.0, f"{cocoon.sum()} of {m} faces are cocoon")
     return TrimResult(cocoon, score, reasons, areas, mode, warnings, views,
