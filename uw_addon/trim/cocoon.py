@@ -46,6 +46,7 @@ UNSEEN = 2        # just beyond far, and no camera saw it on the observed surfac
 LOW_DENSITY = 4   # Poisson density low for this mesh (geometric mode)
 LONG = 8          # in a region of long faces that reaches the border (geometric mode)
 LOOSE = 16        # in a small piece cut off from the model
+TOOTH = 32        # all three corners on the cocoon: a tooth of the cut
 
 # Where a face's distance is measured, and the weight of each place in its area
 # (the degree-3 quadrature on a triangle): 3 vertices, 3 edge midpoints, the centroid.
@@ -57,8 +58,8 @@ class TrimOptions:
     """Thresholds of the cocoon test; the defaults are meant to work untuned."""
 
     near_spacing: float = 2.0       # closer than this (in point spacings): surely surface
-    far_spacing: float = 4.25       # more than half of the area beyond: cocoon, unless a camera sees it
-    certain_spacing: float = 5.0    # beyond: cocoon whatever the cameras say
+    far_spacing: float = 4.5        # more than half of the area beyond: cocoon, unless a camera sees it
+    certain_spacing: float = 5.25   # beyond: cocoon whatever the cameras say
     spacing_neighbours: int = 6     # a point's spacing = mean distance to this many neighbours
     use_cameras: bool = True
     min_views: int = 1              # cameras that must see a face on the surface to keep it
@@ -76,7 +77,7 @@ class TrimResult:
     cocoon: np.ndarray      # (M,) bool: the face is extrapolated geometry
     score: np.ndarray       # (M,) distance to the points in spacings, over the face's area
     #                         (its weighted median); geometric mode: longest edge / median
-    reasons: np.ndarray     # (M,) uint8 bit set of FAR, UNSEEN, LOW_DENSITY, LONG, LOOSE
+    reasons: np.ndarray     # (M,) uint8 bit set of FAR, UNSEEN, LOW_DENSITY, LONG, LOOSE, TOOTH
     area: np.ndarray        # (M,) face areas
     mode: str               # "points+cameras", "points" or "geometric"
     warnings: list = field(default_factory=list)
@@ -347,6 +348,24 @@ def stretched_regions_at_border(triangles, long, removed):
     return long & reaches[region]
 
 
+def teeth_of_the_cut(triangles, vertex_count, cocoon, rounds: int = 10):
+    """Kept faces whose three corners all lie on cocoon faces (repeated until none is
+    left). They are the ragged cut's teeth, and Blender's Edit mode, which selects a face
+    when all its vertices are, would show them selected in the preview while Apply kept
+    them."""
+    cocoon = cocoon.copy()
+    teeth = np.zeros(len(triangles), bool)
+    for _ in range(rounds):
+        corner = np.zeros(vertex_count, bool)
+        corner[triangles[cocoon].ravel()] = True
+        new = ~cocoon & corner[triangles].all(axis=1)
+        if not new.any():
+            break
+        cocoon |= new
+        teeth |= new
+    return teeth
+
+
 def classify(vertices, triangles, points=None, cameras: list | None = None,
              density=None, options: TrimOptions | None = None, progress=None,
              reference: dict | None = None) -> TrimResult:
@@ -436,6 +455,9 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         reasons[long] |= LONG
         cocoon |= long
 
+    teeth = teeth_of_the_cut(triangles, len(vertices), cocoon)
+    reasons[teeth] |= TOOTH
+    cocoon |= teeth
     _progress(progress, 0.88, "dropping loose pieces")
     kept = drop_small_pieces(triangles, len(vertices), areas, ~cocoon, options.min_piece_fraction)
     reasons[~cocoon & ~kept] |= LOOSE
