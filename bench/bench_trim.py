@@ -1,18 +1,26 @@
-"""Cocoon trimming bench (issue 5): ground truth, real data with renders, speed.
+"""Cocoon trimming bench (issues 5 and 13): ground truth, real data with renders, speed.
 
-    .venv/bin/python bench/bench_trim.py [--skip-truth] [--skip-real] [--skip-speed]
+    .venv/bin/python bench/bench_trim.py [--skip-truth] [--skip-sheets] [--skip-real] [--skip-speed]
+
+"today" is the classification of commit TODAY (before issue 13), read from git and
+run in the same process on the same arrays, beside the current one.
 
 1. Ground truth: a wreck on a seabed, surveyed patch sampled into 150k points at
    two noise levels, meshed by real Poisson (pycolmap) with the cocoon kept; faces
    labelled by the distance from their centroid to the TRUE surface. Prints the
    area-weighted precision and recall of the removed faces and the kept share of
    the true surface (targets: >= 0.97, >= 0.97, >= 99%).
-2. Real data: marychrisgo_colmap_dense_poisson (imported with the project's
+2. Sheets: a hull standing over an unseen gap on a seabed (tests/trim_synthetic.py),
+   150k points, Poisson bridging hull and seabed with sheets; each face labelled by 16
+   points of its area against the true surfaces; uniform points, then a seabed sampled
+   1.5x sparser than the hull. Points only and points+cameras (targets >= 0.98 each).
+3. Real data: marychrisgo_colmap_dense_poisson (imported with the project's
    importer: sparse points, cameras, Poisson mesh with density) and
-   meshroom_textured_tabletop (an OBJ: no points, geometric criteria only).
-   Workbench renders before (cocoon in red) and after, under bench/out/trim/.
-3. Speed: 1M faces against 1M points (and 50 cameras): the classification, then
-   the whole Blender path (read, classify, preview, delete).
+   meshroom_textured_tabletop (an OBJ: no points, geometric criteria only: the removed
+   area, today's and now). Workbench renders before (cocoon in red) and after, under
+   bench/out/trim/.
+4. Speed: 1M faces against 1M points (and 50 cameras): the classification, today's
+   and now, then the whole Blender path (read, classify, preview, delete).
 """
 
 from __future__ import annotations
@@ -46,6 +54,27 @@ from uw_addon.blender import trim as blender_trim  # noqa: E402
 from uw_addon.geometry.mesh import face_geometry  # noqa: E402
 
 ts = _load("trim_synthetic", ROOT / "tests" / "trim_synthetic.py")
+TODAY = "64c0289"  # the trim before issue 13
+
+
+def _today():
+    """The core classification as it was at TODAY (uw_addon/trim/cocoon.py from git, run
+    against the current geometry package), or None outside a git checkout."""
+    import subprocess
+    import types
+    try:
+        source = subprocess.run(["git", "-C", str(ROOT), "show", f"{TODAY}:uw_addon/trim/cocoon.py"],
+                                capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    module = types.ModuleType("uw_addon.trim.cocoon_today")
+    module.__package__ = "uw_addon.trim"
+    sys.modules[module.__name__] = module  # dataclasses look their module up
+    exec(compile(source, f"{TODAY}:uw_addon/trim/cocoon.py", "exec"), module.__dict__)
+    return module
+
+
+today = _today()
 
 
 def ground_truth():
@@ -63,20 +92,56 @@ def ground_truth():
                                                                density=scene.density)),
                               ("points only", dict(points=scene.points)),
                               ("geometric (no points)", dict(points=None, density=scene.density))):
-            started = time.perf_counter()
-            result = trim.classify(scene.vertices, scene.triangles, **kwargs)
-            seconds = time.perf_counter() - started
-            precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
-            again = trim.classify(scene.vertices, scene.triangles[~result.cocoon], **kwargs,
-                                  reference=result.reference)
-            line = (f"  {label:24s} precision {precision:.4f}  recall {recall:.4f}  "
-                    f"true surface kept {kept:.2%}  second run removes {again.faces_removed}  "
-                    f"({seconds:.2f} s)")
-            if label.startswith("points+cameras"):
-                passed = precision >= 0.97 and recall >= 0.97 and kept >= 0.99 and again.faces_removed == 0
-                ok &= passed
-                line += "  PASS" if passed else "  FAIL"
-            print(line)
+            for which, module in (("today", today), ("now", trim)):
+                if module is None:
+                    continue
+                started = time.perf_counter()
+                result = module.classify(scene.vertices, scene.triangles, **kwargs)
+                seconds = time.perf_counter() - started
+                precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
+                again = module.classify(scene.vertices, scene.triangles[~result.cocoon], **kwargs,
+                                        reference=result.reference)
+                line = (f"  {label:24s} {which:5s} precision {precision:.4f}  recall {recall:.4f}  "
+                        f"true surface kept {kept:.2%}  second run removes {again.faces_removed}  "
+                        f"({seconds:.2f} s)")
+                if which == "now" and label.startswith("points+cameras"):
+                    passed = precision >= 0.97 and recall >= 0.97 and kept >= 0.99 and again.faces_removed == 0
+                    ok &= passed
+                    line += "  PASS" if passed else "  FAIL"
+                print(line)
+    return ok
+
+
+def sheets():
+    print("== 2. sheets between a hull and the seabed, real Poisson ==")
+    ok = True
+    for sparse in (1.0, 1.5):
+        started = time.perf_counter()
+        scene = ts.make_sheets_scene(OUT / f"sheets_{sparse}", size=1.0, count=150_000, depth=9,
+                                     noise=0.004, sparse=sparse, truth_cell=0.01)
+        built = time.perf_counter() - started
+        areas = face_geometry(scene.vertices, scene.triangles).areas
+        print(f"seabed spacing {sparse:.1f}x the hull's (hull tolerance {scene.tolerance * 1000:.0f} mm): "
+              f"{len(scene.triangles)} faces, spurious {areas[scene.truth_cocoon].sum() / areas.sum():.1%} "
+              f"of the area (built in {built:.0f} s)")
+        for label, kwargs in (("points only", dict(points=scene.points)),
+                              ("points+cameras", dict(points=scene.points, cameras=scene.cameras)),
+                              ("geometric (no points)", dict(points=None, density=scene.density))):
+            for which, module in (("today", today), ("now", trim)):
+                if module is None:
+                    continue
+                started = time.perf_counter()
+                result = module.classify(scene.vertices, scene.triangles, **kwargs)
+                seconds = time.perf_counter() - started
+                precision, recall, kept = ts.area_scores(scene.truth_cocoon, result.cocoon, result.area)
+                line = (f"  {label:22s} {which:5s} precision {precision:.4f}  recall {recall:.4f}  "
+                        f"true surface kept {kept:.2%}  ({seconds:.2f} s)")
+                if which == "now" and label != "geometric (no points)":
+                    again = trim.classify(scene.vertices, scene.triangles[~result.cocoon], **kwargs)
+                    passed = precision >= 0.98 and recall >= 0.98
+                    ok &= passed
+                    line += f"  second run removes {again.faces_removed}" + ("  PASS" if passed else "  FAIL")
+                print(line)
     return ok
 
 
@@ -143,12 +208,22 @@ def _trim_and_render(bpy, obj, name, after_colour):
     result = blender_trim.classify(data)
     seconds = time.perf_counter() - started
     summary = result.summary()
+    removed_area = float(result.area[result.cocoon].sum())
     print(f"  {name}: {summary['faces_before']} faces, {summary['faces_removed']} removed, "
-          f"{summary['area_removed_fraction']:.1%} of the area; criteria: {summary['mode']}; "
+          f"{removed_area:.4g} of {result.area.sum():.4g} square units "
+          f"({summary['area_removed_fraction']:.2%} of the area); criteria: {summary['mode']}; "
           f"points: {data.points_name} ({0 if data.points is None else len(data.points)}), "
           f"cameras: {0 if data.cameras is None else len(data.cameras)} ({seconds:.2f} s)")
     for warning in summary["warnings"]:
         print(f"    warning: {warning}")
+    if today is not None:
+        old = today.classify(data.vertices, data.triangles, data.points, data.cameras, data.density,
+                             reference=data.reference)
+        old_cocoon, _ = blender_trim.polygon_vote(data.triangle_polygon, data.polygon_count, old.cocoon, old.area)
+        print(f"    today ({TODAY}): {int(old_cocoon.sum())} removed, {result.area[old_cocoon].sum():.4g} "
+              f"square units ({result.area[old_cocoon].sum() / result.area.sum():.2%}); "
+              f"{int((old_cocoon & ~result.cocoon).sum())} of them kept now")
+        _workbench(bpy, obj, OUT / f"{name}_before_today.png", after_colour, old_cocoon)
     _workbench(bpy, obj, OUT / f"{name}_before.png", after_colour, result.cocoon)
     blender_trim.write_preview(obj, result)
     blender_trim.delete_faces(obj, result.cocoon, result.trim_result.reference)
@@ -159,7 +234,7 @@ def _trim_and_render(bpy, obj, name, after_colour):
 
 
 def real_data():
-    print("== 2. real data ==")
+    print("== 3. real data ==")
     import bpy
 
     from uw_addon import import_model
@@ -184,7 +259,7 @@ def real_data():
 
 
 def speed():
-    print("== 3. speed: 1M faces against 1M points ==")
+    print("== 4. speed: 1M faces against 1M points ==")
     rng = np.random.default_rng(0)
     n = 708  # (n-1)^2 * 2 = 1.0M triangles: a 20 m sheet, the points cover its middle 60%
     xs, ys = np.meshgrid(np.linspace(-10, 10, n), np.linspace(-10, 10, n))
@@ -199,11 +274,18 @@ def speed():
     print(f"  {len(triangles)} faces, {len(points)} points, {len(cameras)} cameras")
     print(f"  load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
           "(other work on the machine stretches wall time; CPU time is given beside it)")
-    started, cpu = time.perf_counter(), time.process_time()
-    result = trim.classify(vertices, triangles, points, cameras)
-    core = time.perf_counter() - started
-    print(f"  classification: {core:.2f} s wall, {time.process_time() - cpu:.2f} s CPU (target 15 s), "
-          f"{result.faces_removed} faces marked")
+    core = None
+    for which, module in (("today", today), ("now", trim)):
+        if module is None:
+            continue
+        for label, shots in (("points only", None), ("points+cameras", cameras)):
+            started, cpu = time.perf_counter(), time.process_time()
+            result = module.classify(vertices, triangles, points, shots)
+            wall = time.perf_counter() - started
+            print(f"  classification, {label:15s} {which:5s}: {wall:.2f} s wall, "
+                  f"{time.process_time() - cpu:.2f} s CPU (target 15 s), {result.faces_removed} faces marked")
+            if which == "now":
+                core = max(core or 0.0, wall)
 
     import bpy
 
@@ -239,13 +321,18 @@ def speed():
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-truth", action="store_true")
+    parser.add_argument("--skip-sheets", action="store_true")
     parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--skip-speed", action="store_true")
     args = parser.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     ok = True
+    if today is None:
+        print(f"(today's figures need the git history: commit {TODAY} not found)")
     if not args.skip_truth:
         ok &= ground_truth()
+    if not args.skip_sheets:
+        ok &= sheets()
     if not args.skip_real:
         real_data()
     if not args.skip_speed:

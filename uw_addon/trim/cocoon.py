@@ -450,8 +450,12 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
                             options.density_mads)
             reasons[cocoon] |= LOW_DENSITY
         _progress(progress, 0.50, "regions of long faces")
-        long = stretched_regions_at_border(triangles, (score > options.long_edge_factor) & ~cocoon,
-                                           cocoon)
+        long = (score > options.long_edge_factor) & ~cocoon
+        # A long face beside ordinary ones, and not very long, is the surface's own border face.
+        ordinary = np.zeros(len(vertices), bool)
+        ordinary[triangles[~long & ~cocoon].ravel()] = True
+        long &= ~(ordinary[triangles].any(axis=1) & (score <= 2 * options.long_edge_factor))
+        long = stretched_regions_at_border(triangles, long, cocoon)
         reasons[long] |= LONG
         cocoon |= long
 
