@@ -110,6 +110,32 @@ def test_geometric_mode_keeps_a_stretched_wall_and_trims_a_stretched_border():
     assert result.cocoon.sum() == len(flap)
 
 
+def test_a_gap_in_the_points_over_the_surface_is_not_cut_out():
+    """A small patch of surface the points missed (enclosed by surface, nowhere far) is a
+    gap in the cloud, not a cocoon: no hole is cut there, in points or geometric mode;
+    one reaching far goes. The old code kept the points-mode gap only through the ring of
+    faces it grew back (which also kept the sheets' fringes), and cut the low-density
+    patch out in geometric mode."""
+    vertices, triangles = grid(61, size=3.0)           # 5 cm faces
+    rng = np.random.default_rng(4)
+    points = np.c_[rng.random((40_000, 2)) * 3.0, np.zeros(40_000)]  # 1.5 cm spacing
+    gap = np.hypot(points[:, 0] - 1.5, points[:, 1] - 1.5) < 0.1
+    options = trim.TrimOptions(far_spacing=2.0, certain_spacing=8.0)
+    centre = np.hypot(*(vertices[triangles].mean(axis=1)[:, :2] - 1.5).T) < 0.05
+    kept = trim.classify(vertices, triangles, points[~gap], options=options)
+    assert kept.score[centre].min() > 2.0 and not kept.cocoon.any()
+    control = trim.classify(vertices, triangles, points[~gap],
+                            options=trim.TrimOptions(far_spacing=2.0, certain_spacing=8.0, min_hole_fraction=0))
+    assert control.cocoon[centre].all()
+    far = trim.classify(vertices, triangles, points[~gap], options=trim.TrimOptions(far_spacing=2.0, certain_spacing=3.0))
+    assert far.cocoon[centre].all()
+    # Geometric mode: a low-density patch in the middle of the surface stays too.
+    density = np.ones(len(vertices)) + 0.01 * rng.random(len(vertices))
+    density[np.hypot(vertices[:, 0] - 1.5, vertices[:, 1] - 1.5) < 0.2] = 0.5
+    geometric = trim.classify(vertices, triangles, density=density)
+    assert geometric.mode == "geometric" and not geometric.cocoon.any()
+
+
 def test_geometric_density_without_spread_marks_nothing_by_density():
     """Quantised density (more than half the values equal): a zero MAD must not turn
     'below the median' into 'low'."""

@@ -68,6 +68,7 @@ class TrimOptions:
     long_edge_factor: float = 4.0   # long face: longest edge above this × the median
     grow_rings: int = 0             # unused (kept for callers that still pass it)
     min_piece_fraction: float = 0.02  # kept pieces below this × largest piece's area go
+    min_hole_fraction: float = 0.02   # holes (enclosed, near) below this × the kept area stay
     min_surface_fraction: float = 0.1  # less surface area than this near the points: wrong pairing
     depth_points: int = 200_000     # support points projected per camera for its depth buffer
 
@@ -129,64 +130,59 @@ def point_spacing(points, tree=None, neighbours: int = 6, at=None) -> np.ndarray
     return np.where(spacing > 0, spacing, median)
 
 
-def smoothed_spacing(points, tree, neighbours: int = 6, every: int = 8, smooth: int = 16):
-    """The local spacing as a smooth field: ``(sample tree, spacing at each sample)``.
+def smoothed_spacing(points, tree, neighbours: int = 6, every: int = 8, smooth: int = 16) -> np.ndarray:
+    """The local spacing as a smooth field: a value for each point.
 
-    One point in ``every`` (at least a thousand) is a sample; its value is the median
-    point spacing over its ``smooth`` nearest samples, about ``every`` × ``smooth``
-    points around it. Unsmoothed, the spacing varies by some 10% from point to point
-    and a rim point's is inflated (half its neighbourhood is empty), which moved the
-    far threshold by a face or two exactly where the cocoon starts. Samples are taken
-    in the tree's own order (``tree.indices``): evenly spread, and queries in that order
-    run three times faster than in random order.
+    One point in ``every`` along the tree's own order (``tree.indices``, which keeps
+    neighbours together) is a sample; its value is the median point spacing over its
+    ``smooth`` nearest samples, about ``every`` × ``smooth`` points around it, and the
+    points between two samples in that order take the earlier one's. Unsmoothed, the
+    spacing varies by some 10% from point to point and a rim point's is inflated (half
+    its neighbourhood is empty), which moved the far threshold by a face or two exactly
+    where the cocoon starts. Queries in the tree's order run three times faster than in
+    random order.
     """
     from scipy.spatial import cKDTree
     step = int(max(1, min(every, len(points) // 1000)))
     sample = tree.indices[::step]
     spacing = point_spacing(points, tree, neighbours, at=sample)
-    sample_tree = cKDTree(points[sample])
-    _, near = sample_tree.query(points[sample], k=min(smooth, len(sample)), workers=-1)
-    return sample_tree, np.median(spacing[near.reshape(len(sample), -1)], axis=1)
+    _, near = cKDTree(points[sample]).query(points[sample], k=min(smooth, len(sample)), workers=-1)
+    smoothed = np.median(spacing[near.reshape(len(sample), -1)], axis=1)
+    field = np.empty(len(points))
+    field[tree.indices] = np.repeat(smoothed, step)[:len(points)]
+    return field
 
 
-def _edges(triangles):
+def _edges(triangles, vertex_count):
     """Unique undirected edges: (their vertex pairs (E,2), each face's three edge ids (M,3),
     the number of faces on each edge (E,))."""
-    m = len(triangles)
     ends = np.stack([triangles, np.roll(triangles, -1, axis=1)], -1).reshape(-1, 2)  # 01, 12, 20
     ends.sort(axis=1)
-    key = ends[:, 0] * (int(triangles.max()) + 1) + ends[:, 1]
-    unique, first, inverse, count = np.unique(key, return_index=True, return_inverse=True,
-                                              return_counts=True)
-    return ends[first], inverse.reshape(m, 3), count
+    unique, inverse = np.unique(ends[:, 0] * vertex_count + ends[:, 1], return_inverse=True)
+    pairs = np.stack([unique // vertex_count, unique % vertex_count], 1)
+    return pairs, inverse.reshape(len(triangles), 3), np.bincount(inverse, minlength=len(unique))
 
 
-def face_distances(vertices, triangles, points, tree, options: TrimOptions):
+def face_distances(vertices, triangles, points, tree, options: TrimOptions, edges=None):
     """Distance to the points, in local spacings, at each face's vertices, edge midpoints
-    and centroid: ``(M,7)``; and the spacing at each centroid ``(M,)``.
+    and centroid: ``(M,7)``; and the spacing at each centroid ``(M,)``. ``edges``: the
+    mesh's ``(vertex pairs, each face's edge ids)`` if already known.
 
     Vertices and midpoints are shared by neighbouring faces, so 1M faces cost about
     3M queries, not 7M. Far queries are slow in a KD-tree and need no exact answer:
     the search stops at ``certain_spacing`` × a generous spacing (score 1e6 beyond).
     """
-    n, m = len(vertices), len(triangles)
-    edges, face_edges, _ = _edges(triangles)
+    n = len(vertices)
+    edges, face_edges = edges if edges is not None else _edges(triangles, n)[:2]
     queries = np.concatenate([vertices, 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]]),
                               vertices[triangles].mean(axis=1)])
-    sample_tree, sample_spacing = smoothed_spacing(points, tree, options.spacing_neighbours)
-    generous = 2.0 * np.quantile(sample_spacing, 0.999)
+    field = smoothed_spacing(points, tree, options.spacing_neighbours)
+    generous = 2.0 * np.quantile(field, 0.999)
     dist, nearest = tree.query(queries, k=1, workers=-1,
                                distance_upper_bound=options.certain_spacing * generous)
     found = np.isfinite(dist)
-    used, inverse = np.unique(nearest[found], return_inverse=True)
-    # The nearest sample of each point used, asked in the tree's (spatial) order.
-    rank = np.empty(len(points), np.int64)
-    rank[tree.indices] = np.arange(len(points))
-    by_place = np.argsort(rank[used])
-    sample_of = np.empty(len(used), np.int64)
-    sample_of[by_place] = sample_tree.query(points[used[by_place]], k=1, workers=-1)[1]
     spacing = np.full(len(queries), generous)
-    spacing[found] = sample_spacing[sample_of][inverse]
+    spacing[found] = field[nearest[found]]
     r = np.minimum(dist / spacing, 1e6)  # finite, for attributes and averages
     at_vertex, at_edge, at_centroid = r[:n], r[n:n + len(edges)], r[n + len(edges):]
     per_face = np.concatenate([at_vertex[triangles], at_edge[face_edges], at_centroid[:, None]], axis=1)
@@ -320,32 +316,67 @@ def long_faces(vertices, triangles, max_length: float) -> np.ndarray:
     return face_geometry(vertices, triangles).longest_edges > max_length
 
 
-def stretched_regions_at_border(triangles, long, removed):
+class EdgeRegions:
+    """Faces joined across shared edges, for regions of faces and the mesh's open border."""
+
+    def __init__(self, triangles):
+        m = len(triangles)
+        self.pairs, self.face_edges, count = _edges(triangles, int(triangles.max()) + 1)
+        face_edges = self.face_edges
+        self.on_border = (count[face_edges] == 1).any(axis=1)  # an edge of this face only
+        # Faces on the same edge, one pair per consecutive two (a non-manifold edge chains them).
+        edge_of = face_edges.ravel()
+        face_of = np.repeat(np.arange(m), 3)
+        order = np.argsort(edge_of, kind="stable")
+        edge_of, face_of = edge_of[order], face_of[order]
+        same = edge_of[1:] == edge_of[:-1]
+        self.a, self.b = face_of[:-1][same], face_of[1:][same]
+        self.count = m
+
+    def label(self, mask):
+        """Region label of each face among ``mask`` (faces outside get labels of their own)."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+        inside = mask[self.a] & mask[self.b]
+        graph = coo_matrix((np.ones(int(inside.sum()), np.int8), (self.a[inside], self.b[inside])),
+                           shape=(self.count, self.count))
+        return connected_components(graph, directed=False)[1]
+
+    def touching(self, region, mask, other):
+        """Per region label: a face of ``mask`` shares an edge with a face of ``other``."""
+        touches = np.zeros(self.count, bool)
+        for p, q in ((self.a, self.b), (self.b, self.a)):
+            hit = mask[p] & other[q]
+            touches[region[p[hit]]] = True
+        return touches
+
+
+def stretched_regions_at_border(regions: EdgeRegions, long, removed):
     """The ``long`` faces whose region (long faces sharing edges) reaches the mesh's open
-    border (an edge of one face only) or a ``removed`` face: taking such a region off
-    moves the border; taking off a region enclosed by other faces would open a hole."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    m = len(triangles)
+    border or a ``removed`` face: taking such a region off moves the border; taking off
+    a region enclosed by other faces would open a hole."""
     if not long.any():
         return long.copy()
-    _, face_edges, count = _edges(triangles)
-    # Faces on the same edge, one pair per consecutive two (a non-manifold edge chains them).
-    edge_of = face_edges.ravel()
-    face_of = np.repeat(np.arange(m), 3)
-    order = np.argsort(edge_of, kind="stable")
-    edge_of, face_of = edge_of[order], face_of[order]
-    same = edge_of[1:] == edge_of[:-1]
-    a, b = face_of[:-1][same], face_of[1:][same]
-    inside = long[a] & long[b]
-    graph = coo_matrix((np.ones(int(inside.sum()), np.int8), (a[inside], b[inside])), shape=(m, m))
-    _, region = connected_components(graph, directed=False)
-    reaches = np.zeros(m, bool)  # by region label
-    reaches[region[long & (count[face_edges] == 1).any(axis=1)]] = True
-    for p, q in ((a, b), (b, a)):
-        touching = long[p] & removed[q]
-        reaches[region[p[touching]]] = True
+    region = regions.label(long)
+    reaches = regions.touching(region, long, removed)
+    reaches[region[long & regions.on_border]] = True
     return long & reaches[region]
+
+
+def small_holes(regions: EdgeRegions, cocoon, areas, fraction, near=None):
+    """The ``cocoon`` faces whose region (sharing edges) is a hole in the kept surface: it
+    borders kept faces, does not reach the open border, holds less than ``fraction`` of the
+    kept area, and (if ``near`` is given) lies all within it. That is a gap in the points
+    over real surface, not a cocoon, which wraps the model and strays far from it."""
+    if not cocoon.any():
+        return cocoon.copy()
+    region = regions.label(cocoon)
+    area = np.bincount(region[cocoon], weights=areas[cocoon], minlength=regions.count)
+    hole = regions.touching(region, cocoon, ~cocoon) & (area < fraction * areas[~cocoon].sum())
+    hole[region[cocoon & regions.on_border]] = False
+    if near is not None:
+        hole[region[cocoon & ~near]] = False
+    return cocoon & hole[region]
 
 
 def teeth_of_the_cut(triangles, vertex_count, cocoon, rounds: int = 10):
@@ -388,6 +419,7 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
                           ["the mesh has no faces: nothing to trim"])
     _progress(progress, 0.02, "measuring faces")
     centroids, _normals, areas, longest = face_geometry(vertices, triangles)
+    regions = EdgeRegions(triangles)
     reasons = np.zeros(m, np.uint8)
     views = None
     have_points = points is not None and len(points) >= 4
@@ -400,7 +432,8 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         _progress(progress, 0.05, "indexing the point cloud")
         tree = cKDTree(points)
         _progress(progress, 0.15, "distance from faces to points, over their area, in point spacings")
-        distances, spacing = face_distances(vertices, triangles, points, tree, options)
+        distances, spacing = face_distances(vertices, triangles, points, tree, options,
+                                            (regions.pairs, regions.face_edges))
         score = area_median(distances)
         surface = score <= options.near_spacing
         surface_area = areas[surface].sum() / max(areas.sum(), 1e-300)
@@ -455,10 +488,11 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         ordinary = np.zeros(len(vertices), bool)
         ordinary[triangles[~long & ~cocoon].ravel()] = True
         long &= ~(ordinary[triangles].any(axis=1) & (score <= 2 * options.long_edge_factor))
-        long = stretched_regions_at_border(triangles, long, cocoon)
+        long = stretched_regions_at_border(regions, long, cocoon)
         reasons[long] |= LONG
         cocoon |= long
 
+    _progress(progress, 0.80, "the cut's teeth go")
     teeth = teeth_of_the_cut(triangles, len(vertices), cocoon)
     reasons[teeth] |= TOOTH
     cocoon |= teeth
@@ -466,6 +500,9 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
     kept = drop_small_pieces(triangles, len(vertices), areas, ~cocoon, options.min_piece_fraction)
     reasons[~cocoon & ~kept] |= LOOSE
     cocoon = ~kept
+    _progress(progress, 0.94, "small holes stay")
+    cocoon &= ~small_holes(regions, cocoon, areas, options.min_hole_fraction,
+                           score <= options.certain_spacing if have_points else None)
     reasons[~cocoon] = 0
     _progress(progress, 1.0, f"{cocoon.sum()} of {m} faces are cocoon")
     return TrimResult(cocoon, score, reasons, areas, mode, warnings, views,
