@@ -124,10 +124,11 @@ def test_a_gap_in_the_points_over_the_surface_is_not_cut_out():
     centre = np.hypot(*(vertices[triangles].mean(axis=1)[:, :2] - 1.5).T) < 0.05
     kept = trim.classify(vertices, triangles, points[~gap], options=options)
     assert kept.score[centre].min() > 2.0 and not kept.cocoon.any()
-    control = trim.classify(vertices, triangles, points[~gap],
-                            options=trim.TrimOptions(far_spacing=2.0, certain_spacing=8.0, min_hole_fraction=0))
+    no_holes = trim.TrimOptions(far_spacing=2.0, certain_spacing=8.0, min_hole_fraction=0)
+    control = trim.classify(vertices, triangles, points[~gap], options=no_holes)
     assert control.cocoon[centre].all()
-    far = trim.classify(vertices, triangles, points[~gap], options=trim.TrimOptions(far_spacing=2.0, certain_spacing=3.0))
+    reaching_far = trim.TrimOptions(far_spacing=2.0, certain_spacing=3.0)
+    far = trim.classify(vertices, triangles, points[~gap], options=reaching_far)
     assert far.cocoon[centre].all()
     # Geometric mode: a low-density patch in the middle of the surface stays too.
     density = np.ones(len(vertices)) + 0.01 * rng.random(len(vertices))

@@ -6,29 +6,36 @@ is the scene side).
 With a point cloud, distance decides, measured over each face's whole area: the
 distance to the nearest point at the face's vertices, edge midpoints and centroid,
 in units of the local point spacing, and the face goes when more than half of its
-area (the weighted median of those seven) lies beyond ``far_spacing``. The spacing is
-smoothed over a few hundred neighbouring points, because one point's own spacing
-varies by about 10% and is inflated at the cloud's rim, where the cocoon starts.
-Cameras can keep a face a little beyond that (up to ``certain_spacing``) if they saw it
-on the observed surface. Then kept pieces much smaller than the largest one go.
+area (the weighted median of the seven) lies beyond ``far_spacing``. The spacing is
+smoothed over about a hundred neighbouring points: one point's own spacing varies by
+some 10% and is inflated at the cloud's rim, exactly where the cocoon starts. Cameras
+can keep a face up to ``certain_spacing`` if they saw it on the observed surface.
 
-Measured (bench/bench_trim.py, area-weighted precision/recall of the removed faces
-against distance to the true surfaces): on a hull standing on a seabed, whose Poisson
-mesh bridges the two with sheets, the centroid-only rule with a ring of faces grown
-back kept 6% of the spurious area (recall 0.94); the rule above removes it (0.99+).
-What did not help there, and is not used with points: the count of points per face
-area (zero on every face more than two spacings from the points, spurious or not),
-the Poisson density (it flags almost every face in the band between near and far,
-spurious or not), growing the kept region back by a ring (it re-adds the fringe of
-sheets and curtains), and cutting thin bridges by a mesh opening (on these cases it
-traded precision for recall one for one).
+Then, in every mode: the cut's teeth (kept faces whose three corners are all on the
+cocoon) go with it; kept pieces much smaller than the largest one go; and small holes
+stay: a cocoon region enclosed by kept faces, small and (with points) nowhere far, is a
+gap in the cloud over real surface, not the cocoon, which wraps the model.
 
-Without a point cloud (geometric mode) the criteria are the mesh's own: Poisson
-density below its own distribution, and face size. A stretched face is not enough:
-a steep wall meshed with long faces is real surface. Stretched faces go only as a
-region (edge-connected long faces) that reaches the mesh's open border or the
-low-density cocoon; a stretched region enclosed by ordinary faces lies on the
-surface its neighbours continue, and removing it would open a hole.
+Measured (bench/bench_trim.py: area-weighted precision/recall of the removed faces
+against the true surfaces, each face judged by 16 points of its area). A hull standing
+over an unseen gap on a seabed, Poisson bridging the two with sheets and hanging a
+curtain from the surveyed rim: the old rule (distance at the centroid, then a ring of
+faces grown back) left the sheets' and the curtain's fringe, recall 0.97 at 150k points
+and 0.88 at 12k (the test case); this one 0.99+ and 0.99 at precision 0.99+. What did
+not help there, and is not used with points: the count of points per face area (zero
+on every face more than two spacings from the points, spurious or not), the Poisson
+density (below the surface's spread on nearly every face of the band between near and
+far, spurious or not), and cutting thin bridges by a mesh opening (it traded precision
+for recall one for one: what it cut was the cut's ragged fringe).
+
+Without a point cloud (geometric mode) the criteria are the mesh's own: Poisson density
+below its own distribution, and face size. A stretched face is not enough: a steep wall
+meshed with long faces is real surface. Long faces go only as a region (long faces
+sharing edges) that reaches the mesh's open border or the low-density cocoon; a long
+face beside ordinary faces and under twice the long length is the surface's own border
+face and stays; a stretched region enclosed by ordinary faces lies on the surface its
+neighbours continue, and removing it would open a hole. On the Meshroom tabletop this
+keeps the cylinder's wall the old rule cut out.
 """
 
 from __future__ import annotations
