@@ -30,12 +30,13 @@ for recall one for one: what it cut was the cut's ragged fringe).
 
 Without a point cloud (geometric mode) the criteria are the mesh's own: Poisson density
 below its own distribution, and face size. A stretched face is not enough: a steep wall
-meshed with long faces is real surface. Long faces go only as a region (long faces
-sharing edges) that reaches the mesh's open border or the low-density cocoon; a long
-face beside ordinary faces and under twice the long length is the surface's own border
-face and stays; a stretched region enclosed by ordinary faces lies on the surface its
-neighbours continue, and removing it would open a hole. On the Meshroom tabletop this
-keeps the cylinder's wall the old rule cut out.
+meshed with long faces is real surface. A suspect face (long or of low density) beside
+ordinary faces and under twice the long length is the surface's own border face and
+stays (as before); the other long faces go only as a region (long faces sharing edges)
+that reaches the mesh's open border or the low-density cocoon. A stretched region
+enclosed by ordinary faces lies on the surface its neighbours continue, and removing it
+would open a hole. On the Meshroom tabletop this keeps the cylinder's wall that the old
+rule cut out; on Poisson meshes with density the result is the old one.
 """
 
 from __future__ import annotations
@@ -482,22 +483,23 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         reference = dict(reference or {})
         edge = reference.setdefault("median_edge", float(np.median(longest)))
         score = longest / edge
-        cocoon = np.zeros(m, bool)
+        low = np.zeros(m, bool)
         if face_density is not None:
             if "density_median" not in reference:
                 reference["density_median"], reference["density_mad"] = _robust_spread(face_density)
-            cocoon = _below(face_density, reference["density_median"], reference["density_mad"],
-                            options.density_mads)
-            reasons[cocoon] |= LOW_DENSITY
-        _progress(progress, 0.50, "regions of long faces")
-        long = (score > options.long_edge_factor) & ~cocoon
-        # A long face beside ordinary ones, and not very long, is the surface's own border face.
+            low = _below(face_density, reference["density_median"], reference["density_mad"],
+                         options.density_mads)
+        long = score > options.long_edge_factor
+        # A suspect face beside ordinary ones, and not very long, is the surface's own border face.
         ordinary = np.zeros(len(vertices), bool)
-        ordinary[triangles[~long & ~cocoon].ravel()] = True
-        long &= ~(ordinary[triangles].any(axis=1) & (score <= 2 * options.long_edge_factor))
-        long = stretched_regions_at_border(regions, long, cocoon)
+        ordinary[triangles[~low & ~long].ravel()] = True
+        border = ordinary[triangles].any(axis=1) & (score <= 2 * options.long_edge_factor)
+        low &= ~border
+        reasons[low] |= LOW_DENSITY
+        _progress(progress, 0.50, "regions of long faces")
+        long = stretched_regions_at_border(regions, long & ~border & ~low, low)
         reasons[long] |= LONG
-        cocoon |= long
+        cocoon = low | long
 
     _progress(progress, 0.80, "the cut's teeth go")
     teeth = teeth_of_the_cut(triangles, len(vertices), cocoon)
