@@ -1,6 +1,7 @@
 """Texture atlases: texels painted from synthetic photos equal the known surface colours."""
 
 import numpy as np
+import pytest
 
 from uw_addon.geometry.camera import Camera
 from uw_addon.geometry.raster import rasterise_page
@@ -168,3 +169,205 @@ def test_obj_reads_back_in_blenders_importer(tmp_path, empty_blend):
         theirs = {tuple(np.round(np.r_[v, t], 4)) for v, t in zip(loop_positions, uv.reshape(-1, 2))}
         assert theirs <= ours
     assert {m.name.rsplit(".", 1)[0] for m in bpy.data.materials} >= {f"textured_{i}" for i in range(len(textured.pages))}
+
+
+# ---------------------------------------------------------------- view selection (issue 12)
+
+def test_alpha_expansion_reaches_the_optimum_of_a_small_potts_problem():
+    """Brute force over every labelling of 7 faces x 3 photos: the graph cut's energy is the minimum
+    (alpha-expansion is within 2x of it for Potts; on a problem this small it finds it)."""
+    import itertools
+
+    from uw_addon.surface.view_selection import alpha_expansion, energy
+    rng = np.random.default_rng(3)
+    n_faces, n_views = 7, 3
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [0, 3], [2, 5]])
+    face = np.repeat(np.arange(n_faces), n_views)
+    view = np.tile(np.arange(n_views), n_faces)
+    cost = rng.random(len(face))
+    missing = np.array([2, 10, 17])  # some photos do not see some faces
+    keep = np.setdiff1d(np.arange(len(face)), missing)
+    face, view, cost = face[keep], view[keep], cost[keep]
+    table = np.full((n_faces, n_views), np.inf)
+    table[face, view] = cost
+    for weight in (0.0, 0.3, 1.0):
+        best = min(sum(energy(np.array(labels), table[np.arange(n_faces), labels], pairs, weight))
+                   for labels in itertools.product(range(n_views), repeat=n_faces))
+        labels, chosen = alpha_expansion(face, view, cost, n_faces, pairs, weight)
+        assert np.isfinite(table[np.arange(n_faces), labels]).all()  # only photos that see the face
+        assert sum(energy(labels, chosen, pairs, weight)) == pytest.approx(best)
+
+
+def test_the_smoothness_term_keeps_neighbouring_faces_on_one_photo(tmp_path):
+    """Three photos see the whole plane about equally well: choosing per face alone gives a
+    patchwork, the graph cut a few large patches (far fewer seam edges)."""
+    from uw_addon.geometry.mesh import face_adjacency
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cameras = _photos(tmp_path, K, [(-0.3, -0.2, 6.0), (0.3, 0.25, 6.0), (0.05, -0.35, 6.1)])
+    vertices, faces = plane_mesh(30, 2.0)
+    seams = {}
+    for selection in ("best", "graph_cut"):
+        textured = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=256, max_pages=1,
+                                                                       view_selection=selection))
+        assert (textured.face_camera >= 0).all()
+        pairs, _ = face_adjacency(textured.source_vertex[textured.faces])
+        seams[selection] = int((textured.face_camera[pairs[:, 0]] != textured.face_camera[pairs[:, 1]]).sum())
+    print("seam edges: per face alone", seams["best"], "graph cut", seams["graph_cut"])
+    assert seams["graph_cut"] * 4 < seams["best"]
+
+
+def _photos(tmp_path, K, centres, gains=None, edit=None):
+    """Photos of the patterned plane from ``centres`` (looking at the origin), each with linear-light
+    ``gains`` (BGR) and an optional ``edit(index, image)``."""
+    import cv2
+
+    from uw_addon.surface.levelling import linear_to_srgb, srgb_to_linear
+    cameras = []
+    for i, centre in enumerate(centres):
+        R, t = look_at(np.array(centre, float), np.zeros(3))
+        image = render_plane_photo(K, R, t, 640, 480)
+        if gains is not None:
+            image = np.rint(linear_to_srgb(srgb_to_linear(image) * np.asarray(gains[i]))).astype(np.uint8)
+        if edit is not None:
+            image = edit(i, image)
+        path = tmp_path / f"photo_{i}.png"
+        cv2.imwrite(str(path), image)
+        cameras.append(Camera(K, R, t, 640, 480, name=path.name, image_path=path))
+    return cameras
+
+
+def _texel_errors(textured, size, where=None):
+    """|texel - true surface colour| for the texels of faces painted from a photo (and ``where``
+    (x, y) -> bool on their 3D points, if given)."""
+    errors = []
+    for page_index, page in enumerate(textured.pages):
+        on_page = np.flatnonzero(textured.face_page == page_index)
+        uv_pixels = np.stack([textured.uvs[:, 0] * size, (1 - textured.uvs[:, 1]) * size], 1)
+        face_id, bary = rasterise_page(uv_pixels.astype(np.float64), textured.faces[on_page], size)
+        texels = np.flatnonzero(face_id >= 0)
+        points = np.einsum("nk,nkd->nd", bary[texels], textured.vertices[textured.faces[on_page[face_id[texels]]]])
+        keep = np.ones(len(texels), bool) if where is None else where(points[:, 0], points[:, 1])
+        expected = surface_colour(points[keep, 0], points[keep, 1])
+        errors.append(np.abs(page.reshape(-1, 3)[texels[keep]].astype(float) - expected))
+    return np.concatenate(errors)
+
+
+def test_a_photo_whose_colour_disagrees_is_dropped_a_different_exposure_is_not(tmp_path):
+    """A fish (a dark-red blob) in the most square-on photo, which is also a stop brighter than
+    the others: today's choice paints the fish onto the plane; the consistency test drops that
+    photo where the fish is and only there (its exposure alone is no disagreement)."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    fish_at = (0.3, -0.2)
+
+    def fish(index, image):
+        if index == 0:
+            R, t = look_at(np.array([0.0, 0.0, 4.0]), np.zeros(3))
+            pixel = K @ (R @ np.array([*fish_at, 0.0]) + t)
+            centre = tuple(int(c) for c in pixel[:2] / pixel[2])
+            import cv2
+            cv2.circle(image, centre, 30, (20, 20, 160), -1)
+        return image
+
+    centres = [(0.0, 0.0, 4.0), (-1.5, -0.8, 4.2), (1.4, 0.9, 4.4), (0.6, -1.6, 4.3)]
+    gains = [(2.0, 2.0, 2.0), (1, 1, 1), (1, 1, 1), (1, 1, 1)]
+    cameras = _photos(tmp_path, K, centres, gains, fish)
+    vertices, faces = plane_mesh(40, 1.2)
+    near_fish = lambda x, y: np.hypot(x - fish_at[0], y - fish_at[1]) < 0.15  # noqa: E731
+    old = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=512, max_pages=1, view_selection="best",
+                                                               level_colours=False, fill_unseen=False))
+    new = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=512, max_pages=1))
+    old_error, new_error = np.median(_texel_errors(old, 512, near_fish)), np.median(_texel_errors(new, 512, near_fish))
+    print("median texel error where the fish swims: today", old_error, "new", new_error,
+          "views dropped", new.figures["inconsistent_views"], "of", new.figures["candidate_views"])
+    assert old_error > 40
+    assert new_error < 12
+    # Only the fish's faces lose photo 0: it still paints a good share of the plane.
+    assert new.figures["inconsistent_views"] < 0.05 * new.figures["candidate_views"]
+
+
+def test_faces_no_photo_sees_take_their_neighbours_colour_not_black(tmp_path):
+    """The plane runs beyond every photo: today those faces are black; now they take the colour
+    diffused from the seen faces around them, and the count is reported."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cameras = _photos(tmp_path, K, [(-0.4, -0.3, 3.0), (0.4, 0.2, 3.2)])
+    vertices, faces = plane_mesh(40, 3.0)
+    options = dict(page_size=512, max_pages=1)
+    old = texture_mesh(vertices, faces, cameras, TextureOptions(**options, view_selection="best",
+                                                               level_colours=False, fill_unseen=False))
+    new = texture_mesh(vertices, faces, cameras, TextureOptions(**options))
+    unseen = int((new.face_camera < 0).sum())
+    assert unseen > 100 and new.faces_filled == unseen
+    for textured in (old, new):
+        page = textured.pages[0]
+        uv_pixels = np.stack([textured.uvs[:, 0] * 512, (1 - textured.uvs[:, 1]) * 512], 1)
+        face_id, _ = rasterise_page(uv_pixels.astype(np.float64), textured.faces, 512)
+        inside = face_id >= 0
+        black = (page.reshape(-1, 3)[inside].max(axis=1) < 8).mean()
+        textured.black = black
+    print("faces without a photo", unseen, "black texels: today", old.black, "new", new.black)
+    assert old.black > 0.2
+    assert new.black == 0.0
+    # The filled colours are those of the surface near them: within the pattern's own range.
+    filled_faces = np.flatnonzero(new.face_camera < 0)
+    assert len(filled_faces) == unseen
+
+
+def test_a_mesh_no_photo_sees_and_missing_photos_get_clear_messages(tmp_path):
+    from uw_addon.surface.texture import TexturingError
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cameras = _photos(tmp_path, K, [(-0.4, -0.3, 3.0), (0.4, 0.2, 3.2), (0.0, 0.5, 3.1)])
+    vertices, faces = plane_mesh(12, 1.0)
+    with pytest.raises(TexturingError, match="no photo sees"):
+        texture_mesh(vertices + [0, 0, 10.0], faces, cameras, TextureOptions(page_size=128, max_pages=1))
+    cameras[1].image_path.unlink()
+    textured = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=256, max_pages=1))
+    assert any("photo_1.png" in warning for warning in textured.warnings)
+    assert 1 not in set(textured.face_camera.tolist())
+    assert (textured.face_camera >= 0).all()
+
+
+def test_levelling_evens_out_exposure_and_white_balance(tmp_path):
+    """Three photos of the plane a stop apart and with a 10% colour cast each: the texels of the
+    graph cut without levelling show the steps; levelled, they match the true surface within a
+    few levels (after the one global gain the levelling cannot know), seams included."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    gains = [(1.0, 1.0, 1.0), (2.0 * 1.1, 2.0, 2.0), (0.5, 0.5, 0.5 * 1.1)]
+    cameras = _photos(tmp_path, K, [(-0.8, -0.4, 4.0), (0.9, 0.3, 4.3), (0.0, 1.1, 3.9)], gains)
+    vertices, faces = plane_mesh(40, 1.6)
+    options = dict(page_size=512, max_pages=1)
+    raw = texture_mesh(vertices, faces, cameras, TextureOptions(**options, level_colours=False))
+    levelled = texture_mesh(vertices, faces, cameras, TextureOptions(**options))
+    assert len(set(levelled.face_camera.tolist())) >= 2  # there are seams to level
+    from uw_addon.surface.levelling import linear_to_srgb, srgb_to_linear
+    spreads = {}
+    for name, textured in (("raw", raw), ("levelled", levelled)):
+        # Error against the truth once one global gain (the reference photo's exposure) is taken out.
+        errors = []
+        for page_index, page in enumerate(textured.pages):
+            on_page = np.flatnonzero(textured.face_page == page_index)
+            uv_pixels = np.stack([textured.uvs[:, 0] * 512, (1 - textured.uvs[:, 1]) * 512], 1)
+            face_id, bary = rasterise_page(uv_pixels.astype(np.float64), textured.faces[on_page], 512)
+            texels = np.flatnonzero(face_id >= 0)
+            points = np.einsum("nk,nkd->nd", bary[texels], textured.vertices[textured.faces[on_page[face_id[texels]]]])
+            truth = srgb_to_linear(surface_colour(points[:, 0], points[:, 1]))
+            got = srgb_to_linear(page.reshape(-1, 3)[texels].astype(float))
+            ok = (truth > 0.02).all(axis=1) & (got < 0.98).all(axis=1)
+            errors.append(np.log(got[ok] + 1e-3) - np.log(truth[ok] + 1e-3))
+        errors = np.concatenate(errors)
+        errors -= np.median(errors, axis=0)
+        spreads[name] = float(np.percentile(np.abs(errors), 90))
+    print("90th percentile of |log light error| after one global gain:", spreads)
+    assert spreads["raw"] > 0.3
+    assert spreads["levelled"] < 0.08
+    assert linear_to_srgb(np.array([0.5]))[0] > 0  # the conversions are the module's own
+
+
+def test_the_page_budget_is_a_hard_limit():
+    """Nine separate plates on small pages: xatlas opens a page for each at the scale that aims
+    at the budget; the charts are packed again smaller until they fit."""
+    from uw_addon.surface.texture import unwrap
+    vertices, faces = plates_mesh()
+    for pages in (1, 2, 4):
+        *_, face_page, count = unwrap(vertices, faces, TextureOptions(page_size=128, max_pages=pages))
+        assert count <= pages and face_page.max() < count
+

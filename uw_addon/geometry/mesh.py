@@ -45,3 +45,20 @@ def compact(vertices, faces):
     """Drop the vertices no face uses; renumber the faces."""
     used, inverse = np.unique(faces.ravel(), return_inverse=True)
     return vertices[used], inverse.reshape(faces.shape)
+
+
+def face_adjacency(faces):
+    """Pairs of faces that share an edge, and that edge's two vertices: ((E,2), (E,2)) int64.
+
+    An edge of k > 2 faces (non-manifold) links them in a chain of k - 1 pairs; a boundary
+    edge gives none. One sort of the 3F edges by their vertex pair (vectorised)."""
+    faces = np.asarray(faces, np.int64)
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo, hi = edges.min(axis=1), edges.max(axis=1)
+    order = np.lexsort((hi, lo))
+    lo, hi = lo[order], hi[order]
+    same = (lo[1:] == lo[:-1]) & (hi[1:] == hi[:-1])
+    first = np.flatnonzero(same)
+    owner = order // 3
+    pairs = np.stack([owner[first], owner[first + 1]], axis=1)
+    return pairs, np.stack([lo[first], hi[first]], axis=1)

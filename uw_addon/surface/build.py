@@ -23,6 +23,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
+
 from ..geometry.camera import cameras_from_model
 from ..geometry.mesh import compact
 from ..io.colmap import read_model
@@ -126,23 +128,29 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
     if not cameras:
         raise SurfaceError(f"{images_dir}: none of the model's photos were found here; cannot texture")
     vertices, faces = mesh.vertices, mesh.faces[:, :3]
+    colours = mesh.colors[:, :3] if mesh.colors is not None else None  # the fused points', per vertex
     if options.trim is not None:
         progress.update(0.3, "trimming the cocoon before texturing")
         trimmed = classify(vertices, faces, support, cameras, mesh.attributes.get("value"),
                            options.trim, progress.sub(0.3, 0.4))
         result.update(trimmed.summary())
         result["warnings"] += trimmed.warnings
-        vertices, faces = compact(vertices, faces[~trimmed.cocoon])
+        kept = faces[~trimmed.cocoon]
+        colours = colours[np.unique(kept.ravel())] if colours is not None else None  # compact's order
+        vertices, faces = compact(vertices, kept)
     if options.max_faces and len(faces) > options.max_faces:
         progress.update(0.4, f"simplifying {len(faces):,} faces to about {options.max_faces:,}")
         trimmed_ply = write_ply(workspace / "meshed-trimmed.ply", vertices, faces)
         simplified = read_ply(simplify(trimmed_ply, workspace / "meshed-simplified.ply", options.max_faces,
                                        len(faces)))
         vertices, faces = simplified.vertices, simplified.faces[:, :3]
+        colours = simplified.colors[:, :3] if simplified.colors is not None else None
         result["simplified_faces"] = int(len(faces))
-    textured = texture_mesh(vertices, faces, cameras, options.texture, progress.sub(0.4, 0.95))
+    textured = texture_mesh(vertices, faces, cameras, options.texture, progress.sub(0.4, 0.95), colours)
     obj = write_obj(textured, workspace / "textured", "textured", options.texture.image_format)
     result.update({"textured_mesh": str(obj), "texture_pages": len(textured.pages),
-                   "faces_without_photo": int((textured.face_camera < 0).sum())})
+                   "faces_without_photo": int((textured.face_camera < 0).sum()),
+                   "faces_filled_from_neighbours": textured.faces_filled})
+    result["warnings"] += textured.warnings
     progress.update(1.0, "textured mesh written")
     return result

@@ -1,17 +1,25 @@
 """Texture atlases for a reconstructed mesh, from its photos, on the CPU.
 
-1. xatlas unwraps the mesh into charts packed on a few square pages (xatlas
-   0.0.11's defaults are pathologically slow on photogrammetry meshes: 441 s for a
-   79k-face Poisson mesh; a maximum chart area of total_area / 200 took 3.4 s, and
-   1.27M faces took 84 s with total_area / 8000 and 8K pages).
-2. Each face takes its colour from one photo: the camera that sees it most
-   squarely, among those where it is in view and not hidden (a coarse z-buffer
-   per camera, made by splatting points sampled on the faces).
-3. Each page is rasterised in UV space (vectorised: texel centres inside each
-   triangle's bounding box, kept by their barycentric coordinates); every texel's
-   3D point is projected into its face's photo and sampled with ``cv2.remap``.
-4. Charts get a few texels of gutter (colour pushed outwards) so mipmaps and
-   bilinear filtering do not bleed background into the model.
+1. xatlas unwraps the mesh into charts packed on square pages (xatlas 0.0.11's
+   defaults are pathologically slow on photogrammetry meshes: 441 s for a 79k-face
+   Poisson mesh; a maximum chart area of total_area / 200 took 3.4 s, and 1.27M faces
+   took 84 s with total_area / 8000 and 8K pages). ``max_pages`` is a hard limit: when
+   the charts overflow it, they are packed again (xatlas' UV-mesh input keeps the
+   charts, so only the packing reruns) at a smaller scale until they fit.
+2. :mod:`.view_selection` chooses a photo per face: a graph cut over the faces whose data
+   term prefers sharp, square-on, unhidden views and whose smoothness term prefers the
+   same photo on neighbouring faces; photos whose colour for a face disagrees with the
+   others' (fish, divers) are dropped first. ``view_selection="best"`` keeps the former
+   choice (each face its most square-on camera, alone), for comparison.
+3. :mod:`.levelling` adjusts the colours per vertex and photo so that both sides of every
+   seam agree, and gives faces that no photo sees the colour diffused from their
+   neighbours (never black).
+4. Each page is rasterised in UV space (vectorised: texel centres inside each triangle's
+   bounding box, kept by their barycentric coordinates); every texel's 3D point is
+   projected into its face's photo and sampled with ``cv2.remap``, in chunks of texels
+   sorted by photo (memory stays bounded on 8K pages, each photo is decoded once a page).
+5. Charts get a few texels of gutter (colour pushed outwards) so mipmaps and bilinear
+   filtering do not bleed background into the model.
 
 Output: a Wavefront OBJ + MTL with the pages as images: every 3D tool opens it.
 """
@@ -19,22 +27,28 @@ Output: a Wavefront OBJ + MTL with the pages as images: every 3D tool opens it.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
 
 from ..deps import cv2 as _cv2
-from ..geometry.camera import Camera
-from ..geometry.mesh import face_geometry, sample_faces
-from ..geometry.raster import nearest_depth_grid, rasterise_page
+from ..geometry.mesh import face_adjacency, face_geometry, sample_faces
+from ..geometry.raster import rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
+from . import levelling
+from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
+from .view_selection import select_views
+
+_centred_pixels = centred_pixels  # the former private name
+TEXELS_PER_CHUNK = 1 << 21  # texels painted at once: about 150 MiB of temporaries
 
 
 @dataclasses.dataclass
 class TextureOptions:
     page_size: int = 4096        # texels along a page's side (the paper: four 8K pages)
-    max_pages: int = 4           # the atlas' scale is chosen to fill about this many pages
+    max_pages: int = 4           # at most this many pages; the atlas' scale is chosen to fill them
     fill: float = 0.55           # expected fraction of a page that charts cover
     gutter: int = 4              # texels of colour pushed outwards around charts
     # Visibility buffer resolution relative to each photo, and the relative depth difference
@@ -46,6 +60,20 @@ class TextureOptions:
     depth_tolerance: float = 0.05
     image_format: str = "png"    # png or jpg for the pages
     photo_cache_bytes: int = 1 << 30  # decoded photos kept between pages (a photo often feeds several)
+    view_selection: str = "graph_cut"  # or "best": each face its most square-on photo, alone (the former way)
+    smoothness: float = 1.0      # Potts cost of a seam edge against data costs in 0..1 (Waechter's)
+    # Degrees off the face's normal beyond which a photo may not paint it. Waechter's 75 left the
+    # steep sides of the synthetic survey's cones to no photo (nadir photos see them at 75-84
+    # degrees); the data term already prefers square views (the projected area shrinks).
+    max_view_angle: float = 84.0
+    photo_consistency: bool = True  # drop views whose colour for a face disagrees with the others'
+    level_colours: bool = True   # global seam levelling (graph_cut selection only)
+    # Per-vertex levelling (:mod:`.levelling`): weight of "adjustments agree along an edge"
+    # (0: per-photo levelling only) and of "adjustments stay near zero".
+    levelling_regulariser: float = 1.0
+    levelling_damping: float = 0.3
+    fill_unseen: bool = True     # faces no photo sees: colour from their neighbours (graph_cut only)
+    statistics_pixels: float = 2e6  # size of the scaled-down photos kept for colour statistics
 
 
 @dataclasses.dataclass
@@ -57,14 +85,30 @@ class TexturedMesh:
     source_vertex: np.ndarray  # (V',) index of the input vertex each came from
     pages: list               # page images (H, W, 3) uint8 BGR
     face_camera: np.ndarray   # (F',) camera chosen for each face, -1 for none
+    faces_filled: int = 0     # faces without a photo that took their neighbours' colour
+    figures: dict = dataclasses.field(default_factory=dict)  # what each step did and took
+    warnings: list = dataclasses.field(default_factory=list)
 
 
 class TexturingError(Exception):
     pass
 
 
+def _atlas_result(atlas):
+    """(vmapping, faces, uvs, page of each vertex, page count) of a generated xatlas atlas."""
+    vmapping, new_faces, uvs = atlas[0]
+    page_of_vertex, _ = atlas.get_mesh_vertex_assignment(0)
+    return (vmapping.astype(np.int64), new_faces.astype(np.int64), uvs.astype(np.float32),
+            page_of_vertex.astype(np.int64), int(atlas.atlas_count))
+
+
 def unwrap(vertices, faces, options: TextureOptions):
-    """xatlas charts packed on pages: (vmapping, faces, uvs, face_page, page_count)."""
+    """xatlas charts packed on at most ``max_pages`` pages: (vmapping, faces, uvs, face_page, page_count).
+
+    The first packing's scale aims at ``fill`` of the pages; xatlas packs less densely than
+    that on some meshes and opens one more page (a 44k-face bumpy grid: 5 pages of 1024 for
+    ``max_pages=4``), so the charts are packed again, each time smaller by the square root of
+    the overflow and 3% more, until they fit."""
     import xatlas
     areas = face_geometry(vertices, faces).areas
     total_area = float(areas.sum())
@@ -79,36 +123,52 @@ def unwrap(vertices, faces, options: TextureOptions):
     atlas = xatlas.Atlas()
     atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
     atlas.generate(chart_options, pack_options)
-    vmapping, new_faces, uvs = atlas[0]
-    page_of_vertex, _ = atlas.get_mesh_vertex_assignment(0)
-    face_page = page_of_vertex[new_faces[:, 0]].astype(np.int64)
-    return (vmapping.astype(np.int64), new_faces.astype(np.int64), uvs.astype(np.float32),
-            face_page, int(atlas.atlas_count))
+    vmapping, new_faces, uvs, page_of_vertex, page_count = _atlas_result(atlas)
+    for _attempt in range(8):
+        if page_count <= options.max_pages:
+            break
+        # The charts in world units, each page's beside the last (charts overlapping in UV space
+        # would be taken for one): packing them as a UV mesh keeps the charts, only packs again.
+        unit = options.page_size / pack_options.texels_per_unit
+        charts = uvs.astype(np.float64) * unit
+        charts[:, 0] += 1.25 * unit * page_of_vertex
+        pack_options.texels_per_unit *= 0.97 * float(np.sqrt(options.max_pages / page_count))
+        atlas = xatlas.Atlas()
+        atlas.add_uv_mesh(np.ascontiguousarray(charts, np.float32), np.ascontiguousarray(new_faces, np.uint32))
+        atlas.generate(xatlas.ChartOptions(), pack_options)
+        again, new_faces, uvs, page_of_vertex, page_count = _atlas_result(atlas)
+        vmapping = vmapping[again]
+    if page_count > options.max_pages:
+        raise TexturingError(f"the charts do not fit on {options.max_pages} pages of {options.page_size} texels "
+                             "even packed smaller: allow more pages or larger ones")
+    return vmapping, new_faces, uvs, page_of_vertex[new_faces[:, 0]], page_count
 
 
-def _centred_pixels(camera: Camera, points):
-    """Pixels with (0, 0) at the first pixel's centre, as ``cv2.remap`` samples them, and depths."""
-    pixels, depth = camera.project(points)
-    return pixels - 0.5, depth
+def page_memory(options: TextureOptions) -> int:
+    """Bytes the painting needs at its peak: the pages kept (3 bytes a texel), one page's
+    rasterisation (face index and barycentrics: 20 bytes a texel) and the photo cache."""
+    texels = options.page_size ** 2
+    return options.max_pages * texels * 3 + texels * 20 + options.photo_cache_bytes
 
 
-def visibility_buffer(camera: Camera, surface_points, scale: float):
-    """Nearest depth per (coarse) pixel, from points splatted into the camera."""
-    w, h = max(1, int(camera.width * scale)), max(1, int(camera.height * scale))
-    pixels, depth = camera.project(surface_points)
-    zimg = nearest_depth_grid(pixels, depth, w, h, 1.0 / scale).astype(np.float32)
-    # Fill the gaps between splats with the nearest surface in a small neighbourhood.
-    cv2 = _cv2()
-    finite = np.isfinite(zimg)
-    big = np.float32(np.nanmax(zimg[finite]) * 10 if finite.any() else 1e9)
-    zimg[~finite] = big
-    zimg = -cv2.dilate(-zimg, np.ones((3, 3), np.uint8))  # keeps the nearest (min) depth
-    zimg = np.minimum(zimg, cv2.erode(zimg, np.ones((3, 3), np.uint8)))
-    return zimg, big
+def available_memory() -> int | None:
+    """Bytes the system can still give (Linux's MemAvailable; None where unknown)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as stream:
+            for line in stream:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=None):
-    """For each face, the index of the camera that sees it most squarely (or -1)."""
+    """For each face, the index of the camera that sees it most squarely (or -1): the former
+    selection, each face alone (``view_selection="best"``)."""
     centres, normals, _areas, _edges = face_geometry(vertices, faces)
     surface = sample_faces(vertices, faces)
     best_score = np.full(len(faces), -np.inf)
@@ -117,16 +177,11 @@ def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=N
         if progress is not None:
             progress.update(index / max(len(cameras), 1), f"visibility in {camera.image_path.name}")
         zimg, big = visibility_buffer(camera, surface, options.zbuffer_scale)
-        pixels, depth = _centred_pixels(camera, centres)
-        h, w = zimg.shape
-        px = np.floor((pixels[:, 0] + 0.5) * options.zbuffer_scale).astype(np.int64)
-        py = np.floor((pixels[:, 1] + 0.5) * options.zbuffer_scale).astype(np.int64)
-        in_view = (depth > 0) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+        pixels, depth = centred_pixels(camera, centres)
+        visible = visible_in_buffer(zimg, options.zbuffer_scale, pixels, depth, options.depth_tolerance)
         margin = 2.0  # keep away from the image border where remap would clamp
-        in_view &= (pixels[:, 0] > margin) & (pixels[:, 1] > margin)
-        in_view &= (pixels[:, 0] < camera.width - 1 - margin) & (pixels[:, 1] < camera.height - 1 - margin)
-        visible = np.zeros(len(faces), bool)
-        visible[in_view] = depth[in_view] <= zimg[py[in_view], px[in_view]] * (1 + options.depth_tolerance)
+        visible &= (pixels[:, 0] > margin) & (pixels[:, 1] > margin)
+        visible &= (pixels[:, 0] < camera.width - 1 - margin) & (pixels[:, 1] < camera.height - 1 - margin)
         to_camera = camera.centre[None, :] - centres
         distance = np.linalg.norm(to_camera, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -137,18 +192,6 @@ def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=N
         best_score[better] = score[better]
         best[better] = index
     return best
-
-
-def sample_bilinear(image, pixels, row: int = 4096):
-    """Bilinear samples of ``image`` at (N,2) pixel positions (``cv2.remap`` in rows:
-    it refuses maps of 32,767 or more rows)."""
-    cv2 = _cv2()
-    n = len(pixels)
-    padded = np.zeros((-(-n // row) * row, 2), np.float32)
-    padded[:n] = pixels
-    sampled = cv2.remap(image, padded.reshape(-1, row, 2), None, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
-    return sampled.reshape(len(padded), -1)[:n]
 
 
 def fill_gutters(page, covered, width: int):
@@ -171,25 +214,106 @@ def fill_gutters(page, covered, width: int):
     return page
 
 
-class _PhotoCache:
-    """Decoded photos, least recently used dropped first once over ``budget`` bytes."""
+class _PhotoCache(PhotoCache):
+    """The photo cache, decoding through this module's ``read_image``."""
 
     def __init__(self, budget: int):
-        self.budget, self.photos, self.bytes = budget, {}, 0
-
-    def get(self, path: Path) -> np.ndarray:
-        photo = self.photos.pop(path, None)
-        if photo is None:
-            photo = read_image(path, _cv2().IMREAD_COLOR)
-            self.bytes += photo.nbytes
-        self.photos[path] = photo  # now the most recent
-        while len(self.photos) > 1 and self.bytes > self.budget:
-            self.bytes -= self.photos.pop(next(iter(self.photos))).nbytes
-        return photo
+        super().__init__(budget, lambda path: read_image(path, _cv2().IMREAD_COLOR))
 
 
-def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None, progress=None) -> TexturedMesh:
-    """Unwrap ``vertices``/``faces`` and paint the pages from the ``cameras``' photos."""
+@dataclasses.dataclass
+class _Colouring:
+    """What painting needs beyond the photo of each face: levelling and the filled faces. All
+    colours in the log of linear light (:mod:`.levelling`)."""
+    offsets: np.ndarray | None = None      # (cameras,3) added to each photo's colours
+    variables: np.ndarray | None = None    # (F,3) adjustment variable per corner (-1: none)
+    adjustment: np.ndarray | None = None   # (n,3) per-vertex adjustments
+    vertex_colour: np.ndarray | None = None  # (V,3) colour per input vertex, for unseen faces
+    src_faces: np.ndarray | None = None    # (F,3) faces in input vertex indices
+
+
+def _paint_chunk(page, texels, faces_of_texels, bary, cams, cameras, photos, new_vertices, new_faces,
+                 colouring: _Colouring):
+    """Paint ``texels`` (flat page indices) of ``faces_of_texels``, sorted by camera ``cams``;
+    returns the texels painted."""
+    corners = new_vertices[new_faces[faces_of_texels]]           # (N,3,3)
+    points = np.einsum("nk,nkd->nd", bary.astype(np.float64), corners)
+    colour = np.zeros((len(texels), 3), np.uint8)
+    bounds = np.r_[0, np.flatnonzero(np.diff(cams)) + 1, len(cams)]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if cams[a] < 0:
+            continue
+        camera = cameras[cams[a]]
+        pixels, _ = centred_pixels(camera, points[a:b])
+        colour[a:b] = sample_bilinear(photos.get(camera.image_path), pixels)
+    painted = cams >= 0
+    if colouring.offsets is not None:
+        seen = np.flatnonzero(painted)
+        log = np.zeros((len(texels), 3))
+        log[seen] = levelling.to_log(levelling.SRGB_TO_LINEAR[colour[seen]]) + colouring.offsets[cams[seen]]
+        if colouring.adjustment is not None and len(colouring.adjustment):
+            variables = colouring.variables[faces_of_texels[seen]]   # (n,3)
+            log[seen] += np.einsum("nk,nkc->nc", bary[seen].astype(np.float64), colouring.adjustment[variables])
+        if colouring.vertex_colour is not None:
+            unseen = np.flatnonzero(~painted)
+            around = colouring.vertex_colour[colouring.src_faces[faces_of_texels[unseen]]]  # (n,3,3)
+            log[unseen] = np.einsum("nk,nkc->nc", bary[unseen].astype(np.float64), around)
+            painted[:] = True
+        colour = levelling.log_to_srgb8(log)
+    page[texels[painted]] = colour[painted]
+    return texels[painted]
+
+
+def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress):
+    """(face_camera, _Colouring, faces filled, figures, warnings) for the graph-cut selection."""
+    src_faces = vmapping[new_faces]
+    pairs, edge_vertices = face_adjacency(src_faces)
+    selection = select_views(new_vertices, new_faces, pairs, cameras, photos, options, progress.sub(0.0, 0.8))
+    labels = selection.labels
+    figures = {"candidate_views": selection.candidates, "inconsistent_views": selection.inconsistent,
+               "energy_data": selection.energy[0], "energy_smoothness": selection.energy[1]}
+    if not (labels >= 0).any():
+        raise TexturingError("no photo sees any face of the mesh (all faces are outside the photos, behind "
+                             "the cameras or hidden): check that the mesh and the cameras are in the same frame")
+    colouring = _Colouring(src_faces=src_faces)
+    face_colour = selection.colour.astype(np.float64)
+    if options.level_colours:
+        progress.update(0.8, "levelling the colours across seams")
+        colouring.offsets = selection.offsets
+        face_colour[labels >= 0] += selection.offsets[labels[labels >= 0]]
+        if options.levelling_regulariser > 0:
+            src_vertices = np.zeros((int(vmapping.max()) + 1, 3))
+            src_vertices[vmapping] = new_vertices  # seams are found on the input vertices
+            variables, adjustment, levelled = levelling.global_adjustment(
+                src_vertices, src_faces, pairs, edge_vertices, labels, cameras, selection.images, selection.offsets,
+                options.levelling_regulariser, options.levelling_damping)
+            figures.update(levelled)
+            colouring.variables, colouring.adjustment = variables, adjustment
+            face_colour += levelling.face_mean_adjustment(variables, adjustment)
+    filled = 0
+    if options.fill_unseen and (labels < 0).any():
+        progress.update(0.95, "colouring the faces no photo sees from their neighbours")
+        fallback = None
+        if vertex_colours is not None:
+            bgr = np.asarray(vertex_colours, np.float64)[:, 2::-1]
+            fallback = levelling.to_log(levelling.srgb_to_linear(bgr[src_faces].mean(axis=1)))
+        face_colour, stranded = levelling.fill_unseen(face_colour, labels >= 0, pairs, fallback)
+        figures["faces_without_neighbouring_photo"] = stranded
+        colouring.vertex_colour = levelling.vertex_colours(src_faces, face_colour, int(vmapping.max()) + 1)
+        if colouring.offsets is None:
+            colouring.offsets = np.zeros((len(cameras), 3))
+        filled = int((labels < 0).sum())
+    return labels, colouring, filled, figures, selection.warnings
+
+
+def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None, progress=None,
+                 vertex_colours=None) -> TexturedMesh:
+    """Unwrap ``vertices``/``faces`` and paint the pages from the ``cameras``' photos.
+
+    ``vertex_colours`` (V,3) RGB 0..255, optional (a Poisson mesh's, from the fused points):
+    the colour of a piece of the mesh that no photo sees and no seen face touches."""
+    import time
+
     from ..progress import null_progress
     options = options or TextureOptions()
     progress = progress or null_progress()
@@ -198,52 +322,66 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
     faces = faces[face_geometry(vertices, faces).areas > 0]  # xatlas drops degenerate faces (atlas index 0xFFFFFFFF)
     if not len(faces) or not cameras:
         raise TexturingError("nothing to texture: the mesh has no faces or there are no cameras")
-
+    needed, free = page_memory(options), available_memory()
+    if free is not None and needed > free:
+        raise TexturingError(f"{options.max_pages} pages of {options.page_size} texels need about "
+                             f"{needed / 2**30:.1f} GiB, {free / 2**30:.1f} GiB are free: use smaller or fewer pages")
+    figures, seconds = {}, {}
+    started = time.perf_counter()
     progress.update(0.02, f"unwrapping {len(faces):,} faces")
     vmapping, new_faces, uvs, face_page, page_count = unwrap(vertices, faces, options)
     new_vertices = vertices[vmapping]
-    progress.update(0.15, "choosing a photo per face")
-    face_camera = choose_cameras(new_vertices, new_faces, cameras, options, progress.sub(0.15, 0.45))
+    seconds["unwrap"] = time.perf_counter() - started
+    photos = _PhotoCache(options.photo_cache_bytes)
+    warnings, filled = [], 0
+    colouring = _Colouring()
+    mark = time.perf_counter()
+    if options.view_selection == "best":
+        progress.update(0.15, "choosing a photo per face")
+        face_camera = choose_cameras(new_vertices, new_faces, cameras, options, progress.sub(0.15, 0.45))
+    elif options.view_selection == "graph_cut":
+        progress.update(0.15, "choosing the photos: visibility, consistency, graph cut, levelling")
+        face_camera, colouring, filled, figures, warnings = _colouring(
+            new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress.sub(0.15, 0.45))
+    else:
+        raise TexturingError(f"unknown view selection {options.view_selection!r} (graph_cut or best)")
+    seconds["selection_and_levelling"] = time.perf_counter() - mark
 
+    mark = time.perf_counter()
     size = options.page_size
     pages = []
-    photos = _PhotoCache(options.photo_cache_bytes)
+    uv_pixels = np.empty_like(uvs, dtype=np.float64)
+    uv_pixels[:, 0] = uvs[:, 0] * size
+    uv_pixels[:, 1] = (1.0 - uvs[:, 1]) * size  # image rows run down, V runs up
     for page_index in range(page_count):
         page_progress = progress.sub(0.45 + 0.55 * page_index / page_count,
                                      0.45 + 0.55 * (page_index + 1) / page_count)
         page_progress.update(0.0, f"rasterising page {page_index + 1}/{page_count}")
         on_page = np.flatnonzero(face_page == page_index)
-        uv_pixels = np.empty_like(uvs, dtype=np.float64)
-        uv_pixels[:, 0] = uvs[:, 0] * size
-        uv_pixels[:, 1] = (1.0 - uvs[:, 1]) * size  # image rows run down, V runs up
         face_id, bary = rasterise_page(uv_pixels, new_faces[on_page], size)
-        covered = face_id >= 0
-        texels = np.flatnonzero(covered)
+        texels = np.flatnonzero(face_id >= 0)
         faces_of_texels = on_page[face_id[texels]]
-        corners = new_vertices[new_faces[faces_of_texels]]           # (N,3,3)
-        points = np.einsum("nk,nkd->nd", bary[texels].astype(np.float64), corners)
-        page = np.zeros((size * size, 3), np.uint8)
+        del face_id
         cams_of_texels = face_camera[faces_of_texels]
-        # Texels grouped by camera with one sort (not one full comparison per camera).
+        # Texels sorted by camera (one sort, not one comparison per camera), painted in chunks.
         by_camera = np.argsort(cams_of_texels, kind="stable")
-        ordered = cams_of_texels[by_camera]
-        bounds = np.r_[0, np.flatnonzero(np.diff(ordered)) + 1, len(ordered)] if len(ordered) else [0]
-        groups = [(ordered[a], by_camera[a:b]) for a, b in zip(bounds[:-1], bounds[1:]) if ordered[a] >= 0]
         if page_index % 2:  # start where the last page ended: those photos are still cached
-            groups.reverse()
-        for done, (camera_index, select) in enumerate(groups):
-            camera = cameras[camera_index]
-            page_progress.update(0.1 + 0.8 * done / len(groups),
-                                 f"page {page_index + 1}: sampling {camera.image_path.name}")
-            pixels, _ = _centred_pixels(camera, points[select])
-            page[texels[select]] = sample_bilinear(photos.get(camera.image_path), pixels)
+            by_camera = by_camera[::-1]
+        page = np.zeros((size * size, 3), np.uint8)
         painted = np.zeros(size * size, bool)
-        painted[texels[cams_of_texels >= 0]] = True
+        for start in range(0, len(by_camera), TEXELS_PER_CHUNK):
+            page_progress.update(0.1 + 0.8 * start / len(by_camera), f"page {page_index + 1}: sampling the photos")
+            chunk = by_camera[start:start + TEXELS_PER_CHUNK]
+            painted[_paint_chunk(page, texels[chunk], faces_of_texels[chunk], bary[texels[chunk]],
+                                 cams_of_texels[chunk], cameras, photos, new_vertices, new_faces, colouring)] = True
+        del bary
         image = fill_gutters(page.reshape(size, size, 3), painted.reshape(size, size), options.gutter)
         pages.append(image)
         page_progress.update(1.0, f"page {page_index + 1} done")
+    seconds["painting"] = time.perf_counter() - mark
+    figures["seconds"] = seconds
     return TexturedMesh(new_vertices.astype(np.float32), new_faces.astype(np.int32), uvs, face_page,
-                        vmapping, pages, face_camera)
+                        vmapping, pages, face_camera, filled, figures, warnings)
 
 
 def _write_rows(stream, template: str, rows: np.ndarray, chunk: int = 200_000) -> None:
