@@ -388,28 +388,13 @@ def texture_truth(tmp_path_factory):
     import bpy
     import texture_truth as tt
     started = time.perf_counter()
-    folder = tmp_path_factory.mktemp("texture_truth")
-    scene = tt.make_scene(folder)
-    results = {}
-    for name, options in (("today", TextureOptions(**TRUTH_OPTIONS, view_selection="best", level_colours=False,
-                                                   fill_unseen=False)),
-                          ("new", TextureOptions(**TRUTH_OPTIONS))):
-        mark = time.perf_counter()
-        textured = texture_mesh(scene.vertices, scene.faces, scene.cameras, options)
-        results[name] = {"textured": textured, "seconds": time.perf_counter() - mark, **tt.seam_step(textured)}
-    # Covered: pixels that show texels painted from a photo in both results.
-    masks = [tt.covered(a) & tt.covered(b) for a, b in zip(
-        tt.render_textured(bpy, results["today"]["textured"], scene.held_out, folder / "renders", "mask_today", True),
-        tt.render_textured(bpy, results["new"]["textured"], scene.held_out, folder / "renders", "mask_new", True))]
+    scene = tt.make_scene(tmp_path_factory.mktemp("texture_truth"))
+    results = tt.compare(bpy, scene, {
+        "today": TextureOptions(**TRUTH_OPTIONS, view_selection="best", level_colours=False, fill_unseen=False),
+        "new": TextureOptions(**TRUTH_OPTIONS)})
     for name, result in results.items():
-        renders = tt.render_textured(bpy, result["textured"], scene.held_out, folder / "renders", name)
-        result.update(tt.scores(renders, scene.truth, masks))
-    for name, result in results.items():
-        print(f"\n{name}: PSNR {result['psnr']:.2f} dB (per view {[round(p, 2) for p in result['psnr_per_view']]}), "
-              f"seam step {result['seam_step']:.2f} (texel by texel {result['seam_texel_step']:.2f}) over "
-              f"{result['seam_edges']} seam edges, faces without a photo {(result['textured'].face_camera < 0).sum()}, "
-              f"texturing {result['seconds']:.1f} s")
-    print(f"covered pixels {[int(m.sum()) for m in masks]}; scene {scene.seconds}; "
+        print("\n" + tt.describe(name, result))
+    print(f"covered pixels {results['new']['covered_pixels']}; scene {scene.seconds}; "
           f"all {time.perf_counter() - started:.1f} s")
     return scene, results
 

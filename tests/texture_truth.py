@@ -329,3 +329,34 @@ def scores(renders, truth, masks) -> dict:
                           np.concatenate([t[m] for t, m in zip(truth, masks)])[:, None],
                           np.ones((sum(int(m.sum()) for m in masks), 1), bool))
     return {"psnr": stacked, "psnr_per_view": per_view}
+
+
+def compare(bpy, scene: Scene, variants: dict) -> dict:
+    """Texture ``scene`` with each of ``variants`` ({name: TextureOptions}), render every result from
+    the held-out viewpoints and score it on the pixels that show photo-painted texels in all of
+    them: {name: {textured, seconds, psnr, psnr_per_view, seam_step, ...}}."""
+    from uw_addon.surface.texture import texture_mesh
+    results = {}
+    for name, options in variants.items():
+        mark = time.perf_counter()
+        textured = texture_mesh(scene.vertices, scene.faces, scene.cameras, options)
+        results[name] = {"textured": textured, "seconds": time.perf_counter() - mark, **seam_step(textured)}
+    masks = None
+    for name, result in results.items():
+        mask = [covered(m) for m in render_textured(bpy, result["textured"], scene.held_out,
+                                                    scene.folder / "renders", f"mask_{name}", mask=True)]
+        masks = mask if masks is None else [a & b for a, b in zip(masks, mask)]
+    for name, result in results.items():
+        result["renders"] = render_textured(bpy, result["textured"], scene.held_out, scene.folder / "renders", name)
+        result.update(scores(result["renders"], scene.truth, masks))
+        result["covered_pixels"] = [int(m.sum()) for m in masks]
+    return results
+
+
+def describe(name: str, result: dict) -> str:
+    textured = result["textured"]
+    return (f"{name}: PSNR {result['psnr']:.2f} dB (per view {[round(p, 2) for p in result['psnr_per_view']]}), "
+            f"seam step {result['seam_step']:.2f} (median {result['seam_step_median']:.2f}, texel by texel "
+            f"{result['seam_texel_step']:.2f}) over {result['seam_edges']} seam edges, faces without a photo "
+            f"{int((textured.face_camera < 0).sum())} of {len(textured.faces)} (filled {textured.faces_filled}), "
+            f"texturing {result['seconds']:.1f} s")

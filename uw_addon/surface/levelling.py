@@ -67,9 +67,16 @@ def to_log(linear):
     return np.log(np.asarray(linear, np.float64) + LOG_FLOOR)
 
 
+LOG_OF_SRGB8 = np.log(SRGB_TO_LINEAR + LOG_FLOOR).astype(np.float32)  # log light of each uint8 value
+_LINEAR_STEPS = 65535  # a table from linear light to uint8 sRGB: finer than sRGB's darkest step (3e-4)
+_LINEAR_TO_SRGB8 = np.rint(linear_to_srgb(np.arange(_LINEAR_STEPS + 1) / _LINEAR_STEPS)).astype(np.uint8)
+
+
 def log_to_srgb8(log):
-    """uint8 sRGB of log linear light (rounded, clipped)."""
-    return np.rint(linear_to_srgb(np.exp(log) - LOG_FLOOR)).astype(np.uint8)
+    """uint8 sRGB of log linear light (rounded, clipped), through a table."""
+    linear = np.exp(np.asarray(log, np.float32)) - np.float32(LOG_FLOOR)
+    index = np.clip(np.rint(linear * _LINEAR_STEPS), 0, _LINEAR_STEPS).astype(np.int32)
+    return _LINEAR_TO_SRGB8[index]
 
 
 def corner_variables(src_faces, labels):

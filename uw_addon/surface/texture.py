@@ -223,13 +223,11 @@ class _PhotoCache(PhotoCache):
 
 @dataclasses.dataclass
 class _Colouring:
-    """What painting needs beyond the photo of each face: levelling and the filled faces. All
-    colours in the log of linear light (:mod:`.levelling`)."""
-    offsets: np.ndarray | None = None      # (cameras,3) added to each photo's colours
-    variables: np.ndarray | None = None    # (F,3) adjustment variable per corner (-1: none)
-    adjustment: np.ndarray | None = None   # (n,3) per-vertex adjustments
-    vertex_colour: np.ndarray | None = None  # (V,3) colour per input vertex, for unseen faces
-    src_faces: np.ndarray | None = None    # (F,3) faces in input vertex indices
+    """What painting needs beyond the photo of each face: per face and corner, a log colour
+    (:mod:`.levelling`: the log of linear light) interpolated over its texels and added to the
+    photo's (the photo's offset plus the corner's adjustment), or, on a face no photo paints,
+    its colour outright (the colours filled in around its corners)."""
+    corner_terms: np.ndarray | None = None  # (F,3,3) float32; None: the photos' colours unchanged
 
 
 def _paint_chunk(page, texels, faces_of_texels, bary, cams, cameras, photos, new_vertices, new_faces,
@@ -246,41 +244,54 @@ def _paint_chunk(page, texels, faces_of_texels, bary, cams, cameras, photos, new
         camera = cameras[cams[a]]
         pixels, _ = centred_pixels(camera, points[a:b])
         colour[a:b] = sample_bilinear(photos.get(camera.image_path), pixels)
-    painted = cams >= 0
-    if colouring.offsets is not None:
-        seen = np.flatnonzero(painted)
-        log = np.zeros((len(texels), 3))
-        log[seen] = levelling.to_log(levelling.SRGB_TO_LINEAR[colour[seen]]) + colouring.offsets[cams[seen]]
-        if colouring.adjustment is not None and len(colouring.adjustment):
-            variables = colouring.variables[faces_of_texels[seen]]   # (n,3)
-            log[seen] += np.einsum("nk,nkc->nc", bary[seen].astype(np.float64), colouring.adjustment[variables])
-        if colouring.vertex_colour is not None:
-            unseen = np.flatnonzero(~painted)
-            around = colouring.vertex_colour[colouring.src_faces[faces_of_texels[unseen]]]  # (n,3,3)
-            log[unseen] = np.einsum("nk,nkc->nc", bary[unseen].astype(np.float64), around)
-            painted[:] = True
-        colour = levelling.log_to_srgb8(log)
-    page[texels[painted]] = colour[painted]
-    return texels[painted]
+    if colouring.corner_terms is None:
+        painted = cams >= 0
+        page[texels[painted]] = colour[painted]
+        return texels[painted]
+    log = np.einsum("nk,nkc->nc", bary, colouring.corner_terms[faces_of_texels])
+    seen = cams >= 0
+    log[seen] += levelling.LOG_OF_SRGB8[colour[seen]]
+    page[texels] = levelling.log_to_srgb8(log)
+    return texels
 
 
-def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress):
+class _Steps:
+    """Seconds and the process' peak memory so far after each step (figures for the benches)."""
+
+    def __init__(self):
+        import time
+        self.clock, self.mark, self.seconds, self.peak = time.perf_counter, time.perf_counter(), {}, {}
+
+    def done(self, name: str) -> None:
+        now = self.clock()
+        self.seconds[name] = round(now - self.mark, 3)
+        self.mark = now
+        try:
+            import resource  # not on Windows
+            self.peak[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+        except ImportError:
+            pass
+
+
+def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress, steps):
     """(face_camera, _Colouring, faces filled, figures, warnings) for the graph-cut selection."""
     src_faces = vmapping[new_faces]
     pairs, edge_vertices = face_adjacency(src_faces)
     selection = select_views(new_vertices, new_faces, pairs, cameras, photos, options, progress.sub(0.0, 0.8))
+    steps.done("selection")
     labels = selection.labels
     figures = {"candidate_views": selection.candidates, "inconsistent_views": selection.inconsistent,
                "energy_data": selection.energy[0], "energy_smoothness": selection.energy[1]}
     if not (labels >= 0).any():
         raise TexturingError("no photo sees any face of the mesh (all faces are outside the photos, behind "
                              "the cameras or hidden): check that the mesh and the cameras are in the same frame")
-    colouring = _Colouring(src_faces=src_faces)
     face_colour = selection.colour.astype(np.float64)
+    labelled = labels >= 0
+    terms = np.zeros((len(new_faces), 3, 3), np.float32)
     if options.level_colours:
         progress.update(0.8, "levelling the colours across seams")
-        colouring.offsets = selection.offsets
-        face_colour[labels >= 0] += selection.offsets[labels[labels >= 0]]
+        terms[labelled] = selection.offsets[labels[labelled]][:, None, :]
+        face_colour[labelled] += selection.offsets[labels[labelled]]
         if options.levelling_regulariser > 0:
             src_vertices = np.zeros((int(vmapping.max()) + 1, 3))
             src_vertices[vmapping] = new_vertices  # seams are found on the input vertices
@@ -288,21 +299,24 @@ def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vert
                 src_vertices, src_faces, pairs, edge_vertices, labels, cameras, selection.images, selection.offsets,
                 options.levelling_regulariser, options.levelling_damping)
             figures.update(levelled)
-            colouring.variables, colouring.adjustment = variables, adjustment
+            if len(adjustment):
+                terms[labelled] += adjustment[variables[labelled]]
             face_colour += levelling.face_mean_adjustment(variables, adjustment)
+        steps.done("levelling")
     filled = 0
-    if options.fill_unseen and (labels < 0).any():
+    if options.fill_unseen and (~labelled).any():
         progress.update(0.95, "colouring the faces no photo sees from their neighbours")
         fallback = None
         if vertex_colours is not None:
             bgr = np.asarray(vertex_colours, np.float64)[:, 2::-1]
             fallback = levelling.to_log(levelling.srgb_to_linear(bgr[src_faces].mean(axis=1)))
-        face_colour, stranded = levelling.fill_unseen(face_colour, labels >= 0, pairs, fallback)
+        face_colour, stranded = levelling.fill_unseen(face_colour, labelled, pairs, fallback)
         figures["faces_without_neighbouring_photo"] = stranded
-        colouring.vertex_colour = levelling.vertex_colours(src_faces, face_colour, int(vmapping.max()) + 1)
-        if colouring.offsets is None:
-            colouring.offsets = np.zeros((len(cameras), 3))
-        filled = int((labels < 0).sum())
+        around = levelling.vertex_colours(src_faces, face_colour, int(vmapping.max()) + 1)
+        terms[~labelled] = around[src_faces[~labelled]]
+        filled = int((~labelled).sum())
+        steps.done("filling")
+    colouring = _Colouring(terms if options.level_colours or filled else None)
     return labels, colouring, filled, figures, selection.warnings
 
 
@@ -312,8 +326,6 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
 
     ``vertex_colours`` (V,3) RGB 0..255, optional (a Poisson mesh's, from the fused points):
     the colour of a piece of the mesh that no photo sees and no seen face touches."""
-    import time
-
     from ..progress import null_progress
     options = options or TextureOptions()
     progress = progress or null_progress()
@@ -326,28 +338,25 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
     if free is not None and needed > free:
         raise TexturingError(f"{options.max_pages} pages of {options.page_size} texels need about "
                              f"{needed / 2**30:.1f} GiB, {free / 2**30:.1f} GiB are free: use smaller or fewer pages")
-    figures, seconds = {}, {}
-    started = time.perf_counter()
+    figures, steps = {}, _Steps()
     progress.update(0.02, f"unwrapping {len(faces):,} faces")
     vmapping, new_faces, uvs, face_page, page_count = unwrap(vertices, faces, options)
     new_vertices = vertices[vmapping]
-    seconds["unwrap"] = time.perf_counter() - started
+    steps.done("unwrap")
     photos = _PhotoCache(options.photo_cache_bytes)
     warnings, filled = [], 0
     colouring = _Colouring()
-    mark = time.perf_counter()
     if options.view_selection == "best":
         progress.update(0.15, "choosing a photo per face")
         face_camera = choose_cameras(new_vertices, new_faces, cameras, options, progress.sub(0.15, 0.45))
+        steps.done("selection")
     elif options.view_selection == "graph_cut":
         progress.update(0.15, "choosing the photos: visibility, consistency, graph cut, levelling")
         face_camera, colouring, filled, figures, warnings = _colouring(
-            new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress.sub(0.15, 0.45))
+            new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress.sub(0.15, 0.45),
+            steps)
     else:
         raise TexturingError(f"unknown view selection {options.view_selection!r} (graph_cut or best)")
-    seconds["selection_and_levelling"] = time.perf_counter() - mark
-
-    mark = time.perf_counter()
     size = options.page_size
     pages = []
     uv_pixels = np.empty_like(uvs, dtype=np.float64)
@@ -378,8 +387,8 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         image = fill_gutters(page.reshape(size, size, 3), painted.reshape(size, size), options.gutter)
         pages.append(image)
         page_progress.update(1.0, f"page {page_index + 1} done")
-    seconds["painting"] = time.perf_counter() - mark
-    figures["seconds"] = seconds
+    steps.done("painting")
+    figures["seconds"], figures["peak_bytes"] = steps.seconds, steps.peak
     return TexturedMesh(new_vertices.astype(np.float32), new_faces.astype(np.int32), uvs, face_page,
                         vmapping, pages, face_camera, filled, figures, warnings)
 

@@ -1,0 +1,199 @@
+"""Texturing (issue 12): today's texture against the new one, and the cost of each step at size.
+
+    python bench/bench_texture.py [--skip-synthetic] [--skip-large] [--faces 1000000]
+                                  [--photos 45] [--photo-size 4000x3000] [--pages 4] [--page-size 8192]
+
+1. The synthetic survey (tests/texture_truth.py: Blender renders of a textured scene, photos
+   +-1 EV and +-10% per channel apart, 3 held-out viewpoints): PSNR on the covered pixels of
+   the held-out renders (after a per-channel gain and offset fit), the seam step (mean
+   |difference| of both sides' mean colour along each seam edge), faces without a photo and
+   how many were filled, for: the code before issue 12 (git 64c0289, loaded from git when the
+   history is there), today's choice in the new code (``view_selection="best"``, no levelling,
+   no filling) and the new default. Renders side by side are saved in the work folder.
+2. A large flat survey: a mesh of ``--faces`` faces, ``--photos`` photos of ``--photo-size``
+   (made with numpy: a smooth colour pattern on the plane, JPEG), textured into ``--pages``
+   pages of ``--page-size`` in a child process: the seconds and the process' peak memory after
+   each step (unwrap, selection, levelling, filling, painting). The issue's target: 1M faces
+   into 4 x 8192 within 10 minutes and 6 GiB. The machine is shared (2 cores): the figures
+   say what it did here, with the load average beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # a bench script, run from the repository: not extension code
+
+import cv2  # noqa: E402  (before pycolmap and bpy: uw_addon/deps.py)
+import numpy as np  # noqa: E402
+
+BEFORE = "64c0289"  # the last commit before issue 12's texturing
+
+
+def load_before():
+    """The texture module as it was at BEFORE (from git), or None without the history."""
+    try:
+        source = subprocess.run(["git", "-C", str(ROOT), "show", f"{BEFORE}:uw_addon/surface/texture.py"],
+                                capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    path = Path(tempfile.mkdtemp()) / "texture_before.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("uw_addon.surface._texture_before", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def synthetic(folder: Path) -> None:
+    import bpy
+    import texture_truth as tt
+    from uw_addon.surface.texture import TextureOptions
+    options = dict(page_size=2048, max_pages=2)
+    scene = tt.make_scene(folder)
+    print(f"synthetic survey: {len(scene.cameras)} photos (EV {np.round(scene.exposures, 2).tolist()}), "
+          f"{len(scene.faces)} faces, made in {scene.seconds['total']:.1f} s")
+    variants = {"today (best, no levelling)": TextureOptions(**options, view_selection="best", level_colours=False,
+                                                            fill_unseen=False),
+                "new": TextureOptions(**options)}
+    results = tt.compare(bpy, scene, variants)
+    before = load_before()
+    if before is not None:
+        textured = before.texture_mesh(scene.vertices, scene.faces, scene.cameras, before.TextureOptions(**options))
+        same = all(np.array_equal(a, b) for a, b in zip(textured.pages, results["today (best, no levelling)"]
+                                                         ["textured"].pages))
+        print(f"code before issue 12 (git {BEFORE}): {len(textured.pages)} pages for max_pages 2, "
+              f"faces without a photo {int((textured.face_camera < 0).sum())}; its pages equal today's mode of the "
+              f"new code: {same}" + ("" if same else " (the page budget repacked them)"))
+    for name, result in results.items():
+        print(tt.describe(name, result))
+    print(f"covered pixels per held-out view: {results['new']['covered_pixels']}")
+    for k, truth in enumerate(scene.truth):
+        row = np.hstack([truth] + [result["renders"][k] for result in results.values()])
+        cv2.imwrite(str(folder / f"side_by_side_{k}.png"), row)
+    print(f"renders (truth | {' | '.join(results)}): {folder}/side_by_side_*.png")
+
+
+def plane_photos(folder: Path, n_photos: int, width: int, height: int, extent):
+    """Nadir-ish photos of the z = 0 plane over ``extent`` (x0, x1, y0, y1), a lawnmower grid."""
+    from test_texturing import look_at, render_plane_photo
+
+    from uw_addon.geometry.camera import Camera
+    folder.mkdir(parents=True, exist_ok=True)
+    x0, x1, y0, y1 = extent
+    columns = int(np.ceil(np.sqrt(n_photos * (x1 - x0) / (y1 - y0))))
+    rows = int(np.ceil(n_photos / columns))
+    focal = 0.8 * width
+    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    altitude = 1.4 * (x1 - x0) / columns * focal / width  # neighbours overlap by about 60%
+    cameras = []
+    for k in range(n_photos):
+        i, j = k % columns, k // columns
+        centre = np.array([x0 + (i + 0.5) * (x1 - x0) / columns, y0 + (j + 0.5) * (y1 - y0) / rows, altitude])
+        R, t = look_at(centre, centre * [1, 1, 0] + [0.05 * (k % 3 - 1), 0.05, 0])
+        path = folder / f"photo_{k:03d}.jpg"
+        if not path.is_file():
+            cv2.imwrite(str(path), render_plane_photo(K, R, t, width, height), [cv2.IMWRITE_JPEG_QUALITY, 92])
+        cameras.append(Camera(K, R, t, width, height, path.name, path))
+    return cameras
+
+
+def grid_mesh(faces: int, extent):
+    x0, x1, y0, y1 = extent
+    n = int(np.ceil(np.sqrt(faces / 2))) + 1
+    xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
+    gx, gy = np.meshgrid(xs, ys)
+    vertices = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    return vertices, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def large_child(args) -> None:
+    """In a child process (its peak memory is the texturing's alone): texture and print JSON."""
+    import resource
+
+    from uw_addon.surface.texture import TextureOptions, texture_mesh
+    width, height = (int(v) for v in args.photo_size.split("x"))
+    extent = (-6.0, 6.0, -4.5, 4.5)
+    cameras = plane_photos(Path(args.work) / "photos", args.photos, width, height, extent)
+    vertices, faces = grid_mesh(args.faces, extent)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    started = time.perf_counter()
+    textured = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=args.page_size, max_pages=args.pages))
+    print(json.dumps({"faces": len(faces), "photos": len(cameras), "pages": len(textured.pages),
+                      "seconds_total": time.perf_counter() - started, "peak_bytes_before": base,
+                      "faces_without_photo": int((textured.face_camera < 0).sum()),
+                      **{k: v for k, v in textured.figures.items() if k in ("seconds", "peak_bytes", "lsqr_iterations",
+                                                                              "seam_edges", "candidate_views")}}))
+
+
+def large(args) -> None:
+    width, height = (int(v) for v in args.photo_size.split("x"))
+    work = Path(args.work)
+    print(f"large survey: {args.faces:,} faces, {args.photos} photos of {width}x{height}, "
+          f"{args.pages} pages of {args.page_size}; making the photos (once, kept in {work / 'photos'})")
+    # The photos first, in their own child (their temporaries stay out of the texturing's peak).
+    subprocess.run([sys.executable, __file__, "--photos-only", "--work", str(work), "--photos", str(args.photos),
+                    "--photo-size", args.photo_size], check=True)
+    load = os.getloadavg()[0]
+    child = subprocess.run([sys.executable, __file__, "--large-child", "--work", str(work), "--faces",
+                            str(args.faces), "--photos", str(args.photos), "--photo-size", args.photo_size,
+                            "--pages", str(args.pages), "--page-size", str(args.page_size)],
+                           capture_output=True, text=True)
+    if child.returncode != 0:
+        print(child.stderr[-3000:])
+        raise SystemExit(f"the large case failed (exit {child.returncode})")
+    figures = json.loads(child.stdout.strip().splitlines()[-1])
+    print(f"load average before {load:.1f}, after {os.getloadavg()[0]:.1f} (2 cores)")
+    print(f"{figures['faces']:,} faces -> {figures['pages']} pages in {figures['seconds_total']:.0f} s; "
+          f"faces without a photo {figures['faces_without_photo']}; seam edges {figures.get('seam_edges')}, "
+          f"lsqr iterations {figures.get('lsqr_iterations')}")
+    for step, seconds in figures["seconds"].items():
+        peak = figures["peak_bytes"].get(step)
+        print(f"  {step:10s} {seconds:8.1f} s   peak memory so far {peak / 2**30:5.2f} GiB" if peak else
+              f"  {step:10s} {seconds:8.1f} s")
+    peak = max(figures["peak_bytes"].values()) / 2**30
+    print(f"target: 600 s and 6 GiB; here {figures['seconds_total']:.0f} s and {peak:.2f} GiB peak")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skip-synthetic", action="store_true")
+    parser.add_argument("--skip-large", action="store_true")
+    parser.add_argument("--faces", type=int, default=1_000_000)
+    parser.add_argument("--photos", type=int, default=45)
+    parser.add_argument("--photo-size", default="4000x3000")
+    parser.add_argument("--pages", type=int, default=4)
+    parser.add_argument("--page-size", type=int, default=8192)
+    parser.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "bench_texture"))
+    parser.add_argument("--large-child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--photos-only", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.photos_only:
+        width, height = (int(v) for v in args.photo_size.split("x"))
+        plane_photos(Path(args.work) / "photos", args.photos, width, height, (-6.0, 6.0, -4.5, 4.5))
+        return 0
+    if args.large_child:
+        large_child(args)
+        return 0
+    if not args.skip_synthetic:
+        folder = Path(args.work) / "synthetic"
+        folder.mkdir(parents=True, exist_ok=True)
+        synthetic(folder)
+    if not args.skip_large:
+        large(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
