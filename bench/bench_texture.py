@@ -101,8 +101,10 @@ def plane_photos(folder: Path, n_photos: int, width: int, height: int, extent):
         centre = np.array([x0 + (i + 0.5) * (x1 - x0) / columns, y0 + (j + 0.5) * (y1 - y0) / rows, altitude])
         R, t = look_at(centre, centre * [1, 1, 0] + [0.05 * (k % 3 - 1), 0.05, 0])
         path = folder / f"photo_{k:03d}.jpg"
-        if not path.is_file():
-            cv2.imwrite(str(path), render_plane_photo(K, R, t, width, height), [cv2.IMWRITE_JPEG_QUALITY, 92])
+        if not path.is_file():  # drawn at a quarter of the size and enlarged: the cost is the same to texture
+            small = render_plane_photo(K * [[0.25], [0.25], [1]], R, t, width // 4, height // 4)
+            photo = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
+            cv2.imwrite(str(path), photo, [cv2.IMWRITE_JPEG_QUALITY, 92])
         cameras.append(Camera(K, R, t, width, height, path.name, path))
     return cameras
 

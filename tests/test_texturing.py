@@ -420,3 +420,16 @@ def test_the_colour_step_across_seams_is_mostly_gone(texture_truth):
     print(f"seam step ratio new / today {ratio:.3f} (issue's target 0.333)")
     assert ratio <= 0.40
     assert results["new"]["textured"].faces_filled == int((results["new"]["textured"].face_camera < 0).sum())
+
+
+def test_gutters_take_the_nearest_chart_colour_within_their_width():
+    from uw_addon.surface.texture import fill_gutters
+    page = np.zeros((40, 40, 3), np.uint8)
+    covered = np.zeros((40, 40), bool)
+    covered[10:20, 10:15], covered[10:20, 25:30] = True, True
+    page[10:20, 10:15], page[10:20, 25:30] = (200, 10, 10), (10, 10, 200)
+    out = fill_gutters(page, covered, 3)
+    assert (out[covered] == page[covered]).all()
+    assert (out[15, 16] == (200, 10, 10)).all() and (out[15, 23] == (10, 10, 200)).all()
+    assert (out[15, 17] == (200, 10, 10)).all() and (out[15, 19] == 0).all()  # 5 texels from both charts
+    assert (out[30, 12] == 0).all() and (out[22, 12] == (200, 10, 10)).all()
