@@ -16,6 +16,8 @@
    each step (unwrap, selection, levelling, filling, painting). The issue's target: 1M faces
    into 4 x 8192 within 10 minutes and 6 GiB. The machine is shared (2 cores): the figures
    say what it did here, with the load average beside them.
+
+Output (photos, renders) goes under bench/out/texture/ (``--work``).
 """
 
 from __future__ import annotations
@@ -177,7 +179,7 @@ def main(argv=None) -> int:
     parser.add_argument("--photo-size", default="4000x3000")
     parser.add_argument("--pages", type=int, default=4)
     parser.add_argument("--page-size", type=int, default=8192)
-    parser.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "bench_texture"))
+    parser.add_argument("--work", default=str(ROOT / "bench" / "out" / "texture"))
     parser.add_argument("--large-child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--photos-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
