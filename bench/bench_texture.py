@@ -52,6 +52,7 @@ def load_before():
     path.write_text(source)
     spec = importlib.util.spec_from_file_location("uw_addon.surface._texture_before", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
@@ -71,11 +72,12 @@ def synthetic(folder: Path) -> None:
     before = load_before()
     if before is not None:
         textured = before.texture_mesh(scene.vertices, scene.faces, scene.cameras, before.TextureOptions(**options))
-        same = all(np.array_equal(a, b) for a, b in zip(textured.pages, results["today (best, no levelling)"]
-                                                         ["textured"].pages))
-        print(f"code before issue 12 (git {BEFORE}): {len(textured.pages)} pages for max_pages 2, "
-              f"faces without a photo {int((textured.face_camera < 0).sum())}; its pages equal today's mode of the "
-              f"new code: {same}" + ("" if same else " (the page budget repacked them)"))
+        today = results["today (best, no levelling)"]["textured"]
+        same_choice = np.array_equal(textured.face_camera, today.face_camera)
+        equal = np.mean([np.mean((a == b).all(axis=2)) for a, b in zip(textured.pages, today.pages)])
+        print(f"code before issue 12 (git {BEFORE}): {len(textured.pages)} pages for max_pages 2, faces without a "
+              f"photo {int((textured.face_camera < 0).sum())}; same photo per face as today's mode of the new code: "
+              f"{same_choice}, identical texels {equal:.4f} (the gutters are filled differently now)")
     for name, result in results.items():
         print(tt.describe(name, result))
     print(f"covered pixels per held-out view: {results['new']['covered_pixels']}")
@@ -116,7 +118,11 @@ def grid_mesh(faces: int, extent):
     n = int(np.ceil(np.sqrt(faces / 2))) + 1
     xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
     gx, gy = np.meshgrid(xs, ys)
-    vertices = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    # The seabed's gentle relief and a photogrammetry mesh's few millimetres of noise: of a smooth
+    # grid xatlas makes one chart (the chart area limit notwithstanding) and shrinks it onto one page.
+    import dense_truth as dt
+    relief = dt.seabed_height(gx, gy) + 0.005 * np.random.default_rng(0).standard_normal(gx.shape)
+    vertices = np.stack([gx.ravel(), gy.ravel(), relief.ravel()], axis=1)
     idx = np.arange(n * n).reshape(n, n)
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
     return vertices, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
