@@ -118,10 +118,12 @@ def grid_mesh(faces: int, extent):
     n = int(np.ceil(np.sqrt(faces / 2))) + 1
     xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
     gx, gy = np.meshgrid(xs, ys)
-    # The seabed's gentle relief and a photogrammetry mesh's few millimetres of noise: of a smooth
-    # grid xatlas makes one chart (the chart area limit notwithstanding) and shrinks it onto one page.
+    # The seabed's gentle relief and 1 mm of noise: of a smooth grid xatlas makes one chart (the
+    # chart area limit notwithstanding) and shrinks it onto one page. The noise makes xatlas' charting
+    # slow here: 200k faces took 112 s (1 mm) and 137 s (5 mm) to unwrap at load 5-12; at 1M faces
+    # with 5 mm it had not finished after 16 CPU minutes.
     import dense_truth as dt
-    relief = dt.seabed_height(gx, gy) + 0.005 * np.random.default_rng(0).standard_normal(gx.shape)
+    relief = dt.seabed_height(gx, gy) + 0.001 * np.random.default_rng(0).standard_normal(gx.shape)
     vertices = np.stack([gx.ravel(), gy.ravel(), relief.ravel()], axis=1)
     idx = np.arange(n * n).reshape(n, n)
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
