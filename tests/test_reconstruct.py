@@ -365,7 +365,7 @@ def test_extraction_plan_keeps_native_size_while_memory_allows():
 
 
 def test_panel_box_draws_only_existing_settings(empty_blend):
-    """The box's draw() names real properties and the real operator (no UI in -b)."""
+    """The panel's draw() and draw_advanced() name real properties and the real operator (no UI in -b)."""
     from uw_photogrammetry.operators import reconstruct as box
     bpy = empty_blend
     drawn = []
@@ -390,6 +390,7 @@ def test_panel_box_draws_only_existing_settings(empty_blend):
             pass
 
     box.draw(Layout(), bpy.context)
+    box.draw_advanced(Layout(), bpy.context)  # the closed Advanced sub-panel
     assert "uw.reconstruct" in drawn and "max_reproj_error" in drawn
     assert "dense" in drawn and "dense_quality" in drawn
 
