@@ -141,7 +141,7 @@ def finished(photos):
 # What depends on the texture atlas: xatlas packs the same mesh into 2 or 3 pages from one run
 # to the next (measured here: three runs of the surface stage on the same mesh gave 3, 2, 3), so
 # the page count and everything measured on the pages is not a figure two runs share.
-TEXTURE_DEPENDENT = {"texture_pages", "faces_without_photo", "recolour", "bytes", "pages", "faces"}
+TEXTURE_DEPENDENT = {"texture_pages", "faces_without_photo", "faces_filled_from_neighbours", "recolour", "bytes", "pages", "faces"}
 # How the dense stage got its maps (computed, or kept from its stopped run), not what they are.
 HOW = {"seconds", "skipped", "reused"}
 
