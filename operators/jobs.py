@@ -120,10 +120,8 @@ def run_child(argv, progress: Progress, name: str, log_file=None) -> dict:
 
 def _write_log(path: Path, lines) -> None:
     """The child's log as ``path`` (its folder made if the run did not make it), atomically."""
-    from ..uw_addon.io.files import atomic_path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text("".join(lines))
+    from ..uw_addon.io.files import atomic_write_text
+    atomic_write_text(path, "".join(lines))
 
 
 def _is_blender_scripts_path(path: str) -> bool:

@@ -80,11 +80,14 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         check_output_folder(out_dir)
     except OutputPathError as error:
         raise PipelineError(str(error)) from None
-    if Path(images).is_dir() and not list_photos(Path(images).resolve(), exclude=[out_dir]):
+    source = Path(images)
+    photos = [source.resolve() / name for name in list_photos(source.resolve(), exclude=[out_dir])] \
+        if source.is_dir() else [source]
+    if not photos:
         raise PipelineError(f"no photos ({', '.join(sorted(PHOTO_SUFFIXES))}) in {images} or its sub-folders")
     made = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
     try:
-        return _run_steps(images, out_dir, options or PipelineOptions(), progress or null_progress())
+        return _run_steps(images, photos, out_dir, options or PipelineOptions(), progress or null_progress())
     except BaseException:
         for folder in made:  # innermost first; a folder with anything in it stays
             with contextlib.suppress(OSError):
@@ -92,11 +95,13 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         raise
 
 
-def _run_steps(images, out_dir: Path, options: PipelineOptions, progress) -> dict:
+def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, progress) -> dict:
+    """The stages, in order, resumed from their records; ``photo_files`` are the source
+    photos (listed once by :func:`run_pipeline`) whose sizes and times the records keep."""
     from .dense.stage import DenseOptions, run_dense
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
-    from .reconstruct.sfm import ReconstructError, ReconstructOptions, list_photos, reconstruct
+    from .reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
     from .resume import Resume, source_stats
     from .surface.build import SurfaceOptions, build_surface
     from .surface.meshing import MeshOptions
@@ -176,9 +181,7 @@ def _run_steps(images, out_dir: Path, options: PipelineOptions, progress) -> dic
         web_options = options.web_options or WebOptions()
         stages.append(("web", web_options, run_web))
 
-    source = Path(images)
-    sources = source_stats([source.resolve() / name for name in list_photos(source.resolve(), exclude=[out_dir])]
-                           if source.is_dir() else [source])
+    sources = source_stats(photo_files)
     # The dense stage writes the workspace's stereo/*.cfg afresh (undistortion wrote them first).
     rewrites = {"dense": ["workspace/dense/stereo/*.cfg"]}
     resume = Resume(out_dir, [(name, _as_record(what), rewrites.get(name, ())) for name, what, _ in stages],

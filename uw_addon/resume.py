@@ -25,7 +25,7 @@ import re
 from pathlib import Path
 
 from . import __version__
-from .io.files import atomic_write_text
+from .io.files import atomic_write_text, stat_pair
 
 RECORDS = "stage_records"
 # What uw_addon.io.files.atomic_path names its temporary files (mkstemp: 8 random characters):
@@ -49,19 +49,14 @@ def snapshot(out_dir: Path) -> dict:
             names = [n for n in names if n not in _NOT_OUTPUTS]
         for name in names:
             try:
-                status = os.stat(Path(root) / name)
+                files[str(relative_root / name)] = stat_pair(Path(root) / name)
             except FileNotFoundError:  # gone while walking
                 continue
-            files[str(relative_root / name)] = [status.st_size, status.st_mtime_ns]
     return files
 
 
 def source_stats(paths) -> dict:
-    out = {}
-    for path in paths:
-        status = os.stat(path)
-        out[str(Path(path).resolve())] = [status.st_size, status.st_mtime_ns]
-    return out
+    return {str(Path(path).resolve()): stat_pair(path) for path in paths}
 
 
 def _digest(record: dict | None) -> str | None:
@@ -132,10 +127,9 @@ class Resume:
             if any(fnmatch.fnmatch(path, pattern) for pattern in rewritten_later):
                 continue
             try:
-                status = os.stat(self.out_dir / path)
+                now = stat_pair(self.out_dir / path)
             except OSError:
                 return False, set()
-            now = [status.st_size, status.st_mtime_ns]
             if now == stat:
                 continue
             later = [j for j in range(i + 1, len(self.names))
@@ -165,10 +159,10 @@ class Resume:
         for later in again:
             (self.folder / f"{later}.json").unlink(missing_ok=True)
             self.records[later] = None
-        for path in snapshot(self.out_dir):
-            if _ATOMIC_TEMPORARY.match(Path(path).name):
-                (self.out_dir / path).unlink(missing_ok=True)
-        self._before = snapshot(self.out_dir)
+        self._before = snapshot(self.out_dir)  # one walk: a killed write's leftovers go from it
+        for path in [p for p in self._before if _ATOMIC_TEMPORARY.match(Path(p).name)]:
+            (self.out_dir / path).unlink(missing_ok=True)
+            del self._before[path]
 
     def finish(self, name, figures) -> None:
         """After ``name`` wrote its outputs: its record, written atomically."""

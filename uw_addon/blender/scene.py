@@ -139,8 +139,9 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
     return result
 
 
-def export_glb(objects, destination: Path) -> Path:
-    """The given objects (with their textures) as one binary glTF, written atomically."""
+def export_glb(objects, destination: Path, **exporter_options) -> Path:
+    """The given objects (with their textures) as one binary glTF, written atomically;
+    ``exporter_options`` go to Blender's glTF exporter as they are (Draco, image format...)."""
     import bpy
 
     from ..io.files import atomic_path
@@ -151,7 +152,7 @@ def export_glb(objects, destination: Path) -> Path:
             obj.select_set(obj in objects)
         with atomic_path(destination) as tmp:
             bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
-                                      export_yup=True, export_apply=True)
+                                      export_yup=True, export_apply=True, **exporter_options)
     finally:  # the user's selection is theirs
         for obj in view_layer.objects:
             obj.select_set(obj in selected)

@@ -515,8 +515,8 @@ def long_polygons(obj, max_length: float) -> tuple[FaceDeletion, float]:
     geometry = face_geometry(vertices, triangles)
     if max_length <= 0:
         max_length = trim.TrimOptions().long_edge_factor * float(np.median(geometry.longest_edges))
-    mask = np.zeros(count, bool)
-    np.logical_or.at(mask, triangle_polygon, geometry.longest_edges > max_length)
+    # A polygon is long when any of its triangles is (bincount: ufunc.at is a Python-speed loop).
+    mask = np.bincount(triangle_polygon, weights=geometry.longest_edges > max_length, minlength=count) > 0
     area = np.bincount(triangle_polygon, weights=geometry.areas, minlength=count)
     return FaceDeletion(mask, area), max_length
 

@@ -41,7 +41,7 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
     import cv2
     import numpy as np
 
-    from ..io.files import atomic_path
+    from .scene import export_glb
     from ..io.images import read_image, write_image
     from . import session
 
@@ -80,14 +80,9 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
                 image.reload()
                 sizes.append(int(max(pixels.shape[:2])))
             progress.update(0.5, f"exporting {destination.name} (Draco)")
-            view_layer = bpy.context.view_layer
-            for obj in view_layer.objects:
-                obj.select_set(obj in meshes)
-            with atomic_path(destination) as tmp:
-                bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
-                                          export_yup=True, export_apply=True, export_image_format="AUTO",
-                                          export_draco_mesh_compression_enable=True,
-                                          export_draco_mesh_compression_level=options.draco_level)
+            export_glb(meshes, destination, export_image_format="AUTO",
+                       export_draco_mesh_compression_enable=True,
+                       export_draco_mesh_compression_level=options.draco_level)
         depsgraph = bpy.context.evaluated_depsgraph_get()
         web_faces = _triangles([obj.evaluated_get(depsgraph) for obj in meshes])
     progress.update(1.0, f"{destination.name}: {web_faces} faces, {destination.stat().st_size >> 10} KiB")

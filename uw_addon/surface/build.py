@@ -140,7 +140,7 @@ def build_surface(workspace, options: SurfaceOptions | None = None, progress=Non
         vertices, faces = compact(vertices, kept)
     if options.max_faces and len(faces) > options.max_faces:
         progress.update(0.4, f"simplifying {len(faces):,} faces to about {options.max_faces:,}")
-        trimmed_ply = write_ply(workspace / "meshed-trimmed.ply", vertices, faces)
+        trimmed_ply = write_ply(workspace / "meshed-trimmed.ply", vertices, faces, colors=colours)
         simplified = read_ply(simplify(trimmed_ply, workspace / "meshed-simplified.ply", options.max_faces,
                                        len(faces)))
         vertices, faces = simplified.vertices, simplified.faces[:, :3]

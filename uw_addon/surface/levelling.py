@@ -107,6 +107,7 @@ def sample_seams(vertices, seam_pairs, seam_vertices, labels, cameras, images):
     points = ends[:, None, 0] * (1 - fractions)[None, :, None] + ends[:, None, 1] * fractions[None, :, None]
     points = points.reshape(-1, 3)
     colours, valid = [], np.ones(len(points), bool)
+    blurred = {}  # a photo on both sides of seams is blurred once
     for side in (0, 1):
         label = np.repeat(labels[seam_pairs[:, side]], SEAM_SAMPLES)
         colour = np.zeros((len(points), 3), np.float32)
@@ -121,7 +122,9 @@ def sample_seams(vertices, seam_pairs, seam_vertices, labels, cameras, images):
             h, w = stats.image.shape[:2]
             valid[here] &= (depth > 0) & (pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] <= w - 1) & (
                 pixels[:, 1] <= h - 1)
-            colour[here] = to_log(sample_bilinear(_cv2().GaussianBlur(stats.image, (0, 0), SEAM_BLUR), pixels))
+            if camera_index not in blurred:
+                blurred[camera_index] = _cv2().GaussianBlur(stats.image, (0, 0), SEAM_BLUR)
+            colour[here] = to_log(sample_bilinear(blurred[camera_index], pixels))
         colours.append(colour.reshape(-1, SEAM_SAMPLES, 3))
     return colours[0], colours[1], valid.reshape(-1, SEAM_SAMPLES), fractions
 

@@ -41,7 +41,6 @@ from . import levelling
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
 from .view_selection import select_views
 
-_centred_pixels = centred_pixels  # the former private name
 TEXELS_PER_CHUNK = 1 << 21  # texels painted at once: about 150 MiB of temporaries
 
 

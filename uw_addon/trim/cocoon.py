@@ -74,7 +74,6 @@ class TrimOptions:
     use_density: bool = True
     density_mads: float = 4.0       # low density: this many MADs below the surface's median
     long_edge_factor: float = 4.0   # long face: longest edge above this × the median
-    grow_rings: int = 0             # unused (kept for callers that still pass it)
     min_piece_fraction: float = 0.02  # kept pieces below this × largest piece's area go
     min_hole_fraction: float = 0.02   # holes (enclosed, near) below this × the kept area stay
     min_surface_fraction: float = 0.1  # less surface area than this near the points: wrong pairing
@@ -103,7 +102,7 @@ class TrimResult:
     @property
     def area_removed_fraction(self) -> float:
         total = float(self.area.sum())
-        return float(self.area[self.cocoon].sum()) / total if total > 0 else 0.0
+        return self.area_removed / total if total > 0 else 0.0
 
     @property
     def area_removed(self) -> float:
@@ -217,11 +216,6 @@ def _below(values, median, mad, mads):
     if not np.isfinite(mad) or mad <= 0:
         return np.zeros(len(values), bool)
     return values < median - mads * mad
-
-
-def _robust_low(values, reference, mads):
-    """Values below median - mads × (scaled MAD) of ``reference``."""
-    return _below(values, *_robust_spread(reference), mads)
 
 
 def _depth_buffers(points, cameras: list, max_points: int, seed: int = 0):
