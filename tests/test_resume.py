@@ -223,10 +223,12 @@ def differences(a, b, path=""):
     return [] if a == b else [f"{path}: {a!r:.200} != {b!r:.200}"]
 
 
-def close(a, b, relative=0.01):
+def close(a, b, relative=0.03):
     """The same figures, numbers within ``relative`` of each other. Two runs of a stage on
-    the same input differ a little here, resumed or not: the same six depth maps fused twice
-    meshed into 6845 and 6841 faces; the same Poisson mesh trimmed twice lost 1726 and 1727."""
+    the same input differ a little here, resumed or not (COLMAP's fusion and Poisson run on
+    several threads): the same six depth maps fused twice meshed into 6845 and 6841 faces; the
+    same Poisson mesh trimmed twice lost 1726 and 1727; over fresh clones the surface stage
+    after a re-run removed 1971 vs 1978 and 1993 vs 1964 faces (1.5%), so 1% failed at times."""
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(close(a[k], b[k], relative) for k in a)
     if isinstance(a, list) and isinstance(b, list):
