@@ -362,6 +362,52 @@ def test_levelling_evens_out_exposure_and_white_balance(tmp_path):
     assert linear_to_srgb(np.array([0.5]))[0] > 0  # the conversions are the module's own
 
 
+def test_seams_blend_into_the_photo_across_them_over_the_strip_only(tmp_path):
+    """Two photos of the plane two stops apart, left unlevelled: the seam between their patches
+    shows the whole step; blended, both sides at the seam show nearly the same colour, and
+    texels farther than the strip from every seam keep their own photo's colour exactly."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import texture_truth as tt
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cameras = _photos(tmp_path, K, [(-0.9, 0.0, 4.0), (0.9, 0.0, 4.0)], [(1.0, 1.0, 1.0), (3.0, 3.0, 3.0)])
+    vertices, faces = plane_mesh(40, 1.6)
+    options = dict(page_size=512, max_pages=1, level_colours=False, fill_unseen=False)
+    plain = texture_mesh(vertices, faces, cameras, TextureOptions(**options, seam_blend=0))
+    blended = texture_mesh(vertices, faces, cameras, TextureOptions(**options, seam_blend=8))
+    assert set(plain.face_camera.tolist()) == {0, 1}
+    before, after = tt.seam_step(plain)["seam_step"], tt.seam_step(blended)["seam_step"]
+    print(f"seam step unblended {before:.1f}, blended {after:.1f}; texels blended "
+          f"{blended.figures['seam_texels_blended']}")
+    assert before > 40 and after < 0.15 * before
+    # Which texels changed: all within the strip (8 texels here) of a seam edge, measured on the
+    # input mesh's edges between faces of the two photos.
+    size = 512
+    uv_pixels = np.stack([blended.uvs[:, 0] * size, (1 - blended.uvs[:, 1]) * size], 1).astype(np.float64)
+    face_id, bary = rasterise_page(uv_pixels, blended.faces, size)
+    texels = np.flatnonzero(face_id >= 0)
+    points = np.einsum("nk,nkd->nd", bary[texels], blended.vertices[blended.faces[face_id[texels]]])
+    changed = np.abs(plain.pages[0].reshape(-1, 3)[texels].astype(int)
+                     - blended.pages[0].reshape(-1, 3)[texels].astype(int)).max(axis=1) > 1
+    src = blended.source_vertex[blended.faces]
+    cams = blended.face_camera
+    edges = {}
+    for f, tri in enumerate(src):
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            edges.setdefault(tuple(sorted((tri[a], tri[b]))), set()).add(cams[f])
+    seam = np.array([key for key, labels in edges.items() if len(labels) == 2])
+    a, b = vertices[seam[:, 0]], vertices[seam[:, 1]]
+    p = points[changed][:, None, :]
+    t = np.clip(np.einsum("nsd,sd->ns", p - a[None], b - a) / np.einsum("sd,sd->s", b - a, b - a), 0, 1)
+    distance = np.linalg.norm(p - (a[None] + t[..., None] * (b - a)[None]), axis=2).min(axis=1)
+    uv = blended.uvs[blended.faces].astype(np.float64) * size  # every face of the plane has the same size
+    uv_area = 0.5 * np.abs(np.cross(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0])).sum()
+    strip = 8 * np.sqrt(3.2 * 3.2 / uv_area)  # 8 texels, in world units
+    assert changed.sum() > 100
+    assert distance.max() <= strip * 1.05
+
+
 def test_the_page_budget_is_a_hard_limit():
     """Nine separate plates on small pages: xatlas opens a page for each at the scale that aims
     at the budget; the charts are packed again smaller until they fit."""
@@ -410,15 +456,13 @@ def test_held_out_renders_of_the_texture_match_the_true_scene(texture_truth):
 
 @pytest.mark.slow
 def test_the_colour_step_across_seams_is_mostly_gone(texture_truth):
-    """Issue 12 wants the seam step at most a third of today's. On this scene even photos with one
-    exposure leave a step of about 6.2-6.6 (the busy texture seen at two resolutions: measured
-    with unchanged renders), a third of today's 18.3; the new code reaches about 6.8, so the
-    exposure's part of the step is nearly all gone but the ratio is 0.37: held at 0.40 here,
-    the target (0.33) is not met on this scene."""
+    """Issue 12 wants the seam step at most a third of today's. On this scene the global levelling
+    alone left about 6.5 against today's 18.1 (0.36: the busy texture seen at two resolutions);
+    the blend across seams (surface/seams.py, 8 texels) brings it to about 4.7 (0.26)."""
     _scene, results = texture_truth
     ratio = results["new"]["seam_step"] / results["today"]["seam_step"]
     print(f"seam step ratio new / today {ratio:.3f} (issue's target 0.333)")
-    assert ratio <= 0.40
+    assert ratio <= 1 / 3
     assert results["new"]["textured"].faces_filled == int((results["new"]["textured"].face_camera < 0).sum())
 
 

@@ -13,7 +13,8 @@
    choice (each face its most square-on camera, alone), for comparison.
 3. :mod:`.levelling` adjusts the colours per vertex and photo so that both sides of every
    seam agree, and gives faces that no photo sees the colour diffused from their
-   neighbours (never black).
+   neighbours (never black); :mod:`.seams` then blends each seam over a strip of texels
+   (the photo across it mixed in), what the smooth adjustment cannot level.
 4. Each page is rasterised in UV space (vectorised: texel centres inside each triangle's
    bounding box, kept by their barycentric coordinates); every texel's 3D point is
    projected into its face's photo and sampled with ``cv2.remap``, in chunks of texels
@@ -37,7 +38,7 @@ from ..geometry.mesh import face_adjacency, face_geometry, sample_faces
 from ..geometry.raster import rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
-from . import levelling
+from . import levelling, seams
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
 from .view_selection import select_views
 
@@ -72,6 +73,9 @@ class TextureOptions:
     levelling_regulariser: float = 1.0
     levelling_damping: float = 0.3
     fill_unseen: bool = True     # faces no photo sees: colour from their neighbours (graph_cut only)
+    # Texels (at the atlas' median texel size) over which each seam is blended, the photo on its
+    # other side mixed in from a half at the seam to nothing (:mod:`.seams`; 0: no blend).
+    seam_blend: float = 8.0
     statistics_pixels: float = 2e6  # size of the scaled-down photos kept for colour statistics
 
 
@@ -193,6 +197,16 @@ def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=N
     return best
 
 
+def texel_size(vertices, faces, uvs, page_size: int) -> float:
+    """The atlas' median texel size in world units (its side in 3D of one texel)."""
+    world = face_geometry(vertices, faces).areas
+    uv = uvs[faces] * page_size
+    texels = 0.5 * np.abs((uv[:, 1, 0] - uv[:, 0, 0]) * (uv[:, 2, 1] - uv[:, 0, 1])
+                          - (uv[:, 2, 0] - uv[:, 0, 0]) * (uv[:, 1, 1] - uv[:, 0, 1]))
+    ok = texels > 0
+    return float(np.sqrt(np.median(world[ok] / texels[ok]))) if ok.any() else 0.0
+
+
 def fill_gutters(page, covered, width: int):
     """Push chart colours ``width`` texels outwards into the background: each background texel
     within ``width`` of a chart takes the colour of its nearest chart texel (one distance
@@ -224,6 +238,7 @@ class _Colouring:
     photo's (the photo's offset plus the corner's adjustment), or, on a face no photo paints,
     its colour outright (the colours filled in around its corners)."""
     corner_terms: np.ndarray | None = None  # (F,3,3) float32; None: the photos' colours unchanged
+    seams: "seams.Seams | None" = None       # where texels blend with the photo across a seam
 
 
 def _paint_chunk(page, texels, faces_of_texels, bary, cams, cameras, photos, new_vertices, new_faces,
@@ -269,8 +284,10 @@ class _Steps:
             pass
 
 
-def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress, steps):
-    """(face_camera, _Colouring, faces filled, figures, warnings) for the graph-cut selection."""
+def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress, steps,
+               seam_strip: float = 0.0):
+    """(face_camera, _Colouring, faces filled, figures, warnings) for the graph-cut selection;
+    ``seam_strip``: the seams' blend width in world units (0: none)."""
     src_faces = vmapping[new_faces]
     pairs, edge_vertices = face_adjacency(src_faces)
     selection = select_views(new_vertices, new_faces, pairs, cameras, photos, options, progress.sub(0.0, 0.8))
@@ -313,6 +330,10 @@ def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vert
         filled = int((~labelled).sum())
         steps.done("filling")
     colouring = _Colouring(terms if options.level_colours or filled else None)
+    if seam_strip > 0:
+        colouring.seams = seams.find_seams(new_vertices, new_faces, src_faces, pairs, edge_vertices, labels,
+                                           colouring.corner_terms, seam_strip)
+        steps.done("seams")
     return labels, colouring, filled, figures, selection.warnings
 
 
@@ -348,9 +369,10 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         steps.done("selection")
     elif options.view_selection == "graph_cut":
         progress.update(0.15, "choosing the photos: visibility, consistency, graph cut, levelling")
+        strip = options.seam_blend * texel_size(new_vertices, new_faces, uvs, options.page_size)
         face_camera, colouring, filled, figures, warnings = _colouring(
             new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress.sub(0.15, 0.45),
-            steps)
+            steps, strip)
     else:
         raise TexturingError(f"unknown view selection {options.view_selection!r} (graph_cut or best)")
     size = options.page_size
@@ -379,6 +401,11 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
             chunk = by_camera[start:start + TEXELS_PER_CHUNK]
             painted[_paint_chunk(page, texels[chunk], faces_of_texels[chunk], bary[texels[chunk]],
                                  cams_of_texels[chunk], cameras, photos, new_vertices, new_faces, colouring)] = True
+        if colouring.seams is not None:
+            page_progress.update(0.9, f"page {page_index + 1}: blending across seams")
+            figures["seam_texels_blended"] = figures.get("seam_texels_blended", 0) + seams.blend_page(
+                page, texels, faces_of_texels, bary, face_camera, colouring.seams, new_vertices, new_faces,
+                cameras, photos)
         del bary
         image = fill_gutters(page.reshape(size, size, 3), painted.reshape(size, size), options.gutter)
         pages.append(image)
