@@ -62,6 +62,11 @@ def test_glb_is_a_textured_model_blender_reads_back(pipeline_run, empty_blend):
         triangles += len(obj.data.loop_triangles)
     assert triangles == summary["steps"]["blender"]["mesh_faces"]
     assert len([image for image in bpy.data.images if image.size[0] == 1024]) == pages
+    # The photos' light is in the pages: a rough, non-metallic base colour, no shine of its own.
+    assert len(gltf["materials"]) == pages
+    for material in gltf["materials"]:
+        pbr = material["pbrMetallicRoughness"]
+        assert "baseColorTexture" in pbr and pbr.get("roughnessFactor", 1) == 1 and pbr.get("metallicFactor", 1) == 0
 
 
 def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_blend):

@@ -171,6 +171,31 @@ def test_obj_reads_back_in_blenders_importer(tmp_path, empty_blend):
     assert {m.name.rsplit(".", 1)[0] for m in bpy.data.materials} >= {f"textured_{i}" for i in range(len(textured.pages))}
 
 
+def test_unlit_shading_reaches_the_glb_as_khr_materials_unlit(tmp_path, empty_blend):
+    """For exhibition viewers: the pages through an unlit material, which Blender's glTF exporter
+    writes as KHR_materials_unlit and its importer reads back with the same pages."""
+    import json
+    import struct
+
+    from uw_addon.blender.scene import export_glb, shade_photo_material
+    bpy = empty_blend
+    textured, _ = _textured_plane(tmp_path, TextureOptions(page_size=256, max_pages=2, fill=0.3))
+    bpy.ops.wm.obj_import(filepath=str(write_obj(textured, tmp_path / "textured")), forward_axis="Y", up_axis="Z")
+    meshes = [obj for obj in bpy.data.objects if obj.type == "MESH"]
+    for material in {slot.material for obj in meshes for slot in obj.material_slots}:
+        shade_photo_material(material, "unlit")
+    export_glb(meshes, tmp_path / "unlit.glb")
+    data = (tmp_path / "unlit.glb").read_bytes()
+    gltf = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    assert len(gltf["materials"]) == len(textured.pages) == len(gltf["images"])
+    for material in gltf["materials"]:
+        assert "KHR_materials_unlit" in material.get("extensions", {})
+        assert "baseColorTexture" in material["pbrMetallicRoughness"]
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(tmp_path / "unlit.glb"))
+    assert len([image for image in bpy.data.images if image.size[0] == 256]) == len(textured.pages)
+
+
 # ---------------------------------------------------------------- view selection (issue 12)
 
 def test_alpha_expansion_reaches_the_optimum_of_a_small_potts_problem():

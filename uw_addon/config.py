@@ -73,6 +73,7 @@ CLI_KEYS = {
     "page_size": ("texture", "page_size", False),
     "pages": ("texture", "max_pages", False),
     "matcher": ("reconstruct", "matcher", False),
+    "shading": ("pipeline", "shading", False),
     "web": ("pipeline", "web", False),
     "web_faces": ("web", "max_faces", False),
     "web_page_size": ("web", "page_size", False),

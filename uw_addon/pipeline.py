@@ -58,6 +58,7 @@ class PipelineOptions:
     from_stage: str | None = None       # run this stage (STAGE_NAMES) and every later one even when up to date
     surface_options: object = None      # surface.SurfaceOptions (None: from mesh_depth, page_size, max_pages)
     recolour_options: object = None     # recolour.RecolourOptions (defaults when None)
+    shading: str = "principled"         # the model's material: "principled" (lit, no shine) or "unlit" (emissive)
 
 
 STAGE_NAMES = ("enhance", "reconstruct", "dense", "surface", "blender", "web")
@@ -175,7 +176,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     stages.append(("surface", surface_options, run_surface))
     if options.blender:
         stages.append(("blender", {"recolour": options.recolour, "recolour_options": options.recolour_options,
-                                   "export_glb": options.export_glb}, run_blender))
+                                   "export_glb": options.export_glb, "shading": options.shading}, run_blender))
     if options.blender and options.web:
         from .blender.web import WebOptions
         web_options = options.web_options or WebOptions()

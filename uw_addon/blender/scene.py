@@ -120,6 +120,8 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
         collection.objects.link(obj)
     if not meshes:
         raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
+    for material in {slot.material for obj in meshes for slot in obj.material_slots if slot.material}:
+        shade_photo_material(material, getattr(options, "shading", "principled"))
     result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
               "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes,
               "warnings": []}
@@ -137,6 +139,40 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
                 "images", "cast_before", "cast_after", "shift", "residual_cast", "written", "backup", "backups")}
             result["warnings"] += [f"recolour: {warning}" for warning in recolour_figures["warnings"]]
     return result
+
+
+SHADINGS = ("principled", "unlit")
+
+
+def shade_photo_material(material, shading: str = "principled") -> None:
+    """A material whose colour is a photo texture, as an exhibition shows it.
+
+    "principled": Principled BSDF with the page as base colour, fully rough, no specular
+    highlight, not metallic (the photos already hold the light of the scene; a shine on them
+    would be the lamp's, twice). "unlit": the page through a Background shader, which Blender's
+    glTF exporter writes as KHR_materials_unlit (bpy 5.0.1, checked by the tests) and renders
+    as the photo's own colours whatever the lights: what photogrammetry viewers show."""
+    if shading not in SHADINGS:
+        raise ValueError(f"shading {shading!r}: one of {', '.join(SHADINGS)}")
+    tree = material.node_tree
+    if tree is None:
+        return
+    output = next((n for n in tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.is_active_output), None)
+    shader = next((n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"), None)
+    if output is None or shader is None or not shader.inputs["Base Color"].is_linked:
+        return  # not the OBJ importer's photo material: left as it is
+    colour = shader.inputs["Base Color"].links[0].from_socket
+    if shading == "principled":
+        for name, value in (("Roughness", 1.0), ("Metallic", 0.0), ("Specular IOR Level", 0.0)):
+            if name in shader.inputs and not shader.inputs[name].is_linked:
+                shader.inputs[name].default_value = value
+        return
+    background = tree.nodes.new("ShaderNodeBackground")
+    background.name = background.label = "Unlit photo"
+    background.location = shader.location
+    tree.links.new(colour, background.inputs["Color"])
+    tree.links.new(background.outputs["Background"], output.inputs["Surface"])
+    tree.nodes.remove(shader)
 
 
 def export_glb(objects, destination: Path, **exporter_options) -> Path:

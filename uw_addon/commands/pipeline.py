@@ -34,6 +34,10 @@ def configure(parser) -> None:
     parser.add_argument("--page-size", type=number_in(int, 64, 16384, "texels"), default=4096,
                         help="texture page size in texels (default 4096)")
     parser.add_argument("--pages", type=number_in(int, 1), default=4, help="texture pages to fill, about (default 4)")
+    parser.add_argument("--shading", choices=("principled", "unlit"), default="principled",
+                        help="the model's material: Principled BSDF with the photos as base colour (lit, no "
+                             "shine), or unlit (the photos' own colours whatever the lights; KHR_materials_unlit "
+                             "in the .glb)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential", "spatial"), default="exhaustive")
     add_sparse_quality(parser)
     parser.add_argument("--web", action="store_true",
