@@ -14,8 +14,9 @@
    (made with numpy: a smooth colour pattern on the plane, JPEG), textured into ``--pages``
    pages of ``--page-size`` in a child process: the seconds and the process' peak memory after
    each step (unwrap, selection, levelling, filling, painting). The issue's target: 1M faces
-   into 4 x 8192 within 10 minutes and 6 GiB. The machine is shared (2 cores): the figures
-   say what it did here, with the load average beside them.
+   into 4 x 8192 within 10 minutes and 6 GiB (the whole budget filled: matching the photos'
+   resolution is off here, as on a survey whose photos hold more than the budget). The
+   machine is shared (2 cores): the figures say what it did here, with the load average beside them.
 
 Output (photos, renders) goes under bench/out/texture/ (``--work``).
 """
@@ -141,7 +142,8 @@ def large_child(args) -> None:
     vertices, faces = grid_mesh(args.faces, extent)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     started = time.perf_counter()
-    textured = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=args.page_size, max_pages=args.pages))
+    textured = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=args.page_size, max_pages=args.pages,
+                                                                     match_photo_resolution=False))
     print(json.dumps({"faces": len(faces), "photos": len(cameras), "pages": len(textured.pages),
                       "seconds_total": time.perf_counter() - started, "peak_bytes_before": base,
                       "faces_without_photo": int((textured.face_camera < 0).sum()),

@@ -433,13 +433,44 @@ def test_seams_blend_into_the_photo_across_them_over_the_strip_only(tmp_path):
     assert distance.max() <= strip * 1.05
 
 
+def test_texels_match_the_photos_resolution_when_the_budget_allows_more(tmp_path):
+    """One photo straight down from 4 units with a 500-pixel focal length: a ground sample
+    distance of 4/500 = 0.008 units. With a budget far above what the photo holds, the atlas'
+    texel is that over 1.5 (texels_per_photo_pixel) on one smaller page; with a small budget,
+    the budget decides."""
+    import cv2
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    R = np.diag([1.0, -1.0, -1.0])  # looking down the -z axis at the plane z = 0
+    t = -R @ np.array([0.0, 0.0, 4.0])
+    path = tmp_path / "nadir.png"
+    cv2.imwrite(str(path), render_plane_photo(K, R, t, 640, 480))
+    cameras = [Camera(K, R, t, 640, 480, image_path=path)]
+    vertices, faces = plane_mesh(24, 1.5)  # 3 x 3 units: inside the photo's 5.1 x 3.8 footprint
+    world = 3.0 * 3.0
+
+    def texel(textured):
+        size = textured.pages[0].shape[0]
+        uv = textured.uvs[textured.faces].astype(np.float64) * size
+        uv_area = 0.5 * np.abs(np.cross(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0])).sum()
+        return float(np.sqrt(world / uv_area))
+
+    matched = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=4096, max_pages=4))
+    assert len(matched.pages) == 1 and matched.pages[0].shape[0] < 4096
+    assert texel(matched) == pytest.approx(0.008 / 1.5, rel=0.05)
+    budget = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=256, max_pages=1))
+    assert texel(budget) > 1.5 * 0.008 / 1.5 and budget.pages[0].shape[0] == 256
+    full = texture_mesh(vertices, faces, cameras, TextureOptions(page_size=1024, max_pages=2,
+                                                                 match_photo_resolution=False))
+    assert texel(full) < 0.008 / 1.5 * 0.9  # the whole budget, finer than the photo
+
+
 def test_the_page_budget_is_a_hard_limit():
     """Nine separate plates on small pages: xatlas opens a page for each at the scale that aims
     at the budget; the charts are packed again smaller until they fit."""
     from uw_addon.surface.texture import unwrap
     vertices, faces = plates_mesh()
     for pages in (1, 2, 4):
-        *_, face_page, count = unwrap(vertices, faces, TextureOptions(page_size=128, max_pages=pages))
+        *_, face_page, count, _size = unwrap(vertices, faces, TextureOptions(page_size=128, max_pages=pages))
         assert count <= pages and face_page.max() < count
 
 

@@ -5,7 +5,10 @@
    Poisson mesh; a maximum chart area of total_area / 200 took 3.4 s, and 1.27M faces
    took 84 s with total_area / 8000 and 8K pages). ``max_pages`` is a hard limit: when
    the charts overflow it, they are packed again (xatlas' UV-mesh input keeps the
-   charts, so only the packing reruns) at a smaller scale until they fit.
+   charts, so only the packing reruns) at a smaller scale until they fit. The scale is
+   also no finer than the photos' ground sample distance (``match_photo_resolution``):
+   texels beyond what the photos hold would only magnify them, so a small survey gets
+   fewer pages, or one smaller page.
 2. :mod:`.view_selection` chooses a photo per face: a graph cut over the faces whose data
    term prefers sharp, square-on, unhidden views and whose smoothness term prefers the
    same photo on neighbouring faces; photos whose colour for a face disagrees with the
@@ -76,6 +79,14 @@ class TextureOptions:
     # Texels (at the atlas' median texel size) over which each seam is blended, the photo on its
     # other side mixed in from a half at the seam to nothing (:mod:`.seams`; 0: no blend).
     seam_blend: float = 8.0
+    # Texels no finer than the photos' ground sample distance: a survey whose photos hold fewer
+    # pixels of the surface than the page budget gets fewer or smaller pages (the budget stays
+    # the limit); False fills the budget whatever the photos hold.
+    match_photo_resolution: bool = True
+    # Texels per photo pixel with match_photo_resolution. On the synthetic survey (held-out
+    # renders): 1.0 lost 1.1 dB of PSNR against filling the budget (the photo is resampled
+    # twice, into the page and onto the screen), 1.5 lost 0.09 dB, 2.0 hit the budget there.
+    texels_per_photo_pixel: float = 1.5
     statistics_pixels: float = 2e6  # size of the scaled-down photos kept for colour statistics
 
 
@@ -105,8 +116,35 @@ def _atlas_result(atlas):
             page_of_vertex.astype(np.int64), int(atlas.atlas_count))
 
 
-def unwrap(vertices, faces, options: TextureOptions):
-    """xatlas charts packed on at most ``max_pages`` pages: (vmapping, faces, uvs, face_page, page_count).
+def photo_texels_per_unit(vertices, faces, cameras, sample: int = 100_000, seed: int = 0) -> float:
+    """Texels per world unit that match the photos: one over the median, over the surface (faces
+    sampled by area), of the finest ground sample distance any photo has there (depth over
+    focal length, for a photo that has the face in front and inside its frame). 0 when no
+    photo frames the mesh."""
+    geometry = face_geometry(vertices, faces)
+    areas = geometry.areas
+    if not len(faces) or areas.sum() <= 0:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(len(faces), size=min(sample, len(faces)), p=areas / areas.sum())
+    points = geometry.centroids[chosen]
+    finest = np.full(len(points), np.inf)
+    for camera in cameras:
+        pixels, depth = camera.project(points)
+        seen = camera.inside(pixels, depth)
+        gsd = depth / max(0.5 * (camera.fx + camera.fy), 1e-12)
+        finest[seen] = np.minimum(finest[seen], gsd[seen])
+    finest = finest[np.isfinite(finest)]
+    return float(1.0 / np.median(finest)) if len(finest) else 0.0
+
+
+def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.0):
+    """xatlas charts packed on at most ``max_pages`` pages: (vmapping, faces, uvs, face_page,
+    page_count, page_size).
+
+    ``texels_per_unit`` > 0 (the photos' resolution, :func:`photo_texels_per_unit`) caps the
+    scale the page budget allows; when the charts then need less than one page, the page's
+    side shrinks to the power of two that holds them (at least 512).
 
     The first packing's scale aims at ``fill`` of the pages; xatlas packs less densely than
     that on some meshes and opens one more page (a 44k-face bumpy grid: 5 pages of 1024 for
@@ -117,11 +155,18 @@ def unwrap(vertices, faces, options: TextureOptions):
     total_area = float(areas.sum())
     chart_options = xatlas.ChartOptions()
     chart_options.max_chart_area = total_area / float(np.clip(len(faces) / 160.0, 200.0, 8000.0))
+    page_size = options.page_size
+    usable = options.max_pages * page_size ** 2 * options.fill
+    scale = float(np.sqrt(usable / max(total_area, 1e-12)))
+    if 0 < texels_per_unit < scale:
+        scale = texels_per_unit
+        needed = total_area * scale ** 2 / options.fill
+        while page_size > 512 and needed <= (page_size // 2) ** 2:
+            page_size //= 2
     pack_options = xatlas.PackOptions()
-    pack_options.resolution = options.page_size
+    pack_options.resolution = page_size
     pack_options.padding = max(2, options.gutter // 2)
-    usable = options.max_pages * options.page_size ** 2 * options.fill
-    pack_options.texels_per_unit = float(np.sqrt(usable / max(total_area, 1e-12)))
+    pack_options.texels_per_unit = scale
     pack_options.bilinear = True
     atlas = xatlas.Atlas()
     atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
@@ -132,7 +177,7 @@ def unwrap(vertices, faces, options: TextureOptions):
             break
         # The charts in world units, each page's beside the last (charts overlapping in UV space
         # would be taken for one): packing them as a UV mesh keeps the charts, only packs again.
-        unit = options.page_size / pack_options.texels_per_unit
+        unit = page_size / pack_options.texels_per_unit
         charts = uvs.astype(np.float64) * unit
         charts[:, 0] += 1.25 * unit * page_of_vertex
         pack_options.texels_per_unit *= 0.97 * float(np.sqrt(options.max_pages / page_count))
@@ -144,7 +189,7 @@ def unwrap(vertices, faces, options: TextureOptions):
     if page_count > options.max_pages:
         raise TexturingError(f"the charts do not fit on {options.max_pages} pages of {options.page_size} texels "
                              "even packed smaller: allow more pages or larger ones")
-    return vmapping, new_faces, uvs, page_of_vertex[new_faces[:, 0]], page_count
+    return vmapping, new_faces, uvs, page_of_vertex[new_faces[:, 0]], page_count, page_size
 
 
 def page_memory(options: TextureOptions) -> int:
@@ -357,7 +402,9 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
                              f"{needed / 2**30:.1f} GiB, {free / 2**30:.1f} GiB are free: use smaller or fewer pages")
     figures, steps = {}, _Steps()
     progress.update(0.02, f"unwrapping {len(faces):,} faces")
-    vmapping, new_faces, uvs, face_page, page_count = unwrap(vertices, faces, options)
+    texels_per_unit = (options.texels_per_photo_pixel * photo_texels_per_unit(vertices, faces, cameras)
+                       if options.match_photo_resolution else 0.0)
+    vmapping, new_faces, uvs, face_page, page_count, size = unwrap(vertices, faces, options, texels_per_unit)
     new_vertices = vertices[vmapping]
     steps.done("unwrap")
     photos = _PhotoCache(options.photo_cache_bytes)
@@ -369,13 +416,12 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         steps.done("selection")
     elif options.view_selection == "graph_cut":
         progress.update(0.15, "choosing the photos: visibility, consistency, graph cut, levelling")
-        strip = options.seam_blend * texel_size(new_vertices, new_faces, uvs, options.page_size)
+        strip = options.seam_blend * texel_size(new_vertices, new_faces, uvs, size)
         face_camera, colouring, filled, figures, warnings = _colouring(
             new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress.sub(0.15, 0.45),
             steps, strip)
     else:
         raise TexturingError(f"unknown view selection {options.view_selection!r} (graph_cut or best)")
-    size = options.page_size
     pages = []
     uv_pixels = np.empty_like(uvs, dtype=np.float64)
     uv_pixels[:, 0] = uvs[:, 0] * size
