@@ -26,6 +26,8 @@ photometric maps have a value on 43% of the pixels and a right one (within 1%) o
 the same run, none moving F by more than 0.01: fusion's normal tolerance 10 -> 25 degrees and its
 depth tolerance 1% -> 2%; a pixel that one source alone sees costing that source's cost plus
 0.1 instead of the mean of the two best (F 0.867, 20% slower).
+2026-12-18: sources chosen by the sparse points inside the other photo's frame as well as by the
+points both matched (uw_addon/dense/neighbours.py): F 0.872 -> 0.883 on one scene, one run each.
 """
 
 from __future__ import annotations

@@ -241,3 +241,24 @@ def test_too_little_disk_is_said_before_any_map_is_written(scene, monkeypatch):
     with pytest.raises(DenseError, match=r"the depth maps need about [0-9.]+ GB and only 0\.00 GB is free"):
         run_dense(dense, DenseOptions(quality="low", jobs=1))
     assert not any((dense / "stereo").rglob("*.bin"))
+
+
+def test_photos_that_frame_the_same_surface_are_sources_without_shared_matches():
+    """Two photos of neighbouring survey strips that matching never paired (no sparse point in
+    common) still see the same seabed: each one's points lie inside the other's frame, so each
+    is the other's source; a photo of elsewhere is not."""
+    from uw_addon.dense.neighbours import View, _choose_sources
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    rng = np.random.default_rng(0)
+    seabed = np.c_[rng.uniform(-1, 1, (400, 2)), np.zeros(400)]
+    elsewhere = seabed + [30.0, 0.0, 0.0]
+    xyz = np.r_[seabed, elsewhere]
+    views = {}
+    for name, centre in (("a", (-0.3, 0.0, 3.0)), ("b", (0.3, 0.0, 3.0)), ("c", (30.0, 0.0, 3.0))):
+        R, t = look_at(centre, np.array(centre) * [1, 1, 0], up=(0.0, 1.0, 0.0))
+        views[name] = View(0, name, W, H, K, R, t, depth_range=(1.0, 5.0))
+    # a matched the odd points of the seabed, b the even ones: no track in common.
+    rows = {"a": np.arange(1, 400, 2), "b": np.arange(0, 400, 2), "c": np.arange(400, 800)}
+    _choose_sources(views, rows, xyz, max_neighbours=4, min_angle_deg=3.0, max_angle_deg=45.0, min_shared=10)
+    assert views["a"].sources == ["b"] and views["b"].sources == ["a"]
+    assert views["c"].sources == [] and "no neighbour" in views["c"].reason

@@ -1,14 +1,22 @@
 """Which photos each photo is matched against, and the depth range it searches.
 
-Read from the sparse model through pycolmap (``io.colmap`` does not keep tracks,
-and the shared 3D points are what tells two photos overlap). A pair is a candidate
-when the median triangulation angle over the points both see is at least
-``min_angle_deg`` (default 3 degrees: below that the depth is poorly constrained,
-COLMAP's fusion uses 1 degree and its patch-match auto selection 1-2 degrees) and at
-most ``max_angle_deg`` (wide pairs look too different for window matching).
-Candidates are ranked by shared points times an angle weight that saturates at
-10 degrees, so a well-overlapping moderate-baseline pair beats a barely-overlapping
-wide one.
+Read from the sparse model through pycolmap (``io.colmap`` does not keep tracks). Two
+photos overlap where the sparse points one of them sees lie inside the other's frame: the
+points both matched are only part of that (sequential or spatial matching never pairs
+photos of neighbouring strips, and sand has few features), so the candidates are the
+photos sharing the most matched points and the nearest camera centres, and each is scored
+by the reference's points inside its frame. A pair is kept when the median triangulation
+angle over those points is at least ``min_angle_deg`` (default 3 degrees: below that the
+depth is poorly constrained, COLMAP's fusion uses 1 degree and its patch-match auto
+selection 1-2 degrees) and at most ``max_angle_deg`` (wide pairs look too different for
+window matching). Candidates are ranked by those points times an angle weight that
+saturates at 10 degrees, so a well-overlapping moderate-baseline pair beats a
+barely-overlapping wide one. Half the sources are the best by the points both matched, the
+rest the best by the points in frame. On the synthetic survey (tests/dense_truth.py, which
+matches only pairs sharing a quarter of their view; medium, 8 sources; one run each, same
+scene, 2026-12-18): matched points alone F 0.872 (completeness 0.795), objects' pixels
+filled 80.0%; points in frame alone F 0.890 (0.827), 77.0%; half and half F 0.883 (0.814),
+78.3%; half and half with 10 sources F 0.893, 78.8%, 16% slower.
 """
 
 from __future__ import annotations
@@ -88,12 +96,26 @@ def _depth_ranges(views, rows, xyz, percentiles, widen):
         view.depth_range = (float(near * (1 - widen)), float(far * (1 + widen)))
 
 
+def _in_view(view, points):
+    """Which ``points`` lie in front of ``view`` and inside its frame."""
+    cam = points @ view.R.T + view.t
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = cam[:, :2] / z[:, None] @ view.K[:2, :2].T + view.K[:2, 2]
+    return (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < view.width) & (uv[:, 1] < view.height)
+
+
 def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_deg, min_shared,
                     candidates_per_image: int = 30):
-    """Shared-point counts of all pairs at once (a sparse image x point matrix times
-    its transpose), then the median angle only for each photo's
-    ``candidates_per_image`` best-overlapping others: the number of angle
-    computations grows with the photos, not with their pairs."""
+    """Sources per photo, from the sparse points it sees that lie inside the other photo's
+    frame (not only the points both matched: photos that sequential or spatial matching never
+    paired, or that overlap on sand with few features, still see the same surface).
+
+    Candidates: the ``candidates_per_image`` others sharing the most matched points (a sparse
+    image x point matrix times its transpose) and as many nearest camera centres; for each,
+    the reference's points inside its frame, their median triangulation angle, and a score of
+    that count times an angle weight saturating at 10 degrees. The work grows with the
+    photos, not with their pairs."""
     from scipy import sparse
 
     names = list(views)
@@ -104,27 +126,36 @@ def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_d
                                   shape=(len(names), max(len(xyz), 1)))
     counts = (incidence @ incidence.T).toarray()
     np.fill_diagonal(counts, 0)
+    centres = np.array([views[n].center for n in names]).reshape(-1, 3)
     for i, name in enumerate(names):
         ref = views[name]
         if ref.depth_range is None:
             continue
-        order = np.argsort(-counts[i], kind="stable")[:candidates_per_image]
-        scored = []
-        for j in order:
-            if counts[i, j] < min_shared:
-                break
-            other = names[j]
-            shared = np.intersect1d(unique[name], unique[other], assume_unique=True)
-            p = xyz[shared]
+        by_shared = np.argsort(-counts[i], kind="stable")[:candidates_per_image]
+        by_distance = np.argsort(np.linalg.norm(centres - centres[i], axis=1), kind="stable")[1:candidates_per_image + 1]
+        points = xyz[unique[name]]
+        scored = []  # (points both matched, points inside its frame, each times the angle weight, name)
+        for j in dict.fromkeys(np.r_[by_shared, by_distance].tolist()):
+            if j == i:
+                continue
+            other = views[names[j]]
+            p = points[_in_view(other, points)]
+            if len(p) < min_shared:
+                continue
             a = p - ref.center
-            b = p - views[other].center
+            b = p - other.center
             cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
             angle = float(np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))))
             if not (min_angle_deg <= angle <= max_angle_deg):
                 continue
-            scored.append((len(shared) * min(1.0, angle / 10.0), other))
-        scored.sort(reverse=True)
-        ref.sources = [other for _score, other in scored[:max_neighbours]]
+            weight = min(1.0, angle / 10.0)
+            scored.append((float(counts[i, j]) * weight, len(p) * weight, names[j]))
+        # Half the sources by the points both matched (photos that look alike: the objects
+        # standing off the seabed), the rest by the surface both frame (what no match linked).
+        matched = sorted((s for s in scored if s[0] >= min_shared), reverse=True)[:(max_neighbours + 1) // 2]
+        chosen = [name for _m, _f, name in matched]
+        framed = sorted(((f, name) for _m, f, name in scored if name not in chosen), reverse=True)
+        ref.sources = chosen + [name for _f, name in framed[:max_neighbours - len(chosen)]]
         if not ref.sources:
-            ref.reason = (f"no neighbour shares {min_shared}+ sparse points at a triangulation angle "
+            ref.reason = (f"no neighbour sees {min_shared}+ of its sparse points at a triangulation angle "
                           f"of {min_angle_deg:g}-{max_angle_deg:g} degrees")
