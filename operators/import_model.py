@@ -16,7 +16,7 @@ from bpy_extras.io_utils import ImportHelper
 from ..uw_addon import import_model
 from ..uw_addon.blender import import_scene
 from ..uw_addon.progress import Cancelled, Progress
-from .arguments import fill_from_settings
+from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, report_error
 
 LABEL = "Import COLMAP"
@@ -72,25 +72,12 @@ class _ImportOptions:
 
     bl_options = {"REGISTER", "UNDO"}
 
-    images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH", description=IMAGES_HELP)
+    # The panel's settings (SHARED_SETTINGS) are added to each subclass by with_arguments.
     import_cameras: bpy.props.BoolProperty(name="Cameras", default=True, description=CAMERAS_HELP)
-    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True, description=PHOTOS_HELP)
-    image_planes: bpy.props.BoolProperty(name="Image Planes", default=False, description=PLANES_HELP)
-    image_plane_depth: bpy.props.FloatProperty(name="Plane Depth", default=0.0, min=0.0, unit="LENGTH",
-                                               description=PLANE_DEPTH_HELP)
     import_points: bpy.props.BoolProperty(name="Points", default=True, description=POINTS_HELP)
-    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
-    point_size: bpy.props.FloatProperty(name="Point Size", default=0.0, min=0.0, unit="LENGTH",
-                                        description=POINT_SIZE_HELP)
-    animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
-    undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
-    undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
-                                            description=UNDISTORT_DIR_HELP)
     # Set by invoke (the file browser): run as a modal job instead of blocking.
     as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"},
                                    description="Run in the background with progress (set by the file browser)")
-
-    argument_names = SHARED_SETTINGS
 
     def options_from_settings(self, context):
         settings = context.scene.uw.import_model
@@ -245,6 +232,8 @@ class UW_OT_use_colmap_camera(bpy.types.Operator):
         return {"FINISHED"}
 
 
+for _operator in (UW_OT_import_colmap, UW_OT_import_colmap_file):
+    with_arguments(_operator, UW_PG_import_settings, SHARED_SETTINGS)
 classes = (UW_PG_import_settings, UW_OT_import_colmap, UW_OT_import_colmap_file, UW_OT_use_colmap_camera)
 MENUS = (("TOPBAR_MT_file_import", menu_import),)
 
