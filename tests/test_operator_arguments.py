@@ -5,27 +5,42 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import last_json, run_cli
 from trim_synthetic import survey  # noqa: F401 (fixture)
 
 
-def settings_snapshot(group):
-    return {p.identifier: getattr(group, p.identifier) for p in group.bl_rna.properties
-            if p.identifier not in ("rna_type", "name") and p.type != "POINTER"}
+GROUPS = ("enhance", "reconstruct", "import_model", "trim", "recolour", "pipeline")
+RECORDED = ("last_summary", "fpn_file", "directory")  # what a finished run records for the panel
+
+
+def settings_off_default(bpy):
+    """The scene's uw settings that differ from their defaults, as (group, name, value)."""
+    changed = []
+    for group_name in GROUPS:
+        group = getattr(bpy.context.scene.uw, group_name)
+        for prop in group.bl_rna.properties:
+            name = prop.identifier
+            if name in ("rna_type", "name") + RECORDED:
+                continue
+            value = getattr(group, name)
+            if prop.type == "POINTER":
+                default = None
+            elif getattr(prop, "is_array", False):
+                value, default = tuple(value), tuple(prop.default_array)
+            else:
+                default = prop.default
+            if value != (pytest.approx(default) if prop.type == "FLOAT" else default):
+                changed.append((group_name, name, value))
+    return changed
 
 
 @pytest.fixture
 def untouched(empty_blend):
-    """Asserts after the test that no scene setting was changed by the calls."""
-    uw = empty_blend.context.scene.uw
-    groups = ("enhance", "reconstruct", "import_model", "trim", "recolour")
-    before = {name: settings_snapshot(getattr(uw, name)) for name in groups}
+    """Asserts after the test that the scene's settings are still their defaults: the calls
+    gave every option as an argument (tests that open another file check it themselves)."""
+    assert settings_off_default(empty_blend) == []
     yield empty_blend
-    after = {name: settings_snapshot(getattr(uw, name)) for name in groups}
-    for name in groups:  # what a finished run records for the panel may change, nothing else
-        for key in ("last_summary", "fpn_file", "directory"):
-            before[name].pop(key, None), after[name].pop(key, None)
-    assert after == before
+    assert settings_off_default(empty_blend) == []
 
 
 def test_every_stage_operator_declares_its_options(extension):
@@ -86,49 +101,202 @@ def test_calibrate_fpn_with_arguments(untouched, tmp_path):
     assert npz.is_file()
 
 
-def test_trim_with_arguments(untouched, survey):
+def cli_json(*args):
+    result = run_cli(*args, "--json")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return last_json(result.stdout)
+
+
+def test_trim_preview_and_apply_with_arguments_do_what_the_cli_does(untouched, survey, tmp_path):
     import trim_synthetic as ts
     from uw_addon.blender import trim as blender_trim
     from uw_addon.geometry.mesh import face_geometry
     bpy = untouched
-    mesh = ts.blender_scene(bpy, survey)
-    points = bpy.data.objects["survey_points"]
-    points["uw_role"] = "other"  # only the argument can name it now
-    assert bpy.ops.uw.trim_preview(points_name=points.name, far_spacing=3.0, use_cameras=False) == {"FINISHED"}
+
+    def fresh_scene():
+        bpy.ops.wm.read_homefile(use_empty=True)
+        mesh = ts.blender_scene(bpy, survey)
+        bpy.data.objects["survey_points"]["uw_role"] = "other"  # only the argument can name it now
+        return mesh
+
+    mesh = fresh_scene()
+    blend = tmp_path / "survey.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    cli = cli_json("trim", "--blend", blend, "--object", mesh.name, "--points", "survey_points",
+                   "--far-spacing", 3.0, "--no-cameras")
+    # The scene's defaults (4.5 spacings, with the cameras) take other faces: the arguments count.
+    default = cli_json("trim", "--blend", blend, "--object", mesh.name, "--points", "survey_points")
+    assert cli["faces_removed"] > 0 and default["faces_removed"] != cli["faces_removed"]
+
+    mesh = fresh_scene()
+    assert bpy.ops.uw.trim_preview(points_name="survey_points", far_spacing=3.0, use_cameras=False) == {"FINISHED"}
     marked = np.zeros(len(mesh.data.polygons), bool)
     mesh.data.attributes[blender_trim.PREVIEW_ATTRIBUTE].data.foreach_get("value", marked)
-    assert marked.any()
+    assert marked.sum() == cli["faces_removed"]
     with pytest.raises(RuntimeError, match="no object named 'nothing'"):
         bpy.ops.uw.trim_preview(points_name="nothing")
+
+    mesh = fresh_scene()  # no preview to reuse: Apply classifies with its own arguments
     before = len(mesh.data.polygons)
+    assert bpy.ops.uw.trim_apply(points_name="survey_points", far_spacing=3.0, use_cameras=False) == {"FINISHED"}
+    assert before - len(mesh.data.polygons) == cli["faces_removed"]
+
+    mesh = fresh_scene()
     longest = face_geometry(survey.vertices, survey.triangles).longest_edges
     assert bpy.ops.uw.trim_long_faces(max_edge_length=1.0) == {"FINISHED"}
     assert len(mesh.data.polygons) == before - (longest > 1.0).sum()
 
 
-def test_recolour_with_arguments(untouched, tmp_path):
+def test_recolour_with_arguments_writes_what_the_cli_writes(untouched, tmp_path):
     from recolour_scene import cast_pages, textured_object
     bpy = untouched
     pages, _ = cast_pages(128)
-    paths = []
-    for k, page in enumerate(pages):
-        paths.append(tmp_path / f"wreck_{k}.png")
-        cv2.imwrite(str(paths[-1]), page)
-    obj = textured_object(bpy, "Wreck", [bpy.data.images.load(str(p)) for p in paths])
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
+
+    def scene_on(folder):
+        folder.mkdir()
+        paths = [folder / f"wreck_{k}.png" for k in range(len(pages))]
+        for path, page in zip(paths, pages):
+            assert cv2.imwrite(str(path), page)
+        obj = textured_object(bpy, "Wreck", [bpy.data.images.load(str(p)) for p in paths])
+        bpy.context.view_layer.objects.active = obj
+        obj.select_set(True)
+        return paths
+
+    cli_paths = scene_on(tmp_path / "cli")
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "cli" / "scene.blend"))
+    cli = cli_json("recolour", "--blend", tmp_path / "cli" / "scene.blend", "--object", "Wreck",
+                   "--strength", 0.5, "--erode", 2, "--otsu")
+    # Strength 0.5: half the cast removed (the scene's default, 1, would remove all of it).
+    assert np.allclose(cli["shift"], -0.5 * np.array(cli["cast_before"]), atol=0.5), cli  # clipping: not exact
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    op_paths = scene_on(tmp_path / "op")
     picture = tmp_path / "swatches.png"
-    assert bpy.ops.uw.recolour_textures(strength=0.5, erode_px=2, picture=str(picture)) == {"FINISHED"}
+    assert bpy.ops.uw.recolour_textures(strength=0.5, erode_px=2, use_otsu=True, picture=str(picture)) == {"FINISHED"}
     assert picture.is_file()  # the scene's Picture is empty: only the argument asks for it
+    for op_path, cli_path in zip(op_paths, cli_paths):
+        assert op_path.read_bytes() == cli_path.read_bytes(), op_path.name
 
 
-def test_reconstruct_with_arguments_imports_the_model(untouched, pool_small, tmp_path):
+@pytest.fixture
+def small_model(tmp_path):
+    """A synthetic COLMAP model (pycolmap): 4 cameras, 300 points."""
+    from uw_addon import deps
+    pycolmap = deps.pycolmap()
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_frames_per_rig, options.num_points3D = 1, 4, 300
+    folder = tmp_path / "model"
+    folder.mkdir()
+    pycolmap.synthesize_dataset(options).write_binary(str(folder))
+    return folder
+
+
+def imported_figures(bpy):
+    """What an import made, by role: counts, each camera's pose and lens, the cloud's points and
+    display radius."""
+    from collections import Counter
+    objects = [o for o in bpy.data.objects if "uw_role" in o]
+    figures = {"roles": Counter(o["uw_role"] for o in objects), "cameras": {}, "points": {}}
+    for obj in objects:
+        if obj["uw_role"] == "camera":
+            camera = obj.data
+            figures["cameras"][obj.name] = (np.array(obj.matrix_world), camera.lens, camera.sensor_width,
+                                            camera.shift_x, camera.shift_y, obj.get("colmap_width"))
+        elif obj["uw_role"] == "points":
+            modifier = obj.modifiers["Point Display"]
+            radius = modifier[modifier.node_group.interface.items_tree["Radius"].identifier]
+            figures["points"][obj.name] = (len(obj.data.vertices), round(radius, 6))
+    return figures
+
+
+def assert_same_import(ours, theirs):
+    assert ours["roles"] == theirs["roles"]
+    assert ours["points"] == theirs["points"]
+    assert ours["cameras"].keys() == theirs["cameras"].keys()
+    for name, (matrix, *lens) in ours["cameras"].items():
+        their_matrix, *their_lens = theirs["cameras"][name]
+        assert np.allclose(matrix, their_matrix, atol=1e-6), name
+        assert lens == pytest.approx(their_lens), name
+
+
+def test_import_with_arguments_builds_what_the_cli_builds(untouched, small_model, tmp_path):
+    bpy = untouched
+    blend = tmp_path / "cli.blend"
+    cli_json("import", small_model, "--blend", blend, "--point-radius", 0.05, "--animate", "--no-photos")
+    assert bpy.ops.uw.import_colmap(directory=str(small_model), point_size=0.05, animate=True,
+                                    import_photos=False) == {"FINISHED"}
+    assert settings_off_default(bpy) == []
+    ours = imported_figures(bpy)
+    # The arguments were used: a camera path, the radius asked (the default is from the model's size).
+    assert ours["roles"] == {"camera": 4, "points": 1, "camera_path": 1}, ours["roles"]
+    assert [radius for _, radius in ours["points"].values()] == [0.05]
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    assert_same_import(ours, imported_figures(bpy))
+
+
+def sparse_figures(workspace):
+    """A workspace's figures: keypoints per photo and the matched pairs (deterministic: SIFT on the
+    CPU, the matcher's choice of pairs), the camera model, the registered photos and the points."""
+    import sqlite3
+
+    import pycolmap
+    with sqlite3.connect(workspace / "database.db") as db:
+        keypoints = dict(db.execute("select name, rows from images join keypoints using (image_id)"))
+        pairs = db.execute("select count(*) from matches").fetchone()[0]
+    model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    return {"keypoints": keypoints, "pairs": pairs,
+            "models": {camera.model.name for camera in model.cameras.values()},
+            "registered": model.num_reg_images(), "points": model.num_points3D()}
+
+
+# Options that differ from the defaults (exhaustive matching, SIMPLE_RADIAL, native size), each
+# with a deterministic trace in the workspace: the matched pairs, the camera model, the keypoints.
+RECONSTRUCT_ARGUMENTS = dict(matcher="sequential", sequential_overlap=3, camera_model="PINHOLE", max_image_size=300,
+                             undistort=False, dense=False)
+RECONSTRUCT_FLAGS = ("--matcher", "sequential", "--sequential-overlap", 3, "--camera-model", "PINHOLE",
+                     "--max-image-size", 300, "--no-undistort")
+
+
+@pytest.fixture(scope="module")
+def cli_workspace(pool_small, tmp_path_factory):
+    workspace = tmp_path_factory.mktemp("cli_reconstruct") / "ws"
+    cli_json("reconstruct", pool_small, "--workspace", workspace, *RECONSTRUCT_FLAGS)
+    return sparse_figures(workspace)
+
+
+def assert_same_reconstruction(ours, cli):
+    """COLMAP's matching and mapping are multi-threaded, not repeatable: two CLI runs with these
+    options registered 7 and 8 of the 10 photos with 1204 and 1319 points. Keypoints and the
+    matched pairs are exact; the model within those bounds."""
+    assert ours["keypoints"] == cli["keypoints"] and len(ours["keypoints"]) == 10
+    assert ours["pairs"] == cli["pairs"] < 45  # exhaustive matching would match all 45 pairs
+    assert ours["models"] == cli["models"] == {"PINHOLE"}
+    assert min(ours["registered"], cli["registered"]) >= 5 and abs(ours["registered"] - cli["registered"]) <= 2
+    assert abs(ours["points"] - cli["points"]) <= 0.3 * cli["points"]
+
+
+def test_reconstruct_without_import_writes_what_the_cli_writes(untouched, pool_small, cli_workspace, tmp_path):
     bpy = untouched
     workspace = tmp_path / "ws"
-    assert bpy.ops.uw.reconstruct(images_dir=str(pool_small), workspace_dir=str(workspace), undistort=False,
-                                  dense=False, max_image_size=400, import_after=True) == {"FINISHED"}
-    assert (workspace / "sparse" / "0").is_dir()
-    (collection,) = [c for c in bpy.data.collections if "uw_source" in c]
-    cameras = [o for o in collection.all_objects if o.get("uw_role") == "camera"]
-    assert len(cameras) >= 3
-    assert bpy.context.scene.uw.reconstruct.last_summary.startswith(f"{len(cameras)}/10 photos registered")
+    assert bpy.ops.uw.reconstruct(images_dir=str(pool_small), workspace_dir=str(workspace), import_after=False,
+                                  **RECONSTRUCT_ARGUMENTS) == {"FINISHED"}
+    assert_same_reconstruction(sparse_figures(workspace), cli_workspace)
+    assert not [o for o in bpy.data.objects if "uw_role" in o]  # Import When Done is on by default
+
+
+def test_reconstruct_with_import_builds_what_the_cli_builds(untouched, pool_small, cli_workspace, tmp_path):
+    bpy = untouched
+    workspace = tmp_path / "ws"
+    assert bpy.ops.uw.reconstruct(images_dir=str(pool_small), workspace_dir=str(workspace), import_after=True,
+                                  **RECONSTRUCT_ARGUMENTS) == {"FINISHED"}
+    ours = sparse_figures(workspace)
+    assert_same_reconstruction(ours, cli_workspace)
+    assert bpy.context.scene.uw.reconstruct.last_summary.startswith(f"{ours['registered']}/10 photos registered")
+    assert settings_off_default(bpy) == []
+    imported = imported_figures(bpy)
+    assert imported["roles"]["camera"] == ours["registered"]
+    # The same workspace imported by the CLI (the photos beside it: the originals, no undistortion).
+    blend = tmp_path / "cli.blend"
+    cli_json("import", workspace, "--blend", blend, "--images", pool_small)
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    assert_same_import(imported, imported_figures(bpy))
