@@ -300,3 +300,22 @@ def test_reconstruct_with_import_builds_what_the_cli_builds(untouched, pool_smal
     cli_json("import", workspace, "--blend", blend, "--images", pool_small)
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     assert_same_import(imported, imported_figures(bpy))
+
+
+def test_pipeline_with_arguments_runs_what_the_cli_runs(untouched, pool_small, tmp_path):
+    """The CLI, run after the operator on its output folder with the same options, finds every
+    stage's record up to date (a record holds the stage's options: one the operator ignored
+    would differ, and the stage would run again), and builds the same scene from it."""
+    import json
+    bpy = untouched
+    out = tmp_path / "out"
+    assert bpy.ops.uw.run_pipeline(images_dir=str(pool_small), out_dir=str(out), enhance=False, dense=False,
+                                   trim=False, recolour=False, mesh_depth=6, page_size="2048") == {"FINISHED"}
+    ours = json.loads((out / "summary.json").read_text())["steps"]
+    assert "enhance" not in ours and "recolour" not in ours["blender"]
+    assert ours["surface"]["mesh_source"] == "sparse" and "faces_removed" not in ours["surface"]  # no trim
+    cli = cli_json("pipeline", pool_small, "--out", out, "--no-enhance", "--no-dense", "--no-trim", "--no-recolour",
+                   "--mesh-depth", 6, "--page-size", 2048)
+    assert {"reconstruct", "surface"} <= set(cli["skipped"]), cli["skipped"]
+    for key in ("cameras", "points", "mesh_faces"):
+        assert ours["blender"][key] == cli["steps"]["blender"][key], key
