@@ -6,6 +6,8 @@ The model is read in the worker thread (:func:`import_model.load`, no Blender
 data); the scene is built in ``finish`` on the main thread. A call from a script
 or another operator (``bpy.ops.uw.import_colmap(directory=...)``) runs
 synchronously; the folder browser runs as a modal job (status bar, Esc cancels).
+Adjust Last Operation (F9) re-runs an import in the foreground with the changed options
+(its redo panel is ``draw``, the file browser's side panel).
 """
 
 from pathlib import Path

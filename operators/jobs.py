@@ -139,8 +139,17 @@ def report_error(operator, title: str, error: BaseException) -> None:
 
 class JobOperator:
     """Mixin for a modal operator that runs one job. Subclasses implement
-    ``finish(context, result)`` and call ``self.start_job(context, work, title)``."""
+    ``finish(context, result)`` and call ``self.start_job(context, work, title)``.
 
+    Adjust Last Operation (F9, the redo panel of an operator with REGISTER and UNDO) is
+    Undo, then ``execute`` again with the changed arguments (``is_repeat()`` true), and it
+    expects the operator to be done when ``execute`` returns: a modal job cannot be redone.
+    So a repeat runs the job in the foreground (Blender waits, Esc does not cancel), which
+    suits a job of seconds that only changes the scene; a subclass whose job writes files
+    Undo cannot bring back, or takes minutes, gives ``no_redo_reason`` and a repeat stops
+    with that message instead."""
+
+    no_redo_reason = None  # why Adjust Last Operation cannot re-run this job; None: it can
     _timer = None
     _thread = None
     _progress = None
@@ -151,7 +160,12 @@ class JobOperator:
 
     def start_job(self, context, work, title: str):
         self._title = title
-        if bpy.app.background or context.window is None:
+        repeat = self.is_repeat()
+        if repeat and self.no_redo_reason:
+            self.report({"ERROR"}, f"{title} cannot be adjusted after it ran: {self.no_redo_reason}; "
+                                   "set the options in the panel and run it again")
+            return {"CANCELLED"}
+        if bpy.app.background or context.window is None or repeat:
             progress = Progress(StderrReporter())
             try:
                 result = work(progress)

@@ -57,6 +57,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
     bl_idname = "uw.run_pipeline"
     bl_label = "Run Whole Pipeline"
     bl_options = {"REGISTER", "UNDO"}
+    no_redo_reason = "the chain runs for minutes and writes its output folder"
 
     def execute(self, context):
         settings = fill_from_settings(self, context.scene.uw.pipeline)

@@ -44,6 +44,9 @@ class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):
     bl_idname = "uw.recolour_textures"
     bl_label = "Recolour Textures"
     bl_options = {"REGISTER", "UNDO"}
+    # Undo brings the images back in Blender but not their files: a redo would recolour the
+    # recoloured files again.
+    no_redo_reason = "the texture files changed in place (Restore Textures brings them back)"
 
     @classmethod
     def poll(cls, context):

@@ -139,6 +139,7 @@ class UW_OT_reconstruct(JobOperator, bpy.types.Operator):
     bl_idname = "uw.reconstruct"
     bl_label = "Reconstruct"
     bl_options = {"REGISTER", "UNDO"}  # Import When Done adds the model to the scene
+    no_redo_reason = "COLMAP runs for minutes and rewrites the workspace on disk"
 
     def execute(self, context):
         settings = fill_from_settings(self, context.scene.uw.reconstruct)

@@ -2,6 +2,8 @@
 
 Thin layer over :mod:`uw_addon.blender.trim`: read the scene on the main thread,
 classify in the worker (:class:`JobOperator`), change the mesh in ``finish``.
+Every operator here only changes the scene, in seconds: Adjust Last Operation (F9)
+re-runs it with the changed arguments (a classification in the foreground).
 """
 
 import bpy

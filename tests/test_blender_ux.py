@@ -132,6 +132,32 @@ def described(row):
     return f"{row['text']} `{row['identifier']}`"
 
 
+def redo_lines():
+    """docs/panel.md's list of which operators Adjust Last Operation (F9) can re-run, from
+    their bl_options and JobOperator.no_redo_reason."""
+    from uw_photogrammetry import operators
+    from uw_photogrammetry.operators.jobs import JobOperator
+    lines = ["", "## Adjust Last Operation (F9)", "",
+             "Written by the same test, from each operator's `bl_options` and `no_redo_reason`. The redo",
+             "panel is Undo, then the operator again with the changed arguments; a background job runs",
+             "in the foreground then (operators/jobs.py JobOperator), or refuses with its reason.", ""]
+    for module in operators.SHARED_MODULES + operators.STAGE_MODULES:
+        for cls in module.classes:
+            if not hasattr(cls, "bl_idname") or "." not in cls.bl_idname:
+                continue
+            options = getattr(cls, "bl_options", set())
+            if not {"REGISTER", "UNDO"} <= options:
+                redo = "no redo panel (not an Undo step: it changes files or nothing, not the scene)"
+            elif issubclass(cls, JobOperator) and cls.no_redo_reason:
+                redo = f"refused: {cls.no_redo_reason}"
+            elif issubclass(cls, JobOperator):
+                redo = "yes (the job re-runs in the foreground: seconds)"
+            else:
+                redo = "yes"
+            lines.append(f"- `{cls.bl_idname}`: {redo}")
+    return lines
+
+
 def test_sub_panels_per_stage_in_pipeline_order_with_closed_advanced(empty_blend):
     import bpy
 
@@ -157,6 +183,7 @@ def test_sub_panels_per_stage_in_pipeline_order_with_closed_advanced(empty_blend
         for row in drawn(cls, context):
             lines.append(f"{'  ' * (depth + 1)}- {described(row)}")
             main_props += row["kind"] == "prop" and not closed
+    lines += redo_lines()
     (ROOT / "docs" / "panel.md").write_text("\n".join(lines) + "\n")
     assert main_props <= 35  # the single panel of six boxes drew 55 at once with these settings
 

@@ -319,3 +319,38 @@ def test_pipeline_with_arguments_runs_what_the_cli_runs(untouched, pool_small, t
     assert {"reconstruct", "surface"} <= set(cli["skipped"]), cli["skipped"]
     for key in ("cameras", "points", "mesh_faces"):
         assert ours["blender"][key] == cli["steps"]["blender"][key], key
+
+
+# Adjust Last Operation (F9) is Undo, then the operator again with the changed arguments.
+REDO_RERUNS = ("import_colmap", "import_colmap_file", "use_colmap_camera", "trim_preview", "trim_apply",
+               "trim_keep_largest", "trim_long_faces")
+REDO_REFUSES = ("reconstruct", "recolour_textures", "run_pipeline")  # files Undo cannot bring back, minutes
+
+
+def test_redo_panel_shows_the_arguments_of_the_operators_it_can_re_run(extension):
+    """Background Blender has no undo stack (``bpy.ops.ed.undo.poll()`` is false, windows or not),
+    so the redo itself cannot run here: what can be read off the operators is checked."""
+    import bpy
+
+    from test_blender_ux import RecordingLayout
+    from uw_photogrammetry import operators
+    from uw_photogrammetry.operators.jobs import JobOperator
+    undoable = {cls.bl_idname.split(".")[1] for module in operators.SHARED_MODULES + operators.STAGE_MODULES
+                for cls in module.classes if issubclass(cls, bpy.types.Operator)
+                and {"REGISTER", "UNDO"} <= set(getattr(getattr(bpy.types, cls.__name__), "bl_options", ()))}
+    assert undoable == set(REDO_RERUNS + REDO_REFUSES)  # each scene-changing operator says which it is
+    for name in REDO_REFUSES:
+        cls = getattr(bpy.types, f"UW_OT_{name}")
+        assert issubclass(cls, JobOperator) and cls.no_redo_reason, name
+    for name in REDO_RERUNS:
+        cls = getattr(bpy.types, f"UW_OT_{name}")
+        assert not issubclass(cls, JobOperator) or cls.no_redo_reason is None, name
+        rna = getattr(bpy.ops.uw, name).get_rna_type()
+        shown = {p.identifier for p in rna.properties if p.identifier != "rna_type" and not p.is_hidden}
+        assert set(getattr(cls, "argument_names", ())) <= shown, name
+        if "draw" in dir(cls) and callable(cls.draw):  # its own redo panel: every import option in it
+            rows = []
+            defaults = {p.identifier: getattr(p, "default", "") for p in rna.properties}
+            cls.draw(type("Operator", (), dict(defaults, layout=RecordingLayout(rows), bl_rna=rna))(), bpy.context)
+            drawn = {row["identifier"] for row in rows if row["kind"] == "prop"}
+            assert shown - {"directory", "filepath", "filter_folder"} <= drawn, (name, shown - drawn)
