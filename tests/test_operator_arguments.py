@@ -244,23 +244,31 @@ def sparse_figures(workspace):
         keypoints = dict(db.execute("select name, rows from images join keypoints using (image_id)"))
         pairs = db.execute("select count(*) from matches").fetchone()[0]
     model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
-    return {"keypoints": keypoints, "pairs": pairs,
-            "models": {camera.model.name for camera in model.cameras.values()},
-            "registered": model.num_reg_images(), "points": model.num_points3D()}
+    figures = {"keypoints": keypoints, "pairs": pairs,
+               "models": {camera.model.name for camera in model.cameras.values()},
+               "registered": model.num_reg_images(), "points": model.num_points3D()}
+    depth_maps = sorted((workspace / "dense" / "stereo" / "depth_maps").glob("*.geometric.bin"))
+    if depth_maps:  # COLMAP's header, "width&height&channels&": the dense quality's image scale
+        figures["depth_map_sizes"] = {tuple(int(v) for v in path.read_bytes()[:20].split(b"&")[:2])
+                                      for path in depth_maps}
+        figures["depth_maps"] = len(depth_maps)
+        figures["meshed"] = (workspace / "meshed-poisson.ply").is_file()
+    return figures
 
 
-# Options that differ from the defaults (exhaustive matching, SIMPLE_RADIAL, native size), each
-# with a deterministic trace in the workspace: the matched pairs, the camera model, the keypoints.
-RECONSTRUCT_ARGUMENTS = dict(matcher="sequential", sequential_overlap=3, camera_model="PINHOLE", max_image_size=300,
-                             undistort=False, dense=False)
-RECONSTRUCT_FLAGS = ("--matcher", "sequential", "--sequential-overlap", 3, "--camera-model", "PINHOLE",
-                     "--max-image-size", 300, "--no-undistort")
+# Options that differ from the defaults (exhaustive matching, SIMPLE_RADIAL, native size, medium
+# dense quality), each with a deterministic trace in the workspace: the matched pairs, the camera
+# model, the keypoints, the depth maps' size.
+RECONSTRUCT_ARGUMENTS = dict(matcher="sequential", sequential_overlap=3, camera_model="PINHOLE", max_image_size=300)
+DENSE_ARGUMENTS = dict(undistort=True, dense=True, dense_quality="low")
 
 
 @pytest.fixture(scope="module")
 def cli_workspace(pool_small, tmp_path_factory):
+    """The CLI's reconstruction with the dense stage (about 40 s here, 20 of them dense)."""
     workspace = tmp_path_factory.mktemp("cli_reconstruct") / "ws"
-    cli_json("reconstruct", pool_small, "--workspace", workspace, *RECONSTRUCT_FLAGS)
+    cli_json("reconstruct", pool_small, "--workspace", workspace, "--matcher", "sequential", "--sequential-overlap", 3,
+             "--camera-model", "PINHOLE", "--max-image-size", 300, "--dense", "--dense-quality", "low")
     return sparse_figures(workspace)
 
 
@@ -275,12 +283,18 @@ def assert_same_reconstruction(ours, cli):
     assert abs(ours["points"] - cli["points"]) <= 0.3 * cli["points"]
 
 
-def test_reconstruct_without_import_writes_what_the_cli_writes(untouched, pool_small, cli_workspace, tmp_path):
+def test_reconstruct_and_dense_without_import_write_what_the_cli_writes(untouched, pool_small, cli_workspace,
+                                                                         tmp_path):
+    """The dense stage has no operator of its own: it is Reconstruct's Dense Surface."""
     bpy = untouched
     workspace = tmp_path / "ws"
     assert bpy.ops.uw.reconstruct(images_dir=str(pool_small), workspace_dir=str(workspace), import_after=False,
-                                  **RECONSTRUCT_ARGUMENTS) == {"FINISHED"}
-    assert_same_reconstruction(sparse_figures(workspace), cli_workspace)
+                                  **RECONSTRUCT_ARGUMENTS, **DENSE_ARGUMENTS) == {"FINISHED"}
+    ours = sparse_figures(workspace)
+    assert_same_reconstruction(ours, cli_workspace)
+    # Low quality: quarter-side depth maps of the 400 x 225 photos (medium, the default, is half).
+    assert ours["depth_map_sizes"] == cli_workspace["depth_map_sizes"] == {(100, 56)}
+    assert ours["depth_maps"] == ours["registered"] and ours["meshed"] and cli_workspace["meshed"]
     assert not [o for o in bpy.data.objects if "uw_role" in o]  # Import When Done is on by default
 
 
@@ -288,7 +302,7 @@ def test_reconstruct_with_import_builds_what_the_cli_builds(untouched, pool_smal
     bpy = untouched
     workspace = tmp_path / "ws"
     assert bpy.ops.uw.reconstruct(images_dir=str(pool_small), workspace_dir=str(workspace), import_after=True,
-                                  **RECONSTRUCT_ARGUMENTS) == {"FINISHED"}
+                                  undistort=False, dense=False, **RECONSTRUCT_ARGUMENTS) == {"FINISHED"}
     ours = sparse_figures(workspace)
     assert_same_reconstruction(ours, cli_workspace)
     assert bpy.context.scene.uw.reconstruct.last_summary.startswith(f"{ours['registered']}/10 photos registered")
