@@ -15,6 +15,8 @@ import bpy
 from ..uw_addon.blender.scene import add_model
 from ..uw_addon.pipeline import PipelineOptions, write_summary
 from ..uw_addon.progress import Progress
+from ..uw_addon.recolour.options import RecolourOptions
+from ..uw_addon.report import PICTURES, write_report
 from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
 from .reconstruct import DENSE_QUALITIES
@@ -80,10 +82,12 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             self.report({"ERROR"}, "Pipeline: finished without a textured mesh")
             return {"CANCELLED"}
         out = Path(result["out"])
-        options = PipelineOptions(recolour=settings.recolour)
+        # The report's pictures of this step as the CLI's Blender stage makes them.
+        options = PipelineOptions(recolour=settings.recolour, recolour_options=RecolourOptions(
+            picture=str(out / PICTURES / "colour_cast.png")))
         try:
             scene = add_model(out / "workspace", Path(surface["textured_mesh"]), out, options, Progress(),
-                              context.scene)
+                              context.scene, renders=out / PICTURES)
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
             report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
             return {"CANCELLED"}
@@ -93,7 +97,12 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             report_error(self, f"Pipeline: the model is in the scene, but {path} was not written", error)
         steps["blender"] = scene
         # The child's figures with this step added: the summary.json the CLI writes.
-        write_summary(out, {key: value for key, value in result.items() if key != "stage"})
+        summary = {key: value for key, value in result.items() if key != "stage"}
+        write_summary(out, summary)
+        try:
+            write_report(out, summary, list(steps))
+        except Exception as error:  # the model is in; only the page is missing
+            report_error(self, f"Pipeline: {out / 'report.html'} not written", error)
         reconstruct = steps["reconstruct"]
         files = ", ".join(scene[key] for key in ("blend", "glb") if key in scene) or "no file written"
         self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "

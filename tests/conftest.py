@@ -85,6 +85,33 @@ def pool_small(tmp_path_factory):
     return folder
 
 
+@pytest.fixture(scope="session")
+def browser(tmp_path_factory):
+    """Headless Chromium (Debian's, tools/setup installs it) driven by Selenium; skips when no
+    Chromium or no chromedriver is on this machine. The flags keep it off the network and
+    its first-run chores; the profile is a fresh folder."""
+    import shutil
+    chromium = next((path for path in (shutil.which("chromium"), shutil.which("chromium-browser"),
+                                       "/usr/bin/chromium") if path and Path(path).is_file()), None)
+    driver_path = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+    if chromium is None or not Path(driver_path).is_file():
+        pytest.skip("no chromium and chromedriver here (tools/setup installs Debian's chromium and "
+                    "chromium-driver where it runs as root with apt-get)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--window-size=1200,900", f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
 def pytest_collection_modifyitems(config, items):
     """The tiers that follow from a test's fixtures: real datasets, the package index."""
     for item in items:

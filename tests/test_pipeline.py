@@ -100,7 +100,13 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
     assert roles.count("camera") == 6 and roles.count("mesh") >= 1
     assert bpy.context.scene.camera is not None and len(bpy.data.scenes) == 1
     # The CLI's files, and the user's own file neither saved nor renamed.
-    assert sorted(p.name for p in ui_out.iterdir() if p.is_file()) == ["model.blend", "model.glb", "summary.json"]
+    assert sorted(p.name for p in ui_out.iterdir() if p.is_file()) == ["model.blend", "model.glb", "report.html",
+                                                                       "summary.json"]
+    # The report's Blender section as the CLI's: its stills, rendered in the model's own scene.
+    report = (ui_out / "report.html").read_text()
+    assert 'id="stage-blender"' in report and "report/render_trimmed.png" in report
+    assert sorted(p.name for p in (ui_out / "report").glob("render_*.png")) == ["render_trimmed.png",
+                                                                                 "render_untrimmed.png"]
     assert bpy.data.filepath == str(user_file) and user_file.read_bytes() == saved
     written = json.loads((ui_out / "summary.json").read_text())
     assert written["steps"]["blender"]["blend"] == str(ui_out / "model.blend")
@@ -143,3 +149,46 @@ def test_glb_export_keeps_the_users_selection(pipeline_run, empty_blend, tmp_pat
     assert read_glb(tmp_path / "cube.glb")["meshes"][0]["name"] == cube.data.name
     assert set(bpy.context.selected_objects) == {cube, sphere}
     assert bpy.context.view_layer.objects.active == sphere
+
+
+def test_report_opens_in_a_browser_with_every_picture_and_stage(pipeline_run, browser, tmp_path):
+    """report.html of the run, in headless Chromium: each stage's section, every picture loaded
+    (a PNG beside the page, by a relative path), nothing from elsewhere; a screenshot in tmp_path."""
+    out, summary = pipeline_run
+    browser.get((out / "report.html").as_uri())
+    sections = browser.execute_script("return Array.from(document.querySelectorAll('section')).map(s => s.id)")
+    assert sections == [f"stage-{name}" for name in summary["steps"]]
+    images = browser.execute_script(
+        "return Array.from(document.images).map(i => [i.getAttribute('src'), i.complete, i.naturalWidth,"
+        " i.closest('section').id])")
+    per_stage = {}
+    for src, complete, width, section in images:
+        assert complete and width > 0, f"{src} did not load"
+        assert src.startswith("report/") and (out / src).is_file(), src
+        per_stage[section] = per_stage.get(section, 0) + 1
+    # 3 photos before/after; the model from above; 3 stills and the colour cast.
+    assert per_stage == {"stage-enhance": 3, "stage-reconstruct": 1, "stage-blender": 4}, per_stage
+    resources = browser.execute_script("return performance.getEntriesByType('resource').map(r => r.name)")
+    assert resources and all(name.startswith("file://") for name in resources), resources
+    assert "no picture" not in browser.page_source
+    height = browser.execute_script("return document.body.scrollHeight")
+    browser.set_window_size(1200, min(height + 100, 12000))
+    assert browser.save_screenshot(str(tmp_path / "report.png"))
+
+
+def test_stills_differ_where_the_model_did(pipeline_run):
+    """The three stills are of the same view: trimming removed the cocoon (many pixels change),
+    recolouring moved the colours (the mean b of the stills moves towards neutral, as the cast did)."""
+    import cv2
+    import numpy as np
+    out, summary = pipeline_run
+    stills = {name: cv2.imread(str(out / "report" / f"render_{name}.png"))
+              for name in ("untrimmed", "trimmed", "recoloured")}
+    assert len({still.shape for still in stills.values()}) == 1 and stills["trimmed"].shape[1] == 640
+    changed = np.abs(stills["untrimmed"].astype(int) - stills["trimmed"]).max(axis=2) > 30
+    assert changed.mean() > 0.05
+    lab = {name: cv2.cvtColor(still, cv2.COLOR_BGR2LAB).astype(float) for name, still in stills.items()}
+    covered = stills["trimmed"].max(axis=2) > 10  # the model, not the background
+    cast = summary["steps"]["blender"]["recolour"]
+    shift_b = np.mean(lab["recoloured"][..., 2][covered]) - np.mean(lab["trimmed"][..., 2][covered])
+    assert np.sign(shift_b) == np.sign(cast["shift"][1]) and abs(shift_b) > 0.3 * abs(cast["shift"][1]), shift_b

@@ -172,6 +172,12 @@ def test_a_rerun_with_nothing_changed_runs_no_stage(finished, photos):
     assert rerun["skipped"] == ["enhance", "reconstruct", "dense", "surface", "blender", "web"]
     assert "enhance: skipped, up to date" in result.stderr
     assert comparable(rerun) == summary and snapshot(out) == before  # not a file rewritten
+    # The report, rewritten, still has every stage's section: its figures from its record.
+    report = (out / "report.html").read_text()
+    for name in rerun["skipped"]:
+        section = report[report.index(f'id="stage-{name}"'):].split("</section>")[0]
+        assert "up to date, skipped" in section and "<table>" in section, name
+    assert "report/top_view.png" in report and (out / "report" / "top_view.png").is_file()
     assert seconds < 30, seconds  # the import of the CLI and a stat of each file (6 s here, loaded)
 
 

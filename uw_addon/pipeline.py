@@ -102,6 +102,8 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
     from .reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
+    from .recolour.options import RecolourOptions
+    from .report import PICTURES, remove_stage_pictures, write_report
     from .resume import Resume, source_stats
     from .surface.build import SurfaceOptions, build_surface
     from .surface.meshing import MeshOptions
@@ -159,7 +161,12 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         # recolouring holds nothing but stale links to them.
         textured = Path(summary["steps"]["surface"]["textured_mesh"])
         shutil.rmtree(textured.parent / "uw_recolour_backup", ignore_errors=True)
-        return build_blend(workspace, textured, out_dir, options, span)
+        # The colour cast's picture for the report (not an option the stage's record compares).
+        recolour_options = dataclasses.replace(options.recolour_options or RecolourOptions(),
+                                               picture=str(out_dir / PICTURES / "colour_cast.png"))
+        return build_blend(workspace, textured, out_dir,
+                           dataclasses.replace(options, recolour_options=recolour_options), span,
+                           renders=out_dir / PICTURES)
 
     def run_web(span):
         from .blender.web import export_web_glb
@@ -181,6 +188,17 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         web_options = options.web_options or WebOptions()
         stages.append(("web", web_options, run_web))
 
+    names = [name for name, _, _ in stages]
+    notes = {} if options.blender else {
+        "surface": ["renders of the model and the colour cast come from the Blender stage, which this run "
+                    "leaves out (no Blender)"]}
+
+    def report(running=None, failed=None):
+        try:
+            write_report(out_dir, summary, names, notes, running, failed)
+        except Exception as error:  # the report is for watching; the run goes on without it
+            logger.warning(f"{out_dir / 'report.html'}: not written: {error}")
+
     sources = source_stats(photo_files)
     # The dense stage writes the workspace's stereo/*.cfg afresh (undistortion wrote them first).
     rewrites = {"dense": ["workspace/dense/stereo/*.cfg"]}
@@ -194,16 +212,57 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             spans[name].update(1.0, f"{name}: up to date, skipped")
             summary["steps"][name] = resume.figures(name)
             summary["skipped"].append(name)
+            _stage_pictures(name, out_dir, photo_files, enhance_options, missing_only=True)
+            report()
             continue
         resume.start(name)
-        summary["steps"][name] = work(spans[name])
-        resume.finish(name, summary["steps"][name])
+        remove_stage_pictures(out_dir, name)  # none of the last run's stays beside this run's figures
+        report(running=name)
+        stage_started = time.perf_counter()
+        try:
+            figures = summary["steps"][name] = work(spans[name])
+        except BaseException:
+            report(failed=name)
+            raise
+        figures.setdefault("seconds", round(time.perf_counter() - stage_started, 2))
+        resume.finish(name, figures)
+        _stage_pictures(name, out_dir, photo_files, enhance_options)
+        report()
 
     summary["seconds"] = round(time.perf_counter() - started, 2)
     write_summary(out_dir, summary)
+    report()
     textured_mesh = summary["steps"]["surface"]["textured_mesh"]
     progress.update(1.0, f"done: {out_dir / 'model.blend' if options.blender else textured_mesh}")
     return summary
+
+
+def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_only=False) -> None:
+    """The report's pictures that plain Python makes after a stage (the Blender stage renders its
+    own): a few photos before and after enhancement, the sparse model from above. A picture that
+    cannot be made is logged and left out; the report says it is missing."""
+    from .report import PICTURES
+    folder = out_dir / PICTURES
+    try:
+        if name == "enhance":
+            from .enhance.preview import before_after_files, preview_picture
+            from .io.images import write_image
+            picks = sorted({round(i * (len(photo_files) - 1) / 2) for i in range(3)}) if photo_files else []
+            for photo in (photo_files[i] for i in picks):
+                destination = folder / f"enhance_{Path(photo).stem}.png"
+                if missing_only and destination.is_file():
+                    continue
+                enhanced = out_dir / "enhanced" / Path(photo).name
+                picture = (preview_picture(photo, enhance_options, 960) if enhance_options.method == "adams"
+                           else before_after_files(photo, enhanced, 960))
+                write_image(destination, picture)
+        elif name == "reconstruct":
+            from .reconstruct.top_view import write_top_view
+            destination = folder / "top_view.png"
+            if not (missing_only and destination.is_file()):
+                write_top_view(out_dir / "workspace" / "sparse" / "0", destination)
+    except Exception as error:
+        logger.warning(f"{name}: the report's picture not made: {error}")
 
 
 def _as_record(value):

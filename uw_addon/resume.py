@@ -31,7 +31,8 @@ RECORDS = "stage_records"
 # What uw_addon.io.files.atomic_path names its temporary files (mkstemp: 8 random characters):
 # a killed write leaves one behind, which the stage's next run would not replace.
 _ATOMIC_TEMPORARY = re.compile(r"^\..*\.[A-Za-z0-9_]{8}\.part(\.[^.]*)?$")
-_NOT_OUTPUTS = {RECORDS, "summary.json"}  # the pipeline's own bookkeeping, rewritten every run
+# The pipeline's own bookkeeping, rewritten every run: the summary, the records, the report and its pictures.
+_NOT_OUTPUTS = {RECORDS, "summary.json", "report.html", "report"}
 
 
 def _plain(value):

@@ -9,12 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, progress) -> dict:
-    """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported."""
+def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, renders=None) -> dict:
+    """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported.
+    With ``renders`` (a folder): the report's stills there (:func:`build_scene`)."""
     from . import session
     with session.blender_output_quieted():
         session.new_blend()
-        result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85))
+        result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85), renders=renders)
         progress.update(0.85, "saving model.blend")
         result["blend"] = str(session.save_blend(out_dir / "model.blend"))
         if options.export_glb:
@@ -24,7 +25,7 @@ def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, pro
     return result
 
 
-def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, scene) -> dict:
+def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, scene, renders=None) -> dict:
     """What :func:`build_blend` writes (``model.blend``, ``model.glb``), from a session whose
     own file is open; the model's collection then joins ``scene``.
 
@@ -42,7 +43,7 @@ def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progr
     own = bpy.data.scenes.new("uw model")
     errors = []
     try:
-        result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85), own)
+        result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85), own, renders)
         own.name = result["collection"]
         progress.update(0.85, "saving model.blend")
         try:
@@ -82,8 +83,12 @@ def save_scene_blend(scene, path: Path) -> Path:
     return path
 
 
-def build_scene(workspace: Path, textured_obj: Path, options, progress, scene=None) -> dict:
-    """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour."""
+def build_scene(workspace: Path, textured_obj: Path, options, progress, scene=None, renders=None) -> dict:
+    """Import the workspace's cameras and points and the textured mesh into ``scene``; recolour.
+
+    With ``renders`` (a folder), the report's stills go there (:mod:`.render`), from between two
+    photos: the untrimmed Poisson mesh (``workspace/meshed-poisson.ply``), the textured mesh before
+    recolouring and after; the figures' ``renders`` name those made, a still that failed is a warning."""
     import bpy
 
     from ..import_model.plan import ImportOptions, load
@@ -97,12 +102,36 @@ def build_scene(workspace: Path, textured_obj: Path, options, progress, scene=No
     with removed_on_error():  # a cancel included: nothing half-built stays in the user's file
         figures = import_scene.build(plan, import_options, scene)
         collection = bpy.data.collections[figures["collection"]]
-        result = _add_textured_mesh(textured_obj, collection, figures, options, progress)
+        errors = []
+        stills = _stills(scene, plan, renders, errors)
+        try:
+            if stills is not None:
+                progress.update(0.33, "rendering the untrimmed mesh for the report")
+                stills.render_mesh_file("render_untrimmed.png", Path(workspace) / "meshed-poisson.ply")
+            result = _add_textured_mesh(textured_obj, collection, figures, options, progress, stills)
+        finally:
+            if stills is not None:
+                stills.close()
+        if renders is not None:
+            result["renders"] = stills.made if stills is not None else {}
+            result["warnings"] += [f"report: {error}" for error in errors + (stills.errors if stills else [])]
     progress.update(1.0, "scene built")
     return result
 
 
-def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> dict:
+def _stills(scene, plan, folder, errors):
+    """The report's renderer for this scene, or None (no folder asked for; too few cameras: in ``errors``)."""
+    if folder is None:
+        return None
+    from .render import ReportRenders
+    try:
+        return ReportRenders(scene, [camera.camera for camera in plan.cameras], plan.extent, folder)
+    except ValueError as error:
+        errors.append(f"no stills of the model: {error}")
+        return None
+
+
+def _add_textured_mesh(textured_obj, collection, figures, options, progress, stills=None) -> dict:
     import bpy
 
     from ..pipeline import PipelineError
@@ -123,6 +152,9 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
     result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
               "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes,
               "warnings": []}
+    if stills is not None:
+        progress.update(0.45, "rendering the textured mesh for the report")
+        stills.render("render_trimmed.png", meshes, "TEXTURE")
 
     if options.recolour:
         progress.update(0.5, "recolouring the textures together")
@@ -136,6 +168,9 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress) -> 
             result["recolour"] = {key: recolour_figures[key] for key in (
                 "images", "cast_before", "cast_after", "shift", "residual_cast", "written", "backup", "backups")}
             result["warnings"] += [f"recolour: {warning}" for warning in recolour_figures["warnings"]]
+            if stills is not None:
+                progress.update(0.98, "rendering the recoloured mesh for the report")
+                stills.render("render_recoloured.png", meshes, "TEXTURE")
     return result
 
 

@@ -75,3 +75,17 @@ def write_preview(path, destination, options: EnhanceOptions | None = None) -> P
     destination = Path(destination)
     write_image(destination, preview_picture(path, options))
     return destination
+
+
+def before_after_files(before_path, after_path, width: int = 960) -> np.ndarray:
+    """Two photo files side by side (original left, enhanced right), ``width`` pixels across:
+    the picture for a method :func:`preview_picture` does not redo (it redoes Adams'). 8-bit BGR."""
+    cv2 = _cv2()
+    half = max(width // 2, 64)
+    pair = []
+    for path in (before_path, after_path):
+        image = _display_bgr(read_photo(path).image)
+        height = max(int(round(image.shape[0] * half / image.shape[1])), 1)
+        pair.append(cv2.resize(image, (half, height), interpolation=cv2.INTER_AREA))
+    height = min(p.shape[0] for p in pair)
+    return np.hstack([p[:height] for p in pair])

@@ -90,3 +90,24 @@ def cameras_from_model(model, images_dir=None) -> list:
                               np.asarray(image.tvec, np.float64), int(camera.width), int(camera.height),
                               image.name, path))
     return cameras
+
+
+def between(a: Camera, b: Camera, t: float = 0.5) -> Camera:
+    """A camera ``t`` of the way from ``a`` to ``b``: centres lerped, rotations slerped (the
+    shorter arc), ``a``'s intrinsics and size. For a view of the scene from between two photos."""
+    from scipy.spatial.transform import Rotation, Slerp
+    rotation = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a.R, b.R])))([t]).as_matrix()[0]
+    centre = (1.0 - t) * a.centre + t * b.centre
+    return Camera(a.K.copy(), rotation, -rotation @ centre, a.width, a.height, f"between {a.name} and {b.name}")
+
+
+def neighbouring_pair(cameras: list) -> tuple:
+    """Two neighbouring cameras near the middle of the survey: the middle one by name (photos of
+    a survey are named in the order they were taken) and the other camera whose centre is nearest it."""
+    if len(cameras) < 2:
+        raise ValueError(f"{len(cameras)} camera(s): two are needed for a view between photos")
+    ordered = sorted(cameras, key=lambda camera: camera.name)
+    middle = ordered[len(ordered) // 2]
+    others = [camera for camera in ordered if camera is not middle]
+    nearest = min(others, key=lambda camera: float(np.linalg.norm(camera.centre - middle.centre)))
+    return middle, nearest
