@@ -168,8 +168,9 @@ def test_report_opens_in_a_browser_with_every_picture_and_stage(pipeline_run, br
         per_stage[section] = per_stage.get(section, 0) + 1
     # 3 photos before/after; the model from above; 3 stills and the colour cast.
     assert per_stage == {"stage-enhance": 3, "stage-reconstruct": 1, "stage-blender": 4}, per_stage
-    resources = browser.execute_script("return performance.getEntriesByType('resource').map(r => r.name)")
-    assert resources and all(name.startswith("file://") for name in resources), resources
+    # Nothing the page could fetch from elsewhere: no script, style sheet or frame, no absolute URL.
+    assert browser.execute_script("return document.querySelectorAll('script, link, iframe, object').length") == 0
+    assert "http" not in browser.page_source and "//" not in "".join(src for src, *_ in images)
     assert "no picture" not in browser.page_source
     height = browser.execute_script("return document.body.scrollHeight")
     browser.set_window_size(1200, min(height + 100, 12000))

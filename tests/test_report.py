@@ -97,3 +97,14 @@ def test_the_view_between_two_photos_is_halfway_in_place_and_turn():
                camera("f4", [1.5, 0, 0], 0)]
     first, second = neighbouring_pair(cameras)
     assert (first.name, second.name) == ("f3", "f4")
+
+
+def test_a_stage_run_again_loses_its_last_pictures_and_a_killed_writes_leftovers(tmp_path):
+    from uw_addon.report import remove_stage_pictures
+    folder = tmp_path / "report"
+    folder.mkdir()
+    names = ["enhance_a.png", "top_view.png", "render_trimmed.png", ".render_trimmed.ab12cd34.part.png"]
+    for name in names:
+        (folder / name).write_bytes(b"x")
+    remove_stage_pictures(tmp_path, "blender")
+    assert sorted(p.name for p in folder.iterdir()) == ["enhance_a.png", "top_view.png"]

@@ -45,12 +45,16 @@ h2 { margin: 12px 0 6px; font-size: 1.25em; }
 table { border-collapse: collapse; margin: 8px 0; }
 td { border-top: 1px solid #eceff3; padding: 3px 12px 3px 0; vertical-align: top; }
 td.key { color: #556; white-space: nowrap; } td.value { font-family: ui-monospace, monospace; word-break: break-all; }
-figure { margin: 10px 0; } figure img { max-width: 100%; height: auto; border: 1px solid #ccd; display: block; }
+.pictures { display: flex; flex-wrap: wrap; gap: 14px; margin: 10px 0; }
+figure { margin: 0; flex: 0 1 calc(50% - 7px); min-width: 320px; }
+figure img { width: 100%; height: auto; border: 1px solid #ccd; display: block; }
 figcaption { color: #445; font-size: 0.92em; margin-top: 3px; } .note { color: #8a6d00; }
 """
 
 
 def _format(value) -> str:
+    if value is None or (isinstance(value, (list, tuple, dict)) and not value):
+        return "none"
     if isinstance(value, float):
         return f"{value:.4g}"
     if isinstance(value, (list, tuple)) and all(isinstance(v, (int, float)) for v in value) and len(value) <= 8:
@@ -74,7 +78,8 @@ def _rows(figures: dict, prefix: str = "") -> list:
 
 
 def _figure(src: str, caption: str) -> str:
-    return (f'<figure><img src="{html.escape(src)}" alt="{html.escape(caption)}">'
+    src = html.escape(src)  # a link to the picture at its own size
+    return (f'<figure><a href="{src}"><img src="{src}" alt="{html.escape(caption)}"></a>'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
@@ -118,7 +123,9 @@ def build_html(summary: dict, stages: list, pictures: dict, notes: dict | None =
                 f'<tr><td class="key">{html.escape(key)}</td><td class="value">{html.escape(value)}</td></tr>'
                 for key, value in _rows(figures)) + "</table>")
         parts += [f'<p class="note">{html.escape(note)}</p>' for note in notes.get(name, ())]
-        parts += [_figure(src, caption) for src, caption in pictures.get(name, ())]
+        if pictures.get(name):
+            parts.append('<div class="pictures">' + "".join(_figure(src, caption) for src, caption in pictures[name])
+                         + "</div>")
         parts.append("</section>")
         sections.append("".join(parts))
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
@@ -158,7 +165,8 @@ def write_report(out_dir, summary: dict, stages: list, notes: dict | None = None
 
 
 def remove_stage_pictures(out_dir, stage: str) -> None:
-    """Before ``stage`` runs again: its pictures of the last run go."""
-    for pattern, _ in STAGE_PICTURES.get(stage, ()):
+    """Before ``stage`` runs again: its pictures of the last run go, and any picture's temporary
+    file a killed run left (``atomic_path``'s ``.NAME.*.part.EXT``)."""
+    for pattern in [pattern for pattern, _ in STAGE_PICTURES.get(stage, ())] + [".*.part.*"]:
         for path in (Path(out_dir) / PICTURES).glob(pattern):
             path.unlink(missing_ok=True)

@@ -97,7 +97,8 @@ class ReportRenders:
         scene, render, shading = self.scene, self.scene.render, self.scene.display.shading
         saved = [(render, "engine"), (render, "resolution_x"), (render, "resolution_y"),
                  (render, "resolution_percentage"), (render, "pixel_aspect_x"), (render, "pixel_aspect_y"),
-                 (render, "filepath"), (render.image_settings, "file_format"), (scene, "camera"),
+                 (render, "filepath"), (render.image_settings, "file_format"),
+                 (render.image_settings, "color_mode"), (render, "film_transparent"), (scene, "camera"),
                  (scene.view_settings, "view_transform"), (scene.view_settings, "look"),
                  (shading, "color_type"), (shading, "light"), (shading, "show_backface_culling")]
         values = [(owner, name, getattr(owner, name)) for owner, name in saved]
@@ -110,6 +111,9 @@ class ReportRenders:
             render.pixel_aspect_x, render.pixel_aspect_y = (self.intrinsics.pixel_aspect_x,
                                                             self.intrinsics.pixel_aspect_y)
             render.image_settings.file_format = "PNG"
+            # Opaque: where there is no model the still is the (dark) background, not a hole
+            # that takes the colour of the page behind it.
+            render.image_settings.color_mode, render.film_transparent = "RGB", False
             scene.camera = self.camera
             scene.view_settings.view_transform = "Standard"
             scene.view_settings.look = "None"
