@@ -57,7 +57,7 @@ def test_every_stage_has_its_section_with_escaped_figures_and_pictures_that_exis
     words = " ".join(page.text)
     assert "<script>alert(1)</script>" in words and "/photos/<b>dive</b>" in words and "cpu & <maps>" in words
     assert "nested / depth" in words and "0.1235" in words and "in 1.25 s" in words
-    assert "no Blender: <none>" in words
+    assert "no Blender: <none>" in words and "it took 30 s when it ran" in words
     assert "up to date, skipped" in words and "running" in words and "not run yet" in words
     # Pictures: relative to the page, there, in their stage's section; a missing one is named.
     assert sorted(page.images) == ["report/enhance_a.png", "report/enhance_b.png", "report/render_trimmed.png",

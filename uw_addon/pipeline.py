@@ -239,30 +239,34 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
 
 def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_only=False) -> None:
     """The report's pictures that plain Python makes after a stage (the Blender stage renders its
-    own): a few photos before and after enhancement, the sparse model from above. A picture that
+    own): three photos before and after enhancement, the sparse model from above. A picture that
     cannot be made is logged and left out; the report says it is missing."""
     from .report import PICTURES
     folder = out_dir / PICTURES
-    try:
-        if name == "enhance":
-            from .enhance.preview import before_after_files, preview_picture
-            from .io.images import write_image
-            picks = sorted({round(i * (len(photo_files) - 1) / 2) for i in range(3)}) if photo_files else []
-            for photo in (photo_files[i] for i in picks):
-                destination = folder / f"enhance_{Path(photo).stem}.png"
-                if missing_only and destination.is_file():
-                    continue
-                enhanced = out_dir / "enhanced" / Path(photo).name
-                picture = (preview_picture(photo, enhance_options, 960) if enhance_options.method == "adams"
-                           else before_after_files(photo, enhanced, 960))
-                write_image(destination, picture)
-        elif name == "reconstruct":
-            from .reconstruct.top_view import write_top_view
-            destination = folder / "top_view.png"
-            if not (missing_only and destination.is_file()):
-                write_top_view(out_dir / "workspace" / "sparse" / "0", destination)
-    except Exception as error:
-        logger.warning(f"{name}: the report's picture not made: {error}")
+    jobs = []  # (destination, how to make it)
+    if name == "enhance" and photo_files:
+        from .enhance.preview import before_after_files, preview_picture
+        from .io.images import write_image
+        enhanced = {Path(path).name: path for path in (out_dir / "enhanced").rglob("*")}
+        for photo in sorted({photo_files[round(i * (len(photo_files) - 1) / 2)] for i in range(3)}):
+            def make(destination, photo=photo):
+                # Adams' preview redoes the enhancement with its histograms; another method's photos
+                # are shown as the stage wrote them.
+                write_image(destination, preview_picture(photo, enhance_options, 960)
+                            if enhance_options.method == "adams" else
+                            before_after_files(photo, enhanced[Path(photo).name], 960))
+            jobs.append((folder / f"enhance_{Path(photo).stem}.png", make))
+    elif name == "reconstruct":
+        from .reconstruct.top_view import write_top_view
+        jobs.append((folder / "top_view.png",
+                     lambda destination: write_top_view(out_dir / "workspace" / "sparse" / "0", destination)))
+    for destination, make in jobs:
+        if missing_only and destination.is_file():
+            continue
+        try:
+            make(destination)
+        except Exception as error:
+            logger.warning(f"{name}: {destination.name} for the report not made: {error}")
 
 
 def _as_record(value):

@@ -115,7 +115,8 @@ def build_html(summary: dict, stages: list, pictures: dict, notes: dict | None =
         else:
             state, text = "waiting", "not run yet"
         seconds = (figures or {}).get("seconds")
-        time_text = f" in {_format(seconds)} s" if isinstance(seconds, (int, float)) else ""
+        time_text = "" if not isinstance(seconds, (int, float)) else (
+            f"; it took {_format(seconds)} s when it ran" if state == "skipped" else f" in {_format(seconds)} s")
         parts = [f'<section id="stage-{html.escape(name)}"><h2>{html.escape(TITLES.get(name, name))}</h2>',
                  f'<p><span class="state {state}">{html.escape(text)}</span>{html.escape(time_text)}</p>']
         if figures:
