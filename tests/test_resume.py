@@ -205,6 +205,9 @@ def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finis
     child.wait(timeout=600)
     assert killed_at, f"no progress line of {stage} seen"
     assert not (out / RECORDS / f"{stage}.json").exists()
+    # The report, as a watcher saw it when the run died: the stage killed is the one running.
+    report = (out / "report.html").read_text()
+    assert 'class="state running"' in report[report.index(f'id="stage-{stage}"'):].split("</section>")[0]
     result = run_cli("pipeline", photos, "--out", out, *pipeline_args, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     rerun = last_json(result.stdout)
