@@ -107,7 +107,7 @@ def build_html(summary: dict, stages: list, pictures: dict, notes: dict | None =
         if name == failed:
             state, text = "failed", "failed"
         elif name in skipped:
-            state, text = "skipped", "up to date, skipped (figures from its record of the run that made them)"
+            state, text = "skipped", "up to date, skipped"
         elif figures is not None:
             state, text = "done", "done"
         elif name == running:
@@ -117,6 +117,8 @@ def build_html(summary: dict, stages: list, pictures: dict, notes: dict | None =
         seconds = (figures or {}).get("seconds")
         time_text = "" if not isinstance(seconds, (int, float)) else (
             f"; it took {_format(seconds)} s when it ran" if state == "skipped" else f" in {_format(seconds)} s")
+        if state == "skipped":
+            time_text = f" (figures from its record of the run that made them{time_text})"
         parts = [f'<section id="stage-{html.escape(name)}"><h2>{html.escape(TITLES.get(name, name))}</h2>',
                  f'<p><span class="state {state}">{html.escape(text)}</span>{html.escape(time_text)}</p>']
         if figures:
