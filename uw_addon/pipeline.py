@@ -89,10 +89,23 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     try:
         return _run_steps(images, photos, out_dir, options or PipelineOptions(), progress or null_progress())
     except BaseException:
+        _remove_lone_report(out_dir)
         for folder in made:  # innermost first; a folder with anything in it stays
             with contextlib.suppress(OSError):
                 folder.rmdir()
         raise
+
+
+def _remove_lone_report(out_dir: Path) -> None:
+    """After a failed run: the report goes when it is all the output folder holds (a run that
+    failed before writing anything leaves nothing behind; the error said where it failed)."""
+    import shutil
+
+    from .report import PICTURES, REPORT
+    with contextlib.suppress(OSError):
+        if out_dir.is_dir() and {path.name for path in out_dir.iterdir()} <= {REPORT, PICTURES}:
+            (out_dir / REPORT).unlink(missing_ok=True)
+            shutil.rmtree(out_dir / PICTURES, ignore_errors=True)
 
 
 def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, progress) -> dict:
