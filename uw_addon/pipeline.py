@@ -90,10 +90,23 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     try:
         return _run_steps(images, photos, out_dir, options or PipelineOptions(), progress or null_progress())
     except BaseException:
+        _remove_lone_report(out_dir)
         for folder in made:  # innermost first; a folder with anything in it stays
             with contextlib.suppress(OSError):
                 folder.rmdir()
         raise
+
+
+def _remove_lone_report(out_dir: Path) -> None:
+    """After a failed run: the report goes when it is all the output folder holds (a run that
+    failed before writing anything leaves nothing behind; the error said where it failed)."""
+    import shutil
+
+    from .report import PICTURES, REPORT
+    with contextlib.suppress(OSError):
+        if out_dir.is_dir() and {path.name for path in out_dir.iterdir()} <= {REPORT, PICTURES}:
+            (out_dir / REPORT).unlink(missing_ok=True)
+            shutil.rmtree(out_dir / PICTURES, ignore_errors=True)
 
 
 def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, progress) -> dict:
@@ -103,6 +116,8 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     from .enhance.batch import enhance_batch
     from .enhance.options import EnhanceOptions
     from .reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
+    from .recolour.options import RecolourOptions
+    from .report import PICTURES, remove_stage_pictures, write_report
     from .resume import Resume, source_stats
     from .surface.build import SurfaceOptions, build_surface
     from .surface.meshing import MeshOptions
@@ -160,7 +175,12 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         # recolouring holds nothing but stale links to them.
         textured = Path(summary["steps"]["surface"]["textured_mesh"])
         shutil.rmtree(textured.parent / "uw_recolour_backup", ignore_errors=True)
-        return build_blend(workspace, textured, out_dir, options, span)
+        # The colour cast's picture for the report (not an option the stage's record compares).
+        recolour_options = dataclasses.replace(options.recolour_options or RecolourOptions(),
+                                               picture=str(out_dir / PICTURES / "colour_cast.png"))
+        return build_blend(workspace, textured, out_dir,
+                           dataclasses.replace(options, recolour_options=recolour_options), span,
+                           renders=out_dir / PICTURES)
 
     def run_web(span):
         from .blender.web import export_web_glb
@@ -182,6 +202,17 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         web_options = options.web_options or WebOptions()
         stages.append(("web", web_options, run_web))
 
+    names = [name for name, _, _ in stages]
+    notes = {} if options.blender else {
+        "surface": ["renders of the model and the colour cast come from the Blender stage, which this run "
+                    "leaves out (no Blender)"]}
+
+    def report(running=None, failed=None):
+        try:
+            write_report(out_dir, summary, names, notes, running, failed)
+        except Exception as error:  # the report is for watching; the run goes on without it
+            logger.warning(f"{out_dir / 'report.html'}: not written: {error}")
+
     sources = source_stats(photo_files)
     # The dense stage writes the workspace's stereo/*.cfg afresh (undistortion wrote them first).
     rewrites = {"dense": ["workspace/dense/stereo/*.cfg"]}
@@ -195,16 +226,61 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             spans[name].update(1.0, f"{name}: up to date, skipped")
             summary["steps"][name] = resume.figures(name)
             summary["skipped"].append(name)
+            _stage_pictures(name, out_dir, photo_files, enhance_options, missing_only=True)
+            report()
             continue
         resume.start(name)
-        summary["steps"][name] = work(spans[name])
-        resume.finish(name, summary["steps"][name])
+        remove_stage_pictures(out_dir, name)  # none of the last run's stays beside this run's figures
+        report(running=name)
+        stage_started = time.perf_counter()
+        try:
+            figures = summary["steps"][name] = work(spans[name])
+        except BaseException:
+            report(failed=name)
+            raise
+        figures.setdefault("seconds", round(time.perf_counter() - stage_started, 2))
+        resume.finish(name, figures)
+        _stage_pictures(name, out_dir, photo_files, enhance_options)
+        report()
 
     summary["seconds"] = round(time.perf_counter() - started, 2)
     write_summary(out_dir, summary)
+    report()
     textured_mesh = summary["steps"]["surface"]["textured_mesh"]
     progress.update(1.0, f"done: {out_dir / 'model.blend' if options.blender else textured_mesh}")
     return summary
+
+
+def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_only=False) -> None:
+    """The report's pictures that plain Python makes after a stage (the Blender stage renders its
+    own): three photos before and after enhancement, the sparse model from above. A picture that
+    cannot be made is logged and left out; the report says it is missing."""
+    from .report import PICTURES
+    folder = out_dir / PICTURES
+    jobs = []  # (destination, how to make it)
+    if name == "enhance" and photo_files:
+        from .enhance.preview import before_after_files, preview_picture
+        from .io.images import write_image
+        enhanced = {Path(path).name: path for path in (out_dir / "enhanced").rglob("*")}
+        for photo in sorted({photo_files[round(i * (len(photo_files) - 1) / 2)] for i in range(3)}):
+            def make(destination, photo=photo):
+                # Adams' preview redoes the enhancement with its histograms; another method's photos
+                # are shown as the stage wrote them.
+                write_image(destination, preview_picture(photo, enhance_options, 960)
+                            if enhance_options.method == "adams" else
+                            before_after_files(photo, enhanced[Path(photo).name], 960))
+            jobs.append((folder / f"enhance_{Path(photo).stem}.png", make))
+    elif name == "reconstruct":
+        from .reconstruct.top_view import write_top_view
+        jobs.append((folder / "top_view.png",
+                     lambda destination: write_top_view(out_dir / "workspace" / "sparse" / "0", destination)))
+    for destination, make in jobs:
+        if missing_only and destination.is_file():
+            continue
+        try:
+            make(destination)
+        except Exception as error:
+            logger.warning(f"{name}: {destination.name} for the report not made: {error}")
 
 
 def _as_record(value):
