@@ -110,6 +110,63 @@ def test_a_killed_stage_has_no_record_and_its_leftovers_go(fake):
     assert not leftover.exists()
 
 
+def fake_resume(out, photo, options=None):
+    options = options or {}
+    return Resume(out, [(name, options.get(name, {"k": 1}), ()) for name in ("enhance", "reconstruct", "surface")],
+                  source_stats([photo]))
+
+
+def test_states_done_stale_not_run_and_failed(tmp_path):
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert fake_resume(out, photo).states() == {"enhance": "not run", "reconstruct": "not run", "surface": "not run"}
+    run_fake(out, photo)
+    assert fake_resume(out, photo).states() == {"enhance": "done", "reconstruct": "done", "surface": "done"}
+    # An option of the middle stage: it and the one after it would run again.
+    assert fake_resume(out, photo, {"reconstruct": {"k": 2}}).states() == {
+        "enhance": "done", "reconstruct": "stale", "surface": "stale"}
+    bump(out / "surface.txt")
+    assert fake_resume(out, photo).states()["surface"] == "stale"
+    # Started and not finished: killed (no error) or raised (its error), until a run finishes it.
+    resume = fake_resume(out, photo)
+    resume.start("reconstruct")
+    states = fake_resume(out, photo).states()
+    assert states == {"enhance": "done", "reconstruct": "failed", "surface": "not run"}
+    assert "stopped before it finished" in fake_resume(out, photo).failure("reconstruct")
+    resume.fail("reconstruct", "no model")
+    assert fake_resume(out, photo).failure("reconstruct") == "no model"
+    assert run_fake(out, photo) == ["reconstruct", "surface"]
+    assert fake_resume(out, photo).states() == {"enhance": "done", "reconstruct": "done", "surface": "done"}
+    assert fake_resume(out, photo).failure("reconstruct") is None
+
+
+def test_a_stage_that_raises_is_failed_with_its_error(tmp_path):
+    """The real pipeline on a photo that is not one: enhance raises, its marker keeps why."""
+    from uw_addon.pipeline import PipelineOptions
+    from uw_addon.resume import stage_states
+    images = tmp_path / "images"
+    images.mkdir()
+    (images / "a.jpg").write_text("not a photo")
+    out = tmp_path / "out"
+    result = run_cli("pipeline", images, "--out", out, "--no-dense", "--no-blender", timeout=120)
+    assert result.returncode == 1 and "no photo could be enhanced" in result.stderr
+    states, failures = stage_states(out, PipelineOptions(dense=False, blender=False), images)
+    assert states == {"enhance": "failed", "reconstruct": "not run", "surface": "not run"}
+    assert "a.jpg: not a JPEG" in failures["enhance"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (("--no-dense", "--until", "dense"), "--until dense: not a stage of this run"),
+    (("--from", "surface", "--until", "reconstruct"), "--until reconstruct comes before --from surface"),
+])
+def test_until_names_a_later_stage_of_the_run(tmp_path, argv, message):
+    result = run_cli("pipeline", ROOT / "samples" / "pool" / "images", "--out", tmp_path / "out", *argv, timeout=120)
+    assert result.returncode == 1 and message in result.stderr, result.stderr
+    assert not (tmp_path / "out").exists()
+
+
 # ------------------------------------------------------------------ the real pipeline
 
 pipeline_args = ("--page-size", "256", "--pages", "1", "--mesh-depth", "6", "--dense-quality", "low",

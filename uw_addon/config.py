@@ -43,7 +43,7 @@ def _sections():
     from .trim import TrimOptions
     return (
         # The stage switches; the stages' options are the other tables.
-        ("pipeline", PipelineOptions, {"mesh_depth", "page_size", "max_pages", "from_stage"}),
+        ("pipeline", PipelineOptions, {"mesh_depth", "page_size", "max_pages", "from_stage", "until_stage"}),
         ("enhance", EnhanceOptions, set()),
         ("reconstruct", ReconstructOptions, {"filter"}),
         ("reconstruct.filter", FilterOptions, set()),
@@ -357,6 +357,7 @@ def options_from_settings(settings: dict):
     from .trim import TrimOptions
     s = merge(defaults(), settings)
     s["pipeline"].pop("from_stage", None)
+    s["pipeline"].pop("until_stage", None)
     pipeline = s["pipeline"]
     surface = SurfaceOptions(mesh=MeshOptions(**s["mesh"]), texture=TextureOptions(**s["texture"]),
                              trim=TrimOptions(**s["trim"]) if pipeline["trim"] else None,

@@ -9,7 +9,8 @@
     out/model_web.glb     with ``web``: its web variant (a face budget, smaller pages, Draco)
     out/summary.json      every stage's figures
     out/stage_records/    what each stage ran on and wrote (uw_addon/resume.py): a re-run
-                          skips the stages that are up to date (``from_stage`` forces one)
+                          skips the stages that are up to date (``from_stage`` forces one,
+                          ``until_stage`` stops after one)
 
 Each step calls the same core function as its own CLI stage and operator. The
 mesh is trimmed before it is textured (no atlas space for the cocoon); the
@@ -27,7 +28,7 @@ from pathlib import Path
 
 from .io.files import OutputPathError, atomic_write_text, check_output_folder
 from .log import get_logger
-from .progress import null_progress
+from .progress import Cancelled, null_progress
 
 logger = get_logger(__name__)
 
@@ -56,6 +57,7 @@ class PipelineOptions:
     web: bool = False                   # also model_web.glb: a face budget, smaller pages, Draco
     web_options: object = None          # blender.web.WebOptions (defaults when None)
     from_stage: str | None = None       # run this stage (STAGE_NAMES) and every later one even when up to date
+    until_stage: str | None = None      # stop after this stage (with from_stage the same: run that stage alone)
     surface_options: object = None      # surface.SurfaceOptions (None: from mesh_depth, page_size, max_pages)
     recolour_options: object = None     # recolour.RecolourOptions (defaults when None)
 
@@ -73,21 +75,20 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     Bad input (no photos, an output folder that is a file) is refused before anything is
     written; a run that fails leaves no empty output folder of its own making behind."""
     from .io.images import PHOTO_SUFFIXES
-    from .reconstruct.sfm import list_photos
 
     out_dir = Path(out_dir).resolve()
     try:
         check_output_folder(out_dir)
     except OutputPathError as error:
         raise PipelineError(str(error)) from None
-    source = Path(images)
-    photos = [source.resolve() / name for name in list_photos(source.resolve(), exclude=[out_dir])] \
-        if source.is_dir() else [source]
+    options = options or PipelineOptions()
+    _check_stages(options)
+    photos = source_photos(images, out_dir)
     if not photos:
         raise PipelineError(f"no photos ({', '.join(sorted(PHOTO_SUFFIXES))}) in {images} or its sub-folders")
     made = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
     try:
-        return _run_steps(images, photos, out_dir, options or PipelineOptions(), progress or null_progress())
+        return _run_steps(images, photos, out_dir, options, progress or null_progress())
     except BaseException:
         for folder in made:  # innermost first; a folder with anything in it stays
             with contextlib.suppress(OSError):
@@ -95,17 +96,84 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         raise
 
 
+def source_photos(images, out_dir) -> list:
+    """The source photos of a run on ``images`` (a folder, searched without ``out_dir``, or one file)."""
+    from .reconstruct.sfm import list_photos
+    source = Path(images)
+    if not source.is_dir():
+        return [source]
+    return [source.resolve() / name for name in list_photos(source.resolve(), exclude=[Path(out_dir).resolve()])]
+
+
+def _resolved(options: PipelineOptions) -> dict:
+    """Each stage's options object, the defaults where ``options`` leaves one out."""
+    from .dense.stage import DenseOptions
+    from .enhance.options import EnhanceOptions
+    from .reconstruct.sfm import ReconstructOptions
+    from .surface.build import SurfaceOptions
+    from .surface.meshing import MeshOptions
+    from .surface.texture import TextureOptions
+
+    surface_options = options.surface_options or SurfaceOptions(
+        mesh=MeshOptions(depth=options.mesh_depth), use_dense=options.dense,
+        texture=TextureOptions(page_size=options.page_size, max_pages=options.max_pages))
+    if not options.trim:
+        surface_options.trim = None
+    resolved = {"enhance": options.enhance_options or EnhanceOptions(),
+                "reconstruct": options.reconstruct_options or ReconstructOptions(),
+                "dense": options.dense_options or DenseOptions(), "surface": surface_options}
+    if options.blender and options.web:
+        from .blender.web import WebOptions
+        resolved["web"] = options.web_options or WebOptions()
+    return resolved
+
+
+def _stages(options: PipelineOptions) -> list:
+    """[(stage, what its record compares)] of a run with ``options``, in run order."""
+    resolved = _resolved(options)
+    stages = []
+    if options.enhance:
+        stages.append(("enhance", resolved["enhance"]))
+    stages.append(("reconstruct", {"options": resolved["reconstruct"], "enhanced": options.enhance}))
+    if options.dense:
+        stages.append(("dense", resolved["dense"]))
+    stages.append(("surface", resolved["surface"]))
+    if options.blender:
+        stages.append(("blender", {"recolour": options.recolour, "recolour_options": options.recolour_options,
+                                   "export_glb": options.export_glb}))
+    if "web" in resolved:
+        stages.append(("web", resolved["web"]))
+    return stages
+
+
+# The dense stage writes the workspace's stereo/*.cfg afresh (undistortion wrote them first).
+_REWRITES = {"dense": ["workspace/dense/stereo/*.cfg"]}
+
+
+def resume_stages(options: PipelineOptions) -> list:
+    """The stages of a run with ``options`` as :class:`uw_addon.resume.Resume` takes them."""
+    return [(name, _as_record(what), _REWRITES.get(name, ())) for name, what in _stages(options)]
+
+
+def _check_stages(options: PipelineOptions) -> None:
+    """``from_stage`` and ``until_stage`` name stages of this run, in order."""
+    names = [name for name, _ in _stages(options)]
+    for what, stage in (("from", options.from_stage), ("until", options.until_stage)):
+        if stage is not None and stage not in names:
+            raise PipelineError(f"--{what} {stage}: not a stage of this run (its stages: {', '.join(names)})")
+    if options.from_stage and options.until_stage and names.index(options.until_stage) < names.index(
+            options.from_stage):
+        raise PipelineError(f"--until {options.until_stage} comes before --from {options.from_stage}")
+
+
 def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, progress) -> dict:
     """The stages, in order, resumed from their records; ``photo_files`` are the source
     photos (listed once by :func:`run_pipeline`) whose sizes and times the records keep."""
-    from .dense.stage import DenseOptions, run_dense
+    from .dense.stage import run_dense
     from .enhance.batch import enhance_batch
-    from .enhance.options import EnhanceOptions
-    from .reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
+    from .reconstruct.sfm import ReconstructError, reconstruct
     from .resume import Resume, source_stats
-    from .surface.build import SurfaceOptions, build_surface
-    from .surface.meshing import MeshOptions
-    from .surface.texture import TextureOptions
+    from .surface.build import build_surface
 
     out_dir.mkdir(parents=True, exist_ok=True)
     spans, start = {}, 0.0
@@ -117,17 +185,10 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
 
     photos = out_dir / "enhanced" if options.enhance else images
     workspace = out_dir / "workspace"
-    enhance_options = options.enhance_options or EnhanceOptions()
-    reconstruct_options = options.reconstruct_options or ReconstructOptions()
-    dense_options = options.dense_options or DenseOptions()
-    surface_options = options.surface_options or SurfaceOptions(
-        mesh=MeshOptions(depth=options.mesh_depth), use_dense=options.dense,
-        texture=TextureOptions(page_size=options.page_size, max_pages=options.max_pages))
-    if not options.trim:
-        surface_options.trim = None
+    resolved = _resolved(options)
 
     def run_enhance(span):
-        result = enhance_batch([images], out_dir / "enhanced", enhance_options, span)
+        result = enhance_batch([images], out_dir / "enhanced", resolved["enhance"], span)
         if not result.processed:
             first = result.failed[0]["error"] if result.failed else "none found"
             raise PipelineError(f"{images}: no photo could be enhanced ({len(result.failed)} failed; "
@@ -136,7 +197,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
 
     def run_reconstruct(span):
         try:
-            reconstruction = reconstruct(photos, workspace, reconstruct_options, span)
+            reconstruction = reconstruct(photos, workspace, resolved["reconstruct"], span)
         except ReconstructError as error:  # its advice, and ours: enhancing is the pipeline's first step
             advice = "; enhancing the photos may give more matches (leave enhancing on)" if (
                 error.reason == "matches" and not options.enhance) else ""
@@ -145,10 +206,10 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             "registered", "images", "points", "rms_before", "rms_after", "seconds")}
 
     def run_dense_stage(span):
-        return run_dense(workspace / "dense", dense_options, span).as_dict()  # no fused points: surface says so
+        return run_dense(workspace / "dense", resolved["dense"], span).as_dict()  # no fused points: surface says so
 
     def run_surface(span):
-        return build_surface(workspace, surface_options, span, images_dir=photos)
+        return build_surface(workspace, resolved["surface"], span, images_dir=photos)
 
     def run_blender(span):
         import shutil
@@ -164,45 +225,38 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     def run_web(span):
         from .blender.web import export_web_glb
         return export_web_glb(Path(summary["steps"]["blender"]["blend"]), out_dir / "model_web.glb",
-                              web_options, span)
+                              resolved["web"], span)
 
-    stages = []  # (name, what its record compares, how it runs)
-    if options.enhance:
-        stages.append(("enhance", enhance_options, run_enhance))
-    stages.append(("reconstruct", {"options": reconstruct_options, "enhanced": options.enhance}, run_reconstruct))
-    if options.dense:
-        stages.append(("dense", dense_options, run_dense_stage))
-    stages.append(("surface", surface_options, run_surface))
-    if options.blender:
-        stages.append(("blender", {"recolour": options.recolour, "recolour_options": options.recolour_options,
-                                   "export_glb": options.export_glb}, run_blender))
-    if options.blender and options.web:
-        from .blender.web import WebOptions
-        web_options = options.web_options or WebOptions()
-        stages.append(("web", web_options, run_web))
-
-    sources = source_stats(photo_files)
-    # The dense stage writes the workspace's stereo/*.cfg afresh (undistortion wrote them first).
-    rewrites = {"dense": ["workspace/dense/stereo/*.cfg"]}
-    resume = Resume(out_dir, [(name, _as_record(what), rewrites.get(name, ())) for name, what, _ in stages],
-                    sources, options.from_stage)
+    works = {"enhance": run_enhance, "reconstruct": run_reconstruct, "dense": run_dense_stage,
+             "surface": run_surface, "blender": run_blender, "web": run_web}
+    resume = Resume(out_dir, resume_stages(options), source_stats(photo_files), options.from_stage)
     summary["skipped"] = []
-    for name, _, work in stages:
+    for name in resume.names:
         if resume.skip(name):
             logger.info(f"{name}: skipped, up to date (its record {out_dir / 'stage_records' / name}.json "
                         f"matches and its outputs are intact; --from {name} runs it again)")
             spans[name].update(1.0, f"{name}: up to date, skipped")
             summary["steps"][name] = resume.figures(name)
             summary["skipped"].append(name)
-            continue
-        resume.start(name)
-        summary["steps"][name] = work(spans[name])
-        resume.finish(name, summary["steps"][name])
+        else:
+            resume.start(name)
+            try:
+                summary["steps"][name] = works[name](spans[name])
+            except BaseException as error:  # the record's marker says it failed, and why
+                resume.fail(name, "cancelled" if isinstance(error, (Cancelled, KeyboardInterrupt))
+                            else str(error) or type(error).__name__)
+                raise
+            resume.finish(name, summary["steps"][name])
+        if name == options.until_stage:
+            summary["stopped_after"] = name
+            logger.info(f"stopped after {name} (--until {name})")
+            break
 
     summary["seconds"] = round(time.perf_counter() - started, 2)
     write_summary(out_dir, summary)
-    textured_mesh = summary["steps"]["surface"]["textured_mesh"]
-    progress.update(1.0, f"done: {out_dir / 'model.blend' if options.blender else textured_mesh}")
+    last = out_dir / "model.blend" if "blender" in summary["steps"] else \
+        summary["steps"].get("surface", {}).get("textured_mesh") or out_dir
+    progress.update(1.0, f"done: {last}")
     return summary
 
 

@@ -7,7 +7,9 @@ a stage that re-ran makes every later record stale), for the first stage the siz
 mtimes of the source photos, the stage's outputs (size and mtime in ns of every file in
 the output folder that was new or changed while it ran) and its figures for the summary.
 A record is written atomically after the stage's outputs: a stage killed before it has no
-record and runs again.
+record and runs again. While a stage runs, ``STAGE.started.json`` says so (with the error
+when it raised or was cancelled); a stage that finished has its record and no marker, so a
+marker without a record is a stage that started and did not finish (:func:`stage_states`).
 
 A later stage may change an earlier stage's files in place (the recolouring rewrites the
 texture pages); the earlier file then counts as intact when the later record holds it as
@@ -22,6 +24,7 @@ import hashlib
 import json
 import os
 import re
+import time
 from pathlib import Path
 
 from . import __version__
@@ -32,6 +35,9 @@ RECORDS = "stage_records"
 # a killed write leaves one behind, which the stage's next run would not replace.
 _ATOMIC_TEMPORARY = re.compile(r"^\..*\.[A-Za-z0-9_]{8}\.part(\.[^.]*)?$")
 _NOT_OUTPUTS = {RECORDS, "summary.json"}  # the pipeline's own bookkeeping, rewritten every run
+
+# What stage_states says of a stage.
+NOT_RUN, DONE, STALE, FAILED = "not run", "done", "stale", "failed"
 
 
 def _plain(value):
@@ -139,6 +145,29 @@ class Resume:
             relies.update(later)
         return True, relies
 
+    def states(self) -> dict:
+        """{stage: NOT_RUN | DONE | STALE | FAILED}: DONE for a stage a run would skip, STALE
+        for one with a record that a run would run again (its record no longer matches, or an
+        earlier stage runs again), FAILED for one that started and did not finish."""
+        states = {}
+        for i, name in enumerate(self.names):
+            if self.records[name] is not None:
+                states[name] = DONE if i < self.first else STALE
+            else:
+                states[name] = FAILED if self.failure(name) is not None else NOT_RUN
+        return states
+
+    def failure(self, name) -> str | None:
+        """Why ``name`` did not finish (None: it did, or never started)."""
+        try:
+            marker = json.loads(self._marker(name).read_text())
+        except (OSError, ValueError):
+            return None
+        return marker.get("error") or "stopped before it finished (killed, or still running)"
+
+    def _marker(self, name) -> Path:
+        return self.folder / f"{name}.started.json"
+
     def skip(self, name) -> bool:
         return self.names.index(name) < self.first
 
@@ -158,7 +187,9 @@ class Resume:
                 (self.out_dir / path).unlink(missing_ok=True)
         for later in again:
             (self.folder / f"{later}.json").unlink(missing_ok=True)
+            self._marker(later).unlink(missing_ok=True)
             self.records[later] = None
+        self._write_marker(name, None)
         self._before = snapshot(self.out_dir)  # one walk: a killed write's leftovers go from it
         for path in [p for p in self._before if _ATOMIC_TEMPORARY.match(Path(p).name)]:
             (self.out_dir / path).unlink(missing_ok=True)
@@ -175,4 +206,26 @@ class Resume:
                   "outputs": outputs, "figures": _plain(figures)}
         self.folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.folder / f"{name}.json", json.dumps(record, indent=1, sort_keys=True))
+        self._marker(name).unlink(missing_ok=True)  # after the record: a kill between leaves both
         self.records[name] = record
+
+    def fail(self, name, error: str) -> None:
+        """``name`` raised or was cancelled: its marker keeps why, for :func:`stage_states`."""
+        self._write_marker(name, error)
+
+    def _write_marker(self, name, error) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self._marker(name), json.dumps({"stage": name, "started": time.time(), "error": error}))
+
+
+def stage_states(out_dir, options, images) -> tuple[dict, dict]:
+    """What a pipeline run with ``options`` (:class:`uw_addon.pipeline.PipelineOptions`) on the
+    photos ``images`` (a folder or a file) into ``out_dir`` would find, by the same matching
+    a run does: ({stage: NOT_RUN | DONE | STALE | FAILED}, {failed stage: why}), the stages
+    in run order. It reads the records and stats the files they name (and the photos): no
+    stage runs, nothing is written."""
+    from .pipeline import resume_stages, source_photos
+    out_dir = Path(out_dir).resolve()
+    resume = Resume(out_dir, resume_stages(options), source_stats(source_photos(images, out_dir)))
+    states = resume.states()
+    return states, {name: resume.failure(name) for name, state in states.items() if state == FAILED}

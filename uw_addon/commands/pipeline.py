@@ -45,6 +45,9 @@ def configure(parser) -> None:
     parser.add_argument("--from", dest="from_stage", choices=STAGE_NAMES,
                         help="run this stage and every later one even when their records in OUT/stage_records "
                              "say they are up to date (default: skip the stages that are)")
+    parser.add_argument("--until", dest="until_stage", choices=STAGE_NAMES,
+                        help="stop after this stage (--from STAGE --until STAGE: run that one stage; "
+                             "earlier stages that are not up to date run first)")
     parser.add_argument("--config", metavar="FILE.toml",
                         help="every stage's options from this file (--write-config makes one); "
                              "options given here override it")
@@ -79,7 +82,7 @@ def run(args, progress) -> dict:
         raise CommandError(f"{images}: no such folder of photos")
     output_folder(out, "--out")
     options = config.options_from_settings(settings)
-    options.from_stage = args.from_stage
+    options.from_stage, options.until_stage = args.from_stage, args.until_stage
     try:
         summary = run_pipeline(images, out, options, progress)
     except PipelineError as error:
