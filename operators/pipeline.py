@@ -6,15 +6,25 @@ crash) runs as ``python -m uw_addon pipeline --no-blender`` in a child process
 the CLI writes after it (``model.blend``, ``model.glb``, ``summary.json``) then
 come from here, on the main thread (``add_model``: the CLI's ``build_scene``),
 without saving the user's open file.
+
+The run's options are the panel's settings over its config file (``--config``, the CLI's
+TOML): the child gets them all as one TOML file, so what the panel shows, what the child
+runs and what the stage states compare are one set of options. The box's stage rows show
+each stage's state from the output folder's records (``uw_addon.resume.stage_states``),
+read on Refresh and after each run, never while drawing.
 """
 
+import os
+import tempfile
 from pathlib import Path
 
 import bpy
 
+from ..uw_addon import config
 from ..uw_addon.blender.scene import add_model
-from ..uw_addon.pipeline import PipelineOptions, write_summary
+from ..uw_addon.pipeline import write_summary
 from ..uw_addon.progress import Progress
+from ..uw_addon.resume import DONE, FAILED, NOT_RUN, STALE, stage_states
 from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
 from .reconstruct import DENSE_QUALITIES
@@ -46,9 +56,60 @@ class UW_PG_pipeline(bpy.types.PropertyGroup):
         name="Texture Size", default="4096", description="Side of each texture page, in pixels",
         items=[("2048", "2K", "2048 x 2048 pixels"), ("4096", "4K", "4096 x 4096 pixels"),
                ("8192", "8K", "8192 x 8192 pixels")])
+    config_file: bpy.props.StringProperty(
+        name="Config", subtype="FILE_PATH",
+        description="TOML file of every stage's options (pipeline --write-config); the settings above "
+                    "override it. Empty: the defaults")
 
 
 Settings = UW_PG_pipeline
+
+# Panel setting -> (config table, key): what loading a config fills and what the panel overrides.
+CONFIG_KEYS = {"enhance": ("pipeline", "enhance"), "dense": ("pipeline", "dense"),
+               "dense_quality": ("dense", "quality"), "trim": ("pipeline", "trim"),
+               "recolour": ("pipeline", "recolour"), "mesh_depth": ("mesh", "depth"),
+               "page_size": ("texture", "page_size")}
+
+
+def run_settings(settings) -> dict:
+    """{table: {key: value}} of a run: the defaults, the config file, the panel's settings
+    (``settings``: the scene's, or an operator's copy of them). Raises ConfigError."""
+    merged = config.defaults()
+    if settings.config_file:
+        merged = config.merge(merged, config.read_config(bpy.path.abspath(settings.config_file)))
+    panel = {}
+    for name, (table, key) in CONFIG_KEYS.items():
+        value = getattr(settings, name)
+        panel.setdefault(table, {})[key] = int(value) if name == "page_size" else value
+    return config.merge(merged, panel)
+
+
+def folders(settings):
+    """(photos folder, output folder) of the settings, absolute; the output's default is
+    ``uw_out`` beside the photos."""
+    images = bpy.path.abspath(settings.images_dir)
+    out = bpy.path.abspath(settings.out_dir) or (str(Path(images).resolve().parent / "uw_out") if images else "")
+    return images, out
+
+
+# The stage rows' cache: {output folder: (states, failures) or an error message}. Filled by
+# Refresh and at the end of each run (in the job's thread: plain Python, no Blender data).
+_states = {}
+STATE_ICONS = {NOT_RUN: "RADIOBUT_OFF", DONE: "CHECKMARK", STALE: "FILE_REFRESH", FAILED: "CANCEL"}
+
+
+def refresh_states(images, out, options) -> None:
+    try:
+        _states[out] = stage_states(out, options, images)
+    except Exception as error:  # shown in the box in place of the rows
+        _states[out] = f"{error or type(error).__name__}"
+
+
+def _child_options(merged):
+    """The options of the child's run: no Blender step (it runs here, after the child)."""
+    options = config.options_from_settings(merged)
+    options.blender = False
+    return options
 
 
 class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
@@ -58,29 +119,54 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
     bl_label = "Run Whole Pipeline"
     bl_options = {"REGISTER", "UNDO"}
 
+    only_stage: bpy.props.StringProperty(
+        name="Only Stage", options={"SKIP_SAVE"},
+        description="Run this stage alone, even when up to date (and an earlier stage first if it is not); "
+                    "the model is not imported. Empty: every stage from the first that is not up to date")
+
     def execute(self, context):
         settings = fill_from_settings(self, context.scene.uw.pipeline)
-        images = bpy.path.abspath(settings.images_dir)
+        images, out = folders(settings)
         if not images or not Path(images).is_dir():
             self.report({"ERROR"}, f"Photos: '{settings.images_dir}' is not a folder")
             return {"CANCELLED"}
-        out = bpy.path.abspath(settings.out_dir) or str(Path(images).resolve().parent / "uw_out")
-        argv = ["pipeline", images, "--out", out, "--mesh-depth", str(settings.mesh_depth),
-                "--page-size", settings.page_size, "--no-blender"]
-        argv += [flag for flag, on in (("--no-enhance", settings.enhance), ("--no-trim", settings.trim),
-                                       ("--no-dense", settings.dense)) if not on]
-        argv += ["--dense-quality", settings.dense_quality]
-        return self.start_job(context, child_process_work(argv), "Pipeline")
+        try:
+            merged = run_settings(settings)
+            options = _child_options(merged)
+        except (config.ConfigError, TypeError, ValueError) as error:
+            self.report({"ERROR"}, f"Pipeline: {error}")
+            return {"CANCELLED"}
+        handle, options_file = tempfile.mkstemp(prefix="uw_pipeline_", suffix=".toml")
+        os.close(handle)
+        config.write_config(options_file, merged)
+        argv = ["pipeline", images, "--out", out, "--config", options_file, "--no-blender"]
+        if self.only_stage:
+            argv += ["--from", self.only_stage, "--until", self.only_stage]
+        child = child_process_work(argv)
+
+        def work(progress):
+            try:
+                return child(progress)
+            finally:  # whatever the outcome: the options file goes, the stage rows show it
+                os.unlink(options_file)
+                refresh_states(images, out, options)
+
+        self._merged = merged
+        return self.start_job(context, work, f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline")
 
     def finish(self, context, result):
-        settings = self  # the options of this run (execute filled what the call did not give)
         steps = result.get("steps", {})
+        if self.only_stage:
+            ran = [name for name in steps if name not in result.get("skipped", ())]
+            self.report({"INFO"}, f"Pipeline: ran {', '.join(ran) or 'nothing'}; "
+                                  f"Run Whole Pipeline imports the model")
+            return {"FINISHED"}
         surface = steps.get("surface", {})
         if not surface.get("textured_mesh"):
             self.report({"ERROR"}, "Pipeline: finished without a textured mesh")
             return {"CANCELLED"}
         out = Path(result["out"])
-        options = PipelineOptions(recolour=settings.recolour)
+        options = config.options_from_settings(self._merged)  # recolouring and .glb as the run's options say
         try:
             scene = add_model(out / "workspace", Path(surface["textured_mesh"]), out, options, Progress(),
                               context.scene)
@@ -117,11 +203,137 @@ def draw(layout, context):
     row = layout.row(align=True)
     row.prop(settings, "mesh_depth")
     row.prop(settings, "page_size", text="")
+    row = layout.row(align=True)
+    row.prop(settings, "config_file")
+    row.operator(UW_OT_load_pipeline_config.bl_idname, text="", icon="FILEBROWSER")
+    row.operator(UW_OT_save_pipeline_config.bl_idname, text="", icon="FILE_TICK")
     layout.operator(UW_OT_run_pipeline.bl_idname, icon="PLAY")
+    draw_stages(layout.box(), settings)
+
+
+def draw_stages(layout, settings):
+    """A row per stage, from the cache (Refresh reads the records): its state and a button
+    that runs it alone."""
+    row = layout.row()
+    row.label(text="Stages")
+    row.operator(UW_OT_refresh_pipeline_states.bl_idname, text="Refresh", icon="FILE_REFRESH")
+    cached = _states.get(folders(settings)[1])
+    if cached is None:
+        layout.label(text="Refresh reads each stage's state from the output folder")
+        return
+    if isinstance(cached, str):
+        layout.label(text=cached, icon="ERROR")
+        return
+    states, failures = cached
+    for stage, state in states.items():
+        row = layout.row()
+        row.label(text=f"{stage}: {state}", icon=STATE_ICONS[state])
+        run = row.operator(UW_OT_run_pipeline.bl_idname, text="", icon="PLAY")
+        run.only_stage = stage
+        if stage in failures:
+            layout.label(text=failures[stage].splitlines()[0])  # a label holds one line
+
+
+class UW_OT_refresh_pipeline_states(bpy.types.Operator):
+    """Read each stage's state (not run, done, stale, failed) from the output folder's records, for the
+    panel's settings"""
+
+    bl_idname = "uw.refresh_pipeline_states"
+    bl_label = "Refresh Stage States"
+
+    def execute(self, context):
+        settings = context.scene.uw.pipeline
+        images, out = folders(settings)
+        if not images or not Path(images).is_dir():
+            self.report({"ERROR"}, f"Photos: '{settings.images_dir}' is not a folder")
+            return {"CANCELLED"}
+        try:
+            options = _child_options(run_settings(settings))
+        except (config.ConfigError, TypeError, ValueError) as error:
+            self.report({"ERROR"}, f"Pipeline: {error}")
+            return {"CANCELLED"}
+        refresh_states(images, out, options)
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+        return {"FINISHED"}
+
+
+class _ConfigFile:
+    filepath: bpy.props.StringProperty(name="File", subtype="FILE_PATH", options={"SKIP_SAVE"},
+                                       description="The pipeline's TOML config file")
+    filter_glob: bpy.props.StringProperty(default="*.toml", options={"HIDDEN"},
+                                          description="Files the file browser lists")
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            self.filepath = bpy.path.abspath(context.scene.uw.pipeline.config_file) or "pipeline.toml"
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+
+class UW_OT_load_pipeline_config(_ConfigFile, bpy.types.Operator):
+    """Load the pipeline's options from a TOML config (pipeline --write-config): the panel's settings
+    from it, every other option from it at each run"""
+
+    bl_idname = "uw.load_pipeline_config"
+    bl_label = "Load Pipeline Config"
+
+    def execute(self, context):
+        settings = context.scene.uw.pipeline
+        try:
+            loaded = config.read_config(self.filepath)  # an unknown key or a wrong type: named, with its line
+        except config.ConfigError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        for name, (table, key) in CONFIG_KEYS.items():
+            if key not in loaded.get(table, {}):
+                continue
+            value = loaded[table][key]
+            if name == "page_size":
+                choices = [item.identifier for item in settings.bl_rna.properties[name].enum_items]
+                if str(value) not in choices:
+                    self.report({"WARNING"}, f"{self.filepath}: [{table}] {key} = {value}: the panel offers "
+                                             f"{', '.join(choices)}; its {settings.page_size} is used")
+                    continue
+                value = str(value)
+            setattr(settings, name, value)
+        settings.config_file = self.filepath
+        self.report({"INFO"}, f"Pipeline options from {self.filepath}")
+        return {"FINISHED"}
+
+
+class UW_OT_save_pipeline_config(_ConfigFile, bpy.types.Operator):
+    """Save every option of every stage (the panel's settings over its config file) as a TOML config that
+    pipeline --config reads"""
+
+    bl_idname = "uw.save_pipeline_config"
+    bl_label = "Save Pipeline Config"
+
+    def execute(self, context):
+        import argparse
+
+        from ..uw_addon.commands import pipeline as pipeline_command
+        settings = context.scene.uw.pipeline
+        try:
+            merged = run_settings(settings)
+        except config.ConfigError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        parser = argparse.ArgumentParser(add_help=False)
+        pipeline_command.configure(parser)  # the command line's help: each key's comment
+        try:
+            config.write_config(self.filepath, merged, parser)
+        except OSError as error:
+            self.report({"ERROR"}, f"{self.filepath}: not written: {error}")
+            return {"CANCELLED"}
+        settings.config_file = self.filepath
+        self.report({"INFO"}, f"Pipeline options saved as {self.filepath}")
+        return {"FINISHED"}
 
 
 with_arguments(UW_OT_run_pipeline, UW_PG_pipeline,
                ("images_dir", "out_dir", "enhance", "dense", "dense_quality", "trim", "recolour", "mesh_depth",
-                "page_size"))
+                "page_size", "config_file"))
 
-classes = (UW_PG_pipeline, UW_OT_run_pipeline)
+classes = (UW_PG_pipeline, UW_OT_run_pipeline, UW_OT_refresh_pipeline_states, UW_OT_load_pipeline_config,
+           UW_OT_save_pipeline_config)
