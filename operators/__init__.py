@@ -5,7 +5,8 @@ Each stage has one module here (pipeline order below). A stage module provides
 (registered in order), ``draw(layout, context)`` for its main options in its panel and,
 optionally, ``draw_advanced(layout, context)`` for the rest (a closed sub-panel).
 Bulk data goes in and out of Blender through ``foreach_get``/``foreach_set``;
-the work itself is done by ``uw_addon`` (the core).
+the work itself is done by ``uw_addon`` (the core). ``command`` registers the command line
+as ``blender --command uw_photogrammetry <stage> ...``.
 """
 
 from . import common, enhance, import_model, pipeline, preferences, recolour, reconstruct, trim
@@ -18,7 +19,7 @@ EXTRA_CLASSES = preferences.classes
 def register():
     import bpy
 
-    from . import panel, properties
+    from . import command, panel, properties
     for module in SHARED_MODULES + STAGE_MODULES:
         for cls in module.classes:
             _one_line_description(cls)
@@ -27,12 +28,14 @@ def register():
     panel.register(STAGE_MODULES)
     for menu, draw in _menus():
         getattr(bpy.types, menu).append(draw)
+    command.register()
 
 
 def unregister():
     import bpy
 
-    from . import panel, properties
+    from . import command, panel, properties
+    command.unregister()
     for menu, draw in _menus():
         getattr(bpy.types, menu).remove(draw)
     panel.unregister()

@@ -48,9 +48,9 @@ def _command_module(module_name: str):
     return importlib.import_module(f"{__package__}.commands.{module_name}")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m uw_addon") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m uw_addon",
+        prog=prog,
         description="Underwater photogrammetry: dive photos to an exhibition-ready 3D model. "
                     "Stages, in pipeline order: enhance, reconstruct, dense, import, trim, recolour; "
                     "'pipeline' runs them all.",
@@ -95,19 +95,21 @@ def _install_cancel_on_signals(progress: Progress, reported: threading.Event):
     return previous
 
 
-def main(argv=None) -> int:
+def main(argv=None, prog: str = "python -m uw_addon") -> int:
+    """Run one stage with ``argv`` (default: this process's arguments); its exit status.
+    ``prog``: how the usage lines name the command (Blender's ``--command`` form has its own)."""
     try:
-        return _main(argv)
+        return _main(argv, prog)
     except KeyboardInterrupt:  # Ctrl-C before the stage's own handling (while importing)
         print("uw_addon: cancelled", file=sys.stderr)
         return EXIT_CANCELLED
 
 
-def _main(argv) -> int:
+def _main(argv, prog) -> int:
     from . import deps
     deps.cv2()  # before anything can load pycolmap (see deps.py)
 
-    parser = build_parser()
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     if not args.stage:
         parser.print_help()
