@@ -151,7 +151,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
                 os.unlink(options_file)
                 refresh_states(images, out, options)
 
-        self._merged = merged
+        self._merged, self._rows = merged, (images, out, options)
         return self.start_job(context, work, f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline")
 
     def finish(self, context, result):
@@ -173,6 +173,8 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
             report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
             return {"CANCELLED"}
+        finally:  # the recolouring rewrites the surface stage's pages in place: its next run makes them afresh
+            refresh_states(*self._rows)
         for warning in scene["warnings"]:
             self.report({"WARNING"}, f"Pipeline: {warning}")
         for path, error in scene.pop("errors"):

@@ -66,6 +66,16 @@ def test_states_after_a_run_stale_after_an_option_change_then_one_stage_run(empt
     bpy.ops.uw.refresh_pipeline_states()
     assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: stale"]
 
+    # The whole run with its default recolouring: the child has nothing left to run, the model is
+    # imported and recoloured here, which rewrites the surface stage's pages in place; the rows,
+    # read after that, say the surface stage would run again (the recolouring needs its own pages).
+    settings.mesh_depth = 7
+    assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped"] == ["enhance", "reconstruct", "surface"] and "stopped_after" not in summary
+    assert [obj.get("uw_role") for obj in bpy.data.objects].count("mesh") >= 1
+    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: stale"]
+
 
 def test_a_stage_that_fails_shows_failed_with_its_error(empty_blend, tmp_path):
     bpy = empty_blend
