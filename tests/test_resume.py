@@ -157,6 +157,20 @@ def test_a_stage_that_raises_is_failed_with_its_error(tmp_path):
     assert "a.jpg: not a JPEG" in failures["enhance"]
 
 
+def test_a_cancelled_stage_is_failed_cancelled(pool_small, tmp_path):
+    """The panel's cancel (SIGTERM to the CLI) inside the reconstruct stage."""
+    from conftest import interrupt_cli
+    from uw_addon.pipeline import PipelineOptions
+    from uw_addon.resume import stage_states
+    out = tmp_path / "out"
+    run = interrupt_cli("pipeline", pool_small, "--out", out, "--no-dense", "--no-blender",
+                        when="SIFT features: photo 3/", signals=("SIGTERM",), to_group=False, deadline=10)
+    assert run.returncode == 130, run.stderr[-2000:]
+    states, failures = stage_states(out, PipelineOptions(dense=False, blender=False), pool_small)
+    assert states == {"enhance": "done", "reconstruct": "failed", "surface": "not run"}
+    assert failures == {"reconstruct": "cancelled"}
+
+
 @pytest.mark.parametrize("argv, message", [
     (("--no-dense", "--until", "dense"), "--until dense: not a stage of this run"),
     (("--from", "surface", "--until", "reconstruct"), "--until reconstruct comes before --from surface"),
