@@ -122,7 +122,8 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
     only_stage: bpy.props.StringProperty(
         name="Only Stage", options={"SKIP_SAVE"},
         description="Run this stage alone, even when up to date (and an earlier stage first if it is not); "
-                    "the model is not imported. Empty: every stage from the first that is not up to date")
+                    "the later stages' files go, the model is not imported. Empty: every stage from the "
+                    "first that is not up to date")
 
     def execute(self, context):
         settings = fill_from_settings(self, context.scene.uw.pipeline)

@@ -211,11 +211,16 @@ class Resume:
 
     def fail(self, name, error: str) -> None:
         """``name`` raised or was cancelled: its marker keeps why, for :func:`stage_states`."""
-        self._write_marker(name, error)
+        try:
+            started = json.loads(self._marker(name).read_text())["started"]
+        except (OSError, ValueError, KeyError):
+            started = None
+        self._write_marker(name, error, started)
 
-    def _write_marker(self, name, error) -> None:
+    def _write_marker(self, name, error, started=None) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self._marker(name), json.dumps({"stage": name, "started": time.time(), "error": error}))
+        atomic_write_text(self._marker(name), json.dumps({"stage": name, "started": started or time.time(),
+                                                          "error": error}))
 
 
 def stage_states(out_dir, options, images) -> tuple[dict, dict]:

@@ -47,7 +47,8 @@ def configure(parser) -> None:
                              "say they are up to date (default: skip the stages that are)")
     parser.add_argument("--until", dest="until_stage", choices=STAGE_NAMES,
                         help="stop after this stage (--from STAGE --until STAGE: run that one stage; "
-                             "earlier stages that are not up to date run first)")
+                             "earlier stages that are not up to date run first; a stage that runs removes "
+                             "the later stages' files, made from what it replaces)")
     parser.add_argument("--config", metavar="FILE.toml",
                         help="every stage's options from this file (--write-config makes one); "
                              "options given here override it")
