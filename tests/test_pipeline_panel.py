@@ -83,6 +83,7 @@ def test_a_stage_that_fails_shows_failed_with_its_error(empty_blend, tmp_path):
     photos.mkdir()
     (photos / "a.jpg").write_text("not a photo")
     settings = bpy.context.scene.uw.pipeline
+    (tmp_path / "out").mkdir()  # an earlier run's (a run into a folder of its own making leaves none of it behind)
     settings.images_dir, settings.out_dir, settings.dense = str(photos), str(tmp_path / "out"), False
     with pytest.raises(RuntimeError, match="no photo could be enhanced"):  # reported; Blender keeps running
         bpy.ops.uw.run_pipeline()

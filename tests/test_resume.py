@@ -150,6 +150,7 @@ def test_a_stage_that_raises_is_failed_with_its_error(tmp_path):
     images.mkdir()
     (images / "a.jpg").write_text("not a photo")
     out = tmp_path / "out"
+    out.mkdir()  # an earlier run's (a run into a folder of its own making leaves none of it behind)
     result = run_cli("pipeline", images, "--out", out, "--no-dense", "--no-blender", timeout=120)
     assert result.returncode == 1 and "no photo could be enhanced" in result.stderr
     states, failures = stage_states(out, PipelineOptions(dense=False, blender=False), images)

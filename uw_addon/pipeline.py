@@ -90,10 +90,24 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     try:
         return _run_steps(images, photos, out_dir, options, progress or null_progress())
     except BaseException:
+        if made:  # a folder of its own making that holds no more than the failed stage's marker is empty
+            _remove_lone_markers(out_dir)
         for folder in made:  # innermost first; a folder with anything in it stays
             with contextlib.suppress(OSError):
                 folder.rmdir()
         raise
+
+
+def _remove_lone_markers(out_dir: Path) -> None:
+    """The records folder when it is all ``out_dir`` holds and holds only stage markers."""
+    from .resume import RECORDS
+    records = out_dir / RECORDS
+    with contextlib.suppress(OSError):
+        if [p.name for p in out_dir.iterdir()] == [RECORDS] and all(
+                p.name.endswith(".started.json") for p in records.iterdir()):
+            for marker in records.iterdir():
+                marker.unlink()
+            records.rmdir()
 
 
 def source_photos(images, out_dir) -> list:
