@@ -1,11 +1,13 @@
 """Whole pipeline from the panel: photos to a textured, trimmed, recoloured model.
 
 The native part of the chain (enhance, COLMAP, meshing, texturing: code that can
-crash) runs as ``python -m uw_addon pipeline --no-blender`` in a child process
-(Blender's Python, which has no ``bpy``); the scene, the recolouring and the files
-the CLI writes after it (``model.blend``, ``model.glb``, ``summary.json``) then
-come from here, on the main thread (``add_model``: the CLI's ``build_scene``),
-without saving the user's open file.
+crash) runs as ``python -m uw_addon pipeline --until surface`` in a child process
+(Blender's Python, which has no ``bpy``); the blender stage (the scene, the recolouring and
+the files the CLI writes after it: ``model.blend``, ``model.glb``, ``summary.json``) then
+runs here, on the main thread (``add_model``: the CLI's ``build_scene``), without saving
+the user's open file, and keeps its stage record as the CLI's does. So the child's resume
+sees that record (the recoloured pages are the blender stage's, not a changed surface), a
+re-run with nothing changed runs no stage and brings the model in as it stands.
 
 The run's options are the panel's settings over its config file (``--config``, the CLI's
 TOML): the child gets them all as one TOML file, so what the panel shows, what the child
@@ -14,6 +16,7 @@ each stage's state from the output folder's records (``uw_addon.resume.stage_sta
 read on Refresh and after each run, never while drawing.
 """
 
+import dataclasses
 import os
 import tempfile
 from pathlib import Path
@@ -22,9 +25,9 @@ import bpy
 
 from ..uw_addon import config
 from ..uw_addon.blender.scene import add_model
-from ..uw_addon.pipeline import write_summary
+from ..uw_addon.pipeline import clear_recolour_backup, resume_stages, source_photos, write_summary
 from ..uw_addon.progress import Progress
-from ..uw_addon.resume import DONE, FAILED, NOT_RUN, STALE, stage_states
+from ..uw_addon.resume import DONE, FAILED, NOT_RUN, STALE, Resume, source_stats, stage_states
 from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
 from .reconstruct import DENSE_QUALITIES
@@ -105,11 +108,14 @@ def refresh_states(images, out, options) -> None:
         _states[out] = f"{error or type(error).__name__}"
 
 
-def _child_options(merged):
-    """The options of the child's run: no Blender step (it runs here, after the child)."""
-    options = config.options_from_settings(merged)
-    options.blender = False
-    return options
+def _panel_run(settings):
+    """(settings, options) of the panel's run: its stages up to the blender one (the child
+    runs those before it, the blender stage runs here; the web variant is the CLI's)."""
+    merged = config.merge(run_settings(settings), {"pipeline": {"blender": True, "web": False}})
+    return merged, config.options_from_settings(merged)
+
+
+CHILD_STAGES_END = "surface"  # the last stage the child runs; the blender stage runs here
 
 
 class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
@@ -132,17 +138,19 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             self.report({"ERROR"}, f"Photos: '{settings.images_dir}' is not a folder")
             return {"CANCELLED"}
         try:
-            merged = run_settings(settings)
-            options = _child_options(merged)
+            merged, options = _panel_run(settings)
         except (config.ConfigError, TypeError, ValueError) as error:
             self.report({"ERROR"}, f"Pipeline: {error}")
+            return {"CANCELLED"}
+        if self.only_stage == "blender":
+            self.report({"ERROR"}, "Pipeline: the blender stage runs with Run Whole Pipeline (it imports the model)")
             return {"CANCELLED"}
         handle, options_file = tempfile.mkstemp(prefix="uw_pipeline_", suffix=".toml")
         os.close(handle)
         config.write_config(options_file, merged)
-        argv = ["pipeline", images, "--out", out, "--config", options_file, "--no-blender"]
-        if self.only_stage:
-            argv += ["--from", self.only_stage, "--until", self.only_stage]
+        argv = ["pipeline", images, "--out", out, "--config", options_file]
+        argv += ["--from", self.only_stage, "--until", self.only_stage] if self.only_stage else \
+            ["--until", CHILD_STAGES_END]
         child = child_process_work(argv)
 
         def work(progress):
@@ -152,7 +160,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
                 os.unlink(options_file)
                 refresh_states(images, out, options)
 
-        self._merged, self._rows = merged, (images, out, options)
+        self._rows = (images, out, options)
         return self.start_job(context, work, f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline")
 
     def finish(self, context, result):
@@ -166,28 +174,61 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         if not surface.get("textured_mesh"):
             self.report({"ERROR"}, "Pipeline: finished without a textured mesh")
             return {"CANCELLED"}
-        out = Path(result["out"])
-        options = config.options_from_settings(self._merged)  # recolouring and .glb as the run's options say
+        result.pop("stopped_after", None)  # the child's stop before the blender stage, not the run's
         try:
-            scene = add_model(out / "workspace", Path(surface["textured_mesh"]), out, options, Progress(),
-                              context.scene)
-        except Exception as error:  # reported: Blender keeps running, the files stay on disk
-            report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
-            return {"CANCELLED"}
-        finally:  # the recolouring rewrites the surface stage's pages in place: its next run makes them afresh
+            scene = self._blender_stage(context, Path(surface["textured_mesh"]), result)
+        finally:
             refresh_states(*self._rows)
+        if scene is None:
+            return {"CANCELLED"}
         for warning in scene["warnings"]:
             self.report({"WARNING"}, f"Pipeline: {warning}")
-        for path, error in scene.pop("errors"):
-            report_error(self, f"Pipeline: the model is in the scene, but {path} was not written", error)
-        steps["blender"] = scene
         # The child's figures with this step added: the summary.json the CLI writes.
-        write_summary(out, {key: value for key, value in result.items() if key != "stage"})
-        reconstruct = steps["reconstruct"]
-        files = ", ".join(scene[key] for key in ("blend", "glb") if key in scene) or "no file written"
+        write_summary(Path(result["out"]), {key: value for key, value in result.items() if key != "stage"})
+        reconstruct, blender = steps["reconstruct"], steps["blender"]
+        files = ", ".join(blender[key] for key in ("blend", "glb") if key in blender) or "no file written"
+        up_to_date = " (up to date)" if "blender" in result["skipped"] else ""
         self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "
-                              f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; {files}")
+                              f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; "
+                              f"{files}{up_to_date}")
         return {"FINISHED"}
+
+    def _blender_stage(self, context, textured, result):
+        """The blender stage, resumed as the CLI's is: the model in the scene, with
+        ``result["steps"]["blender"]`` its figures; None when it failed (reported)."""
+        images, out, options = self._rows
+        out = Path(out)
+        resume = Resume(out, resume_stages(options), source_stats(source_photos(images, out)))
+        if resume.skip("blender"):
+            # Up to date: model.blend and the pages are as this stage left them (recoloured), so
+            # the model comes in as it stands: not recoloured again, no file written.
+            try:
+                scene = add_model(out / "workspace", textured, out, dataclasses.replace(options, recolour=False),
+                                  Progress(), context.scene, save=False)
+            except Exception as error:
+                report_error(self, f"Pipeline: the model in {out} was not imported", error)
+                return None
+            scene.pop("errors")
+            result["steps"]["blender"] = resume.figures("blender")
+            result["skipped"].append("blender")
+            return scene
+        resume.start("blender")
+        clear_recolour_backup(textured)
+        try:
+            scene = add_model(out / "workspace", textured, out, options, Progress(), context.scene)
+        except Exception as error:  # reported: Blender keeps running, the files stay on disk
+            resume.fail("blender", str(error) or type(error).__name__)
+            report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
+            return None
+        errors = scene.pop("errors")
+        for path, error in errors:
+            report_error(self, f"Pipeline: the model is in the scene, but {path} was not written", error)
+        if errors:
+            resume.fail("blender", "; ".join(f"{path} not written: {error}" for path, error in errors))
+        else:
+            resume.finish("blender", scene)
+        result["steps"]["blender"] = scene
+        return scene
 
 
 def draw(layout, context):
@@ -231,8 +272,9 @@ def draw_stages(layout, settings):
     for stage, state in states.items():
         row = layout.row()
         row.label(text=f"{stage}: {state}", icon=STATE_ICONS[state])
-        run = row.operator(UW_OT_run_pipeline.bl_idname, text="", icon="PLAY")
-        run.only_stage = stage
+        if stage != "blender":  # that one runs here, after the child: Run Whole Pipeline
+            run = row.operator(UW_OT_run_pipeline.bl_idname, text="", icon="PLAY")
+            run.only_stage = stage
         if stage in failures:
             layout.label(text=failures[stage].splitlines()[0])  # a label holds one line
 
@@ -251,7 +293,7 @@ class UW_OT_refresh_pipeline_states(bpy.types.Operator):
             self.report({"ERROR"}, f"Photos: '{settings.images_dir}' is not a folder")
             return {"CANCELLED"}
         try:
-            options = _child_options(run_settings(settings))
+            options = _panel_run(settings)[1]
         except (config.ConfigError, TypeError, ValueError) as error:
             self.report({"ERROR"}, f"Pipeline: {error}")
             return {"CANCELLED"}

@@ -46,12 +46,12 @@ def test_states_after_a_run_stale_after_an_option_change_then_one_stage_run(empt
     assert (settings.dense, settings.mesh_depth, settings.page_size) == (False, 6, "2048")
     assert stage_rows(bpy) == ["Refresh reads each stage's state from the output folder"]  # nothing read yet
     assert bpy.ops.uw.refresh_pipeline_states() == {"FINISHED"}
-    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: done"]
+    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: done", "blender: not run"]
 
-    settings.mesh_depth = 7  # the surface stage's option: it alone would run again
-    assert stage_rows(bpy)[-1] == "surface: done"  # drawing reads no records
+    settings.mesh_depth = 7  # the surface stage's option: it would run again
+    assert stage_rows(bpy)[2] == "surface: done"  # drawing reads no records
     assert bpy.ops.uw.refresh_pipeline_states() == {"FINISHED"}
-    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: stale"]
+    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: stale", "blender: not run"]
 
     # Its row's button: that stage alone, in the child; the rows follow without a Refresh.
     objects = len(bpy.data.objects)
@@ -60,21 +60,34 @@ def test_states_after_a_run_stale_after_an_option_change_then_one_stage_run(empt
     assert summary["skipped"] == ["enhance", "reconstruct"] and summary["stopped_after"] == "surface"
     assert json.loads((out / "stage_records" / "surface.json").read_text())["options"]["mesh"]["depth"] == 7
     assert len(bpy.data.objects) == objects  # a stage alone imports no model
-    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: done"]
+    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: done", "blender: not run"]
 
     settings.mesh_depth = 6
     bpy.ops.uw.refresh_pipeline_states()
-    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: stale"]
+    assert stage_rows(bpy)[2] == "surface: stale"
 
-    # The whole run with its default recolouring: the child has nothing left to run, the model is
-    # imported and recoloured here, which rewrites the surface stage's pages in place; the rows,
-    # read after that, say the surface stage would run again (the recolouring needs its own pages).
+    # The whole run: the child has nothing left to run; the blender stage (import, recolour in
+    # place, model.blend and .glb) runs here and keeps its record, which vouches for the pages it
+    # recoloured: every stage is done after it.
     settings.mesh_depth = 7
     assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
     summary = json.loads((out / "summary.json").read_text())
     assert summary["skipped"] == ["enhance", "reconstruct", "surface"] and "stopped_after" not in summary
-    assert [obj.get("uw_role") for obj in bpy.data.objects].count("mesh") >= 1
-    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: stale"]
+    assert summary["steps"]["blender"]["recolour"]["written"]
+    meshes = [obj.get("uw_role") for obj in bpy.data.objects].count("mesh")
+    assert meshes >= 1
+    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: done", "blender: done"]
+
+    # Again, nothing changed: no stage runs, the model comes in as it stands (not recoloured again).
+    blend = (out / "model.blend").stat().st_mtime_ns
+    pages = {path: path.stat().st_mtime_ns for path in (out / "workspace" / "textured").glob("textured_*.png")}
+    assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped"] == ["enhance", "reconstruct", "surface", "blender"]
+    assert [obj.get("uw_role") for obj in bpy.data.objects].count("mesh") == 2 * meshes
+    assert (out / "model.blend").stat().st_mtime_ns == blend
+    assert pages and {path: path.stat().st_mtime_ns for path in pages} == pages
+    assert stage_rows(bpy) == ["enhance: done", "reconstruct: done", "surface: done", "blender: done"]
 
 
 def test_a_stage_that_fails_shows_failed_with_its_error(empty_blend, tmp_path):
@@ -89,7 +102,7 @@ def test_a_stage_that_fails_shows_failed_with_its_error(empty_blend, tmp_path):
         bpy.ops.uw.run_pipeline()
     rows = stage_rows(bpy)  # the run refreshed them, success or not
     assert rows[0] == "enhance: failed" and "a.jpg: not a JPEG" in rows[1]
-    assert rows[2:] == ["reconstruct: not run", "surface: not run"]
+    assert rows[2:] == ["reconstruct: not run", "surface: not run", "blender: not run"]
 
 
 PANEL_VALUES = {"enhance": False, "dense": True, "dense_quality": "low", "trim": False, "recolour": False,

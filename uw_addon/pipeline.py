@@ -226,14 +226,9 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         return build_surface(workspace, resolved["surface"], span, images_dir=photos)
 
     def run_blender(span):
-        import shutil
-
         from .blender.scene import build_blend
-        # The pages are the surface stage's own here (resume re-runs it whenever this stage
-        # runs again on pages it recoloured), so a backup left by an earlier, stopped
-        # recolouring holds nothing but stale links to them.
         textured = Path(summary["steps"]["surface"]["textured_mesh"])
-        shutil.rmtree(textured.parent / "uw_recolour_backup", ignore_errors=True)
+        clear_recolour_backup(textured)
         return build_blend(workspace, textured, out_dir, options, span)
 
     def run_web(span):
@@ -272,6 +267,14 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         summary["steps"].get("surface", {}).get("textured_mesh") or out_dir
     progress.update(1.0, f"done: {last}")
     return summary
+
+
+def clear_recolour_backup(textured_mesh) -> None:
+    """Before the blender stage: the pages are the surface stage's own then (resume re-runs it
+    whenever this stage runs again on pages it recoloured), so a backup left by an earlier,
+    stopped recolouring holds nothing but stale links to them."""
+    import shutil
+    shutil.rmtree(Path(textured_mesh).parent / "uw_recolour_backup", ignore_errors=True)
 
 
 def _as_record(value):

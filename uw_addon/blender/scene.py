@@ -24,9 +24,10 @@ def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, pro
     return result
 
 
-def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, scene) -> dict:
+def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, scene, save=True) -> dict:
     """What :func:`build_blend` writes (``model.blend``, ``model.glb``), from a session whose
-    own file is open; the model's collection then joins ``scene``.
+    own file is open; the model's collection then joins ``scene``. ``save=False``: the model
+    joins ``scene`` and no file is written.
 
     The model is built in a scene of its own, as :func:`build_blend` builds it in a new file
     (its camera and render size included); that scene alone is written as ``model.blend``
@@ -44,18 +45,19 @@ def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progr
     try:
         result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85), own)
         own.name = result["collection"]
-        progress.update(0.85, "saving model.blend")
-        try:
-            result["blend"] = str(save_scene_blend(own, out_dir / "model.blend"))
-        except Exception as error:  # the model stands in the scene without it; say so
-            errors.append((out_dir / "model.blend", error))
+        if save:
+            progress.update(0.85, "saving model.blend")
+            try:
+                result["blend"] = str(save_scene_blend(own, out_dir / "model.blend"))
+            except Exception as error:  # the model stands in the scene without it; say so
+                errors.append((out_dir / "model.blend", error))
         scene.collection.children.link(bpy.data.collections[result["collection"]])
         if scene.camera is None and own.camera is not None:
             use_camera(own.camera, scene)
     finally:
         bpy.data.scenes.remove(own)
     mesh_objects = result.pop("mesh_objects")
-    if options.export_glb:
+    if save and options.export_glb:
         progress.update(0.9, "exporting model.glb")
         try:
             result["glb"] = str(export_glb(mesh_objects, out_dir / "model.glb"))
