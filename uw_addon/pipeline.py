@@ -60,6 +60,7 @@ class PipelineOptions:
     until_stage: str | None = None      # stop after this stage (with from_stage the same: run that stage alone)
     surface_options: object = None      # surface.SurfaceOptions (None: from mesh_depth, page_size, max_pages)
     recolour_options: object = None     # recolour.RecolourOptions (defaults when None)
+    shading: str = "principled"         # the model's material: "principled" (lit, no shine) or "unlit" (emissive)
 
 
 STAGE_NAMES = ("enhance", "reconstruct", "dense", "surface", "blender", "web")
