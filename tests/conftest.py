@@ -163,3 +163,47 @@ def _group_members(pgid):
                 if int(fields[2]) == pgid and fields[0] != "Z":
                     members.append(int(entry.name))
     return members
+
+
+def run_cli_on_terminal(*args, columns=100, timeout=600):
+    """Run ``python -m uw_addon ARGS`` with stderr on a real pseudo-terminal ``columns``
+    wide (stdout a pipe, as ``--json | jq`` has it); return ``(returncode, stdout, what
+    the terminal received)``, the terminal's bytes as text (newlines as the pty sends
+    them: ``\\r\\n``)."""
+    import fcntl
+    import struct
+    import termios
+    import threading
+
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, columns, 0, 0))
+    full_env = dict(os.environ, TERM="xterm")
+    full_env.pop("COLUMNS", None)
+    full_env["PYTHONPATH"] = os.pathsep.join([str(ROOT), full_env.get("PYTHONPATH", "")])
+    try:
+        child = subprocess.Popen([sys.executable, "-m", "uw_addon", *map(str, args)], stdout=subprocess.PIPE,
+                                 stderr=slave, stdin=subprocess.DEVNULL, env=full_env, cwd=ROOT)
+    finally:
+        os.close(slave)
+    received = []
+
+    def read_terminal():
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: every process holding the terminal's other end has closed it
+                return
+            if not data:
+                return
+            received.append(data)
+
+    reader = threading.Thread(target=read_terminal, daemon=True)
+    reader.start()
+    try:
+        stdout, _ = child.communicate(timeout=timeout)
+    finally:
+        if child.poll() is None:
+            child.kill()
+        reader.join(10)
+        os.close(master)
+    return child.returncode, stdout.decode(), b"".join(received).decode(errors="replace")

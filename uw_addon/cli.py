@@ -3,7 +3,9 @@
 Each stage lives in ``uw_addon/commands/<stage>.py`` and exposes ``HELP`` (one
 line), ``configure(parser)`` and ``run(args, progress) -> dict``.
 ``run`` returns the figures printed as the last stdout line under ``--json``; it
-raises :class:`CommandError` for a failure the user can act on. A non-empty
+raises :class:`CommandError` for a failure the user can act on. A module may also
+expose ``terminal_summary(result) -> str``: printed on stderr at the end when stderr
+is a terminal (stdout keeps the JSON alone). A non-empty
 ``failed`` list in the result makes the exit status 1 (the batch went on).
 """
 
@@ -118,15 +120,25 @@ def _main(argv) -> int:
         if args.json:
             print(json.dumps(result, default=_json_default), flush=True)
 
-    log.configure(log.QUIET if args.quiet else log.VERBOSE if args.verbose else log.NORMAL, args.stage)
-    reporter = None if args.quiet else StderrReporter(machine=args.progress_lines)
-    progress = Progress(reporter)
+    # On a terminal, a bar redrawn in place (the log's lines go above it); else plain lines.
+    on_terminal = sys.stderr.isatty() and os.environ.get("TERM") != "dumb"
+    reporter = None if args.quiet else StderrReporter(machine=args.progress_lines, tty=on_terminal,
+                                                      stage=args.stage)
+    log.configure(log.QUIET if args.quiet else log.VERBOSE if args.verbose else log.NORMAL, args.stage,
+                  stream=reporter if reporter is not None and reporter.tty else None)
+    progress = Progress(reporter, on_stage=reporter.set_stage if reporter is not None else None)
     reported = threading.Event()
     previous = _install_cancel_on_signals(progress, reported)
     started = time.perf_counter()
+    finished = False
     try:
-        result = module.run(args, progress) or {}
+        try:
+            result = module.run(args, progress) or {}
+        finally:
+            if reporter is not None:
+                reporter.close()
         code = EXIT_FAILED if result.get("failed") else EXIT_OK
+        finished = True
     except (Cancelled, KeyboardInterrupt):
         print(f"uw_addon {args.stage}: cancelled; nothing half-written was left behind.", file=sys.stderr)
         result, code = {"cancelled": True}, EXIT_CANCELLED
@@ -143,6 +155,13 @@ def _main(argv) -> int:
         reported.set()
     result.setdefault("stage", args.stage)
     result.setdefault("seconds", round(time.perf_counter() - started, 3))
+    if finished and reporter is not None and reporter.tty and hasattr(module, "terminal_summary"):
+        try:
+            summary = module.terminal_summary(result)
+        except Exception as error:  # noqa: BLE001 - the run is done; its summary is only a view of it
+            summary = f"uw_addon {args.stage}: no summary ({error}); the figures are in the JSON"
+        if summary:
+            print(summary, file=sys.stderr, flush=True)
     emit(result)
     for sig, handler in previous.items():
         signal.signal(sig, handler)

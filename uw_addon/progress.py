@@ -22,6 +22,7 @@ import concurrent.futures
 import contextlib
 import multiprocessing
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -40,15 +41,22 @@ class Progress:
 
     ``on_update(fraction, message)`` is called for every update (from the
     worker's thread). ``sub(start, end)`` gives a child whose 0..1 maps onto
-    start..end of this one and shares its cancel flag.
+    start..end of this one and shares its cancel flag; ``sub(start, end, stage)``
+    names the stage the child's updates belong to (the pipeline's steps):
+    ``on_stage(stage)`` is called when the first update of another stage arrives,
+    and :attr:`stage` holds the current one.
     """
 
-    def __init__(self, on_update: Optional[Callable[[float, str], None]] = None):
+    def __init__(self, on_update: Optional[Callable[[float, str], None]] = None,
+                 on_stage: Optional[Callable[[str], None]] = None):
         self._on_update = on_update
+        self._on_stage = on_stage
         self._cancel_event = threading.Event()
         self._lock = threading.Lock()
+        self._root = self
         self.fraction = 0.0
         self.message = ""
+        self.stage = ""
 
     @property
     def cancelled(self) -> bool:
@@ -78,19 +86,29 @@ class Progress:
         if self._on_update is not None:
             self._on_update(fraction, message)
 
-    def sub(self, start: float, end: float) -> "Progress":
-        return _SubProgress(self, start, end)
+    def sub(self, start: float, end: float, stage: str = "") -> "Progress":
+        return _SubProgress(self, start, end, stage)
+
+    def _enter_stage(self, stage: str) -> None:
+        with self._lock:
+            changed, self.stage = stage != self.stage, stage
+        if changed and self._on_stage is not None:
+            self._on_stage(stage)
 
 
 class _SubProgress(Progress):
-    def __init__(self, parent: Progress, start: float, end: float):
+    def __init__(self, parent: Progress, start: float, end: float, stage: str = ""):
         super().__init__()
         self._parent = parent
+        self._root = parent._root
         self._start = start
         self._span = end - start
+        self._stage = stage
         self._cancel_event = parent._cancel_event
 
     def update(self, fraction: float, message: str = "") -> None:
+        if self._stage:  # before the update, so that it is shown under its own stage
+            self._root._enter_stage(self._stage)
         fraction = min(max(float(fraction), 0.0), 1.0)
         self.fraction = max(self.fraction, fraction)
         self._parent.update(self._start + self._span * fraction, message)
@@ -101,30 +119,135 @@ def null_progress() -> Progress:
     return Progress()
 
 
+ETA_WINDOW = 120.0  # seconds of progress the ETA's rate is measured over
+
+
+def eta_seconds(history, min_seconds: float = 5.0, min_gain: float = 0.02, window: float = ETA_WINDOW):
+    """Seconds left, from ``history``: ``(time, fraction)`` pairs, oldest first.
+
+    The rate is the overall fraction's over the last ``window`` seconds (a long run's
+    stages do not all go at the share of the bar they were given, and a resumed run
+    jumps over the skipped ones at once). ``None`` until that stretch spans
+    ``min_seconds`` and ``min_gain`` of the bar: an estimate from less only jumps about.
+    """
+    if not history:
+        return None
+    now, fraction = history[-1]
+    then, before = next((t, f) for t, f in history if t >= now - window)
+    elapsed, gained = now - then, fraction - before
+    if elapsed < min_seconds or gained < min_gain:
+        return None
+    return max(0.0, (1.0 - fraction) * elapsed / gained)
+
+
+def format_duration(seconds) -> str:
+    """``'42s'``, ``'3m 07s'``, ``'1h 02m'``; ``'--'`` for ``None``."""
+    if seconds is None:
+        return "--"
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds}s"
+    if seconds < 3600:
+        return f"{seconds // 60}m {seconds % 60:02d}s"
+    return f"{seconds // 3600}h {seconds // 60 % 60:02d}m"
+
+
 class StderrReporter:
     """Prints progress on stderr for the CLI, at most every ``interval`` seconds.
 
     ``machine=True`` prints the ``PROGRESS <fraction> <message>`` lines that a
-    parent process parses; otherwise a human line ``[ 42%] message``.
+    parent process parses; otherwise a human line ``[ 42%] message``, or with
+    ``tty=True`` (stderr is a terminal) one bar redrawn in place: the stage, a bar,
+    the percentage, the ETA and the message, cut to the terminal's width.
+    Text written through :meth:`write` (the log, given this reporter as its stream)
+    goes above the bar. :meth:`close` ends the bar's line.
     """
 
-    def __init__(self, machine: bool = False, interval: float = 0.2, stream=None):
+    def __init__(self, machine: bool = False, interval: float = 0.2, stream=None, tty: bool = False,
+                 stage: str = "", clock: Callable[[], float] = time.monotonic):
         self.machine = machine
         self.interval = interval
         self.stream = stream if stream is not None else sys.stderr
+        self.tty = tty and not machine
+        self.stage = stage
+        self._clock = clock
         self._last = 0.0
         self._last_message = None
+        self._lock = threading.RLock()
+        self._history = [(clock(), 0.0)]  # (time, fraction) since the run began, for the ETA
+        self._bar = ""       # the bar line on screen now ("" when there is none)
+        self._fraction, self._message = 0.0, ""
+
+    def set_stage(self, stage: str) -> None:
+        """The stage the next updates belong to (``Progress(on_stage=...)``)."""
+        with self._lock:
+            self.stage = stage
+            self._last_message = None  # redraw at the next update, whatever its message
 
     def __call__(self, fraction: float, message: str) -> None:
-        now = time.monotonic()
-        if fraction < 1.0 and message == self._last_message and now - self._last < self.interval:
-            return
-        self._last, self._last_message = now, message
-        if self.machine:
-            line = f"{PROGRESS_PREFIX}{fraction:.4f} {message}"
-        else:
-            line = f"[{fraction * 100:5.1f}%] {message}"
-        print(line, file=self.stream, flush=True)
+        with self._lock:
+            now = self._clock()
+            if self.tty:
+                self._history.append((now, fraction))
+                while len(self._history) > 2 and self._history[1][0] < now - ETA_WINDOW:
+                    del self._history[0]
+            if fraction < 1.0 and message == self._last_message and now - self._last < self.interval:
+                return
+            self._last, self._last_message = now, message
+            if self.tty:
+                self._fraction, self._message = fraction, message
+                self._draw()
+                return
+            if self.machine:
+                line = f"{PROGRESS_PREFIX}{fraction:.4f} {message}"
+            else:
+                line = f"[{fraction * 100:5.1f}%] {message}"
+            print(line, file=self.stream, flush=True)
+
+    def bar_line(self, columns: int) -> str:
+        """The bar as drawn now, at most ``columns - 1`` characters (the last column
+        of a terminal wraps on some)."""
+        eta = eta_seconds(self._history)
+        head = f"{self.stage[:12]:<12} " if self.stage else ""
+        tail = f" {self._fraction * 100:5.1f}%  ETA {format_duration(eta):<7} "
+        width = max(10, min(30, columns - 1 - len(head) - len(tail) - 20))
+        filled = int(round(self._fraction * width))
+        line = f"{head}[{'#' * filled}{'-' * (width - filled)}]{tail}{self._message}"
+        return line[:max(columns - 1, 1)]
+
+    def _columns(self) -> int:
+        try:  # stderr's own size: stdout may be a pipe (--json | jq)
+            return os.get_terminal_size(self.stream.fileno()).columns
+        except (AttributeError, ValueError, OSError):
+            return shutil.get_terminal_size().columns
+
+    def _draw(self) -> None:
+        self._bar = self.bar_line(self._columns())
+        self.stream.write(f"\r{self._bar}\x1b[K")
+        self.stream.flush()
+
+    def write(self, text: str) -> None:
+        """``text`` above the bar: the bar's line is cleared, and drawn again after it."""
+        with self._lock:
+            if self._bar:
+                self.stream.write("\r\x1b[K")
+            self.stream.write(text)
+            if self._bar and text.endswith("\n"):
+                self._draw()
+            else:
+                self._bar = ""
+            self.stream.flush()
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def close(self) -> None:
+        """Leave the last bar on screen and end its line."""
+        with self._lock:
+            if self._bar:
+                self.stream.write("\n")
+                self.stream.flush()
+                self._bar = ""
 
 
 def parse_progress_line(line: str):
