@@ -1,6 +1,7 @@
 """The whole chain on a small cut of the shipped sample: photos in, .blend and .glb out."""
 
 import json
+import re
 from pathlib import Path
 import struct
 
@@ -143,3 +144,43 @@ def test_glb_export_keeps_the_users_selection(pipeline_run, empty_blend, tmp_pat
     assert read_glb(tmp_path / "cube.glb")["meshes"][0]["name"] == cube.data.name
     assert set(bpy.context.selected_objects) == {cube, sphere}
     assert bpy.context.view_layer.objects.active == sphere
+
+
+STAGES_RUN = ["enhance", "reconstruct", "dense", "surface", "blender"]
+
+
+def test_the_terminal_summary_gives_each_stage_its_figures_and_time_and_the_files(pipeline_run):
+    from uw_addon.commands.pipeline import terminal_summary
+    out, summary = pipeline_run
+    steps = summary["steps"]
+    lines = terminal_summary(summary).splitlines()
+    assert len(lines) <= 25 and lines[0].startswith("pipeline done in ") and lines[0].endswith(str(out))
+    stage_lines = {line.split()[0]: line for line in lines[1:] if line.startswith("  ") and line.split()[0] in steps}
+    assert list(stage_lines) == STAGES_RUN
+    for name, line in stage_lines.items():  # every stage's own time, the ones without a clock of their own too
+        assert f"{steps[name]['seconds']:.1f} s" in line, line
+    assert "6 photos enhanced" in stage_lines["enhance"]
+    assert f"6/6 photos registered, {steps['reconstruct']['points']} points" in stage_lines["reconstruct"]
+    assert f"{steps['dense']['depth_maps']} depth maps, {steps['dense']['fused_points']} fused points" \
+        in stage_lines["dense"]
+    assert f"{steps['surface']['faces_removed']} trimmed" in stage_lines["surface"]
+    assert f"6 cameras, {steps['blender']['mesh_faces']} faces" in stage_lines["blender"]
+    files = [line.split()[0] for line in lines[lines.index("files:") + 1:]]
+    assert files == ["model.blend", "model.glb", "summary.json"]  # no web variant asked for, no report yet
+
+
+def test_on_a_terminal_the_bar_names_each_stage_and_the_summary_ends_the_run(pipeline_run):
+    from conftest import run_cli_on_terminal
+    out, summary = pipeline_run
+    # The same run again: every stage is up to date, so this takes seconds.
+    code, stdout, terminal = run_cli_on_terminal("pipeline", out.parent / "images", "--out", out, "--page-size",
+                                                 "1024", "--pages", "1", "--mesh-depth", "7", "--json")
+    assert code == 0, terminal[-3000:]
+    assert last_json(stdout)["skipped"] == STAGES_RUN  # stdout: the JSON alone, as off a terminal
+    for name in STAGES_RUN:  # the log's line on a line of its own, and the bar under the stage's name
+        assert re.search(rf"(^|\r\x1b\[K)uw_addon pipeline: {name}: skipped, up to date[^\r]*\r\n", terminal), name
+        assert re.search(rf"\r{name} +\[[#-]+\] +[\d.]+%  ETA [^\r]*{name}: up to date, skipped\x1b\[K", terminal), name
+    screen = terminal[terminal.rindex("\x1b[K") + len("\x1b[K"):].split("\r\n")
+    assert screen[0] == "" and screen[1].startswith("pipeline done in ") and len(screen) <= 27
+    assert any(re.fullmatch(r"  reconstruct +up to date  6/6 photos registered.*", line) for line in screen)
+    assert any(line.startswith("  model.glb ") for line in screen)

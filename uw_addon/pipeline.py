@@ -110,7 +110,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     out_dir.mkdir(parents=True, exist_ok=True)
     spans, start = {}, 0.0
     for name, share in _STEPS:
-        spans[name] = progress.sub(start, start + share)
+        spans[name] = progress.sub(start, start + share, stage=name)
         start += share
     summary = {"images": str(images), "out": str(out_dir), "steps": {}}
     started = time.perf_counter()
@@ -196,8 +196,11 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             summary["skipped"].append(name)
             continue
         resume.start(name)
-        summary["steps"][name] = work(spans[name])
-        resume.finish(name, summary["steps"][name])
+        stage_started = time.perf_counter()
+        figures = work(spans[name])
+        figures.setdefault("seconds", round(time.perf_counter() - stage_started, 2))  # the stage's own, if it has one
+        summary["steps"][name] = figures
+        resume.finish(name, figures)
 
     summary["seconds"] = round(time.perf_counter() - started, 2)
     write_summary(out_dir, summary)

@@ -8,6 +8,7 @@ from .. import config
 from ..log import get_logger
 from ..blender.web import WebOptions
 from ..pipeline import STAGE_NAMES
+from ..progress import format_duration
 from . import number_in, output_file, output_folder
 from .dense import MESH_DEPTH, add_dense_options
 from .reconstruct import add_sparse_quality
@@ -87,3 +88,68 @@ def run(args, progress) -> dict:
     for failure in summary["steps"].get("enhance", {}).get("failed", []):  # the chain went on without them
         logger.warning(f"not enhanced, left out: {failure['error']}")
     return summary
+
+
+# The files of a run the summary lists (when they are there), under the output folder.
+SUMMARY_FILES = ("model.blend", "model.glb", "model_web.glb", "report.html", "summary.json")
+
+
+def _stage_line(name: str, figures: dict) -> str:
+    """One stage's key figures, in words."""
+    get = figures.get
+    if name == "enhance":
+        failed = len(get("failed") or [])
+        return f"{get('processed', 0)} photos enhanced" + (f", {failed} failed" if failed else "")
+    if name == "reconstruct":
+        text = f"{get('registered', 0)}/{get('images', 0)} photos registered, {get('points', 0)} points"
+        if get("rms_after") is not None:
+            text += f", reprojection {get('rms_after'):.2f} px"
+        return text
+    if name == "dense":
+        skipped = len(get("skipped") or [])
+        return (f"{get('depth_maps', 0)} depth maps, {get('fused_points', 0)} fused points ({get('method', '?')})"
+                + (f", {skipped} photos without a map" if skipped else ""))
+    if name == "surface":
+        text = f"{get('mesh_faces', 0)} faces meshed ({get('mesh_source', '?')})"
+        if get("faces_removed") is not None:
+            text += f", {get('faces_removed')} trimmed"
+        pages = get("texture_pages", 0)
+        return text + f", {pages} texture page{'s' if pages != 1 else ''}, {get('faces_without_photo', 0)} faces unseen"
+    if name == "blender":
+        text = f"{get('cameras', 0)} cameras, {get('mesh_faces', 0)} faces"
+        cast = (get("recolour") or {}).get("cast_before"), (get("recolour") or {}).get("cast_after")
+        if all(cast):
+            text += ", colour cast {:.1f} -> {:.1f}".format(*(sum(c * c for c in v) ** 0.5 for v in cast))
+        return text
+    if name == "web":
+        return (f"{get('faces', 0)} faces (of {get('faces_before', 0)}), {get('pages', 0)} pages "
+                f"of {get('page_size', 0)} texels, {get('bytes', 0) / 1e6:.1f} MB")
+    return ""
+
+
+def _time(seconds: float) -> str:
+    return f"{seconds:.1f} s" if seconds < 60 else format_duration(seconds)
+
+
+def _size(path: Path) -> str:
+    size = path.stat().st_size
+    return f"{size / 1e6:.1f} MB" if size >= 100_000 else f"{size / 1e3:.0f} kB"
+
+
+def terminal_summary(summary: dict) -> str:
+    """The end of a run on a terminal, one screen (at most 25 lines): each stage's key
+    figures and time, and the files written. Empty for a ``--write-config`` result."""
+    if "steps" not in summary:
+        return ""
+    out = Path(summary.get("out", "."))
+    skipped = set(summary.get("skipped") or [])
+    lines = [f"pipeline done in {_time(summary.get('seconds', 0))}: {out}"]
+    for name, figures in summary["steps"].items():
+        seconds = figures.get("seconds")
+        when = "up to date" if name in skipped else "" if seconds is None else _time(seconds)
+        lines.append(f"  {name:<12}{when:>11}  {_stage_line(name, figures)}")
+    written = [(name, out / name) for name in SUMMARY_FILES if (out / name).is_file()]
+    if written:
+        lines.append("files:")
+        lines += [f"  {name:<15}{_size(path):>9}" for name, path in written]
+    return "\n".join(lines[:25])
