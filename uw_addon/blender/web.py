@@ -16,6 +16,11 @@ from pathlib import Path
 
 @dataclass
 class WebOptions:
+    """The defaults keep a survey's web model under 10 MB, the issue's target for a viewer in
+    a browser: the 20-frame pool sequence (pipeline defaults, 385k faces, four 4096 pages)
+    gave 6.85 MB: 200k faces in Draco 3.1 MB, four 2048 JPEG pages at quality 85 3.75 MB
+    (bench/bench_web.py). The pages grow with their number (``--pages``), the geometry
+    with ``max_faces``."""
     max_faces: int = 200_000   # face budget of the web model (Blender's Decimate modifier)
     page_size: int = 2048      # longest side of its texture pages, in texels
     jpeg_quality: int = 85     # its pages are JPEG at this quality
