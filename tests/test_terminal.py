@@ -23,6 +23,10 @@ def test_eta_is_the_rate_of_the_overall_fraction_once_it_means_something():
     # no longer counts once the bar moves faster.
     history = [(0.0, 0.0), (600.0, 0.1)] + [(600.0 + t, 0.1 + 0.005 * t) for t in range(1, 121)]
     assert abs(eta_seconds(history) - (1 - 0.7) / 0.005) < 1e-6
+    # A resumed run leaps over its skipped stages (70% at once): the rate is that of the work
+    # done since, 0.5% a second, not 70% in 10 s.
+    resumed = [(0.0, 0.0), (0.1, 0.7)] + [(0.1 + t, 0.7 + 0.005 * t) for t in range(1, 11)]
+    assert abs(eta_seconds(resumed) - 0.25 / 0.005) < 1.0
     # Done: nothing left.
     assert eta_seconds([(0.0, 0.0), (10.0, 1.0)]) == 0.0
     assert [format_duration(s) for s in (None, 42, 187, 3725)] == ["--", "42s", "3m 07s", "1h 02m"]
@@ -35,6 +39,7 @@ def test_bar_is_redrawn_in_place_with_stage_item_percentage_and_eta(monkeypatch)
     reporter = StderrReporter(stream=screen, tty=True, interval=0.0, stage="pipeline", clock=lambda: now[0])
     progress = Progress(reporter, on_stage=reporter.set_stage)
     enhance, reconstruct = progress.sub(0.0, 0.1, stage="enhance"), progress.sub(0.1, 1.0, stage="reconstruct")
+    now[0] = 1.0
     enhance.update(0.5, "photo 1/2")
     now[0] = 10.0
     enhance.update(1.0, "photo 2/2")       # 10% in 10 s: 90 s left

@@ -122,19 +122,29 @@ def null_progress() -> Progress:
 ETA_WINDOW = 120.0  # seconds of progress the ETA's rate is measured over
 
 
+# A leap: this much of the bar or more in one update, within LEAP_SECONDS: work done before
+# (stages a resumed run skips as up to date, maps it reuses), not a rate to go on.
+LEAP, LEAP_SECONDS = 0.01, 0.5
+
+
 def eta_seconds(history, min_seconds: float = 5.0, min_gain: float = 0.02, window: float = ETA_WINDOW):
     """Seconds left, from ``history``: ``(time, fraction)`` pairs, oldest first.
 
     The rate is the overall fraction's over the last ``window`` seconds (a long run's
-    stages do not all go at the share of the bar they were given, and a resumed run
-    jumps over the skipped ones at once). ``None`` until that stretch spans
-    ``min_seconds`` and ``min_gain`` of the bar: an estimate from less only jumps about.
+    stages do not all go at the share of the bar they were given), leaps left out (a
+    resumed run jumps over its skipped stages at once: counted, they would promise the
+    rest in seconds). ``None`` until that stretch spans ``min_seconds`` and
+    ``min_gain`` of the bar: an estimate from less only jumps about.
     """
     if not history:
         return None
     now, fraction = history[-1]
-    then, before = next((t, f) for t, f in history if t >= now - window)
-    elapsed, gained = now - then, fraction - before
+    recent = [point for point in history if point[0] >= now - window]
+    gained = 0.0
+    for (t0, f0), (t1, f1) in zip(recent, recent[1:]):
+        if not (f1 - f0 >= LEAP and t1 - t0 < LEAP_SECONDS):
+            gained += f1 - f0
+    elapsed = now - recent[0][0]
     if elapsed < min_seconds or gained < min_gain:
         return None
     return max(0.0, (1.0 - fraction) * elapsed / gained)
