@@ -151,6 +151,7 @@ STAGES_RUN = ["enhance", "reconstruct", "dense", "surface", "blender"]
 
 def test_the_terminal_summary_gives_each_stage_its_figures_and_time_and_the_files(pipeline_run):
     from uw_addon.commands.pipeline import terminal_summary
+    from uw_addon.progress import format_duration
     out, summary = pipeline_run
     steps = summary["steps"]
     lines = terminal_summary(summary).splitlines()
@@ -158,7 +159,8 @@ def test_the_terminal_summary_gives_each_stage_its_figures_and_time_and_the_file
     stage_lines = {line.split()[0]: line for line in lines[1:] if line.startswith("  ") and line.split()[0] in steps}
     assert list(stage_lines) == STAGES_RUN
     for name, line in stage_lines.items():  # every stage's own time, the ones without a clock of their own too
-        assert f"{steps[name]['seconds']:.1f} s" in line, line
+        seconds = steps[name]["seconds"]
+        assert (f"{seconds:.1f} s" if seconds < 60 else format_duration(seconds)) in line, line
     assert "6 photos enhanced" in stage_lines["enhance"]
     assert f"6/6 photos registered, {steps['reconstruct']['points']} points" in stage_lines["reconstruct"]
     assert f"{steps['dense']['depth_maps']} depth maps, {steps['dense']['fused_points']} fused points" \

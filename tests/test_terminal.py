@@ -23,6 +23,10 @@ def test_eta_is_the_rate_of_the_overall_fraction_once_it_means_something():
     # no longer counts once the bar moves faster.
     history = [(0.0, 0.0), (600.0, 0.1)] + [(600.0 + t, 0.1 + 0.005 * t) for t in range(1, 121)]
     assert abs(eta_seconds(history) - (1 - 0.7) / 0.005) < 1e-6
+    # A long quiet step that began before the window counts for its time: 5 minutes for 2%,
+    # then 3% in 3 s, is 5% in 303 s, not 3% in 3 s.
+    quiet = [(0.0, 0.5), (300.0, 0.52), (301.0, 0.53), (302.0, 0.54), (303.0, 0.55)]
+    assert abs(eta_seconds(quiet) - 0.45 * 303 / 0.05) < 1e-6
     # A resumed run leaps over its skipped stages (70% at once): the rate is that of the work
     # done since, 0.5% a second, not 70% in 10 s.
     resumed = [(0.0, 0.0), (0.1, 0.7)] + [(0.1 + t, 0.7 + 0.005 * t) for t in range(1, 11)]

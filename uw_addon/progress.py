@@ -130,7 +130,7 @@ LEAP, LEAP_SECONDS = 0.01, 0.5
 def eta_seconds(history, min_seconds: float = 5.0, min_gain: float = 0.02, window: float = ETA_WINDOW):
     """Seconds left, from ``history``: ``(time, fraction)`` pairs, oldest first.
 
-    The rate is the overall fraction's over the last ``window`` seconds (a long run's
+    The rate is the overall fraction's over about the last ``window`` seconds (a long run's
     stages do not all go at the share of the bar they were given), leaps left out (a
     resumed run jumps over its skipped stages at once: counted, they would promise the
     rest in seconds). ``None`` until that stretch spans ``min_seconds`` and
@@ -139,7 +139,10 @@ def eta_seconds(history, min_seconds: float = 5.0, min_gain: float = 0.02, windo
     if not history:
         return None
     now, fraction = history[-1]
-    recent = [point for point in history if point[0] >= now - window]
+    # From the last point at or before the window's start: a long quiet step (Poisson
+    # meshing) that began before it still counts for its time.
+    first = max([0] + [i for i, (t, _) in enumerate(history) if t <= now - window])
+    recent = history[first:]
     gained = 0.0
     for (t0, f0), (t1, f1) in zip(recent, recent[1:]):
         if not (f1 - f0 >= LEAP and t1 - t0 < LEAP_SECONDS):
