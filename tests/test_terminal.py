@@ -50,11 +50,12 @@ def test_bar_is_redrawn_in_place_with_stage_item_percentage_and_eta(monkeypatch)
     now[0] = 20.0
     reconstruct.sub(0.0, 0.5).update(0.2, "SIFT features: photo 3/20")  # 19% in 20 s
     reporter.write("uw_addon pipeline: warning: a photo is blurred\n")  # the log, above the bar
+    print("registered 20/20", file=reporter.above_bar())  # a command's own line (sys.stderr)
     reporter.close()
     text = screen.getvalue()
     draws = text.split("\r")
     assert text.startswith("\renhance ") and text.endswith("\n")
-    assert "\n" not in text[:-1].replace("warning: a photo is blurred\n", "")  # redrawn in place
+    assert text[:-1].count("\n") == 2  # redrawn in place, but for the two lines of text
     assert all(len(draw.replace("\x1b[K", "").rstrip("\n")) <= 89 for draw in draws)  # the width, less one column
     assert re.search(r"enhance +\[#+-+\] +5\.0% +ETA -- +photo 1/2\x1b\[K", draws[1])
     assert re.search(r"enhance +\[#+-+\] +10\.0% +ETA 1m 30s +photo 2/2", draws[2])
@@ -62,6 +63,7 @@ def test_bar_is_redrawn_in_place_with_stage_item_percentage_and_eta(monkeypatch)
     assert re.search(bar, draws[3])
     # The warning clears the bar's line, takes a line of its own, and the bar comes back under it.
     assert draws[4] == "\x1b[Kuw_addon pipeline: warning: a photo is blurred\n" and re.match(bar, draws[5])
+    assert draws[6] == "\x1b[Kregistered 20/20\n" and re.match(bar, draws[7]) and len(draws) == 8
 
 
 def test_enhance_on_a_terminal_draws_one_bar_and_keeps_stdout_for_the_json(tmp_path):
@@ -76,6 +78,23 @@ def test_enhance_on_a_terminal_draws_one_bar_and_keeps_stdout_for_the_json(tmp_p
     assert all(len(draw) <= 99 for draw in draws)
     assert re.search(r"\[#+-+\]  50\.0%  ETA --  +1/2 frame_00_03_29", terminal)
     assert re.search(r"\[#{30}\] 100\.0%  ETA --  +2/2 frame_00_03_30", draws[-1])  # 2 photos: too soon for an ETA
+
+
+def test_a_commands_own_lines_on_stderr_go_above_the_bar(tmp_path):
+    import shutil
+    (tmp_path / "original").mkdir()
+    for photo in PHOTOS:
+        shutil.copy(photo, tmp_path / "original")
+    assert run_cli("enhance", *PHOTOS, "--out", tmp_path / "enhanced").returncode == 0
+    # eval-features prints its table on stderr (print(..., file=sys.stderr)) under --json.
+    code, stdout, terminal = run_cli_on_terminal("eval-features", tmp_path / "original", tmp_path / "enhanced",
+                                                 "--no-quality", "--max-size", "640", "--json")
+    assert code == 0, terminal
+    assert last_json(stdout)["images"] and "\r" not in stdout  # stdout: the JSON alone
+    bar = r"\reval-features \[#{30}\] 100\.0%  ETA [^\r\n]*\x1b\[K"
+    # The bar's line is cleared, the table takes lines of its own, and the bar comes back under it.
+    assert re.search(bar + r"\r\x1b\[Kimage +kp orig +kp enh[^\r]*\r\n", terminal)
+    assert re.search(r"\r\nkeypoint_ratio: [\d.]+\r\n" + bar + r"\r\n$", terminal)  # its last line
 
 
 def test_plain_lines_when_stderr_is_not_a_terminal_and_machine_lines_even_when_it_is(tmp_path):

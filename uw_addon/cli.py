@@ -124,17 +124,22 @@ def _main(argv) -> int:
     on_terminal = sys.stderr.isatty() and os.environ.get("TERM") != "dumb"
     reporter = None if args.quiet else StderrReporter(machine=args.progress_lines, tty=on_terminal,
                                                       stage=args.stage)
+    above_bar = reporter.above_bar() if reporter is not None and reporter.tty else None
     log.configure(log.QUIET if args.quiet else log.VERBOSE if args.verbose else log.NORMAL, args.stage,
-                  stream=reporter if reporter is not None and reporter.tty else None)
+                  stream=above_bar)
     progress = Progress(reporter, on_stage=reporter.set_stage if reporter is not None else None)
     reported = threading.Event()
     previous = _install_cancel_on_signals(progress, reported)
     started = time.perf_counter()
     finished = False
+    stderr = sys.stderr
     try:
         try:
+            if above_bar is not None:  # a command's own lines on stderr go above the bar too
+                sys.stderr = above_bar
             result = module.run(args, progress) or {}
         finally:
+            sys.stderr = stderr
             if reporter is not None:
                 reporter.close()
         code = EXIT_FAILED if result.get("failed") else EXIT_OK

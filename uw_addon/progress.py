@@ -172,8 +172,9 @@ class StderrReporter:
     parent process parses; otherwise a human line ``[ 42%] message``, or with
     ``tty=True`` (stderr is a terminal) one bar redrawn in place: the stage, a bar,
     the percentage, the ETA and the message, cut to the terminal's width.
-    Text written through :meth:`write` (the log, given this reporter as its stream)
-    goes above the bar. :meth:`close` ends the bar's line.
+    Text written through :meth:`write` or :meth:`above_bar` (the log's stream and
+    ``sys.stderr`` while a command runs) goes above the bar. :meth:`close` ends the
+    bar's line.
     """
 
     def __init__(self, machine: bool = False, interval: float = 0.2, stream=None, tty: bool = False,
@@ -189,6 +190,7 @@ class StderrReporter:
         self._lock = threading.RLock()
         self._history = [(clock(), 0.0)]  # (time, fraction) since the run began, for the ETA
         self._bar = ""       # the bar line on screen now ("" when there is none)
+        self._hidden = ""    # the bar cleared for a line of text not ended yet
         self._fraction, self._message = 0.0, ""
 
     def set_stage(self, stage: str) -> None:
@@ -221,7 +223,7 @@ class StderrReporter:
         """The bar as drawn now, at most ``columns - 1`` characters (the last column
         of a terminal wraps on some)."""
         eta = eta_seconds(self._history)
-        head = f"{self.stage[:12]:<12} " if self.stage else ""
+        head = f"{self.stage:<12} " if self.stage else ""
         tail = f" {self._fraction * 100:5.1f}%  ETA {format_duration(eta):<7} "
         width = max(10, min(30, columns - 1 - len(head) - len(tail) - 20))
         filled = int(round(self._fraction * width))
@@ -240,19 +242,27 @@ class StderrReporter:
         self.stream.flush()
 
     def write(self, text: str) -> None:
-        """``text`` above the bar: the bar's line is cleared, and drawn again after it."""
+        """``text`` above the bar: the bar's line is cleared, and drawn again once the
+        text ends a line (``print`` writes the line and its newline apart)."""
         with self._lock:
+            if not text:
+                return
             if self._bar:
                 self.stream.write("\r\x1b[K")
+                self._hidden, self._bar = self._bar, ""
             self.stream.write(text)
-            if self._bar and text.endswith("\n"):
+            if self._hidden and text.endswith("\n"):
+                self._hidden = ""
                 self._draw()
-            else:
-                self._bar = ""
             self.stream.flush()
 
     def flush(self) -> None:
         self.stream.flush()
+
+    def above_bar(self):
+        """A text stream for ``sys.stderr`` and the log while the bar is up: what is written
+        to it goes above the bar (other attributes are stderr's own: fileno, isatty)."""
+        return _AboveBar(self)
 
     def close(self) -> None:
         """Leave the last bar on screen and end its line."""
@@ -261,6 +271,21 @@ class StderrReporter:
                 self.stream.write("\n")
                 self.stream.flush()
                 self._bar = ""
+
+
+class _AboveBar:
+    def __init__(self, reporter: StderrReporter):
+        self._reporter = reporter
+
+    def write(self, text: str) -> int:
+        self._reporter.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        self._reporter.flush()
+
+    def __getattr__(self, name):
+        return getattr(self._reporter.stream, name)
 
 
 def parse_progress_line(line: str):
