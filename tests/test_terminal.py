@@ -108,3 +108,19 @@ def test_plain_lines_when_stderr_is_not_a_terminal_and_machine_lines_even_when_i
     lines = terminal.replace("\r\n", "\n").splitlines()
     assert "PROGRESS 0.5000 1/2 frame_00_03_29.000.jpg" in lines and "\r" not in terminal.replace("\r\n", "")
     assert all(line.startswith("PROGRESS ") for line in lines)
+
+
+def test_a_line_written_in_pieces_is_not_overdrawn_by_the_bar(monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    screen = io.StringIO()
+    reporter = StderrReporter(stream=screen, tty=True, interval=0.0, stage="reconstruct", clock=lambda: 0.0)
+    reporter(0.1, "matching")
+    above = reporter.above_bar()
+    above.write("filter round 1: ")
+    reporter(0.2, "bundle adjustment")  # from a worker thread, between the two pieces
+    above.write("removed 15 points\n")
+    reporter.close()
+    draws = screen.getvalue().split("\r")
+    assert draws[2] == "\x1b[Kfilter round 1: removed 15 points\n"
+    assert re.match(r"reconstruct +\[[#-]+\]  20\.0%  ETA -- +bundle adjustment\x1b\[K\n$", draws[3])
+    assert len(draws) == 4

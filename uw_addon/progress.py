@@ -211,7 +211,8 @@ class StderrReporter:
             self._last, self._last_message = now, message
             if self.tty:
                 self._fraction, self._message = fraction, message
-                self._draw()
+                if not self._hidden:  # else drawn when that line of text ends
+                    self._draw()
                 return
             if self.machine:
                 line = f"{PROGRESS_PREFIX}{fraction:.4f} {message}"
