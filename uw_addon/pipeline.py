@@ -205,7 +205,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     out_dir.mkdir(parents=True, exist_ok=True)
     spans, start = {}, 0.0
     for name, share in _STEPS:
-        spans[name] = progress.sub(start, start + share)
+        spans[name] = progress.sub(start, start + share, stage=name)
         start += share
     summary = {"images": str(images), "out": str(out_dir), "steps": {}}
     started = time.perf_counter()
