@@ -502,3 +502,16 @@ def test_gutters_take_the_nearest_chart_colour_within_their_width():
     assert (out[15, 16] == (200, 10, 10)).all() and (out[15, 23] == (10, 10, 200)).all()
     assert (out[15, 17] == (200, 10, 10)).all() and (out[15, 19] == 0).all()  # 5 texels from both charts
     assert (out[30, 12] == 0).all() and (out[22, 12] == (200, 10, 10)).all()
+
+
+def test_every_face_is_on_a_page_whatever_the_model_units():
+    """xatlas leaves faces of area <= FLT_EPSILON (in the mesh's units) on no page: a plate in
+    units where its faces' areas are about 1e-8 lost all of them, and a few slivers of a real
+    dense mesh (COLMAP units) were lost too. Same plate in metres and in those tiny units."""
+    from uw_addon.surface.texture import unwrap
+    vertices, faces = plane_mesh(n=20, extent=1.0)  # faces of 0.0055 m^2
+    for scale in (1.0, 1e-3):
+        vmapping, new_faces, uvs, face_page, count = unwrap(vertices * scale, faces,
+                                                            TextureOptions(page_size=256, max_pages=1))
+        assert len(new_faces) == len(faces) and count == 1
+        assert (face_page == 0).all(), f"scale {scale}: {(face_page != 0).sum()} faces on no page"

@@ -113,7 +113,13 @@ def unwrap(vertices, faces, options: TextureOptions):
     ``max_pages=4``), so the charts are packed again, each time smaller by the square root of
     the overflow and 3% more, until they fit."""
     import xatlas
+    # xatlas leaves out (on no page, atlas index 0xFFFFFFFF) every face of area <= FLT_EPSILON
+    # in the mesh's own units: 400 of the pool sample's 323k dense faces (COLMAP units, median
+    # area 1.3e-3), and most of the faces of a model in small units. It gets the mesh scaled
+    # to a median face area of 1; the UVs do not depend on the scale.
     areas = face_geometry(vertices, faces).areas
+    scale = 1.0 / np.sqrt(max(float(np.median(areas)), 1e-300))
+    vertices, areas = np.asarray(vertices, np.float64) * scale, areas * scale ** 2
     total_area = float(areas.sum())
     chart_options = xatlas.ChartOptions()
     chart_options.max_chart_area = total_area / float(np.clip(len(faces) / 160.0, 200.0, 8000.0))
