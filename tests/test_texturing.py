@@ -515,3 +515,8 @@ def test_every_face_is_on_a_page_whatever_the_model_units():
                                                             TextureOptions(page_size=256, max_pages=1))
         assert len(new_faces) == len(faces) and count == 1
         assert (face_page == 0).all(), f"scale {scale}: {(face_page != 0).sum()} faces on no page"
+    # A needle (its apex 1e-9 m off its base) xatlas leaves out at any scale: not on a page that is not there.
+    needle = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.05, 1e-9, 0.0]]) + [3.0, 0.0, 0.0]
+    vertices, faces = np.concatenate([vertices, needle]), np.concatenate([faces, [len(vertices) + np.arange(3)]])
+    *_, face_page, count = unwrap(vertices, faces, TextureOptions(page_size=256, max_pages=1))
+    assert face_page.max() < count

@@ -150,7 +150,11 @@ def unwrap(vertices, faces, options: TextureOptions):
     if page_count > options.max_pages:
         raise TexturingError(f"the charts do not fit on {options.max_pages} pages of {options.page_size} texels "
                              "even packed smaller: allow more pages or larger ones")
-    return vmapping, new_faces, uvs, page_of_vertex[new_faces[:, 0]], page_count
+    # What xatlas still leaves on no page (needles of area <= 1e-7 of the median: 15 of sceaux's
+    # 374k dense faces) is left out here, as write_obj would, so that every face has a page.
+    face_page = page_of_vertex[new_faces[:, 0]]
+    on_a_page = face_page < page_count
+    return vmapping, new_faces[on_a_page], uvs, face_page[on_a_page], page_count
 
 
 def page_memory(options: TextureOptions) -> int:
