@@ -1,6 +1,7 @@
 """Texturing (issue 12): today's texture against the new one, and the cost of each step at size.
 
-    python bench/bench_texture.py [--skip-synthetic] [--skip-large] [--faces 1000000]
+    python bench/bench_texture.py [--skip-synthetic] [--skip-large] [--skip-real] [--only pool|sceaux]
+                                  [--dense-work bench/out/dense/work] [--faces 1000000]
                                   [--photos 45] [--photo-size 4000x3000] [--pages 4] [--page-size 8192]
 
 1. The synthetic survey (tests/texture_truth.py: Blender renders of a textured scene, photos
@@ -17,7 +18,56 @@
    into 4 x 8192 within 10 minutes and 6 GiB. The machine is shared (2 cores): the figures
    say what it did here, with the load average beside them.
 
+3. Real data (``--skip-real`` to skip): the workspaces that bench/bench_dense.py reconstructed and
+   meshed densely (``--dense-work``, default bench/out/dense/work/{pool,sceaux}: COLMAP's sparse/0,
+   dense/ with the undistorted photos, dense-poisson.ply). The dense Poisson mesh is trimmed as the
+   pipeline trims it (uw_addon/surface/build.py: the cocoon test against the fused points and the
+   undistorted cameras) and textured from the undistorted photos twice, into the pipeline's pages
+   (4 x 4096): the code before issue 12 (git 64c0289, its own defaults) and the new default
+   TextureOptions. Printed per variant: faces, faces without a photo, black faces (all their texels
+   pure black), the seam step (texture_truth.seam_step), seconds; and the new/today seam-step ratio.
+   Both are rendered (OBJ into Blender, Workbench, TEXTURE colour, FLAT light) from a viewpoint
+   halfway between two neighbouring registered cameras, side by side (today | new) in
+   ``<work>/{pool,sceaux}_today_new.png``.
+
 Output (photos, renders) goes under bench/out/texture/ (``--work``).
+
+Real data, measured 2026-12-17 (00:10-00:43 UTC, ``nice -n 5``, load average 11-15 on the 2 cores:
+another helper's 1M-face texturing ran alongside), before the unwrap fix of the same day (xatlas
+then left every face of area <= FLT_EPSILON on no page, in both variants):
+
+    pool (20 frames, 1353x730; 393,645 dense Poisson faces, 69,995 trimmed, 323,650 kept)
+      today: 5 pages (for 4); without a photo 90,440 (none filled), black 77,685; seam step 14.53
+             (median 8.39) over 46,508 seam edges; 437 s; 397 faces on no page
+      new:   4 pages; without a photo 90,686, all filled, black 8; seam step 2.92 (median 1.90)
+             over 11,110 seam edges; 467 s (unwrap 300, selection 93, levelling 7, painting 65);
+             400 faces on no page
+      seam step new/today 0.20
+    sceaux (11 photos; 423,892 faces, 49,954 trimmed, 373,938 kept)
+      today: 5 pages; without a photo 3,866 (none filled), black 984; seam step 15.17 (median
+             9.05) over 56,322 seam edges; 345 s; 1,048 faces on no page
+      new:   4 pages; without a photo 4,222, all filled, black 9; seam step 1.91 (median 1.07)
+             over 15,346 seam edges; 399 s (unwrap 228, selection 93, levelling 13, painting 62);
+             1,050 faces on no page
+      seam step new/today 0.13
+    After the unwrap's fix (xatlas given the mesh scaled to a median face area of 1; 00:43-00:57,
+    load 3-8): pool new 17 faces on no page (from 400), 323,629 faces, 90,686 without a photo, all
+    filled, black 14, seam step 2.92 (median 1.90) over 11,118 seam edges, 249 s (unwrap 123,
+    selection 59, painting 59); ratio 0.20. Sceaux' unwrap alone: 15 faces on no page (from 1,050),
+    needles of 1e-8..1e-7 of the median area (and 2 of 2e-5 lost in the repacking), now left out.
+
+The renders (between frames 03_38 and 03_39 of the pool, photos 100_7104 and 100_7105 of
+sceaux): today's pool has black blobs (wall top, beside the cones), the red cone's colour smeared
+on the wall behind it, and the floor's grout lines broken along straight seams, with pale
+patches; the new one has none of these and a continuous grid; the board is a clean rectangle as
+in the photos (today's spreads white onto the floor in front of it). Today's sceaux has the
+trees' foliage painted on the facade and the dormers (yellow-green blobs), a green cast strip and
+patchy roof slates; the new one has a clean, evenly lit facade and roof. Both keep what the
+geometry brings: a rim of sky colour along the roofline and chimneys (the mesh overshoots the
+silhouette), holes in the pool's left cone. The new renders are a little softer: the variance of
+the Laplacian of the grey render, a measure of fine detail, is 754 against 986 on the pool's
+floor (rows 300-540), 413 against 670 on sceaux's lower facade (rows 450-600, columns 250-650),
+part of which is today's seam edges, foliage and tree shadows.
 """
 
 from __future__ import annotations
@@ -33,7 +83,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # a bench script, run from the repository: not extension code
+# A bench script, run from the repository: not extension code.
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
 
 import cv2  # noqa: E402  (before pycolmap and bpy: uw_addon/deps.py)
 import numpy as np  # noqa: E402
@@ -178,10 +229,172 @@ def large(args) -> None:
     print(f"target: 600 s and 6 GiB; here {figures['seconds_total']:.0f} s and {peak:.2f} GiB peak")
 
 
+REAL_CASES = ("pool", "sceaux")
+
+
+def trimmed_dense_mesh(workspace: Path):
+    """(vertices, faces, vertex colours, cameras) of the workspace's dense Poisson mesh trimmed as
+    the pipeline trims before texturing (uw_addon/surface/build.py's build_surface: the cocoon test
+    against the fused points, with the undistorted model's cameras and photos)."""
+    from uw_addon.geometry.camera import cameras_from_model
+    from uw_addon.geometry.mesh import compact
+    from uw_addon.io.colmap import read_model
+    from uw_addon.io.ply import read_ply
+    from uw_addon.surface.build import find_model, fused_cloud
+    from uw_addon.trim.cocoon import TrimOptions, classify
+    model_dir, images_dir, undistorted = find_model(workspace)
+    cameras = cameras_from_model(read_model(model_dir), images_dir)
+    mesh = read_ply(workspace / "dense-poisson.ply")
+    points = read_ply(fused_cloud(workspace)).vertices
+    faces = mesh.faces[:, :3]
+    colours = mesh.colors[:, :3] if mesh.colors is not None else None
+    trimmed = classify(mesh.vertices, faces, points, cameras, mesh.attributes.get("value"), TrimOptions())
+    kept = faces[~trimmed.cocoon]
+    colours = colours[np.unique(kept.ravel())] if colours is not None else None  # compact's order
+    vertices, kept = compact(mesh.vertices, kept)
+    print(f"  {model_dir.relative_to(workspace)} ({'undistorted' if undistorted else 'distorted'}): "
+          f"{len(cameras)} cameras with photos in {images_dir.relative_to(workspace)}; dense Poisson mesh "
+          f"{len(faces):,} faces, {int(trimmed.cocoon.sum()):,} trimmed, {len(kept):,} kept")
+    return vertices, kept, colours, cameras, model_dir
+
+
+def black_faces(textured) -> int:
+    """Faces all of whose texels (those the face covers, and the one under its UV centroid) are
+    pure black (0, 0, 0), read from the pages alone."""
+    from uw_addon.geometry.raster import rasterise_page
+    size = textured.pages[0].shape[0]
+    uv_pixels = np.stack([textured.uvs[:, 0] * size, (1 - textured.uvs[:, 1]) * size], 1).astype(np.float64)
+    lit = np.zeros(len(textured.faces), bool)
+    for page_index, page in enumerate(textured.pages):
+        on_page = np.flatnonzero(textured.face_page == page_index)
+        face_id, _ = rasterise_page(uv_pixels, textured.faces[on_page], size)
+        nonblack = page.reshape(-1, 3).any(axis=1)
+        lit[on_page[np.unique(face_id[(face_id >= 0) & nonblack])]] = True
+        centroid = uv_pixels[textured.faces[on_page]].mean(axis=1).astype(np.int64).clip(0, size - 1)
+        lit[on_page[page[centroid[:, 1], centroid[:, 0]].any(axis=1)]] = True
+    return int((~lit).sum())
+
+
+def on_pages(textured):
+    """(the textured mesh without the faces that are on no page, how many those were). xatlas
+    leaves a few faces unpacked (page 0xFFFFFFFF); the code before issue 12 kept them in face_page,
+    and its write_obj leaves them out of the OBJ."""
+    import dataclasses
+    kept = textured.face_page < len(textured.pages)
+    if kept.all():
+        return textured, 0
+    return dataclasses.replace(textured, faces=textured.faces[kept], face_page=textured.face_page[kept],
+                               face_camera=textured.face_camera[kept]), int((~kept).sum())
+
+
+def render_obj(obj_path: Path, view, path: Path, width: int = 1000):
+    """A Workbench render (TEXTURE colour, FLAT light: the pages as they are) of an OBJ from ``view``
+    (bench_dense.between_view's (matrix, lens, width, height, names))."""
+    import bpy
+    from mathutils import Matrix
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    # The OBJ holds the model's own coordinates: no axis conversion (the importer's default turns Y up).
+    bpy.ops.wm.obj_import(filepath=str(obj_path), forward_axis="Y", up_axis="Z")
+    matrix, lens, photo_width, photo_height, _ = view
+    data = bpy.data.cameras.new("between")
+    data.lens, data.sensor_width, data.sensor_fit = lens, 36.0, "HORIZONTAL"
+    corners = []
+    for obj in scene.objects:
+        if obj.type == "MESH":
+            co = np.empty(3 * len(obj.data.vertices), np.float32)
+            obj.data.vertices.foreach_get("co", co)
+            corners += [co.reshape(-1, 3).min(axis=0), co.reshape(-1, 3).max(axis=0)]
+    extent = np.ptp(np.array(corners), axis=0).max()
+    data.clip_start, data.clip_end = extent * 1e-3, extent * 10
+    camera = bpy.data.objects.new("between", data)
+    camera.matrix_world = Matrix(matrix.tolist())
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.render.resolution_x = width
+    scene.render.resolution_y = int(round(photo_height * width / photo_width))
+    scene.render.resolution_percentage = 100
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGB"
+    scene.view_settings.view_transform = "Standard"
+    scene.display.shading.light = "FLAT"
+    scene.display.shading.color_type = "TEXTURE"
+    scene.world = bpy.data.worlds.new("grey")
+    scene.world.color = (0.2, 0.2, 0.2)  # a grey background: black faces stand out against it
+    scene.render.filepath = str(path)
+    bpy.ops.render.render(write_still=True)
+    return cv2.imread(str(path))
+
+
+def real_data(args) -> None:
+    import texture_truth as tt
+    from bench_dense import between_view
+
+    from uw_addon.io.colmap import read_model
+    from uw_addon.surface.texture import TextureOptions, texture_mesh, write_obj
+    before = load_before()
+    if before is None:
+        print(f"real data: git {BEFORE} is not in this checkout's history; skipped")
+        return
+    dense_work = Path(args.dense_work)
+    for name in REAL_CASES:
+        if args.only and name != args.only:
+            continue
+        workspace = dense_work / name
+        if not (workspace / "dense-poisson.ply").is_file() or not (workspace / "dense" / "images").is_dir():
+            print(f"{name}: {workspace} has no dense-poisson.ply or dense/images: make it with "
+                  f"`python bench/bench_dense.py --skip-truth --only {name}` (or pass --dense-work); skipped")
+            continue
+        print(f"{name}: {workspace}")
+        vertices, faces, colours, cameras, model_dir = trimmed_dense_mesh(workspace)
+        folder = Path(args.work) / "real" / name
+        seam_steps, renders = {}, {}
+        view = between_view(read_model(model_dir))
+        print(f"  viewpoint halfway between {view[4][0]} and {view[4][1]}")
+        for variant in ("today", "new"):
+            load = os.getloadavg()[0]
+            started = time.perf_counter()
+            if variant == "today":  # git 64c0289's own defaults (4 x 4096, as the pipeline's)
+                textured = before.texture_mesh(vertices, faces, cameras, before.TextureOptions())
+            else:
+                textured = texture_mesh(vertices, faces, cameras, TextureOptions(), None, colours)
+            seconds = time.perf_counter() - started
+            without = int((textured.face_camera < 0).sum())
+            textured, dropped = on_pages(textured)
+            filled = getattr(textured, "faces_filled", 0)
+            step = tt.seam_step(textured)
+            seam_steps[variant] = step["seam_step"]
+            notes = [f"{dropped} faces on no page (xatlas dropped them), left out"] if dropped else []
+            if getattr(textured, "figures", None):
+                notes.append(f"steps {({k: round(v) for k, v in textured.figures['seconds'].items()})}")
+            print(f"  {variant:5s}: {len(textured.faces):,} faces on {len(textured.pages)} pages of "
+                  f"{textured.pages[0].shape[0]}; without a photo {without:,} (filled {filled:,}, so "
+                  f"{without - filled:,} unfilled); black faces (all texels 0,0,0) {black_faces(textured):,}; "
+                  f"seam step {step['seam_step']:.2f} (median {step['seam_step_median']:.2f}, texel by texel "
+                  f"{step['seam_texel_step']:.2f}) over {step['seam_edges']:,} seam edges; {seconds:.0f} s "
+                  f"(load {load:.1f} before)" + "".join(f"; {note}" for note in notes))
+            obj = write_obj(textured, folder / variant, "textured")
+            del textured
+            renders[variant] = render_obj(obj, view, folder / f"{variant}.png")
+        print(f"  seam step new/today: {seam_steps['new'] / seam_steps['today']:.2f}")
+        row = np.hstack([renders["today"], np.full((renders["today"].shape[0], 8, 3), 255, np.uint8),
+                         renders["new"]])
+        for text, x in ((f"today (git {BEFORE})", 10), ("new", renders["today"].shape[1] + 18)):
+            cv2.putText(row, text, (x, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (255, 255, 255), 2, cv2.LINE_AA)
+        path = Path(args.work) / f"{name}_today_new.png"
+        cv2.imwrite(str(path), row)
+        print(f"  renders today | new: {path}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-synthetic", action="store_true")
     parser.add_argument("--skip-large", action="store_true")
+    parser.add_argument("--skip-real", action="store_true")
+    parser.add_argument("--only", choices=REAL_CASES, help="real data: this dataset alone")
+    parser.add_argument("--dense-work", default=str(ROOT / "bench" / "out" / "dense" / "work"),
+                        help="bench_dense.py's reconstructed workspaces (one folder per dataset)")
     parser.add_argument("--faces", type=int, default=1_000_000)
     parser.add_argument("--photos", type=int, default=45)
     parser.add_argument("--photo-size", default="4000x3000")
@@ -202,6 +415,8 @@ def main(argv=None) -> int:
         folder = Path(args.work) / "synthetic"
         folder.mkdir(parents=True, exist_ok=True)
         synthetic(folder)
+    if not args.skip_real:
+        real_data(args)
     if not args.skip_large:
         large(args)
     return 0
