@@ -55,6 +55,9 @@ then left every face of area <= FLT_EPSILON on no page, in both variants):
     filled, black 14, seam step 2.92 (median 1.90) over 11,118 seam edges, 249 s (unwrap 123,
     selection 59, painting 59); ratio 0.20. Sceaux' unwrap alone: 15 faces on no page (from 1,050),
     needles of 1e-8..1e-7 of the median area (and 2 of 2e-5 lost in the repacking), now left out.
+    The new variant's few black faces (8-14) are slivers that cover no texel centre (UV areas of
+    0.0002-8 texels, read back from the pool's written OBJ and pages): their centroid texel is
+    unpainted; at render scale they do not show. None of them lacks a photo or a fill.
 
 The renders (between frames 03_38 and 03_39 of the pool, photos 100_7104 and 100_7105 of
 sceaux): today's pool has black blobs (wall top, beside the cones), the red cone's colour smeared
