@@ -70,7 +70,10 @@ geometry brings: a rim of sky colour along the roofline and chimneys (the mesh o
 silhouette), holes in the pool's left cone. The new renders are a little softer: the variance of
 the Laplacian of the grey render, a measure of fine detail, is 754 against 986 on the pool's
 floor (rows 300-540), 413 against 670 on sceaux's lower facade (rows 450-600, columns 250-650),
-part of which is today's seam edges, foliage and tree shadows.
+part of which is today's seam edges, foliage and tree shadows. The seam blend is not the cause:
+sceaux textured with ``seam_blend=0`` (after the unwrap fix, load 3-4) has seam step 8.54
+(median 4.82) over 15,398 seam edges, against 1.91 with the blend, and the same fine detail
+(Laplacian variance 427 against 413); its render shows no ghosting the blended one lacks.
 """
 
 from __future__ import annotations
