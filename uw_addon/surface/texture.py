@@ -151,15 +151,21 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
     ``max_pages=4``), so the charts are packed again, each time smaller by the square root of
     the overflow and 3% more, until they fit."""
     import xatlas
+    # xatlas leaves out (on no page, atlas index 0xFFFFFFFF) every face of area <= FLT_EPSILON
+    # in the mesh's own units: 400 of the pool sample's 323k dense faces (COLMAP units, median
+    # area 1.3e-3), and most of the faces of a model in small units. It gets the mesh scaled
+    # to a median face area of 1; the UVs do not depend on the scale.
     areas = face_geometry(vertices, faces).areas
+    to_unit = 1.0 / np.sqrt(max(float(np.median(areas)), 1e-300))
+    vertices, areas = np.asarray(vertices, np.float64) * to_unit, areas * to_unit ** 2
     total_area = float(areas.sum())
     chart_options = xatlas.ChartOptions()
     chart_options.max_chart_area = total_area / float(np.clip(len(faces) / 160.0, 200.0, 8000.0))
     page_size = options.page_size
     usable = options.max_pages * page_size ** 2 * options.fill
     scale = float(np.sqrt(usable / max(total_area, 1e-12)))
-    if 0 < texels_per_unit < scale:
-        scale = texels_per_unit
+    if 0 < texels_per_unit / to_unit < scale:  # texels_per_unit is per unit of the caller's mesh
+        scale = texels_per_unit / to_unit
         needed = total_area * scale ** 2 / options.fill
         while page_size > 512 and needed <= (page_size // 2) ** 2:
             page_size //= 2
@@ -189,7 +195,11 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
     if page_count > options.max_pages:
         raise TexturingError(f"the charts do not fit on {options.max_pages} pages of {options.page_size} texels "
                              "even packed smaller: allow more pages or larger ones")
-    return vmapping, new_faces, uvs, page_of_vertex[new_faces[:, 0]], page_count, page_size
+    # What xatlas still leaves on no page (needles of area <= 1e-7 of the median: 15 of sceaux's
+    # 374k dense faces) is left out here, as write_obj would, so that every face has a page.
+    face_page = page_of_vertex[new_faces[:, 0]]
+    on_a_page = face_page < page_count
+    return vmapping, new_faces[on_a_page], uvs, face_page[on_a_page], page_count, page_size
 
 
 def page_memory(options: TextureOptions) -> int:
