@@ -464,6 +464,23 @@ def test_texels_match_the_photos_resolution_when_the_budget_allows_more(tmp_path
     assert texel(full) < 0.008 / 1.5 * 0.9  # the whole budget, finer than the photo
 
 
+def test_a_sliver_thinner_than_a_texel_still_claims_the_texel_under_its_centroid():
+    """A face that covers no texel centre (a sliver) takes the texel under its UV centroid, so it
+    paints something and the gutter spreads it; a texel another face covers stays that face's."""
+    from uw_addon.surface.texture import claim_centroid_texels
+    uv = np.array([[10.1, 10.2], [12.9, 10.3], [11.5, 10.35],    # a sliver inside texel row 10
+                   [20.0, 20.0], [24.0, 20.0], [20.0, 24.0],     # a face covering texels
+                   [20.6, 20.6], [20.9, 20.6], [20.7, 20.8]])    # a sliver on that face's texel
+    faces = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    face_id, bary = rasterise_page(uv, faces, 32)
+    assert not (face_id == 0).any() and not (face_id == 2).any() and (face_id == 1).any()
+    before = face_id.copy()
+    assert claim_centroid_texels(face_id, bary, uv, faces, 32) == 1
+    assert face_id[10 * 32 + 11] == 0 and np.allclose(bary[10 * 32 + 11], 1 / 3)
+    assert face_id[20 * 32 + 20] == before[20 * 32 + 20] == 1  # covered already: kept
+    assert ((face_id != before).sum()) == 1
+
+
 def test_the_page_budget_is_a_hard_limit():
     """Nine separate plates on small pages: xatlas opens a page for each at the scale that aims
     at the budget; the charts are packed again smaller until they fit."""

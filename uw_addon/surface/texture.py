@@ -252,6 +252,24 @@ def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=N
     return best
 
 
+def claim_centroid_texels(face_id, bary, uv_pixels, faces, size: int) -> int:
+    """Faces too thin to cover a texel centre (slivers: 8-14 of the real surveys' 323k-374k
+    dense faces) take the texel under their UV centroid where no face covers it, so that every
+    face paints at least one texel and the gutter spreads it (else a sliver alone in its chart
+    stays black). ``face_id``/``bary``: one page's rasterisation, changed in place; returns
+    how many texels were claimed."""
+    covered = np.bincount(face_id[face_id >= 0], minlength=len(faces)) > 0
+    lonely = np.flatnonzero(~covered)
+    if not len(lonely):
+        return 0
+    centre = np.clip(np.floor(uv_pixels[faces[lonely]].mean(axis=1)).astype(np.int64), 0, size - 1)
+    flat = centre[:, 1] * size + centre[:, 0]
+    free = face_id[flat] < 0
+    face_id[flat[free]] = lonely[free]
+    bary[flat[free]] = np.float32(1.0 / 3.0)
+    return int(free.sum())
+
+
 def texel_size(vertices, faces, uvs, page_size: int) -> float:
     """The atlas' median texel size in world units (its side in 3D of one texel)."""
     world = face_geometry(vertices, faces).areas
@@ -442,6 +460,7 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
         page_progress.update(0.0, f"rasterising page {page_index + 1}/{page_count}")
         on_page = np.flatnonzero(face_page == page_index)
         face_id, bary = rasterise_page(uv_pixels, new_faces[on_page], size)
+        claim_centroid_texels(face_id, bary, uv_pixels, new_faces[on_page], size)
         texels = np.flatnonzero(face_id >= 0)
         faces_of_texels = on_page[face_id[texels]]
         del face_id
