@@ -59,6 +59,11 @@ then left every face of area <= FLT_EPSILON on no page, in both variants):
     The new variant's few black faces (8-14) are slivers that cover no texel centre (UV areas of
     0.0002-8 texels, read back from the pool's written OBJ and pages): their centroid texel is
     unpainted; at render scale they do not show. None of them lacks a photo or a fill.
+    2026-12-18 (01:15-01:22, load 3-4; the new variant alone, with pages sized by the photos'
+    resolution and a sliver's centroid texel claimed): pool 2 pages of 4096 (the photos hold no
+    more), 323,631 faces, 90,660 without a photo, all filled, black 0, seam step 2.99, 160 s
+    (unwrap 104, selection 41, painting 12); sceaux 3 pages, 373,925 faces, 4,215 without a
+    photo, all filled, black 0, seam step 1.98, 128 s (unwrap 62, selection 36, painting 23).
 
 The renders (between frames 03_38 and 03_39 of the pool, photos 100_7104 and 100_7105 of
 sceaux): today's pool has black blobs (wall top, beside the cones), the red cone's colour smeared
