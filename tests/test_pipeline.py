@@ -25,6 +25,9 @@ def pipeline_run(tmp_path_factory):
     result = run_cli("pipeline", images, "--out", out, "--page-size", "1024", "--pages", "1",
                      "--mesh-depth", "7", "--json", timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
+    # The report's headless renders print EGL errors from Blender's C code and render all the
+    # same: the user sees none of it (it goes to the debug log).
+    assert "EGL" not in result.stderr, result.stderr[-3000:]
     return out, last_json(result.stdout)
 
 

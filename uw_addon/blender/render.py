@@ -56,9 +56,10 @@ class ReportRenders:
         import bpy
 
         from ..io.files import atomic_path
+        from .session import native_stderr_logged
         destination = self.folder / name
         try:
-            with self._settings(objects, colour, light), atomic_path(destination) as tmp:
+            with self._settings(objects, colour, light), atomic_path(destination) as tmp, native_stderr_logged():
                 self.scene.render.filepath = str(tmp)
                 bpy.ops.render.render(write_still=True, scene=self.scene.name)
         except Exception as error:  # the stage's model stands without its still

@@ -42,6 +42,29 @@ def removed_on_error():
 
 
 @contextlib.contextmanager
+def native_stderr_logged():
+    """What Blender's C code writes on file descriptor 2 during the block goes to the log at
+    debug level instead of the terminal: a headless Workbench render here prints three
+    "EGL Error (0x3009): EGL_BAD_MATCH" lines while its GPU context falls back, and renders
+    all the same (bpy 5.0.1, measured); a user reading them would think it failed."""
+    import tempfile
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as caught:
+        try:
+            os.dup2(caught.fileno(), 2)
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            caught.seek(0)
+            text = caught.read().decode("utf-8", "replace").strip()
+            if text:
+                logging.getLogger(ROOT_LOGGER).debug(f"Blender on stderr: {text}")
+
+
+@contextlib.contextmanager
 def blender_output_quieted():
     """Blender's own prints on stdout (the OBJ importer's timing, "Info: Saved copy as",
     the glTF exporter's INFO lines) go nowhere for the block, unless the log is verbose.
