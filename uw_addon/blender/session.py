@@ -42,22 +42,32 @@ def removed_on_error():
 
 
 @contextlib.contextmanager
+def _descriptor_redirected(descriptor: int, stream, target_fileno: int):
+    """File ``descriptor`` (1 or 2, whose Python ``stream`` is flushed around the block) points
+    at ``target_fileno`` for the block: Blender's C code and add-ons write there directly."""
+    stream.flush()
+    saved = os.dup(descriptor)
+    try:
+        os.dup2(target_fileno, descriptor)
+        yield
+    finally:
+        stream.flush()
+        os.dup2(saved, descriptor)
+        os.close(saved)
+
+
+@contextlib.contextmanager
 def native_stderr_logged():
     """What Blender's C code writes on file descriptor 2 during the block goes to the log at
     debug level instead of the terminal: a headless Workbench render here prints three
     "EGL Error (0x3009): EGL_BAD_MATCH" lines while its GPU context falls back, and renders
     all the same (bpy 5.0.1, measured); a user reading them would think it failed."""
     import tempfile
-    sys.stderr.flush()
-    saved = os.dup(2)
     with tempfile.TemporaryFile() as caught:
         try:
-            os.dup2(caught.fileno(), 2)
-            yield
+            with _descriptor_redirected(2, sys.stderr, caught.fileno()):
+                yield
         finally:
-            sys.stderr.flush()
-            os.dup2(saved, 2)
-            os.close(saved)
             caught.seek(0)
             text = caught.read().decode("utf-8", "replace").strip()
             if text:
@@ -67,23 +77,12 @@ def native_stderr_logged():
 @contextlib.contextmanager
 def blender_output_quieted():
     """Blender's own prints on stdout (the OBJ importer's timing, "Info: Saved copy as",
-    the glTF exporter's INFO lines) go nowhere for the block, unless the log is verbose.
-
-    They are written by C code and by add-ons straight to file descriptor 1, so the
-    descriptor itself is redirected; Python's ``sys.stdout`` is flushed first."""
+    the glTF exporter's INFO lines) go nowhere for the block, unless the log is verbose."""
     if logging.getLogger(ROOT_LOGGER).isEnabledFor(logging.DEBUG):
         yield
         return
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "wb") as devnull:
-            os.dup2(devnull.fileno(), 1)
+    with open(os.devnull, "wb") as devnull, _descriptor_redirected(1, sys.stdout, devnull.fileno()):
         yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 def require_bpy():
