@@ -56,3 +56,15 @@ def test_a_bad_config_is_refused_naming_the_key_and_line(tmp_path, text, named):
     assert result.returncode == 1
     assert f"{toml}{named}" in result.stderr or (named == "not valid TOML" and named in result.stderr), result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_shading_no_material_has_is_refused_before_any_stage(tmp_path):
+    """A config's shading is a string to TOML; one the Blender stage does not know is refused at
+    the start, not after hours of work in the last stage."""
+    from conftest import ROOT
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[pipeline]\nshading = "flat"\n')
+    out = tmp_path / "out"
+    result = run_cli("pipeline", ROOT / "samples" / "pool" / "images", "--out", out, "--config", cfg, timeout=60)
+    assert result.returncode == 1 and "shading 'flat'" in result.stderr, result.stderr[-2000:]
+    assert not out.exists()
