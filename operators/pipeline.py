@@ -19,6 +19,7 @@ read on Refresh and after each run, never while drawing.
 import dataclasses
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import bpy
@@ -28,7 +29,7 @@ from ..uw_addon.blender.scene import add_model
 from ..uw_addon.pipeline import clear_recolour_backup, resume_stages, source_photos, write_summary
 from ..uw_addon.progress import Progress
 from ..uw_addon.recolour.options import RecolourOptions
-from ..uw_addon.report import PICTURES, write_report
+from ..uw_addon.report import PICTURES, remove_stage_pictures, write_report
 from ..uw_addon.resume import DONE, FAILED, NOT_RUN, STALE, Resume, source_stats, stage_states
 from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
@@ -155,7 +156,12 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             return {"CANCELLED"}
         handle, options_file = tempfile.mkstemp(prefix="uw_pipeline_", suffix=".toml")
         os.close(handle)
-        config.write_config(options_file, merged)
+        try:
+            config.write_config(options_file, merged)
+        except OSError as error:
+            os.unlink(options_file)
+            self.report({"ERROR"}, f"Pipeline: {options_file}: the run's options could not be written: {error}")
+            return {"CANCELLED"}
         argv = ["pipeline", images, "--out", out, "--config", options_file]
         argv += ["--from", self.only_stage, "--until", self.only_stage] if self.only_stage else \
             ["--until", CHILD_STAGES_END]
@@ -169,7 +175,10 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
                 refresh_states(images, out, options)
 
         self._rows = (images, out, options)
-        return self.start_job(context, work, f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline")
+        started = self.start_job(context, work, f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline")
+        if "CANCELLED" in started and os.path.exists(options_file):  # refused (a repeat): work never ran
+            os.unlink(options_file)
+        return started
 
     def finish(self, context, result):
         steps = result.get("steps", {})
@@ -227,14 +236,17 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             result["skipped"].append("blender")
             return scene
         resume.start("blender")
+        remove_stage_pictures(out, "blender")  # as the CLI's stage loop: none of the last run's stays
         clear_recolour_backup(textured)
         # The report's pictures of this stage, as the CLI's blender stage makes them (the picture
         # is not an option the stage's record compares: the record is of ``options``).
         with_pictures = dataclasses.replace(options, recolour_options=dataclasses.replace(
             options.recolour_options or RecolourOptions(), picture=str(out / PICTURES / "colour_cast.png")))
+        started = time.perf_counter()
         try:
             scene = add_model(out / "workspace", textured, out, with_pictures, Progress(), context.scene,
                               renders=out / PICTURES)
+            scene.setdefault("seconds", round(time.perf_counter() - started, 2))  # as the CLI's record has it
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
             resume.fail("blender", str(error) or type(error).__name__)
             report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
@@ -357,11 +369,12 @@ class UW_OT_load_pipeline_config(_ConfigFile, bpy.types.Operator):
             if key not in loaded.get(table, {}):
                 continue
             value = loaded[table][key]
-            if name == "page_size":
-                choices = [item.identifier for item in settings.bl_rna.properties[name].enum_items]
+            prop = settings.bl_rna.properties[name]
+            if prop.type == "ENUM":
+                choices = [item.identifier for item in prop.enum_items]
                 if str(value) not in choices:
                     self.report({"WARNING"}, f"{self.filepath}: [{table}] {key} = {value}: the panel offers "
-                                             f"{', '.join(choices)}; its {settings.page_size} is used")
+                                             f"{', '.join(choices)}; its {getattr(settings, name)} is used")
                     continue
                 value = str(value)
             setattr(settings, name, value)

@@ -63,6 +63,7 @@ class PipelineOptions:
     shading: str = "principled"         # the model's material: "principled" (lit, no shine) or "unlit" (emissive)
 
 
+SHADINGS = ("principled", "unlit")  # blender.scene.shade_photo_material's
 STAGE_NAMES = ("enhance", "reconstruct", "dense", "surface", "blender", "web")
 
 # Share of the progress bar each step takes (measured on the sample, roughly).
@@ -78,6 +79,8 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     from .io.images import PHOTO_SUFFIXES
 
     out_dir = Path(out_dir).resolve()
+    if options is not None and options.shading not in SHADINGS:  # before hours of work, not in its last stage
+        raise PipelineError(f"shading {options.shading!r}: one of {', '.join(SHADINGS)}")
     try:
         check_output_folder(out_dir)
     except OutputPathError as error:

@@ -179,9 +179,6 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
     return result
 
 
-SHADINGS = ("principled", "unlit")
-
-
 def shade_photo_material(material, shading: str = "principled") -> None:
     """A material whose colour is a photo texture, as an exhibition shows it.
 
@@ -190,6 +187,7 @@ def shade_photo_material(material, shading: str = "principled") -> None:
     would be the lamp's, twice). "unlit": the page through a Background shader, which Blender's
     glTF exporter writes as KHR_materials_unlit (bpy 5.0.1, checked by the tests) and renders
     as the photo's own colours whatever the lights: what photogrammetry viewers show."""
+    from ..pipeline import SHADINGS
     if shading not in SHADINGS:
         raise ValueError(f"shading {shading!r}: one of {', '.join(SHADINGS)}")
     tree = material.node_tree

@@ -134,7 +134,7 @@ def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_d
         by_shared = np.argsort(-counts[i], kind="stable")[:candidates_per_image]
         by_distance = np.argsort(np.linalg.norm(centres - centres[i], axis=1), kind="stable")[1:candidates_per_image + 1]
         points = xyz[unique[name]]
-        scored = []  # (points both matched, points inside its frame, each times the angle weight, name)
+        scored = []  # (points both matched, points inside its frame, each times the angle weight; name; matches)
         for j in dict.fromkeys(np.r_[by_shared, by_distance].tolist()):
             if j == i:
                 continue
@@ -149,12 +149,12 @@ def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_d
             if not (min_angle_deg <= angle <= max_angle_deg):
                 continue
             weight = min(1.0, angle / 10.0)
-            scored.append((float(counts[i, j]) * weight, len(p) * weight, names[j]))
+            scored.append((float(counts[i, j]) * weight, len(p) * weight, names[j], int(counts[i, j])))
         # Half the sources by the points both matched (photos that look alike: the objects
         # standing off the seabed), the rest by the surface both frame (what no match linked).
-        matched = sorted((s for s in scored if s[0] >= min_shared), reverse=True)[:(max_neighbours + 1) // 2]
-        chosen = [name for _m, _f, name in matched]
-        framed = sorted(((f, name) for _m, f, name in scored if name not in chosen), reverse=True)
+        matched = sorted((s for s in scored if s[3] >= min_shared), reverse=True)[:(max_neighbours + 1) // 2]
+        chosen = [name for _m, _f, name, _n in matched]
+        framed = sorted(((f, name) for _m, f, name, _n in scored if name not in chosen), reverse=True)
         ref.sources = chosen + [name for _f, name in framed[:max_neighbours - len(chosen)]]
         if not ref.sources:
             ref.reason = (f"no neighbour sees {min_shared}+ of its sparse points at a triangulation angle "
