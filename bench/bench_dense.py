@@ -121,30 +121,36 @@ def between_view(model):
     return matrix, fx / camera.width * 36.0, camera.width, camera.height, (a.name, b.name)
 
 
-def render_mesh(vertices, faces, colors, view, path):
-    """A Workbench render (studio light; vertex colours when there are any) of a mesh."""
+def view_camera(scene, view, extent: float, width: int):
+    """The scene's camera at ``view`` (:func:`between_view`), clipping for a model of ``extent``,
+    and a Workbench render ``width`` pixels wide in the photos' aspect."""
     import bpy
     from mathutils import Matrix
-    from uw_addon.blender.mesh import mesh_from_arrays
-    bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
-    mesh = mesh_from_arrays("mesh", vertices, faces, point_colors=colors)
-    obj = bpy.data.objects.new("mesh", mesh)
-    scene.collection.objects.link(obj)
-    matrix, lens, width, height, _ = view
+    matrix, lens, photo_width, photo_height, _ = view
     data = bpy.data.cameras.new("between")
     data.lens, data.sensor_width, data.sensor_fit = lens, 36.0, "HORIZONTAL"
-    extent = np.ptp(vertices, axis=0).max()
     data.clip_start, data.clip_end = extent * 1e-3, extent * 10
     camera = bpy.data.objects.new("between", data)
     camera.matrix_world = Matrix(matrix.tolist())
     scene.collection.objects.link(camera)
     scene.camera = camera
     scene.render.engine = "BLENDER_WORKBENCH"
-    scale = 960 / width
-    scene.render.resolution_x, scene.render.resolution_y = 960, int(round(height * scale))
+    scene.render.resolution_x = width
+    scene.render.resolution_y = int(round(photo_height * width / photo_width))
     scene.render.resolution_percentage = 100
     scene.render.image_settings.file_format = "PNG"
+
+
+def render_mesh(vertices, faces, colors, view, path):
+    """A Workbench render (studio light; vertex colours when there are any) of a mesh."""
+    import bpy
+    from uw_addon.blender.mesh import mesh_from_arrays
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    mesh = mesh_from_arrays("mesh", vertices, faces, point_colors=colors)
+    obj = bpy.data.objects.new("mesh", mesh)
+    scene.collection.objects.link(obj)
+    view_camera(scene, view, float(np.ptp(vertices, axis=0).max()), 960)
     scene.display.shading.light = "STUDIO"
     scene.display.shading.color_type = "VERTEX" if colors is not None else "MATERIAL"
     scene.render.filepath = str(path)

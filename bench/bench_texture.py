@@ -304,31 +304,18 @@ def render_obj(obj_path: Path, view, path: Path, width: int = 1000):
     """A Workbench render (TEXTURE colour, FLAT light: the pages as they are) of an OBJ from ``view``
     (bench_dense.between_view's (matrix, lens, width, height, names))."""
     import bpy
-    from mathutils import Matrix
+    from bench_dense import view_camera
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     # The OBJ holds the model's own coordinates: no axis conversion (the importer's default turns Y up).
     bpy.ops.wm.obj_import(filepath=str(obj_path), forward_axis="Y", up_axis="Z")
-    matrix, lens, photo_width, photo_height, _ = view
-    data = bpy.data.cameras.new("between")
-    data.lens, data.sensor_width, data.sensor_fit = lens, 36.0, "HORIZONTAL"
     corners = []
     for obj in scene.objects:
         if obj.type == "MESH":
             co = np.empty(3 * len(obj.data.vertices), np.float32)
             obj.data.vertices.foreach_get("co", co)
             corners += [co.reshape(-1, 3).min(axis=0), co.reshape(-1, 3).max(axis=0)]
-    extent = np.ptp(np.array(corners), axis=0).max()
-    data.clip_start, data.clip_end = extent * 1e-3, extent * 10
-    camera = bpy.data.objects.new("between", data)
-    camera.matrix_world = Matrix(matrix.tolist())
-    scene.collection.objects.link(camera)
-    scene.camera = camera
-    scene.render.engine = "BLENDER_WORKBENCH"
-    scene.render.resolution_x = width
-    scene.render.resolution_y = int(round(photo_height * width / photo_width))
-    scene.render.resolution_percentage = 100
-    scene.render.image_settings.file_format = "PNG"
+    view_camera(scene, view, float(np.ptp(np.array(corners), axis=0).max()), width)
     scene.render.image_settings.color_mode = "RGB"
     scene.view_settings.view_transform = "Standard"
     scene.display.shading.light = "FLAT"

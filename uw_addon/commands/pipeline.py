@@ -7,7 +7,7 @@ from pathlib import Path
 from .. import config
 from ..log import get_logger
 from ..blender.web import WebOptions
-from ..pipeline import STAGE_NAMES
+from ..pipeline import SHADINGS, STAGE_NAMES
 from ..progress import format_duration
 from . import number_in, output_file, output_folder
 from .dense import MESH_DEPTH, add_dense_options
@@ -35,7 +35,7 @@ def configure(parser) -> None:
     parser.add_argument("--page-size", type=number_in(int, 64, 16384, "texels"), default=4096,
                         help="texture page size in texels (default 4096)")
     parser.add_argument("--pages", type=number_in(int, 1), default=4, help="texture pages to fill, about (default 4)")
-    parser.add_argument("--shading", choices=("principled", "unlit"), default="principled",
+    parser.add_argument("--shading", choices=SHADINGS, default="principled",
                         help="the model's material: Principled BSDF with the photos as base colour (lit, no "
                              "shine), or unlit (the photos' own colours whatever the lights; KHR_materials_unlit "
                              "in the .glb)")
