@@ -268,8 +268,10 @@ def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finis
     child = subprocess.Popen([sys.executable, "-m", "uw_addon", "pipeline", str(photos), "--out", str(out),
                               *pipeline_args, "--progress-lines", "--from", stage],
                              stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
-    killed_at = None
+    killed_at, skipped_by_killed_run = None, []
     for line in child.stderr:
+        if ": skipped, up to date" in line:
+            skipped_by_killed_run.append(line.split(": skipped, up to date")[0].split()[-1])
         if line.startswith("PROGRESS ") and low <= float(line.split()[1]) <= high:
             child.send_signal(signal.SIGKILL)
             killed_at = line.strip()
@@ -285,13 +287,19 @@ def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finis
     rerun = last_json(result.stdout)
     order = ["enhance", "reconstruct", "dense", "surface", "blender", "web"]
     assert rerun["skipped"] == order[:order.index(stage)], killed_at
-    # The stages before: their figures as recorded, exactly; the stage killed and those after
-    # ran again: their figures as an uninterrupted run's, to within run-to-run variation.
+    # The stages neither run ran: their figures as recorded, exactly. The others ran again: their
+    # figures as an uninterrupted run's, to within run-to-run variation. Besides the stage killed
+    # and those after, the killed run itself may have re-run one before: `--from blender` runs
+    # the surface again, whose pages the last blender stage recoloured in place.
+    assert "enhance" in skipped_by_killed_run and set(skipped_by_killed_run) <= set(rerun["skipped"]), \
+        skipped_by_killed_run
     figures = comparable(rerun)
     for name in order:
-        same = figures["steps"][name] == recorded["steps"][name] if name in rerun["skipped"] else \
+        reference = recorded if name in skipped_by_killed_run else summary
+        same = figures["steps"][name] == recorded["steps"][name] if name in skipped_by_killed_run else \
             close(figures["steps"][name], summary["steps"][name])
-        assert same, (killed_at, name, differences(figures["steps"][name], summary["steps"][name]))
+        assert same, (killed_at, name, "recorded" if reference is recorded else "uninterrupted",
+                      differences(figures["steps"][name], reference["steps"][name]))
     pages = rerun["steps"]["surface"]["texture_pages"]
     assert set(snapshot(out)) - page_files(files) == files - page_files(files), killed_at
     names = [Path(path).name for path in page_files(set(snapshot(out)))]
