@@ -28,6 +28,13 @@ depth tolerance 1% -> 2%; a pixel that one source alone sees costing that source
 0.1 instead of the mean of the two best (F 0.867, 20% slower).
 2026-12-18: sources chosen by the sparse points inside the other photo's frame as well as by the
 points both matched (uw_addon/dense/neighbours.py): F 0.872 -> 0.883 on one scene, one run each.
+Then, on the 2-camera surface, the partner photo matched at the TRUE depth with a median cost of
+0.07 (1 - NCC), yet 59% of those pixels had no value: the search missed it, not the matching.
+The finer levels searched 6 steps either side of the coarse depth; 12 steps: F 0.883 -> 0.895,
+objects filled 78.3% -> 81.5%; a second coarse sweep of planes parallel to the photo's ground
+plane (uw_addon/dense/stereo.py): 0.904 and 81.8%; 16 steps: F 0.907 (precision 0.966,
+completeness 0.854), objects filled 82.6%, median error 0.14%, the stage 20.8 s against 16 s
+with 6 steps and the fronto-parallel sweep alone (one scene, quiet machine, one run each).
 """
 
 from __future__ import annotations

@@ -262,3 +262,49 @@ def test_photos_that_frame_the_same_surface_are_sources_without_shared_matches()
     _choose_sources(views, rows, xyz, max_neighbours=4, min_angle_deg=3.0, max_angle_deg=45.0, min_shared=10)
     assert views["a"].sources == ["b"] and views["b"].sources == ["a"]
     assert views["c"].sources == [] and "no neighbour" in views["c"].reason
+
+
+def test_ground_plane_of_a_seabed_with_an_object_on_it():
+    """The plane the sparse points lie nearest (camera frame): its normal and range of n.X;
+    a cloud that fits no plane (a ball alone) has none."""
+    from uw_addon.dense.neighbours import _ground_plane
+    rng = np.random.default_rng(0)
+    R, t = look_at((3.0, 0.0, 1.2), (0.0, 0.0, 0.0))
+    seabed = np.c_[rng.uniform(-2, 2, (400, 2)), rng.normal(0, 0.01, 400)]
+    ball = BALL_C + BALL_R * rng.normal(size=(40, 3)) / np.linalg.norm(rng.normal(size=(40, 3)), axis=1)[:, None]
+    camera_frame = np.r_[seabed, ball] @ R.T + t
+    normal, d_near, d_far = _ground_plane(camera_frame, (2.0, 98.0), 0.25)
+    true_normal = R @ np.array([0.0, 0.0, -1.0])  # world up, seen from above: away from the camera
+    assert np.degrees(np.arccos(np.clip(np.dot(normal, true_normal), -1, 1))) < 2.0
+    height = np.dot(true_normal, t)  # the camera's distance from the seabed
+    assert d_near < height < d_far and d_far < 1.5 * height
+    sphere = rng.normal(size=(300, 3))
+    assert _ground_plane(sphere / np.linalg.norm(sphere, axis=1)[:, None] + [0, 0, 5], (2.0, 98.0), 0.25) is None
+
+
+def test_an_oblique_view_of_the_ground_is_matched_by_its_plane():
+    """Low photos see the seabed at a grazing angle, where fronto-parallel planes match it
+    poorly: the sweep of planes parallel to the ground fills more of it, at the same accuracy."""
+    from uw_addon.dense.neighbours import _ground_plane
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
+    poses = [look_at((3.5, y, 0.9), (0.0, y, 0.0)) for y in (0.0, 0.35, -0.35)]
+    images = [render(K, R, t, W, H) for R, t in poses]
+    size = stereo.map_size(W, H, 0.5)
+    Km = stereo.scaled_K(K, W, H, *size)
+    ref, truth, ball = images[0][0], render(Km, *poses[0], *size)[1], render(Km, *poses[0], *size)[2]
+    sources = [(stereo.prepare_image(img, *size), Km, *stereo.relative_pose(*poses[0], R, t))
+               for (img, _d, _b), (R, t) in zip(images[1:], poses[1:])]
+    ground = np.c_[np.random.default_rng(1).uniform(-2, 2, (500, 2)), np.zeros(500)]
+    in_front = ground @ poses[0][0].T + poses[0][1]
+    plane = _ground_plane(in_front, (2.0, 98.0), 0.25)
+    depth_range = tuple(np.percentile(in_front[:, 2], [2, 98]) * [0.75, 1.25])
+    params = stereo.params_for("medium")
+    seabed = (truth > 0) & ~ball
+    right = {}
+    for label, ground_plane in (("fronto", None), ("ground", plane)):
+        depth, _cost = stereo.plane_sweep(stereo.prepare_image(ref, *size), Km, sources, depth_range, params,
+                                          ground_plane=ground_plane)
+        good = (depth > 0) & (np.abs(depth - truth) <= 0.01 * truth)
+        right[label] = good[seabed].mean()
+        assert np.median(np.abs(depth - truth)[(depth > 0) & seabed] / truth[(depth > 0) & seabed]) < 0.01
+    assert right["ground"] >= right["fronto"] + 0.1, right  # measured: 0.63 and 0.92

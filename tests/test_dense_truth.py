@@ -238,9 +238,7 @@ def test_dense_stage_against_the_truth(dense_scene, sparse_scores, tmp_path, rec
                                            for k, v in scores.items()})
     record_property("dense_depth", depth)
     assert objects["median_relative_error"] <= 0.01
-    # Issue 11's targets are fill >= 0.80 and F >= 0.90; measured here 0.80 and 0.86 (the
-    # surface only two or three photos see is where it falls short). These floors guard
-    # what is reached: they fail on a regression, not on the open part of the target.
-    assert objects["fill"] >= 0.77
-    assert dense["trimmed"]["f_score"] >= 0.84
+    # Issue 11's targets: fill >= 0.80 and F >= 0.90 (measured on 2026-12-18: 0.826 and 0.907).
+    assert objects["fill"] >= 0.80
+    assert dense["trimmed"]["f_score"] >= 0.90
     assert dense["trimmed"]["f_score"] > sparse_scores["trimmed"]["f_score"] + 0.15

@@ -41,6 +41,9 @@ class View:
     camera: tuple = ()     # (model, width, height, params): part of the resume key
     sources: list = field(default_factory=list)   # names of the chosen neighbours
     depth_range: tuple | None = None              # (near, far) from the sparse points
+    # The plane the photo's sparse points lie nearest, in its camera frame: (unit normal n
+    # with n.X > 0 in front, d_near, d_far) for n.X = d; None when they fit no plane.
+    ground_plane: tuple | None = None
     reason: str = ""       # why it has no sources, if it has none
 
     @property
@@ -94,6 +97,25 @@ def _depth_ranges(views, rows, xyz, percentiles, widen):
             continue
         near, far = np.percentile(z, percentiles)
         view.depth_range = (float(near * (1 - widen)), float(far * (1 + widen)))
+        view.ground_plane = _ground_plane(pts @ view.R.T + view.t, percentiles, widen)
+
+
+def _ground_plane(points, percentiles, widen, max_flatness=0.6):
+    """(n, d_near, d_far) of the plane through camera-frame ``points`` (least squares), the
+    range of n.X over them widened as the depth range is; None unless the points are flat
+    (smallest spread below ``max_flatness`` of the middle one: a seabed with objects on it)."""
+    points = points[points[:, 2] > 0]
+    if len(points) < 10:
+        return None
+    centre = points.mean(axis=0)
+    _u, spread, axes = np.linalg.svd(points - centre, full_matrices=False)
+    if spread[2] > max_flatness * spread[1]:
+        return None
+    normal = axes[2] if axes[2] @ centre > 0 else -axes[2]
+    d_near, d_far = np.percentile(points @ normal, percentiles)
+    if d_near <= 0:
+        return None
+    return (normal.astype(float).tolist(), float(d_near * (1 - widen)), float(d_far * (1 + widen)))
 
 
 def _in_view(view, points):

@@ -355,7 +355,8 @@ def _photometric_job(dense, view, source_views, params, cancelled=None):
     except OSError as exc:
         return str(exc)
     started = time.perf_counter()
-    depth, _cost = stereo.plane_sweep(ref, K, sources, view.depth_range, params, progress=check)
+    depth, _cost = stereo.plane_sweep(ref, K, sources, view.depth_range, params, progress=check,
+                                      ground_plane=view.ground_plane)
     normal = stereo.normals_from_depth(depth, K, params.normal_window)
     d_path, n_path = maps.map_paths(dense, view.name, "photometric")
     maps.write_map(n_path, normal)
@@ -401,7 +402,8 @@ def _photo_key(dense, views, view, params) -> str:
     def one(v):
         return [v.name, stat_pair(Path(dense) / "images" / v.name), list(v.camera),
                 np.round(v.R, 12), np.round(v.t, 12)]
-    return _hash([one(view), [one(views[s]) for s in view.sources], view.depth_range, asdict(params)])
+    return _hash([one(view), [one(views[s]) for s in view.sources], view.depth_range, view.ground_plane,
+                  asdict(params)])
 
 
 def _load_record(path: Path) -> dict:

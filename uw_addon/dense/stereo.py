@@ -13,8 +13,13 @@ per-pixel Python):
    model's convention; every view shares the shift, so depths barely change.
 2. An image pyramid (``plane_sweep``): at the coarsest level, fronto-parallel planes
    evenly spaced in inverse depth over the photo's sparse depth range, about
-   ``plane_step_px`` of source motion apart; at each finer level, 13 per-pixel
-   hypotheses around the coarser result.
+   ``plane_step_px`` of source motion apart, and as many planes parallel to the photo's
+   ground plane (the plane its sparse points lie nearest; each pixel keeps the family that
+   matched better); at each finer level, ``2 * fine_steps + 1`` per-pixel hypotheses
+   around the coarser result. A per-pixel hypothesis warps each pixel by its own depth,
+   so a slanted plane's hypotheses compare slanted windows: on a photo taken 0.9 m above
+   a textured ground, looking 3.5 m along it, the ground sweep found 92% of the ground
+   within 1% against 63% for fronto-parallel planes alone (tests/test_dense_stereo.py).
 3. For each hypothesis each source is warped into the reference by the plane
    (``cv2.remap`` by maps from ``(A x + rho e) / (A_3 x + rho e_3)``, the plane-induced
    homography ``K_s (R + t n^T rho) K_r^-1`` written per pixel; a border of -1 marks
@@ -71,8 +76,15 @@ class StereoParams:
     # two views agree (DenseOptions.fusion_min_num_pixels).
     min_agree: int = 1
     normal_window: int = 15     # plane-fit window of the normals, map pixels
+    # A second sweep at the coarsest level, of planes parallel to the photo's ground plane
+    # (the one its sparse points lie nearest), when that plane is tilted more than this from
+    # the image plane; None: fronto-parallel planes only.
+    ground_sweep_min_tilt_deg: float | None = 0.0
 
 
+# Finer levels' search, 2 * fine_steps + 1 hypotheses: on the rendered survey (medium, 8 sources,
+# ground sweep on) 6 steps gave F 0.889 and 78.7% of the objects' pixels, 12 steps 0.904 and
+# 81.8%, 16 steps 0.907 and 82.6% (bench/bench_dense.py's docstring has the search that found it).
 # Sources per photo: on the rendered survey of tests/dense_truth.py (24 views, medium),
 # the trimmed mesh's F-score at 4 ground pixels was 0.819 with 5 or 6 sources, 0.863 with
 # 8 and 0.869 with 10 (1.3x, 1.6x and 2.1x the time of 5): 8 for medium; objects filled
@@ -91,16 +103,18 @@ class StereoParams:
 #   high:   synthetic 7.3 s/MP (4.9), 0.06% error, fill 0.74 / 0.83;
 #           real 9.2 s/MP (6.2), image fill 0.26 (the full-size windows see less
 #           texture on real photos), 336k points
-# (bench/bench_dense_speed.py prints the figures of the presets as they are now.)
+# (bench/bench_dense_speed.py prints the figures of the presets as they are now.) With the ground
+# sweep and 16 fine steps (2026-12-18, quiet machine): synthetic low 0.50 s/MP (0.16% error),
+# medium 1.34 s/MP (0.11%, fill 0.86 / 0.92), high 3.6 s/MP (0.07%).
 PRESETS = {
     # quarter side: 1/16 of the pixels; a quick preview
     "low": StereoParams(scale=0.25, neighbours=6, min_planes=32, max_planes=64, window=5, top_k=2,
                         normal_window=11, max_reproj_px=1.0),
     # half side (as the paper's medium): 1/4 of the pixels; the default
-    "medium": StereoParams(scale=0.5, neighbours=8, min_planes=48, max_planes=128, window=7, top_k=2),
+    "medium": StereoParams(scale=0.5, neighbours=8, min_planes=48, max_planes=128, window=7, top_k=2, fine_steps=16),
     # full side: every pixel, finer planes; about 4x the time of medium
     "high": StereoParams(scale=1.0, neighbours=8, min_planes=64, max_planes=256, window=9, top_k=2,
-                         normal_window=21, plane_step_px=0.75),
+                         normal_window=21, plane_step_px=0.75, fine_steps=16),
 }
 
 
@@ -166,7 +180,35 @@ def pyramid_levels(shape, span: float, params: StereoParams) -> int:
     return levels
 
 
-def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress=None):
+class _GroundPlanes:
+    """Per-pixel inverse depths of the planes n.X = d (camera frame) for ``n_planes`` values
+    of 1/d evenly spaced over [1/d_far, 1/d_near]: rho = (n . K^-1 x) / d. Made one at a time
+    (a list of them would be n_planes images). Pixels whose ray runs along or away from the
+    plane get ``fallback`` (the same at every plane: no minimum, so never kept)."""
+
+    def __init__(self, K, shape, plane, n_planes, fallback):
+        normal, d_near, d_far = plane
+        h, w = shape
+        u, v = _pixel_grid(h, w)
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T.astype(np.float32)
+        self.facing = (rays @ np.asarray(normal, np.float32)).astype(np.float32)
+        self.hits = self.facing > 1e-3
+        self.inverse_d = np.linspace(1.0 / d_far, 1.0 / d_near, n_planes)
+        self.fallback = np.float32(fallback)
+        self.step = np.where(self.hits, self.facing * np.float32(self.inverse_d[1] - self.inverse_d[0]), 0)
+
+    def __len__(self):
+        return len(self.inverse_d)
+
+    def __getitem__(self, i):
+        return np.where(self.hits, self.facing * np.float32(self.inverse_d[i]), self.fallback).astype(np.float32)
+
+
+def _tilt_deg(plane) -> float:
+    return float(np.degrees(np.arccos(np.clip(abs(plane[0][2]), 0, 1))))
+
+
+def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress=None, ground_plane=None):
     """Depth and cost maps of ``ref`` (grey float32 at map size), coarse to fine.
 
     ``sources``: [(image, K, R, t)] at map size, with x_src = R x_ref + t.
@@ -215,7 +257,28 @@ def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress
     r, K, srcs = at(levels)
     inv = np.linspace(lo, hi, n_planes)
     spacing = float(inv[1] - inv[0]) if n_planes > 1 else hi - lo
-    best, best_i, rho, ok = _sweep(r, K, srcs, [np.float32(x) for x in inv], params, sub(0))
+    ground = ground_plane is not None and params.ground_sweep_min_tilt_deg is not None and \
+        _tilt_deg(ground_plane) > params.ground_sweep_min_tilt_deg
+    coarse = sub(0)
+    if ground and coarse is not None:  # two sweeps share the coarsest level's progress
+        first, second = (lambda f: coarse(f / 2)), (lambda f: coarse(0.5 + f / 2))
+    else:
+        first = second = coarse
+    best, best_i, rho, ok = _sweep(r, K, srcs, [np.float32(x) for x in inv], params, first)
+    far_bound = lo  # the smallest inverse depth a pixel may keep
+    if ground:
+        # Oblique photos see the seabed slanted: a fronto-parallel window's match degrades with the
+        # slant, and the finer levels only search near the coarse depth. The ground plane's family
+        # matches it as it lies; each pixel keeps the family whose best cost is lower.
+        planes = _GroundPlanes(K, r.shape, ground_plane, n_planes, 0.5 * (lo + hi))
+        g_best, g_i, g_rho, g_ok = _sweep(r, K, srcs, planes, params, second, refine_step=planes.step)
+        take = g_ok & (~ok | (g_best < best))
+        best, best_i, rho, ok = (np.where(take, g, f) for g, f in
+                                 ((g_best, best), (g_i, best_i), (g_rho, rho), (g_ok, ok)))
+        # The far seabed of an oblique photo lies beyond its sparse points' depths: each pixel may
+        # keep a depth out to where its ray meets the ground plane's farthest sweep.
+        full = _GroundPlanes(K_ref, (h, w), ground_plane, 2, lo)
+        far_bound = np.minimum(lo, np.where(full.hits, full[0] * 0.9, lo)).astype(np.float32)
     for i, level in enumerate(range(levels - 1, -1, -1), start=1):
         # Start everywhere: coarse holes filled from valid neighbours (normalised box),
         # pixels with nothing near at the middle of the range; a median against spikes.
@@ -231,7 +294,7 @@ def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress
         k = params.fine_steps
         hyps = [centre + np.float32(j * spacing) for j in range(-k, k + 1)]
         best, best_i, rho, ok = _sweep(r, K, srcs, hyps, params, sub(i), refine_step=spacing)
-    return _finish(best, best_i, rho, ok, ref, params, (lo, hi))
+    return _finish(best, best_i, rho, ok, ref, params, (far_bound, hi))
 
 
 def _finish(best, best_i, rho, ok, ref, params, inv_range):
@@ -319,7 +382,7 @@ def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=N
         inv = np.array(hypotheses, np.float32)
         rho = inv[np.clip(best_i, 0, n - 1)] + offset * (inv[1] - inv[0] if n > 1 else 0)
     else:
-        stack = hypotheses[0] + np.float32(refine_step) * (np.clip(best_i, 0, n - 1) + offset)
+        stack = hypotheses[0] + np.asarray(refine_step, np.float32) * (np.clip(best_i, 0, n - 1) + offset)
         rho = stack.astype(np.float32)
     ok = (best_i > 0) & (best_i < n - 1) & np.isfinite(c_prev) & np.isfinite(c_next) & (rho > 0)
     return best, best_i, rho.astype(np.float32), ok
