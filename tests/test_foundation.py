@@ -215,3 +215,32 @@ def test_atomic_writes_get_ordinary_permissions(tmp_path):
         assert existing.stat().st_mode & 0o777 == 0o640
     finally:
         os.umask(umask)
+
+
+def test_pool_workers_exit_when_their_parent_is_killed(tmp_path):
+    """A run killed with SIGKILL (no clean-up runs) leaves no idle pool worker behind."""
+    import signal
+    import time
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent(f"""
+        import os, sys, time
+        sys.path.insert(0, {str(ROOT)!r})
+        from uw_addon.progress import WorkerPool
+        if __name__ == "__main__":
+            pool = WorkerPool(1)
+            print(pool.submit(os.getpid).result(), flush=True)
+            time.sleep(60)
+    """))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(timeout=10)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(worker, signal.SIGKILL)
+    pytest.fail(f"pool worker {worker} outlived its killed parent by 10 s")

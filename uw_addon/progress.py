@@ -358,8 +358,17 @@ def _ignore_signals(signals):
         signal.signal(sig, signal.SIG_IGN)
 
 
+def _follow_parent():
+    """Exit when the parent process dies (a kill -9 of a run): orphaned work only wastes
+    cores, and an idle pool worker would wait for its tasks forever."""
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        threading.Thread(target=lambda: (parent.join(), os._exit(1)), daemon=True).start()
+
+
 def _worker_start(initializer, initargs):
     _ignore_signals((signal.SIGINT,))
+    _follow_parent()
     if initializer is not None:
         initializer(*initargs)
 
@@ -427,9 +436,7 @@ def run_in_child(function, args, progress: Progress, poll: float = 0.1):
 
 def _child_main(sender, function, args, verbosity):
     _ignore_signals(_CHILD_SIGNALS)
-    parent = multiprocessing.parent_process()
-    if parent is not None:  # orphaned work only wastes cores: follow the parent
-        threading.Thread(target=lambda: (parent.join(), os._exit(1)), daemon=True).start()
+    _follow_parent()
     from . import log
     log.set_colmap_level(verbosity)
     try:
