@@ -18,6 +18,11 @@
    into 4 x 8192 within 10 minutes and 6 GiB (the whole budget filled: matching the photos'
    resolution is off here, as on a survey whose photos hold more than the budget). The
    machine is shared (2 cores): the figures say what it did here, with the load average beside them.
+   Measured 2026-12-18 (load 2.8 before, another bench beside it): 1,002,528 faces into 4 pages
+   of 8192 in 256 s (ratio to the 600 s target: 0.43), peak 4.79 GiB (0.80 of 6 GiB): unwrap
+   60.9 s, selection 92.5, levelling 12.5, filling 0.5, seams 1.0, painting 87.5; 58,884 faces
+   (5.9%: 45 photos on a lawnmower grid of 8 x 6 leave 3 of its 48 cells, 6.25%, unphotographed)
+   without a photo, all filled from their neighbours.
 
 3. Real data (``--skip-real`` to skip): the workspaces that bench/bench_dense.py reconstructed and
    meshed densely (``--dense-work``, default bench/out/dense/work/{pool,sceaux}: COLMAP's sparse/0,
@@ -184,7 +189,8 @@ def grid_mesh(faces: int, extent):
     # The seabed's gentle relief and 1 mm of noise: of a smooth grid xatlas makes one chart (the
     # chart area limit notwithstanding) and shrinks it onto one page. The noise makes xatlas' charting
     # slow here: 200k faces took 112 s (1 mm) and 137 s (5 mm) to unwrap at load 5-12; at 1M faces
-    # with 5 mm it had not finished after 16 CPU minutes.
+    # with 5 mm it had not finished after 16 CPU minutes. In pieces of 40k faces, packed at 2048
+    # (TextureOptions.unwrap_piece_faces, pack_resolution), 1M faces unwrapped in 61 s.
     import dense_truth as dt
     relief = dt.seabed_height(gx, gy) + 0.001 * np.random.default_rng(0).standard_normal(gx.shape)
     vertices = np.stack([gx.ravel(), gy.ravel(), relief.ravel()], axis=1)

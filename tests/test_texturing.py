@@ -568,3 +568,38 @@ def test_every_face_is_on_a_page_whatever_the_model_units():
     vertices, faces = np.concatenate([vertices, needle]), np.concatenate([faces, [len(vertices) + np.arange(3)]])
     *_, face_page, count, _size = unwrap(vertices, faces, TextureOptions(page_size=256, max_pages=1))
     assert face_page.max() < count
+
+
+def test_a_large_mesh_is_charted_in_pieces_and_packed_coarser_with_no_face_lost_or_overlapping():
+    """The unwrap of a big mesh: compact pieces charted apart, packed at a quarter of the page's
+    resolution. Every face comes back once, on its own vertices, and no two faces share a texel."""
+    from uw_addon.surface.texture import mesh_pieces, unwrap
+    vertices, faces = plane_mesh(n=101, extent=2.0)  # 20,000 faces
+    vertices[:, 2] = 0.05 * np.sin(3 * vertices[:, 0]) * np.cos(2 * vertices[:, 1])
+    centroids = vertices[faces].mean(axis=1)
+    pieces = mesh_pieces(centroids, 3000)
+    assert sorted(np.concatenate(pieces).tolist()) == list(range(len(faces)))
+    assert all(len(p) <= 3000 for p in pieces) and len(pieces) == 8
+    # Compact: each piece's box is about a square (halved along its longest side), not a strip.
+    for piece in pieces:
+        extent = np.ptp(centroids[piece][:, :2], axis=0)
+        assert extent.max() < 2.2 * extent.min(), extent
+    options = TextureOptions(page_size=1024, max_pages=2, unwrap_piece_faces=3000, pack_resolution=256)
+    vmapping, new_faces, uvs, face_page, count, size = unwrap(vertices, faces, options)
+    assert count <= 2 and size == 1024 and len(new_faces) == len(faces)
+    assert sorted(map(tuple, np.sort(vmapping[new_faces], axis=1))) == sorted(map(tuple, np.sort(faces, axis=1)))
+    for page in range(count):
+        coverage = np.zeros((size, size), np.int32)
+        for face in new_faces[face_page == page]:
+            a, b, c = uvs[face].astype(np.float64) * size
+            x0, y0 = np.floor(np.minimum(np.minimum(a, b), c)).astype(int)
+            x1, y1 = np.ceil(np.maximum(np.maximum(a, b), c)).astype(int)
+            gx, gy = np.meshgrid(np.arange(x0, x1 + 1) + 0.5, np.arange(y0, y1 + 1) + 0.5)
+            # Texel centres strictly inside the triangle (one on a shared edge counts for neither).
+            area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+            w1 = ((c[0] - b[0]) * (gy - b[1]) - (c[1] - b[1]) * (gx - b[0])) / area
+            w2 = ((a[0] - c[0]) * (gy - c[1]) - (a[1] - c[1]) * (gx - c[0])) / area
+            inside = (w1 > 1e-6) & (w2 > 1e-6) & (1 - w1 - w2 > 1e-6)
+            ys, xs = np.nonzero(inside)
+            np.add.at(coverage, (np.clip(ys + y0, 0, size - 1), np.clip(xs + x0, 0, size - 1)), 1)
+        assert coverage.max() <= 1, f"page {page}: {(coverage > 1).sum()} texels under two faces"

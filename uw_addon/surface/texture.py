@@ -3,7 +3,10 @@
 1. xatlas unwraps the mesh into charts packed on square pages (xatlas 0.0.11's
    defaults are pathologically slow on photogrammetry meshes: 441 s for a 79k-face
    Poisson mesh; a maximum chart area of total_area / 200 took 3.4 s, and 1.27M faces
-   took 84 s with total_area / 8000 and 8K pages). ``max_pages`` is a hard limit: when
+   took 84 s with total_area / 8000 and 8K pages). Its charting grows with the charts times
+   the faces of a mesh and its packing with the texels it rasterises, so a big mesh goes to
+   it in compact pieces and its charts are packed at 2048 texels a page at most, then scaled
+   up. ``max_pages`` is a hard limit: when
    the charts overflow it, they are packed again (xatlas' UV-mesh input keeps the
    charts, so only the packing reruns) at a smaller scale until they fit. The scale is
    also no finer than the photos' ground sample distance (``match_photo_resolution``):
@@ -88,6 +91,14 @@ class TextureOptions:
     # twice, into the page and onto the screen), 1.5 lost 0.09 dB, 2.0 hit the budget there.
     texels_per_photo_pixel: float = 1.5
     statistics_pixels: float = 2e6  # size of the scaled-down photos kept for colour statistics
+    # xatlas' charting grows with charts x faces of a mesh (a 300k-face survey: 147 s as one mesh,
+    # 18 s as 8 pieces): the mesh goes to it in compact pieces of at most this many faces, charted
+    # in parallel; their cut is a chart boundary.
+    unwrap_piece_faces: int = 40_000
+    # Charts are packed on pages of at most this side, then scaled to the page: xatlas rasterises
+    # each chart at the packing resolution (a 100k-face mesh onto 8192-texel pages: 107 s; packed
+    # at 2048: 10 s, the same charts). Their outlines snap to the coarser grid.
+    pack_resolution: int = 2048
 
 
 @dataclasses.dataclass
@@ -108,12 +119,38 @@ class TexturingError(Exception):
     pass
 
 
-def _atlas_result(atlas):
-    """(vmapping, faces, uvs, page of each vertex, page count) of a generated xatlas atlas."""
-    vmapping, new_faces, uvs = atlas[0]
-    page_of_vertex, _ = atlas.get_mesh_vertex_assignment(0)
-    return (vmapping.astype(np.int64), new_faces.astype(np.int64), uvs.astype(np.float32),
-            page_of_vertex.astype(np.int64), int(atlas.atlas_count))
+def _atlas_result(atlas, pieces_vertices=None):
+    """(vmapping, faces, uvs, page of each vertex, page count) of a generated xatlas atlas, its
+    meshes one after another; ``pieces_vertices``: each mesh's vertices in the caller's mesh
+    (None: one mesh, the caller's)."""
+    parts, offset = [], 0
+    for i in range(atlas.mesh_count):
+        vmapping, new_faces, uvs = atlas[i]
+        page_of_vertex, _ = atlas.get_mesh_vertex_assignment(i)
+        vmapping = vmapping.astype(np.int64)
+        if pieces_vertices is not None:
+            vmapping = pieces_vertices[i][vmapping]
+        parts.append((vmapping, new_faces.astype(np.int64) + offset, uvs.astype(np.float32),
+                      page_of_vertex.astype(np.int64)))
+        offset += len(uvs)
+    return (*(np.concatenate([part[k] for part in parts]) for k in range(4)), int(atlas.atlas_count))
+
+
+def mesh_pieces(centroids, max_faces: int) -> list:
+    """Face indices in compact pieces of at most ``max_faces``: halved along the longest side
+    of their centroids' box until small enough."""
+    pieces, stack = [], [np.arange(len(centroids))]
+    while stack:
+        index = stack.pop()
+        if len(index) <= max_faces:
+            pieces.append(index)
+            continue
+        points = centroids[index]
+        axis = int(np.argmax(np.ptp(points, axis=0)))
+        order = np.argsort(points[:, axis], kind="stable")
+        half = len(index) // 2
+        stack += [index[order[half:]], index[order[:half]]]
+    return pieces
 
 
 def photo_texels_per_unit(vertices, faces, cameras, sample: int = 100_000, seed: int = 0) -> float:
@@ -146,6 +183,10 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
     scale the page budget allows; when the charts then need less than one page, the page's
     side shrinks to the power of two that holds them (at least 512).
 
+    The mesh goes to xatlas in pieces of at most ``unwrap_piece_faces`` (:func:`mesh_pieces`),
+    charted in parallel, and the charts are packed at ``pack_resolution`` at most, then scaled to
+    the page (see :class:`TextureOptions`).
+
     The first packing's scale aims at ``fill`` of the pages; xatlas packs less densely than
     that on some meshes and opens one more page (a 44k-face bumpy grid: 5 pages of 1024 for
     ``max_pages=4``), so the charts are packed again, each time smaller by the square root of
@@ -155,7 +196,8 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
     # in the mesh's own units: 400 of the pool sample's 323k dense faces (COLMAP units, median
     # area 1.3e-3), and most of the faces of a model in small units. It gets the mesh scaled
     # to a median face area of 1; the UVs do not depend on the scale.
-    areas = face_geometry(vertices, faces).areas
+    geometry = face_geometry(vertices, faces)
+    areas = geometry.areas
     to_unit = 1.0 / np.sqrt(max(float(np.median(areas)), 1e-300))
     vertices, areas = np.asarray(vertices, np.float64) * to_unit, areas * to_unit ** 2
     total_area = float(areas.sum())
@@ -169,21 +211,28 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
         needed = total_area * scale ** 2 / options.fill
         while page_size > 512 and needed <= (page_size // 2) ** 2:
             page_size //= 2
+    coarse = max(1, page_size // max(options.pack_resolution, 1))  # page texels per packing texel
     pack_options = xatlas.PackOptions()
-    pack_options.resolution = page_size
-    pack_options.padding = max(2, options.gutter // 2)
-    pack_options.texels_per_unit = scale
+    pack_options.resolution = page_size // coarse
+    pack_options.padding = max(1, -(-max(2, options.gutter // 2) // coarse))
+    pack_options.texels_per_unit = scale / coarse
     pack_options.bilinear = True
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
+    pieces = mesh_pieces(geometry.centroids, max(options.unwrap_piece_faces, 1))
+    pieces_vertices = []
+    for piece in pieces:
+        used, local = np.unique(faces[piece], return_inverse=True)
+        pieces_vertices.append(used)
+        atlas.add_mesh(np.ascontiguousarray(vertices[used], np.float32),
+                       np.ascontiguousarray(local.reshape(-1, 3), np.uint32))
     atlas.generate(chart_options, pack_options)
-    vmapping, new_faces, uvs, page_of_vertex, page_count = _atlas_result(atlas)
+    vmapping, new_faces, uvs, page_of_vertex, page_count = _atlas_result(atlas, pieces_vertices)
     for _attempt in range(8):
         if page_count <= options.max_pages:
             break
         # The charts in world units, each page's beside the last (charts overlapping in UV space
         # would be taken for one): packing them as a UV mesh keeps the charts, only packs again.
-        unit = page_size / pack_options.texels_per_unit
+        unit = pack_options.resolution / pack_options.texels_per_unit
         charts = uvs.astype(np.float64) * unit
         charts[:, 0] += 1.25 * unit * page_of_vertex
         pack_options.texels_per_unit *= 0.97 * float(np.sqrt(options.max_pages / page_count))
