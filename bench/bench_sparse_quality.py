@@ -12,13 +12,21 @@ precision / completeness / F at 4 ground pixels; then the ratio of "detail" to "
 The renders are given to SfM as a camera would give them: JPEG (quality 95) with the EXIF
 focal length (FocalLength 28 mm, FocalLengthIn35mmFilm 27, from which pycolmap 4.2 takes its
 prior over the diagonals, 27 / 43.27 x 800 = 499 px, as its database shows; the truth 498 px). Without it COLMAP starts from 1.2 x 640 = 768 px,
-54% off, and on this near-planar survey the focal length is not recoverable: in this bench's
-first runs the PNG renders gave models with a 178-degree rotation error and no similarity
-fitting them to the true centres (RMS 2.2 m over a 7 m survey). Not yet seen to finish with
-the EXIF either: on the shared machine at a load of 15, the incremental mapper of the
-"colmap" quality spent over 16 minutes in COLMAP's track merging
-(IncrementalMapper::CompleteAndMergeTracks, single-threaded) and was stopped; the seabed
-and objects share one noise texture repeated by their UVs, which may make long false tracks.
+54% off. The seabed's texture must not repeat inside the survey: with tests/dense_truth.py's 3
+repeats over 20 m the survey's 7 m sees one period, so photos of its two ends look alike, and SfM
+linked them (24/24 registered at 0.63 px, yet a 178-degree rotation error and no similarity
+fitting the true centres: RMS 2.2 m over a 7 m survey); this bench renders the scene with 1.
+
+Measured 2026-12-18 (one run, 2 cores, the 1M-face texture bench beside it):
+
+    colmap: 24/24, 9,740 points, SfM 37.1 s, RMS 0.335 px, centres 0.07 ground px off (0.008%
+            of the survey), rotations 0.023 deg; dense 25.9 s, P 0.975 C 0.858 F 0.913
+    detail: 24/24, 9,725 points, SfM 42.3 s, RMS 0.335 px, centres 0.07 ground px, 0.023 deg;
+            dense 31.9 s, P 0.976 C 0.859 F 0.914
+    detail / colmap: SfM time x1.14, points x1.00, centre error x1.00, dense F 0.913 -> 0.914
+
+So the default is "colmap" (uw_addon/reconstruct/sfm.py). The renders are under 3200 px, where
+the presets differ only in their keypoint and match limits.
 
     .venv/bin/python bench/bench_sparse_quality.py [--qualities colmap,detail] [--dense-quality medium]
 """
@@ -127,7 +135,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="bench_sparse_"))
     try:
-        truth = dt.make_scene(work / "scene")
+        truth = dt.make_scene(work / "scene", seabed_repeats=1)  # a texture that does not repeat in view
         photos = photos_with_exif(truth, work / "photos")
         rows = []
         for quality in args.qualities.split(","):

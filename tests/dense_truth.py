@@ -239,9 +239,9 @@ def _scale_uvs(mesh, scale, offset):
     layer.foreach_set("uv", uv.ravel())
 
 
-def _seabed(bpy, size=20.0, cells=160):
-    """The seabed grid with ``seabed_height`` relief and UVs 3 texture repeats across
-    (3 mm texels: the finest noise octave is about 2 pixels wide in the views)."""
+def _seabed(bpy, size=20.0, cells=160, repeats=3):
+    """The seabed grid with ``seabed_height`` relief and UVs ``repeats`` texture repeats across
+    (3: 3 mm texels, the finest noise octave about 2 pixels wide in the views)."""
     n = cells + 1
     xs = np.linspace(-size / 2, size / 2, n)
     gx, gy = np.meshgrid(xs, xs, indexing="xy")
@@ -259,7 +259,7 @@ def _seabed(bpy, size=20.0, cells=160):
     mesh.update(calc_edges=True)
     uv = mesh.uv_layers.new(name="UVMap")
     loop_xy = vertices[quads.ravel(), :2]
-    uv.data.foreach_set("uv", ((loop_xy / size + 0.5) * 3.0).astype(np.float32).ravel())
+    uv.data.foreach_set("uv", ((loop_xy / size + 0.5) * repeats).astype(np.float32).ravel())
     mesh.validate()
     obj = bpy.data.objects.new("seabed", mesh)
     bpy.context.scene.collection.objects.link(obj)
@@ -302,13 +302,13 @@ def world_triangles(obj):
     return vertices, triangles.reshape(-1, 3)
 
 
-def build_blender_scene(bpy):
+def build_blender_scene(bpy, seabed_repeats=3):
     """The textured scene in a fresh, empty Blender file; returns its mesh objects."""
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     seabed_image = _image(bpy, "seabed texture", noise_texture(TEXTURE_SIZE, 1))
     object_image = _image(bpy, "object texture", noise_texture(TEXTURE_SIZE, 2))
-    seabed = _seabed(bpy)
+    seabed = _seabed(bpy, repeats=seabed_repeats)
     seabed.data.materials.append(_material(bpy, "seabed", seabed_image))
     objects = [seabed]
     object_material = _material(bpy, "objects", object_image)
@@ -553,15 +553,20 @@ def backproject(camera, depth, u, v) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- the scene
 
-def make_scene(root, seed=0) -> Truth:
-    """Build, render and reconstruct the synthetic survey under ``root`` (see module doc)."""
+def make_scene(root, seed=0, seabed_repeats=3) -> Truth:
+    """Build, render and reconstruct the synthetic survey under ``root`` (see module doc).
+
+    ``seabed_repeats``: the seabed texture's repeats over its 20 m. With 3 the survey's 7 m sees
+    one texture period, so photos of its two ends look alike: SfM from the renders alone then
+    links them (24 of 24 registered at 0.63 px, yet no similarity maps its camera centres onto
+    the true ones). An SfM test takes 1."""
     import bpy
     root = Path(root)
     workspace = root / "workspace"
     images_dir = workspace / "images"
     seconds = {}
     started = time.perf_counter()
-    objects = build_blender_scene(bpy)
+    objects = build_blender_scene(bpy, seabed_repeats)
     cameras, depths = render_views(bpy, images_dir, root / "depth")
     seconds["render"] = time.perf_counter() - started
 

@@ -63,7 +63,14 @@ SPARSE_QUALITIES = {
     "colmap": {"max_image_size": 3200, "max_num_features": 8192, "max_num_matches": 32768},
     "detail": {"max_image_size": 0, "max_num_features": 16384, "max_num_matches": 65536},
 }
-DEFAULT_SPARSE_QUALITY = "detail"  # until bench/bench_sparse_quality.py has measured the choice
+# "colmap" by default: "detail" bought nothing once the dense stage carries the detail. On the
+# rendered survey (bench/bench_sparse_quality.py, 24 photos of 640 x 480, 2026-12-18) both
+# registered 24/24 with camera centres 0.07 ground pixels off the truth and rotations 0.023
+# degrees off, and the dense mesh scored F 0.913 against 0.914, "detail" taking 1.14x the SfM
+# time; on 45 real-wreck survey photos of 0.8 MP (issue 11's measurement) it took 3x the time,
+# with 45/45 registered either way and a higher RMS. The photos there are all under 3200 px,
+# so what native resolution buys on larger photos is not measured: "detail" stays the option.
+DEFAULT_SPARSE_QUALITY = "colmap"
 _DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
 
 
