@@ -26,7 +26,8 @@ def textured_model(bpy, folder, page=1024):
     obj = bpy.context.active_object
     obj["uw_role"] = "mesh"
     material = bpy.data.materials.new("page")
-    material.use_nodes = True
+    if material.node_tree is None:  # Blender 4.x; from 5.0 on materials always have nodes
+        material.use_nodes = True
     node = material.node_tree.nodes.new("ShaderNodeTexImage")
     node.image = bpy.data.images.load(str(texture))
     shader = material.node_tree.nodes["Principled BSDF"]
