@@ -69,6 +69,11 @@ then left every face of area <= FLT_EPSILON on no page, in both variants):
     more), 323,631 faces, 90,660 without a photo, all filled, black 0, seam step 2.99, 160 s
     (unwrap 104, selection 41, painting 12); sceaux 3 pages, 373,925 faces, 4,215 without a
     photo, all filled, black 0, seam step 1.98, 128 s (unwrap 62, selection 36, painting 23).
+    2026-12-18 (03:36-03:46, load 1.3-1.4; unwrap in pieces of 40k faces, packed at 2048): pool 2
+    pages, 323,631 faces, 90,650 without a photo, all filled, black 0, seam step 3.04 (ratio 0.21),
+    57 s (unwrap 8, selection 35, painting 11); sceaux 3 pages, 373,925 faces, 4,217 without a
+    photo, all filled, black 0, seam step 1.93 (ratio 0.13), 69 s (unwrap 9, selection 36,
+    painting 19). The renders show the same model as before the change (looked at).
 
 The renders (between frames 03_38 and 03_39 of the pool, photos 100_7104 and 100_7105 of
 sceaux): today's pool has black blobs (wall top, beside the cones), the red cone's colour smeared
