@@ -105,7 +105,8 @@ class StereoParams:
 #           texture on real photos), 336k points
 # (bench/bench_dense_speed.py prints the figures of the presets as they are now.) With the ground
 # sweep and 16 fine steps (2026-12-18, quiet machine): synthetic low 0.50 s/MP (0.16% error),
-# medium 1.34 s/MP (0.11%, fill 0.86 / 0.92), high 3.6 s/MP (0.07%).
+# medium 1.34 s/MP (0.11%, fill 0.86 / 0.92), high 3.6 s/MP (0.07%); 10 -> 40 photos at medium
+# 7.7 -> 29.8 s (x3.85 for x4 the photos: linear, the sources are bounded).
 PRESETS = {
     # quarter side: 1/16 of the pixels; a quick preview
     "low": StereoParams(scale=0.25, neighbours=6, min_planes=32, max_planes=64, window=5, top_k=2,
