@@ -112,7 +112,8 @@ PRESETS = {
     "low": StereoParams(scale=0.25, neighbours=6, min_planes=32, max_planes=64, window=5, top_k=2,
                         normal_window=11, max_reproj_px=1.0),
     # half side (as the paper's medium): 1/4 of the pixels; the default
-    "medium": StereoParams(scale=0.5, neighbours=8, min_planes=48, max_planes=128, window=7, top_k=2, fine_steps=16),
+    "medium": StereoParams(scale=0.5, neighbours=8, min_planes=48, max_planes=128, window=7, top_k=2,
+                           fine_steps=16),
     # full side: every pixel, finer planes; about 4x the time of medium
     "high": StereoParams(scale=1.0, neighbours=8, min_planes=64, max_planes=256, window=9, top_k=2,
                          normal_window=21, plane_step_px=0.75, fine_steps=16),
