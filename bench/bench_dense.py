@@ -33,7 +33,7 @@ Then, on the 2-camera surface, the partner photo matched at the TRUE depth with 
 The finer levels searched 6 steps either side of the coarse depth; 12 steps: F 0.883 -> 0.895,
 objects filled 78.3% -> 81.5%; a second coarse sweep of planes parallel to the photo's ground
 plane (uw_addon/dense/stereo.py): 0.904 and 81.8%; 16 steps: F 0.907 (precision 0.966,
-completeness 0.854), objects filled 82.6%, median error 0.14%, the stage 20.8 s against 16 s
+completeness 0.854), objects filled 82.6%, median error 0.14%, the stage 20.8 s against 14 s
 with 6 steps and the fronto-parallel sweep alone (one scene, quiet machine, one run each).
 """
 

@@ -271,7 +271,8 @@ def test_ground_plane_of_a_seabed_with_an_object_on_it():
     rng = np.random.default_rng(0)
     R, t = look_at((3.0, 0.0, 1.2), (0.0, 0.0, 0.0))
     seabed = np.c_[rng.uniform(-2, 2, (400, 2)), rng.normal(0, 0.01, 400)]
-    ball = BALL_C + BALL_R * rng.normal(size=(40, 3)) / np.linalg.norm(rng.normal(size=(40, 3)), axis=1)[:, None]
+    directions = rng.normal(size=(40, 3))
+    ball = BALL_C + BALL_R * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     camera_frame = np.r_[seabed, ball] @ R.T + t
     normal, d_near, d_far = _ground_plane(camera_frame, (2.0, 98.0), 0.25)
     true_normal = R @ np.array([0.0, 0.0, -1.0])  # world up, seen from above: away from the camera
@@ -291,7 +292,8 @@ def test_an_oblique_view_of_the_ground_is_matched_by_its_plane():
     images = [render(K, R, t, W, H) for R, t in poses]
     size = stereo.map_size(W, H, 0.5)
     Km = stereo.scaled_K(K, W, H, *size)
-    ref, truth, ball = images[0][0], render(Km, *poses[0], *size)[1], render(Km, *poses[0], *size)[2]
+    ref = images[0][0]
+    _img, truth, ball = render(Km, *poses[0], *size)  # the truth at the map's size
     sources = [(stereo.prepare_image(img, *size), Km, *stereo.relative_pose(*poses[0], R, t))
                for (img, _d, _b), (R, t) in zip(images[1:], poses[1:])]
     ground = np.c_[np.random.default_rng(1).uniform(-2, 2, (500, 2)), np.zeros(500)]
