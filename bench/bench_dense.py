@@ -13,7 +13,11 @@
    underwater/multiview_subvo_pool (20 frames) reconstructed with
    uw_addon.reconstruct, meshed sparse (today) and dense (when available), trimmed,
    and rendered with Workbench from a viewpoint halfway between two registered
-   cameras, under bench/out/dense/.
+   cameras, under bench/out/dense/. 2026-12-18 (the ground sweep, 16 fine steps, the "colmap"
+   sparse quality): sceaux 11/11, 8,253 sparse points, dense 140 s, 696,155 fused points,
+   426,178 faces (44,978 trimmed) against the sparse 26,426-face blob; pool 20/20, 15,177
+   points, dense 39 s, 280,241 fused points, 484,769 faces (19,038 trimmed): the façade's
+   windows and dormers, the pool's cones standing and its tiled wall (looked at).
 
 Where the truth scene's completeness is lost (measured 2026-12-17 on the medium preset: F 0.863,
 precision 0.921, completeness 0.812; fused points alone 0.766): by the number of cameras that see
