@@ -89,15 +89,14 @@ def load_views(sparse_dir, max_neighbours: int = 5, min_angle_deg: float = 3.0,
 
 def _depth_ranges(views, rows, xyz, percentiles, widen):
     for name, view in views.items():
-        pts = xyz[rows[name]]
-        z = (pts @ view.R.T + view.t)[:, 2] if len(pts) else np.zeros(0)
-        z = z[z > 0]
-        if len(z) < 5:
-            view.reason = f"sees only {len(z)} sparse points, too few for a depth range"
+        in_camera = xyz[rows[name]] @ view.R.T + view.t
+        in_camera = in_camera[in_camera[:, 2] > 0]
+        if len(in_camera) < 5:
+            view.reason = f"sees only {len(in_camera)} sparse points, too few for a depth range"
             continue
-        near, far = np.percentile(z, percentiles)
+        near, far = np.percentile(in_camera[:, 2], percentiles)
         view.depth_range = (float(near * (1 - widen)), float(far * (1 + widen)))
-        view.ground_plane = _ground_plane(pts @ view.R.T + view.t, percentiles, widen)
+        view.ground_plane = _ground_plane(in_camera, percentiles, widen)
 
 
 def _ground_plane(points, percentiles, widen, max_flatness=0.6):

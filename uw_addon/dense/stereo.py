@@ -190,10 +190,7 @@ class _GroundPlanes:
 
     def __init__(self, K, shape, plane, n_planes, fallback):
         normal, d_near, d_far = plane
-        h, w = shape
-        u, v = _pixel_grid(h, w)
-        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T.astype(np.float32)
-        self.facing = (rays @ np.asarray(normal, np.float32)).astype(np.float32)
+        self.facing = (_rays(K, *shape) @ np.asarray(normal, np.float32)).astype(np.float32)
         self.hits = self.facing > 1e-3
         self.inverse_d = np.linspace(1.0 / d_far, 1.0 / d_near, n_planes)
         self.fallback = np.float32(fallback)
@@ -279,8 +276,8 @@ def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress
                                  ((g_best, best), (g_i, best_i), (g_rho, rho), (g_ok, ok)))
         # The far seabed of an oblique photo lies beyond its sparse points' depths: each pixel may
         # keep a depth out to where its ray meets the ground plane's farthest sweep.
-        full = _GroundPlanes(K_ref, (h, w), ground_plane, 2, lo)
-        far_bound = np.minimum(lo, np.where(full.hits, full[0] * 0.9, lo)).astype(np.float32)
+        facing = _rays(K_ref, h, w) @ np.asarray(ground_plane[0], np.float32)
+        far_bound = np.where(facing > 1e-3, np.minimum(lo, 0.9 * facing / ground_plane[2]), lo).astype(np.float32)
     for i, level in enumerate(range(levels - 1, -1, -1), start=1):
         # Start everywhere: coarse holes filled from valid neighbours (normalised box),
         # pixels with nothing near at the middle of the range; a median against spikes.
@@ -327,8 +324,7 @@ def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=N
     mu_r = box(ref)
     var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
     top_k = min(params.top_k, max(1, len(sources) - 1))  # with 2 sources: the better one
-    u, v = _pixel_grid(h, w)
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K_ref).T.astype(np.float32)
+    rays = _rays(K_ref, h, w)
     prepared = []
     for img, K_src, R, t in sources:
         # Source pixel of depth 1/rho: (A x + rho e) / (A_3 x + rho e_3).
@@ -388,6 +384,12 @@ def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=N
         rho = stack.astype(np.float32)
     ok = (best_i > 0) & (best_i < n - 1) & np.isfinite(c_prev) & np.isfinite(c_next) & (rho > 0)
     return best, best_i, rho.astype(np.float32), ok
+
+
+def _rays(K, h, w) -> np.ndarray:
+    """(H, W, 3) float32 K^-1 (u, v, 1) of every map pixel: the ray at depth 1."""
+    u, v = _pixel_grid(h, w)
+    return np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T.astype(np.float32)
 
 
 def _pixel_grid(h, w):
