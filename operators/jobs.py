@@ -142,7 +142,9 @@ class JobOperator:
     ``finish(context, result)`` and call ``self.start_job(context, work, title)``.
 
     Adjust Last Operation (F9, the redo panel of an operator with REGISTER and UNDO) is
-    Undo, then ``execute`` again with the changed arguments (``is_repeat()`` true), and it
+    Undo, then ``execute`` again with the changed arguments (``options.is_repeat`` true: "run
+    from the 'Adjust Last Operation' panel"; ``Operator.is_repeat()`` is no such test, Blender's
+    WM_operator_is_repeat is true whenever the last operator was of the same type), and it
     expects the operator to be done when ``execute`` returns: a modal job cannot be redone.
     So a repeat runs the job in the foreground (Blender waits, Esc does not cancel), which
     suits a job of seconds that only changes the scene; a subclass whose job writes files
@@ -160,7 +162,7 @@ class JobOperator:
 
     def start_job(self, context, work, title: str):
         self._title = title
-        repeat = self.is_repeat()
+        repeat = self.options.is_repeat
         if repeat and self.no_redo_reason:
             self.report({"ERROR"}, f"{title} cannot be adjusted after it ran: {self.no_redo_reason}; "
                                    "set the options in the panel and run it again")
