@@ -75,11 +75,11 @@ class UW_PG_pipeline(bpy.types.PropertyGroup):
 
 Settings = UW_PG_pipeline
 
-# Panel setting -> (config table, key): what loading a config fills and what the panel overrides.
-CONFIG_KEYS = {"enhance": ("pipeline", "enhance"), "dense": ("pipeline", "dense"),
-               "dense_quality": ("dense", "quality"), "trim": ("pipeline", "trim"),
-               "recolour": ("pipeline", "recolour"), "mesh_depth": ("mesh", "depth"),
-               "page_size": ("texture", "page_size"), "shading": ("pipeline", "shading")}
+# Panel setting -> (config table, key): what loading a config fills and what the panel overrides,
+# as the CLI's option of that name maps it (a switch's option is its "no_" one).
+CONFIG_KEYS = {name: (config.CLI_KEYS.get(name) or config.CLI_KEYS[f"no_{name}"])[:2]
+               for name in ("enhance", "dense", "dense_quality", "trim", "recolour", "mesh_depth", "page_size",
+                            "shading")}
 
 
 def run_settings(settings) -> dict:

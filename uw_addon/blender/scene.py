@@ -193,7 +193,7 @@ def shade_photo_material(material, shading: str = "principled") -> None:
     tree = material.node_tree
     if tree is None:
         return
-    output = next((n for n in tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.is_active_output), None)
+    output = tree.get_output_node("ALL")  # the one the recolouring's walk starts from too
     shader = next((n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"), None)
     if output is None or shader is None or not shader.inputs["Base Color"].is_linked:
         return  # not the OBJ importer's photo material: left as it is
