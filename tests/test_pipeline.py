@@ -79,6 +79,11 @@ def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_
     bpy.ops.wm.open_mainfile(filepath=str(out / "model.blend"))
     roles = [obj.get("uw_role") for obj in bpy.data.objects]
     assert roles.count("camera") == 6 and roles.count("points") == 1 and roles.count("mesh") >= 1
+    # One material for the model, its image the pages as UDIM tiles in order.
+    pages = summary["steps"]["surface"]["texture_pages"]
+    (material,) = {slot.material for obj in bpy.data.objects if obj.get("uw_role") == "mesh" for slot in obj.material_slots}
+    (image,) = [node.image for node in material.node_tree.nodes if node.type == "TEX_IMAGE"]
+    assert image.source == "TILED" and [tile.number for tile in image.tiles] == [1001 + k for k in range(pages)]
     recolour = summary["steps"]["blender"]["recolour"]
     assert len(recolour["images"]) == summary["steps"]["surface"]["texture_pages"]
     assert sorted(Path(p).name for p in recolour["written"]) == sorted(recolour["images"])
@@ -125,9 +130,13 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
     roles = [obj.get("uw_role") for obj in bpy.data.objects]
     assert roles.count("camera") == 6 and roles.count("points") == 1 and roles.count("mesh") >= 1
     assert len(bpy.data.objects) == len(bpy.context.scene.objects) and bpy.context.scene.camera is not None
-    pages = [image for image in bpy.data.images if Path(image.filepath).name.startswith("textured")]
-    assert len(pages) == written["steps"]["surface"]["texture_pages"]
-    assert all(Path(bpy.path.abspath(image.filepath)).is_file() for image in bpy.data.images)
+    from uw_addon.blender.textures import tile_path
+    (pages,) = [image for image in bpy.data.images if Path(image.filepath).name.startswith("textured")]
+    assert len(pages.tiles) == written["steps"]["surface"]["texture_pages"]
+    files = [Path(tile_path(bpy.path.abspath(image.filepath), tile.number)) for image in bpy.data.images
+             for tile in image.tiles]
+    assert files and all(path.is_file() for path in files), files
+    assert all(tile.size[0] > 0 for tile in pages.tiles)  # Blender loaded every tile from there
 
 
 def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_blend, tmp_path):

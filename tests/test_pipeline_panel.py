@@ -80,7 +80,7 @@ def test_states_after_a_run_stale_after_an_option_change_then_one_stage_run(empt
 
     # Again, nothing changed: no stage runs, the model comes in as it stands (not recoloured again).
     blend = (out / "model.blend").stat().st_mtime_ns
-    pages = {path: path.stat().st_mtime_ns for path in (out / "workspace" / "textured").glob("textured_*.png")}
+    pages = {path: path.stat().st_mtime_ns for path in (out / "workspace" / "textured").glob("textured.1*.png")}
     assert bpy.ops.uw.run_pipeline() == {"FINISHED"}
     summary = json.loads((out / "summary.json").read_text())
     assert summary["skipped"] == ["enhance", "reconstruct", "surface", "blender"]

@@ -524,15 +524,15 @@ def test_recoloured_textures_set_aside_restore_where_they_now_are(pool_small, tm
     from uw_addon.recolour.backup import restore
     workspace = tmp_path / "ws"
     (workspace / "textured").mkdir(parents=True)
-    texture = workspace / "textured" / "textured_0.png"
+    texture = workspace / "textured" / "textured.1001.png"
     rng = np.random.default_rng(3)
     cv2.imwrite(str(texture), np.clip(rng.normal([150, 120, 60], 20, (64, 64, 3)), 0, 255).astype(np.uint8))
     original = texture.read_bytes()
-    result = recolour([TexturePage("textured_0.png", path=texture)], RecolourOptions())
+    result = recolour([TexturePage("textured.1001.png", path=texture)], RecolourOptions())
     assert result.written and texture.read_bytes() != original
     done = run_cli("reconstruct", pool_small, "--workspace", workspace, "--json", "--no-undistort", *POOL_FAST)
     assert done.returncode == 0, done.stderr[-2000:]
-    moved = workspace / "stale-outputs" / "textured" / "textured_0.png"
+    moved = workspace / "stale-outputs" / "textured" / "textured.1001.png"
     assert moved.is_file() and not (workspace / "textured").exists()
     out = restore(moved.parent / "uw_recolour_backup")
     assert [Path(p) for p in out["restored"]] == [moved.resolve()]

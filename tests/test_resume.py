@@ -303,7 +303,7 @@ def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finis
     pages = rerun["steps"]["surface"]["texture_pages"]
     assert set(snapshot(out)) - page_files(files) == files - page_files(files), killed_at
     names = [Path(path).name for path in page_files(set(snapshot(out)))]
-    assert sum(bool(re.fullmatch(r"textured_\d+\.png", name)) for name in names) == pages, killed_at  # none stale
+    assert sum(bool(re.fullmatch(r"textured\.1\d{3}\.png", name)) for name in names) == pages, killed_at  # none stale
 
 
 def differences(a, b, path=""):
@@ -329,4 +329,4 @@ def close(a, b, relative=0.03):
 
 def page_files(files):
     """The texture pages (and their recolour backups), as many as the atlas had pages."""
-    return {path for path in files if re.search(r"textured_\d+\.png$", path)}
+    return {path for path in files if re.search(r"textured\.1\d{3}\.png$", path)}

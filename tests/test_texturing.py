@@ -1,5 +1,7 @@
 """Texture atlases: texels painted from synthetic photos equal the known surface colours."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -82,7 +84,7 @@ def test_texels_match_the_surface_seen_by_the_photos(tmp_path):
     obj = write_obj(textured, tmp_path / "textured")
     text = obj.read_text()
     assert text.count("\nf ") == len(textured.faces)
-    assert (tmp_path / "textured" / "textured_0.png").is_file()
+    assert (tmp_path / "textured" / "textured.1001.png").is_file()
 
 
 def test_hidden_faces_are_not_painted_from_a_camera_that_cannot_see_them(tmp_path):
@@ -169,6 +171,83 @@ def test_obj_reads_back_in_blenders_importer(tmp_path, empty_blend):
         theirs = {tuple(np.round(np.r_[v, t], 4)) for v, t in zip(loop_positions, uv.reshape(-1, 2))}
         assert theirs <= ours
     assert {m.name.rsplit(".", 1)[0] for m in bpy.data.materials} >= {f"textured_{i}" for i in range(len(textured.pages))}
+    images = sorted(Path(i.filepath).name for i in bpy.data.images)
+    assert images == [f"textured.{1001 + i}.png" for i in range(len(textured.pages))]
+
+
+def _render_from_above(bpy, path):
+    """Workbench's texture colour, flat light, no anti-aliasing: what the pages show, from z = 6."""
+    from mathutils import Matrix
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.display.shading.light, scene.display.shading.color_type = "FLAT", "TEXTURE"
+    scene.display.render_aa = "OFF"
+    scene.view_settings.view_transform = "Standard"
+    scene.render.resolution_x = scene.render.resolution_y = 320
+    if scene.camera is None:
+        camera = bpy.data.objects.new("above", bpy.data.cameras.new("above"))
+        scene.collection.objects.link(camera)
+        camera.matrix_world = Matrix.Translation((0.0, 0.0, 6.0))
+        scene.camera = camera
+    scene.render.filepath = str(path)
+    bpy.ops.render.render(write_still=True)
+    import cv2
+    return cv2.imread(str(path))
+
+
+def _assert_same_render(before, after):
+    """The same picture, but for a rounding: u + k is not sampled in the very bits u was."""
+    step = np.abs(before.astype(int) - after).max(axis=2)
+    assert step.max() <= 1 and (step > 0).mean() < 0.001, (step.max(), (step > 0).sum())
+
+
+def test_one_material_holds_all_pages_as_udim_tiles_and_renders_as_the_pages_did(tmp_path, empty_blend):
+    """join_pages: the OBJ's material per page becomes one material whose image has the pages as
+    tiles 1001, 1002... in order. Blender renders the model as it rendered the OBJ's materials
+    (to a level of 255 in a pixel or so), and its glTF exporter writes the pages again as one material each."""
+    import json
+    import struct
+
+    from uw_addon.blender.scene import export_glb, join_pages
+    bpy = empty_blend
+    textured, _ = _textured_plane(tmp_path, TextureOptions(page_size=128), plates_mesh)
+    pages = len(textured.pages)
+    assert pages >= 3
+    folder = tmp_path / "textured"
+    path = write_obj(textured, folder)
+    (folder / "textured.1009.png").write_bytes((folder / "textured.1001.png").read_bytes())  # a stale page
+    bpy.ops.wm.obj_import(filepath=str(path), forward_axis="Y", up_axis="Z")
+    (obj,) = [o for o in bpy.data.objects if o.type == "MESH"]
+    assert len(obj.material_slots) == pages
+    before = _render_from_above(bpy, tmp_path / "before.png")
+
+    material = join_pages(obj, "textured")
+    assert [slot.material for slot in obj.material_slots] == [material] and material.name == "textured"
+    (node,) = [n for n in material.node_tree.nodes if n.type == "TEX_IMAGE"]
+    image = node.image
+    assert image.source == "TILED" and Path(image.filepath) == folder / "textured.<UDIM>.png"
+    assert [t.number for t in image.tiles] == [1001 + k for k in range(pages)]
+    assert [t.label for t in image.tiles] == [f"page {k + 1}" for k in range(pages)]
+    assert len(bpy.data.materials) == 1 and [i.name for i in bpy.data.images if i.source != "VIEWER"] == [image.name]
+    # Each face's UVs now lie in its page's tile.
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers.active.uv.foreach_get("vector", uv)
+    tile_of_corner = np.floor(uv[0::2]).astype(int)
+    assert (tile_of_corner[0::3] == tile_of_corner[1::3]).all() and (tile_of_corner[0::3] == tile_of_corner[2::3]).all()
+    assert (np.bincount(tile_of_corner[0::3], minlength=pages) == np.bincount(textured.face_page)).all()
+
+    after = _render_from_above(bpy, tmp_path / "after.png")
+    assert before.std() > 20  # the pages' pattern is in view
+    _assert_same_render(before, after)
+
+    export_glb([obj], tmp_path / "model.glb")
+    data = (tmp_path / "model.glb").read_bytes()
+    gltf = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    assert [i["name"] for i in gltf["images"]] == [f"textured.{1001 + k}" for k in range(pages)]
+    assert len(gltf["materials"]) == pages
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(tmp_path / "model.glb"))
+    _assert_same_render(before, _render_from_above(bpy, tmp_path / "glb.png"))
 
 
 def test_unlit_shading_reaches_the_glb_as_khr_materials_unlit(tmp_path, empty_blend):

@@ -63,3 +63,40 @@ def test_web_glb_keeps_the_budget_smaller_pages_and_draco(empty_blend, tmp_path)
         triangles += len(obj.data.loop_triangles)
     assert 0 < triangles <= 3000 * 1.05
     assert [tuple(image.size) for image in bpy.data.images] == [(256, 256)]
+
+
+def test_web_glb_of_a_udim_model_has_every_tile_as_a_page(empty_blend, tmp_path):
+    """The pipeline's model keeps its pages as the tiles of one image (name.<UDIM>.png): the web
+    copy makes a JPEG of every tile, and the exporter writes each as a page of its own."""
+    import cv2
+    bpy = empty_blend
+    rng = np.random.default_rng(1)
+    for number in (1001, 1002):
+        cv2.imwrite(str(tmp_path / f"page.{number}.png"), rng.integers(0, 255, (512, 512, 3), dtype=np.uint8))
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=64, radius=1.0, ring_count=40)
+    obj = bpy.context.active_object
+    obj["uw_role"] = "mesh"
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers.active.uv.foreach_get("vector", uv)
+    uv[0:len(uv) // 2:2] += 1.0  # the first half of the corners on tile 1002
+    obj.data.uv_layers.active.uv.foreach_set("vector", uv)
+    material = bpy.data.materials.new("pages")
+    node = material.node_tree.nodes.new("ShaderNodeTexImage")
+    node.image = bpy.data.images.load(str(tmp_path / "page.1001.png"))
+    node.image.source = "TILED"
+    assert [tile.number for tile in node.image.tiles] == [1001, 1002]
+    material.node_tree.links.new(node.outputs["Color"], material.node_tree.nodes["Principled BSDF"].inputs["Base Color"])
+    obj.data.materials.append(material)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "model.blend"))
+    before = sorted(p.name for p in tmp_path.iterdir())
+
+    figures = export_web_glb(tmp_path / "model.blend", tmp_path / "model_web.glb",
+                             WebOptions(max_faces=3000, page_size=256), Progress())
+    assert figures["pages"] == 2 and figures["page_size"] == 256
+    gltf = glb_json(tmp_path / "model_web.glb")
+    assert [(image["name"], image["mimeType"]) for image in gltf["images"]] == [
+        ("page.1001", "image/jpeg"), ("page.1002", "image/jpeg")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ["model_web.glb"])
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(tmp_path / "model_web.glb"))
+    assert sorted(tuple(image.size) for image in bpy.data.images) == [(256, 256), (256, 256)]

@@ -6,6 +6,7 @@ operator (:func:`add_model`: the same files, and the model in the user's open sc
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 
@@ -152,6 +153,8 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
         collection.objects.link(obj)
     if not meshes:
         raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
+    for obj in meshes:
+        join_pages(obj, textured_obj.stem)
     for material in {slot.material for obj in meshes for slot in obj.material_slots if slot.material}:
         shade_photo_material(material, getattr(options, "shading", "principled"))
     result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
@@ -177,6 +180,70 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
                 progress.update(0.98, "rendering the recoloured mesh for the report")
                 stills.render("render_recoloured.png", meshes, "TEXTURE")
     return result
+
+
+_PAGE_FILE = re.compile(r"\.(1\d{3})\.[^.]+$")  # name.1001.png: a UDIM tile's file (page_file_name)
+
+
+def join_pages(obj, name: str):
+    """The OBJ importer's one material per page as one material for all pages: its image is
+    the pages as the tiles of one UDIM image (page k is tile 1001 + k, labelled "page k+1"),
+    and each face's UVs move k tiles to the right. Returns the material, or None (and the
+    object is left as it is) when a slot's base colour is not one image named as a page.
+
+    What it changes nothing of: Blender samples tile 1001 + k at u + k as it sampled page k
+    at u (the tests render both); the recolouring reads and writes the same files; the glTF
+    exporter writes a tiled image as one material per tile, so the .glb keeps its pages."""
+    import bpy
+    import numpy as np
+
+    from .textures import base_colour_image_nodes
+    mesh = obj.data
+    materials = [slot.material for slot in obj.material_slots]
+    tiles, images = [], []
+    for material in materials:
+        nodes = base_colour_image_nodes(material)
+        image = nodes[0][0].image if len(nodes) == 1 else None
+        match = _PAGE_FILE.search(image.filepath) if image is not None and image.source == "FILE" else None
+        if match is None or image.packed_file is not None:
+            return None
+        tiles.append(int(match.group(1)))
+        images.append(image)
+    if not materials or len(set(tiles)) != len(tiles) or mesh.uv_layers.active is None:
+        return None
+    slot = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("material_index", slot)
+    corners = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", corners)  # a face's corners follow the one before's
+    shift = np.repeat(np.asarray(tiles, np.float32)[slot] - 1001, corners)
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    layer = mesh.uv_layers.active
+    layer.uv.foreach_get("vector", uv)
+    uv[0::2] += shift
+    layer.uv.foreach_set("vector", uv)
+
+    first = images[int(np.argmin(tiles))]
+    tiled = bpy.data.images.load(first.filepath, check_existing=False)
+    tiled.source = "TILED"  # Blender finds the folder's name.<UDIM>.png tiles and renames the path
+    for tile in list(tiled.tiles):
+        if tile.number not in tiles:  # another run's page left in the folder
+            tiled.tiles.remove(tile)
+    for tile in tiled.tiles:
+        tile.label = f"page {tiles.index(tile.number) + 1}"
+    tiled.name = Path(tiled.filepath).name
+    material = materials[int(np.argmin(tiles))]
+    base_colour_image_nodes(material)[0][0].image = tiled
+    material.name = name
+    mesh.materials.clear()
+    mesh.materials.append(material)
+    mesh.polygons.foreach_set("material_index", np.zeros(len(slot), np.int32))
+    for unused in materials:
+        if unused is not material and unused.users == 0:
+            bpy.data.materials.remove(unused)
+    for image in images:
+        if image.users == 0:
+            bpy.data.images.remove(image)
+    return material
 
 
 def shade_photo_material(material, shading: str = "principled") -> None:

@@ -164,7 +164,7 @@ def _is_linear(image) -> bool:
     return "linear" in name or "non-color" in name or "aces" in name or name in ("raw", "xyz")
 
 
-def _tile_path(template: str, number: int) -> str:
+def tile_path(template: str, number: int) -> str:
     u, v = (number - 1001) % 10, (number - 1001) // 10
     return template.replace("<UDIM>", str(number)).replace("<UVTILE>", f"u{u + 1}_v{v + 1}")
 
@@ -239,7 +239,7 @@ def _add_pages(out: Gathered, image, uv, options: RecolourOptions):
             return
         template = bpy.path.abspath(image.filepath, library=image.library)
         for tile in image.tiles:
-            path = Path(_tile_path(template, tile.number))
+            path = Path(tile_path(template, tile.number))
             page = TexturePage(path.name, path=path,
                                coverage=_cover(uv, options.erode_px, tile.number), linear=linear)
             out.pages.append(page)

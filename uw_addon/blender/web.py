@@ -47,6 +47,7 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
     import numpy as np
 
     from .scene import export_glb
+    from .textures import tile_path
     from ..io.images import read_image, write_image
     from . import session
 
@@ -65,25 +66,28 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
         images = {node.image for obj in meshes for slot in obj.material_slots if slot.material
                   and slot.material.node_tree for node in slot.material.node_tree.nodes
                   if node.type == "TEX_IMAGE" and node.image is not None}
-        progress.update(0.2, f"pages at most {options.page_size} texels, {len(images)} of them")
+        count = sum(len(image.tiles) if image.source == "TILED" else 1 for image in images)
+        progress.update(0.2, f"pages at most {options.page_size} texels, {count} of them")
         with tempfile.TemporaryDirectory(prefix=".uw_web_pages.", dir=destination.parent) as pages:
             sizes = []
-            for index, image in enumerate(sorted(images, key=lambda i: i.name)):
+            for image in sorted(images, key=lambda i: i.name):
                 source = Path(bpy.path.abspath(image.filepath))
-                pixels = read_image(source)
-                height, width = pixels.shape[:2]
-                scale = min(1.0, options.page_size / max(height, width))
-                if scale < 1.0:
-                    pixels = cv2.resize(pixels, (max(1, round(width * scale)), max(1, round(height * scale))),
-                                        interpolation=cv2.INTER_AREA)
-                page = Path(pages) / f"{source.stem}.jpg"
-                if pixels.dtype != np.uint8:  # 16-bit pages: JPEG holds 8 bits
-                    pixels = (pixels / (np.iinfo(pixels.dtype).max / 255.0)).round().astype(np.uint8)
-                write_image(page, pixels[..., :3] if pixels.ndim == 3 else pixels,
-                            [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality])
-                image.filepath = str(page)
+                numbers = [tile.number for tile in image.tiles] if image.source == "TILED" else [None]
+                for number in numbers:  # a UDIM image: every tile's file (name.<UDIM>.png)
+                    tile = Path(tile_path(str(source), number)) if number else source
+                    pixels = read_image(tile)
+                    height, width = pixels.shape[:2]
+                    scale = min(1.0, options.page_size / max(height, width))
+                    if scale < 1.0:
+                        pixels = cv2.resize(pixels, (max(1, round(width * scale)), max(1, round(height * scale))),
+                                            interpolation=cv2.INTER_AREA)
+                    if pixels.dtype != np.uint8:  # 16-bit pages: JPEG holds 8 bits
+                        pixels = (pixels / (np.iinfo(pixels.dtype).max / 255.0)).round().astype(np.uint8)
+                    write_image(Path(pages) / f"{tile.stem}.jpg", pixels[..., :3] if pixels.ndim == 3 else pixels,
+                                [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality])
+                    sizes.append(int(max(pixels.shape[:2])))
+                image.filepath = str(Path(pages) / f"{source.stem}.jpg")
                 image.reload()
-                sizes.append(int(max(pixels.shape[:2])))
             progress.update(0.5, f"exporting {destination.name} (Draco)")
             export_glb(meshes, destination, export_image_format="AUTO",
                        export_draco_mesh_compression_enable=True,

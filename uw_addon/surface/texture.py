@@ -548,17 +548,26 @@ def _write_rows(stream, template: str, rows: np.ndarray, chunk: int = 200_000) -
         stream.write((template * len(block)) % tuple(block.ravel().tolist()))
 
 
+def page_file_name(name: str, page: int, image_format: str = "png") -> str:
+    """Page ``page`` (from 0) as a UDIM tile's file: ``name.1001.png``, ``name.1002.png``... The
+    OBJ gives each page its own material; Blender reads the same files as the tiles of one image
+    (one material for all pages, :func:`uw_addon.blender.scene.join_pages`), and its glTF exporter
+    writes a tiled image as one material per tile, named in order."""
+    return f"{name}.{1001 + page}.{image_format}"
+
+
 def write_obj(textured: TexturedMesh, folder, name: str = "textured", image_format: str = "png") -> Path:
-    """``folder/name.obj`` + ``name.mtl`` + one image per page (``name_<page>.png``)."""
+    """``folder/name.obj`` + ``name.mtl`` + one image per page (:func:`page_file_name`)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     material_names = [f"{name}_{i}" for i in range(len(textured.pages))]
-    for material, page in zip(material_names, textured.pages):
-        write_image(folder / f"{material}.{image_format}", page)
+    page_names = [page_file_name(name, i, image_format) for i in range(len(textured.pages))]
+    for page_name, page in zip(page_names, textured.pages):
+        write_image(folder / page_name, page)
     mtl = []
-    for material in material_names:
+    for material, page_name in zip(material_names, page_names):
         mtl += [f"newmtl {material}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "d 1", "illum 1",
-                f"map_Kd {material}.{image_format}", ""]
+                f"map_Kd {page_name}", ""]
     atomic_write_text(folder / f"{name}.mtl", "\n".join(mtl))
     path = folder / f"{name}.obj"
     faces = textured.faces.astype(np.int64) + 1
