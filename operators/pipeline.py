@@ -19,17 +19,16 @@ read on Refresh and after each run, never while drawing.
 import dataclasses
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import bpy
 
 from ..uw_addon import config
 from ..uw_addon.blender.scene import add_model
-from ..uw_addon.pipeline import clear_recolour_backup, resume_stages, source_photos, write_summary
+from ..uw_addon.pipeline import (blender_stage_options, clear_recolour_backup, resume_stages, run_stage,
+                                 source_photos, write_summary)
 from ..uw_addon.progress import Progress
-from ..uw_addon.recolour.options import RecolourOptions
-from ..uw_addon.report import PICTURES, remove_stage_pictures, write_report
+from ..uw_addon.report import PICTURES, write_report
 from ..uw_addon.resume import DONE, FAILED, NOT_RUN, STALE, Resume, source_stats, stage_states
 from .arguments import fill_from_settings, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
@@ -235,20 +234,14 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             result["steps"]["blender"] = resume.figures("blender")
             result["skipped"].append("blender")
             return scene
-        resume.start("blender")
-        remove_stage_pictures(out, "blender")  # as the CLI's stage loop: none of the last run's stays
-        clear_recolour_backup(textured)
-        # The report's pictures of this stage, as the CLI's blender stage makes them (the picture
-        # is not an option the stage's record compares: the record is of ``options``).
-        with_pictures = dataclasses.replace(options, recolour_options=dataclasses.replace(
-            options.recolour_options or RecolourOptions(), picture=str(out / PICTURES / "colour_cast.png")))
-        started = time.perf_counter()
-        try:
-            scene = add_model(out / "workspace", textured, out, with_pictures, Progress(), context.scene,
-                              renders=out / PICTURES)
-            scene.setdefault("seconds", round(time.perf_counter() - started, 2))  # as the CLI's record has it
+
+        def work():  # the report's pictures of this stage, as the CLI's blender stage makes them
+            clear_recolour_backup(textured)
+            return add_model(out / "workspace", textured, out, blender_stage_options(options, out), Progress(),
+                             context.scene, renders=out / PICTURES)
+        try:  # the record started, failed or (below) finished as the CLI's stage loop does it
+            scene = run_stage(resume, "blender", out, work)
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
-            resume.fail("blender", str(error) or type(error).__name__)
             report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
             return None
         errors = scene.pop("errors")

@@ -81,7 +81,8 @@ def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_
     assert roles.count("camera") == 6 and roles.count("points") == 1 and roles.count("mesh") >= 1
     # One material for the model, its image the pages as UDIM tiles in order.
     pages = summary["steps"]["surface"]["texture_pages"]
-    (material,) = {slot.material for obj in bpy.data.objects if obj.get("uw_role") == "mesh" for slot in obj.material_slots}
+    (material,) = {slot.material for obj in bpy.data.objects if obj.get("uw_role") == "mesh"
+                   for slot in obj.material_slots}
     (image,) = [node.image for node in material.node_tree.nodes if node.type == "TEX_IMAGE"]
     assert image.source == "TILED" and [tile.number for tile in image.tiles] == [1001 + k for k in range(pages)]
     recolour = summary["steps"]["blender"]["recolour"]

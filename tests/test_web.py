@@ -85,7 +85,8 @@ def test_web_glb_of_a_udim_model_has_every_tile_as_a_page(empty_blend, tmp_path)
     node.image = bpy.data.images.load(str(tmp_path / "page.1001.png"))
     node.image.source = "TILED"
     assert [tile.number for tile in node.image.tiles] == [1001, 1002]
-    material.node_tree.links.new(node.outputs["Color"], material.node_tree.nodes["Principled BSDF"].inputs["Base Color"])
+    shader = material.node_tree.nodes["Principled BSDF"]
+    material.node_tree.links.new(node.outputs["Color"], shader.inputs["Base Color"])
     obj.data.materials.append(material)
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "model.blend"))
     before = sorted(p.name for p in tmp_path.iterdir())

@@ -200,8 +200,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
     from .dense.stage import run_dense
     from .enhance.batch import enhance_batch
     from .reconstruct.sfm import ReconstructError, reconstruct
-    from .recolour.options import RecolourOptions
-    from .report import PICTURES, remove_stage_pictures, write_report
+    from .report import PICTURES, write_report
     from .resume import Resume, source_stats
     from .surface.build import build_surface
 
@@ -245,11 +244,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         from .blender.scene import build_blend
         textured = Path(summary["steps"]["surface"]["textured_mesh"])
         clear_recolour_backup(textured)
-        # The colour cast's picture for the report (not an option the stage's record compares).
-        recolour_options = dataclasses.replace(options.recolour_options or RecolourOptions(),
-                                               picture=str(out_dir / PICTURES / "colour_cast.png"))
-        return build_blend(workspace, textured, out_dir,
-                           dataclasses.replace(options, recolour_options=recolour_options), span,
+        return build_blend(workspace, textured, out_dir, blender_stage_options(options, out_dir), span,
                            renders=out_dir / PICTURES)
 
     def run_web(span):
@@ -281,18 +276,12 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             _stage_pictures(name, out_dir, photo_files, resolved["enhance"], missing_only=True)
             report()
         else:
-            resume.start(name)
-            remove_stage_pictures(out_dir, name)  # none of the last run's stays beside this run's figures
-            report(running=name)
-            stage_started = time.perf_counter()
             try:
-                figures = summary["steps"][name] = works[name](spans[name])
-            except BaseException as error:  # the record's marker says it failed, and why
-                resume.fail(name, "cancelled" if isinstance(error, (Cancelled, KeyboardInterrupt))
-                            else str(error) or type(error).__name__)
+                figures = summary["steps"][name] = run_stage(resume, name, out_dir, lambda: works[name](spans[name]),
+                                                             started=lambda: report(running=name))
+            except BaseException:
                 report(failed=name)
                 raise
-            figures.setdefault("seconds", round(time.perf_counter() - stage_started, 2))
             resume.finish(name, figures)
             _stage_pictures(name, out_dir, photo_files, resolved["enhance"])
             report()
@@ -340,6 +329,39 @@ def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_o
             make(destination)
         except Exception as error:
             logger.warning(f"{name}: {destination.name} for the report not made: {error}")
+
+
+def run_stage(resume, name: str, out_dir: Path, work, started=None) -> dict:
+    """Stage ``name``, which is not up to date, under its record (CLI and panel): the record
+    marked as started, none of the last run's pictures of it left beside this run's figures,
+    then ``started()`` (if given) and ``work()``, whose figures get the stage's ``"seconds"``.
+    Anything raised marks the record failed, with the reason ("cancelled" for a cancel), and
+    goes on up. The caller finishes the record (``resume.finish``) when the figures are good."""
+    from .report import remove_stage_pictures
+    resume.start(name)
+    remove_stage_pictures(out_dir, name)
+    if started is not None:
+        started()
+    began = time.perf_counter()
+    try:
+        figures = work()
+    except BaseException as error:
+        resume.fail(name, "cancelled" if isinstance(error, (Cancelled, KeyboardInterrupt))
+                    else str(error) or type(error).__name__)
+        raise
+    figures.setdefault("seconds", round(time.perf_counter() - began, 2))
+    return figures
+
+
+def blender_stage_options(options: PipelineOptions, out_dir: Path) -> PipelineOptions:
+    """``options`` with the report's colour-cast picture asked of the recolouring, as the
+    blender stage runs it (CLI and panel). The picture is not an option the stage's record
+    compares: the record is of ``options``."""
+    from .recolour.options import RecolourOptions
+    from .report import PICTURES
+    recolour_options = dataclasses.replace(options.recolour_options or RecolourOptions(),
+                                           picture=str(Path(out_dir) / PICTURES / "colour_cast.png"))
+    return dataclasses.replace(options, recolour_options=recolour_options)
 
 
 def clear_recolour_backup(textured_mesh) -> None:
