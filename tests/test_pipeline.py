@@ -84,7 +84,8 @@ def test_blend_holds_cameras_points_and_the_recoloured_mesh(pipeline_run, empty_
     (material,) = {slot.material for obj in bpy.data.objects if obj.get("uw_role") == "mesh"
                    for slot in obj.material_slots}
     (image,) = [node.image for node in material.node_tree.nodes if node.type == "TEX_IMAGE"]
-    assert image.source == "TILED" and [tile.number for tile in image.tiles] == [1001 + k for k in range(pages)]
+    assert image.source == "TILED"
+    assert [(tile.number, tile.label) for tile in image.tiles] == [(1001 + k, f"page {k + 1}") for k in range(pages)]
     recolour = summary["steps"]["blender"]["recolour"]
     assert len(recolour["images"]) == summary["steps"]["surface"]["texture_pages"]
     assert sorted(Path(p).name for p in recolour["written"]) == sorted(recolour["images"])

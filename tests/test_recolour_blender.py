@@ -145,6 +145,9 @@ def test_udim_tiles_and_packed_images(empty_blend, tmp_path):
     tiled.source = "TILED"
     tiled.filepath = str(tmp_path / "hull.<UDIM>.png")
     tiled.tiles.new(tile_number=1002)
+    cv2.imwrite(str(tmp_path / "hull.1003.png"), pages[0])  # on disk, but not a tile of the image
+    for tile in tiled.tiles:
+        tile.label = f"hull {tile.number - 1000}"
     packed, packed_bytes = packed_image(bpy, tmp_path / "packed.png", pages[2])
     obj = textured_object(bpy, "Hull", [tiled, packed], rects=RECTS[:2], through_group=(False, False))
     # Half of the first material's quads move to the second UDIM tile (u + 1).
@@ -170,7 +173,10 @@ def test_udim_tiles_and_packed_images(empty_blend, tmp_path):
     assert new_packed.shape == pages[2].shape and new_packed.dtype == np.uint8
     for path, old in zip(tile_files, tile_bytes):
         assert path.read_bytes() != old and cv2.imread(str(path)).shape == pages[0].shape
+    # The image reloaded the new files, its tiles as they were (Blender's reload alone finds 1003 again).
+    assert [(tile.number, tile.label) for tile in tiled.tiles] == [(1001, "hull 1"), (1002, "hull 2")]
     summary = restore_objects([obj])
+    assert [(tile.number, tile.label) for tile in tiled.tiles] == [(1001, "hull 1"), (1002, "hull 2")]
     assert packed.name in summary["restored"] and bytes(packed.packed_file.data) == packed_bytes
     assert [p.read_bytes() for p in tile_files] == tile_bytes
 

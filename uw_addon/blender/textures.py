@@ -169,6 +169,22 @@ def tile_path(template: str, number: int) -> str:
     return template.replace("<UDIM>", str(number)).replace("<UVTILE>", f"u{u + 1}_v{v + 1}")
 
 
+def reload_image(image) -> None:
+    """``image.reload()``, a UDIM image's tiles kept as they were. Blender's reload looks for the
+    tiles on disk again (bpy 5.0.1, measured): a tile that was removed comes back if its file is
+    there, and every tile's label but the first's goes."""
+    if image.source != "TILED":
+        image.reload()
+        return
+    labels = {tile.number: tile.label for tile in image.tiles}
+    image.reload()
+    for tile in list(image.tiles):
+        if tile.number not in labels:
+            image.tiles.remove(tile)
+    for tile in image.tiles:
+        tile.label = labels[tile.number]
+
+
 def _file_suffix(image) -> str:
     suffix = Path(image.filepath).suffix.lower()
     return suffix or FORMAT_SUFFIX.get(image.file_format, ".png")
@@ -296,7 +312,7 @@ def apply_results(gathered: Gathered, result) -> None:
             continue
         path = Path(bpy.path.abspath(image.filepath, library=image.library)).resolve()
         if path in undone or (image.source == "TILED" and path.parent in {u.parent for u in undone}):
-            image.reload()
+            reload_image(image)
             reloaded.add(image.as_pointer())
     for page in gathered.pages:
         if page.name not in written:
@@ -308,7 +324,7 @@ def apply_results(gathered: Gathered, result) -> None:
             _repack(image, page.new_data)
             image[WRITTEN_KEY] = hashlib.sha1(page.new_data).hexdigest()
         elif image.as_pointer() not in reloaded:
-            image.reload()
+            reload_image(image)
             reloaded.add(image.as_pointer())
 
 
@@ -374,7 +390,7 @@ def restore_objects(objects, progress=None, backup_dir=None) -> dict:
             if WRITTEN_KEY in image:
                 del image[WRITTEN_KEY]
         elif image.as_pointer() not in reloaded:
-            image.reload()
+            reload_image(image)
             reloaded.add(image.as_pointer())
     if not summary["backup"] and not summary["restored"] and not summary["unchanged"]:
         raise RecolourError("no recolour backup found for these objects' textures")

@@ -47,7 +47,7 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
     import numpy as np
 
     from .scene import export_glb
-    from .textures import tile_path
+    from .textures import reload_image, tile_path
     from ..io.images import read_image, write_image
     from . import session
 
@@ -87,7 +87,7 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
                                 [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality])
                     sizes.append(int(max(pixels.shape[:2])))
                 image.filepath = str(Path(pages) / f"{source.stem}.jpg")
-                image.reload()
+                reload_image(image)
             progress.update(0.5, f"exporting {destination.name} (Draco)")
             export_glb(meshes, destination, export_image_format="AUTO",
                        export_draco_mesh_compression_enable=True,
