@@ -240,7 +240,12 @@ def test_one_material_holds_all_pages_as_udim_tiles_and_renders_as_the_pages_did
     assert before.std() > 20  # the pages' pattern is in view
     _assert_same_render(before, after)
 
-    export_glb([obj], tmp_path / "model.glb")
+    images = {i.name for i in bpy.data.images}
+    export_glb([obj], tmp_path / "model.glb")  # with a material per page while it writes (split_pages)
+    after_export = np.empty_like(uv)
+    obj.data.uv_layers.active.uv.foreach_get("vector", after_export)
+    assert np.array_equal(after_export, uv) and [slot.material for slot in obj.material_slots] == [material]
+    assert len(bpy.data.materials) == 1 and {i.name for i in bpy.data.images} == images
     data = (tmp_path / "model.glb").read_bytes()
     gltf = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
     assert [i["name"] for i in gltf["images"]] == [f"textured.{1001 + k}" for k in range(pages)]

@@ -246,6 +246,79 @@ def join_pages(obj, name: str):
     return material
 
 
+def split_pages(obj):
+    """For the glTF exporter: an object whose one material colours with one UDIM image gets a
+    material per tile (a copy of its own, named ``<material>.<tile>``, with the tile's file
+    as a plain image) and each face's UVs back in 0..1. Returns what puts it all back (the
+    UVs bit for bit: u + k - k is exact in float32 for k < 10), or None when ``obj`` is not
+    such an object or a face lies on a tile the image has not.
+
+    Why: Blender's exporter splits a tiled image into materials itself, in Python, face by
+    face: 85 s for a 270,000-face model with two pages against 0.8 s for the same model with
+    a material per page (bpy 5.0.1, measured); the pipeline's model.glb came out byte for
+    byte the same either way, in 1.3 s with this."""
+    import bpy
+    import numpy as np
+
+    from .textures import base_colour_image_nodes, tile_path
+    mesh = obj.data
+    if obj.type != "MESH" or len(obj.material_slots) != 1 or mesh.uv_layers.active is None or not mesh.polygons:
+        return None
+    material = obj.material_slots[0].material
+    nodes = base_colour_image_nodes(material)
+    if len(nodes) != 1 or nodes[0][0].image is None or nodes[0][0].image.source != "TILED":
+        return None
+    node, image = nodes[0][0], nodes[0][0].image
+    if image.packed_file is not None or len(image.packed_files):
+        return None
+    layer = mesh.uv_layers.active
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    layer.uv.foreach_get("vector", uv)
+    corners = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", corners)
+    face_of_corner = np.repeat(np.arange(len(corners)), corners)
+    mean_u = np.bincount(face_of_corner, uv[0::2]) / corners
+    mean_v = np.bincount(face_of_corner, uv[1::2]) / corners
+    column, row = np.floor(mean_u).astype(np.int64), np.floor(mean_v).astype(np.int64)
+    face_tile = 1001 + column + 10 * row
+    numbers = [tile.number for tile in image.tiles]
+    if not np.isin(face_tile, numbers).all() or ((column < 0) | (column > 9)).any():
+        return None
+    original_slots = np.empty(len(corners), np.int32)
+    mesh.polygons.foreach_get("material_index", original_slots)
+    slot_index = np.empty(len(corners), np.int32)
+    shifted = uv.copy()
+    shifted[0::2] -= np.repeat(column, corners).astype(np.float32)
+    shifted[1::2] -= np.repeat(row, corners).astype(np.float32)
+    template = bpy.path.abspath(image.filepath, library=image.library)
+    made_materials, made_images = [], []
+    mesh.materials.clear()
+    for slot, number in enumerate(numbers):
+        page = bpy.data.images.load(tile_path(template, number), check_existing=False)
+        page.colorspace_settings.name = image.colorspace_settings.name
+        page.alpha_mode = image.alpha_mode
+        copy = material.copy()
+        copy.name = f"{material.name}.{number}"
+        next(n for n in copy.node_tree.nodes if n.name == node.name).image = page
+        mesh.materials.append(copy)
+        made_materials.append(copy)
+        made_images.append(page)
+        slot_index[face_tile == number] = slot
+    mesh.polygons.foreach_set("material_index", slot_index)
+    layer.uv.foreach_set("vector", shifted)
+
+    def restore():
+        layer.uv.foreach_set("vector", uv)
+        mesh.materials.clear()
+        mesh.materials.append(material)
+        mesh.polygons.foreach_set("material_index", original_slots)
+        for made in made_materials:
+            bpy.data.materials.remove(made)
+        for made in made_images:
+            bpy.data.images.remove(made)
+    return restore
+
+
 def shade_photo_material(material, shading: str = "principled") -> None:
     """A material whose colour is a photo texture, as an exhibition shows it.
 
@@ -280,19 +353,25 @@ def shade_photo_material(material, shading: str = "principled") -> None:
 
 def export_glb(objects, destination: Path, **exporter_options) -> Path:
     """The given objects (with their textures) as one binary glTF, written atomically;
-    ``exporter_options`` go to Blender's glTF exporter as they are (Draco, image format...)."""
+    ``exporter_options`` go to Blender's glTF exporter as they are (Draco, image format...).
+    An object coloured by UDIM pages goes out with a material per page (:func:`split_pages`),
+    and is as it was afterwards."""
     import bpy
 
     from ..io.files import atomic_path
     view_layer = bpy.context.view_layer
     selected, active = set(bpy.context.selected_objects), view_layer.objects.active
+    restores = []
     try:
         for obj in view_layer.objects:
             obj.select_set(obj in objects)
+        restores = [restore for restore in map(split_pages, objects) if restore is not None]
         with atomic_path(destination) as tmp:
             bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
                                       export_yup=True, export_apply=True, **exporter_options)
-    finally:  # the user's selection is theirs
+    finally:  # the user's selection and materials are theirs
+        for restore in restores:
+            restore()
         for obj in view_layer.objects:
             obj.select_set(obj in selected)
         view_layer.objects.active = active
