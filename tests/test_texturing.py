@@ -255,6 +255,29 @@ def test_one_material_holds_all_pages_as_udim_tiles_and_renders_as_the_pages_did
     _assert_same_render(before, _render_from_above(bpy, tmp_path / "glb.png"))
 
 
+def test_split_pages_leaves_an_object_as_it_is_when_a_tile_cannot_be_read(tmp_path, empty_blend):
+    """The export's material per page needs every tile's file; without one, nothing changes
+    (the exporter's own split then writes what it can)."""
+    from uw_addon.blender.scene import join_pages, split_pages
+    bpy = empty_blend
+    textured, _ = _textured_plane(tmp_path, TextureOptions(page_size=128), plates_mesh)
+    bpy.ops.wm.obj_import(filepath=str(write_obj(textured, tmp_path / "textured")), forward_axis="Y", up_axis="Z")
+    (obj,) = [o for o in bpy.data.objects if o.type == "MESH"]
+    material = join_pages(obj, "textured")
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers.active.uv.foreach_get("vector", uv)
+    images = {i.name for i in bpy.data.images}
+    restore = split_pages(obj)
+    assert len(obj.material_slots) == len(textured.pages)
+    restore()
+    (tmp_path / "textured" / "textured.1002.png").unlink()
+    assert split_pages(obj) is None
+    after = np.empty_like(uv)
+    obj.data.uv_layers.active.uv.foreach_get("vector", after)
+    assert np.array_equal(after, uv) and [slot.material for slot in obj.material_slots] == [material]
+    assert {i.name for i in bpy.data.images} == images and len(bpy.data.materials) == 1
+
+
 def test_unlit_shading_reaches_the_glb_as_khr_materials_unlit(tmp_path, empty_blend):
     """For exhibition viewers: the pages through an unlit material, which Blender's glTF exporter
     writes as KHR_materials_unlit and its importer reads back with the same pages."""

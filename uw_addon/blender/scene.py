@@ -192,8 +192,8 @@ def join_pages(obj, name: str):
     object is left as it is) when a slot's base colour is not one image named as a page.
 
     What it changes nothing of: Blender samples tile 1001 + k at u + k as it sampled page k
-    at u (the tests render both); the recolouring reads and writes the same files; the glTF
-    exporter writes a tiled image as one material per tile, so the .glb keeps its pages."""
+    at u (the tests render both); the recolouring reads and writes the same files; the .glb
+    has a material per page again (:func:`export_glb`)."""
     import bpy
     import numpy as np
 
@@ -266,8 +266,8 @@ def split_pages(obj):
         return None
     material = obj.material_slots[0].material
     nodes = base_colour_image_nodes(material)
-    if len(nodes) != 1 or nodes[0][0].image is None or nodes[0][0].image.source != "TILED":
-        return None
+    if len(nodes) != 1 or nodes[0][1] or nodes[0][0].image is None or nodes[0][0].image.source != "TILED":
+        return None  # (an image node inside a node group: the exporter's own split)
     node, image = nodes[0][0], nodes[0][0].image
     if image.packed_file is not None or len(image.packed_files):
         return None
@@ -292,9 +292,15 @@ def split_pages(obj):
     shifted[1::2] -= np.repeat(row, corners).astype(np.float32)
     template = bpy.path.abspath(image.filepath, library=image.library)
     made_materials, made_images = [], []
+    try:
+        for number in numbers:
+            made_images.append(bpy.data.images.load(tile_path(template, number), check_existing=False))
+    except RuntimeError:  # a tile's file that cannot be read: the exporter's own split says so
+        for made in made_images:
+            bpy.data.images.remove(made)
+        return None
     mesh.materials.clear()
-    for slot, number in enumerate(numbers):
-        page = bpy.data.images.load(tile_path(template, number), check_existing=False)
+    for slot, (number, page) in enumerate(zip(numbers, made_images)):
         page.colorspace_settings.name = image.colorspace_settings.name
         page.alpha_mode = image.alpha_mode
         copy = material.copy()
@@ -302,7 +308,6 @@ def split_pages(obj):
         next(n for n in copy.node_tree.nodes if n.name == node.name).image = page
         mesh.materials.append(copy)
         made_materials.append(copy)
-        made_images.append(page)
         slot_index[face_tile == number] = slot
     mesh.polygons.foreach_set("material_index", slot_index)
     layer.uv.foreach_set("vector", shifted)
