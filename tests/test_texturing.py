@@ -255,9 +255,37 @@ def test_one_material_holds_all_pages_as_udim_tiles_and_renders_as_the_pages_did
     _assert_same_render(before, _render_from_above(bpy, tmp_path / "glb.png"))
 
 
-def test_split_pages_leaves_an_object_as_it_is_when_a_tile_cannot_be_read(tmp_path, empty_blend):
-    """The export's material per page needs every tile's file; without one, nothing changes
-    (the exporter's own split then writes what it can)."""
+def test_pages_beyond_the_tenth_go_on_the_next_row_of_tiles(tmp_path, empty_blend):
+    """UDIM has ten tiles to a row: page 11 is tile 1011, at v + 1. Twelve pages, each its own
+    colour ramp on a band of the plane, render the same joined (and from the .glb) as apart."""
+    from uw_addon.blender.scene import export_glb, join_pages
+    from uw_addon.surface.texture import TexturedMesh
+    bpy = empty_blend
+    vertices, faces = plane_mesh(48, 2.0)
+    uvs = ((vertices[:, :2] + 2.0) / 4.0).astype(np.float32)
+    face_page = np.minimum(((vertices[faces].mean(axis=1)[:, 0] + 2.0) / 4.0 * 12).astype(np.int32), 11)
+    ramp = np.linspace(0, 255, 64)
+    pages = [np.stack(np.broadcast_arrays(ramp[None, :], ramp[:, None], np.full((64, 64), 20.0 * k)), -1)
+             .astype(np.uint8) for k in range(12)]
+    textured = TexturedMesh(vertices.astype(np.float32), faces.astype(np.int32), uvs, face_page,
+                            np.arange(len(vertices)), pages, np.zeros(len(faces), np.int32))
+    bpy.ops.wm.obj_import(filepath=str(write_obj(textured, tmp_path / "textured")), forward_axis="Y", up_axis="Z")
+    (obj,) = [o for o in bpy.data.objects if o.type == "MESH"]
+    before = _render_from_above(bpy, tmp_path / "before.png")
+    material = join_pages(obj, "textured")
+    (image,) = [n.image for n in material.node_tree.nodes if n.type == "TEX_IMAGE"]
+    assert [(t.number, t.label) for t in image.tiles] == [(1001 + k, f"page {k + 1}") for k in range(10)] + [
+        (1011, "page 11"), (1012, "page 12")]
+    _assert_same_render(before, _render_from_above(bpy, tmp_path / "after.png"))
+    export_glb([obj], tmp_path / "model.glb")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(tmp_path / "model.glb"))
+    _assert_same_render(before, _render_from_above(bpy, tmp_path / "glb.png"))
+
+
+def test_split_pages_leaves_an_object_as_it_is_when_it_cannot_split_it(tmp_path, empty_blend):
+    """The export's material per page needs every tile's file and a mesh of this object alone;
+    without them nothing changes (the exporter's own split then writes what it can)."""
     from uw_addon.blender.scene import join_pages, split_pages
     bpy = empty_blend
     textured, _ = _textured_plane(tmp_path, TextureOptions(page_size=128), plates_mesh)
@@ -270,6 +298,9 @@ def test_split_pages_leaves_an_object_as_it_is_when_a_tile_cannot_be_read(tmp_pa
     restore = split_pages(obj)
     assert len(obj.material_slots) == len(textured.pages)
     restore()
+    other = bpy.data.objects.new("other", obj.data)  # a mesh two objects share: left alone
+    assert split_pages(obj) is None
+    bpy.data.objects.remove(other)
     (tmp_path / "textured" / "textured.1002.png").unlink()
     assert split_pages(obj) is None
     after = np.empty_like(uv)

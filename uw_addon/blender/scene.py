@@ -185,11 +185,26 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
 _PAGE_FILE = re.compile(r"\.(1\d{3})\.[^.]+$")  # name.1001.png: a UDIM tile's file (page_file_name)
 
 
+def _tile_offsets(numbers) -> tuple:
+    """(column, row) of UDIM tiles: tile 1001 + c + 10 r spans u in [c, c + 1], v in [r, r + 1]."""
+    import numpy as np
+    offset = np.asarray(numbers, np.int64) - 1001
+    return offset % 10, offset // 10
+
+
+def _plain_data_slots(obj) -> bool:
+    """Slots whose materials are the mesh's own, on a mesh of this object alone: what
+    join_pages and split_pages change (an object-linked slot or a shared mesh is left alone)."""
+    return obj.data.users == 1 and all(slot.link == "DATA" for slot in obj.material_slots)
+
+
 def join_pages(obj, name: str):
     """The OBJ importer's one material per page as one material for all pages: its image is
-    the pages as the tiles of one UDIM image (page k is tile 1001 + k, labelled "page k+1"),
-    and each face's UVs move k tiles to the right. Returns the material, or None (and the
-    object is left as it is) when a slot's base colour is not one image named as a page.
+    the pages as the tiles of one UDIM image (page k, from 1, on tile 1000 + k, labelled
+    "page k"), and each face's UVs move onto its page's tile (u + 1 per page, a row up
+    every ten). Returns the material, or None, with the object left as it is, when a slot's
+    base colour is not one image file named as a page (``name.1001.png``), the pages are
+    not one folder's tiles of one name, or one cannot be read.
 
     What it changes nothing of: Blender samples tile 1001 + k at u + k as it sampled page k
     at u (the tests render both); the recolouring reads and writes the same files; the .glb
@@ -199,39 +214,55 @@ def join_pages(obj, name: str):
 
     from .textures import base_colour_image_nodes
     mesh = obj.data
+    if not obj.material_slots or mesh.uv_layers.active is None or not _plain_data_slots(obj):
+        return None
     materials = [slot.material for slot in obj.material_slots]
-    tiles, images = [], []
+    tiles, images, templates = [], [], set()
     for material in materials:
         nodes = base_colour_image_nodes(material)
-        image = nodes[0][0].image if len(nodes) == 1 else None
-        match = _PAGE_FILE.search(image.filepath) if image is not None and image.source == "FILE" else None
-        if match is None or image.packed_file is not None:
+        image = nodes[0][0].image if len(nodes) == 1 and not nodes[0][1] else None
+        if image is None or image.source != "FILE" or image.packed_file is not None:
+            return None
+        path = bpy.path.abspath(image.filepath, library=image.library)
+        match = _PAGE_FILE.search(path)
+        if match is None:
             return None
         tiles.append(int(match.group(1)))
         images.append(image)
-    if not materials or len(set(tiles)) != len(tiles) or mesh.uv_layers.active is None:
+        templates.add(path[:match.start(1)] + "<UDIM>" + path[match.end(1):])
+    if len(set(tiles)) != len(tiles) or len(templates) != 1:
         return None
-    slot = np.empty(len(mesh.polygons), np.int32)
-    mesh.polygons.foreach_get("material_index", slot)
-    corners = np.empty(len(mesh.polygons), np.int32)
-    mesh.polygons.foreach_get("loop_total", corners)  # a face's corners follow the one before's
-    shift = np.repeat(np.asarray(tiles, np.float32)[slot] - 1001, corners)
-    uv = np.empty(len(mesh.loops) * 2, np.float32)
-    layer = mesh.uv_layers.active
-    layer.uv.foreach_get("vector", uv)
-    uv[0::2] += shift
-    layer.uv.foreach_set("vector", uv)
-
-    first = images[int(np.argmin(tiles))]
-    tiled = bpy.data.images.load(first.filepath, check_existing=False)
+    first = int(np.argmin(tiles))
+    try:
+        tiled = bpy.data.images.load(bpy.path.abspath(images[first].filepath, library=images[first].library),
+                                     check_existing=False)
+    except RuntimeError:  # the first page cannot be read
+        return None
     tiled.source = "TILED"  # Blender finds the folder's name.<UDIM>.png tiles and renames the path
+    if not set(tiles) <= {tile.number for tile in tiled.tiles}:  # a page missing on disk
+        bpy.data.images.remove(tiled)
+        return None
     for tile in list(tiled.tiles):
         if tile.number not in tiles:  # another run's page left in the folder
             tiled.tiles.remove(tile)
     for tile in tiled.tiles:
-        tile.label = f"page {tiles.index(tile.number) + 1}"
+        tile.label = f"page {tile.number - 1000}"
     tiled.name = Path(tiled.filepath).name
-    material = materials[int(np.argmin(tiles))]
+    tiled.colorspace_settings.name = images[first].colorspace_settings.name
+    tiled.alpha_mode = images[first].alpha_mode
+
+    slot = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("material_index", slot)
+    corners = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", corners)  # a face's corners follow the one before's
+    column, row = _tile_offsets(tiles)
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    layer = mesh.uv_layers.active
+    layer.uv.foreach_get("vector", uv)
+    uv[0::2] += np.repeat(column.astype(np.float32)[slot], corners)
+    uv[1::2] += np.repeat(row.astype(np.float32)[slot], corners)
+    layer.uv.foreach_set("vector", uv)
+    material = materials[first]
     base_colour_image_nodes(material)[0][0].image = tiled
     material.name = name
     mesh.materials.clear()
@@ -250,8 +281,9 @@ def split_pages(obj):
     """For the glTF exporter: an object whose one material colours with one UDIM image gets a
     material per tile (a copy of its own, named ``<material>.<tile>``, with the tile's file
     as a plain image) and each face's UVs back in 0..1. Returns what puts it all back (the
-    UVs bit for bit: u + k - k is exact in float32 for k < 10), or None when ``obj`` is not
-    such an object or a face lies on a tile the image has not.
+    UVs bit for bit: u + k - k is exact in float32 for k < 10), or None, with nothing
+    changed, when ``obj`` is not such an object, a face lies on a tile the image has not, or
+    a tile's file cannot be read.
 
     Why: Blender's exporter splits a tiled image into materials itself, in Python, face by
     face: 85 s for a 270,000-face model with two pages against 0.8 s for the same model with
@@ -263,6 +295,8 @@ def split_pages(obj):
     from .textures import base_colour_image_nodes, tile_path
     mesh = obj.data
     if obj.type != "MESH" or len(obj.material_slots) != 1 or mesh.uv_layers.active is None or not mesh.polygons:
+        return None
+    if not _plain_data_slots(obj):
         return None
     material = obj.material_slots[0].material
     nodes = base_colour_image_nodes(material)
@@ -277,19 +311,14 @@ def split_pages(obj):
     corners = np.empty(len(mesh.polygons), np.int32)
     mesh.polygons.foreach_get("loop_total", corners)
     face_of_corner = np.repeat(np.arange(len(corners)), corners)
-    mean_u = np.bincount(face_of_corner, uv[0::2]) / corners
-    mean_v = np.bincount(face_of_corner, uv[1::2]) / corners
-    column, row = np.floor(mean_u).astype(np.int64), np.floor(mean_v).astype(np.int64)
+    column = np.floor(np.bincount(face_of_corner, uv[0::2]) / corners).astype(np.int64)
+    row = np.floor(np.bincount(face_of_corner, uv[1::2]) / corners).astype(np.int64)
     face_tile = 1001 + column + 10 * row
     numbers = [tile.number for tile in image.tiles]
-    if not np.isin(face_tile, numbers).all() or ((column < 0) | (column > 9)).any():
+    if ((column < 0) | (column > 9) | (row < 0)).any() or not np.isin(face_tile, numbers).all():
         return None
     original_slots = np.empty(len(corners), np.int32)
     mesh.polygons.foreach_get("material_index", original_slots)
-    slot_index = np.empty(len(corners), np.int32)
-    shifted = uv.copy()
-    shifted[0::2] -= np.repeat(column, corners).astype(np.float32)
-    shifted[1::2] -= np.repeat(row, corners).astype(np.float32)
     template = bpy.path.abspath(image.filepath, library=image.library)
     made_materials, made_images = [], []
     try:
@@ -299,18 +328,6 @@ def split_pages(obj):
         for made in made_images:
             bpy.data.images.remove(made)
         return None
-    mesh.materials.clear()
-    for slot, (number, page) in enumerate(zip(numbers, made_images)):
-        page.colorspace_settings.name = image.colorspace_settings.name
-        page.alpha_mode = image.alpha_mode
-        copy = material.copy()
-        copy.name = f"{material.name}.{number}"
-        next(n for n in copy.node_tree.nodes if n.name == node.name).image = page
-        mesh.materials.append(copy)
-        made_materials.append(copy)
-        slot_index[face_tile == number] = slot
-    mesh.polygons.foreach_set("material_index", slot_index)
-    layer.uv.foreach_set("vector", shifted)
 
     def restore():
         layer.uv.foreach_set("vector", uv)
@@ -321,6 +338,27 @@ def split_pages(obj):
             bpy.data.materials.remove(made)
         for made in made_images:
             bpy.data.images.remove(made)
+
+    try:
+        mesh.materials.clear()
+        slot_index = np.empty(len(corners), np.int32)
+        for slot, (number, page) in enumerate(zip(numbers, made_images)):
+            page.colorspace_settings.name = image.colorspace_settings.name
+            page.alpha_mode = image.alpha_mode
+            copy = material.copy()
+            made_materials.append(copy)
+            copy.name = f"{material.name}.{number}"
+            next(n for n in copy.node_tree.nodes if n.name == node.name).image = page
+            mesh.materials.append(copy)
+            slot_index[face_tile == number] = slot
+        mesh.polygons.foreach_set("material_index", slot_index)
+        shifted = uv.copy()
+        shifted[0::2] -= np.repeat(column, corners).astype(np.float32)
+        shifted[1::2] -= np.repeat(row, corners).astype(np.float32)
+        layer.uv.foreach_set("vector", shifted)
+    except BaseException:  # half split: as it was, then the error
+        restore()
+        raise
     return restore
 
 
@@ -370,7 +408,10 @@ def export_glb(objects, destination: Path, **exporter_options) -> Path:
     try:
         for obj in view_layer.objects:
             obj.select_set(obj in objects)
-        restores = [restore for restore in map(split_pages, objects) if restore is not None]
+        for obj in objects:  # each restore kept as soon as it exists: the finally puts back all made
+            restore = split_pages(obj)
+            if restore is not None:
+                restores.append(restore)
         with atomic_path(destination) as tmp:
             bpy.ops.export_scene.gltf(filepath=str(tmp), export_format="GLB", use_selection=True,
                                       export_yup=True, export_apply=True, **exporter_options)

@@ -70,8 +70,10 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
         progress.update(0.2, f"pages at most {options.page_size} texels, {count} of them")
         with tempfile.TemporaryDirectory(prefix=".uw_web_pages.", dir=destination.parent) as pages:
             sizes = []
-            for image in sorted(images, key=lambda i: i.name):
-                source = Path(bpy.path.abspath(image.filepath))
+            for index, image in enumerate(sorted(images, key=lambda i: i.name)):
+                source = Path(bpy.path.abspath(image.filepath, library=image.library))
+                folder = Path(pages) / str(index)  # one per image: two pages of one name do not meet
+                folder.mkdir()
                 numbers = [tile.number for tile in image.tiles] if image.source == "TILED" else [None]
                 for number in numbers:  # a UDIM image: every tile's file (name.<UDIM>.png)
                     tile = Path(tile_path(str(source), number)) if number else source
@@ -83,10 +85,10 @@ def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress
                                             interpolation=cv2.INTER_AREA)
                     if pixels.dtype != np.uint8:  # 16-bit pages: JPEG holds 8 bits
                         pixels = (pixels / (np.iinfo(pixels.dtype).max / 255.0)).round().astype(np.uint8)
-                    write_image(Path(pages) / f"{tile.stem}.jpg", pixels[..., :3] if pixels.ndim == 3 else pixels,
+                    write_image(folder / f"{tile.stem}.jpg", pixels[..., :3] if pixels.ndim == 3 else pixels,
                                 [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality])
                     sizes.append(int(max(pixels.shape[:2])))
-                image.filepath = str(Path(pages) / f"{source.stem}.jpg")
+                image.filepath = str(folder / f"{source.stem}.jpg")
                 reload_image(image)
             progress.update(0.5, f"exporting {destination.name} (Draco)")
             export_glb(meshes, destination, export_image_format="AUTO",

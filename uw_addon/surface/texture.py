@@ -551,8 +551,8 @@ def _write_rows(stream, template: str, rows: np.ndarray, chunk: int = 200_000) -
 def page_file_name(name: str, page: int, image_format: str = "png") -> str:
     """Page ``page`` (from 0) as a UDIM tile's file: ``name.1001.png``, ``name.1002.png``... The
     OBJ gives each page its own material; Blender reads the same files as the tiles of one image
-    (one material for all pages, :func:`uw_addon.blender.scene.join_pages`), and its glTF exporter
-    writes a tiled image as one material per tile, named in order."""
+    (one material for all pages, :func:`uw_addon.blender.scene.join_pages`), and the .glb has a
+    material per page again, named in order (:func:`uw_addon.blender.scene.export_glb`)."""
     return f"{name}.{1001 + page}.{image_format}"
 
 
