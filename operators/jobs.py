@@ -160,12 +160,19 @@ class JobOperator:
     def invoke(self, context, event):  # from the UI as from a script: execute starts the job
         return self.execute(context)
 
+    def refused_redo(self, title: str) -> bool:
+        """True (and reported) when this run is a redo the job cannot make (``no_redo_reason``):
+        :meth:`start_job` asks it first; an ``execute`` that prepares files can ask it before."""
+        if self.options.is_repeat and self.no_redo_reason:
+            self.report({"ERROR"}, f"{title} cannot be adjusted after it ran: {self.no_redo_reason}; "
+                                   "set the options in the panel and run it again")
+            return True
+        return False
+
     def start_job(self, context, work, title: str):
         self._title = title
         repeat = self.options.is_repeat
-        if repeat and self.no_redo_reason:
-            self.report({"ERROR"}, f"{title} cannot be adjusted after it ran: {self.no_redo_reason}; "
-                                   "set the options in the panel and run it again")
+        if self.refused_redo(title):
             return {"CANCELLED"}
         if bpy.app.background or context.window is None or repeat:
             progress = Progress(StderrReporter())

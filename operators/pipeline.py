@@ -153,6 +153,9 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         if self.only_stage == "blender":
             self.report({"ERROR"}, "Pipeline: the blender stage runs with Run Whole Pipeline (it imports the model)")
             return {"CANCELLED"}
+        title = f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline"
+        if self.refused_redo(title):  # before the options file is written
+            return {"CANCELLED"}
         handle, options_file = tempfile.mkstemp(prefix="uw_pipeline_", suffix=".toml")
         os.close(handle)
         try:
@@ -174,10 +177,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
                 refresh_states(images, out, options)
 
         self._rows = (images, out, options)
-        started = self.start_job(context, work, f"Pipeline: {self.only_stage}" if self.only_stage else "Pipeline")
-        if "CANCELLED" in started and os.path.exists(options_file):  # refused (a repeat): work never ran
-            os.unlink(options_file)
-        return started
+        return self.start_job(context, work, title)
 
     def finish(self, context, result):
         steps = result.get("steps", {})
