@@ -204,7 +204,7 @@ def _assert_same_render(before, after):
 def test_one_material_holds_all_pages_as_udim_tiles_and_renders_as_the_pages_did(tmp_path, empty_blend):
     """join_pages: the OBJ's material per page becomes one material whose image has the pages as
     tiles 1001, 1002... in order. Blender renders the model as it rendered the OBJ's materials
-    (to a level of 255 in a pixel or so), and its glTF exporter writes the pages again as one material each."""
+    (to a level of 255 in a pixel or so), and export_glb writes the pages again as one material each."""
     import json
     import struct
 

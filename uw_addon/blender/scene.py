@@ -185,13 +185,6 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
 _PAGE_FILE = re.compile(r"\.(1\d{3})\.[^.]+$")  # name.1001.png: a UDIM tile's file (page_file_name)
 
 
-def _tile_offsets(numbers) -> tuple:
-    """(column, row) of UDIM tiles: tile 1001 + c + 10 r spans u in [c, c + 1], v in [r, r + 1]."""
-    import numpy as np
-    offset = np.asarray(numbers, np.int64) - 1001
-    return offset % 10, offset // 10
-
-
 def _plain_data_slots(obj) -> bool:
     """Slots whose materials are the mesh's own, on a mesh of this object alone: what
     join_pages and split_pages change (an object-linked slot or a shared mesh is left alone)."""
@@ -212,15 +205,17 @@ def join_pages(obj, name: str):
     import bpy
     import numpy as np
 
+    from ..geometry.raster import udim_offset
     from .textures import base_colour_image_nodes
     mesh = obj.data
     if not obj.material_slots or mesh.uv_layers.active is None or not _plain_data_slots(obj):
         return None
     materials = [slot.material for slot in obj.material_slots]
-    tiles, images, templates = [], [], set()
+    tiles, images, templates, image_nodes = [], [], set(), []
     for material in materials:
         nodes = base_colour_image_nodes(material)
-        image = nodes[0][0].image if len(nodes) == 1 and not nodes[0][1] else None
+        image_nodes.append(nodes[0][0] if len(nodes) == 1 and not nodes[0][1] else None)
+        image = image_nodes[-1].image if image_nodes[-1] is not None else None
         if image is None or image.source != "FILE" or image.packed_file is not None:
             return None
         path = bpy.path.abspath(image.filepath, library=image.library)
@@ -255,7 +250,7 @@ def join_pages(obj, name: str):
     mesh.polygons.foreach_get("material_index", slot)
     corners = np.empty(len(mesh.polygons), np.int32)
     mesh.polygons.foreach_get("loop_total", corners)  # a face's corners follow the one before's
-    column, row = _tile_offsets(tiles)
+    column, row = udim_offset(tiles)
     uv = np.empty(len(mesh.loops) * 2, np.float32)
     layer = mesh.uv_layers.active
     layer.uv.foreach_get("vector", uv)
@@ -263,7 +258,7 @@ def join_pages(obj, name: str):
     uv[1::2] += np.repeat(row.astype(np.float32)[slot], corners)
     layer.uv.foreach_set("vector", uv)
     material = materials[first]
-    base_colour_image_nodes(material)[0][0].image = tiled
+    image_nodes[first].image = tiled
     material.name = name
     mesh.materials.clear()
     mesh.materials.append(material)
@@ -292,6 +287,7 @@ def split_pages(obj):
     import bpy
     import numpy as np
 
+    from ..geometry.raster import udim_offset, udim_tile_at
     from .textures import base_colour_image_nodes, tile_path
     mesh = obj.data
     if obj.type != "MESH" or len(obj.material_slots) != 1 or mesh.uv_layers.active is None or not mesh.polygons:
@@ -311,11 +307,12 @@ def split_pages(obj):
     corners = np.empty(len(mesh.polygons), np.int32)
     mesh.polygons.foreach_get("loop_total", corners)
     face_of_corner = np.repeat(np.arange(len(corners)), corners)
-    column = np.floor(np.bincount(face_of_corner, uv[0::2]) / corners).astype(np.int64)
-    row = np.floor(np.bincount(face_of_corner, uv[1::2]) / corners).astype(np.int64)
-    face_tile = 1001 + column + 10 * row
+    face_uv = np.stack([np.bincount(face_of_corner, uv[0::2]), np.bincount(face_of_corner, uv[1::2])], 1)
+    face_uv /= corners[:, None]
+    face_tile = udim_tile_at(face_uv)
+    column, row = udim_offset(face_tile)
     numbers = [tile.number for tile in image.tiles]
-    if ((column < 0) | (column > 9) | (row < 0)).any() or not np.isin(face_tile, numbers).all():
+    if (face_uv < 0).any() or (face_uv[:, 0] >= 10).any() or not np.isin(face_tile, numbers).all():
         return None
     original_slots = np.empty(len(corners), np.int32)
     mesh.polygons.foreach_get("material_index", original_slots)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry.raster import coverage_mask
+from ..geometry.raster import coverage_mask, udim_offset
 from ..recolour.backup import default_backup_dir, restore
 from ..recolour.engine import recolour
 from ..recolour.options import MANIFEST, RecolourError, RecolourOptions, TexturePage
@@ -165,7 +165,7 @@ def _is_linear(image) -> bool:
 
 
 def tile_path(template: str, number: int) -> str:
-    u, v = (number - 1001) % 10, (number - 1001) // 10
+    u, v = udim_offset(number)
     return template.replace("<UDIM>", str(number)).replace("<UVTILE>", f"u{u + 1}_v{v + 1}")
 
 

@@ -30,12 +30,23 @@ _STRIP_ROWS = 256    # rows per strip: the difference array stays small (8K wide
 _MAX_SPANS = 1 << 20  # (triangle, row) pairs computed at once (memory)
 
 
-def udim_tile(uv_triangles: np.ndarray) -> np.ndarray:
-    """UDIM tile number (1001 + u + 10 v) of each triangle, from its centroid."""
-    centre = uv_triangles.mean(axis=1)
-    u = np.floor(centre[:, 0]).astype(np.int64)
-    v = np.floor(centre[:, 1]).astype(np.int64)
+def udim_tile_at(uv_points: np.ndarray) -> np.ndarray:
+    """UDIM tile number (1001 + u + 10 v, u and v floored) of each (N, 2) UV point."""
+    u = np.floor(uv_points[:, 0]).astype(np.int64)
+    v = np.floor(uv_points[:, 1]).astype(np.int64)
     return 1001 + u + 10 * v
+
+
+def udim_tile(uv_triangles: np.ndarray) -> np.ndarray:
+    """UDIM tile number of each triangle, from its centroid (:func:`udim_tile_at`)."""
+    return udim_tile_at(uv_triangles.mean(axis=1))
+
+
+def udim_offset(tile):
+    """(column, row) of UDIM tile numbers (ints or an array): tile 1001 + c + 10 r spans
+    u in [c, c + 1], v in [r, r + 1]."""
+    offset = np.asarray(tile, np.int64) - 1001
+    return offset % 10, offset // 10
 
 
 def coverage_mask(uv_triangles: np.ndarray, width: int, height: int, erode_px: int = 1,
@@ -50,7 +61,7 @@ def coverage_mask(uv_triangles: np.ndarray, width: int, height: int, erode_px: i
     tris = np.asarray(uv_triangles, dtype=np.float64).reshape(-1, 3, 2)
     if tile is not None and len(tris):
         tris = tris[udim_tile(tris) == tile]
-        tris = tris - np.array([(tile - 1001) % 10, (tile - 1001) // 10], np.float64)
+        tris = tris - np.array(udim_offset(tile), np.float64)
     # Texel (row i, column j) has its centre at x = j, y = i here: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H.
     x, y, first_row, last_row, _kept = _scan_setup(tris[..., 0] * width - 0.5, (1.0 - tris[..., 1]) * height - 0.5,
                                                    width, height)
