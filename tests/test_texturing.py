@@ -489,6 +489,24 @@ def test_a_mesh_no_photo_sees_and_missing_photos_get_clear_messages(tmp_path):
     assert (textured.face_camera >= 0).all()
 
 
+def test_pages_that_would_not_fit_in_memory_are_refused_before_any_work(tmp_path, monkeypatch):
+    """64 pages of 65536 texels (over 800 GB): a clear message naming what they need and what is
+    free, before a face is unwrapped or a photo read."""
+    from uw_addon.surface import texture
+    from uw_addon.progress import available_memory
+    assert available_memory() is not None  # Linux: MemAvailable
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cameras = _photos(tmp_path, K, [(-0.4, -0.3, 3.0), (0.4, 0.2, 3.2)])
+    read = []
+    monkeypatch.setattr(texture, "read_image", lambda path, *a: read.append(path))
+    monkeypatch.setattr(texture, "unwrap", lambda *a, **k: read.append("unwrap"))
+    vertices, faces = plane_mesh(12, 1.0)
+    with pytest.raises(texture.TexturingError, match=r"64 pages of 65536 texels need about \d+\.\d GiB, "
+                                                     r"\d+\.\d GiB are free: use smaller or fewer pages"):
+        texture_mesh(vertices, faces, cameras, TextureOptions(page_size=65536, max_pages=64))
+    assert read == []
+
+
 def test_levelling_evens_out_exposure_and_white_balance(tmp_path):
     """Three photos of the plane a stop apart and with a 10% colour cast each: the texels of the
     graph cut without levelling show the steps; levelled, they match the true surface within a

@@ -353,6 +353,22 @@ def signals_held(signals=(signal.SIGINT,)):
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
+def available_memory() -> int | None:
+    """Bytes the system can still give the work (Linux's MemAvailable; None where unknown):
+    what a stage sizes its threads or pages by."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as stream:
+            for line in stream:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def _ignore_signals(signals):
     for sig in signals:
         signal.signal(sig, signal.SIG_IGN)

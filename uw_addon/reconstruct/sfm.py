@@ -30,7 +30,7 @@ from pathlib import Path
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..progress import Cancelled, Progress, cancellation_token, null_progress, run_in_child
+from ..progress import Cancelled, Progress, available_memory, cancellation_token, null_progress, run_in_child
 from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
@@ -235,18 +235,6 @@ def _check_gps(database, images_dir, options, warnings):
     if with_gps < num_images:
         warnings.append(f"only {with_gps} of {num_images} photos have GPS: "
                         f"the others get no spatial matches")
-
-
-def available_memory():
-    """Bytes of memory available now (Linux /proc/meminfo), or None where unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def extraction_plan(largest, max_image_size, threads, available):

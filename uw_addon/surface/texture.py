@@ -34,7 +34,6 @@ Output: a Wavefront OBJ + MTL with the pages as images: every 3D tool opens it.
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +43,7 @@ from ..geometry.mesh import face_adjacency, face_geometry, sample_faces
 from ..geometry.raster import rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
+from ..progress import available_memory
 from . import levelling, seams
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
 from .view_selection import select_views
@@ -256,21 +256,6 @@ def page_memory(options: TextureOptions) -> int:
     rasterisation (face index and barycentrics: 20 bytes a texel) and the photo cache."""
     texels = options.page_size ** 2
     return options.max_pages * texels * 3 + texels * 20 + options.photo_cache_bytes
-
-
-def available_memory() -> int | None:
-    """Bytes the system can still give (Linux's MemAvailable; None where unknown)."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as stream:
-            for line in stream:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=None):
