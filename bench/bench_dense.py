@@ -189,7 +189,7 @@ def real_data(only=None):
     from uw_addon.io.colmap import read_model
     from uw_addon.surface.meshing import MeshOptions, mesh_from_model, poisson_mesh
     from uw_addon.io.ply import read_ply
-    from uw_addon.reconstruct import ReconstructOptions, reconstruct
+    from uw_addon.reconstruct import ReconstructOptions, run_reconstruct
     for name, (images, settings) in CASES.items():
         if only and name != only:
             continue
@@ -198,7 +198,7 @@ def real_data(only=None):
             continue
         workspace = OUT / "work" / name
         started = time.perf_counter()
-        result = reconstruct(images, workspace, ReconstructOptions(**settings))
+        result = run_reconstruct(images, workspace, ReconstructOptions(**settings))
         print(f"{name}: {result.registered}/{result.images} photos registered, {result.points} points "
               f"({time.perf_counter() - started:.0f} s)")
         model = read_model(workspace / "dense" / "sparse")

@@ -31,7 +31,7 @@ os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's per-image log lines d
 import cv2  # noqa: E402,F401  (before anything can load pycolmap)
 
 from uw_addon.enhance.options import EnhanceOptions
-from uw_addon.enhance.batch import enhance_batch
+from uw_addon.enhance.batch import run_enhance
 from uw_addon.enhance.features import EvalOptions, evaluate
 
 DATASETS = ROOT.parent / "shared" / "datasets" / "underwater"
@@ -47,10 +47,10 @@ SFM_SETTINGS = dict(matcher="sequential", sequential_overlap=10, max_num_feature
 
 def sfm(images: Path, workspace: Path):
     try:
-        from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
+        from uw_addon.reconstruct.sfm import ReconstructOptions, run_reconstruct
     except ImportError:
         return None
-    result = reconstruct(images, workspace, ReconstructOptions(**SFM_SETTINGS))
+    result = run_reconstruct(images, workspace, ReconstructOptions(**SFM_SETTINGS))
     return result
 
 
@@ -72,7 +72,7 @@ def main():
         for label, tile, clip in VARIANTS:
             for name, folder in (("single", DATASETS / "single"), ("pool", pool)):
                 out = work / f"{name}_{tile}_{clip}"
-                result = enhance_batch([folder], out, EnhanceOptions(tile=tile, clip_limit=clip, jobs=2))
+                result = run_enhance([folder], out, EnhanceOptions(tile=tile, clip_limit=clip, jobs=2))
                 assert not result.failed, result.failed
                 started = time.perf_counter()
                 figures = evaluate(folder, out, EvalOptions(pairs="neighbours" if name == "pool" else "none"))

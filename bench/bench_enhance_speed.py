@@ -1,6 +1,6 @@
 """Benchmark (issue 3): Adams enhancement of 24 MP JPEGs, end to end, against the OpenCV floor.
 
-End to end = what ``enhance_batch`` does per photo: read the file, decode, EXIF
+End to end = what ``run_enhance`` does per photo: read the file, decode, EXIF
 and orientation, LAB, CLAHE on L, OTSU, grey world, back to BGR, encode with the
 EXIF re-inserted, atomic write. The floor = the bare OpenCV calls that work needs
 (imdecode, cvtColor, split, CLAHE, threshold, mean, 2 LUTs, merge, cvtColor,
@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
-from uw_addon.enhance.batch import enhance_batch
+from uw_addon.enhance.batch import run_enhance
 
 DATASETS = ROOT.parent / "shared" / "datasets"
 
@@ -144,7 +144,7 @@ def main():
             def run():
                 shutil.rmtree(work / f"out{jobs}", ignore_errors=True)
                 before = cpu_seconds()
-                result = enhance_batch([work / "in"], work / f"out{jobs}", EnhanceOptions(jobs=jobs, jpeg_quality=95))
+                result = run_enhance([work / "in"], work / f"out{jobs}", EnhanceOptions(jobs=jobs, jpeg_quality=95))
                 cpu[jobs] = min(cpu[jobs], cpu_seconds() - before)
                 assert not result.failed, result.failed
             return run

@@ -28,7 +28,7 @@ import cv2  # noqa: E402,F401  (before anything can load pycolmap)
 
 from uw_addon.deps import pycolmap  # noqa: E402
 from uw_addon.progress import Progress, StderrReporter  # noqa: E402
-from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct
+from uw_addon.reconstruct.sfm import ReconstructOptions, run_reconstruct
 
 DATASETS = ROOT.parent / "shared" / "datasets"
 CASES = {
@@ -42,7 +42,7 @@ COLMAP_DEFAULTS = dict(max_image_size=3200, max_num_features=8192, max_num_match
 def run(name, images, settings, expect_all, workdir: Path):
     workspace = workdir / name
     options = ReconstructOptions(**settings)
-    result = reconstruct(images, workspace, options, Progress(StderrReporter(interval=5.0)))
+    result = run_reconstruct(images, workspace, options, Progress(StderrReporter(interval=5.0)))
     phases = "  ".join(f"{k} {v:.1f}s" for k, v in result.phase_seconds.items())
     print(f"{name}: {result.registered}/{result.images} photos registered"
           + (f" ({'all' if result.registered == expect_all else 'NOT all'} {expect_all} required)"

@@ -51,7 +51,7 @@ import dense_truth as dt  # noqa: E402
 from uw_addon.dense.stage import DenseOptions, run_dense  # noqa: E402
 from uw_addon.io.colmap import read_model  # noqa: E402
 from uw_addon.io.ply import read_ply  # noqa: E402
-from uw_addon.reconstruct.sfm import ReconstructOptions, reconstruct  # noqa: E402
+from uw_addon.reconstruct.sfm import ReconstructOptions, run_reconstruct  # noqa: E402
 from uw_addon.surface.meshing import MeshOptions, poisson_mesh  # noqa: E402
 
 
@@ -99,7 +99,7 @@ def photos_with_exif(truth, folder) -> Path:
 def run_quality(quality, truth, photos, work, dense_quality):
     workspace = work / f"ws-{quality}"
     started = time.perf_counter()
-    result = reconstruct(photos, workspace, ReconstructOptions.for_quality(quality))
+    result = run_reconstruct(photos, workspace, ReconstructOptions.for_quality(quality))
     sfm_seconds = time.perf_counter() - started
     model = read_model(workspace / "sparse" / "0")
     true = {Path(c.name).stem: -c.R.T @ c.t for c in truth.cameras}

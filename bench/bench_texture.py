@@ -258,7 +258,7 @@ REAL_CASES = ("pool", "sceaux")
 
 def trimmed_dense_mesh(workspace: Path):
     """(vertices, faces, vertex colours, cameras) of the workspace's dense Poisson mesh trimmed as
-    the pipeline trims before texturing (uw_addon/surface/build.py's build_surface: the cocoon test
+    the pipeline trims before texturing (uw_addon/surface/build.py's run_surface: the cocoon test
     against the fused points, with the undistorted model's cameras and photos)."""
     from uw_addon.geometry.camera import cameras_from_model
     from uw_addon.geometry.mesh import compact

@@ -1,4 +1,4 @@
-"""Panel box and operators of the enhance stage (issue 3).
+"""Panel box and operators of the enhance stage.
 
 The batch runs as ``python -m uw_addon enhance ...`` in a child process (the UI
 never freezes, Esc cancels); the preview is one photo, made in-process and shown
@@ -8,11 +8,12 @@ in an Image Editor when there is a UI.
 from pathlib import Path
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import IntProperty, StringProperty
 
 from ..uw_addon.enhance.batch import default_jobs
 from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern
-from .arguments import fill_from_settings, with_arguments
+from ..uw_addon.options import declared, to_argv
+from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator, child_process_work
 from .preferences import default_output, log_path, preferences
 
@@ -20,56 +21,34 @@ LABEL = "Enhance Photos"
 ICON = "IMAGE_DATA"
 OUTPUT_SETTING = "output_dir"  # the panel's "open output folder" button
 
-_D = EnhanceOptions()
+
+
+# The enhance options the panel shows (the rest take the core's defaults).
+PANEL_OPTIONS = ("method", "tile", "clip_limit", "use_mask", "mask_side", "strength", "suffix", "group",
+                 "group_pattern", "band", "window")
 
 
 class UW_PG_enhance(bpy.types.PropertyGroup):
-    input_dir: StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of dive photos (never modified)")
-    output_dir: StringProperty(name="Output", subtype="DIR_PATH", description="Folder for the enhanced copies")
-    method: EnumProperty(name="Method", description="How each photo is enhanced", items=[
-        ("adams", "Adams (CLAHE + grey world)", "Local enhancement of each photo"),
-        ("noise-aware", "Noise-aware (multi-exposure)", "Aldeeb & Hellwich: average exposures per viewpoint, "
-                                                         "noise-limited tone mapping, one band")],
-        default=_D.method)
-    tile: IntProperty(name="Tile Grid", default=_D.tile, min=1, max=64,
-                      description="CLAHE tiles per side of the photo (1-64; more tiles: more local contrast)")
-    clip_limit: FloatProperty(name="Clip Limit", default=_D.clip_limit, min=0.0, max=40.0,
-                              description="CLAHE contrast limit, a multiple of the mean histogram bin "
-                                          "(0-40; higher: stronger contrast and noise)")
-    use_mask: BoolProperty(name="OTSU Mask", default=_D.use_mask,
-                           description="Grey-world statistics inside the OTSU mask only")
-    mask_side: EnumProperty(name="Mask Side", default=_D.mask_side,
-                            description="Which side of the OTSU threshold of L the grey-world statistics use",
-                            items=[("bright", "Bright", "Pixels brighter than the threshold (a lit subject)"),
-                                   ("dark", "Dark", "Pixels darker than the threshold (a dark subject)")])
-    strength: FloatProperty(name="Colour Shift", default=_D.strength, min=0.0, max=2.0,
-                            description="Grey-world colour correction: 0 none, 1 channel means moved to "
-                                        "neutral, up to 2 beyond")
-    suffix: StringProperty(name="Suffix", default="", description="Appended to names; needed to write "
-                                                                    "into the photos' own folder")
-    jobs: IntProperty(name="Workers", default=0, min=0, max=64,
-                      description="Photos enhanced at once, one process each (1-64; 0: the preferences' Workers)")
-    fpn_file: StringProperty(name="FPN File", subtype="FILE_PATH",
-                             description="Fixed-pattern-noise calibration (.npz, made by Calibrate Sensor Noise; "
-                                         "empty: none subtracted)")
-    group: EnumProperty(name="Viewpoints", default=_D.group,
-                        description="How the exposures of one viewpoint are found",
-                        items=[("subfolder", "Sub-folders", "One sub-folder of photos per viewpoint"),
-                               ("pattern", "Name Pattern", "Photos whose names match the pattern's group 1")])
-    group_pattern: StringProperty(name="Pattern", default=_D.group_pattern,
-                                  description="Regular expression on the file stem; group 1 names the viewpoint")
-    band: EnumProperty(name="Band", default=_D.band, description="The one band the tone mapping is measured on",
-                       items=[("green", "Green", "The green channel (least attenuated under water)"),
-                              ("L", "L", "Lightness of CIE L*a*b*")])
-    window: IntProperty(name="Window", default=_D.window, min=3, max=1001,
-                        description="Side of the sliding tone-mapping window, in pixels (3-1001)")
-    preview_photo: StringProperty(name="Preview Photo", subtype="FILE_PATH",
-                                  description="One photo to show before/after with its histograms")
-    fpn_stops_dir: StringProperty(name="Stops", subtype="DIR_PATH",
-                                  description="Flat-field images of a uniform surface: one sub-folder per exposure "
-                                              "stop, 2 or more stops")
-    fpn_output: StringProperty(name="Write To", subtype="FILE_PATH",
-                               description="The .npz calibration file to write (then used as the FPN File)")
+    __annotations__ = {
+        "input_dir": StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of dive photos (never "
+                                                                                   "modified)"),
+        "output_dir": StringProperty(name="Output", subtype="DIR_PATH", description="Folder for the enhanced copies"),
+        **option_properties(EnhanceOptions, PANEL_OPTIONS),
+        # The panel's own: 0 takes the preferences' number of workers.
+        "jobs": IntProperty(name="Workers", default=0, min=0, max=64,
+                            description="Photos enhanced at once, one process each (1-64; 0: the preferences' "
+                                        "Workers)"),
+        "fpn_file": StringProperty(name="FPN File", subtype="FILE_PATH",
+                                   description="Fixed-pattern-noise calibration (.npz, made by Calibrate Sensor "
+                                               "Noise; empty: none subtracted)"),
+        "preview_photo": StringProperty(name="Preview Photo", subtype="FILE_PATH",
+                                        description="One photo to show before/after with its histograms"),
+        "fpn_stops_dir": StringProperty(name="Stops", subtype="DIR_PATH",
+                                        description="Flat-field images of a uniform surface: one sub-folder per "
+                                                    "exposure stop, 2 or more stops"),
+        "fpn_output": StringProperty(name="Write To", subtype="FILE_PATH",
+                                     description="The .npz calibration file to write (then used as the FPN File)"),
+    }
 
 
 Settings = UW_PG_enhance
@@ -86,20 +65,11 @@ def _uses_pattern(s) -> bool:
 
 def enhance_argv(s, workers=None) -> list:
     """The CLI's command line for settings ``s``; Workers 0 is ``workers`` (the preferences')."""
-    jobs = s.jobs or workers or default_jobs()
-    argv = ["enhance", _abs(s.input_dir), "--out", _abs(s.output_dir), "--method", s.method,
-            "--tile", str(s.tile), "--clip-limit", repr(s.clip_limit), "--mask-side", s.mask_side,
-            "--strength", repr(s.strength), "--jobs", str(jobs), "--group", s.group, "--band", s.band,
-            "--window", str(s.window)]
-    if _uses_pattern(s):
-        argv += ["--group-pattern", s.group_pattern]
-    if not s.use_mask:
-        argv.append("--no-mask")
-    if s.suffix:
-        argv += ["--suffix", s.suffix]
-    if s.fpn_file:
-        argv += ["--fpn", _abs(s.fpn_file)]
-    return argv
+    options = options_from_settings(s)
+    options.jobs = s.jobs or workers or default_jobs()
+    options.fpn_file = _abs(s.fpn_file) or None
+    names = [d.name for d in declared(EnhanceOptions) if d.name != "group_pattern" or _uses_pattern(s)]
+    return ["enhance", _abs(s.input_dir), "--out", _abs(s.output_dir), *to_argv(options, names)]
 
 
 def calibrate_fpn_argv(s) -> list:
@@ -110,8 +80,7 @@ def calibrate_fpn_argv(s) -> list:
 
 
 def options_from_settings(s) -> EnhanceOptions:
-    return EnhanceOptions(method=s.method, tile=s.tile, clip_limit=s.clip_limit, use_mask=s.use_mask,
-                          mask_side=s.mask_side, strength=s.strength)
+    return options_from_properties(EnhanceOptions, s, PANEL_OPTIONS)
 
 
 class UW_OT_enhance_images(JobOperator, bpy.types.Operator):

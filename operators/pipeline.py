@@ -1,84 +1,60 @@
 """Whole pipeline from the panel: photos to a textured, trimmed, recoloured model.
 
-The native part of the chain (enhance, COLMAP, meshing, texturing: code that can
-crash) runs as ``python -m uw_addon pipeline --until surface`` in a child process
-(Blender's Python, which has no ``bpy``); the blender stage (the scene, the recolouring and
-the files the CLI writes after it: ``model.blend``, ``model.glb``, ``summary.json``) then
-runs here, on the main thread (``add_model``: the CLI's ``build_scene``), without saving
-the user's open file, and keeps its stage record as the CLI's does. So the child's resume
-sees that record (the recoloured pages are the blender stage's, not a changed surface), a
-re-run with nothing changed runs no stage and brings the model in as it stands.
+The native part of the chain (enhance, COLMAP, meshing, texturing: code that can crash) runs
+as ``python -m uw_addon pipeline --until surface`` in a child process; then the same stage
+loop as the CLI's (``uw_addon.pipeline.run.run_pipeline``) runs here, on the main thread, with
+Blender's open scene: the stages before the blender stage are up to date, and the blender
+stage puts the model into the scene, keeping its record as the CLI's does.
 
 The run's options are the panel's settings over its config file (``--config``, the CLI's
-TOML): the child gets them all as one TOML file, so what the panel shows, what the child
-runs and what the stage states compare are one set of options. The box's stage rows show
-each stage's state from the output folder's records (``uw_addon.resume.stage_states``),
-read on Refresh and after each run, never while drawing.
+TOML): the child gets them all as one TOML file, so what the panel shows, what the child runs
+and what the stage states compare are one set of options.
 """
 
-import dataclasses
 import os
 import tempfile
 from pathlib import Path
 
 import bpy
 
-from ..uw_addon import config
-from ..uw_addon.blender.scene import add_model
-from ..uw_addon.pipeline import (blender_stage_options, clear_recolour_backup, resume_stages, run_stage,
-                                 source_photos, write_summary)
+from ..uw_addon.pipeline import config
+from ..uw_addon.pipeline.errors import PipelineError
+from ..uw_addon.pipeline.resume import DONE, FAILED, NOT_RUN, STALE
+from ..uw_addon.pipeline.run import check_options, run_pipeline, stage_states
 from ..uw_addon.progress import Progress
-from ..uw_addon.report import PICTURES, write_report
-from ..uw_addon.resume import DONE, FAILED, NOT_RUN, STALE, Resume, source_stats, stage_states
-from .arguments import fill_from_settings, with_arguments
+from .arguments import fill_from_settings, option_properties, property_value, with_arguments
 from .jobs import JobOperator, child_process_work, report_error
-from .reconstruct import DENSE_QUALITIES
 
 LABEL = "Whole Pipeline"
 ICON = "PLAY"
 OUTPUT_SETTING = "out_dir"  # the panel's "open output folder" button
 
 
+# Panel setting -> (config table, key): the options the panel shows, what loading a config fills
+# and what the panel overrides.
+CONFIG_KEYS = {"enhance": ("pipeline", "enhance"), "dense": ("pipeline", "dense"),
+               "dense_quality": ("dense", "quality"), "trim": ("pipeline", "trim"),
+               "recolour": ("pipeline", "recolour"), "mesh_depth": ("mesh", "depth"),
+               "page_size": ("texture", "page_size"), "shading": ("pipeline", "shading")}
+
+
 class UW_PG_pipeline(bpy.types.PropertyGroup):
-    images_dir: bpy.props.StringProperty(name="Photos", subtype="DIR_PATH",
-                                         description="Folder of survey photos")
-    out_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
-                                      description="Folder for enhanced photos, the workspace, model.blend and model.glb")
-    enhance: bpy.props.BoolProperty(name="Enhance", default=True, description="Adams local enhancement first")
-    dense: bpy.props.BoolProperty(
-        name="Dense Surface", default=True,
-        description="Depth maps per photo, fused: the mesh gets the scene's real shape (off: the sparse points)")
-    dense_quality: bpy.props.EnumProperty(name="Dense Quality", default="medium", items=DENSE_QUALITIES,
-                                          description="Image scale and effort of the depth maps")
-    trim: bpy.props.BoolProperty(name="Trim Cocoon", default=True,
-                                 description="Delete the mesh's extrapolated faces far from the points")
-    recolour: bpy.props.BoolProperty(name="Recolour Textures", default=True,
-                                     description="Remove the global colour cast of the textures (grey world)")
-    mesh_depth: bpy.props.IntProperty(name="Mesh Depth", default=9, min=5, max=13,
-                                      description="Poisson octree depth, 5-13 (detail of the mesh; "
-                                                  "each step about 4x the faces)")
-    page_size: bpy.props.EnumProperty(
-        name="Texture Size", default="4096", description="Side of each texture page, in pixels",
-        items=[("2048", "2K", "2048 x 2048 pixels"), ("4096", "4K", "4096 x 4096 pixels"),
-               ("8192", "8K", "8192 x 8192 pixels")])
-    shading: bpy.props.EnumProperty(
-        name="Shading", default="principled", description="The model's material",
-        items=[("principled", "Principled", "The photos as base colour, lit by the scene's lights, no shine"),
-               ("unlit", "Unlit", "The photos' own colours whatever the lights (KHR_materials_unlit in the "
-                                  ".glb): what photogrammetry viewers show")])
-    config_file: bpy.props.StringProperty(
-        name="Config", subtype="FILE_PATH",
-        description="TOML file of every stage's options (pipeline --write-config); the settings above "
-                    "override it. Empty: the defaults")
+    __annotations__ = {
+        "images_dir": bpy.props.StringProperty(name="Photos", subtype="DIR_PATH",
+                                               description="Folder of survey photos"),
+        "out_dir": bpy.props.StringProperty(
+            name="Output", subtype="DIR_PATH",
+            description="Folder for enhanced photos, the workspace, model.blend and model.glb"),
+        **{name: prop for name, (table, key) in CONFIG_KEYS.items()
+           for name, prop in option_properties(config.SECTIONS_BY_TABLE[table], (name,), {name: key}).items()},
+        "config_file": bpy.props.StringProperty(
+            name="Config", subtype="FILE_PATH",
+            description="TOML file of every stage's options (pipeline --write-config); the settings above "
+                        "override it. Empty: the defaults"),
+    }
 
 
 Settings = UW_PG_pipeline
-
-# Panel setting -> (config table, key): what loading a config fills and what the panel overrides,
-# as the CLI's option of that name maps it (a switch's option is its "no_" one).
-CONFIG_KEYS = {name: (config.CLI_KEYS.get(name) or config.CLI_KEYS[f"no_{name}"])[:2]
-               for name in ("enhance", "dense", "dense_quality", "trim", "recolour", "mesh_depth", "page_size",
-                            "shading")}
 
 
 def run_settings(settings) -> dict:
@@ -90,8 +66,8 @@ def run_settings(settings) -> dict:
     panel = {}
     for name, (table, key) in CONFIG_KEYS.items():
         value = getattr(settings, name)
-        panel.setdefault(table, {})[key] = int(value) if name == "page_size" else value
-    return config.merge(merged, panel)
+        panel.setdefault(table, {})[key] = property_value(config.keys(table)[key], value)
+    return config.merge(merged, config.check_settings(panel, "the panel"))
 
 
 def folders(settings):
@@ -119,7 +95,9 @@ def _panel_run(settings):
     """(settings, options) of the panel's run: its stages up to the blender one (the child
     runs those before it, the blender stage runs here; the web variant is the CLI's)."""
     merged = config.merge(run_settings(settings), {"pipeline": {"blender": True, "web": False}})
-    return merged, config.options_from_settings(merged)
+    options = config.options_from_settings(merged)
+    check_options(options)  # the whole run's options, before the child starts
+    return merged, options
 
 
 CHILD_STAGES_END = "surface"  # the last stage the child runs; the blender stage runs here
@@ -147,7 +125,7 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
             return {"CANCELLED"}
         try:
             merged, options = _panel_run(settings)
-        except (config.ConfigError, TypeError, ValueError) as error:
+        except (config.ConfigError, PipelineError, TypeError, ValueError) as error:
             self.report({"ERROR"}, f"Pipeline: {error}")
             return {"CANCELLED"}
         if self.only_stage == "blender":
@@ -190,69 +168,26 @@ class UW_OT_run_pipeline(JobOperator, bpy.types.Operator):
         if not surface.get("textured_mesh"):
             self.report({"ERROR"}, "Pipeline: finished without a textured mesh")
             return {"CANCELLED"}
-        result.pop("stopped_after", None)  # the child's stop before the blender stage, not the run's
-        try:
-            scene = self._blender_stage(context, Path(surface["textured_mesh"]), result)
-        finally:
-            refresh_states(*self._rows)
-        if scene is None:
-            return {"CANCELLED"}
-        for warning in scene["warnings"]:
-            self.report({"WARNING"}, f"Pipeline: {warning}")
-        # The child's figures with this step added: the summary.json the CLI writes.
-        out = Path(result["out"])
-        summary = {key: value for key, value in result.items() if key != "stage"}
-        write_summary(out, summary)
-        try:
-            write_report(out, summary, list(steps))
-        except Exception as error:  # the model is in; only the page is missing
-            report_error(self, f"Pipeline: {out / 'report.html'} not written", error)
-        reconstruct, blender = steps["reconstruct"], steps["blender"]
-        files = ", ".join(blender[key] for key in ("blend", "glb") if key in blender) or "no file written"
-        up_to_date = " (up to date)" if "blender" in result["skipped"] else ""
-        self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "
-                              f"registered, {reconstruct['points']} points, {scene['mesh_faces']} faces; "
-                              f"{files}{up_to_date}")
-        return {"FINISHED"}
-
-    def _blender_stage(self, context, textured, result):
-        """The blender stage, resumed as the CLI's is: the model in the scene, with
-        ``result["steps"]["blender"]`` its figures; None when it failed (reported)."""
         images, out, options = self._rows
-        out = Path(out)
-        resume = Resume(out, resume_stages(options), source_stats(source_photos(images, out)))
-        if resume.skip("blender"):
-            # Up to date: model.blend and the pages are as this stage left them (recoloured), so
-            # the model comes in as it stands: not recoloured again, no file written.
-            try:
-                scene = add_model(out / "workspace", textured, out, dataclasses.replace(options, recolour=False),
-                                  Progress(), context.scene, save=False)
-            except Exception as error:
-                report_error(self, f"Pipeline: the model in {out} was not imported", error)
-                return None
-            scene.pop("errors")
-            result["steps"]["blender"] = resume.figures("blender")
-            result["skipped"].append("blender")
-            return scene
-
-        def work():  # the report's pictures of this stage, as the CLI's blender stage makes them
-            clear_recolour_backup(textured)
-            return add_model(out / "workspace", textured, out, blender_stage_options(options, out), Progress(),
-                             context.scene, renders=out / PICTURES)
-        try:  # the record started, failed or (below) finished as the CLI's stage loop does it
-            scene = run_stage(resume, "blender", out, work)
+        try:  # the CLI's stage loop, here: the earlier stages up to date, the blender stage into this scene
+            summary = run_pipeline(images, out, options, Progress(), scene=context.scene)
         except Exception as error:  # reported: Blender keeps running, the files stay on disk
             report_error(self, f"Pipeline: the model was made in {out} but not imported", error)
-            return None
-        errors = scene.pop("errors")
-        for path, error in errors:
-            report_error(self, f"Pipeline: the model is in the scene, but {path} was not written", error)
-        if errors:
-            resume.fail("blender", "; ".join(f"{path} not written: {error}" for path, error in errors))
-        else:
-            resume.finish("blender", scene)
-        result["steps"]["blender"] = scene
-        return scene
+            return {"CANCELLED"}
+        finally:
+            refresh_states(*self._rows)
+        steps = summary["steps"]
+        reconstruct, blender = steps["reconstruct"], steps["blender"]
+        for warning in blender.get("warnings", ()):
+            self.report({"WARNING"}, f"Pipeline: {warning}")
+        for error in summary.get("errors", ()):
+            self.report({"ERROR"}, f"Pipeline: the model is in the scene, but {error}")
+        files = ", ".join(blender[key] for key in ("blend", "glb") if key in blender) or "no file written"
+        up_to_date = " (up to date)" if "blender" in summary["skipped"] else ""
+        self.report({"INFO"}, f"Pipeline: {reconstruct['registered']}/{reconstruct['images']} photos "
+                              f"registered, {reconstruct['points']} points, {blender.get('mesh_faces')} faces; "
+                              f"{files}{up_to_date}")
+        return {"FINISHED"}
 
 
 def draw(layout, context):
@@ -322,7 +257,7 @@ class UW_OT_refresh_pipeline_states(bpy.types.Operator):
             return {"CANCELLED"}
         try:
             options = _panel_run(settings)[1]
-        except (config.ConfigError, TypeError, ValueError) as error:
+        except (config.ConfigError, PipelineError, TypeError, ValueError) as error:
             self.report({"ERROR"}, f"Pipeline: {error}")
             return {"CANCELLED"}
         refresh_states(images, out, options)
@@ -384,19 +319,14 @@ class UW_OT_save_pipeline_config(_ConfigFile, bpy.types.Operator):
     bl_label = "Save Pipeline Config"
 
     def execute(self, context):
-        import argparse
-
-        from ..uw_addon.commands import pipeline as pipeline_command
         settings = context.scene.uw.pipeline
         try:
             merged = run_settings(settings)
         except config.ConfigError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
-        parser = argparse.ArgumentParser(add_help=False)
-        pipeline_command.configure(parser)  # the command line's help: each key's comment
         try:
-            config.write_config(self.filepath, merged, parser)
+            config.write_config(self.filepath, merged)
         except OSError as error:
             self.report({"ERROR"}, f"{self.filepath}: not written: {error}")
             return {"CANCELLED"}

@@ -4,23 +4,23 @@ import bpy
 
 from ..uw_addon.blender.textures import apply_results, gather, restore_objects, run_core
 from ..uw_addon.recolour.options import RecolourError, RecolourOptions
-from .arguments import fill_from_settings, with_arguments
+from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator
 
 LABEL = "Recolour Textures"
 ICON = "COLOR"
 
 
+PANEL_OPTIONS = ("strength", "use_otsu", "erode_px")
+
+
 class UW_PG_recolour(bpy.types.PropertyGroup):
-    strength: bpy.props.FloatProperty(name="Strength", default=1.0, min=0.0, max=1.0,
-                                      description="Fraction of the global colour cast removed (0-1)")
-    use_otsu: bpy.props.BoolProperty(name="OTSU Mask", default=False,
-                                     description="Measure the cast only over texels brighter than OTSU's "
-                                                 "threshold of L (as the local enhancement does)")
-    erode_px: bpy.props.IntProperty(name="Erode", default=1, min=0, max=8,
-                                    description="Texels eroded off the UV coverage before measuring (0-8)")
-    picture: bpy.props.StringProperty(name="Picture", subtype="FILE_PATH", default="",
-                                      description="Optional PNG with before/after swatches and a/b histograms")
+    __annotations__ = {
+        **option_properties(RecolourOptions, PANEL_OPTIONS),
+        "picture": bpy.props.StringProperty(name="Picture", subtype="FILE_PATH", default="",
+                                            description="Optional PNG with before/after swatches and a/b "
+                                                        "histograms"),
+    }
 
 
 Settings = UW_PG_recolour
@@ -32,8 +32,7 @@ def _selected_meshes(context):
 
 def _options(settings) -> RecolourOptions:
     picture = bpy.path.abspath(settings.picture) if settings.picture else None
-    return RecolourOptions(strength=settings.strength, use_otsu=settings.use_otsu,
-                           erode_px=settings.erode_px, picture=picture)
+    return options_from_properties(RecolourOptions, settings, PANEL_OPTIONS, base=RecolourOptions(picture=picture))
 
 
 class UW_OT_recolour_textures(JobOperator, bpy.types.Operator):

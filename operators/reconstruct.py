@@ -2,13 +2,16 @@
 stays an error message; Blender keeps running). Thin: settings -> options -> the
 ``reconstruct`` command line (:func:`uw_addon.commands.reconstruct.to_argv`)."""
 
+import dataclasses
+
 import bpy
 
 from ..uw_addon.commands.reconstruct import dense_argv, to_argv
 from ..uw_addon.io.workspace import WorkspaceError, locate
 from ..uw_addon.reconstruct.reproj_filter import FilterOptions
+from ..uw_addon.dense.stage import DenseOptions
 from ..uw_addon.reconstruct.sfm import ReconstructOptions
-from .arguments import fill_from_settings, with_arguments
+from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator, child_process_work
 from .preferences import default_output, log_path
 
@@ -17,13 +20,6 @@ ICON = "CAMERA_DATA"
 OUTPUT_SETTING = "workspace_dir"  # the panel's "open output folder" button
 
 _D = ReconstructOptions()
-_F = FilterOptions()
-
-
-DENSE_QUALITIES = [
-    ("low", "Low", "Quarter-side images: the fastest, for a first look (about 1 s per megapixel here)"),
-    ("medium", "Medium", "Half the side, as the Adams workflow (about 2-3 s per megapixel on 2 cores)"),
-    ("high", "High", "Full resolution: finest depth, about 3x medium's time")]
 
 
 def _items(*pairs):
@@ -36,18 +32,6 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     workspace_dir: bpy.props.StringProperty(
         name="Workspace", subtype="DIR_PATH",
         description="COLMAP workspace to write (database.db, sparse/0, dense/)")
-    matcher: bpy.props.EnumProperty(name="Matcher", default=_D.matcher,
-                                   description="Which photo pairs are matched", items=_items(
-        ("exhaustive", "Exhaustive", "Every pair of photos"),
-        ("sequential", "Sequential", "Neighbours in file order (video-like surveys)"),
-        ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)")))
-    sequential_overlap: bpy.props.IntProperty(
-        name="Overlap", default=_D.sequential_overlap, min=1,
-        description="Sequential matcher: neighbours matched per photo (1 or more)")
-    mapper: bpy.props.EnumProperty(name="Mapper", default=_D.mapper,
-                                  description="How the cameras and points are solved", items=_items(
-        ("incremental", "Incremental", "COLMAP's incremental mapper"),
-        ("global", "Global", "COLMAP's global mapper (GLOMAP)")))
     camera_model: bpy.props.EnumProperty(
         name="Camera Model", default=_D.camera_model,
         description="COLMAP lens model fitted to the photos (its parameters)", items=_items(
@@ -56,44 +40,10 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
         ("SIMPLE_RADIAL", "Simple Radial", "f, cx, cy, k (COLMAP's default)"),
         ("RADIAL", "Radial", "f, cx, cy, k1, k2"),
         ("OPENCV", "OpenCV", "fx, fy, cx, cy, k1, k2, p1, p2")))
-    camera_sharing: bpy.props.EnumProperty(
-        name="Cameras", default=_D.camera_sharing,
-        description="Which photos share one set of lens parameters", items=_items(
-        ("single", "Single", "One camera for all photos (one per photo size)"),
-        ("per-folder", "Per Folder", "One camera per sub-folder"),
-        ("per-image", "Per Photo", "One camera per photo")))
-    max_image_size: bpy.props.IntProperty(
-        name="Max Image Size", default=_D.max_image_size, min=0,
-        description="Longest side SIFT sees, in pixels; 0 = native resolution")
-    max_num_features: bpy.props.IntProperty(
-        name="Max Keypoints", default=_D.max_num_features, min=256,
-        description="SIFT keypoints kept per photo (256 or more)")
-    guided_matching: bpy.props.BoolProperty(
-        name="Guided Matching", default=_D.guided_matching,
-        description="Re-match guided by the two-view geometry (slow and memory-hungry "
-                    "on the CPU with many keypoints)")
-    max_reproj_error: bpy.props.FloatProperty(
-        name="Max RMS Error", default=_F.max_error, min=0.0, unit="NONE",
-        description="Filter: delete points whose RMS reprojection error exceeds this "
-                    "many pixels, then bundle-adjust (0 turns the filter off)")
-    filter_rounds: bpy.props.IntProperty(
-        name="Filter Rounds", default=_F.max_rounds, min=1,
-        description="Filter: most rounds of deleting and bundle-adjusting (1 or more)")
-    filter_min_fraction: bpy.props.FloatProperty(
-        name="Stop Below", default=_F.min_removed_fraction, min=0.0, max=1.0, subtype="FACTOR",
-        description="Filter: stop once a round removes less than this fraction of the points (0-1)")
-    min_observations: bpy.props.IntProperty(
-        name="Keep per Photo", default=_F.min_observations_per_image, min=0,
-        description="Filter: never take a photo below this many observed points (it would fall out)")
-    undistort: bpy.props.BoolProperty(
-        name="Undistorted Workspace", default=_D.undistort,
-        description="Also write dense/ with undistorted photos")
     dense: bpy.props.BoolProperty(
         name="Dense Surface", default=True,
         description="Then depth maps per photo, fused into a dense cloud, and its Poisson mesh "
                     "(needs Undistort; the surface's real shape, at minutes per hundred photos)")
-    dense_quality: bpy.props.EnumProperty(name="Dense Quality", default="medium", items=DENSE_QUALITIES,
-                                          description="Image scale and effort of the depth maps")
     import_after: bpy.props.BoolProperty(
         name="Import When Done", default=True,
         description="Import the model into the scene when the reconstruction finishes")
@@ -101,19 +51,22 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
                                            description="Figures of the last reconstruction (read only)")
 
 
+# The panel's reconstruct and filter options (property -> field where the names differ).
+PANEL_OPTIONS = ("matcher", "sequential_overlap", "mapper", "camera_sharing", "max_image_size", "max_num_features",
+                 "guided_matching", "undistort")
+FILTER_OPTIONS = {"max_reproj_error": "max_error", "filter_rounds": "max_rounds",
+                  "filter_min_fraction": "min_removed_fraction", "min_observations": "min_observations_per_image"}
+UW_PG_reconstruct.__annotations__.update({
+    **option_properties(ReconstructOptions, PANEL_OPTIONS),
+    **option_properties(FilterOptions, FILTER_OPTIONS, FILTER_OPTIONS),
+    **option_properties(DenseOptions, ("dense_quality",), {"dense_quality": "quality"})})
 Settings = UW_PG_reconstruct
 
 
 def options_from_settings(settings) -> ReconstructOptions:
-    return ReconstructOptions(
-        camera_model=settings.camera_model, camera_sharing=settings.camera_sharing,
-        max_image_size=settings.max_image_size, max_num_features=settings.max_num_features,
-        guided_matching=settings.guided_matching, matcher=settings.matcher,
-        sequential_overlap=settings.sequential_overlap, mapper=settings.mapper,
-        filter=FilterOptions(max_error=settings.max_reproj_error, max_rounds=settings.filter_rounds,
-                             min_removed_fraction=settings.filter_min_fraction,
-                             min_observations_per_image=settings.min_observations),
-        undistort=settings.undistort)
+    options = options_from_properties(ReconstructOptions, settings, PANEL_OPTIONS + ("camera_model",))
+    return dataclasses.replace(options, filter=options_from_properties(FilterOptions, settings, FILTER_OPTIONS,
+                                                                       FILTER_OPTIONS))
 
 
 def photos_for_import(result) -> str:

@@ -10,13 +10,12 @@ import bpy
 
 from ..uw_addon.blender import trim as blender_trim
 from ..uw_addon.trim import TrimOptions
-from .arguments import fill_from_settings, with_arguments
+from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator
 
 LABEL = "Trim Cocoon"
 ICON = "MOD_DECIM"
 
-_D = TrimOptions()
 
 
 def _points_poll(self, obj):
@@ -32,19 +31,14 @@ class UW_PG_trim(bpy.types.PropertyGroup):
         name="Cameras", type=bpy.types.Collection,
         description="Collection of the cameras that saw the mesh (empty: the reconstruction's own; "
                     "cameras without an imported image size take the scene's render size)")
-    use_cameras: bpy.props.BoolProperty(
-        name="Use Cameras", default=_D.use_cameras,
-        description="Keep faces the reconstruction's cameras saw on the observed surface")
-    far_spacing: bpy.props.FloatProperty(
-        name="Far (spacings)", default=_D.far_spacing, min=0.5, soft_max=20.0,
-        description="Faces farther from the points than this many local point spacings are cocoon "
-                    "unless a camera saw them on the surface")
     max_edge_length: bpy.props.FloatProperty(
         name="Max Edge", default=0.0, min=0.0, unit="LENGTH",
         description="Remove Long Faces: faces with an edge longer than this go "
                     "(0: automatic, 4 × the median longest edge)")
 
 
+PANEL_OPTIONS = ("use_cameras", "far_spacing")
+UW_PG_trim.__annotations__.update(option_properties(TrimOptions, PANEL_OPTIONS))
 Settings = UW_PG_trim
 
 
@@ -53,7 +47,7 @@ def _settings(context):
 
 
 def _options(settings) -> TrimOptions:
-    return TrimOptions(far_spacing=settings.far_spacing, use_cameras=settings.use_cameras)
+    return options_from_properties(TrimOptions, settings, PANEL_OPTIONS)
 
 
 def _target(operator, context, points=None):

@@ -739,7 +739,7 @@ def offset_along_normals(vertices, faces, distance) -> np.ndarray:
 
 def trimmed_mesh(vertices, faces, points, truth: Truth, density=None):
     """The mesh without its cocoon, trimmed as the pipeline trims before texturing
-    (uw_addon.surface.build_surface: trim.classify against the points and cameras)."""
+    (uw_addon.surface.run_surface: trim.classify against the points and cameras)."""
     from uw_addon.geometry.mesh import compact
     from uw_addon.trim import classify
     result = classify(vertices, faces, points, truth.trim_cameras(), density)

@@ -5,13 +5,14 @@ import tomllib
 import pytest
 
 from conftest import run_cli
-from uw_addon import config
+from uw_addon.commands.pipeline import settings_from_args
+from uw_addon.pipeline import config
 from uw_addon.cli import build_parser
 
 
 def options_for(*argv):
     args = build_parser().parse_args(["pipeline", *map(str, argv)])
-    return config.options_from_settings(config.settings_from_args(args))
+    return config.options_from_settings(settings_from_args(args))
 
 
 def test_write_config_then_config_gives_the_same_options(tmp_path):

@@ -12,7 +12,7 @@ from conftest import interrupt_cli, last_json, run_cli
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
 from uw_addon.enhance.adams import adams_enhance, clahe_continuous
-from uw_addon.enhance.batch import enhance_batch
+from uw_addon.enhance.batch import run_enhance
 from uw_addon.io.images import read_photo
 from uw_addon.progress import Cancelled, Progress
 
@@ -218,7 +218,7 @@ def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
     (src / "plain.jpg").write_bytes(jpeg_with_exif(stored, exif_block(1)))
     png = b"".join(exif.png_parts(cv2.imencode(".png", stored)[1].tobytes(), exif_block(8, size=(256, 192))))
     (src / "turned.png").write_bytes(png)
-    result = enhance_batch([src], out, EnhanceOptions())
+    result = run_enhance([src], out, EnhanceOptions())
     assert not result.failed and len(result.processed) == 3
     for name, upright_shape in (("turned.jpg", (256, 192)), ("plain.jpg", (192, 256)), ("turned.png", (256, 192))):
         data = (out / name).read_bytes()
@@ -271,7 +271,7 @@ def test_stray_bytes_between_jpeg_segments_are_read_as_libjpeg_does(tmp_path):
         for read in (read_image, image_size):
             with pytest.raises(ImageError, match=f"{name}: truncated JPEG"):
                 read(tmp_path / name)
-    result = enhance_batch([tmp_path / "two-zeros.jpg"], tmp_path / "out", EnhanceOptions())
+    result = run_enhance([tmp_path / "two-zeros.jpg"], tmp_path / "out", EnhanceOptions())
     assert not result.failed and [p.name for p in result.processed] == ["two-zeros.jpg"]
 
 
@@ -384,7 +384,7 @@ def test_a_tiff_batch_keeps_the_tiffs_exif_and_turns_it_upright(tmp_path):
     (src / "deep.tif").write_bytes(b"".join(exif.tiff_parts(cv2.imencode(".tif", stored.astype(np.uint16) * 257)[1].tobytes(),
                                                   exif_block(1))))
     (src / "bare.tif").write_bytes(plain)
-    result = enhance_batch([src], out, EnhanceOptions())
+    result = run_enhance([src], out, EnhanceOptions())
     assert not result.failed and len(result.processed) == 3
     notes = {(Path(n["file"]).name, n["note"]) for n in result.notes}
     assert notes == {("bare.tif", "the source had no EXIF")}  # and no "TIFF keeps no EXIF"
@@ -488,19 +488,19 @@ def test_a_users_photo_with_an_output_name_is_not_overwritten(tmp_path):
     cv2.imwrite(str(tmp_path / "y.jpg"), underwater_like(16))
     users = digest(tmp_path / "x_enh.jpg")
     options = EnhanceOptions(suffix="_enh")
-    result = enhance_batch([tmp_path], tmp_path, options)
+    result = run_enhance([tmp_path], tmp_path, options)
     assert [(Path(f["file"]).name, "would overwrite" in f["error"] and "x_enh.jpg" in f["error"])
             for f in result.failed] == [("x.jpg", True)], result.failed
     assert sorted(p.name for p in result.processed) == ["x_enh_enh.jpg", "y_enh.jpg"]
     assert digest(tmp_path / "x_enh.jpg") == users
     # Our own y_enh.jpg is made again from y.jpg on a second run (no y_enh_enh.jpg) ...
-    again = enhance_batch([tmp_path], tmp_path, options)
+    again = run_enhance([tmp_path], tmp_path, options)
     assert sorted(p.name for p in again.processed) == ["x_enh_enh.jpg", "y_enh.jpg"]
     assert [Path(f["file"]).name for f in again.failed] == ["x.jpg"]
     # ... but once the user has changed it, it is theirs: not overwritten either.
     cv2.imwrite(str(tmp_path / "y_enh.jpg"), underwater_like(17))
     edited = digest(tmp_path / "y_enh.jpg")
-    third = enhance_batch([tmp_path], tmp_path, options)
+    third = run_enhance([tmp_path], tmp_path, options)
     assert sorted(Path(f["file"]).name for f in third.failed) == ["x.jpg", "y.jpg"]
     assert digest(tmp_path / "y_enh.jpg") == edited and digest(tmp_path / "x_enh.jpg") == users
     assert sorted(p.name for p in tmp_path.iterdir()) == [
@@ -517,8 +517,8 @@ def test_with_a_suffix_no_file_of_the_users_is_overwritten_even_when_not_an_inpu
     cv2.imwrite(str(tmp_path / "out" / "b_enh.jpg"), underwater_like(23))
     kept = {p: p.read_bytes() for p in (tmp_path / "a_enh.jpg", tmp_path / "out" / "b_enh.jpg")}
     options = EnhanceOptions(suffix="_enh")
-    first = enhance_batch([tmp_path / "a.jpg"], tmp_path, options)
-    second = enhance_batch([tmp_path / "b.jpg"], tmp_path / "out", options)
+    first = run_enhance([tmp_path / "a.jpg"], tmp_path, options)
+    second = run_enhance([tmp_path / "b.jpg"], tmp_path / "out", options)
     for result, name in ((first, "a.jpg"), (second, "b.jpg")):
         assert not result.processed
         assert [Path(f["file"]).name for f in result.failed] == [name]
@@ -551,8 +551,8 @@ def test_two_workers_write_the_same_files_as_one(tmp_path):
     src.mkdir()
     for i in range(4):
         cv2.imwrite(str(src / f"p{i}.png"), underwater_like(20 + i))
-    one = enhance_batch([src], tmp_path / "one", EnhanceOptions(jobs=1))
-    two = enhance_batch([src], tmp_path / "two", EnhanceOptions(jobs=2))
+    one = run_enhance([src], tmp_path / "one", EnhanceOptions(jobs=1))
+    two = run_enhance([src], tmp_path / "two", EnhanceOptions(jobs=2))
     assert len(one.processed) == len(two.processed) == 4
     for i in range(4):
         assert (tmp_path / "one" / f"p{i}.png").read_bytes() == (tmp_path / "two" / f"p{i}.png").read_bytes()
@@ -573,7 +573,7 @@ def test_cancel_stops_the_batch_and_leaves_no_partial_file(tmp_path, jobs):
 
     progress = Progress(on_update)
     with pytest.raises(Cancelled):
-        enhance_batch([src], tmp_path / "out", EnhanceOptions(jobs=jobs), progress)
+        run_enhance([src], tmp_path / "out", EnhanceOptions(jobs=jobs), progress)
     written = list((tmp_path / "out").iterdir()) if (tmp_path / "out").exists() else []
     assert 1 <= len(written) < 12
     for path in written:  # every file there is a whole, readable photo

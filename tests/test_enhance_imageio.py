@@ -14,7 +14,7 @@ import pytest
 from test_enhance import exif_block, jpeg_with_exif
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
-from uw_addon.enhance.batch import enhance_batch
+from uw_addon.enhance.batch import run_enhance
 from uw_addon.io.images import ImageError, image_size, read_image, read_photo
 
 POOL = Path(__file__).resolve().parent.parent / "samples" / "pool" / "images"
@@ -92,7 +92,7 @@ def test_a_jpeg_with_data_after_its_end_is_read_with_its_exif(tmp_path):
     with pytest.raises(ImageError, match="cut.jpg: truncated"):
         read_photo(src / "cut.jpg")
 
-    result = enhance_batch([src], tmp_path / "out", EnhanceOptions())
+    result = run_enhance([src], tmp_path / "out", EnhanceOptions())
     assert sorted(Path(p).name for p in result.processed) == ["mpf.jpg", "trailer.jpg"]
     assert [Path(f["file"]).name for f in result.failed] == ["cut.jpg"]
     assert "truncated" in result.failed[0]["error"]

@@ -175,7 +175,7 @@ def test_viewpoint_names_with_dots_are_kept_whole(tmp_path):
 def test_two_workers_apply_the_fpn_calibration_as_one_does(tmp_path):
     """With --jobs 2 the workers load the calibration themselves (once each): same files."""
     from uw_addon.enhance.options import EnhanceOptions
-    from uw_addon.enhance.batch import enhance_batch
+    from uw_addon.enhance.batch import run_enhance
     rng = np.random.default_rng(5)
     h, w = 64, 96
     fpn = {"scale": (1 + rng.normal(0, 0.2, (h, w))).astype(np.float32),
@@ -189,7 +189,7 @@ def test_two_workers_apply_the_fpn_calibration_as_one_does(tmp_path):
             cv2.imwrite(str(src / f"view{view}" / f"shot{i}.png"), np.clip(v * 255, 0, 255).astype(np.uint8))
     runs = {}
     for name, jobs, calibration in (("one", 1, str(fpn_file)), ("two", 2, str(fpn_file)), ("none", 2, None)):
-        result = enhance_batch([src], tmp_path / name, EnhanceOptions(method="noise-aware", jobs=jobs,
+        result = run_enhance([src], tmp_path / name, EnhanceOptions(method="noise-aware", jobs=jobs,
                                                                         fpn_file=calibration))
         assert len(result.processed) == 5 and not result.failed, result.failed
         runs[name] = [(tmp_path / name / f"view{v}.png").read_bytes() for v in range(5)]

@@ -8,7 +8,7 @@ import pytest
 
 from uw_addon.enhance import noise_aware as na
 from uw_addon.enhance.options import EnhanceOptions
-from uw_addon.enhance.batch import enhance_batch
+from uw_addon.enhance.batch import run_enhance
 
 
 def photo(seed):
@@ -107,7 +107,7 @@ def test_enhance_operator_groups_by_the_panels_name_pattern_as_the_core_does(emp
     assert {p.name for p in out.iterdir() if p.suffix == ".png"} == expected
     assert cv2.imread(str(out / "siteA.png"), cv2.IMREAD_UNCHANGED).shape == truth.shape  # one band, 8-bit
     # same exposures per viewpoint as the core's batch with that pattern: the same bytes
-    core = enhance_batch([src], tmp_path / "core", EnhanceOptions(method="noise-aware", group="pattern",
+    core = run_enhance([src], tmp_path / "core", EnhanceOptions(method="noise-aware", group="pattern",
                                                                   group_pattern=pattern, window=15))
     assert not core.failed, core.failed
     assert all((out / name).read_bytes() == (tmp_path / "core" / name).read_bytes() for name in expected)

@@ -50,8 +50,8 @@ def test_core_modules_import_each_other_relatively():
 
 def test_one_package_per_stage_in_pipeline_order():
     for package in ("io", "geometry", "enhance", "reconstruct", "dense", "surface", "import_model", "trim",
-                    "recolour", "blender", "commands"):
+                    "recolour", "blender", "commands", "pipeline"):
         assert (CORE / package / "__init__.py").is_file(), package
     flat = sorted(p.name for p in CORE.glob("*.py"))
-    assert flat == ["__init__.py", "__main__.py", "cli.py", "color.py", "config.py", "deps.py", "log.py",
-                    "pipeline.py", "progress.py", "report.py", "resume.py"]
+    assert flat == ["__init__.py", "__main__.py", "cli.py", "color.py", "deps.py", "log.py", "options.py",
+                    "progress.py"]

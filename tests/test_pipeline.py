@@ -144,7 +144,8 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
 def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_blend, tmp_path):
     """Cameras and points import first; when the textured mesh then fails, they go again."""
     from uw_addon.blender.scene import build_scene
-    from uw_addon.pipeline import PipelineError, PipelineOptions
+    from uw_addon.pipeline.errors import PipelineError
+    from uw_addon.pipeline.stages import PipelineOptions
     from uw_addon.progress import Progress
     out, _ = pipeline_run
     bpy = empty_blend

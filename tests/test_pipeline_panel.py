@@ -110,7 +110,7 @@ PANEL_VALUES = {"enhance": False, "dense": True, "dense_quality": "low", "trim":
 
 
 def test_a_config_saved_from_the_panel_loads_into_a_fresh_scene(empty_blend, tmp_path):
-    from uw_addon import config
+    from uw_addon.pipeline import config
     bpy = empty_blend
     settings = bpy.context.scene.uw.pipeline
     for name, value in PANEL_VALUES.items():

@@ -17,7 +17,7 @@ from uw_addon.cli import build_parser
 from uw_addon.commands.reconstruct import options_from_args, to_argv
 from uw_addon.deps import pycolmap as _pycolmap
 from uw_addon.progress import Cancelled, Progress
-from uw_addon.reconstruct.sfm import ReconstructError, ReconstructOptions, reconstruct
+from uw_addon.reconstruct.sfm import ReconstructError, ReconstructOptions, run_reconstruct
 from uw_addon.reconstruct.reproj_filter import FilterOptions
 
 pycolmap = _pycolmap()
@@ -199,7 +199,7 @@ def test_a_failed_mapping_says_why_from_the_figures(pool_small, tmp_path, kind, 
     photos = _photo_set(tmp_path / "photos", pool_small, kind)
     workspace = tmp_path / "ws"
     with pytest.raises(ReconstructError) as failure:
-        reconstruct(photos, workspace, ReconstructOptions(max_num_features=2048, undistort=False))
+        run_reconstruct(photos, workspace, ReconstructOptions(max_num_features=2048, undistort=False))
     message = str(failure.value)
     for words in says:
         assert words in message, message
@@ -228,7 +228,7 @@ def test_cancel_keeps_the_previous_workspace(kermit, tmp_path):
     (workspace / ".uw-reconstruct.killed.part").mkdir()  # what a killed run leaves
     progress = Progress(lambda fraction, message: "SIFT" in message and progress.cancel())
     with pytest.raises(Cancelled):
-        reconstruct(kermit, workspace, ReconstructOptions(max_num_features=1024), progress)
+        run_reconstruct(kermit, workspace, ReconstructOptions(max_num_features=1024), progress)
     assert (workspace / "sparse" / "0" / "marker").read_text() == "previous model"
     assert not (workspace / "database.db").exists()
     assert staging_left(workspace) == []

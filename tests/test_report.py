@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from uw_addon.geometry.camera import Camera, between, intrinsics, neighbouring_pair
-from uw_addon.report import build_html, write_report
+from uw_addon.pipeline.report import build_html, write_report
 
 
 class Page(HTMLParser):
@@ -100,7 +100,7 @@ def test_the_view_between_two_photos_is_halfway_in_place_and_turn():
 
 
 def test_a_stage_run_again_loses_its_last_pictures_and_a_killed_writes_leftovers(tmp_path):
-    from uw_addon.report import remove_stage_pictures
+    from uw_addon.pipeline.report import remove_stage_pictures
     folder = tmp_path / "report"
     folder.mkdir()
     names = ["enhance_a.png", "top_view.png", "render_trimmed.png", ".render_trimmed.ab12cd34.part.png"]

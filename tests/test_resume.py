@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, last_json, run_cli
-from uw_addon.resume import RECORDS, Resume, snapshot, source_stats
+from uw_addon.pipeline.resume import RECORDS, Resume, snapshot, source_stats
 
 
 # ------------------------------------------------------------------ the records themselves
@@ -87,8 +87,8 @@ def test_options_version_and_from(tmp_path, monkeypatch):
     assert run_fake(out, photo, {"reconstruct": {"k": 2}}, from_stage="surface") == ["surface"]
     assert run_fake(out, photo, {"reconstruct": {"k": 2}}, from_stage="enhance") == ["enhance", "reconstruct",
                                                                                     "surface"]
-    import uw_addon.resume
-    monkeypatch.setattr(uw_addon.resume, "__version__", "9.9")
+    import uw_addon.pipeline.resume
+    monkeypatch.setattr(uw_addon.pipeline.resume, "__version__", "9.9")
     assert run_fake(out, photo, {"reconstruct": {"k": 2}}) == ["enhance", "reconstruct", "surface"]
 
 
@@ -144,8 +144,8 @@ def test_states_done_stale_not_run_and_failed(tmp_path):
 
 def test_a_stage_that_raises_is_failed_with_its_error(tmp_path):
     """The real pipeline on a photo that is not one: enhance raises, its marker keeps why."""
-    from uw_addon.pipeline import PipelineOptions
-    from uw_addon.resume import stage_states
+    from uw_addon.pipeline.stages import PipelineOptions
+    from uw_addon.pipeline.run import stage_states
     images = tmp_path / "images"
     images.mkdir()
     (images / "a.jpg").write_text("not a photo")
@@ -161,8 +161,8 @@ def test_a_stage_that_raises_is_failed_with_its_error(tmp_path):
 def test_a_cancelled_stage_is_failed_cancelled(pool_small, tmp_path):
     """The panel's cancel (SIGTERM to the CLI) inside the reconstruct stage."""
     from conftest import interrupt_cli
-    from uw_addon.pipeline import PipelineOptions
-    from uw_addon.resume import stage_states
+    from uw_addon.pipeline.stages import PipelineOptions
+    from uw_addon.pipeline.run import stage_states
     out = tmp_path / "out"
     run = interrupt_cli("pipeline", pool_small, "--out", out, "--no-dense", "--no-blender",
                         when="SIFT features: photo 3/", signals=("SIGTERM",), to_group=False, deadline=10)

@@ -5,7 +5,7 @@ import struct
 
 import numpy as np
 
-from uw_addon.blender.web import WebOptions, export_web_glb
+from uw_addon.blender.web import WebOptions, run_web
 from uw_addon.progress import Progress
 
 
@@ -43,7 +43,7 @@ def test_web_glb_keeps_the_budget_smaller_pages_and_draco(empty_blend, tmp_path)
     faces, page_bytes = textured_model(bpy, tmp_path)
     assert faces > 18000
     blend_bytes = (tmp_path / "model.blend").read_bytes()
-    figures = export_web_glb(tmp_path / "model.blend", tmp_path / "model_web.glb",
+    figures = run_web(tmp_path / "model.blend", tmp_path / "model_web.glb",
                              WebOptions(max_faces=3000, page_size=256), Progress())
     assert figures["faces_before"] == faces and figures["faces"] <= 3000 * 1.05 and figures["page_size"] == 256
     gltf = glb_json(tmp_path / "model_web.glb")
@@ -91,7 +91,7 @@ def test_web_glb_of_a_udim_model_has_every_tile_as_a_page(empty_blend, tmp_path)
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "model.blend"))
     before = sorted(p.name for p in tmp_path.iterdir())
 
-    figures = export_web_glb(tmp_path / "model.blend", tmp_path / "model_web.glb",
+    figures = run_web(tmp_path / "model.blend", tmp_path / "model_web.glb",
                              WebOptions(max_faces=3000, page_size=256), Progress())
     assert figures["pages"] == 2 and figures["page_size"] == 256
     gltf = glb_json(tmp_path / "model_web.glb")

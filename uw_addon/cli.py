@@ -23,13 +23,12 @@ import time
 import traceback
 
 from . import __version__, log
+from .pipeline.stages import STAGES as PIPELINE_STAGES
 from .progress import Cancelled, Progress, StderrReporter
 
-# Pipeline order, then the helpers; (sub-command, module under commands/).
-STAGES = (
-    ("enhance", "enhance"),
-    ("reconstruct", "reconstruct"),
-    ("dense", "dense"),
+# (sub-command, module under commands/): the pipeline's stages that have a command, in pipeline
+# order (pipeline/stages.py), then the commands on a .blend or a model, the whole chain, the tools.
+STAGES = tuple((stage.command, stage.command) for stage in PIPELINE_STAGES if stage.command) + (
     ("import", "import_model"),
     ("trim", "trim"),
     ("recolour", "recolour"),
@@ -54,7 +53,7 @@ def build_parser(prog: str = "python -m uw_addon") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Underwater photogrammetry: dive photos to an exhibition-ready 3D model. "
-                    "Stages, in pipeline order: enhance, reconstruct, dense, import, trim, recolour; "
+                    f"Stages, in pipeline order: {', '.join(name for name, _ in STAGES[:-1])}; "
                     "'pipeline' runs them all.",
     )
     parser.add_argument("--version", action="version", version=f"uw_addon {__version__}")

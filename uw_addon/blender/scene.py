@@ -1,6 +1,6 @@
 """The pipeline's scene: the reconstruction and the textured mesh in a new .blend, recoloured, exported.
 
-The same functions serve the CLI (:func:`build_blend` in a fresh file) and the Pipeline
+The same functions serve the CLI (:func:`run_blender` in a fresh file) and the Pipeline
 operator (:func:`add_model`: the same files, and the model in the user's open scene).
 """
 
@@ -9,8 +9,14 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+# What shade_photo_material makes of a photo texture: (value, label, description).
+SHADING_CHOICES = (("principled", "Principled", "The photos as base colour, lit by the scene's lights, no shine"),
+                   ("unlit", "Unlit", "The photos' own colours whatever the lights (KHR_materials_unlit in the "
+                                      ".glb): what photogrammetry viewers show"))
+SHADINGS = tuple(value for value, _, _ in SHADING_CHOICES)
 
-def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, renders=None) -> dict:
+
+def run_blender(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, renders=None) -> dict:
     """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported.
     With ``renders`` (a folder): the report's stills there (:func:`build_scene`)."""
     from . import session
@@ -28,11 +34,11 @@ def build_blend(workspace: Path, textured_obj: Path, out_dir: Path, options, pro
 
 def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, scene, renders=None,
               save=True) -> dict:
-    """What :func:`build_blend` writes (``model.blend``, ``model.glb``), from a session whose
+    """What :func:`run_blender` writes (``model.blend``, ``model.glb``), from a session whose
     own file is open; the model's collection then joins ``scene``. ``save=False``: the model
     joins ``scene`` and no file is written.
 
-    The model is built in a scene of its own, as :func:`build_blend` builds it in a new file
+    The model is built in a scene of its own, as :func:`run_blender` builds it in a new file
     (its camera and render size included); that scene alone is written as ``model.blend``
     (``bpy.data.libraries.write``: the open file is neither saved nor renamed, and none of
     its other data goes in); then the collection moves into ``scene`` (which gets the model's
@@ -138,7 +144,7 @@ def _stills(scene, plan, folder, errors):
 def _add_textured_mesh(textured_obj, collection, figures, options, progress, stills=None) -> dict:
     import bpy
 
-    from ..pipeline import PipelineError
+    from ..pipeline.errors import PipelineError
     from ..recolour.options import RecolourError, RecolourOptions
     from .textures import recolour_objects
 
@@ -367,7 +373,6 @@ def shade_photo_material(material, shading: str = "principled") -> None:
     would be the lamp's, twice). "unlit": the page through a Background shader, which Blender's
     glTF exporter writes as KHR_materials_unlit (bpy 5.0.1, checked by the tests) and renders
     as the photo's own colours whatever the lights: what photogrammetry viewers show."""
-    from ..pipeline import SHADINGS
     if shading not in SHADINGS:
         raise ValueError(f"shading {shading!r}: one of {', '.join(SHADINGS)}")
     tree = material.node_tree

@@ -13,19 +13,18 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..options import option
+
 
 @dataclass
 class WebOptions:
-    """The defaults keep a survey's web model under 10 MB, the issue's target for a viewer in
-    a browser: the 20-frame pool sequence (pipeline defaults, 385k faces, four 4096 pages)
-    gave 6.85 MB: 200k faces in Draco 3.1 MB, four 2048 JPEG pages at quality 85 3.75 MB
-    (bench/bench_web.py). The pages grow with their number (``--pages``), the geometry
-    with ``max_faces``."""
-    max_faces: int = 200_000   # face budget of the web model (Blender's Decimate modifier)
-    page_size: int = 2048      # longest side of its texture pages, in texels
-    jpeg_quality: int = 85     # its pages are JPEG at this quality
-    draco_level: int = 6       # Draco compression level, 0 (fastest) .. 10 (smallest)
+    """What model_web.glb is made with; why these defaults: docs/decisions/web-model-defaults.md."""
 
+    max_faces: int = option(200_000, "face budget of the web model (Blender's Decimate modifier)", low=100,
+                            metavar="N")
+    page_size: int = option(2048, "longest side of its texture pages", low=64, high=16384, unit="texels")
+    jpeg_quality: int = option(85, "its pages are JPEG at this quality (100 best)", low=1, high=100)
+    draco_level: int = option(6, "Draco compression level, 0 (fastest) .. 10 (smallest)", low=0, high=10)
 
 class WebExportError(Exception):
     pass
@@ -40,7 +39,7 @@ def _triangles(objects) -> int:
     return count
 
 
-def export_web_glb(blend: Path, destination: Path, options: WebOptions, progress) -> dict:
+def run_web(blend: Path, destination: Path, options: WebOptions, progress) -> dict:
     """``destination`` (a .glb) from the textured meshes (uw_role='mesh') of ``blend``."""
     import bpy
     import cv2

@@ -35,9 +35,6 @@ def number_in(kind, low=None, high=None, what: str = ""):
     return parse
 
 
-JPEG_QUALITY = number_in(int, 1, 100, "JPEG quality, 100 best")
-
-
 def output_folder(path, option: str):
     """``path`` if it can be a folder to write into; otherwise a CommandError naming ``option``."""
     from ..cli import CommandError

@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 from ..dense.stage import DenseError, DenseOptions, dense_workspace
-from ..dense.stereo import PRESETS
 from ..log import get_logger
+from ..options import add_arguments, declared, from_args
 from ..surface.meshing import MeshOptions
-from . import number_in
 
 logger = get_logger(__name__)
 
 HELP = "depth maps per photo (CPU; COLMAP's PatchMatch with CUDA), fused by COLMAP, and their Poisson mesh"
-QUALITIES = tuple(PRESETS)
-MESH_DEPTH = number_in(int, 1, 16, "Poisson octree depth")
 
 
 def configure(parser) -> None:
@@ -20,26 +17,27 @@ def configure(parser) -> None:
                                           "(reconstruct makes it), or the dense/ folder itself")
     add_dense_options(parser)
     parser.add_argument("--no-mesh", action="store_true", help="stop after fusion (no Poisson mesh)")
-    parser.add_argument("--mesh-depth", type=MESH_DEPTH, default=MeshOptions().depth,
-                        help="Poisson octree depth (2^depth cells across the scene; default %(default)s)")
+    add_arguments(parser, MeshOptions, ("depth",), dest_prefix="mesh_", flags={"depth": "--mesh-depth"})
 
 
-def add_dense_options(parser, prefix: str = "") -> None:
-    """The dense options, also offered by ``reconstruct --dense`` and ``pipeline`` (with a prefix)."""
-    parser.add_argument(f"--{prefix}quality", dest="dense_quality", choices=QUALITIES, default="medium",
-                        help="low: quarter-side images, fastest; medium (default): half the side, as "
-                             "the Adams workflow; high: full resolution, about 3x medium's time")
-    parser.add_argument(f"--{prefix}jobs", dest="dense_jobs", type=number_in(int, 0), default=0, metavar="N",
-                        help="worker processes for the depth maps (default: up to 2)")
+# What ``reconstruct --dense`` and ``pipeline`` offer of the dense options (with a prefix).
+SHARED = ("quality", "jobs")
+
+
+def add_dense_options(parser, prefix: str = "", names=None) -> None:
+    """The dense options as ``--PREFIXname``, their values in ``args.dense_<name>``."""
+    names = names or tuple(d.name for d in declared(DenseOptions))
+    add_arguments(parser, DenseOptions, names, dest_prefix="dense_",
+                  flags={name: f"--{prefix}{name.replace('_', '-')}" for name in names})
 
 
 def options_from_args(args) -> DenseOptions:
-    return DenseOptions(quality=args.dense_quality, jobs=args.dense_jobs)
+    return from_args(DenseOptions, args, dest_prefix="dense_")
 
 
-def run_on(workspace, args, progress, mesh_depth=None) -> dict:
+def run_on(workspace, args, progress) -> dict:
     from ..cli import CommandError
-    mesh = False if getattr(args, "no_mesh", False) else MeshOptions(depth=mesh_depth or MeshOptions().depth)
+    mesh = False if getattr(args, "no_mesh", False) else from_args(MeshOptions, args, dest_prefix="mesh_")
     try:
         result = dense_workspace(workspace, options_from_args(args), mesh, progress)
     except DenseError as error:
@@ -50,4 +48,4 @@ def run_on(workspace, args, progress, mesh_depth=None) -> dict:
 
 
 def run(args, progress) -> dict:
-    return run_on(args.workspace, args, progress, args.mesh_depth)
+    return run_on(args.workspace, args, progress)

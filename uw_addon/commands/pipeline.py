@@ -2,51 +2,40 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-from .. import config
 from ..log import get_logger
-from ..blender.web import WebOptions
-from ..pipeline import SHADINGS, STAGE_NAMES
+from ..options import add_arguments
+from ..pipeline import config
+from ..pipeline.stages import STAGE_NAMES, PipelineOptions
 from ..progress import format_duration
-from . import number_in, output_file, output_folder
-from .dense import MESH_DEPTH, add_dense_options
-from .reconstruct import add_sparse_quality
+from . import output_file, output_folder
+from .reconstruct import add_sparse_quality, sparse_quality_settings
 
 logger = get_logger(__name__)
 
 HELP = ("Run the whole chain: enhance, reconstruct, dense, mesh, trim and texture, import, recolour; "
         "save .blend and .glb (no IMAGES: the underwater sample in samples/pool)")
 
+# The stages' options the pipeline's command line offers besides its own: (table, key, flag).
+STAGE_FLAGS = (("dense", "quality", "--dense-quality"), ("dense", "jobs", "--dense-jobs"),
+               ("mesh", "depth", "--mesh-depth"), ("texture", "page_size", "--page-size"),
+               ("texture", "max_pages", "--pages"), ("reconstruct", "matcher", "--matcher"),
+               ("web", "max_faces", "--web-faces"), ("web", "page_size", "--web-page-size"))
+
 
 def configure(parser) -> None:
     parser.add_argument("images", nargs="?", help="folder of survey photos (default: the shipped sample)")
     parser.add_argument("--out", help="output folder (default: out/sample for the sample, else IMAGES/../uw_out)")
-    parser.add_argument("--no-enhance", action="store_true", help="reconstruct from the original photos")
-    parser.add_argument("--no-dense", action="store_true",
-                        help="mesh the sparse points instead of dense depth maps (fast, but without the real shape)")
-    add_dense_options(parser, prefix="dense-")
-    parser.add_argument("--no-trim", action="store_true", help="keep the extrapolated cocoon")
-    parser.add_argument("--no-recolour", action="store_true", help="leave the textures' colours alone")
-    parser.add_argument("--no-glb", action="store_true", help="save the .blend only")
-    parser.add_argument("--no-blender", action="store_true",
-                        help="stop after the textured mesh (no .blend, .glb or recolouring; needs no bpy)")
-    parser.add_argument("--mesh-depth", type=MESH_DEPTH, default=9, help="Poisson octree depth (default 9)")
-    parser.add_argument("--page-size", type=number_in(int, 64, 16384, "texels"), default=4096,
-                        help="texture page size in texels (default 4096)")
-    parser.add_argument("--pages", type=number_in(int, 1), default=4, help="texture pages to fill, about (default 4)")
-    parser.add_argument("--shading", choices=SHADINGS, default="principled",
-                        help="the model's material: Principled BSDF with the photos as base colour (lit, no "
-                             "shine), or unlit (the photos' own colours whatever the lights; KHR_materials_unlit "
-                             "in the .glb)")
-    parser.add_argument("--matcher", choices=("exhaustive", "sequential", "spatial"), default="exhaustive")
-    add_sparse_quality(parser)
-    parser.add_argument("--web", action="store_true",
-                        help="also model_web.glb for a web viewer: a face budget, smaller pages, Draco geometry")
-    parser.add_argument("--web-faces", type=number_in(int, 100), default=WebOptions().max_faces, metavar="N",
-                        help="face budget of model_web.glb (default %(default)s)")
-    parser.add_argument("--web-page-size", type=number_in(int, 64, 16384, "texels"), default=WebOptions().page_size,
-                        help="longest side of model_web.glb's pages in texels (default %(default)s)")
+    # Left out of args unless given, so that a config file's value stands where the command line is silent.
+    unset = argparse.SUPPRESS
+    add_arguments(parser, PipelineOptions, dest_prefix="pipeline.",
+                  defaults={d: unset for d in config.keys("pipeline")})
+    for table, key, flag in STAGE_FLAGS:
+        add_arguments(parser, config.SECTIONS_BY_TABLE[table], (key,), dest_prefix=f"{table}.",
+                      flags={key: flag}, defaults={key: unset})
+    add_sparse_quality(parser, default=unset)
     parser.add_argument("--from", dest="from_stage", choices=STAGE_NAMES,
                         help="run this stage and every later one even when their records in OUT/stage_records "
                              "say they are up to date (default: skip the stages that are)")
@@ -60,20 +49,46 @@ def configure(parser) -> None:
     parser.add_argument("--write-config", metavar="FILE.toml",
                         help="write every option of every stage (the defaults, with --config and the options "
                              "given here on top) to this file, with a comment each, and stop")
-    config.track_given(parser)  # last: marks the defaults of the options above
+
+
+def given_settings(args) -> dict:
+    """{table: {key: value}} of the options given on the command line (checked by argparse)."""
+    given = {}
+    for dest, value in vars(args).items():
+        table, dot, key = dest.rpartition(".")
+        if dot and table in config.SECTIONS_BY_TABLE:
+            given.setdefault(table, {})[key] = value
+    if getattr(args, "sparse_quality", None):
+        given.setdefault("reconstruct", {}).update(sparse_quality_settings(args.sparse_quality))
+    return given
+
+
+def settings_from_args(args) -> dict:
+    """The pipeline's settings: the defaults, then ``--config``, then the command line's."""
+    settings = config.defaults()
+    if getattr(args, "config", None):
+        settings = config.merge(settings, config.read_config(args.config))
+    return config.merge(settings, given_settings(args))
 
 
 def run(args, progress) -> dict:
     from ..cli import CommandError
-    from ..pipeline import SAMPLE_IMAGES, PipelineError, run_pipeline
+    from ..pipeline.errors import PipelineError
+    from ..pipeline.run import SAMPLE_IMAGES, check_options, run_pipeline
 
     try:
-        settings = config.settings_from_args(args)
+        settings = settings_from_args(args)
     except config.ConfigError as error:
+        raise CommandError(str(error)) from None
+    options = config.options_from_settings(settings)
+    options.from_stage, options.until_stage = args.from_stage, args.until_stage
+    try:  # the whole run's options, before anything is written
+        check_options(options)
+    except PipelineError as error:
         raise CommandError(str(error)) from None
     if args.write_config:
         output_file(args.write_config, "--write-config")
-        return {"config": str(config.write_config(args.write_config, settings, args._pipeline_parser))}
+        return {"config": str(config.write_config(args.write_config, settings))}
     if args.images:
         images = Path(args.images)
         out = Path(args.out) if args.out else images.resolve().parent / "uw_out"
@@ -87,8 +102,6 @@ def run(args, progress) -> dict:
     if not images.is_dir():
         raise CommandError(f"{images}: no such folder of photos")
     output_folder(out, "--out")
-    options = config.options_from_settings(settings)
-    options.from_stage, options.until_stage = args.from_stage, args.until_stage
     try:
         summary = run_pipeline(images, out, options, progress)
     except PipelineError as error:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from ..log import get_logger
-from . import JPEG_QUALITY, number_in, output_file, output_folder
+from ..options import add_arguments, from_args
+from ..recolour.options import RecolourOptions
+from . import output_file, output_folder
 
 logger = get_logger(__name__)
 
@@ -19,22 +21,7 @@ def configure(parser):
                         help="save the .blend afterwards (needed for packed images; files change in place anyway)")
     parser.add_argument("--restore", action="store_true",
                         help="put the original textures back from the backup, byte for byte")
-    parser.add_argument("--strength", type=number_in(float, 0.0, 1.0), default=1.0,
-                        help="fraction of the cast removed (default 1), measured after clipping; a shift under "
-                             "0.5 delta E is not written, so a low strength on a small cast writes nothing "
-                             "(with a warning)")
-    parser.add_argument("--otsu", action="store_true",
-                        help="measure the cast only over texels brighter than OTSU's threshold of L")
-    parser.add_argument("--erode", type=number_in(int, 0), default=1,
-                        help="texels eroded off the UV coverage (default 1)")
-    parser.add_argument("--backup-dir", help="backup folder (default: uw_recolour_backup/ beside the textures)")
-    parser.add_argument("--picture", help="write a PNG with before/after swatches and a/b histograms")
-    parser.add_argument("--jpeg-quality", type=JPEG_QUALITY, default=95,
-                        help="quality for JPEG textures, 1..100 (default 95)")
-    parser.add_argument("--dry-run", action="store_true", help="measure and report the cast; write nothing")
-    parser.add_argument("--page-cache", type=number_in(int, 0), default=1024, metavar="MB",
-                        help="decoded pages kept between the statistics and the correction pass "
-                             "(default 1024; 0: strictly one page in memory at a time, each read twice)")
+    add_arguments(parser, RecolourOptions)
 
 
 def _objects(bpy, names):
@@ -54,7 +41,7 @@ def run(args, progress) -> dict:
     from ..blender.session import BlendFileError, open_blend, save_blend
     from ..blender.textures import recolour_objects, restore_objects
     from ..cli import CommandError
-    from ..recolour.options import RecolourError, RecolourOptions
+    from ..recolour.options import RecolourError
 
     if args.picture:
         output_file(args.picture, "--picture")
@@ -69,10 +56,7 @@ def run(args, progress) -> dict:
         if args.restore:
             out = restore_objects(objects, progress, backup_dir=args.backup_dir)
         else:
-            options = RecolourOptions(strength=args.strength, use_otsu=args.otsu, erode_px=args.erode,
-                                      backup_dir=args.backup_dir, picture=args.picture,
-                                      jpeg_quality=args.jpeg_quality, dry_run=args.dry_run,
-                                      cache_bytes=max(args.page_cache, 0) << 20)
+            options = from_args(RecolourOptions, args)
             result, gathered = recolour_objects(objects, options, progress)
             out = result.as_dict()
             if any(p.new_data is not None for p in gathered.pages) and not args.save:  # packed, changed

@@ -10,13 +10,12 @@ from __future__ import annotations
 from ..cli import CommandError
 from ..log import get_logger
 from ..trim import TrimOptions
-from . import number_in, output_file
+from ..options import add_arguments, from_args
+from . import output_file
 
 logger = get_logger(__name__)
 
 HELP = "Find and remove the extrapolated cocoon around a reconstructed mesh"
-
-_D = TrimOptions()
 
 
 def configure(parser) -> None:
@@ -29,15 +28,11 @@ def configure(parser) -> None:
                         help="collection of the cameras that saw the mesh (default: the reconstruction's own)")
     parser.add_argument("--out", metavar="OUT.blend",
                         help="where to save the trimmed scene (default: save nothing, print the figures)")
-    parser.add_argument("--far-spacing", type=number_in(float, 0.0), default=_D.far_spacing, metavar="K",
-                        help=f"faces farther than K point spacings go unless a camera sees them on "
-                             f"the surface (default {_D.far_spacing})")
-    parser.add_argument("--no-cameras", dest="use_cameras", action="store_false",
-                        help="do not use camera support")
+    add_arguments(parser, TrimOptions)
 
 
 def options_from_args(args) -> TrimOptions:
-    return TrimOptions(far_spacing=args.far_spacing, use_cameras=args.use_cameras)
+    return from_args(TrimOptions, args)
 
 
 def run(args, progress) -> dict:

@@ -45,6 +45,7 @@ from ..io.files import atomic_path, stat_pair, write_synced
 from ..progress import Cancelled, WorkerPool, cancellation_token, null_progress
 from . import maps, stereo
 from .neighbours import load_views
+from ..options import option
 
 RECORD = "uw_dense.json"
 # Bytes per map pixel on disk: depth (4) + normal (12), photometric and geometric.
@@ -60,27 +61,22 @@ class DenseError(Exception):
 
 @dataclass
 class DenseOptions:
-    """What the dense stage does.
+    """What the dense stage does (``stereo.PRESETS`` holds each quality's parameters)."""
 
-    quality: "low" | "medium" | "high" (see ``stereo.PRESETS`` for the cost of each).
-    jobs: worker processes for the depth maps (0: min(2, CPU count)).
-    max_neighbours: sources per photo (None: the preset's).
-    min_angle_deg: smallest median triangulation angle of a source.
-    fuse: run fusion at the end.
-    use_cuda: None = COLMAP's CUDA patch match when pycolmap has CUDA; False = never.
-    """
-    quality: str = "medium"
-    jobs: int = 0
-    max_neighbours: int | None = None
-    min_angle_deg: float = 3.0
-    fuse: bool = True
-    use_cuda: bool | None = None
-    # Views that must agree on a fused point. COLMAP defaults to 5: with few photos that is
-    # strict (5-photo real set: 64k points at 5, 116k at 3); a surface only two photos see
-    # needs 2. On the rendered survey of tests/dense_truth.py, 3 -> 2 raised the trimmed
-    # mesh's F-score from 0.771 to 0.798 at a higher precision (0.881 -> 0.924).
-    fusion_min_num_pixels: int = 2
-
+    quality: str = option("medium", "low: quarter-side images, fastest; medium: half the side, as the Adams "
+                                    "workflow; high: full resolution, about 3x medium's time",
+                          choices=(("low", "Low", "Quarter-side images: fastest"),
+                                   ("medium", "Medium", "Half-side images, as the Adams workflow"),
+                                   ("high", "High", "Full resolution, about 3x medium's time")),
+                          panel="main", label="Dense Quality")
+    jobs: int = option(0, "worker processes for the depth maps (0: up to 2)", low=0, metavar="N")
+    max_neighbours: int | None = option(None, "source photos per photo (unset: the quality's)", low=1, metavar="N")
+    min_angle_deg: float = option(3.0, "smallest median triangulation angle of a source photo", low=0.0,
+                                  high=90.0, unit="degrees")
+    fuse: bool = option(True, "fuse the depth maps into dense/fused.ply at the end")
+    use_cuda: bool | None = option(None, "COLMAP's CUDA PatchMatch (unset: when pycolmap has CUDA)")
+    # why: docs/decisions/dense-fusion-min-pixels.md
+    fusion_min_num_pixels: int = option(2, "photos that must agree on a fused point", low=1, metavar="N")
 
 @dataclass
 class DenseResult:

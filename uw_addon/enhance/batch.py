@@ -209,7 +209,7 @@ def _run_in_worker(task: Task, options: EnhanceOptions) -> dict:
     return run_task(task, options, _worker_fpn)
 
 
-def enhance_batch(sources, out_dir, options: EnhanceOptions | None = None,
+def run_enhance(sources, out_dir, options: EnhanceOptions | None = None,
                   progress: Progress | None = None) -> BatchResult:
     """Enhance ``sources`` (files and folders) into ``out_dir``; the one core function of the stage.
 

@@ -3,53 +3,58 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
-METHODS = ("adams", "noise-aware")
-MASK_SIDES = ("bright", "dark")
+from ..options import option, validate
 
 
 @dataclass
 class EnhanceOptions:
     """Everything the enhance stage needs; shared by the operator, the CLI and tests."""
 
-    method: str = "adams"
+    method: str = option("adams", "how each photo is enhanced", choices=(
+        ("adams", "Adams (CLAHE + grey world)", "Local enhancement of each photo"),
+        ("noise-aware", "Noise-aware (multi-exposure)", "Aldeeb & Hellwich: average exposures per viewpoint, "
+                                                         "noise-limited tone mapping, one band")),
+        panel="main", label="Method")
     # Adams
-    tile: int = 16  # CLAHE tile grid (tiles per side)
-    clip_limit: float = 1.0
-    use_mask: bool = True  # grey-world statistics inside the OTSU mask only
-    mask_side: str = "bright"  # which side of the OTSU threshold is the mask
-    strength: float = 1.0  # 0 = no colour shift, 1 = means moved to neutral
+    tile: int = option(16, "CLAHE tile grid, tiles per side (more tiles: more local contrast)", low=1, high=256,
+                       panel="main", label="Tile Grid")
+    clip_limit: float = option(1.0, "CLAHE clip limit, a multiple of the mean histogram bin (higher: stronger "
+                                    "contrast and noise)", low=0.0, high=40.0, panel="main", label="Clip Limit")
+    use_mask: bool = option(True, "grey-world statistics inside the OTSU mask only (off: the whole photo)",
+                            flag="--mask", panel="advanced", label="OTSU Mask")
+    mask_side: str = option("bright", "which side of the OTSU threshold of L is the mask", choices=(
+        ("bright", "Bright", "Pixels brighter than the threshold (a lit subject)"),
+        ("dark", "Dark", "Pixels darker than the threshold (a dark subject)")), panel="advanced", label="Mask Side")
+    strength: float = option(1.0, "grey-world colour shift: 0 none, 1 the mask's means moved to neutral, up to "
+                                  "2 beyond", low=0.0, high=2.0, panel="main", label="Colour Shift")
     # noise-aware (Aldeeb & Hellwich)
-    fpn_file: str | None = None  # calibration made by noise_aware.calibrate_fpn
-    group: str = "subfolder"  # how exposures are grouped per viewpoint: subfolder | pattern
-    group_pattern: str = r"^(.*?)[_-]\d+$"  # group 1 of the file stem names the viewpoint
-    band: str = "green"  # green | L
-    window: int = 65  # sliding window side in pixels
-    bins: int = 256
-    noise_cap: float = 10.0 / 255.0  # 3 sigma of the remaining noise after amplification
+    fpn_file: str | None = option(None, "fixed-pattern-noise calibration (.npz) to subtract (unset: none)",
+                                  flag="--fpn", metavar="NPZ")
+    group: str = option("subfolder", "how the exposures of one viewpoint are found", choices=(
+        ("subfolder", "Sub-folders", "One sub-folder of photos per viewpoint"),
+        ("pattern", "Name Pattern", "Photos whose names match the pattern's group 1")),
+        panel="advanced", label="Viewpoints")
+    group_pattern: str = option(r"^(.*?)[_-]\d+$", "regular expression on the file stem; group 1 names the "
+                                                    "viewpoint", panel="advanced", label="Pattern")
+    band: str = option("green", "the one band the tone mapping is measured on", choices=(
+        ("green", "Green", "The green channel (least attenuated under water)"),
+        ("L", "L", "Lightness of CIE L*a*b*")), panel="advanced", label="Band")
+    window: int = option(65, "side of the sliding tone-mapping window", low=3, high=1001, unit="px",
+                         panel="advanced", label="Window")
+    bins: int = option(256, "histogram bins of the tone mapping", low=2, high=65536)
+    noise_cap: float = option(10.0 / 255.0, "3 sigma of the remaining noise allowed after amplification, "
+                                            "in 0..1 of the full scale", low=0.0, high=1.0)
     # files
-    suffix: str = ""  # appended to output stems; required to write into the input folder
-    jobs: int = 1
-    jpeg_quality: int = 95
+    suffix: str = option("", "appended to output names; needed to write into the photos' own folder",
+                         panel="advanced", label="Suffix")
+    jobs: int = option(1, "photos enhanced at once, one worker process each", low=1, high=256)
+    jpeg_quality: int = option(95, "quality of JPEG outputs (100 best)", low=1, high=100)
 
     def validate(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}, not {self.method!r}")
-        if self.mask_side not in MASK_SIDES:
-            raise ValueError(f"mask side must be 'bright' or 'dark', not {self.mask_side!r}")
-        if not 1 <= int(self.tile) <= 256:
-            raise ValueError(f"tile grid must be 1..256, not {self.tile}")
-        if not self.clip_limit >= 0:
-            raise ValueError(f"clip limit must be >= 0, not {self.clip_limit}")
-        if not 0.0 <= self.strength <= 2.0:
-            raise ValueError(f"strength must be 0..2, not {self.strength}")
-        if self.jobs < 1:
-            raise ValueError(f"jobs must be >= 1, not {self.jobs}")
-        if self.group not in ("subfolder", "pattern"):
-            raise ValueError(f"group must be 'subfolder' or 'pattern', not {self.group!r}")
-        if self.band not in ("green", "L"):
-            raise ValueError(f"band must be 'green' or 'L', not {self.band!r}")
+        """ValueError (an :class:`OptionError`) naming the first option that is refused."""
+        validate(self)
         check_group_pattern(self.group_pattern)
 
 
@@ -59,3 +64,8 @@ def check_group_pattern(pattern: str) -> None:
         re.compile(pattern)
     except re.error as error:
         raise ValueError(f"the name pattern {pattern!r} is not a regular expression ({error})") from None
+
+
+_DECLARED = {f.name: f.metadata["option"] for f in fields(EnhanceOptions)}
+METHODS = _DECLARED["method"].values
+MASK_SIDES = _DECLARED["mask_side"].values

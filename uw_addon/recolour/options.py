@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..options import option
+
 BACKUP_FOLDER = "uw_recolour_backup"
 MANIFEST = "manifest.json"
 LOCK = "recolour.lock"  # beside the manifest: one recolour or restore at a time per backup folder
@@ -30,21 +32,26 @@ class BackupFolderError(RecolourError):
 
 @dataclass
 class RecolourOptions:
-    # 1 moves the global cast all the way to neutral, s leaves (1 - s) of it: measured after the
-    # conversion back and its clipping (the shift is solved for that; about strength x cast where
-    # nothing clips). A shift under NEUTRAL_DELTA_E (0.5 delta E) is not written: a low strength on a
-    # small cast writes nothing, with a warning.
-    strength: float = 1.0
-    use_otsu: bool = False         # also limit the statistics to texels above OTSU of L (as the local stage)
-    erode_px: int = 1              # coverage masks are eroded by this many texels
-    backup_dir: str | None = None  # default: uw_recolour_backup/ beside each texture
-    jpeg_quality: int = 95
-    picture: str | None = None     # PNG with before/after swatches and a/b histograms
-    dry_run: bool = False          # measure and report only; nothing is written
-    band_rows: int = 1024          # rows per band on the float path (memory)
-    cache_bytes: int = 1 << 30     # decoded pages kept between the two passes (0: one page at a time)
-    table_min_texels: int = 1 << 24  # 8-bit pages of at least this many texels use the exact colour table
-    solve_texels: int = 1 << 20    # texels drawn over all pages to find the shift that survives clipping
+    strength: float = option(1.0, "fraction of the cast removed, measured after the conversion back and its "
+                                  "clipping; a shift under 0.5 delta E is not written", low=0.0, high=1.0,
+                             panel="main", label="Strength")
+    use_otsu: bool = option(False, "measure the cast only over texels brighter than OTSU's threshold of L",
+                            flag="--otsu", panel="main", label="OTSU Mask")
+    erode_px: int = option(1, "texels eroded off the UV coverage", low=0, high=8, unit="texels", flag="--erode",
+                           panel="main", label="Erode")
+    backup_dir: str | None = option(None, "backup folder (unset: uw_recolour_backup/ beside the textures)",
+                                    metavar="DIR")
+    jpeg_quality: int = option(95, "quality for JPEG textures (100 best)", low=1, high=100)
+    picture: str | None = option(None, "write a PNG with before/after swatches and a/b histograms", metavar="PNG")
+    dry_run: bool = option(False, "measure and report the cast; write nothing")
+    band_rows: int = option(1024, "rows per band on the float path (memory)", low=1)
+    cache_bytes: int = option(1 << 30, "decoded pages kept between the statistics and the correction pass "
+                                       "(0: strictly one page in memory at a time, each read twice)", low=0,
+                              unit="MB", scale=1 << 20, flag="--page-cache")
+    table_min_texels: int = option(1 << 24, "8-bit pages of at least this many texels use the exact colour "
+                                            "table", low=0)
+    solve_texels: int = option(1 << 20, "texels drawn over all pages to find the shift that survives "
+                                        "clipping", low=1)
 
 
 @dataclass

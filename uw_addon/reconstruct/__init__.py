@@ -5,7 +5,7 @@ reprojection-error filter with bundle adjustment that follows.
 """
 
 from .reproj_filter import FilterOptions, filter_reconstruction
-from .sfm import ReconstructError, ReconstructOptions, ReconstructResult, reconstruct
+from .sfm import ReconstructError, ReconstructOptions, ReconstructResult, run_reconstruct
 
 __all__ = ["FilterOptions", "ReconstructError", "ReconstructOptions", "ReconstructResult",
-           "filter_reconstruction", "reconstruct"]
+           "filter_reconstruction", "run_reconstruct"]

@@ -16,33 +16,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..options import option
 from ..deps import pycolmap as _pycolmap
 from ..progress import Progress, null_progress
 
 
 @dataclass
 class FilterOptions:
-    """Options of :func:`filter_reconstruction`.
+    """Options of :func:`filter_reconstruction`."""
 
-    max_error: a point whose RMS reprojection error over its observations exceeds
-        this many pixels is deleted (default 2.0 px: on the pool sample, COLMAP's
-        median point RMS was 1.1 px and 11% of points exceeded 2 px, 57% exceeded
-        1 px; COLMAP's mapper already drops observations over 4 px).
-    max_rounds: at most this many delete-then-adjust rounds (default 5).
-    min_removed_fraction: stop once a round removes less than this fraction of
-        the points (default 0.01, i.e. 1%).
-    min_observations_per_image: never delete a point if that would leave one of
-        its images with fewer observations than this (default 30, the number of
-        inliers COLMAP's mapper wants to register an image), so no image is emptied.
-    refine_intrinsics: let bundle adjustment refine focal length and distortion
-        (default True, as COLMAP's mapper does).
-    """
-
-    max_error: float = 2.0
-    max_rounds: int = 5
-    min_removed_fraction: float = 0.01
-    min_observations_per_image: int = 30
-    refine_intrinsics: bool = True
+    max_error: float = option(2.0, "delete points whose RMS reprojection error exceeds this; 0 turns the "
+                                   "filter off", low=0.0, unit="px", flag="--max-reproj-error",
+                              panel="main", label="Max RMS Error")
+    max_rounds: int = option(5, "at most this many delete-then-bundle-adjust rounds", low=0,
+                             flag="--filter-rounds", metavar="N", panel="advanced", label="Filter Rounds")
+    min_removed_fraction: float = option(0.01, "stop when a round removes less than this fraction of the "
+                                               "points", low=0.0, high=1.0, flag="--filter-min-fraction",
+                                         metavar="F", label="Stop Below")
+    min_observations_per_image: int = option(30, "never delete a point if that leaves one of its photos with "
+                                                 "fewer observations than this (COLMAP's registration minimum)",
+                                             low=0, flag="--min-observations", metavar="N",
+                                             label="Keep per Photo")
+    refine_intrinsics: bool = option(True, "let bundle adjustment refine focal length and distortion")
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Photos in, a standard COLMAP workspace out (pycolmap, CPU).
 
-``reconstruct(images, workspace, options, progress)`` runs SIFT extraction,
+``run_reconstruct(images, workspace, options, progress)`` runs SIFT extraction,
 matching, mapping and the iterative reprojection filter
 (:mod:`.reproj_filter`), and writes what COLMAP's GUI, OpenMVS and others open::
 
@@ -29,6 +29,7 @@ from pathlib import Path
 
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
+from ..options import OptionError, option, validate
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
 from ..progress import Cancelled, Progress, available_memory, cancellation_token, null_progress, run_in_child
 from .mapping_failure import explain as explain_mapping_failure
@@ -36,9 +37,17 @@ from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # What COLMAP's image reader decodes (EXR is not among them).
 
-CAMERA_SHARING = ("single", "per-folder", "per-image")
-MATCHERS = ("exhaustive", "sequential", "spatial")
-MAPPERS = ("incremental", "global")
+# (value, label, description): the choices as the panel shows them.
+CAMERA_SHARING_CHOICES = (("single", "Single", "One camera for all photos (one per photo size)"),
+                          ("per-folder", "Per Folder", "One camera per sub-folder"),
+                          ("per-image", "Per Photo", "One camera per photo"))
+MATCHER_CHOICES = (("exhaustive", "Exhaustive", "Every pair of photos"),
+                   ("sequential", "Sequential", "Neighbours in file order (video-like surveys)"),
+                   ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)"))
+MAPPER_CHOICES = (("incremental", "Incremental", "COLMAP's incremental mapper"),
+                  ("global", "Global", "COLMAP's global mapper (GLOMAP)"))
+CAMERA_SHARING, MATCHERS, MAPPERS = (tuple(c[0] for c in choices) for choices in (
+    CAMERA_SHARING_CHOICES, MATCHER_CHOICES, MAPPER_CHOICES))
 # Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo (measured:
 # 3.4 GB for two 6 MP photos extracted in parallel at 16384 keypoints).
 SIFT_BYTES_PER_PIXEL = 300
@@ -76,48 +85,32 @@ _DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
 
 @dataclass
 class ReconstructOptions:
-    """Options of :func:`reconstruct`; every default is stated here and in the CLI help.
+    """Options of :func:`reconstruct`. ``max_image_size``, ``max_num_features`` and
+    ``max_num_matches`` default to the sparse quality DEFAULT_SPARSE_QUALITY
+    (:meth:`for_quality` gives the others); ``filter.max_error`` 0 turns the filter off."""
 
-    camera_model: COLMAP camera model for new cameras (default "SIMPLE_RADIAL",
-        COLMAP's own default; "OPENCV" models a housing's distortion more fully).
-    camera_sharing: "single" (default: one camera for all photos), "per-folder"
-        or "per-image". Photos of different sizes never share a camera: "single"
-        then becomes one camera per size, and the result says so.
-    max_image_size: longest side SIFT sees, in pixels; 0 = native resolution, no
-        downscaling. When the free memory cannot hold even one photo's SIFT at that
-        size (about 300 bytes per pixel, measured), it is lowered and the result says
-        so; fewer photos are then extracted in parallel first.
-    max_num_features: SIFT keypoint limit per photo. At 16384, with two orientations
-        per keypoint, a 6 MP photo gives about 29,000 keypoints.
-    max_num_matches: match limit per photo pair.
-        These three default to the sparse quality DEFAULT_SPARSE_QUALITY
-        (:data:`SPARSE_QUALITIES`; :meth:`for_quality` gives the others).
-    guided_matching: re-match guided by the two-view geometry (default False).
-        The paper uses it "if available"; COLMAP's CPU implementation builds a
-        dense keypoint-by-keypoint table: one 6 MP pair with 29,000 keypoints
-        each took 79 s and 9.5 GB, against 3.4 s and 60 MB without, so it is
-        only practical for small photos or low keypoint limits.
-    matcher: "exhaustive" (default), "sequential" (video-like surveys, overlap
-        ``sequential_overlap``, default 10) or "spatial" (needs GPS in EXIF).
-    mapper: "incremental" (default) or "global" (COLMAP's global mapper, GLOMAP).
-    filter: the reprojection filter's options (:class:`FilterOptions`);
-        ``filter.max_error`` <= 0 turns the filter off.
-    undistort: write the undistorted ``dense/`` workspace (default True).
-    num_threads: threads for COLMAP (default -1: all cores).
-    """
-
-    camera_model: str = "SIMPLE_RADIAL"
-    camera_sharing: str = "single"
-    max_image_size: int = _DEFAULT["max_image_size"]
-    max_num_features: int = _DEFAULT["max_num_features"]
-    max_num_matches: int = _DEFAULT["max_num_matches"]
-    guided_matching: bool = False
-    matcher: str = "exhaustive"
-    sequential_overlap: int = 10
-    mapper: str = "incremental"
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model for new cameras (e.g. OPENCV, RADIAL, "
+                                                "PINHOLE)", metavar="MODEL")
+    camera_sharing: str = option("single", "one camera for all photos, per folder, or per photo; photos of "
+                                           "different sizes never share one", choices=CAMERA_SHARING_CHOICES,
+                                 panel="advanced", label="Cameras")
+    max_image_size: int = option(_DEFAULT["max_image_size"], "longest side SIFT sees; 0 = native resolution "
+                                                             "(lowered when memory cannot hold it)", low=0, unit="px")
+    max_num_features: int = option(_DEFAULT["max_num_features"], "SIFT keypoints per photo", low=1,
+                                   flag="--max-features", metavar="N", label="Max Keypoints")
+    max_num_matches: int = option(_DEFAULT["max_num_matches"], "matches per photo pair", low=1,
+                                  flag="--max-matches", metavar="N")
+    guided_matching: bool = option(False, "re-match guided by the two-view geometry (on the CPU it costs about "
+                                          "20x the time and GBs of memory per pair at high keypoint counts)")
+    matcher: str = option("exhaustive", "photo pairs to match: all, neighbours in name order (video-like "
+                                        "surveys), or by GPS in the EXIF", choices=MATCHER_CHOICES,
+                          panel="main", label="Matcher")
+    sequential_overlap: int = option(10, "sequential matcher: neighbours per photo", low=1, metavar="N")
+    mapper: str = option("incremental", "incremental or COLMAP's global mapper", choices=MAPPER_CHOICES,
+                         panel="advanced", label="Mapper")
     filter: FilterOptions = field(default_factory=FilterOptions)
-    undistort: bool = True
-    num_threads: int = -1
+    undistort: bool = option(True, "also write dense/ with undistorted photos", label="Undistorted Workspace")
+    num_threads: int = option(-1, "threads for COLMAP (-1: all cores)", low=-1, flag="--threads", metavar="N")
 
     @classmethod
     def for_quality(cls, quality: str, **overrides) -> "ReconstructOptions":
@@ -158,12 +151,11 @@ def list_photos(images_dir: Path, exclude=()) -> list:
 
 
 def _check_options(options: ReconstructOptions) -> None:
+    try:
+        validate(options)
+    except OptionError as error:
+        raise ReconstructError(str(error)) from None
     pycolmap = _pycolmap()
-    for value, allowed, what in ((options.camera_sharing, CAMERA_SHARING, "camera sharing"),
-                                 (options.matcher, MATCHERS, "matcher"),
-                                 (options.mapper, MAPPERS, "mapper")):
-        if value not in allowed:
-            raise ReconstructError(f"unknown {what} '{value}' (choose one of {', '.join(allowed)})")
     if options.camera_model not in pycolmap.CameraModelId.__members__:
         models = ", ".join(m for m in pycolmap.CameraModelId.__members__ if m != "INVALID")
         raise ReconstructError(f"unknown camera model '{options.camera_model}' (COLMAP knows {models})")
@@ -416,7 +408,7 @@ def _remove_staging(staging: Path) -> None:
         raise interrupted
 
 
-def reconstruct(images, workspace, options: ReconstructOptions | None = None,
+def run_reconstruct(images, workspace, options: ReconstructOptions | None = None,
                 progress: Progress | None = None) -> ReconstructResult:
     """Reconstruct the photos in the folder ``images`` into the COLMAP workspace
     ``workspace``. Raises :class:`ReconstructError` for bad input (the message

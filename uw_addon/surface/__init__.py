@@ -5,8 +5,8 @@ trimming removes), ``texture`` unwraps it and paints its pages from the photos,
 ``build`` runs both on a workspace.
 """
 
-from .build import SurfaceError, SurfaceOptions, build_surface
+from .build import SurfaceError, SurfaceOptions, run_surface
 from .meshing import MeshOptions
 from .texture import TextureOptions
 
-__all__ = ["MeshOptions", "SurfaceError", "SurfaceOptions", "TextureOptions", "build_surface"]
+__all__ = ["MeshOptions", "SurfaceError", "SurfaceOptions", "TextureOptions", "run_surface"]

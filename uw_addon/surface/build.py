@@ -34,6 +34,7 @@ from ..progress import null_progress
 from ..trim.cocoon import TrimOptions, classify
 from .meshing import MeshOptions, mesh_from_cloud, mesh_from_model, simplify
 from .texture import TextureOptions, texture_mesh, write_obj
+from ..options import option
 
 
 @dataclasses.dataclass
@@ -43,8 +44,8 @@ class SurfaceOptions:
     texture_mesh: bool = True
     trim: TrimOptions | None = dataclasses.field(default_factory=TrimOptions)  # None: keep the cocoon
     use_dense: bool = True          # mesh the fused dense cloud when the workspace has one
-    max_faces: int | None = None    # simplify the trimmed mesh to about this many faces (None: keep all)
-
+    max_faces: int | None = option(None, "simplify the trimmed mesh to about this many faces (unset: keep all)",
+                                   low=4, metavar="N")
 
 class SurfaceError(Exception):
     pass
@@ -108,7 +109,7 @@ def _mesh_workspace(workspace, options, use_dense, progress):
     return figures, mesh, points
 
 
-def build_surface(workspace, options: SurfaceOptions | None = None, progress=None, images_dir=None) -> dict:
+def run_surface(workspace, options: SurfaceOptions | None = None, progress=None, images_dir=None) -> dict:
     """Mesh the workspace's points with Poisson, trim and texture the mesh from its photos."""
     options = options or SurfaceOptions()
     progress = progress or null_progress()

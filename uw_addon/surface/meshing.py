@@ -18,16 +18,19 @@ import numpy as np
 from ..deps import pycolmap as _pycolmap
 from ..io.files import atomic_path
 from ..io.ply import write_ply
+from ..options import option
 
 
 @dataclasses.dataclass
 class MeshOptions:
-    depth: int = 9                # Poisson octree depth: 2**depth cells across the scene
-    point_weight: float = 1.0     # screening weight (larger follows the points more closely)
-    trim: float = 1e-3            # density trim; tiny on purpose (keeps the extrapolated cocoon)
-    normal_neighbours: int = 16   # neighbours for each point's PCA normal
-    max_threads: int = -1
-
+    depth: int = option(9, "Poisson octree depth: 2^depth cells across the scene (each step about 4x the "
+                           "faces)", low=1, high=16, panel="main", label="Mesh Depth")
+    point_weight: float = option(1.0, "Poisson screening weight (larger follows the points more closely)",
+                                 low=0.0)
+    trim: float = option(1e-3, "Poisson density trim; tiny on purpose (keeps the extrapolated cocoon, which "
+                               "the trim stage removes)", low=0.0)
+    normal_neighbours: int = option(16, "neighbours for each point's PCA normal", low=3)
+    max_threads: int = option(-1, "threads for Poisson meshing (-1: all cores)", low=-1)
 
 class MeshingError(Exception):
     pass

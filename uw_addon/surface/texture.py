@@ -43,6 +43,7 @@ from ..geometry.mesh import face_adjacency, face_geometry, sample_faces
 from ..geometry.raster import rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
+from ..options import option
 from ..progress import available_memory
 from . import levelling, seams
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
@@ -53,52 +54,47 @@ TEXELS_PER_CHUNK = 1 << 21  # texels painted at once: about 150 MiB of temporari
 
 @dataclasses.dataclass
 class TextureOptions:
-    page_size: int = 4096        # texels along a page's side (the paper: four 8K pages)
-    max_pages: int = 4           # at most this many pages; the atlas' scale is chosen to fill them
-    fill: float = 0.55           # expected fraction of a page that charts cover
-    gutter: int = 4              # texels of colour pushed outwards around charts
-    # Visibility buffer resolution relative to each photo, and the relative depth difference
-    # still counted as visible. On the sample's dense mesh (282k faces after trimming) 2% left
-    # 29% of the faces without a photo (black), mostly floor seen at a grazing angle, whose
-    # depth changes by more than 2% across a coarse pixel; 5% left 14% (8%: 12.5%). A finer
-    # buffer (0.5) lets hidden faces show through the gaps between the splats.
-    zbuffer_scale: float = 0.25
-    depth_tolerance: float = 0.05
-    image_format: str = "png"    # png or jpg for the pages
-    photo_cache_bytes: int = 1 << 30  # decoded photos kept between pages (a photo often feeds several)
-    view_selection: str = "graph_cut"  # or "best": each face its most square-on photo, alone (the former way)
-    smoothness: float = 1.0      # Potts cost of a seam edge against data costs in 0..1 (Waechter's)
-    # Degrees off the face's normal beyond which a photo may not paint it. Waechter's 75 left the
-    # steep sides of the synthetic survey's cones to no photo (nadir photos see them at 75-84
-    # degrees); the data term already prefers square views (the projected area shrinks).
-    max_view_angle: float = 84.0
-    photo_consistency: bool = True  # drop views whose colour for a face disagrees with the others'
-    level_colours: bool = True   # global seam levelling (graph_cut selection only)
-    # Per-vertex levelling (:mod:`.levelling`): weight of "adjustments agree along an edge"
-    # (0: per-photo levelling only) and of "adjustments stay near zero".
-    levelling_regulariser: float = 1.0
-    levelling_damping: float = 0.3
-    fill_unseen: bool = True     # faces no photo sees: colour from their neighbours (graph_cut only)
-    # Texels (at the atlas' median texel size) over which each seam is blended, the photo on its
-    # other side mixed in from a half at the seam to nothing (:mod:`.seams`; 0: no blend).
-    seam_blend: float = 8.0
-    # Texels no finer than the photos' ground sample distance: a survey whose photos hold fewer
-    # pixels of the surface than the page budget gets fewer or smaller pages (the budget stays
-    # the limit); False fills the budget whatever the photos hold.
-    match_photo_resolution: bool = True
-    # Texels per photo pixel with match_photo_resolution. On the synthetic survey (held-out
-    # renders): 1.0 lost 1.1 dB of PSNR against filling the budget (the photo is resampled
-    # twice, into the page and onto the screen), 1.5 lost 0.09 dB, 2.0 hit the budget there.
-    texels_per_photo_pixel: float = 1.5
-    statistics_pixels: float = 2e6  # size of the scaled-down photos kept for colour statistics
-    # xatlas' charting grows with charts x faces of a mesh (a 300k-face survey: 147 s as one mesh,
-    # 18 s as 8 pieces): the mesh goes to it in compact pieces of at most this many faces, charted
-    # in parallel; their cut is a chart boundary.
-    unwrap_piece_faces: int = 40_000
-    # Charts are packed on pages of at most this side, then scaled to the page: xatlas rasterises
-    # each chart at the packing resolution (a 100k-face mesh onto 8192-texel pages: 107 s; packed
-    # at 2048: 10 s, the same charts). Their outlines snap to the coarser grid.
-    pack_resolution: int = 2048
+    page_size: int = option(4096, "texels along a texture page's side (the paper: four 8K pages)", low=64,
+                            high=16384, unit="texels", panel="main", label="Texture Size",
+                            presets=((2048, "2K", "2048 x 2048 pixels"), (4096, "4K", "4096 x 4096 pixels"),
+                                     (8192, "8K", "8192 x 8192 pixels")))
+    max_pages: int = option(4, "at most this many pages; the atlas' scale is chosen to fill them", low=1,
+                            high=64, flag="--pages", metavar="N")
+    fill: float = option(0.55, "expected fraction of a page that charts cover", low=0.05, high=1.0)
+    gutter: int = option(4, "texels of colour pushed outwards around charts", low=0, high=64, unit="texels")
+    # why: docs/decisions/texture-visibility-buffer.md
+    zbuffer_scale: float = option(0.25, "visibility buffer resolution relative to each photo", low=0.01, high=2.0)
+    depth_tolerance: float = option(0.05, "relative depth difference still counted as visible", low=0.0, high=1.0)
+    image_format: str = option("png", "file format of the pages", choices=("png", "jpg"))
+    photo_cache_bytes: int = option(1 << 30, "decoded photos kept between pages (a photo often feeds several)",
+                                    low=0, unit="MB", scale=1 << 20, flag="--photo-cache")
+    view_selection: str = option("graph_cut", "a photo per face: a graph cut over the faces, or each face's "
+                                              "most square-on photo alone", choices=("graph_cut", "best"))
+    smoothness: float = option(1.0, "Potts cost of a seam edge against data costs in 0..1", low=0.0)
+    # why: docs/decisions/texture-max-view-angle.md
+    max_view_angle: float = option(84.0, "degrees off the face's normal beyond which a photo may not paint it",
+                                   low=0.0, high=90.0, unit="degrees")
+    photo_consistency: bool = option(True, "drop views whose colour for a face disagrees with the others'")
+    level_colours: bool = option(True, "global seam levelling (graph_cut selection only)")
+    levelling_regulariser: float = option(1.0, "per-vertex levelling: weight of 'adjustments agree along an "
+                                               "edge' (0: per-photo levelling only)", low=0.0)
+    levelling_damping: float = option(0.3, "per-vertex levelling: weight of 'adjustments stay near zero'",
+                                      low=0.0)
+    fill_unseen: bool = option(True, "faces no photo sees take their neighbours' colour (graph_cut only)")
+    seam_blend: float = option(8.0, "texels over which each seam is blended with the photo on its other side "
+                                    "(0: no blend)", low=0.0, unit="texels")
+    # why: docs/decisions/texture-photo-resolution.md
+    match_photo_resolution: bool = option(True, "texels no finer than the photos' ground sample distance "
+                                                "(fewer or smaller pages; the budget stays the limit)")
+    texels_per_photo_pixel: float = option(1.5, "texels per photo pixel with match_photo_resolution", low=0.1,
+                                           high=16.0)
+    statistics_pixels: float = option(2e6, "size of the scaled-down photos kept for colour statistics",
+                                      low=1e4, unit="pixels")
+    # why: docs/decisions/texture-unwrap-pieces.md
+    unwrap_piece_faces: int = option(40_000, "the mesh goes to xatlas in compact pieces of at most this many "
+                                             "faces, charted in parallel", low=1000)
+    pack_resolution: int = option(2048, "charts are packed on pages of at most this side, then scaled to "
+                                        "the page", low=256, high=16384, unit="texels")
 
 
 @dataclasses.dataclass

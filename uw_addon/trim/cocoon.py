@@ -47,6 +47,7 @@ import numpy as np
 
 from ..geometry.mesh import face_geometry, weld_positions
 from ..geometry.raster import nearest_depth_grid
+from ..options import option
 
 # Reason bits in ``TrimResult.reasons`` (why a face was called cocoon).
 FAR = 1           # most of its area far from the points (in spacings)
@@ -63,22 +64,28 @@ _SAMPLE_WEIGHTS = np.array([1 / 20] * 3 + [2 / 15] * 3 + [9 / 20])
 
 @dataclass
 class TrimOptions:
-    """Thresholds of the cocoon test; the defaults are meant to work untuned."""
+    """Thresholds of the cocoon test; the defaults are meant to work untuned. Distances are in
+    point spacings (a point's mean distance to its ``spacing_neighbours`` nearest points)."""
 
-    near_spacing: float = 2.0       # closer than this (in point spacings): surely surface
-    far_spacing: float = 4.5        # more than half of the area beyond: cocoon, unless a camera sees it
-    certain_spacing: float = 5.25   # beyond: cocoon whatever the cameras say
-    spacing_neighbours: int = 6     # a point's spacing = mean distance to this many neighbours
-    use_cameras: bool = True
-    min_views: int = 1              # cameras that must see a face on the surface to keep it
-    use_density: bool = True
-    density_mads: float = 4.0       # low density: this many MADs below the surface's median
-    long_edge_factor: float = 4.0   # long face: longest edge above this × the median
-    min_piece_fraction: float = 0.02  # kept pieces below this × largest piece's area go
-    min_hole_fraction: float = 0.02   # holes (enclosed, near) below this × the kept area stay
-    min_surface_fraction: float = 0.1  # less surface area than this near the points: wrong pairing
-    depth_points: int = 200_000     # support points projected per camera for its depth buffer
-
+    near_spacing: float = option(2.0, "closer than this to the points: surely surface", low=0.0, unit="spacings")
+    far_spacing: float = option(4.5, "more than half of a face's area beyond this: cocoon, unless a camera sees "
+                                     "it", low=0.0, unit="spacings", panel="main", label="Far (spacings)")
+    certain_spacing: float = option(5.25, "beyond this: cocoon whatever the cameras say", low=0.0,
+                                    unit="spacings")
+    spacing_neighbours: int = option(6, "neighbours whose mean distance is a point's spacing", low=1)
+    use_cameras: bool = option(True, "keep faces that cameras see on the surface", flag="--no-cameras", panel="main",
+                               label="Use Cameras")
+    min_views: int = option(1, "cameras that must see a face on the surface to keep it", low=1)
+    use_density: bool = option(True, "also mark faces of low Poisson density")
+    density_mads: float = option(4.0, "low density: this many MADs below the surface's median", low=0.0)
+    long_edge_factor: float = option(4.0, "long face: longest edge above this times the median", low=1.0)
+    min_piece_fraction: float = option(0.02, "kept pieces smaller than this fraction of the largest piece's "
+                                             "area go", low=0.0, high=1.0)
+    min_hole_fraction: float = option(0.02, "holes (enclosed, near) smaller than this fraction of the kept "
+                                            "area stay", low=0.0, high=1.0)
+    min_surface_fraction: float = option(0.1, "less surface area than this fraction near the points: the "
+                                              "points do not belong to this mesh", low=0.0, high=1.0)
+    depth_points: int = option(200_000, "support points projected per camera for its depth buffer", low=1)
 
 @dataclass
 class TrimResult:

@@ -13,14 +13,11 @@ import json
 import os
 from pathlib import Path
 
-from .io.files import atomic_write_text
+from ..io.files import atomic_write_text
+from .stages import TITLES
 
 REPORT = "report.html"
 PICTURES = "report"  # the pictures' folder, beside the page
-
-TITLES = {"enhance": "Enhancement", "reconstruct": "Reconstruction (sparse)", "dense": "Depth maps and fusion",
-          "surface": "Surface: mesh, trim, texture", "blender": "Blender scene, recolouring, export",
-          "web": "Web export"}
 
 # What each stage's pictures are, by file name in PICTURES (a glob): caption.
 STAGE_PICTURES = {

@@ -27,8 +27,9 @@ import re
 import time
 from pathlib import Path
 
-from . import __version__
-from .io.files import atomic_write_text, stat_pair
+from .. import __version__
+from ..io.files import atomic_write_text, stat_pair
+from .stages import STAGE_NAMES
 
 RECORDS = "stage_records"
 # What uw_addon.io.files.atomic_path names its temporary files (mkstemp: 8 random characters):
@@ -101,7 +102,6 @@ class Resume:
         n = len(self.names)
         first = n
         if from_stage is not None:
-            from .pipeline import STAGE_NAMES
             order = STAGE_NAMES.index(from_stage)
             first = next((i for i, name in enumerate(self.names) if STAGE_NAMES.index(name) >= order), n)
         relies = {}  # stage index -> later stage indices whose records vouch for its changed files
@@ -179,7 +179,6 @@ class Resume:
         """Before running ``name``: the files its last record and every later one name, then
         those records (a kill leaves none that would vouch for files this run rewrites), then
         what the folder holds now."""
-        from .pipeline import STAGE_NAMES
         again = STAGE_NAMES[STAGE_NAMES.index(name):]
         # Their files go first (then the records that name them): a stage that now writes
         # fewer files (fewer texture pages) leaves none of the last run's behind.
@@ -222,16 +221,3 @@ class Resume:
         self.folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self._marker(name), json.dumps({"stage": name, "started": started or time.time(),
                                                           "error": error}))
-
-
-def stage_states(out_dir, options, images) -> tuple[dict, dict]:
-    """What a pipeline run with ``options`` (:class:`uw_addon.pipeline.PipelineOptions`) on the
-    photos ``images`` (a folder or a file) into ``out_dir`` would find, by the same matching
-    a run does: ({stage: NOT_RUN | DONE | STALE | FAILED}, {failed stage: why}), the stages
-    in run order. It reads the records and stats the files they name (and the photos): no
-    stage runs, nothing is written."""
-    from .pipeline import resume_stages, source_photos
-    out_dir = Path(out_dir).resolve()
-    resume = Resume(out_dir, resume_stages(options), source_stats(source_photos(images, out_dir)))
-    states = resume.states()
-    return states, {name: resume.failure(name) for name, state in states.items() if state == FAILED}
