@@ -13,32 +13,10 @@
    underwater/multiview_subvo_pool (20 frames) reconstructed with
    uw_addon.reconstruct, meshed sparse (today) and dense (when available), trimmed,
    and rendered with Workbench from a viewpoint halfway between two registered
-   cameras, under bench/out/dense/. 2026-12-18 (the ground sweep, 16 fine steps, the "colmap"
-   sparse quality): sceaux 11/11, 8,253 sparse points, dense 140 s, 696,155 fused points,
-   426,178 faces (44,978 trimmed) against the sparse 26,426-face blob; pool 20/20, 15,177
-   points, dense 39 s, 280,241 fused points, 484,769 faces (19,038 trimmed): the façade's
-   windows and dormers, the pool's cones standing and its tiled wall (looked at).
+   cameras, under bench/out/dense/.
 
-Where the truth scene's completeness is lost (measured 2026-12-17 on the medium preset: F 0.863,
-precision 0.921, completeness 0.812; fused points alone 0.766): by the number of cameras that see
-a true surface sample, the fused points reach 14% of what exactly 2 cameras see (13% of the
-surface), 58% at 3 (16%), 72% at 4-5 (14%), 91% at 6-8 and 98-100% above. Of the 2-camera
-surface, 42% lies in photo pairs that are not each other's sources, because the truth
-workspace matches only pairs sharing 25% of their view (tests/dense_truth.py), so they share no
-sparse point; in the linked pairs 21% is reached: grazing far-field seabed, where the
-photometric maps have a value on 43% of the pixels and a right one (within 1%) on 23%. Tried on
-the same run, none moving F by more than 0.01: fusion's normal tolerance 10 -> 25 degrees and its
-depth tolerance 1% -> 2%; a pixel that one source alone sees costing that source's cost plus
-0.1 instead of the mean of the two best (F 0.867, 20% slower).
-2026-12-18: sources chosen by the sparse points inside the other photo's frame as well as by the
-points both matched (uw_addon/dense/neighbours.py): F 0.872 -> 0.883 on one scene, one run each.
-Then, on the 2-camera surface, the partner photo matched at the TRUE depth with a median cost of
-0.07 (1 - NCC), yet 59% of those pixels had no value: the search missed it, not the matching.
-The finer levels searched 6 steps either side of the coarse depth; 12 steps: F 0.883 -> 0.895,
-objects filled 78.3% -> 81.5%; a second coarse sweep of planes parallel to the photo's ground
-plane (uw_addon/dense/stereo.py): 0.904 and 81.8%; 16 steps: F 0.907 (precision 0.966,
-completeness 0.854), objects filled 82.6%, median error 0.14%, the stage 20.8 s against 14 s
-with 6 steps and the fronto-parallel sweep alone (one scene, quiet machine, one run each).
+What the figures decided: docs/decisions/dense-stereo-presets.md, dense-source-selection.md,
+dense-fusion-min-pixels.md and dense-cpu-plane-sweep.md.
 """
 
 from __future__ import annotations

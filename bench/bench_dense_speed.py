@@ -1,4 +1,4 @@
-"""Benchmark (issue 11): CPU multi-view stereo, speed and accuracy per quality preset.
+"""Benchmark: CPU multi-view stereo, speed and accuracy per quality preset.
 
 Two workloads:
 

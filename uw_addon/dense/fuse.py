@@ -22,7 +22,8 @@ from ..progress import Cancelled
 
 
 def fuse(dense_dir, output=None, input_type: str = "geometric", options=None, progress=None) -> int:
-    """Fuse ``dense_dir``'s maps into ``output`` (default ``dense_dir/fused.ply``);
+    """Fuse ``dense_dir``'s maps into ``output`` (default ``dense_dir/fused.ply``), replacing
+    it and its ``.vis`` only on success;
     return the number of points. ``options``: a ``pycolmap.StereoFusionOptions``.
     ``progress.cancelled`` is watched while COLMAP runs and cancels it (pycolmap then
     raises InterruptedError, turned into :class:`Cancelled`)."""

@@ -1,22 +1,16 @@
 """Which photos each photo is matched against, and the depth range it searches.
 
 Read from the sparse model through pycolmap (``io.colmap`` does not keep tracks). Two
-photos overlap where the sparse points one of them sees lie inside the other's frame: the
+photos overlap where the sparse points one of them sees lie inside the other's frame; the
 points both matched are only part of that (sequential or spatial matching never pairs
-photos of neighbouring strips, and sand has few features), so the candidates are the
-photos sharing the most matched points and the nearest camera centres, and each is scored
-by the reference's points inside its frame. A pair is kept when the median triangulation
-angle over those points is at least ``min_angle_deg`` (default 3 degrees: below that the
-depth is poorly constrained, COLMAP's fusion uses 1 degree and its patch-match auto
-selection 1-2 degrees) and at most ``max_angle_deg`` (wide pairs look too different for
-window matching). Candidates are ranked by those points times an angle weight that
-saturates at 10 degrees, so a well-overlapping moderate-baseline pair beats a
-barely-overlapping wide one. Half the sources are the best by the points both matched, the
-rest the best by the points in frame. On the synthetic survey (tests/dense_truth.py, which
-matches only pairs sharing a quarter of their view; medium, 8 sources; one run each, same
-scene, 2026-12-18): matched points alone F 0.872 (completeness 0.795), objects' pixels
-filled 80.0%; points in frame alone F 0.890 (0.827), 77.0%; half and half F 0.883 (0.814),
-78.3%; half and half with 10 sources F 0.893, 78.8%, 16% slower.
+photos of neighbouring strips, and sand has few features). So the candidates are the
+photos sharing the most matched points and the nearest camera centres, each scored by the
+reference's points inside its frame; a pair is kept when the median triangulation angle
+over those points lies between ``min_angle_deg`` (below it the depth is poorly
+constrained) and ``max_angle_deg`` (wide pairs look too different for window matching),
+ranked by those points times an angle weight that saturates at 10 degrees. Half the
+sources are the best by the points both matched, the rest the best by the points in frame.
+Why: docs/decisions/dense-source-selection.md.
 """
 
 from __future__ import annotations

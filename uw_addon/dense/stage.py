@@ -15,14 +15,6 @@ Order of work:
 
 With CUDA in pycolmap (``pycolmap.has_cuda``) steps 1-2 are COLMAP's own
 ``patch_match_stereo`` instead; the CPU path is the default everywhere else.
-
-Resume: ``stereo/uw_dense.json`` records, per photo, a key of everything its maps
-depend on (the photo's and its sources' size+mtime, cameras and poses, the depth
-range and the stereo parameters) and is rewritten after every finished photo; a
-re-run reuses maps whose key is unchanged. Cancel (``progress.cancelled``) is
-checked between photos and, through an event the workers poll, every few planes
-inside a photo, so it stops within about a second; maps are written atomically,
-so a cancelled photo leaves no file.
 """
 
 from __future__ import annotations
@@ -111,6 +103,14 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
     missing or unreadable, or the disk lacks room for the maps; :class:`Cancelled`
     after ``progress.cancel()``. Photos without usable neighbours are skipped by name
     (``DenseResult.skipped``); the others go on.
+
+    Overwrites the maps in ``stereo/`` and ``fused.ply``, each file atomically, and writes
+    ``stereo/uw_dense.json``: per photo, a key of everything its maps depend on (the
+    photo's and its sources' size+mtime, cameras and poses, the depth range and the stereo
+    parameters), rewritten after every finished photo; a re-run reuses maps whose key is
+    unchanged. A cancel is checked between photos and, through an event the workers poll,
+    every few planes inside a photo, so it stops within about a second, and a cancelled
+    photo leaves no file.
     """
     started = time.perf_counter()
     options = options or DenseOptions()

@@ -1,47 +1,17 @@
 """CPU multi-view stereo: a coarse-to-fine plane sweep on OpenCV/numpy, one photo at a time.
 
-How a depth map is made (every step is a whole-image OpenCV/numpy operation; no
-per-pixel Python):
+:func:`plane_sweep` makes a photo's depth map from its sources (grey float32 0-1, resampled by
+the preset's scale), :func:`consistent` keeps the pixels its neighbours' maps confirm, and
+:func:`normals_from_depth` gives camera-space normals facing the camera. Every step is a
+whole-image OpenCV/numpy operation; no per-pixel Python.
 
-1. The photo and its sources are read as grey float32 (0-1) and resampled by the
-   preset's scale so that map pixel (col, row) is image coordinate (col/s, row/s) of
-   the photo's K. That is COLMAP's MVS convention (patch match and fusion put map
-   pixel (col, row) at coordinate (col, row) of K scaled by the map/photo size ratio,
-   not at the pixel centre +0.5 the sparse model uses), so fusion reads our maps as
-   it reads COLMAP's (exact sphere maps made with the +0.5 fuse 0.5% off the
-   sphere). Like COLMAP's own maps, this is half an original pixel off the sparse
-   model's convention; every view shares the shift, so depths barely change.
-2. An image pyramid (``plane_sweep``): at the coarsest level, fronto-parallel planes
-   evenly spaced in inverse depth over the photo's sparse depth range, about
-   ``plane_step_px`` of source motion apart, and as many planes parallel to the photo's
-   ground plane (the plane its sparse points lie nearest; each pixel keeps the family that
-   matched better); at each finer level, ``2 * fine_steps + 1`` per-pixel hypotheses
-   around the coarser result. A per-pixel hypothesis warps each pixel by its own depth,
-   so a slanted plane's hypotheses compare slanted windows: on a photo taken 0.9 m above
-   a textured ground, looking 3.5 m along it, the ground sweep found 92% of the ground
-   within 1% against 63% for fronto-parallel planes alone (tests/test_dense_stereo.py).
-3. For each hypothesis each source is warped into the reference by the plane
-   (``cv2.remap`` by maps from ``(A x + rho e) / (A_3 x + rho e_3)``, the plane-induced
-   homography ``K_s (R + t n^T rho) K_r^-1`` written per pixel; a border of -1 marks
-   where the source has no pixel) and matched by zero-mean NCC over a square window
-   (``cv2.boxFilter`` of the images, their squares and products). Cost = 1 - NCC.
-   A 320x240 warp costs 0.7 ms (10 ns a pixel) here, 1.2 ms with warpPerspective.
-4. Per pixel the cost of a hypothesis is the mean of the ``top_k`` best sources: a
-   surface point hidden in some sources still matches in the others.
-5. Winner-take-all with a running best (no cost volume is kept: at high quality on a
-   3 MP photo it would be GBs), then a parabola through the best hypothesis'
-   neighbours refines the inverse depth below their spacing.
-6. Confidence: cost below ``max_cost``, window texture (grey std) above
-   ``min_texture``, best hypothesis not at either end of the searched range.
+Map pixel (col, row) is image coordinate (col/s, row/s) of the photo's K: COLMAP's MVS
+convention (K scaled by the map/photo size ratio, not the pixel centre +0.5 of the sparse model;
+exact sphere maps made with the +0.5 fuse 0.5% off the sphere), so fusion reads our maps as it
+reads COLMAP's. Every view shares that half-pixel shift, so depths barely change.
 
-Afterwards :func:`consistent` keeps pixels whose depth at least ``min_agree``
-neighbours' maps confirm (within ``depth_tol`` relative depth and ``max_reproj_px``
-forward-backward reprojection), and :func:`normals_from_depth` gives camera-space
-normals facing the camera by a plane fit.
-
-Anchor (bench/bench_dense_speed.py --anchor): pyarchinit-photogrammetry-core 0.5.0's
-CPU PatchMatch on the test scene's middle view at 320x240 took 14.7 s for 0.14%
-median error and 99.9% of the ball; ``plane_sweep`` 0.9 s for 0.105% and 97%.
+Why a plane sweep: docs/decisions/dense-cpu-plane-sweep.md; the presets:
+docs/decisions/dense-stereo-presets.md.
 """
 
 from __future__ import annotations
@@ -67,46 +37,18 @@ class StereoParams:
     max_cost: float = 0.5       # 1 - NCC
     min_texture: float = 0.004  # grey std in the window (0-1 images)
     depth_tol: float = 0.01     # geometric check: relative depth agreement
-    # Geometric check: forward-backward reprojection, map pixels. On the test scene at
-    # medium, 1 px kept 74% of the ball, 2 px 78%, at the same median error (0.09%).
-    max_reproj_px: float = 2.0
-    # Geometric check: neighbours that must agree. With 2, a surface only two photos see (a
-    # survey's rim, an object's side) is never kept: on the rendered survey 97% of what two
-    # views saw was missing. With 1, the median error stayed 0.14% and fusion still asks that
-    # two views agree (DenseOptions.fusion_min_num_pixels).
-    min_agree: int = 1
+    # The geometric check (why: docs/decisions/dense-geometric-check.md):
+    max_reproj_px: float = 2.0  # forward-backward reprojection, map pixels
+    min_agree: int = 1          # neighbours that must agree (fusion still asks for two views)
     normal_window: int = 15     # plane-fit window of the normals, map pixels
     # A second sweep at the coarsest level, of planes parallel to the photo's ground plane
     # (the one its sparse points lie nearest), when that plane is tilted more than this from
-    # the image plane; None: fronto-parallel planes only.
+    # the image plane; None: fronto-parallel planes only. Why: oblique photos see the seabed
+    # slanted (docs/decisions/dense-cpu-plane-sweep.md).
     ground_sweep_min_tilt_deg: float | None = 0.0
 
 
-# Finer levels' search, 2 * fine_steps + 1 hypotheses: on the rendered survey (medium, 8 sources,
-# ground sweep on) 6 steps gave F 0.889 and 78.7% of the objects' pixels, 12 steps 0.904 and
-# 81.8%, 16 steps 0.907 and 82.6% (bench/bench_dense.py's docstring has the search that found it).
-# Sources per photo: on the rendered survey of tests/dense_truth.py (24 views, medium),
-# the trimmed mesh's F-score at 4 ground pixels was 0.819 with 5 or 6 sources, 0.863 with
-# 8 and 0.869 with 10 (1.3x, 1.6x and 2.1x the time of 5): 8 for medium; objects filled
-# 79% -> 80%, median depth error 0.13-0.14% throughout.
-# Speed, bench/bench_dense_speed.py on this project's shared 2-core machine with 5 sources
-# (2 workers; "s/MP" = wall seconds of run_dense per megapixel of the ORIGINAL photos, CPU
-# seconds in brackets since another job shared the machine). Synthetic = the analytic
-# ball-on-ground scene (6 views of 640x480, exact depth): median relative depth error where
-# the checked map has a value, share of the ball filled (all views / the 4 inner views).
-# Real = 5 photos of 3.2 MP (marychrisgo), no ground truth: share of the image kept after
-# the geometric check (a textureless wall fills much of it) and fused points.
-#   low:    synthetic 1.4 s/MP (0.9), 0.14% error, fill 0.75 / 0.83;
-#           real 0.7 s/MP (0.5), image fill 0.48, 37k points
-#   medium: synthetic 3.2 s/MP (2.1, of which ~1.5 s is starting the 2 workers),
-#           0.10% error, fill 0.78 / 0.86; real 2.2 s/MP (1.5), image fill 0.40, 122k points
-#   high:   synthetic 7.3 s/MP (4.9), 0.06% error, fill 0.74 / 0.83;
-#           real 9.2 s/MP (6.2), image fill 0.26 (the full-size windows see less
-#           texture on real photos), 336k points
-# (bench/bench_dense_speed.py prints the figures of the presets as they are now.) With the ground
-# sweep and 16 fine steps (2026-12-18, quiet machine): synthetic low 0.50 s/MP (0.16% error),
-# medium 1.34 s/MP (0.11%, fill 0.86 / 0.92), high 3.6 s/MP (0.07%); 10 -> 40 photos at medium
-# 7.7 -> 29.8 s (x3.85 for x4 the photos: linear, the sources are bounded).
+# why: docs/decisions/dense-stereo-presets.md
 PRESETS = {
     # quarter side: 1/16 of the pixels; a quick preview
     "low": StereoParams(scale=0.25, neighbours=6, min_planes=32, max_planes=64, window=5, top_k=2,
@@ -215,16 +157,23 @@ def plane_sweep(ref, K_ref, sources, depth_range, params: StereoParams, progress
 
     The coarsest level of an image pyramid (halved until the depth range spans at
     most ``max_planes`` pixels of source motion) sweeps fronto-parallel planes over
-    the whole range, about ``plane_step_px`` apart. Each finer level tries only
-    ``2*fine_steps+1`` per-pixel hypotheses around the upsampled depth of the level
-    below, ``fine_step_px`` of source motion apart (at least a quarter of the level
-    below's spacing, so together they cover 1.5 of its steps either side). A per-pixel
-    hypothesis costs what a plane costs (the warp is a ``cv2.remap`` by maps computed
-    from the depth either way); the finer levels' windows follow the coarse surface
-    instead of a fronto-parallel plane; and the work no longer grows with the depth
-    range. Measured on the real 5-photo set at medium (range 8-27 m, 570-820 px of
-    source motion at map size): two levels with 128 planes had 6 px between planes
-    and filled 32% of the pixels; with the pyramid the planes are ~1 px apart.
+    the whole range, about ``plane_step_px`` apart, evenly spaced in inverse depth (and
+    as many planes parallel to ``ground_plane``; each pixel keeps the family that matched
+    better). Each finer level tries only ``2*fine_steps+1`` per-pixel hypotheses around
+    the upsampled depth of the level below, ``fine_step_px`` of source motion apart (at
+    least a quarter of the level below's spacing, so together they cover 1.5 of its steps
+    either side): the finer windows follow the coarse surface, and the work does not grow
+    with the depth range.
+
+    Each hypothesis warps every source into the reference (``cv2.remap`` by the
+    plane-induced homography ``K_s (R + t n^T rho) K_r^-1`` written per pixel) and scores
+    it by zero-mean NCC over a square window (cost = 1 - NCC); a pixel's cost is the mean
+    of its ``top_k`` best sources, so a point hidden in some sources still matches in the
+    others. Winner-take-all with a running best (no cost volume), a parabola through the
+    best hypothesis' neighbours for sub-step depth; a pixel is confident when its cost is
+    below ``max_cost``, its window's grey std above ``min_texture`` and its best
+    hypothesis not at either end of the searched range.
+    Why: docs/decisions/dense-cpu-plane-sweep.md.
     """
     cv2 = _cv2()
     h, w = ref.shape
@@ -353,8 +302,7 @@ def _sweep(ref, K_ref, sources, hypotheses, params, progress=None, refine_step=N
             cost = 1.0 - cov / np.sqrt(np.maximum(var_r * var_s, 1e-12))
             # A source that cannot see the pixel (outside its image) counts as a just-acceptable
             # match, not a failure: a pixel only one source sees then keeps that source's match
-            # instead of averaging in a worst case. On the rendered survey of tests/dense_truth.py
-            # this raised the object pixels filled from 73% to 78% at the same median error.
+            # instead of averaging in a worst case (why: docs/decisions/dense-cpu-plane-sweep.md).
             np.putmask(cost, outside, np.float32(params.max_cost))
             for j in range(top_k):  # insert into the running k smallest
                 lo = np.minimum(lows[j], cost)
@@ -444,11 +392,8 @@ def normals_from_depth(depth, K, window: int = 9, min_fraction: float = 0.5) -> 
     n.X = h, 1/z = m.(u, v, 1) where m = K^-T n / h. So a weighted least-squares fit
     of rho = a du + b dv + c over a ``window`` around each pixel (valid pixels only,
     sums by separable filters) gives m, and n = -K^T m (negated to face the camera).
-    Measured on the ball-and-ground test scene at medium (exact maps give 0.01
-    degrees): window 9 -> median error 4.5 degrees, 15 -> 2.3 (98% under 10), 21 ->
-    1.3 but smeared over depth edges; finite differences of a 5x5-smoothed depth gave
-    6.6. It matters: COLMAP's fusion drops pixels whose normals differ by more than 10
-    degrees (on a real 5-photo set: 24k points at 10 degrees, 66k with no limit).
+    It matters: COLMAP's fusion drops pixels whose normals differ by more than 10
+    degrees. Why a plane fit, and the window: docs/decisions/dense-normals-plane-fit.md.
     A normal needs the pixel valid and ``min_fraction`` of its window valid.
     """
     cv2 = _cv2()
