@@ -1,4 +1,4 @@
-"""Texturing (issue 12): today's texture against the new one, and the cost of each step at size.
+"""Texturing: the per-face best photo against the graph-cut texture, and the cost of each step at size.
 
     python bench/bench_texture.py [--skip-synthetic] [--skip-large] [--skip-real] [--only pool|sceaux]
                                   [--dense-work bench/out/dense/work] [--faces 1000000]
@@ -8,28 +8,23 @@
    +-1 EV and +-10% per channel apart, 3 held-out viewpoints): PSNR on the covered pixels of
    the held-out renders (after a per-channel gain and offset fit), the seam step (mean
    |difference| of both sides' mean colour along each seam edge), faces without a photo and
-   how many were filled, for: the code before issue 12 (git 64c0289, loaded from git when the
+   how many were filled, for: the per-face best photo at git 64c0289 (loaded from git when the
    history is there), today's choice in the new code (``view_selection="best"``, no levelling,
    no filling) and the new default. Renders side by side are saved in the work folder.
 2. A large flat survey: a mesh of ``--faces`` faces, ``--photos`` photos of ``--photo-size``
    (made with numpy: a smooth colour pattern on the plane, JPEG), textured into ``--pages``
    pages of ``--page-size`` in a child process: the seconds and the process' peak memory after
-   each step (unwrap, selection, levelling, filling, painting). The issue's target: 1M faces
+   each step (unwrap, selection, levelling, filling, painting). The target: 1M faces
    into 4 x 8192 within 10 minutes and 6 GiB (the whole budget filled: matching the photos'
    resolution is off here, as on a survey whose photos hold more than the budget). The
    machine is shared (2 cores): the figures say what it did here, with the load average beside them.
-   Measured 2026-12-18 (load 2.8 before, another bench beside it): 1,002,528 faces into 4 pages
-   of 8192 in 256 s (ratio to the 600 s target: 0.43), peak 4.79 GiB (0.80 of 6 GiB): unwrap
-   60.9 s, selection 92.5, levelling 12.5, filling 0.5, seams 1.0, painting 87.5; 58,884 faces
-   (5.9%: 45 photos on a lawnmower grid of 8 x 6 leave 3 of its 48 cells, 6.25%, unphotographed)
-   without a photo, all filled from their neighbours.
 
 3. Real data (``--skip-real`` to skip): the workspaces that bench/bench_dense.py reconstructed and
    meshed densely (``--dense-work``, default bench/out/dense/work/{pool,sceaux}: COLMAP's sparse/0,
    dense/ with the undistorted photos, dense-poisson.ply). The dense Poisson mesh is trimmed as the
    pipeline trims it (uw_addon/surface/build.py: the cocoon test against the fused points and the
    undistorted cameras) and textured from the undistorted photos twice, into the pipeline's pages
-   (4 x 4096): the code before issue 12 (git 64c0289, its own defaults) and the new default
+   (4 x 4096): the per-face best photo at git 64c0289 (its own defaults) and the new default
    TextureOptions. Printed per variant: faces, faces without a photo, black faces (all their texels
    pure black), the seam step (texture_truth.seam_step), seconds; and the new/today seam-step ratio.
    Both are rendered (OBJ into Blender, Workbench, TEXTURE colour, FLAT light) from a viewpoint
@@ -38,58 +33,8 @@
 
 Output (photos, renders) goes under bench/out/texture/ (``--work``).
 
-Real data, measured 2026-12-17 (00:10-00:43 UTC, ``nice -n 5``, load average 11-15 on the 2 cores:
-another helper's 1M-face texturing ran alongside), before the unwrap fix of the same day (xatlas
-then left every face of area <= FLT_EPSILON on no page, in both variants):
-
-    pool (20 frames, 1353x730; 393,645 dense Poisson faces, 69,995 trimmed, 323,650 kept)
-      today: 5 pages (for 4); without a photo 90,440 (none filled), black 77,685; seam step 14.53
-             (median 8.39) over 46,508 seam edges; 437 s; 397 faces on no page
-      new:   4 pages; without a photo 90,686, all filled, black 8; seam step 2.92 (median 1.90)
-             over 11,110 seam edges; 467 s (unwrap 300, selection 93, levelling 7, painting 65);
-             400 faces on no page
-      seam step new/today 0.20
-    sceaux (11 photos; 423,892 faces, 49,954 trimmed, 373,938 kept)
-      today: 5 pages; without a photo 3,866 (none filled), black 984; seam step 15.17 (median
-             9.05) over 56,322 seam edges; 345 s; 1,048 faces on no page
-      new:   4 pages; without a photo 4,222, all filled, black 9; seam step 1.91 (median 1.07)
-             over 15,346 seam edges; 399 s (unwrap 228, selection 93, levelling 13, painting 62);
-             1,050 faces on no page
-      seam step new/today 0.13
-    After the unwrap's fix (xatlas given the mesh scaled to a median face area of 1; 00:43-00:57,
-    load 3-8): pool new 17 faces on no page (from 400), 323,629 faces, 90,686 without a photo, all
-    filled, black 14, seam step 2.92 (median 1.90) over 11,118 seam edges, 249 s (unwrap 123,
-    selection 59, painting 59); ratio 0.20. Sceaux' unwrap alone: 15 faces on no page (from 1,050),
-    needles of 1e-8..1e-7 of the median area (and 2 of 2e-5 lost in the repacking), now left out.
-    The new variant's few black faces (8-14) are slivers that cover no texel centre (UV areas of
-    0.0002-8 texels, read back from the pool's written OBJ and pages): their centroid texel is
-    unpainted; at render scale they do not show. None of them lacks a photo or a fill.
-    2026-12-18 (01:15-01:22, load 3-4; the new variant alone, with pages sized by the photos'
-    resolution and a sliver's centroid texel claimed): pool 2 pages of 4096 (the photos hold no
-    more), 323,631 faces, 90,660 without a photo, all filled, black 0, seam step 2.99, 160 s
-    (unwrap 104, selection 41, painting 12); sceaux 3 pages, 373,925 faces, 4,215 without a
-    photo, all filled, black 0, seam step 1.98, 128 s (unwrap 62, selection 36, painting 23).
-    2026-12-18 (03:36-03:46, load 1.3-1.4; unwrap in pieces of 40k faces, packed at 2048): pool 2
-    pages, 323,631 faces, 90,650 without a photo, all filled, black 0, seam step 3.04 (ratio 0.21),
-    57 s (unwrap 8, selection 35, painting 11); sceaux 3 pages, 373,925 faces, 4,217 without a
-    photo, all filled, black 0, seam step 1.93 (ratio 0.13), 69 s (unwrap 9, selection 36,
-    painting 19). The renders show the same model as before the change (looked at).
-
-The renders (between frames 03_38 and 03_39 of the pool, photos 100_7104 and 100_7105 of
-sceaux): today's pool has black blobs (wall top, beside the cones), the red cone's colour smeared
-on the wall behind it, and the floor's grout lines broken along straight seams, with pale
-patches; the new one has none of these and a continuous grid; the board is a clean rectangle as
-in the photos (today's spreads white onto the floor in front of it). Today's sceaux has the
-trees' foliage painted on the facade and the dormers (yellow-green blobs), a green cast strip and
-patchy roof slates; the new one has a clean, evenly lit facade and roof. Both keep what the
-geometry brings: a rim of sky colour along the roofline and chimneys (the mesh overshoots the
-silhouette), holes in the pool's left cone. The new renders are a little softer: the variance of
-the Laplacian of the grey render, a measure of fine detail, is 754 against 986 on the pool's
-floor (rows 300-540), 413 against 670 on sceaux's lower facade (rows 450-600, columns 250-650),
-part of which is today's seam edges, foliage and tree shadows. The seam blend is not the cause:
-sceaux textured with ``seam_blend=0`` (after the unwrap fix, load 3-4) has seam step 8.54
-(median 4.82) over 15,398 seam edges, against 1.91 with the blend, and the same fine detail
-(Laplacian variance 427 against 413); its render shows no ghosting the blended one lacks.
+What the figures decided: docs/decisions/texture-view-selection.md, texture-unwrap.md,
+texture-levelling.md and texture-photo-resolution.md.
 """
 
 from __future__ import annotations
@@ -111,7 +56,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
 import cv2  # noqa: E402  (before pycolmap and bpy: uw_addon/deps.py)
 import numpy as np  # noqa: E402
 
-BEFORE = "64c0289"  # the last commit before issue 12's texturing
+BEFORE = "64c0289"  # the per-face best photo, for comparison
 
 
 def load_before():
@@ -301,7 +246,7 @@ def black_faces(textured) -> int:
 
 def on_pages(textured):
     """(the textured mesh without the faces that are on no page, how many those were). xatlas
-    leaves a few faces unpacked (page 0xFFFFFFFF); the code before issue 12 kept them in face_page,
+    leaves a few faces unpacked (page 0xFFFFFFFF); the code at ``BEFORE`` kept them in face_page,
     and its write_obj leaves them out of the OBJ."""
     import dataclasses
     kept = textured.face_page < len(textured.pages)

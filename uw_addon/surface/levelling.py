@@ -1,39 +1,18 @@
 """Colours that agree across seams, and faces no photo sees.
 
 Global levelling (Waechter, Moehrle and Goesele, "Let There Be Color!", ECCV 2014, section
-5): every mesh vertex gets one colour adjustment per photo that paints a face around it, found
-by sparse least squares (``scipy.sparse.linalg.lsqr``):
-
-* along every seam edge (two faces painted from different photos), at a few points, both
-  photos' colours plus their adjustments (interpolated along the edge) agree;
-* along every edge inside one photo's patch, the adjustments at its two ends agree, with
-  weight ``regulariser``, so a patch's adjustment varies slowly;
-* every adjustment is pulled towards zero with weight ``damping`` (LSQR's ``damp``): where
-  the seams give no clear evidence the photo's own colours stay (Waechter has no such term:
-  without the per-photo offsets below, the per-vertex adjustment carries the exposure too).
-
-The seam colours are local means (the statistics images blurred by SEAM_BLUR pixels) and
-seam points whose two colours differ far more than the others' are left out: on the synthetic
-survey (tests/texture_truth.py: busy noise texture, photos +-1 EV apart) point samples at two
-resolutions differ by 17% (median) with a long tail, and the adjustments fitted that noise.
-Measured there (PSNR of held-out renders, seam step): offsets alone 28.6 dB, 6.8; with
-Waechter's regulariser 0.1 and no damping 26.6 dB, 7.0 (worse); regulariser 1.0 and damping
-0.3 with the blur 28.5 dB, 6.8 (the defaults: harmless on photos that differ by exposure
-only, and they level what varies within a photo).
+5): each photo first gets one colour offset (its exposure and white balance relative to the
+others, :func:`.view_selection.photo_offsets`, from every face that several photos see), then
+every mesh vertex one adjustment per photo that paints a face around it
+(:func:`global_adjustment`), which levels what varies across a photo (vignetting, the water's
+colour over distance). Painting interpolates the three corner adjustments of a face's own
+photo over its texels. Faces no photo sees take the colour diffused from their neighbours
+(:func:`fill_unseen`).
 
 Colours are compared in the log of linear light (the photos decoded from sRGB): there an
 exposure or white-balance difference between two photos is one additive constant per channel,
-for dark and bright texels alike, where an additive one in sRGB would over-correct the dark
-ones. Before the per-vertex adjustment, each photo gets one such constant (its exposure and
-white balance relative to the others, :func:`.view_selection.photo_offsets`, from every face
-that several photos see: far more evidence than the seams alone); the per-vertex adjustment
-then levels what varies across a photo (vignetting, the water's colour over distance).
-Painting interpolates the three corner adjustments of a face's own photo over its texels.
-
-Unseen faces take the colour diffused from their neighbours: the harmonic interpolation over
-the face adjacency graph (Laplace's equation with the seen faces' levelled colours fixed,
-``scipy.sparse.linalg.spsolve``); a piece of the mesh that no seen face touches takes the
-mesh's vertex colours (the fused points') where there are any, else the seen faces' mean.
+for dark and bright texels alike, where an additive one in sRGB would over-correct the dark ones.
+Why these weights and seam samples: docs/decisions/texture-levelling.md.
 """
 
 from __future__ import annotations
@@ -137,7 +116,20 @@ def _corner_of(src_faces, face, vertex):
 def global_adjustment(vertices, src_faces, pairs, edge_vertices, labels, cameras, images, offsets,
                       regulariser: float = 1.0, damping: float = 0.3, iterations: int = 1000):
     """Per-corner adjustment variables and their solved values: ((F,3) variable index, (n,3) log
-    adjustments, figures), on top of the photos' ``offsets`` (V,3). See the module's docstring."""
+    adjustments, figures), on top of the photos' ``offsets`` (V,3).
+
+    Sparse least squares (``scipy.sparse.linalg.lsqr``) of three kinds of rows:
+
+    * along every seam edge (two faces painted from different photos), at ``SEAM_SAMPLES``
+      points, both photos' colours plus their adjustments (interpolated along the edge) agree;
+      the colours are local means (the statistics images blurred by ``SEAM_BLUR`` pixels), and
+      seam points whose two colours differ far more than the others' are left out;
+    * along every edge inside one photo's patch, the adjustments at its two ends agree, with
+      weight ``regulariser``, so a patch's adjustment varies slowly;
+    * every adjustment is pulled towards zero with weight ``damping`` (LSQR's ``damp``): where
+      the seams give no clear evidence the photo's own colours stay (Waechter has no such term:
+      without the per-photo offsets, the per-vertex adjustment carries the exposure too).
+    """
     import scipy.sparse as sparse
     from scipy.sparse.linalg import lsqr
     variables, n = corner_variables(src_faces, labels)
@@ -204,8 +196,11 @@ def face_mean_adjustment(variables, adjustment):
 
 
 def fill_unseen(face_colour, known, pairs, fallback=None):
-    """Colours (F,3) for every face: the known ones kept, the others harmonic (see the module's
-    docstring). ``fallback`` (F,3) or None: for pieces of the mesh without a known face."""
+    """(colours (F,3) for every face, faces that took the fallback): the known ones kept, the others the
+    harmonic interpolation over the face adjacency graph (Laplace's equation with the known
+    faces fixed, ``scipy.sparse.linalg.spsolve``). A piece of the mesh that no known face
+    touches takes ``fallback`` (F,3; the mesh's vertex colours, where there are any), else
+    the known faces' mean."""
     import scipy.sparse as sparse
     from scipy.sparse.csgraph import connected_components
     from scipy.sparse.linalg import spsolve

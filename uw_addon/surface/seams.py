@@ -1,20 +1,15 @@
 """The local step of seam levelling: a blend across every seam, after the global levelling.
 
-Waechter, Moehrle and Goesele ("Let There Be Color!", ECCV 2014, section 5.2) follow their
-per-vertex adjustment with Poisson editing of a strip along each seam: the adjustment is
-smooth, so the two photos still differ in what it cannot fit (detail seen at two
-resolutions, a residual cast, a slight misregistration). Here the strip is a feathered
-cross-blend instead of a Poisson solve: every texel closer than ``strip`` (in 3D) to a seam
-of its own photo mixes in the photo on that seam's other side, levelled with that side's
-adjustment, at the weight ``0.5 * (1 - distance / strip)``. At the seam both sides show the
-same mean of the two photos; over the strip the mix fades to the face's own photo. The
-distance is to the nearest seam point in 3D, not within one face, so the weight is
-continuous across the edges inside a patch (no new step where the strip leaves a face).
-
-The seam's points are sampled along each seam edge (SAMPLES points from end to end) and kept
-in one KD-tree per photo (scipy's cKDTree), the points of the seams that photo's patches
-touch: a texel looks up only the seams of its own photo, so where three photos meet it
-blends with the nearest other side it actually borders.
+The global adjustment is smooth, so the two photos of a seam still differ in what it cannot fit
+(detail seen at two resolutions, a residual cast, a slight misregistration). Every texel closer
+than ``strip`` (in 3D) to a seam of its own photo mixes in the photo on that seam's other side,
+levelled with that side's adjustment, at the weight ``0.5 * (1 - distance / strip)``: at the
+seam both sides show the same mean, over the strip the mix fades to the face's own photo. The
+distance is to the nearest seam point in 3D, so the weight is continuous across the edges
+inside a patch. The seam points (``SAMPLES`` per seam edge) are kept in one KD-tree per photo,
+so where three photos meet a texel blends with the nearest other side it actually borders.
+Why a feathered cross-blend and not Waechter's Poisson editing of the strip:
+docs/decisions/texture-levelling.md.
 """
 
 from __future__ import annotations

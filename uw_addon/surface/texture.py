@@ -1,34 +1,24 @@
 """Texture atlases for a reconstructed mesh, from its photos, on the CPU.
 
-1. xatlas unwraps the mesh into charts packed on square pages (xatlas 0.0.11's
-   defaults are pathologically slow on photogrammetry meshes: 441 s for a 79k-face
-   Poisson mesh; a maximum chart area of total_area / 200 took 3.4 s, and 1.27M faces
-   took 84 s with total_area / 8000 and 8K pages). Its charting grows with the charts times
-   the faces of a mesh and its packing with the texels it rasterises, so a big mesh goes to
-   it in compact pieces and its charts are packed at 2048 texels a page at most, then scaled
-   up. ``max_pages`` is a hard limit: when
-   the charts overflow it, they are packed again (xatlas' UV-mesh input keeps the
-   charts, so only the packing reruns) at a smaller scale until they fit. The scale is
-   also no finer than the photos' ground sample distance (``match_photo_resolution``):
-   texels beyond what the photos hold would only magnify them, so a small survey gets
-   fewer pages, or one smaller page.
-2. :mod:`.view_selection` chooses a photo per face: a graph cut over the faces whose data
-   term prefers sharp, square-on, unhidden views and whose smoothness term prefers the
-   same photo on neighbouring faces; photos whose colour for a face disagrees with the
-   others' (fish, divers) are dropped first. ``view_selection="best"`` keeps the former
-   choice (each face its most square-on camera, alone), for comparison.
+1. :func:`unwrap`: xatlas charts, packed on at most ``max_pages`` square pages (a hard
+   limit: overflowing charts are packed again at a smaller scale), texels no finer than the
+   photos hold (``match_photo_resolution``).
+2. :mod:`.view_selection` chooses a photo per face (a graph cut: sharp, square-on, unhidden
+   views, the same photo on neighbouring faces; views whose colour disagrees with the
+   others' dropped first); ``view_selection="best"`` gives each face its most square-on
+   camera alone, for comparison.
 3. :mod:`.levelling` adjusts the colours per vertex and photo so that both sides of every
-   seam agree, and gives faces that no photo sees the colour diffused from their
-   neighbours (never black); :mod:`.seams` then blends each seam over a strip of texels
-   (the photo across it mixed in), what the smooth adjustment cannot level.
-4. Each page is rasterised in UV space (vectorised: texel centres inside each triangle's
-   bounding box, kept by their barycentric coordinates); every texel's 3D point is
-   projected into its face's photo and sampled with ``cv2.remap``, in chunks of texels
-   sorted by photo (memory stays bounded on 8K pages, each photo is decoded once a page).
+   seam agree and gives faces no photo sees their neighbours' colour (never black);
+   :mod:`.seams` blends each seam over a strip of texels.
+4. Each page is rasterised in UV space (:func:`~uw_addon.geometry.raster.rasterise_page`);
+   every texel's 3D point is projected into its face's photo and sampled with
+   ``cv2.remap``, in chunks of texels sorted by photo (memory stays bounded on 8K pages,
+   each photo is decoded once a page).
 5. Charts get a few texels of gutter (colour pushed outwards) so mipmaps and bilinear
    filtering do not bleed background into the model.
 
 Output: a Wavefront OBJ + MTL with the pages as images: every 3D tool opens it.
+Why the unwrap is done in pieces: docs/decisions/texture-unwrap.md.
 """
 
 from __future__ import annotations
@@ -185,17 +175,16 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
 
     The mesh goes to xatlas in pieces of at most ``unwrap_piece_faces`` (:func:`mesh_pieces`),
     charted in parallel, and the charts are packed at ``pack_resolution`` at most, then scaled to
-    the page (see :class:`TextureOptions`).
+    the page: xatlas' charting grows with charts x faces, its packing with the texels it
+    rasterises (why: docs/decisions/texture-unwrap.md).
 
     The first packing's scale aims at ``fill`` of the pages; xatlas packs less densely than
-    that on some meshes and opens one more page (a 44k-face bumpy grid: 5 pages of 1024 for
-    ``max_pages=4``), so the charts are packed again, each time smaller by the square root of
-    the overflow and 3% more, until they fit."""
+    that on some meshes and opens one more page, so the charts are packed again, each time
+    smaller by the square root of the overflow and 3% more, until they fit."""
     import xatlas
     # xatlas leaves out (on no page, atlas index 0xFFFFFFFF) every face of area <= FLT_EPSILON
-    # in the mesh's own units: 400 of the pool sample's 323k dense faces (COLMAP units, median
-    # area 1.3e-3), and most of the faces of a model in small units. It gets the mesh scaled
-    # to a median face area of 1; the UVs do not depend on the scale.
+    # in the mesh's own units (many in a dense mesh in COLMAP's units), so it gets the mesh
+    # scaled to a median face area of 1; the UVs do not depend on the scale.
     geometry = face_geometry(vertices, faces)
     areas = geometry.areas
     to_unit = 1.0 / np.sqrt(max(float(np.median(areas)), 1e-300))
@@ -259,8 +248,8 @@ def page_memory(options: TextureOptions) -> int:
 
 
 def choose_cameras(vertices, faces, cameras, options: TextureOptions, progress=None):
-    """For each face, the index of the camera that sees it most squarely (or -1): the former
-    selection, each face alone (``view_selection="best"``)."""
+    """For each face, the index of the camera that sees it most squarely (or -1), each face
+    alone (``view_selection="best"``)."""
     centres, normals, _areas, _edges = face_geometry(vertices, faces)
     surface = sample_faces(vertices, faces)
     best_score = np.full(len(faces), -np.inf)
@@ -317,7 +306,7 @@ def texel_size(vertices, faces, uvs, page_size: int) -> float:
 def fill_gutters(page, covered, width: int):
     """Push chart colours ``width`` texels outwards into the background: each background texel
     within ``width`` of a chart takes the colour of its nearest chart texel (one distance
-    transform; the former repeated 3x3 averaging took 10 s for a 2048 page here, this 0.8 s)."""
+    transform: 0.8 s for a 2048 page, where repeated 3x3 averaging took 10 s)."""
     cv2 = _cv2()
     page = page.copy()
     if width <= 0 or covered.all() or not covered.any():

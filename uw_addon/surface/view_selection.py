@@ -5,34 +5,18 @@ Energy: sum over faces of a data cost (how well the photo sees the face) plus, f
 of faces sharing an edge, ``smoothness`` when they take different photos (Potts): a seam has a
 price, so neighbouring faces keep the same photo unless another is clearly better.
 
-Data term, per (face, photo), only where the photo may paint the face at all:
+Data term, per (face, photo), only where the photo may paint the face at all
+(:func:`gather_candidates`): the face in front of the camera, its corners inside the image,
+seen at most ``max_view_angle`` off its normal, its centroid not hidden. Its quality is
+Waechter's gradient magnitude integral, approximated (projected area times the mean gradient
+magnitude, divided by the photo's mean luminance so that a brighter exposure is not preferred);
+cost = 1 - min(1, quality / its 99.5th percentile over all pairs).
 
-* the face is in front of the camera, its three corners inside the image (2 px in), seen at
-  most ``max_view_angle`` off its normal (84 degrees; Waechter's 75 left steep faces that only
-  nadir photos see to no photo at all), and its centroid not hidden (the coarse z-buffer of
-  :func:`.projection.visibility_buffer`);
-* its quality is Waechter's gradient magnitude integral, approximated: the projected area in
-  pixels times the mean gradient magnitude at four points of the face (Sobel on the luminance,
-  averaged down to the statistics image). The gradient is divided by the photo's mean
-  luminance, so a photo exposed one stop brighter is not preferred for being brighter, and a
-  floor (a tenth of the median) keeps the projected area deciding on textureless sand;
-* cost = 1 - min(1, quality / its 99.5th percentile over all pairs) (Waechter's normalisation).
-
-Photo-consistency (Waechter's "moving things" test, a robust equivalent of their mean shift):
-the mean colour of every (face, photo) pair, in the log of linear light, is explained as a
-per-face colour plus a per-photo offset (:func:`photo_offsets`: an exposure and white-balance
-difference is one offset per photo, not an outlier); a pair whose residual is far above the
-robust spread of all residuals (a fish, a diver, a cloud of particles in that photo) is
-dropped, for faces seen by three photos or more (with two there is no majority). The offsets,
-estimated again without the dropped pairs, are the first step of the colour levelling.
-
-Solver: alpha-expansion over PyMaxflow's Boykov-Kolmogorov max-flow (``maxflow.Graph``,
-PyMaxflow 1.3.2, GPL-3 like this extension, wheels for Python 3.11 on Linux, Windows and
-macOS arm64). The alternatives looked at: ``gco-wrapper`` (GCO v3's alpha-expansion) has no
-macOS arm64 wheel and GCO's licence is research-only; PyMaxflow's own ``fastmin`` expansion
-works on grids only. Each expansion move is one max-flow over the faces that could take the
-label (the Potts term is a metric, so each move is an exact graph cut: Kolmogorov and Zabih's
-construction); moves repeat until a cycle over all labels changes nothing (or ``cycles``).
+Photo-consistency (:func:`consistent`, Waechter's "moving things" test): a (face, photo) pair
+whose colour disagrees with the face's other photos beyond their per-photo offsets (a fish, a
+diver) is dropped, for faces seen by three photos or more. The offsets are the first step of
+the colour levelling.
+Why a graph cut, its solver and the view angle: docs/decisions/texture-view-selection.md.
 """
 
 from __future__ import annotations
@@ -96,7 +80,13 @@ def statistics_images(photo, scale: float):
 
 
 def gather_candidates(vertices, faces, cameras, photos, options, progress):
-    """(Candidates, [StatisticsImage or None per camera], warnings): one pass over the photos."""
+    """(Candidates, [StatisticsImage or None per camera], warnings): one pass over the photos.
+
+    A pair's quality is its projected area in pixels times the gradient magnitude (Sobel on
+    the luminance over the photo's mean luminance, averaged down to the statistics image) at
+    ``SAMPLES_PER_FACE`` points of the face, plus a floor of a tenth of the median gradient
+    so that the projected area decides on textureless sand. Its colour is the mean colour
+    at those points, in the log of linear light."""
     geometry = face_geometry(vertices, faces)
     n_faces = len(faces)
     samples = sample_faces(vertices, faces, SAMPLES_PER_FACE)
@@ -192,8 +182,12 @@ def photo_offsets(candidates: Candidates, n_faces: int, n_views: int, keep=None,
 
 
 def consistent(candidates: Candidates, n_faces: int, n_views: int, threshold: float = 3.0):
-    """(which pairs agree with the other photos of their face, the photos' offsets): see the
-    module's docstring."""
+    """(which pairs agree with the other photos of their face, the photos' offsets). Each
+    pair's colour is explained as a per-face colour plus a per-photo offset
+    (:func:`photo_offsets`: an exposure difference is an offset, not an outlier); a pair
+    whose residual is more than ``threshold`` robust spreads of all residuals (and above
+    ``CONSISTENCY_FLOOR``) is dropped, for faces seen by three photos or more (with two
+    there is no majority). The offsets are estimated again without the dropped pairs."""
     offset, consensus = photo_offsets(candidates, n_faces, n_views)
     face, view = candidates.face, candidates.view
     keep = np.ones(len(face), bool)
