@@ -1,8 +1,8 @@
-"""Cocoon trimming bench (issues 5 and 13): ground truth, real data with renders, speed.
+"""Cocoon trimming bench: ground truth, real data with renders, speed.
 
     .venv/bin/python bench/bench_trim.py [--skip-truth] [--skip-sheets] [--skip-real] [--skip-speed]
 
-"today" is the classification of commit TODAY (before issue 13), read from git and
+"today" is the classification of commit TODAY (the centroid rule), read from git and
 run in the same process on the same arrays, beside the current one.
 
 1. Ground truth: a wreck on a seabed, surveyed patch sampled into 150k points at
@@ -54,7 +54,7 @@ from uw_addon.blender import trim as blender_trim  # noqa: E402
 from uw_addon.geometry.mesh import face_geometry  # noqa: E402
 
 ts = _load("trim_synthetic", ROOT / "tests" / "trim_synthetic.py")
-TODAY = "64c0289"  # the trim before issue 13
+TODAY = "64c0289"  # the centroid rule, for comparison
 
 
 def _today():

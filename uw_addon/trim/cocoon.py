@@ -5,38 +5,20 @@ is the scene side).
 
 With a point cloud, distance decides, measured over each face's whole area: the
 distance to the nearest point at the face's vertices, edge midpoints and centroid,
-in units of the local point spacing, and the face goes when more than half of its
-area (the weighted median of the seven) lies beyond ``far_spacing``. The spacing is
-smoothed over about a hundred neighbouring points: one point's own spacing varies by
-some 10% and is inflated at the cloud's rim, exactly where the cocoon starts. Cameras
-can keep a face up to ``certain_spacing`` if they saw it on the observed surface.
+in units of the local point spacing (smoothed over about a hundred neighbouring points:
+a point's own spacing is inflated at the cloud's rim, where the cocoon starts), and the
+face goes when more than half of its area lies beyond ``far_spacing``. Cameras can keep
+a face up to ``certain_spacing`` if they saw it on the observed surface.
+
+Without a point cloud (geometric mode): Poisson density below the mesh's own
+distribution, and long faces only as a region that reaches the mesh's open border or
+the low-density cocoon (a steep wall meshed with long faces is real surface).
 
 Then, in every mode: the cut's teeth (kept faces whose three corners are all on the
 cocoon) go with it; kept pieces much smaller than the largest one go; and small holes
 stay: a cocoon region enclosed by kept faces, small and (with points) nowhere far, is a
 gap in the cloud over real surface, not the cocoon, which wraps the model.
-
-Measured (bench/bench_trim.py: area-weighted precision/recall of the removed faces
-against the true surfaces, each face judged by 16 points of its area). A hull standing
-over an unseen gap on a seabed, Poisson bridging the two with sheets and hanging a
-curtain from the surveyed rim: the old rule (distance at the centroid, then a ring of
-faces grown back) left the sheets' and the curtain's fringe, recall 0.97 at 150k points
-and 0.88 at 12k (the test case); this one 0.99+ and 0.99 at precision 0.99+. What did
-not help there, and is not used with points: the count of points per face area (zero
-on every face more than two spacings from the points, spurious or not), the Poisson
-density (below the surface's spread on nearly every face of the band between near and
-far, spurious or not), and cutting thin bridges by a mesh opening (it traded precision
-for recall one for one: what it cut was the cut's ragged fringe).
-
-Without a point cloud (geometric mode) the criteria are the mesh's own: Poisson density
-below its own distribution, and face size. A stretched face is not enough: a steep wall
-meshed with long faces is real surface. A suspect face (long or of low density) beside
-ordinary faces and under twice the long length is the surface's own border face and
-stays (as before); the other long faces go only as a region (long faces sharing edges)
-that reaches the mesh's open border or the low-density cocoon. A stretched region
-enclosed by ordinary faces lies on the surface its neighbours continue, and removing it
-would open a hole. On the Meshroom tabletop this keeps the cylinder's wall that the old
-rule cut out; on Poisson meshes with density the result is the old one.
+Why these rules: docs/decisions/trim-cocoon-rule.md.
 """
 
 from __future__ import annotations
