@@ -1,5 +1,5 @@
-"""Benchmark (issue 4): real SfM through ``uw_addon.reconstruct`` with the
-"keep detail" defaults (native resolution, 16384 keypoints; no guided matching).
+"""Benchmark: real SfM through ``uw_addon.reconstruct`` with ``ReconstructOptions``' defaults
+(the sparse quality ``DEFAULT_SPARSE_QUALITY``; no guided matching).
 
 For ``sceaux_castle`` (11 photos, 2832x2128: all 11 must register) and
 ``underwater/multiview_subvo_pool`` (20 frames, 1280x720, sequential matcher) it

@@ -1,4 +1,4 @@
-"""Benchmark (issue 11): what each sparse quality buys once the dense stage carries the detail.
+"""Benchmark: what each sparse quality buys once the dense stage carries the detail.
 
 On the rendered dive survey of tests/dense_truth.py (24 views with known cameras and a known
 surface), each sparse quality (``--sparse-quality``: COLMAP's SIFT defaults, or native size
@@ -17,16 +17,8 @@ repeats over 20 m the survey's 7 m sees one period, so photos of its two ends lo
 linked them (24/24 registered at 0.63 px, yet a 178-degree rotation error and no similarity
 fitting the true centres: RMS 2.2 m over a 7 m survey); this bench renders the scene with 1.
 
-Measured 2026-12-18 (one run, 2 cores, the 1M-face texture bench beside it):
-
-    colmap: 24/24, 9,740 points, SfM 37.1 s, RMS 0.335 px, centres 0.07 ground px off (0.008%
-            of the survey), rotations 0.023 deg; dense 25.9 s, P 0.975 C 0.858 F 0.913
-    detail: 24/24, 9,725 points, SfM 42.3 s, RMS 0.335 px, centres 0.07 ground px, 0.023 deg;
-            dense 31.9 s, P 0.976 C 0.859 F 0.914
-    detail / colmap: SfM time x1.14, points x1.00, centre error x1.00, dense F 0.913 -> 0.914
-
-So the default is "colmap" (uw_addon/reconstruct/sfm.py). The renders are under 3200 px, where
-the presets differ only in their keypoint and match limits.
+The renders are under 3200 px, where the presets differ only in their keypoint and match
+limits. What the figures decided: docs/decisions/sparse-quality.md.
 
     .venv/bin/python bench/bench_sparse_quality.py [--qualities colmap,detail] [--dense-quality medium]
 """

@@ -3,7 +3,8 @@
 Like Metashape's "gradual selection, then optimise": compute every 3D point's
 RMS reprojection error, delete the points above a threshold, re-run bundle
 adjustment, and repeat until a round removes less than a set fraction of the
-points or a round limit is reached.
+points or a round limit is reached. Why 2 px by default:
+docs/decisions/reproj-filter-max-error.md.
 
 ``Point3D.error`` in COLMAP is the MEAN pixel error of a track, not its RMS
 (checked against pycolmap 4.2.1), so the RMS is computed here from the observations, projected with

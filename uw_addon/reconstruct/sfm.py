@@ -8,12 +8,10 @@ matching, mapping and the iterative reprojection filter
     workspace/sparse/0/{cameras,images,points3D}.bin   (the filtered model)
     workspace/dense/{images,sparse,stereo}             (undistorted, if asked for)
 
-Settings "keep detail" as the Adams paper recommends (section 3.2.1): native
-resolution (as far as memory allows), a high keypoint limit; guided matching is
-an option (off by default: see ReconstructOptions). All the work happens in a
-hidden temporary folder inside the workspace, moved into place only at the end:
-a failed or cancelled run never leaves a workspace that looks complete. In a
-re-used workspace, meshes and textures made from the previous model go to
+SIFT's resolution and limits come from a sparse quality (:data:`SPARSE_QUALITIES`).
+All the work happens in a hidden temporary folder inside the workspace, moved into
+place only at the end: a failed or cancelled run never leaves a workspace that looks
+complete. In a re-used workspace, meshes and textures made from the previous model go to
 ``stale-outputs/`` (the warnings say so): they would not match the new one.
 """
 
@@ -34,13 +32,11 @@ from ..progress import Cancelled, Progress, available_memory, cancellation_token
 from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
-# What COLMAP's image reader decodes (EXR is not among them).
-
 CAMERA_SHARING = ("single", "per-folder", "per-image")
 MATCHERS = ("exhaustive", "sequential", "spatial")
 MAPPERS = ("incremental", "global")
-# Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo (measured:
-# 3.4 GB for two 6 MP photos extracted in parallel at 16384 keypoints).
+# Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo
+# (why: docs/decisions/sparse-sift-memory.md).
 SIFT_BYTES_PER_PIXEL = 300
 
 
@@ -55,21 +51,13 @@ class ReconstructError(Exception):
 
 
 # What SIFT sees and keeps, by sparse quality. "colmap" is COLMAP's own defaults; "detail"
-# native resolution and twice the keypoints and matches. Once the dense stage carries the
-# surface's detail, the sparse model only has to register the photos and give good poses:
-# bench/bench_sparse_quality.py measures what "detail" buys (registration, pose error against
-# a known truth, the dense F-score) and what it costs.
+# native resolution and twice the keypoints and matches (as the Adams paper keeps detail).
+# bench/bench_sparse_quality.py measures what "detail" buys once the dense stage carries the
+# surface's detail. Why "colmap" by default: docs/decisions/sparse-quality.md.
 SPARSE_QUALITIES = {
     "colmap": {"max_image_size": 3200, "max_num_features": 8192, "max_num_matches": 32768},
     "detail": {"max_image_size": 0, "max_num_features": 16384, "max_num_matches": 65536},
 }
-# "colmap" by default: "detail" bought nothing once the dense stage carries the detail. On the
-# rendered survey (bench/bench_sparse_quality.py, 24 photos of 640 x 480, 2026-12-18) both
-# registered 24/24 with camera centres 0.07 ground pixels off the truth and rotations 0.023
-# degrees off, and the dense mesh scored F 0.913 against 0.914, "detail" taking 1.14x the SfM
-# time; on 45 real-wreck survey photos of 0.8 MP (issue 11's measurement) it took 3x the time,
-# with 45/45 registered either way and a higher RMS. The photos there are all under 3200 px,
-# so what native resolution buys on larger photos is not measured: "detail" stays the option.
 DEFAULT_SPARSE_QUALITY = "colmap"
 _DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
 
@@ -359,10 +347,11 @@ STALE_FOLDER = "stale-outputs"
 
 
 def _set_aside_derived(workspace: Path):
-    """Move the previous model's meshes and textures into ``workspace/stale-outputs``
+    """Move the workspace's meshes and textures into ``workspace/stale-outputs``
     (out of the importer's and the surface step's way, but not deleted at once:
-    they may have taken hours). Only the latest set is kept there, so re-runs do
-    not pile up copies. Returns that folder and the moved paths, or (None, [])."""
+    they may have taken hours), first deleting what an earlier run left there, so
+    re-runs do not pile up copies; moved textures' recolour backups are relocated
+    with them. Returns that folder and the moved paths, or (None, [])."""
     found = [folder / name for folder in (workspace, workspace / "dense")
              for name in DERIVED_OUTPUTS if (folder / name).exists()]
     if not found:
@@ -380,10 +369,12 @@ def _set_aside_derived(workspace: Path):
 
 
 def _move_into_place(staging: Path, workspace: Path, parts, warnings) -> None:
-    """Swap the finished parts into the workspace. The old model goes first, the new
-    model last, so a crash in between never leaves a workspace that looks complete.
-    Old parts this run does not write (dense/ without undistort) go too: they
-    belong to the old model."""
+    """Swap the finished parts from ``staging`` into the workspace: the derived meshes and
+    textures go to ``stale-outputs`` (:func:`_set_aside_derived`), the workspace's model
+    parts move into ``staging/.old`` (deleted with the staging folder), the sparse model
+    first; the new parts move in, the sparse model last, so a crash in between never
+    leaves a workspace that looks complete. Parts this run does not write (``dense/``
+    without undistort) are removed too: they belong to the replaced model."""
     aside, moved = _set_aside_derived(workspace)
     if moved:
         warnings.append(f"moved the previous model's {', '.join(moved)} to {aside} (replacing "
