@@ -1,4 +1,4 @@
-"""Benchmark (issue 3): what Adams enhancement gains on real underwater photos.
+"""Benchmark: what Adams enhancement gains on real underwater photos.
 
 For the original photos, CLAHE 16x16 / clip 1.0 (the paper's recommendation) and
 8x8 / 2.0 (the comparison in its section 4.2), it prints:

@@ -1,4 +1,4 @@
-"""Benchmark (issue 3): Adams enhancement of 24 MP JPEGs, end to end, against the OpenCV floor.
+"""Benchmark: Adams enhancement of 24 MP JPEGs, end to end, against the OpenCV floor.
 
 End to end = what ``enhance_batch`` does per photo: read the file, decode, EXIF
 and orientation, LAB, CLAHE on L, OTSU, grey world, back to BGR, encode with the

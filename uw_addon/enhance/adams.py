@@ -2,17 +2,14 @@
 
 sRGB to LAB; CLAHE on L only; OTSU on the enhanced L gives a mask; grey world
 shifts a and b so that their means inside the mask sit at neutral; merge and back
-to sRGB. Defaults follow section 4.2: a 16x16 tile grid and clip limit 1.0
-(OpenCV's own defaults are 8x8 and 40; "2.0" is the tutorial value the paper
-compares against).
+to sRGB. Defaults follow section 4.2: a 16x16 tile grid and clip limit 1.0.
 
 Depths and layouts:
 - 8-bit colour: OpenCV's 8-bit LAB and 8-bit CLAHE, the fast path.
 - 16-bit (and float) colour: float LAB (``cvtColor`` refuses 16-bit) and
   :func:`clahe_continuous`, OpenCV's CLAHE algorithm with 256 bins whose look-up
-  tables are interpolated between bins, so 16-bit precision survives. OpenCV's own
-  16-bit CLAHE uses 65,536 bins and barely responds to the clip limit (measured with
-  opencv-python-headless 4.11).
+  tables are interpolated between bins, so 16-bit precision survives (OpenCV's own
+  16-bit CLAHE barely responds to the clip limit: docs/decisions/adams-clahe.md).
 - grey: CLAHE only; BGRA: the colour channels as above, alpha untouched.
 
 The statistics of the grey-world step come from inside the mask; the shift is

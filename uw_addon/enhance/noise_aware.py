@@ -1,41 +1,21 @@
 """The noise-aware method of Aldeeb & Hellwich for weakly-textured surfaces.
 
-Per viewpoint, N exposures v_i become one 8-bit single-band image:
+Per viewpoint, N exposures v_i become one 8-bit single-band image (green, or L):
 
-1. Fixed-pattern noise (section 3.2): v = s * e + o per pixel. :func:`calibrate_fpn`
-   estimates scale ``s`` and offset ``o`` by least squares from a stack of images of
-   a uniform surface at several exposure stops; the "true" exposure of a stop is
-   its average image, blurred. The calibration is a ``.npz`` file.
-2. Correct each exposure, ``e_i = (v_i - o) / s`` (eq. 2), and average them
-   (eq. 3): random noise falls by 1/sqrt(N).
-3. Remaining noise variance (eqs. 5-7): brightness-adjust each corrected exposure,
-   v'_i = e_i * G(e_bar) / G(e_i), then n = sum (v'_i - e_bar)^2 / (N (N-1)) (the
-   variance of the mean), smoothed by a Gaussian of sigma 10. The paper's eq. (7)
-   divides by N^2, which underestimates by (N-1)/N (a quarter for N = 4, measured);
-   we use the unbiased form. With one exposure there is
-   nothing to compare, so the noise is Immerkaer's single-image estimate (1996),
-   constant over the picture.
-4. Tone mapping (section 3.4, eqs. 4, 8-10): histogram equalisation in a square
-   window around each pixel whose gain (output per input) is capped at
-   t = cap / (3 sqrt(noise)), so 3 sigma of the remaining noise stays within
-   ``cap`` (10/255) after amplification.
+1. Fixed-pattern noise (section 3.2): v = s * e + o per pixel; :func:`calibrate_fpn`
+   estimates ``s`` and ``o`` from a stack of images of a uniform surface at several
+   exposure stops, into a ``.npz`` file.
+2. Correct each exposure, ``e_i = (v_i - o) / s`` (eq. 2), and average them (eq. 3):
+   random noise falls by 1/sqrt(N).
+3. Remaining noise variance (eqs. 5-7, :func:`average_and_noise`): the variance of the
+   mean of the brightness-adjusted exposures, smoothed by a Gaussian of sigma 10; with
+   one exposure, Immerkaer's single-image estimate (1996), constant over the picture.
+4. Tone mapping (section 3.4, eqs. 4, 8-10, :func:`tone_map`): histogram equalisation
+   in a square window around each pixel whose gain is capped so that 3 sigma of the
+   remaining noise stays within ``cap`` (10/255) after amplification.
 
-How step 4 is computed (our choices, the paper leaves them open):
-- the paper sorts the window's samples; we use ``bins`` histogram bins over the
-  picture's range. A bin of count h in a window of n pixels maps with gain
-  h / (n * width); capping the gain at t is capping the count at n * t * width, a
-  per-pixel clip limit without CLAHE's redistribution (eq. 10 scales the slope down).
-  Bins must not be finer than the samples: a lone sample in a bin must not look
-  denser than the cap, i.e. n * t / bins >= 1. The default 65 px window (n = 4225)
-  and 256 bins satisfy that for any noise sigma below a fifth of the range; a
-  much finer binning caps too much (measured against the sorted-sample form).
-- every bin's windowed count is one box filter over the picture; the loop runs over
-  bins (256), never over pixels, and holds one count plane at a time.
-- the output range the cap leaves unused (1 - sum of capped counts / n) carries
-  the Gaussian-smoothed brightness, so flat areas keep their brightness instead of
-  sinking to black; smoothing makes that term's noise negligible (about 1/35 of
-  the input's at sigma 10).
-- the band is green, or L, taken from each corrected exposure.
+Where the paper leaves the computation open (the variance's divisor, the bins):
+docs/decisions/noise-aware-tone-map.md.
 """
 
 from __future__ import annotations
@@ -178,6 +158,9 @@ def immerkaer_sigma(band: np.ndarray) -> float:
 def average_and_noise(exposures, fpn=None, band="green", name=""):
     """(e_bar, noise variance map, first photo) for a list of exposures (paths or arrays in 0..1).
 
+    The noise: each corrected exposure brightness-adjusted, v'_i = e_i * G(e_bar) / G(e_i),
+    then n = sum (v'_i - e_bar)^2 / (N (N-1)), the unbiased variance of the mean (the
+    paper's eq. 7 divides by N^2), smoothed by G (sigma ``NOISE_SIGMA``).
     Streams: pass 1 sums the corrected bands; pass 2 re-reads each exposure for the
     noise estimate, so memory does not grow with N (arrays are used as given).
     """
@@ -221,6 +204,14 @@ def tone_map(band: np.ndarray, noise_variance: np.ndarray, window: int = 65, bin
     normalised units (eq. 4); ``cap=inf`` gives plain sliding-window equalisation.
     ``fill=False`` leaves out the smoothed brightness in the range the cap leaves
     unused (the bare eqs. 8-10 mapping, for comparison).
+
+    ``bins`` histogram bins over ``value_range`` stand for the paper's sorted samples: a
+    bin of count h in a window of n pixels maps with gain h / (n * width), so capping the
+    gain at t caps the count at n * t * width, a per-pixel clip limit without CLAHE's
+    redistribution. Every bin's windowed count is one box filter over the picture: the
+    loop runs over bins, never over pixels, holding one count plane at a time. The output
+    range the cap leaves unused (1 - sum of capped counts / n) carries the
+    Gaussian-smoothed brightness, so flat areas keep their brightness.
     """
     cv2 = _cv2()
     lo, hi = value_range if value_range is not None else (float(band.min()), float(band.max()))
