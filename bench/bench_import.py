@@ -4,7 +4,7 @@
 
 The model is made once with pycolmap.synthesize_dataset (2 images, tracks of 2)
 into bench/out/import_<N>/ and reused. Both sides read the same files in this
-one process; the best of K runs of each is compared (the issue's bar: <= 2x).
+one process; the best of K runs of each is compared (the bar: <= 2x).
 Also prints the read and build times of the real models in ../shared/datasets.
 """
 

@@ -1,4 +1,4 @@
-"""Benchmark (issue 6): four 8192x8192 8-bit textures recoloured end to end vs only reading and writing them.
+"""Benchmark: four 8192x8192 8-bit textures recoloured end to end vs only reading and writing them.
 
 End to end = what the Recolour operator does: gather the images and UVs, read,
 statistics, shift, write (with backup), and Blender reloading the new files

@@ -1,4 +1,4 @@
-"""The web .glb of a real survey (issue 14): size against the 10 MB target, faces, pages,
+"""The web .glb of a real survey: size against the 10 MB target, faces, pages,
 and Blender's glTF importer reading it back with its pages.
 
     python bench/bench_web.py [--images DIR] [--out DIR] [-- more pipeline options]
@@ -33,7 +33,7 @@ import cv2  # noqa: E402  (before pycolmap and bpy: uw_addon/deps.py)
 import numpy as np  # noqa: E402
 
 POOL = ROOT.parent / "shared" / "datasets" / "underwater" / "multiview_subvo_pool"
-TARGET_BYTES = 10_000_000  # the issue's "at most 10 MB"
+TARGET_BYTES = 10_000_000  # the target: at most 10 MB
 
 
 def run_pipeline(images: Path, out: Path, extra) -> dict:

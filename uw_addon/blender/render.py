@@ -2,8 +2,8 @@
 
 One viewpoint for all of them, between two neighbouring photos (centres lerped, rotations
 slerped: :func:`uw_addon.geometry.camera.between`), so the stills before trimming, after it
-and after recolouring compare pixel for pixel. Workbench, because it renders headless here in
-about a second at 640 pixels where EEVEE took minutes (bpy 5.0.1, no GPU, measured). Colours
+and after recolouring compare pixel for pixel. Workbench, because it renders headless in
+about a second (docs/decisions/report-stills-workbench.md). Colours
 go out through the "Standard" view transform (AgX, the default, would change them: the
 recolouring's effect is the point of the last still). Back faces are culled: from a camera
 inside the Poisson cocoon its faces are seen from behind, and the stills show what is inside.

@@ -281,9 +281,7 @@ def split_pages(obj):
     a tile's file cannot be read.
 
     Why: Blender's exporter splits a tiled image into materials itself, in Python, face by
-    face: 85 s for a 270,000-face model with two pages against 0.8 s for the same model with
-    a material per page (bpy 5.0.1, measured); the pipeline's model.glb came out byte for
-    byte the same either way, in 1.3 s with this."""
+    face, far slower than with a material per page (docs/decisions/gltf-material-per-tile.md)."""
     import bpy
     import numpy as np
 

@@ -10,10 +10,9 @@ edge leave no gap between them. It is vectorised over triangles: for a strip of 
 Coverage sums the spans into a difference array (np.add.at) whose running sum along each row
 is the number of triangles covering a texel: counting, unlike cv2.fillPoly with many polygons
 (even-odd rule), keeps overlapping UV islands covered. The mask is then eroded by 1-2 px so
-the texels at chart borders (bled, filtered, half-covered) do not count in the statistics.
-Counting unused atlas background biases the grey-world estimate, even to the wrong sign: with
-60% coverage and a true cast of (a*, b*) = (-13, -20), black background measured (-8, -12) and
-OpenMVS's orange background (+10, +14).
+the texels at chart borders (bled, filtered, half-covered) do not count in the statistics:
+counting unused atlas background biases the grey-world estimate, even to the wrong sign
+(docs/decisions/recolour-coverage-mask.md).
 
 :func:`nearest_depth_grid` is the one z-buffer: texturing's visibility test and trimming's
 camera support both splat points into it.

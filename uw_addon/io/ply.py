@@ -7,12 +7,8 @@ Fixed-size records are parsed in one ``np.frombuffer``; elements with lists
 else record by record. Faces may carry other properties beside their vertex index
 list (a colour, flags, texture coordinates): they are read and kept by name.
 
-Why our own reader and not plyfile (measured with plyfile 1.1.5 on a binary PLY of
-1M vertices with normals, colours and density and 2M triangles): plyfile took 63 s,
-because it reads list properties record by record unless it is told their length in
-advance (``known_list_len``: then 0.11 s); this reader took 0.11-0.33 s on the same
-machine and run, finds a uniform list length by itself, still reads mixed lists (fans of
-quads and triangles) and needs no extra wheel in the extension.
+Why our own reader and not plyfile: plyfile reads list properties record by record
+unless told their length in advance (docs/decisions/ply-reader.md).
 """
 
 from __future__ import annotations

@@ -11,9 +11,7 @@ Points2D are not kept (the importer needs counts only): ``images.bin`` skips the
 by their fixed size, ``points3D.bin`` skips tracks by their length.
 
 Why not pycolmap's own reader: the import runs inside Blender's process, where a crash
-of native code loses the user's session, and pycolmap is loaded only in child processes
-(``reconstruct``, ``dense``); and for speed: 1M points are read by this module in 0.42 s
-against 0.63 s for ``pycolmap.Reconstruction`` (bench/bench_import.py).
+of native code loses the user's session (docs/decisions/colmap-reader.md).
 """
 
 from __future__ import annotations
