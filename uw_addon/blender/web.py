@@ -18,7 +18,7 @@ from ..options import option
 
 @dataclass
 class WebOptions:
-    """What model_web.glb is made with; why these defaults: docs/decisions/web-model-defaults.md."""
+    """What model_web.glb is made with; why these defaults: docs/decisions/web-model-budget.md."""
 
     max_faces: int = option(200_000, "face budget of the web model (Blender's Decimate modifier)", low=100,
                             metavar="N")

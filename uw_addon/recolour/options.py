@@ -32,6 +32,7 @@ class BackupFolderError(RecolourError):
 
 @dataclass
 class RecolourOptions:
+    # why: docs/decisions/recolour-strength.md
     strength: float = option(1.0, "fraction of the cast removed, measured after the conversion back and its "
                                   "clipping; a shift under 0.5 delta E is not written", low=0.0, high=1.0,
                              panel="main", label="Strength")
