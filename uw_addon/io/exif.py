@@ -1,42 +1,22 @@
 """EXIF in pure Python: find it in a JPEG, PNG or TIFF, fix its orientation, put it back.
 
-OpenCV's encoders drop EXIF, and photogrammetry needs it (FocalLength, Make, Model
-tell COLMAP the camera). We keep the source's EXIF block as bytes (the TIFF
-structure that starts with ``II*\\0`` or ``MM\\0*``) and insert it into the encoded
-output: a JPEG APP1 ``Exif\\0\\0`` segment, a PNG ``eXIf`` chunk, or, for TIFF,
-the file's own IFD0 (see :func:`tiff_parts`).
-
-Orientation: the enhancement works on upright pixels (:func:`apply_orientation`
-does what ``cv2.imread`` does with its default flags), so the copied EXIF must say
-Orientation = 1, and for the four transposing orientations the pixel dimensions
-swap. :func:`normalized` patches both in place in a copy; nothing else changes,
-so offsets inside the block stay valid.
-
-TIFF: a TIFF file is itself a TIFF structure, so its "EXIF" is the descriptive
-tags of its IFD0 (Make, Model, Orientation, ...) plus its Exif and GPS sub-IFDs.
-:func:`from_tiff` copies those into a compact standalone block (the strips and
-other structural tags stay behind). OpenCV 4.11 writes no metadata into TIFF, so
-:func:`tiff_parts` adds the block to the encoded file: the sub-IFDs and a new
-IFD0 (the encoder's entries, the descriptive tags, Orientation = 1 and the
-sub-IFD pointers, sorted by tag) are appended at the end and the header points
-at the new IFD0. Pixel data and the encoder's out-of-line values stay where they
-are, byte for byte. Values are converted when the source's byte order differs.
-MakerNote and the Interoperability IFD are not carried over to TIFF: they may
-hold offsets that a move breaks.
-
-Bytes-like inputs: the parsers accept ``bytes`` and ``memoryview`` alike, so a
-24 MP encoded buffer is never copied to add a few hundred bytes of EXIF
-(:func:`jpeg_parts`, :func:`png_parts` and :func:`tiff_parts` return pieces to
-write one after the other).
+OpenCV's encoders drop EXIF, and COLMAP needs it (FocalLength, Make, Model tell it the
+camera). The source's EXIF block is kept as bytes (a TIFF structure) and inserted into
+the encoded output: a JPEG APP1 ``Exif\\0\\0`` segment, a PNG ``eXIf`` chunk, or a TIFF
+file's own IFD0 (:func:`tiff_parts`). The copy says Orientation = 1, because the pixels
+written are upright (:func:`normalized`). Files are walked by :mod:`.containers`.
+See docs/decisions/exif-copy.md for the TIFF layout and what is left behind.
 """
 
 from __future__ import annotations
 
-import re
 import struct
 import zlib
 
 import numpy as np
+
+from .containers import (APP0, APP1, PNG_SIGNATURE, SOS, TIFF_TYPE_SIZES, ContainerError, is_jpeg, is_tiff,
+                         jpeg_segments, png_chunks, read_ifd, tiff_header)
 
 ORIENTATION = 0x0112
 MAKE, MODEL = 0x010F, 0x0110
@@ -47,7 +27,6 @@ MAKER_NOTE = 0x927C
 FOCAL_LENGTH = 0x920A
 PIXEL_X, PIXEL_Y = 0xA002, 0xA003
 
-_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8, 13: 4}
 # struct code of each numeric type's elements (rationals are two elements each)
 _TYPE_CODES = {3: "H", 4: "I", 5: "I", 8: "h", 9: "i", 10: "i", 11: "f", 12: "d", 13: "I"}
 # IFD0 tags that describe the photo, not the pixel layout: the ones carried over
@@ -55,85 +34,45 @@ _TYPE_CODES = {3: "H", 4: "I", 5: "I", 8: "h", 9: "i", 10: "i", 11: "f", 12: "d"
 # DateTime, Artist, Copyright)
 _DESCRIPTIVE = {0x010E, MAKE, MODEL, ORIENTATION, 0x011A, 0x011B, 0x0128, 0x0131, 0x0132, 0x013B, 0x8298}
 _EXIF_HEADER = b"Exif\x00\x00"
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_JPEG_FF = re.compile(rb"\xff")
 
 
-class ExifError(ValueError):
-    """A malformed EXIF block (the caller drops it and says so)."""
+class ExifError(ContainerError):
+    """A malformed EXIF block, or one that does not fit the output (the caller drops it and says so)."""
 
 
 # --- finding the block ------------------------------------------------------------------
 
-def _jpeg_segments(data: bytes):
-    """(marker, start, end) of each JPEG header segment before the scan data.
-
-    Stray bytes between segments are skipped up to the next 0xFF, and a stuffed
-    FF 00 there is passed over, as libjpeg does (it only warns "extraneous bytes
-    before marker"), so an APP1 after them is found as OpenCV finds it.
-    """
-    if data[:2] != b"\xff\xd8":
-        return
-    pos = 2
-    while pos + 4 <= len(data):
-        if data[pos] != 0xFF:
-            found = _JPEG_FF.search(data, pos)  # re, not .find: data may be a memoryview
-            if found is None:
-                return
-            pos = found.start()
-            continue
-        marker = data[pos + 1]
-        if marker == 0xFF:  # fill byte
-            pos += 1
-            continue
-        if marker in (0xD8, 0x01, 0x00) or 0xD0 <= marker <= 0xD7:  # no length field
-            pos += 2
-            continue
-        length = struct.unpack(">H", data[pos + 2:pos + 4])[0]
-        yield marker, pos, pos + 2 + length
-        if marker == 0xDA:  # start of scan: the rest is entropy-coded data
+def _exif_segments(data):
+    """The APP1 segments of a JPEG's header that hold EXIF (the header ends at the first scan)."""
+    for segment in jpeg_segments(data):
+        if segment.marker == SOS:
             return
-        pos += 2 + length
+        if segment.marker == APP1 and data[segment.start + 4:segment.start + 10] == _EXIF_HEADER:
+            yield segment
 
 
 def from_jpeg(data: bytes) -> bytes | None:
-    """The TIFF-structured EXIF block of a JPEG, or None."""
-    for marker, start, end in _jpeg_segments(data):
-        if marker == 0xE1 and data[start + 4:start + 10] == _EXIF_HEADER:
-            return bytes(data[start + 10:end])
+    """The TIFF-structured EXIF block of a JPEG, or None (also when its header breaks off before one)."""
+    try:
+        for segment in _exif_segments(data):
+            return bytes(data[segment.start + 10:segment.end])
+    except ContainerError:
+        pass
     return None
-
-
-def _png_chunks(data: bytes):
-    """(type, start, end) of each PNG chunk (end includes the CRC)."""
-    if data[:8] != _PNG_SIGNATURE:
-        return
-    pos = 8
-    while pos + 8 <= len(data):
-        length = struct.unpack(">I", data[pos:pos + 4])[0]
-        kind = data[pos + 4:pos + 8]
-        yield kind, pos, pos + 12 + length
-        if kind == b"IEND":
-            return
-        pos += 12 + length
 
 
 def from_png(data: bytes) -> bytes | None:
     """The ``eXIf`` chunk's data of a PNG, or None."""
-    for kind, start, end in _png_chunks(data):
+    for kind, start, end in png_chunks(data):
         if kind == b"eXIf":
             return bytes(data[start + 8:end - 4])
     return None
 
 
-def is_tiff(data) -> bool:
-    return data[:4] in (b"II*\x00", b"MM\x00*")
-
-
 def from_file_bytes(data: bytes) -> bytes | None:
-    if data[:2] == b"\xff\xd8":
+    if is_jpeg(data):
         return from_jpeg(data)
-    if data[:8] == _PNG_SIGNATURE:
+    if data[:8] == PNG_SIGNATURE:
         return from_png(data)
     if is_tiff(data):
         return from_tiff(data)
@@ -142,42 +81,13 @@ def from_file_bytes(data: bytes) -> bytes | None:
 
 # --- reading and patching tags ----------------------------------------------------------
 
-def _byte_order(tiff: bytes) -> str:
-    if tiff[:4] == b"II*\x00":
-        return "<"
-    if tiff[:4] == b"MM\x00*":
-        return ">"
-    if tiff[:4] in (b"II+\x00", b"MM\x00+"):
-        raise ExifError("BigTIFF is not supported")
-    raise ExifError("not a TIFF-structured EXIF block")
-
-
-def _entries(tiff: bytes, ifd_offset: int, order: str):
-    """(tag, type, count, value_position) for each entry of one IFD."""
-    if ifd_offset + 2 > len(tiff):
-        raise ExifError("IFD offset outside the EXIF block")
-    count = struct.unpack(order + "H", tiff[ifd_offset:ifd_offset + 2])[0]
-    for i in range(count):
-        pos = ifd_offset + 2 + 12 * i
-        if pos + 12 > len(tiff):
-            raise ExifError("IFD runs past the end of the EXIF block")
-        tag, kind, n = struct.unpack(order + "HHI", tiff[pos:pos + 8])
-        size = _TYPE_SIZES.get(kind, 1) * n
-        if size <= 4:
-            value_pos = pos + 8
-        else:
-            value_pos = struct.unpack(order + "I", tiff[pos + 8:pos + 12])[0]
-        yield tag, kind, n, value_pos
-
-
 def _ifds(tiff: bytes):
-    """(name, offset) of IFD0 and, when present, the Exif sub-IFD."""
-    order = _byte_order(tiff)
-    ifd0 = struct.unpack(order + "I", tiff[4:8])[0]
+    """(byte order, [(name, offset)]) of IFD0 and, when present, the Exif sub-IFD."""
+    order, ifd0 = tiff_header(tiff)
     found = [("ifd0", ifd0)]
-    for tag, kind, n, value_pos in _entries(tiff, ifd0, order):
-        if tag == EXIF_IFD:
-            found.append(("exif", struct.unpack(order + "I", tiff[value_pos:value_pos + 4])[0]))
+    for entry in read_ifd(tiff, ifd0, order)[0]:
+        if entry.tag == EXIF_IFD:
+            found.append(("exif", struct.unpack_from(order + "I", tiff, entry.value_at)[0]))
     return order, found
 
 
@@ -201,7 +111,7 @@ def read_tags(tiff: bytes) -> dict:
     order, ifds = _ifds(tiff)
     tags = {}
     for _, offset in ifds:
-        for tag, kind, n, pos in _entries(tiff, offset, order):
+        for tag, kind, n, _, pos, _ in read_ifd(tiff, offset, order)[0]:
             if tag in names:
                 tags[names[tag]] = _value(tiff, order, kind, n, pos)
     return tags
@@ -213,7 +123,7 @@ def orientation(tiff: bytes | None) -> int:
         return 1
     try:
         value = read_tags(tiff).get("orientation", 1)
-    except (ExifError, struct.error):
+    except (ContainerError, struct.error):
         return 1
     return value if value in range(1, 9) else 1
 
@@ -224,7 +134,7 @@ def normalized(tiff: bytes, transposed: bool) -> bytes:
     order, ifds = _ifds(tiff)
     dims = {}
     for _, offset in ifds:
-        for tag, kind, n, pos in _entries(tiff, offset, order):
+        for tag, kind, n, _, pos, _ in read_ifd(tiff, offset, order)[0]:
             if tag == ORIENTATION and kind == 3:
                 out[pos:pos + 2] = struct.pack(order + "H", 1)
             elif tag in (PIXEL_X, PIXEL_Y) and kind in (3, 4):
@@ -258,37 +168,14 @@ def apply_orientation(image: np.ndarray, value: int) -> np.ndarray:
 
 # --- whole IFDs: reading, converting, laying out --------------------------------------
 
-def _ifd_end(tiff, offset: int, order: str) -> int:
-    """Where the entries of the IFD at ``offset`` end (its next-IFD offset follows)."""
-    if offset < 8 or offset + 2 > len(tiff):
-        raise ExifError("IFD offset outside the data")
-    end = offset + 2 + 12 * struct.unpack(order + "H", tiff[offset:offset + 2])[0]
-    if end + 4 > len(tiff):
-        raise ExifError("IFD runs past the end of the data")
-    return end
-
-
 def _read_ifd(tiff, offset: int, order: str):
     """(entries, next_offset) of one IFD; entries are (tag, type, count, value bytes).
 
     Entries of an unknown type or whose value lies outside the data are left out.
     """
-    end = _ifd_end(tiff, offset, order)
-    entries = []
-    for pos in range(offset + 2, end, 12):
-        tag, kind, n = struct.unpack(order + "HHI", tiff[pos:pos + 8])
-        if kind not in _TYPE_SIZES:
-            continue
-        size = _TYPE_SIZES[kind] * n
-        if size <= 4:
-            raw = bytes(tiff[pos + 8:pos + 8 + size])
-        else:
-            at = struct.unpack(order + "I", tiff[pos + 8:pos + 12])[0]
-            if at + size > len(tiff):
-                continue
-            raw = bytes(tiff[at:at + size])
-        entries.append((tag, kind, n, raw))
-    return entries, struct.unpack(order + "I", tiff[end:end + 4])[0]
+    entries, next_offset = read_ifd(tiff, offset, order)
+    return [(e.tag, e.type, e.count, bytes(tiff[e.value_at:e.value_at + e.size])) for e in entries
+            if e.type in TIFF_TYPE_SIZES and e.value_at + e.size <= len(tiff)], next_offset
 
 
 def _convert(kind: int, count: int, raw: bytes, source: str, target: str) -> bytes:
@@ -369,8 +256,8 @@ def _in_order(entries, source: str, target: str):
 def from_tiff(data) -> bytes | None:
     """A standalone EXIF block with a TIFF file's descriptive IFD0 tags and its Exif
     and GPS IFDs, or None when it has none of them (e.g. a TIFF written by OpenCV)."""
-    order = _byte_order(data)
-    ifd0, exif_ifd, gps_ifd = _collect(data, order, struct.unpack(order + "I", data[4:8])[0])
+    order, ifd0_offset = tiff_header(data)
+    ifd0, exif_ifd, gps_ifd = _collect(data, order, ifd0_offset)
     if not (ifd0 or exif_ifd or gps_ifd):
         return None
     header = (b"II*\x00" if order == "<" else b"MM\x00*")
@@ -386,20 +273,16 @@ def tiff_parts(tiff, block: bytes) -> list:
     and pointers to copies of the block's Exif and GPS IFDs. All of it is appended;
     the header's IFD0 offset is the only byte changed before the end of the file.
     """
-    order = _byte_order(tiff)
-    source = _byte_order(block)
-    ifd0_offset = struct.unpack(order + "I", tiff[4:8])[0]
-    end = _ifd_end(tiff, ifd0_offset, order)
-    descriptive, exif_ifd, gps_ifd = _collect(block, source, struct.unpack(source + "I", block[4:8])[0])
+    order, ifd0_offset = tiff_header(tiff)
+    source, block_ifd0 = tiff_header(block)
+    entries, next_ifd = read_ifd(tiff, ifd0_offset, order)
+    descriptive, exif_ifd, gps_ifd = _collect(block, source, block_ifd0)
     replaced = {e[0] for e in descriptive} | {ORIENTATION, EXIF_IFD, GPS_IFD}
-    own = []
-    for pos in range(ifd0_offset + 2, end, 12):
-        tag, kind, n = struct.unpack(order + "HHI", tiff[pos:pos + 8])
-        if tag not in replaced:
-            own.append((tag, kind, n, None, bytes(tiff[pos + 8:pos + 12])))
+    # The encoder's own entries keep their value-or-offset field: their data stays where it is.
+    own = [(e.tag, e.type, e.count, None, bytes(tiff[e.at + 8:e.at + 12])) for e in entries
+           if e.tag not in replaced]
     ifd0 = own + [e for e in _in_order(descriptive, source, order) if e[0] != ORIENTATION]
     ifd0.append((ORIENTATION, 3, 1, struct.pack(order + "H", 1)))
-    next_ifd = struct.unpack(order + "I", tiff[end:end + 4])[0]
     padding = (-len(tiff)) % 4
     tail, ifd0_at = _layout(len(tiff) + padding, order, ifd0, _in_order(exif_ifd, source, order),
                             _in_order(gps_ifd, source, order), next_ifd)
@@ -416,12 +299,12 @@ def jpeg_parts(jpeg, tiff: bytes) -> list:
         raise ExifError("EXIF block too large for one JPEG APP1 segment")
     segment = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
     view = memoryview(jpeg)
-    insert_at, drop = 2, []
-    for marker, start, end in _jpeg_segments(view):
-        if marker == 0xE0 and insert_at == start:
-            insert_at = end
-        if marker == 0xE1 and view[start + 4:start + 10] == _EXIF_HEADER:
-            drop.append((start, end))
+    insert_at = 2
+    for marker, start, end in jpeg_segments(view):
+        if marker != APP0 or insert_at != start:
+            break
+        insert_at = end
+    drop = [(start, end) for _, start, end in _exif_segments(view)]
     parts, pos = [view[:insert_at], segment], insert_at
     for start, end in drop:
         if start >= pos:
@@ -437,7 +320,7 @@ def png_parts(png, tiff: bytes) -> list:
     chunk += struct.pack(">I", zlib.crc32(chunk[4:]) & 0xFFFFFFFF)
     view = memoryview(png)
     parts, inserted, pos = [], False, 0
-    for kind, start, end in _png_chunks(view):
+    for kind, start, end in png_chunks(view):
         if kind == b"eXIf":
             parts.append(view[pos:start])
             pos = end

@@ -8,8 +8,6 @@ paths on Windows).
 
 from __future__ import annotations
 
-import os
-import re
 import stat
 import struct
 from dataclasses import dataclass
@@ -19,6 +17,8 @@ import numpy as np
 
 from ..deps import cv2 as _cv2
 from . import exif as _exif
+from .containers import (EOI, PNG_SIGNATURE, SOF_MARKERS, SOS, ContainerError, is_jpeg, is_tiff, jpeg_segments,
+                         png_chunks, read_ifd, tiff_header)
 from .files import atomic_path, atomic_write_bytes
 
 # Photos, as COLMAP reconstructs them and the enhance stage writes them.
@@ -75,74 +75,41 @@ def _decode(path: Path, data: bytes, flags) -> np.ndarray:
 
 # --- sizes and completeness from the file's structure, without decoding ---------------
 
-# Frame headers (SOF0..SOF15 but DHT C4, JPG C8, DAC CC) carry the picture's size.
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-# In entropy-coded data 0xFF is followed by 0x00 (stuffing) or a restart marker;
-# anything else (but more 0xFF fill) is the next real marker.
-_JPEG_MARKER_IN_SCAN = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
-
-
 def jpeg_layout(data, path) -> tuple:
     """``(width, height)`` of the first picture in a JPEG, once its end-of-image marker
-    is found. Walks the segments and scans without decoding; data after the marker
-    (camera trailers, an appended MPF picture) is allowed, and so are stray bytes
-    between segments (skipped as libjpeg does). Raises
-    :class:`ImageError` naming ``path`` for a missing start, a cut-off file (no
-    end-of-image marker) or a broken marker structure."""
+    is found. Walks the segments and scans without decoding (:func:`.containers.jpeg_segments`:
+    stray bytes between segments are skipped as libjpeg does); data after the marker
+    (camera trailers, an appended MPF picture) is allowed. Raises :class:`ImageError`
+    naming ``path`` for a missing start, a cut-off file (no end-of-image marker) or a
+    broken marker structure."""
     # OpenCV takes a file for a JPEG only if a marker follows the SOI at once.
     if not data.startswith(b"\xff\xd8\xff"):
         raise ImageError(f"{path}: not a JPEG (no start-of-image marker; wrong extension or not an image)")
-    cut_off = ImageError(f"{path}: truncated JPEG (cut off before the end-of-image marker)")
-    size, scanned, pos, n = None, False, 2, len(data)
-    while True:
-        # libjpeg skips anything up to the next 0xFF (only a warning: "N extraneous
-        # bytes before marker"), so cv2.imread decodes such photos: we must not refuse them.
-        while True:
-            pos = data.find(b"\xff", pos)
-            if pos < 0:
-                raise cut_off
-            while pos < n and data[pos] == 0xFF:  # fill bytes may precede a marker
-                pos += 1
-            if pos >= n:
-                raise cut_off
-            code = data[pos]
-            pos += 1
-            if code != 0x00:  # a stuffed FF 00 outside a scan: libjpeg discards it too
-                break
-        if code == 0xD9:
-            # libjpeg refuses a file without a frame or scan ("no image"); so do we, which
-            # also keeps random bytes after an SOI from passing now that strays are skipped.
-            if size is None or not scanned:
-                raise ImageError(f"{path}: corrupt JPEG (no frame header or scan before the end-of-image marker)")
-            return size
-        if code == 0x01 or 0xD0 <= code <= 0xD7:  # markers without a length
-            continue
-        if code < 0xC0:  # not a JPEG marker: libjpeg stops with "unsupported marker"
-            raise ImageError(f"{path}: corrupt JPEG (unknown marker 0xff{code:02x} at byte {pos - 2})")
-        if pos + 2 > n:
-            raise cut_off
-        length = (data[pos] << 8) | data[pos + 1]
-        if length < 2 or code == 0xD8:
-            raise ImageError(f"{path}: corrupt JPEG (bad segment at byte {pos - 2})")
-        end = pos + length
-        if end > n:
-            raise cut_off
-        if code in _JPEG_SOF and size is None:
-            if length < 7:
-                raise ImageError(f"{path}: corrupt JPEG (short frame header)")
-            height, width = struct.unpack_from(">HH", data, pos + 3)
-            if not width or not height:
-                raise ImageError(f"{path}: JPEG frame header gives a size of {width}x{height}")
-            size = (width, height)
-        pos = end
-        if code == 0xDA:  # start of scan: entropy-coded data up to the next marker
-            if size is None:
-                raise ImageError(f"{path}: corrupt JPEG (scan before the frame header)")
-            scanned = True
-            found = _JPEG_MARKER_IN_SCAN.search(data, pos)
-            if found is None:
-                raise cut_off
-            pos = found.start()
+    size, scanned = None, False
+    try:
+        for code, start, end in jpeg_segments(data):
+            if code == EOI:
+                # libjpeg refuses a file without a frame or scan ("no image"), and so do we: it
+                # also keeps random bytes after an SOI from passing, since strays are skipped.
+                if size is None or not scanned:
+                    raise ImageError(f"{path}: corrupt JPEG (no frame header or scan before the end-of-image marker)")
+                return size
+            if code in SOF_MARKERS and size is None:
+                if end - start < 9:
+                    raise ImageError(f"{path}: corrupt JPEG (short frame header)")
+                height, width = struct.unpack_from(">HH", data, start + 5)
+                if not width or not height:
+                    raise ImageError(f"{path}: JPEG frame header gives a size of {width}x{height}")
+                size = (width, height)
+            if code == SOS:
+                if size is None:
+                    raise ImageError(f"{path}: corrupt JPEG (scan before the frame header)")
+                scanned = True
+    except ContainerError as error:
+        if error.truncated:
+            raise ImageError(f"{path}: truncated JPEG ({error})") from None
+        raise ImageError(f"{path}: corrupt JPEG ({error})") from None
+    raise AssertionError("jpeg_segments ends at EOI or raises")
 
 
 def _png_size(data, path) -> tuple:
@@ -151,7 +118,7 @@ def _png_size(data, path) -> tuple:
         raise ImageError(f"{path}: corrupt PNG (no IHDR chunk first)")
     width, height = struct.unpack_from(">II", data, 16)
     n, has_data = len(data), False
-    for kind, start, end in _exif._png_chunks(data):
+    for kind, start, end in png_chunks(data):
         if start + 12 > n:  # fewer bytes left than an empty chunk takes
             break
         if end > n:
@@ -167,24 +134,16 @@ def _png_size(data, path) -> tuple:
 def _tiff_size(data, path):
     """(width, height) of a classic TIFF's first picture from IFD0, after checking that
     its strips or tiles lie inside the file; None for what this does not parse (BigTIFF)."""
-    order = {b"II*\x00": "<", b"MM\x00*": ">"}.get(bytes(data[:4]))
-    if order is None:
+    if not is_tiff(data):
         return None
     n = len(data)
-    corrupt = ImageError(f"{path}: truncated or corrupt TIFF (IFD0 outside the file)")
-    if n < 8:
-        raise corrupt
-    ifd = struct.unpack_from(order + "I", data, 4)[0]
-    if ifd + 2 > n:
-        raise corrupt
-    count = struct.unpack_from(order + "H", data, ifd)[0]
-    if ifd + 2 + 12 * count + 4 > n:  # the entries, then the next IFD's offset
-        raise corrupt
+    try:
+        order, ifd0 = tiff_header(data)
+        entries, _ = read_ifd(data, ifd0, order)
+    except ContainerError:
+        raise ImageError(f"{path}: truncated or corrupt TIFF (IFD0 outside the file)") from None
     tags = {}
-    for i in range(count):
-        tag, kind, values, inline = struct.unpack_from(order + "HHI4s", data, ifd + 2 + 12 * i)
-        size = _exif._TYPE_SIZES.get(kind, 0) * values  # bytes per value of the field type
-        where = ifd + 10 + 12 * i if size <= 4 else struct.unpack(order + "I", inline)[0]
+    for tag, kind, values, _, where, size in entries:
         if where + size > n:  # every tag's values must be in the file, not only ours
             raise ImageError(f"{path}: truncated TIFF (tag {tag} runs to byte {where + size}, "
                              f"the file has {n})")
@@ -213,9 +172,9 @@ def image_size(path) -> tuple:
     data = _read_bytes(path)
     if not data:
         raise ImageError(f"{path}: empty file (0 bytes)")
-    if data.startswith(b"\xff\xd8") or path.suffix.lower() in {".jpg", ".jpeg"}:
+    if is_jpeg(data) or path.suffix.lower() in {".jpg", ".jpeg"}:
         return jpeg_layout(data, path)
-    if data.startswith(_exif._PNG_SIGNATURE):
+    if data.startswith(PNG_SIGNATURE):
         return _png_size(data, path)
     size = _tiff_size(data, path)
     if size is not None:
@@ -262,11 +221,10 @@ class Photo:
 def read_photo(path) -> Photo:
     """Decode ``path`` keeping depth and alpha, turned upright by its EXIF Orientation.
 
-    ``IMREAD_UNCHANGED`` does not apply the orientation of a JPEG or PNG (measured:
-    a JPEG with Orientation 6 decodes 640x480, not 480x640), so we apply it here,
-    exactly as ``cv2.imread``'s default would; a TIFF comes out of OpenCV already
-    turned. The kept EXIF says Orientation = 1: no viewer or reconstruction tool
-    turns the picture a second time.
+    ``IMREAD_UNCHANGED`` does not apply the orientation of a JPEG or PNG, so it is applied
+    here, exactly as ``cv2.imread``'s default would; a TIFF comes out of OpenCV already
+    turned (see docs/decisions/exif-copy.md). The kept EXIF says Orientation = 1: no viewer
+    or reconstruction tool turns the picture a second time.
     """
     cv2 = _cv2()
     path = Path(path)
@@ -279,13 +237,13 @@ def read_photo(path) -> Photo:
         # IFD0 tags (Orientation among them) and its Exif/GPS IFDs.
         block = _exif.from_file_bytes(data)
         value = _exif.orientation(block)
-        # OpenCV's TIFF decoder turns the pixels itself, even with IMREAD_UNCHANGED
-        # (measured, all 8 orientations, 8 and 16 bits); its JPEG and PNG decoders do not.
-        if value != 1 and not _exif.is_tiff(data):
+        # OpenCV's TIFF decoder turns the pixels itself, even with IMREAD_UNCHANGED;
+        # its JPEG and PNG decoders do not.
+        if value != 1 and not is_tiff(data):
             image = _exif.apply_orientation(image, value)
         if block is not None:
             block = _exif.normalized(block, transposed=value >= 5)
-    except (_exif.ExifError, ValueError, IndexError, struct.error) as error:
+    except (ValueError, IndexError, struct.error) as error:  # ContainerError is a ValueError
         notes.append(f"EXIF dropped (malformed: {error})")
         block, value = None, 1
     return Photo(image=image, exif=block, orientation=value, notes=tuple(notes))
@@ -307,11 +265,9 @@ def _photo_parts(path, image: np.ndarray, exif: bytes | None, params) -> list:
 
 
 def write_photo(path, image: np.ndarray, exif: bytes | None = None, params=None) -> None:
-    """Encode with EXIF and write atomically.
+    """Encode with EXIF and write atomically (temp file, then rename).
 
-    No fsync (unlike :func:`write_image`): a batch of photos is re-creatable from
-    its inputs, and an fsync per 24 MP photo costs more than the encode. The
-    temp-file-then-rename still means nobody ever sees a half-written photo.
+    No fsync, unlike :func:`write_image`: a batch of photos can be made again from its inputs.
     """
     parts = _photo_parts(path, image, exif, params)
     with atomic_path(path) as tmp:
@@ -320,30 +276,36 @@ def write_photo(path, image: np.ndarray, exif: bytes | None = None, params=None)
                 f.write(part)
 
 
-def header_size(path) -> tuple[int, int] | None:
-    """(width, height) from the first bytes of a JPEG or PNG header only; None if unknown.
+# What header_size reads first: a camera's EXIF segment, thumbnail included, fits (at most 64 KiB).
+_HEADER_READ = 1 << 16
 
-    For hundreds of photos at import: unlike :func:`image_size` it reads a few bytes and checks
-    nothing else."""
+
+def header_size(path) -> tuple[int, int] | None:
+    """(width, height) from the header of a JPEG or PNG only; None if unknown.
+
+    For hundreds of photos at import: unlike :func:`image_size` it reads the first 64 KiB
+    (more only while the JPEG's frame header lies beyond them) and checks nothing else."""
     try:
         with open(path, "rb") as f:
             head = f.read(32)
-            if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
+            if head.startswith(PNG_SIGNATURE) and head[12:16] == b"IHDR":
                 return struct.unpack(">II", head[16:24])
-            if not head.startswith(b"\xff\xd8"):
+            if not is_jpeg(head):
                 return None
-            f.seek(2)
+            head += f.read(_HEADER_READ - len(head))
             while True:
-                marker = f.read(2)
-                if len(marker) < 2 or marker[0] != 0xFF:
+                try:
+                    for code, start, end in jpeg_segments(head):
+                        if code in SOF_MARKERS:
+                            height, width = struct.unpack_from(">xHH", head, start + 4)
+                            return width, height
+                        if code == SOS:
+                            return None
                     return None
-                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
-                    continue
-                (length,) = struct.unpack(">H", f.read(2))
-                if marker[1] in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB,
-                                 0xCD, 0xCE, 0xCF):
-                    height, width = struct.unpack(">xHH", f.read(5))
-                    return width, height
-                f.seek(length - 2, os.SEEK_CUR)
+                except ContainerError as error:
+                    more = f.read(len(head)) if error.truncated else b""
+                    if not more:
+                        return None
+                    head += more
     except (OSError, struct.error):
         return None
