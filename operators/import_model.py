@@ -109,7 +109,7 @@ class _ImportOptions:
         def work(progress):
             try:
                 return import_model.load(self._options, progress)
-            except import_model.ImportError_ as error:
+            except import_model.ModelImportError as error:
                 raise RuntimeError(str(error)) from None
 
         if self.as_job:

@@ -29,8 +29,8 @@ from ..uw_addon.progress import Cancelled, Progress, StderrReporter, parse_progr
 EXTENSION_ROOT = Path(__file__).resolve().parent.parent
 
 
-class ChildProcessError_(RuntimeError):
-    pass
+class ChildProcessFailed(RuntimeError):
+    """The child process reported an error, crashed or stopped; the message says which."""
 
 
 def child_process_work(stage_argv, log_file=None):
@@ -46,7 +46,7 @@ def child_process_work(stage_argv, log_file=None):
         if result.get("cancelled"):
             raise Cancelled("cancelled")
         if "error" in result:
-            raise ChildProcessError_(result["error"])
+            raise ChildProcessFailed(result["error"])
         return result
 
     return work
@@ -107,7 +107,7 @@ def run_child(argv, progress: Progress, name: str, log_file=None) -> dict:
         progress.check()  # raises Cancelled (the caller's own class)
     detail = "\n".join(stderr_tail[-5:]) or "no message"
     if child.returncode < 0:  # killed by a signal: a native crash, whatever it printed before
-        raise ChildProcessError_(f"'{name}' crashed (signal {-child.returncode}): {detail}")
+        raise ChildProcessFailed(f"'{name}' crashed (signal {-child.returncode}): {detail}")
     for line in reversed(stdout_lines):
         line = line.strip()
         if line.startswith("{"):
@@ -115,7 +115,7 @@ def run_child(argv, progress: Progress, name: str, log_file=None) -> dict:
                 return json.loads(line)
             except json.JSONDecodeError:
                 pass
-    raise ChildProcessError_(f"'{name}' stopped (exit status {child.returncode}): {detail}")
+    raise ChildProcessFailed(f"'{name}' stopped (exit status {child.returncode}): {detail}")
 
 
 def _write_log(path: Path, lines) -> None:

@@ -497,7 +497,7 @@ def test_undistort_never_writes_over_the_photos_or_the_model(empty_blend, tmp_pa
     for target, reason in ((tmp_path / "dive", "overlaps the photos"),
                            (tmp_path / "dive" / "images" / "sub", "overlaps the photos"),
                            (tmp_path / "notes", "not empty")):
-        with pytest.raises(import_model.ImportError_, match=reason) as error:
+        with pytest.raises(import_model.ModelImportError, match=reason) as error:
             import_model.load(import_model.ImportOptions(str(tmp_path / "dive"), undistort_dir=str(target)))
         assert str(target) in str(error.value)
     assert sorted(p for p in (tmp_path / "dive").rglob("*") if p.is_file()) == files

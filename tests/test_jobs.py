@@ -6,9 +6,9 @@ from uw_addon.progress import Cancelled, Progress
 
 
 def test_child_process_reports_a_failed_stage_as_an_error(extension):
-    from uw_photogrammetry.operators.jobs import ChildProcessError_, child_process_work
+    from uw_photogrammetry.operators.jobs import ChildProcessFailed, child_process_work
     work = child_process_work(["import", "/nonexistent/model"])
-    with pytest.raises(ChildProcessError_) as error:
+    with pytest.raises(ChildProcessFailed) as error:
         work(Progress())
     assert "/nonexistent/model" in str(error.value)
 
@@ -63,7 +63,7 @@ def test_cancel_terminates_a_silent_child_at_once(extension):
 
 def test_a_crashed_child_is_an_error_naming_the_signal(extension):
     import sys
-    from uw_photogrammetry.operators.jobs import ChildProcessError_, run_child
+    from uw_photogrammetry.operators.jobs import ChildProcessFailed, run_child
     code = "import os, signal, sys; print('{\"ok\": 1}', flush=True); os.kill(os.getpid(), signal.SIGSEGV)"
-    with pytest.raises(ChildProcessError_, match="crashed"):
+    with pytest.raises(ChildProcessFailed, match="crashed"):
         run_child([sys.executable, "-c", code], Progress(), name="crash")

@@ -57,7 +57,7 @@ def run(args, progress) -> dict:
         output_folder(args.undistort, "--undistort")
     try:  # the whole model is read and checked before Blender is touched
         plan = import_model.load(options, progress.sub(0.0, 0.7))
-    except import_model.ImportError_ as error:
+    except import_model.ModelImportError as error:
         raise CommandError(str(error)) from error
     from ..blender import import_scene
     progress.update(0.75, "building the Blender scene")

@@ -5,8 +5,8 @@ computes exact cameras, with no Blender; :mod:`uw_addon.blender.import_scene` bu
 in a scene.
 """
 
-from .plan import (MESH_FILES, CameraPlan, ImportError_, ImportOptions, ImportPlan, MeshPlan,
+from .plan import (MESH_FILES, CameraPlan, ImportOptions, ImportPlan, MeshPlan, ModelImportError,
                    continuous_quaternions, load)
 
-__all__ = ["MESH_FILES", "CameraPlan", "ImportError_", "ImportOptions", "ImportPlan", "MeshPlan",
+__all__ = ["MESH_FILES", "CameraPlan", "ImportOptions", "ImportPlan", "MeshPlan", "ModelImportError",
            "continuous_quaternions", "load"]

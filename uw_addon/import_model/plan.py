@@ -30,7 +30,7 @@ SENSOR_MM = 36.0
 COLMAP_TO_BLENDER_CAMERA = np.diag([1.0, -1.0, -1.0])
 
 
-class ImportError_(Exception):
+class ModelImportError(Exception):
     """A model that cannot be imported; the message names the file or folder."""
 
 
@@ -163,7 +163,7 @@ def continuous_quaternions(quaternions) -> np.ndarray:
 # ----------------------------------------------------------------------------- load
 
 def load(options: ImportOptions, progress=None) -> ImportPlan:
-    """Read and check everything; raises :class:`ImportError_` naming the file."""
+    """Read and check everything; raises :class:`ModelImportError` naming the file."""
     def step(fraction, message):
         if progress is not None:
             progress.update(fraction, message)
@@ -172,12 +172,12 @@ def load(options: ImportOptions, progress=None) -> ImportPlan:
     try:
         location = locate(options.path, options.images_dir, options.prefer_undistorted)
     except WorkspaceError as error:
-        raise ImportError_(str(error)) from None
+        raise ModelImportError(str(error)) from None
     warnings = list(location.notes)
     try:
         model = colmap.read_model(location.model_dir, progress.sub(0.02, 0.6) if progress else None)
     except ModelError as error:
-        raise ImportError_(str(error)) from error
+        raise ModelImportError(str(error)) from error
     warnings += model.warnings
     images_dir = location.images_dir
     if options.undistort_dir and _distorted(model):
@@ -213,17 +213,17 @@ def _check_undistort_folder(output: Path, model_dir: Path, images_dir: Path) -> 
     out, model_dir, photos = (Path(p).resolve() for p in (output, model_dir, images_dir))
     for other, what in ((photos, "the photos"), (model_dir, "the model")):
         if out == other or out in other.parents or other in out.parents:  # out/images among them
-            raise ImportError_(f"{output}: cannot undistort into this folder: it overlaps {what} "
+            raise ModelImportError(f"{output}: cannot undistort into this folder: it overlaps {what} "
                                f"({other}), which undistortion would overwrite; choose a new folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "stereo").is_dir():
-        raise ImportError_(f"{output}: cannot undistort into this folder: it is not empty and not an earlier "
+        raise ModelImportError(f"{output}: cannot undistort into this folder: it is not empty and not an earlier "
                            "undistortion (no stereo/ folder); choose a new or empty folder")
 
 
 def _undistort(model, images_dir, output: Path, warnings):
     """pycolmap's undistortion into ``output`` (a COLMAP dense folder), then that model."""
     if images_dir is None:
-        raise ImportError_(f"{model.path}: cannot undistort without the photos (no images folder found)")
+        raise ModelImportError(f"{model.path}: cannot undistort without the photos (no images folder found)")
     _check_undistort_folder(output, model.path, Path(images_dir))
     from .. import deps
     pycolmap = deps.pycolmap()
@@ -232,7 +232,7 @@ def _undistort(model, images_dir, output: Path, warnings):
     try:
         undistorted = colmap.read_model(output / "sparse")
     except ModelError as error:
-        raise ImportError_(f"undistortion into {output} gave no readable model: {error}") from error
+        raise ModelImportError(f"undistortion into {output} gave no readable model: {error}") from error
     warnings.append(f"{model.path}: undistorted with pycolmap into {output}; imported the "
                     "undistorted pinhole cameras and photos")
     return undistorted, output / "images"
@@ -247,10 +247,10 @@ def _camera_plans(model, images_dir: Path | None, warnings) -> list:
         try:
             photo = safe_photo_path(images_dir or Path("/nonexistent"), image.name)
         except ValueError:
-            raise ImportError_(f"{images_file}: image {image.image_id} is named {image.name!r}, which "
+            raise ModelImportError(f"{images_file}: image {image.image_id} is named {image.name!r}, which "
                                "climbs out of the images folder; refusing to import it") from None
         if camera.model == "EQUIRECTANGULAR":
-            raise ImportError_(f"{model.path / f'cameras.{model.format}'}: camera {camera.camera_id} is "
+            raise ModelImportError(f"{model.path / f'cameras.{model.format}'}: camera {camera.camera_id} is "
                                "EQUIRECTANGULAR: a panorama, not a perspective camera Blender can match")
         fx, fy = camera.focal
         cx, cy = camera.principal_point
@@ -323,7 +323,7 @@ def _mesh_plans(location: Location, name: str, warnings) -> list:
             try:
                 mesh = ply.read_ply(path)
             except ply.PlyError as error:
-                raise ImportError_(str(error)) from error
+                raise ModelImportError(str(error)) from error
             attributes = {}
             if "value" in mesh.attributes:  # Poisson's per-vertex density
                 attributes["density"] = mesh.attributes["value"]
