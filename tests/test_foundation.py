@@ -150,7 +150,8 @@ def test_work_in_a_child_process_returns_raises_crashes_and_is_killed_on_cancel(
     import os
     import time
 
-    from uw_addon.progress import Cancelled, Progress, run_in_child
+    from uw_addon.processes import run_in_child
+    from uw_addon.progress import Cancelled, Progress
     assert run_in_child(pow, (2, 10), Progress()) == 1024
     with pytest.raises(ValueError, match="x.jpg"):
         run_in_child(int, ("x.jpg",), Progress())
@@ -225,7 +226,7 @@ def test_pool_workers_exit_when_their_parent_is_killed(tmp_path):
     script.write_text(textwrap.dedent(f"""
         import os, sys, time
         sys.path.insert(0, {str(ROOT)!r})
-        from uw_addon.progress import WorkerPool
+        from uw_addon.processes import WorkerPool
         if __name__ == "__main__":
             pool = WorkerPool(1)
             print(pool.submit(os.getpid).result(), flush=True)

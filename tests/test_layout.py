@@ -54,4 +54,4 @@ def test_one_package_per_stage_in_pipeline_order():
         assert (CORE / package / "__init__.py").is_file(), package
     flat = sorted(p.name for p in CORE.glob("*.py"))
     assert flat == ["__init__.py", "__main__.py", "cli.py", "color.py", "config.py", "deps.py", "log.py",
-                    "pipeline.py", "progress.py", "report.py", "resume.py"]
+                    "pipeline.py", "processes.py", "progress.py", "report.py", "resume.py"]

@@ -493,7 +493,7 @@ def test_pages_that_would_not_fit_in_memory_are_refused_before_any_work(tmp_path
     """64 pages of 65536 texels (over 800 GB): a clear message naming what they need and what is
     free, before a face is unwrapped or a photo read."""
     from uw_addon.surface import texture
-    from uw_addon.progress import available_memory
+    from uw_addon.processes import available_memory
     assert available_memory() is not None  # Linux: MemAvailable
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     cameras = _photos(tmp_path, K, [(-0.4, -0.3, 3.0), (0.4, 0.2, 3.2)])

@@ -8,22 +8,16 @@ a half-written file.
 
 The same protocol crosses a process boundary: a child started with
 ``--progress-lines`` prints one ``PROGRESS <fraction> <message>`` line on stderr per
-update, which :func:`parse_progress_line` reads back in the parent (the Blender
-operator), and the parent cancels by terminating the child.
-
-Worker processes of our own (:class:`WorkerPool`, :func:`run_in_child`) ignore
-Ctrl-C: a terminal sends it to the whole process group, and only the parent turns it
-into a cancel and stops its workers.
+update (:class:`StderrReporter`), which :func:`parse_progress_line` reads back in the
+parent (the Blender operator), and the parent cancels by terminating the child.
+Starting and killing processes is :mod:`uw_addon.processes`' part.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
-import multiprocessing
 import os
 import shutil
-import signal
 import sys
 import threading
 import time
@@ -326,141 +320,3 @@ def cancellation_token(progress: Progress):
         done.set()
         watcher.join()
     progress.check()
-
-
-# --- worker processes that leave Ctrl-C to the parent --------------------------------------
-
-@contextlib.contextmanager
-def signals_held(signals=(signal.SIGINT,)):
-    """Hold ``signals`` back from this thread while it starts child processes.
-
-    A child inherits the mask, so Ctrl-C cannot raise KeyboardInterrupt in it while it
-    still imports, before its own code can ignore the signal (a pool worker printed a
-    traceback that way). This process still gets the signal: the kernel delivers it to
-    another of its threads, or here once the block ends.
-    """
-    if not hasattr(signal, "pthread_sigmask"):  # Windows: no masks (nor process groups)
-        yield
-        return
-    # Starting the resource tracker unblocks SIGINT and SIGTERM in the calling thread
-    # (multiprocessing.resource_tracker.ensure_running): start it first, outside the block.
-    from multiprocessing import resource_tracker
-    resource_tracker.ensure_running()
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
-def available_memory() -> int | None:
-    """Bytes the system can still give the work (Linux's MemAvailable; None where unknown):
-    what a stage sizes its threads or pages by."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as stream:
-            for line in stream:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def _ignore_signals(signals):
-    for sig in signals:
-        signal.signal(sig, signal.SIG_IGN)
-
-
-def _follow_parent():
-    """Exit when the parent process dies (a kill -9 of a run): orphaned work only wastes
-    cores, and an idle pool worker would wait for its tasks forever."""
-    parent = multiprocessing.parent_process()
-    if parent is not None:
-        threading.Thread(target=lambda: (parent.join(), os._exit(1)), daemon=True).start()
-
-
-def _worker_start(initializer, initargs):
-    _ignore_signals((signal.SIGINT,))
-    _follow_parent()
-    if initializer is not None:
-        initializer(*initargs)
-
-
-class WorkerPool(concurrent.futures.ProcessPoolExecutor):
-    """A 'spawn' process pool whose workers ignore Ctrl-C (the parent cancels and shuts
-    the pool down); ``initializer(*initargs)`` runs in each worker as usual.
-
-    'spawn', not 'fork': the parent may be Blender or hold threads, and a forked copy
-    of either is not safe.
-    """
-
-    def __init__(self, max_workers: int, initializer=None, initargs=()):
-        super().__init__(max_workers=max_workers, mp_context=multiprocessing.get_context("spawn"),
-                         initializer=_worker_start, initargs=(initializer, tuple(initargs)))
-
-    def submit(self, fn, /, *args, **kwargs):
-        with signals_held():  # the pool starts its workers on submit
-            return super().submit(fn, *args, **kwargs)
-
-
-# The child of run_in_child ignores both: the parent decides, and kills it.
-_CHILD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-def run_in_child(function, args, progress: Progress, poll: float = 0.1):
-    """``function(*args)`` in a spawned child process that a cancel kills at once.
-
-    For native work that honours no cancel for a long time: the child is killed
-    within ``poll`` seconds of ``progress.cancel()`` and :class:`Cancelled` raised. It
-    returns what ``function`` returned (picklable), re-raises its exception, and
-    raises RuntimeError if the child dies (a native crash). The child ignores Ctrl-C
-    and SIGTERM (the parent decides), gets COLMAP's log level from this process, and
-    exits if this process dies.
-    """
-    from . import log
-    context = multiprocessing.get_context("spawn")
-    receiver, sender = context.Pipe(duplex=False)
-    child = context.Process(target=_child_main, args=(sender, function, args, log.verbosity()),
-                            daemon=True)
-    with signals_held(_CHILD_SIGNALS):
-        child.start()
-    sender.close()
-    try:
-        while not receiver.poll(poll):
-            progress.check()
-        try:
-            status, value = receiver.recv()
-        except EOFError:  # died without a word
-            child.join()
-            progress.check()
-            code = child.exitcode
-            how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-            raise RuntimeError(f"{getattr(function, '__name__', 'the work')} crashed in its child "
-                               f"process ({how})") from None
-    finally:
-        if child.is_alive():
-            child.kill()
-        child.join()
-        receiver.close()
-    if status == "error":
-        raise value
-    return value
-
-
-def _child_main(sender, function, args, verbosity):
-    _ignore_signals(_CHILD_SIGNALS)
-    _follow_parent()
-    from . import log
-    log.set_colmap_level(verbosity)
-    try:
-        outcome = ("ok", function(*args))
-    except Exception as error:  # noqa: BLE001 - handed to the parent, which raises it
-        outcome = ("error", error)
-    try:
-        sender.send(outcome)
-    except Exception as error:  # noqa: BLE001 - an exception (or result) that does not pickle
-        sender.send(("error", RuntimeError(str(outcome[1]) or str(error))))
-    sender.close()

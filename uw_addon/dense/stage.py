@@ -42,7 +42,8 @@ import numpy as np
 from ..deps import cv2 as _cv2, pycolmap as _pycolmap
 from ..io import colmap
 from ..io.files import atomic_path, stat_pair, write_synced
-from ..progress import Cancelled, WorkerPool, cancellation_token, null_progress
+from ..processes import WorkerPool
+from ..progress import Cancelled, cancellation_token, null_progress
 from . import maps, stereo
 from .neighbours import load_views
 

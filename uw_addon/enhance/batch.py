@@ -17,7 +17,8 @@ from pathlib import Path
 from ..deps import cv2 as _cv2
 from ..io.files import atomic_write_text, stat_pair, walk_files
 from ..io.images import IMAGE_SUFFIXES, ImageError, read_photo, write_photo
-from ..progress import Cancelled, Progress, WorkerPool, null_progress
+from ..processes import WorkerPool
+from ..progress import Cancelled, Progress, null_progress
 from .adams import adams_enhance
 from .noise_aware import enhance_viewpoint, group_exposures, load_fpn
 from .options import EnhanceOptions

@@ -30,7 +30,8 @@ from pathlib import Path
 from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..progress import Cancelled, Progress, available_memory, cancellation_token, null_progress, run_in_child
+from ..processes import available_memory, run_in_child
+from ..progress import Cancelled, Progress, cancellation_token, null_progress
 from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 

@@ -43,7 +43,7 @@ from ..geometry.mesh import face_adjacency, face_geometry, sample_faces
 from ..geometry.raster import rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
-from ..progress import available_memory
+from ..processes import available_memory
 from . import levelling, seams
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
 from .view_selection import select_views
