@@ -268,8 +268,8 @@ def test_otsu_limits_the_estimate_to_bright_texels():
 
 
 def _exr_is_half_on_disk(path):
-    from uw_addon.recolour.pages import _exr_is_half
-    return _exr_is_half(Path(path).read_bytes())
+    from uw_addon.recolour.pages import exr_is_half
+    return exr_is_half(Path(path).read_bytes())
 
 
 @pytest.mark.parametrize("suffix,dtype,channels", [
@@ -393,15 +393,15 @@ def test_page_cache_decodes_each_file_once_and_changes_nothing(tmp_path, monkeyp
 
 def test_colour_counts_stay_exact_beyond_float32_bins():
     """One colour on more than 2^24 texels: float32 calcHist would round; the banded fallback is exact."""
-    from uw_addon.recolour.cast import _colour_counts
+    from uw_addon.recolour.cast import colour_counts
     image = np.full((4097, 4096, 3), (7, 80, 200), np.uint8)
     image[0, 0] = (1, 2, 3)
-    words, counts = _colour_counts(image, None)
+    words, counts = colour_counts(image, None)
     assert list(words) == [1 | 2 << 8 | 3 << 16, 7 | 80 << 8 | 200 << 16]
     assert list(counts) == [1, 4097 * 4096 - 1]  # odd and > 2^24: not a float32 value
     cover = np.zeros((4097, 4096), bool)
     cover[:100] = True
-    words, counts = _colour_counts(image, cover)  # small counts: the one-call path
+    words, counts = colour_counts(image, cover)  # small counts: the one-call path
     assert list(counts) == [1, 100 * 4096 - 1]
 
 
@@ -438,26 +438,26 @@ def test_the_lock_is_refused_while_held_and_free_once_its_holder_is_killed(tmp_p
     import sys
 
     from conftest import ROOT
-    from uw_addon.recolour.backup import _locked
+    from uw_addon.recolour.backup import locked
     from uw_addon.recolour.options import LOCK, RecolourError
     code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r})\n"
             "from pathlib import Path\n"
-            "from uw_addon.recolour.backup import _locked\n"
-            f"with _locked(Path({str(tmp_path)!r})):\n"
+            "from uw_addon.recolour.backup import locked\n"
+            f"with locked(Path({str(tmp_path)!r})):\n"
             "    print('HOLDING', flush=True); time.sleep(120)\n")
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "HOLDING"
         with pytest.raises(RecolourError, match=f"another recolour or restore \\(process {child.pid}\\)"):
-            with _locked(tmp_path):
+            with locked(tmp_path):
                 pass
     finally:
         child.kill()
         child.wait()
     assert (tmp_path / LOCK).is_file()  # the killed holder could not remove it
-    with _locked(tmp_path):
+    with locked(tmp_path):
         with pytest.raises(RecolourError, match="another recolour or restore"):  # one holder, also in-process
-            with _locked(tmp_path):
+            with locked(tmp_path):
                 pass
     assert list(tmp_path.iterdir()) == []  # released: the lock file is gone
 

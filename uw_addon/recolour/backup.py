@@ -54,7 +54,7 @@ def _read_manifest(folder: Path) -> dict:
     return manifest
 
 
-def _write_manifest(folder: Path, manifest: dict) -> None:
+def write_manifest(folder: Path, manifest: dict) -> None:
     base = folder.resolve()
     out = {"version": 2, "entries": [
         {**{k: v for k, v in e.items() if k not in ("fresh", "before")}, "texture": _relative(e["texture"], base)}
@@ -131,11 +131,48 @@ def _remove_before_copies(folder: Path) -> None:
             os.unlink(leftover)
 
 
-def _close_run(folder: Path, manifest: dict, state: str) -> None:
+def close_run(folder: Path, manifest: dict, state: str) -> None:
     """The run is settled (``state``): the manifest says so first, then the before_* copies go."""
     manifest["run"] = {"state": state, "id": manifest["run"]["id"]}
-    _write_manifest(folder, manifest)
+    write_manifest(folder, manifest)
     _remove_before_copies(folder)
+
+
+def back_up(pages: list, folder: Path, run: dict) -> dict:
+    """Manifest first (the run "started"), then hard links of the originals and of each page as it
+    is before this run: restorable, and the run undoable, whatever happens next."""
+    manifest = _plan_backups(pages, folder)
+    by_texture = {e["texture"]: e for e in manifest["entries"]}
+    items = {}
+    for page in pages:
+        entry = by_texture[str(page.path.resolve())]
+        ours = entry["before"].startswith(BEFORE_PREFIX)  # an earlier run's output, known by "written"
+        items[entry["texture"]] = {"texture": entry["texture"], "before": entry["before"],
+                                   "written": entry["written"] if ours else None}
+    manifest["run"] = {"state": RUN_STARTED, **run, "textures": list(items.values())}
+    _remove_before_copies(folder)  # left by a kill just after an earlier run was settled
+    write_manifest(folder, manifest)
+    for page in pages:
+        _remove_partials(page)
+        entry = by_texture[str(page.path.resolve())]
+        if entry.pop("fresh", False):
+            _keep_original(page.path, folder / entry["backup"])
+        before = entry.pop("before", entry["backup"])
+        if before != entry["backup"]:
+            _keep_original(page.path, folder / before)
+    _sync_folder(folder)
+    return manifest
+
+
+def _sync_folder(folder: Path) -> None:
+    """The backups' directory entries reach the disk before any texture is replaced (POSIX only)."""
+    if os.name == "nt":
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 # ---------------------------------------------------------------- an interrupted run
@@ -181,7 +218,7 @@ def interrupted_run(folder, lock=None) -> dict:
     return group
 
 
-def _every_texture_replaced(group: dict) -> bool:
+def every_texture_replaced(group: dict) -> bool:
     return all(_replaced({e["texture"]: e for e in manifest["entries"]}, item)
                for manifest in group.values() for item in manifest["run"]["textures"])
 
@@ -210,9 +247,9 @@ def settle_interrupted(folder, lock=None) -> tuple:
         return None, []
     total = sum(len(m["run"]["textures"]) for m in group.values())
     where = ", ".join(map(str, group))
-    if _every_texture_replaced(group):
+    if every_texture_replaced(group):
         for other, manifest in group.items():
-            _close_run(other, manifest, RUN_COMPLETE)
+            close_run(other, manifest, RUN_COMPLETE)
         return (f"an interrupted recolour had replaced all {total} of its textures: kept as finished "
                 f"({where})"), []
     put_back = []
@@ -242,7 +279,7 @@ def _undo(folder: Path, manifest: dict) -> list:
             entry["written"] = None
         else:  # an earlier run's output, known again by its size and mtime (new ones once copied back)
             entry["written"] = stat_pair(texture) if _is_original(texture, before) else item["written"]
-    _close_run(folder, manifest, RUN_UNDONE)
+    close_run(folder, manifest, RUN_UNDONE)
     return put_back
 
 
@@ -270,7 +307,7 @@ def _make_folder(folder: Path) -> bool:
 
 
 @contextlib.contextmanager
-def _locked(folder: Path | None, create: bool = False):
+def locked(folder: Path | None, create: bool = False):
     """Hold ``folder``'s lock (:func:`~uw_addon.io.files.exclusive_lock`) for the block: one recolour
     or restore at a time per backup folder; a killed run's lock is free at once.
 
@@ -322,7 +359,7 @@ def relocate_backups(old: Path, new: Path) -> list:
     found = []
     for manifest_path in sorted(new.rglob(f"{BACKUP_FOLDER}/{MANIFEST}")):
         folder = manifest_path.parent
-        with _locked(folder):
+        with locked(folder):
             manifest, changed = _read_manifest(folder), False
             for entry in manifest["entries"]:
                 texture = Path(entry["texture"])
@@ -331,7 +368,7 @@ def relocate_backups(old: Path, new: Path) -> list:
                     changed |= moved != entry["texture"]
                     entry["texture"] = moved
             if changed:
-                _write_manifest(folder, manifest)
+                write_manifest(folder, manifest)
         found.append(manifest_path)
     return found
 
@@ -352,12 +389,12 @@ def restore(backup_dir, progress: Progress | None = None, only=None) -> dict:
     folder = Path(backup_dir)
     if not (folder / MANIFEST).is_file():
         raise RecolourError(f"{folder}: no recolour backup here (no {MANIFEST})")
-    with _locked(folder), contextlib.ExitStack() as others:
+    with locked(folder), contextlib.ExitStack() as others:
         held = {folder.resolve()}
 
         def lock(other: Path):
             if other not in held:
-                others.enter_context(_locked(other))
+                others.enter_context(locked(other))
                 held.add(other)
 
         line, _ = settle_interrupted(folder, lock)
@@ -393,7 +430,7 @@ def _restore(folder: Path, progress: Progress, only) -> dict:
             continue
         entry["written"] = None
         restored.append(str(texture))
-    _write_manifest(folder, manifest)
+    write_manifest(folder, manifest)
     progress.update(1.0, "restored")
     return {"restored": restored, "unchanged": unchanged, "failed": failed, "backup": str(folder)}
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..color import bgr_to_lab_float, lab_float_to_bgr, max_value
 from ..deps import cv2 as _cv2
-from .pages import _bands
+from .pages import bands
 
 # ---------------------------------------------------------------- colour maths
 
@@ -35,7 +35,7 @@ def from_lab(lab: np.ndarray, dtype, linear: bool) -> np.ndarray:
     return np.clip(np.rint(bgr * np.float32(top)), 0, top).astype(dtype)
 
 
-def _l_bin(lightness: np.ndarray) -> np.ndarray:
+def lightness_bins(lightness: np.ndarray) -> np.ndarray:
     """L (0..100) to the 0..255 bins of 8-bit LAB, where OTSU works."""
     return np.clip(np.rint(lightness * np.float32(2.55)), 0, 255).astype(np.intp)
 
@@ -61,7 +61,7 @@ def otsu_threshold(histogram: np.ndarray) -> int:
     return int(np.argmax(between))
 
 
-class _Bins:
+class LabBins:
     """Sums per L bin (count, a, b) and a/b histograms, so OTSU can be applied after the pass."""
 
     def __init__(self):
@@ -100,7 +100,7 @@ def _word_colours(words: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(words, np.uint32).view(np.uint8).reshape(1, -1, 4)[:, :, :3]
 
 
-def _lab_of_words(words: np.ndarray) -> np.ndarray:
+def lab_of_words(words: np.ndarray) -> np.ndarray:
     return bgr_to_lab_float(_word_colours(words))[0]
 
 
@@ -120,7 +120,7 @@ def shifted_colour_table(da: float, db: float) -> np.ndarray:
     return table
 
 
-def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
+def colour_counts(image: np.ndarray, cover, rows: int = 2048):
     """(colour words present, their texel counts) over the covered texels of an 8-bit page.
 
     cv2.calcHist counts in int32 and returns float32: exact while no bin reaches 2^24
@@ -131,12 +131,12 @@ def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
     # channels R, G, B: the flat bin index is the little-endian colour word.
     hist = cv2.calcHist([image], [2, 1, 0], mask, [256, 256, 256], [0, 256] * 3).ravel()
     if hist.max() < _COLOURS:
-        present = np.flatnonzero(hist > 0)  # a bool array: numpy's fast nonzero (5x)
+        present = np.flatnonzero(hist > 0)  # a bool array: numpy's fast nonzero
         return present.astype(np.uint32), hist[present].astype(np.float64)
     del hist
     rows = max(1, min(rows, _COLOURS // image.shape[1]))
     counts = np.zeros(_COLOURS, np.float64)
-    for band in _bands(image.shape[0], rows):
+    for band in bands(image.shape[0], rows):
         mask = None if cover is None else cover[band].view(np.uint8)
         # channels R, G, B: the flat bin index is the little-endian colour word.
         counts += cv2.calcHist([image[band]], [2, 1, 0], mask, [256, 256, 256], [0, 256] * 3).ravel()
@@ -144,18 +144,18 @@ def _colour_counts(image: np.ndarray, cover, rows: int = 2048):
     return present.astype(np.uint32), counts[present]
 
 
-def _apply_table(image: np.ndarray, table: np.ndarray, rows: int = 32) -> None:
+def apply_colour_table(image: np.ndarray, table: np.ndarray, rows: int = 32) -> None:
     """Look every texel of an 8-bit BGR(A) page up in ``table``, in place (alpha kept).
 
     Strips of a few rows keep the scratch arrays in cache, leaving it to the table
-    (measured on an 8K page: 0.55-0.6 s with 8-32 rows, 1.36 s with 1024).
+    (see docs/decisions/recolour-colour-table.md).
     """
     cv2 = _cv2()
     h, w, channels = image.shape
     bgra = np.empty((min(rows, h), w, 4), np.uint8)
     words = np.empty((min(rows, h), w), np.uint32)
     index = np.empty((min(rows, h), w), np.intp)  # np.take is much slower with uint32 indices
-    for band in _bands(h, rows):
+    for band in bands(h, rows):
         n = band.stop - band.start
         source = image[band]
         if channels == 3:

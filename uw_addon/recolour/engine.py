@@ -1,63 +1,21 @@
-"""Global grey-world recolouring of a set of texture pages (Adams et al., section 3.3).
+"""The recolour stage's run: one global grey world over all texture pages of an object, in place.
 
-The paper concatenates all texture pages into one image, removes the grey-world
-cast of the whole, and splits it back. The same numbers come out of two streaming
-passes, one page in memory at a time (four 8K pages are 3 GiB as float):
+Adams et al. (section 3.3) concatenate the pages, remove the grey-world cast of the whole and
+split it back. The same numbers come out of two streaming passes with one page in memory at a
+time (four 8K pages are 3 GiB as float): the statistics (a and b over the covered texels,
+binned by L for an OTSU threshold over all pages), then one shift of a and b, solved so that
+the mean after clipping reaches the target, applied to every whole page, so no seams appear.
+The pages are backed up and replaced as one run (:mod:`.backup`): a cancel or a kill leaves
+every texture as it was or fully written.
 
-1. statistics: per page, sums of a and b in float LAB over the covered texels
-   (the mesh's UV triangles, eroded; the atlas background would bias the mean),
-   binned by L so an OTSU threshold of L over all pages can be applied afterwards;
-2. correction: every page's a and b shift by the same amount, L is kept, the
-   whole page (background included) is shifted, so no seams appear.
-
-The shift is not simply minus the cast: texels that clip when converted back to the page's
-type move less than the shift (black and white ones hardly at all, saturated ones near the
-gamut edge in part), so the mean would stop short of neutral (the sample's pages, whose covered
-texels are 45% black, kept 40% of their cast). Between the passes the shift is solved for on a fixed random
-sample of the covered texels (``RecolourOptions.solve_texels`` over all pages, each page's part
-weighted by its texels), converted back and clipped as the pages will be, until the predicted
-mean after is within 0.1 of the target; ``residual_cast`` reports what is left over all texels.
-
-Decoded pages of the statistics pass are kept for the correction pass while they
-fit in ``RecolourOptions.cache_bytes`` (default 1 GiB: four 8K 8-bit BGR pages are
-768 MiB), so each file is decoded once; pages beyond the budget are streamed as
-before, decoded again in the correction pass, and then at most the budget plus one
-page is in memory (``cache_bytes=0``: one page in memory at a time). While the budget
-has room, OpenCV decodes the next page, or encodes the previous one, in a second
-thread during the numpy work on the current page (OpenCV releases the GIL).
-
-File pages are backed up first (hard links in ``uw_recolour_backup/`` beside each
-texture, one folder with its own manifest and lock per folder of textures; manifest
-before anything else), then every new page is written to a temporary file and all are
-moved into place at the very end: a cancel or a kill leaves every texture either
-as it was or fully written, and :func:`restore` brings the originals back byte for byte.
-The manifest notes each new file's size and mtime before any is moved into place
-(a rename keeps both), so a re-run after a kill among the replaces knows them as
-ours; a backup, once made, is never overwritten. One run (or restore) at a time per
-backup folder: ``recolour.lock`` is held with an OS-level lock (a killed run's is free at
-once; the file holds the holder's PID for the message); a run over several folders takes
-their locks in sorted order.
-
-A run is atomic as a whole: the manifest records it as "started", with a file holding each
-texture's bytes from before it, before any texture is replaced, and as "complete" once all are.
-A run killed in between (say after two of four replaces) is settled by the next run or restore
-before anything is measured (:func:`~.backup.settle_interrupted`): undone from those files, or
-kept when it had replaced everything. Measuring the mix instead would take the recoloured pages
-into the shared cast (a quarter of the cast gone after one of four) and push them the other way.
-A re-run after a complete run measures the recoloured pages as they are: at strength 1 their
-cast is about 0, so it writes nothing; at a lower strength it removes part of what is left.
-
-Big 8-bit sRGB pages take an exact shortcut: their statistics come from a colour
-histogram (cv2.calcHist) with LAB computed once per colour present, and the
-float-LAB result of each of the 2^24 colours is computed once into a table that
-every page is looked up in. The numbers are those of the per-texel float path.
+See docs/decisions/recolour-clipping-shift.md, recolour-page-cache.md,
+recolour-colour-table.md and recolour-atomic-run.md.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -68,15 +26,13 @@ import numpy as np
 from ..io.files import atomic_path, stat_pair, write_synced
 from ..io.images import ImageError
 from ..progress import Progress, null_progress
-from .backup import (BEFORE_PREFIX, RUN_COMPLETE, RUN_STARTED, _close_run, _every_texture_replaced,
-                     _keep_original, _locked, _plan_backups, _remove_before_copies, _remove_partials,
-                     _write_manifest, default_backup_dir, interrupted_run, replaced_textures,
-                     settle_interrupted)
-from .cast import (ClipSample, _apply_table, _Bins, _colour_counts, _l_bin, _lab_of_words, clipped_shift, from_lab,
-                   otsu_threshold, sample_positions, shifted_colour_table, to_lab)
+from .backup import (RUN_COMPLETE, back_up, close_run, default_backup_dir, every_texture_replaced, interrupted_run,
+                     locked, replaced_textures, settle_interrupted, write_manifest)
+from .cast import (ClipSample, LabBins, apply_colour_table, clipped_shift, colour_counts, from_lab, lab_of_words,
+                   lightness_bins, otsu_threshold, sample_positions, shifted_colour_table, to_lab)
 from .options import (NEUTRAL_DELTA_E, BackupFolderError, PageStats, RecolourError, RecolourOptions,
                       RecolourResult, TexturePage)
-from .pages import _bands, _check_page, _coverage, _decode, _encode, _thumbnail
+from .pages import bands, check_page, coverage_mask, decode_page, encode_page, thumbnail
 
 # ---------------------------------------------------------------- the two passes
 
@@ -84,48 +40,48 @@ from .pages import _bands, _check_page, _coverage, _decode, _encode, _thumbnail
 class _Measured:
     page: TexturePage
     stats: PageStats
-    bins: _Bins
+    bins: LabBins
     colours: tuple | None   # (words, counts) on the colour-table path
     sample: np.ndarray      # LAB (1, n, 3) of covered texels drawn at random, for the clipping solve
     image: np.ndarray | None = None  # the decoded page, kept for the correction pass (cache_bytes)
 
 
-def _add_lab(bins: _Bins, lab: np.ndarray, mask) -> None:
+def _add_lab(bins: LabBins, lab: np.ndarray, mask) -> None:
     pick = (lambda c: c.ravel()) if mask is None else (lambda c: c[mask])
-    bins.add(_l_bin(pick(lab[..., 0])), pick(lab[..., 1]).astype(np.float64),
+    bins.add(lightness_bins(pick(lab[..., 0])), pick(lab[..., 1]).astype(np.float64),
              pick(lab[..., 2]).astype(np.float64))
 
 
 def _measure(page: TexturePage, image: np.ndarray, options: RecolourOptions, use_table: bool,
              sample_size: int, seed: int) -> _Measured:
     h, w = image.shape[:2]
-    cover = _coverage(page, h, w)
+    cover = coverage_mask(page, h, w)
     flat = sample_positions(cover, h, w, sample_size, np.random.default_rng(seed))  # fixed: runs repeat
     sample = to_lab(image[flat // w, flat % w, :3][None], page.is_linear)
-    bins, colours = _Bins(), None
+    bins, colours = LabBins(), None
     if use_table:
-        colours = _colour_counts(image, cover)
-        lab = _lab_of_words(colours[0])
-        bins.add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64),
+        colours = colour_counts(image, cover)
+        lab = lab_of_words(colours[0])
+        bins.add(lightness_bins(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64),
                  weights=colours[1])
     else:
-        for rows in _bands(h, options.band_rows):
+        for rows in bands(h, options.band_rows):
             _add_lab(bins, to_lab(image[rows, :, :3], page.is_linear), None if cover is None else cover[rows])
     return _Measured(page, PageStats(page.name, w, h, str(image.dtype), image.shape[2]), bins, colours, sample)
 
 
-def _correct(item: _Measured, image: np.ndarray, shift, table, options: RecolourOptions) -> _Bins:
+def _correct(item: _Measured, image: np.ndarray, shift, table, options: RecolourOptions) -> LabBins:
     """Shift ``image`` in place; returns the statistics of the result over the same texels."""
-    after = _Bins()
+    after = LabBins()
     if item.colours is not None:
-        _apply_table(image, table)
+        apply_colour_table(image, table)
         words, counts = item.colours
-        lab = _lab_of_words(table[words])
-        after.add(_l_bin(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64), weights=counts)
+        lab = lab_of_words(table[words])
+        after.add(lightness_bins(lab[:, 0]), lab[:, 1].astype(np.float64), lab[:, 2].astype(np.float64), weights=counts)
         return after
     page = item.page
-    cover = _coverage(page, *image.shape[:2])
-    for rows in _bands(image.shape[0], options.band_rows):
+    cover = coverage_mask(page, *image.shape[:2])
+    for rows in bands(image.shape[0], options.band_rows):
         lab = to_lab(image[rows, :, :3], page.is_linear)
         lab[..., 1] += shift[0]
         lab[..., 2] += shift[1]
@@ -133,52 +89,6 @@ def _correct(item: _Measured, image: np.ndarray, shift, table, options: Recolour
         image[rows, :, :3] = out
         _add_lab(after, to_lab(out, page.is_linear), None if cover is None else cover[rows])
     return after
-
-
-def _back_up(pages: list, folder: Path, run: dict):
-    """Manifest first (the run "started"), then hard links of the originals and of each page as it
-    is before this run: restorable, and the run undoable, whatever happens next."""
-    manifest = _plan_backups(pages, folder)
-    by_texture = {e["texture"]: e for e in manifest["entries"]}
-    items = {}
-    for page in pages:
-        entry = by_texture[str(page.path.resolve())]
-        ours = entry["before"].startswith(BEFORE_PREFIX)  # an earlier run's output, known by "written"
-        items[entry["texture"]] = {"texture": entry["texture"], "before": entry["before"],
-                                   "written": entry["written"] if ours else None}
-    manifest["run"] = {"state": RUN_STARTED, **run, "textures": list(items.values())}
-    _remove_before_copies(folder)  # left by a kill just after an earlier run was settled
-    _write_manifest(folder, manifest)
-    for page in pages:
-        _remove_partials(page)
-        entry = by_texture[str(page.path.resolve())]
-        if entry.pop("fresh", False):
-            _keep_original(page.path, folder / entry["backup"])
-        before = entry.pop("before", entry["backup"])
-        if before != entry["backup"]:
-            _keep_original(page.path, folder / before)
-    _sync_folder(folder)
-    return manifest
-
-
-def _sync_folder(folder: Path) -> None:
-    """The backups' directory entries reach the disk before any texture is replaced (POSIX only)."""
-    if os.name == "nt":
-        return
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions):
-    """The new bytes of a file or ``data`` page (None for an array page); may run in a worker thread."""
-    if page.array is not None:
-        return None
-    if page.data is not None:
-        return _encode(page, image, options, page.data)
-    return _encode(page, image, options, _head(page.path) if page.suffix == ".exr" else None)
 
 
 def _write_page(page: TexturePage, image: np.ndarray, encoded, commit: contextlib.ExitStack, written: dict):
@@ -214,7 +124,7 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
     result = RecolourResult()
     usable = []
     for page in pages:
-        reason = _check_page(page)
+        reason = check_page(page)
         if reason:
             result.skipped.append((page.name, reason))
         else:
@@ -241,13 +151,13 @@ def recolour(pages: list, options: RecolourOptions | None = None, progress: Prog
 
         def lock(folder: Path):  # another folder of an interrupted run
             if folder.resolve() not in held:
-                locks.enter_context(_locked(folder))
+                locks.enter_context(locked(folder))
                 held.add(folder.resolve())
 
         # Sorted: two runs over overlapping folders race for the same first lock, so one goes through.
         for folder in sorted(folders):
             try:
-                locks.enter_context(_locked(folder, create=True))
+                locks.enter_context(locked(folder, create=True))
                 held.add(folder.resolve())
             except BackupFolderError as error:
                 skip(folder, f"no backup can be made: {error}")
@@ -271,7 +181,7 @@ def _sources_before_interrupted_runs(folders: dict, result: RecolourResult) -> d
     before, runs = {}, {}
     for folder in folders:
         group = interrupted_run(folder)
-        if group and not _every_texture_replaced(group):
+        if group and not every_texture_replaced(group):
             runs[next(iter(group.values()))["run"]["id"]] = group
     for group in runs.values():
         replaced = replaced_textures(group)
@@ -292,7 +202,7 @@ def _backup_folder(page: TexturePage, options: RecolourOptions) -> Path:
 def _read(page: TexturePage):
     """(image, None) or (None, ImageError): a decode, possibly in the I/O thread."""
     try:
-        return _decode(page), None
+        return decode_page(page), None
     except ImageError as error:
         return None, error
 
@@ -308,7 +218,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
 
     # Pass 1: statistics, one page at a time; decoded pages are kept while they fit in cache_bytes,
     # and while a page of the same size still fits, the next one is decoded during this one's statistics.
-    measured, total, last_image = [], _Bins(), None
+    measured, total, last_image = [], LabBins(), None
     use_table, cached, ahead = False, 0, None
     sample_size = -(-options.solve_texels // max(1, len(usable)))  # per page; weighted by its texels later
     for number, page in enumerate(usable):
@@ -380,7 +290,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
     try:
         for folder, pages in sorted(groups.items()):
             if pages:
-                manifests[folder] = _back_up(pages, folder, run)
+                manifests[folder] = back_up(pages, folder, run)
         after_total, swatches = _correct_and_write(measured, manifests, result.shift, threshold, options, progress, io)
     except BaseException:  # a cancel, or a failure among the replaces: put back what was replaced
         for folder in run["folders"]:
@@ -388,7 +298,7 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
                 settle_interrupted(folder)
         raise
     for folder, manifest in manifests.items():  # every new texture is in place: the run is complete
-        _close_run(folder, manifest, RUN_COMPLETE)
+        close_run(folder, manifest, RUN_COMPLETE)
     result.backups = [str(folder) for folder in manifests]
     result.written = [item.page.name for item in measured]
     result.cast_after, _ = after_total.mean(threshold)
@@ -413,7 +323,7 @@ def _solve_shift(measured: list, threshold: int, result: RecolourResult):
     so a small page weighs as much as its texels, not as its share of the sample."""
     samples = []
     for item in measured:
-        keep = _l_bin(item.sample[0, :, 0]) > threshold
+        keep = lightness_bins(item.sample[0, :, 0]) > threshold
         drawn = int(np.count_nonzero(keep))
         if drawn and item.stats.covered:
             samples.append(ClipSample(item.sample[:, keep], item.stats.covered / drawn,
@@ -429,30 +339,30 @@ def _correct_and_write(measured: list, manifests: dict, shift, threshold: int, o
     Returns the statistics after, and the before/after swatches for the picture."""
     shift = tuple(np.float32(v) for v in shift)
     table = shifted_colour_table(*shift) if any(m.colours is not None for m in measured) else None
-    after_total, swatches, written = _Bins(), {}, {}
+    after_total, swatches, written = LabBins(), {}, {}
     with contextlib.ExitStack() as commit:
         order = sorted(reversed(range(len(measured))), key=lambda k: measured[k].image is None)
         pending = None  # (page, image, encoding): a page being encoded while the next is corrected
         for step, k in enumerate(order):
             item = measured[k]
             progress.update(0.4 + 0.6 * step / len(measured), f"recolouring {item.page.name}")
-            image = item.image if item.image is not None else _decode(item.page)
+            image = item.image if item.image is not None else decode_page(item.page)
             item.image = None
-            before = _thumbnail(image) if options.picture else None
+            before = thumbnail(image) if options.picture else None
             after = _correct(item, image, shift, table, options)
             item.stats.mean_ab_after, _ = after.mean(threshold)
             after_total += after
             if options.picture:
-                swatches[k] = (before, _thumbnail(image))
+                swatches[k] = (before, thumbnail(image))
             if pending is not None:  # every earlier page is in its temporary file before "writing"
                 _write_page(pending[0], pending[1], pending[2].result(), commit, written)
                 pending = None
             progress.update(0.4 + 0.6 * (step + 0.7) / len(measured), f"writing {item.page.name}")
             if step + 1 < len(order) and measured[order[step + 1]].image is not None:
                 # The next page is already in memory: encode this one meanwhile (no extra memory).
-                pending = (item.page, image, io.submit(_encode_page, item.page, image, options))
+                pending = (item.page, image, io.submit(encode_page, item.page, image, options))
             else:
-                _write_page(item.page, image, _encode_page(item.page, image, options), commit, written)
+                _write_page(item.page, image, encode_page(item.page, image, options), commit, written)
             del image
         if pending is not None:
             _write_page(pending[0], pending[1], pending[2].result(), commit, written)
@@ -464,17 +374,13 @@ def _correct_and_write(measured: list, manifests: dict, shift, threshold: int, o
             # keeps the backups of the true originals.
             for entry in manifest["entries"]:
                 entry["written"] = written.get(entry["texture"], entry.get("written"))
-            _write_manifest(folder, manifest)
+            write_manifest(folder, manifest)
     # Leaving the ExitStack moved every temporary file into place (on an error, the rest are removed).
     return after_total, swatches
 
 
-def _head(path: Path, size: int = 65536) -> bytes:
-    with open(path, "rb") as f:
-        return f.read(size)
-
-
 def _use_table(image: np.ndarray, options: RecolourOptions, built: bool) -> bool:
-    """Once built (about 1 s), the colour table serves every later 8-bit page; worth it for big pages."""
+    """Once built, the colour table serves every later 8-bit page; worth it for big pages
+    (see docs/decisions/recolour-colour-table.md)."""
     texels = image.shape[0] * image.shape[1]
     return np.little_endian and (built or texels >= options.table_min_texels)

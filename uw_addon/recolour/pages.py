@@ -15,7 +15,7 @@ from .options import RecolourError, RecolourOptions, TexturePage
 
 # ---------------------------------------------------------------- pages
 
-def _exr_is_half(data: bytes) -> bool:
+def exr_is_half(data: bytes) -> bool:
     """True when the EXR header's first channel is HALF (so we write HALF back)."""
     at = data.find(b"channels\x00chlist\x00")
     if at < 0:
@@ -25,7 +25,7 @@ def _exr_is_half(data: bytes) -> bool:
     return name_end > 0 and struct.unpack_from("<i", data, name_end + 1)[0] == 1
 
 
-def _decode(page: TexturePage) -> np.ndarray:
+def decode_page(page: TexturePage) -> np.ndarray:
     cv2 = _cv2()
     if page.array is not None:
         return page.array.copy()
@@ -39,18 +39,27 @@ def _decode(page: TexturePage) -> np.ndarray:
     return read_image(page.path)
 
 
-def _encode(page: TexturePage, image: np.ndarray, options: RecolourOptions, original: bytes | None):
+def encode_page(page: TexturePage, image: np.ndarray, options: RecolourOptions):
+    """The new bytes of a file or ``data`` page in its own format (None for an array page);
+    an EXR keeps its original's HALF or FLOAT. Safe in a worker thread."""
+    if page.array is not None:
+        return None
     cv2 = _cv2()
     params = []
     if page.suffix in (".jpg", ".jpeg"):
         params = [cv2.IMWRITE_JPEG_QUALITY, int(options.jpeg_quality)]
     elif page.suffix == ".exr":
-        half = original is not None and _exr_is_half(original)
-        params = [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_HALF if half else cv2.IMWRITE_EXR_TYPE_FLOAT]
+        original = page.data if page.data is not None else _head(page.path)
+        params = [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_HALF if exr_is_half(original) else cv2.IMWRITE_EXR_TYPE_FLOAT]
     return encode_image(page.path or f"{page.name}{page.suffix}", image, params)
 
 
-def _coverage(page: TexturePage, height: int, width: int):
+def _head(path, size: int = 65536) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(size)
+
+
+def coverage_mask(page: TexturePage, height: int, width: int):
     cover = page.coverage
     if callable(cover):
         cover = cover(height, width)
@@ -62,7 +71,7 @@ def _coverage(page: TexturePage, height: int, width: int):
     return cover
 
 
-def _check_page(page: TexturePage) -> str | None:
+def check_page(page: TexturePage) -> str | None:
     """Why a file page cannot be recoloured in place (None when it can)."""
     if page.path is None:
         return None
@@ -79,12 +88,12 @@ def _check_page(page: TexturePage) -> str | None:
     return None
 
 
-def _bands(height: int, rows: int):
+def bands(height: int, rows: int):
     for start in range(0, height, rows):
         yield slice(start, min(height, start + rows))
 
 
-def _thumbnail(image: np.ndarray, size: int = 192) -> np.ndarray:
+def thumbnail(image: np.ndarray, size: int = 192) -> np.ndarray:
     """A small 8-bit BGR swatch of a page, for the picture."""
     cv2 = _cv2()
     h, w = image.shape[:2]
