@@ -40,8 +40,8 @@ from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 CAMERA_SHARING = ("single", "per-folder", "per-image")
 MATCHERS = ("exhaustive", "sequential", "spatial")
 MAPPERS = ("incremental", "global")
-# Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo (measured:
-# 3.4 GB for two 6 MP photos extracted in parallel at 16384 keypoints).
+# Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo
+# (see docs/decisions/sift-and-matching-resources.md).
 SIFT_BYTES_PER_PIXEL = 300
 
 
@@ -64,13 +64,8 @@ SPARSE_QUALITIES = {
     "colmap": {"max_image_size": 3200, "max_num_features": 8192, "max_num_matches": 32768},
     "detail": {"max_image_size": 0, "max_num_features": 16384, "max_num_matches": 65536},
 }
-# "colmap" by default: "detail" bought nothing once the dense stage carries the detail. On the
-# rendered survey (bench/bench_sparse_quality.py, 24 photos of 640 x 480, 2026-12-18) both
-# registered 24/24 with camera centres 0.07 ground pixels off the truth and rotations 0.023
-# degrees off, and the dense mesh scored F 0.913 against 0.914, "detail" taking 1.14x the SfM
-# time; on 45 real-wreck survey photos of 0.8 MP (issue 11's measurement) it took 3x the time,
-# with 45/45 registered either way and a higher RMS. The photos there are all under 3200 px,
-# so what native resolution buys on larger photos is not measured: "detail" stays the option.
+# "colmap" by default: "detail" bought no registration, pose or dense accuracy on the surveys
+# measured, for more time (see docs/decisions/sparse-quality-default.md).
 DEFAULT_SPARSE_QUALITY = "colmap"
 _DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
 
@@ -286,10 +281,9 @@ def _extract(database, images_dir, names, largest, options, progress, warnings):
 
 def _match(database, options, num_images, progress):
     """Match in a child process, which a cancel kills at once: COLMAP's matcher checks its
-    cancellation token only between blocks of up to 50 x 50 photos, so a cancel waited for
-    the whole matching of a survey of 10 to 50 photos (15-22 s measured, minutes at 24 MP);
-    one photo pair alone can take seconds. A killed matcher leaves the staging database
-    half-written, which the caller deletes with the rest of the staging folder."""
+    cancellation token only between blocks of up to 50 x 50 photos (see
+    docs/decisions/sift-and-matching-resources.md). A killed matcher leaves the staging
+    database half-written, which the caller deletes with the rest of the staging folder."""
     progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
     run_in_child(_match_in_child, (str(database), options), progress)
 

@@ -1,12 +1,9 @@
 """Texture atlases for a reconstructed mesh, from its photos, on the CPU.
 
-1. xatlas unwraps the mesh into charts packed on square pages (xatlas 0.0.11's
-   defaults are pathologically slow on photogrammetry meshes: 441 s for a 79k-face
-   Poisson mesh; a maximum chart area of total_area / 200 took 3.4 s, and 1.27M faces
-   took 84 s with total_area / 8000 and 8K pages). Its charting grows with the charts times
-   the faces of a mesh and its packing with the texels it rasterises, so a big mesh goes to
-   it in compact pieces and its charts are packed at 2048 texels a page at most, then scaled
-   up. ``max_pages`` is a hard limit: when
+1. xatlas unwraps the mesh into charts packed on square pages; a big mesh goes to it in
+   compact pieces and its charts are packed at 2048 texels a page at most, then scaled up
+   (its defaults are far too slow on photogrammetry meshes: see
+   docs/decisions/texture-unwrap.md). ``max_pages`` is a hard limit: when
    the charts overflow it, they are packed again (xatlas' UV-mesh input keeps the
    charts, so only the packing reruns) at a smaller scale until they fit. The scale is
    also no finer than the photos' ground sample distance (``match_photo_resolution``):
@@ -15,8 +12,8 @@
 2. :mod:`.view_selection` chooses a photo per face: a graph cut over the faces whose data
    term prefers sharp, square-on, unhidden views and whose smoothness term prefers the
    same photo on neighbouring faces; photos whose colour for a face disagrees with the
-   others' (fish, divers) are dropped first. ``view_selection="best"`` keeps the former
-   choice (each face its most square-on camera, alone), for comparison.
+   others' (fish, divers) are dropped first. ``view_selection="best"`` gives each face its
+   most square-on camera alone, for comparison.
 3. :mod:`.levelling` adjusts the colours per vertex and photo so that both sides of every
    seam agree, and gives faces that no photo sees the colour diffused from their
    neighbours (never black); :mod:`.seams` then blends each seam over a strip of texels
@@ -317,7 +314,7 @@ def texel_size(vertices, faces, uvs, page_size: int) -> float:
 def fill_gutters(page, covered, width: int):
     """Push chart colours ``width`` texels outwards into the background: each background texel
     within ``width`` of a chart takes the colour of its nearest chart texel (one distance
-    transform; the former repeated 3x3 averaging took 10 s for a 2048 page here, this 0.8 s)."""
+    transform, see docs/decisions/texture-unwrap.md)."""
     cv2 = _cv2()
     page = page.copy()
     if width <= 0 or covered.all() or not covered.any():
@@ -527,7 +524,7 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
 
 def _write_rows(stream, template: str, rows: np.ndarray, chunk: int = 200_000) -> None:
     """``template`` (one row's %-format with its newline) for every row: one format call per
-    chunk is 2-4x faster than a per-line f-string and keeps memory bounded."""
+    chunk is faster than a per-line f-string and keeps memory bounded."""
     for start in range(0, len(rows), chunk):
         block = rows[start:start + chunk]
         stream.write((template * len(block)) % tuple(block.ravel().tolist()))
