@@ -29,7 +29,8 @@ from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..options import OptionError, option, validate
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..progress import Cancelled, Progress, available_memory, cancellation_token, null_progress, run_in_child
+from ..processes import available_memory, run_in_child
+from ..progress import Cancelled, Progress, cancellation_token, null_progress
 from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
@@ -266,10 +267,9 @@ def _extract(database, images_dir, names, largest, options, progress, warnings):
 
 def _match(database, options, num_images, progress):
     """Match in a child process, which a cancel kills at once: COLMAP's matcher checks its
-    cancellation token only between blocks of up to 50 x 50 photos, so a cancel waited for
-    the whole matching of a survey of 10 to 50 photos (15-22 s measured, minutes at 24 MP);
-    one photo pair alone can take seconds. A killed matcher leaves the staging database
-    half-written, which the caller deletes with the rest of the staging folder."""
+    cancellation token only between blocks of up to 50 x 50 photos (see
+    docs/decisions/sparse-matching-child-process.md). A killed matcher leaves the staging
+    database half-written, which the caller deletes with the rest of the staging folder."""
     progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
     run_in_child(_match_in_child, (str(database), options), progress)
 

@@ -34,7 +34,7 @@ from ..geometry.raster import rasterise_page
 from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
 from ..options import option
-from ..progress import available_memory
+from ..processes import available_memory
 from . import levelling, seams
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
 from .view_selection import select_views
@@ -302,7 +302,7 @@ def texel_size(vertices, faces, uvs, page_size: int) -> float:
 def fill_gutters(page, covered, width: int):
     """Push chart colours ``width`` texels outwards into the background: each background texel
     within ``width`` of a chart takes the colour of its nearest chart texel (one distance
-    transform: 0.8 s for a 2048 page, where repeated 3x3 averaging took 10 s)."""
+    transform, see docs/decisions/texture-unwrap.md)."""
     cv2 = _cv2()
     page = page.copy()
     if width <= 0 or covered.all() or not covered.any():
@@ -512,7 +512,7 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
 
 def _write_rows(stream, template: str, rows: np.ndarray, chunk: int = 200_000) -> None:
     """``template`` (one row's %-format with its newline) for every row: one format call per
-    chunk is 2-4x faster than a per-line f-string and keeps memory bounded."""
+    chunk is faster than a per-line f-string and keeps memory bounded."""
     for start in range(0, len(rows), chunk):
         block = rows[start:start + chunk]
         stream.write((template * len(block)) % tuple(block.ravel().tolist()))
