@@ -55,3 +55,47 @@ def test_one_package_per_stage_in_pipeline_order():
     flat = sorted(p.name for p in CORE.glob("*.py"))
     assert flat == ["__init__.py", "__main__.py", "cli.py", "color.py", "deps.py", "log.py", "options.py",
                     "processes.py", "progress.py"]
+
+
+def _module_graph():
+    """{module: modules it imports, at any depth (inside functions too)} within uw_addon."""
+    modules = {}
+    for path in CORE.rglob("*.py"):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        modules[".".join(parts[:-1]) if parts[-1] == "__init__" else ".".join(parts)] = path
+    graph = {name: set() for name in modules}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not isinstance(node, ast.ImportFrom) or not node.level:
+                continue
+            base = package.split(".")[:len(package.split(".")) - node.level + 1]
+            target = ".".join(base + ([node.module] if node.module else []))
+            for candidate in [target] + [f"{target}.{alias.name}" for alias in node.names]:
+                if candidate in modules and candidate != name and not name.startswith(candidate + "."):
+                    graph[name].add(candidate)
+    return graph
+
+
+def test_no_import_cycle_in_the_core():
+    """Imports inside functions count: a cycle they hide is still one."""
+    graph = _module_graph()
+    cycles = []
+    for start in graph:
+        stack, seen = [(start, [start])], set()
+        while stack:
+            node, path = stack.pop()
+            for nxt in graph[node]:
+                if nxt == start:
+                    cycles.append(" -> ".join(path + [start]))
+                elif nxt not in seen:
+                    seen.add(nxt)
+                    stack.append((nxt, path + [nxt]))
+    assert cycles == []
+
+
+def test_the_cycle_check_sees_a_cycle():
+    """The control: the walk above finds the edges of a known import."""
+    graph = _module_graph()
+    assert "uw_addon.pipeline.stages" in graph["uw_addon.pipeline.run"]
+    assert "uw_addon.options" in graph["uw_addon.enhance.options"]
