@@ -215,7 +215,7 @@ CASES = [
     Case("dense-missing-folder", lambda r, t: ["dense", r / "nope"], 1, "{r}/nope: no such folder"),
     Case("dense-workspace-is-a-file", lambda r, t: ["dense", existing_file(r / "ws")], 1, "{r}/ws: not a folder"),
     Case("dense-no-dense-folder", lambda r, t: ["dense", put(r, t, "photos")],
-         1, "{r}/photos/dense: not a dense workspace"),
+         1, "{r}/photos: no dense/ folder"),  # not the dense/ folder that is not there
     Case("dense-sparse-only", lambda r, t: ["dense", put(r, t, "ws")], 1, "{r}/ws/sparse: no sparse model"),
     Case("dense-truncated-model", lambda r, t: ["dense", dense_workspace(r, t, "images.bin")],
          1, ("{r}/ws/dense/sparse/images.bin:", "truncated")),

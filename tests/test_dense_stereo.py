@@ -227,6 +227,25 @@ def test_cancel_leaves_whole_maps_and_rerun_reuses_them(scene):
     assert fifth.reused == 0
 
 
+def test_corrupt_maps_are_remade_and_counted_not_reused(scene):
+    """A map cut short, or rewritten with noise of the right size, is made again; the fused points
+    are those of the first run (on an old record they were fused from the corrupt maps)."""
+    dense, _K, _poses, names = scene
+    first = run_dense(dense, DenseOptions(quality="low", jobs=1))
+    cut = maps.map_paths(dense, names[1], "geometric")[0]
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 4])
+    noisy = maps.map_paths(dense, names[2], "photometric")[0]
+    header = noisy.read_bytes()[:noisy.read_bytes().index(b"&", noisy.read_bytes().index(b"&",
+                                                                  noisy.read_bytes().index(b"&") + 1) + 1) + 1]
+    noise = np.random.default_rng(1).random((noisy.stat().st_size - len(header)) // 4, dtype=np.float32)
+    noisy.write_bytes(header + noise.tobytes())
+    again = run_dense(dense, DenseOptions(quality="low", jobs=1))
+    assert again.remade == 2, again
+    assert again.reused == len(names) - 1  # the photometric maps but the noisy one
+    assert maps.is_whole(cut) and not np.allclose(maps.read_map(noisy)[:2, :2], noise[:4].reshape(2, 2))
+    assert abs(again.fused_points - first.fused_points) <= 0.01 * first.fused_points, (again, first)
+
+
 def test_too_little_disk_is_said_before_any_map_is_written(scene, monkeypatch):
     """The maps' size is estimated from the photos and the preset; a disk with less free room
     is refused with both figures, before a single map exists."""

@@ -245,3 +245,19 @@ def test_pool_workers_exit_when_their_parent_is_killed(tmp_path):
         time.sleep(0.1)
     os.kill(worker, signal.SIGKILL)
     pytest.fail(f"pool worker {worker} outlived its killed parent by 10 s")
+
+
+def test_a_full_disk_or_read_only_folder_is_said_with_the_file_and_what_to_do(tmp_path):
+    import errno
+
+    from uw_addon.cli import os_error_message
+    from uw_addon.io.files import atomic_path
+    destination = tmp_path / "model.glb"
+    with pytest.raises(OSError) as raised:
+        with atomic_path(destination):
+            raise OSError(errno.ENOSPC, "No space left on device")  # as os.write on a full disk
+    assert raised.value.filename == str(destination) and not list(tmp_path.iterdir())
+    assert os_error_message(raised.value) == (f"{destination}: No space left on device; the disk is full: "
+                                              "free some room and run again (a re-run resumes)")
+    read_only = OSError(errno.EROFS, "Read-only file system", "/mnt/dive/out")
+    assert os_error_message(read_only).endswith("read-only: choose another output folder")

@@ -59,9 +59,9 @@ def test_every_stage_has_its_section_with_escaped_figures_and_pictures_that_exis
     assert "nested / depth" in words and "0.1235" in words and "in 1.25 s" in words
     assert "no Blender: <none>" in words and "it took 30 s when it ran" in words
     assert "up to date, skipped" in words and "running" in words and "not run yet" in words
-    # Pictures: relative to the page, there, in their stage's section; a missing one is named.
-    assert sorted(page.images) == ["report/enhance_a.png", "report/enhance_b.png", "report/render_trimmed.png",
-                                   "report/top_view.png"]
+    # Pictures: relative to the page, there, in their stage's section; a missing one is named. The
+    # blender stage has not run in this run: its picture is the last run's, and not shown.
+    assert sorted(page.images) == ["report/enhance_a.png", "report/enhance_b.png", "report/top_view.png"]
     assert all(not Path(src).is_absolute() and "://" not in src and (out / src).is_file() for src in page.images)
     enhance = text[text.index('id="stage-enhance"'):text.index('id="stage-reconstruct"')]
     assert "report/enhance_a.png" in enhance and "report/top_view.png" not in enhance
@@ -71,6 +71,16 @@ def test_every_stage_has_its_section_with_escaped_figures_and_pictures_that_exis
     blender = text[text.index('id="stage-blender"'):]
     assert "no picture: before trimming" in blender and "report/render_trimmed.png" in blender
     assert not list(out.glob(".*.part*"))  # written through a temporary file
+
+
+def test_picture_names_with_url_characters_are_linked_encoded(tmp_path):
+    out = tmp_path / "out"
+    (out / "report").mkdir(parents=True)
+    (out / "report" / "enhance_dive #3 ?50%.png").write_bytes(b"\x89PNG")
+    page = Page(write_report(out, {"steps": {"enhance": {"processed": 1}}}, ["enhance"]).read_text())
+    assert page.images == ["report/enhance_dive%20%233%20%3F50%25.png"]
+    from urllib.parse import unquote
+    assert (out / unquote(page.images[0])).is_file()
 
 
 def test_a_failed_stage_says_so():

@@ -110,6 +110,51 @@ def test_a_killed_stage_has_no_record_and_its_leftovers_go(fake):
     assert not leftover.exists()
 
 
+def test_files_a_killed_stage_wrote_before_its_record_go_when_an_earlier_stage_runs_again(tmp_path):
+    """The blender stage owns model.blend before it has a record: killed after saving it, the file
+    goes when the surface stage runs again, so no .blend is left beside pages it was not made from."""
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    out = tmp_path / "out"
+    out.mkdir()
+    stages = [("surface", {"k": 1}, ()), ("blender", {}, ())]
+    resume = Resume(out, stages, source_stats([photo]))
+    resume.start("surface")
+    (out / "pages.png").write_text("pages")
+    resume.finish("surface", {})
+    resume.start("blender")
+    (out / "model.blend").write_text("a model of these pages")  # then killed: no record
+    again = Resume(out, [("surface", {"k": 2}, ()), ("blender", {}, ())], source_stats([photo]))
+    assert again.names[again.first] == "surface" and "no longer matches" in again.why
+    again.start("surface")
+    assert not (out / "model.blend").exists() and not (out / "pages.png").exists()
+
+
+def test_a_broken_link_among_the_photos_is_a_photo_that_cannot_be_read(tmp_path):
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    (tmp_path / "gone.jpg").symlink_to(tmp_path / "nowhere.jpg")
+    stats = source_stats([photo, tmp_path / "gone.jpg"])
+    assert stats[str((tmp_path / "gone.jpg").resolve())] == [None, None]
+
+
+def test_a_record_keeps_paths_in_the_folder_relative_and_reads_them_in_a_copy(tmp_path):
+    import shutil
+    photo = tmp_path / "photo.jpg"
+    photo.write_text("pixels")
+    out = tmp_path / "out"
+    out.mkdir()
+    resume = Resume(out, [("surface", {}, ())], source_stats([photo]))
+    resume.start("surface")
+    (out / "mesh.obj").write_text("v 0 0 0")
+    resume.finish("surface", {"textured_mesh": str(out / "mesh.obj"), "photos": str(photo)})
+    assert str(out) not in (out / RECORDS / "surface.json").read_text()
+    shutil.copytree(out, tmp_path / "copy", copy_function=shutil.copy2)
+    copy = Resume(tmp_path / "copy", [("surface", {}, ())], source_stats([photo]))
+    assert copy.skip("surface")
+    assert copy.figures("surface") == {"textured_mesh": str(tmp_path / "copy" / "mesh.obj"), "photos": str(photo)}
+
+
 def fake_resume(out, photo, options=None):
     options = options or {}
     return Resume(out, [(name, options.get(name, {"k": 1}), ()) for name in ("enhance", "reconstruct", "surface")],
@@ -186,6 +231,24 @@ def test_until_names_a_later_stage_of_the_run(tmp_path, argv, message):
 
 pipeline_args = ("--page-size", "256", "--pages", "1", "--mesh-depth", "6", "--dense-quality", "low",
                  "--sparse-quality", "colmap", "--web", "--web-faces", "2000", "--web-page-size", "128", "--json")
+
+
+def test_web_without_the_blender_stage_is_refused_before_anything(tmp_path):
+    out = tmp_path / "out"
+    result = run_cli("pipeline", ROOT / "samples" / "pool" / "images", "--out", out, "--no-blender", "--web",
+                     timeout=120)
+    assert result.returncode == 1 and "--web needs the blender stage" in result.stderr
+    assert not out.exists()
+
+
+def test_the_photo_folder_as_the_output_folder_is_refused(tmp_path):
+    import shutil
+    photos = tmp_path / "photos"
+    shutil.copytree(ROOT / "samples" / "pool" / "images", photos)
+    result = run_cli("pipeline", photos, "--out", photos, timeout=120)
+    assert result.returncode == 1 and "the photo folder itself" in result.stderr
+    assert sorted(p.name for p in photos.iterdir()) == sorted(p.name for p in (ROOT / "samples" / "pool" /
+                                                                                "images").iterdir())
 
 
 @pytest.fixture(scope="module")
@@ -330,3 +393,47 @@ def close(a, b, relative=0.03):
 def page_files(files):
     """The texture pages (and their recolour backups), as many as the atlas had pages."""
     return {path for path in files if re.search(r"textured\.1\d{3}\.png$", path)}
+
+
+def _tree_digest(folder):
+    import hashlib
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(folder)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def _blend_links(blend):
+    """Every file path the .blend names (images and libraries), absolute."""
+    code = ("import bpy, json, sys\n"
+            f"bpy.ops.wm.open_mainfile(filepath={str(blend)!r})\n"
+            "paths = [bpy.path.abspath(i.filepath) for i in bpy.data.images if i.filepath]\n"
+            "paths += [bpy.path.abspath(l.filepath) for l in bpy.data.libraries]\n"
+            "print('LINKS ' + json.dumps(paths))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    line = next(line for line in result.stdout.splitlines() if line.startswith("LINKS "))
+    return [str(Path(p).resolve()) for p in json.loads(line[6:])]
+
+
+@pytestmark_slow
+def test_a_copied_or_moved_folder_resumes_on_its_own_files(finished, photos, tmp_path):
+    """cp -a of a finished folder, then a run in the copy that re-runs the blender stage: the
+    original is untouched and the copy's model.blend links only the copy's files; the same after
+    the original is moved away."""
+    import shutil
+    out = finished[0]
+    original = tmp_path / "original"
+    shutil.copytree(out, original, symlinks=True, copy_function=shutil.copy2)  # a folder of its own to move
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-a", str(original), str(copy)], check=True)
+    before = _tree_digest(original)
+    for shading, moved in (("unlit", False), ("principled", True)):
+        if moved:
+            original.rename(tmp_path / "moved-away")
+        result = run_cli("pipeline", photos, "--out", copy, *pipeline_args, "--shading", shading, timeout=900)
+        assert result.returncode == 0, result.stderr[-3000:]
+        rerun = last_json(result.stdout)
+        assert "blender" not in rerun["skipped"] and "reconstruct" in rerun["skipped"], rerun["skipped"]
+        links = _blend_links(copy / "model.blend")
+        assert links and all(link.startswith(str(copy.resolve()) + os.sep) for link in links), links
+        assert _tree_digest(tmp_path / ("moved-away" if moved else "original")) == before

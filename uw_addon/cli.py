@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import json
 import os
@@ -151,6 +152,12 @@ def _main(argv, prog) -> int:
     except CommandError as error:
         print(f"uw_addon {args.stage}: error: {error}", file=sys.stderr)
         result, code = {"error": str(error)}, EXIT_FAILED
+    except OSError as error:  # disk full, read-only, no permission: the file and what to do
+        if os.environ.get("UW_DEBUG") or args.verbose:
+            traceback.print_exc()
+        message = os_error_message(error)
+        print(f"uw_addon {args.stage}: error: {message}", file=sys.stderr)
+        result, code = {"error": message}, EXIT_FAILED
     except Exception as error:  # the core's own errors name the file; no traceback for users
         if os.environ.get("UW_DEBUG") or args.verbose:
             traceback.print_exc()
@@ -172,6 +179,19 @@ def _main(argv, prog) -> int:
     for sig, handler in previous.items():
         signal.signal(sig, handler)
     return code
+
+
+_OS_ADVICE = {errno.ENOSPC: "the disk is full: free some room and run again (a re-run resumes)",
+              errno.EDQUOT: "the disk quota is used up: free some room and run again (a re-run resumes)",
+              errno.EROFS: "the file system is read-only: choose another output folder",
+              errno.EACCES: "no permission to write there: choose another output folder"}
+
+
+def os_error_message(error: OSError) -> str:
+    """``PATH: what went wrong; what to do`` for an error of the operating system."""
+    where = f"{error.filename}: " if error.filename else ""
+    advice = _OS_ADVICE.get(error.errno)
+    return f"{where}{error.strerror or error}" + (f"; {advice}" if advice else "")
 
 
 def exit_quietly(code: int):

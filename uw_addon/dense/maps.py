@@ -62,6 +62,17 @@ def read_map(path) -> np.ndarray:
     return out[:, :, 0] if c == 1 else out
 
 
+def is_whole(path) -> bool:
+    """True when ``path`` is a map whose header's size matches the file's (reads the header only)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(40)
+        w, h, c = (int(field) for field in head.split(b"&")[:3])
+        return w > 0 and h > 0 and c > 0 and Path(path).stat().st_size == len(f"{w}&{h}&{c}&") + w * h * c * 4
+    except (OSError, ValueError):
+        return False
+
+
 def map_paths(dense_dir, image_name: str, kind: str) -> tuple[Path, Path]:
     """(depth, normal) paths of ``image_name`` for ``kind`` "photometric" or "geometric",
     named as COLMAP names them: ``stereo/depth_maps/<name>.<kind>.bin``."""

@@ -85,6 +85,7 @@ class DenseResult:
     method: str = "cpu"
     skipped: list = field(default_factory=list)   # [{"image": name, "reason": text}]
     reused: int = 0
+    remade: int = 0     # maps a previous run had made for the same inputs, found changed or cut short
     fused_ply: str | None = None
 
     def as_dict(self) -> dict:
@@ -175,6 +176,9 @@ def _unreadable_model(sparse: Path, error: Exception) -> str:
 
 
 def _check_workspace(dense: Path) -> None:
+    if not dense.is_dir():  # name the folder given, not one that is not there
+        raise DenseError(f"{dense.parent}: no dense/ folder (nor images/ and sparse/ in it); run `reconstruct` "
+                         "with undistortion, which makes the dense/ folder")
     missing = [p for p in ("images", "sparse") if not (dense / p).is_dir()]
     if missing:
         raise DenseError(f"{dense}: not a dense workspace (no {' or '.join(m + '/' for m in missing)}); "
@@ -204,8 +208,16 @@ def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
     failed = {}
 
     def reusable(name, kind, key):
-        return (record.get(name, {}).get(kind) == key
-                and all(p.is_file() for p in maps.map_paths(dense, name, kind)))
+        """The maps a run made for this key, as it wrote them (a file changed since, truncated or
+        rewritten, is made again and counted in ``remade``)."""
+        entry = record.get(name, {})
+        if entry.get(kind) != key:
+            return False
+        paths = maps.map_paths(dense, name, kind)
+        if all(maps.is_whole(p) for p in paths) and entry.get(f"{kind}_files") == [_stat(p) for p in paths]:
+            return True
+        result.remade += 1
+        return False
 
     def finished(kind, key):
         def on_done(name, outcome):
@@ -216,6 +228,7 @@ def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
             if kind == "photometric":
                 entry.clear()
             entry[kind] = key[name]
+            entry[f"{kind}_files"] = [_stat(p) for p in maps.map_paths(dense, name, kind)]
             _save_record(record_path, record)
         return on_done
 
@@ -243,6 +256,13 @@ def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
     result.reused = len([n for n in have if n not in todo])  # raw maps reused (the costly part)
     result.skipped += [{"image": n, "reason": r} for n, r in failed.items()]
     return [n for n in usable if n not in failed]
+
+
+def _stat(path):
+    try:
+        return stat_pair(path)
+    except OSError:
+        return None
 
 
 class _Pool:

@@ -79,6 +79,12 @@ def atomic_path(destination, suffix: str | None = None):
     try:
         yield Path(tmp)
         os.replace(tmp, destination)
+    except OSError as error:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        if error.filename is None:  # a write on an open file: name the file it was for
+            raise OSError(error.errno, error.strerror, str(destination)) from error
+        raise
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

@@ -9,6 +9,7 @@ paths in, the page out; every text from the run is escaped.
 from __future__ import annotations
 
 import html
+import urllib.parse
 import json
 import os
 from pathlib import Path
@@ -75,7 +76,7 @@ def _rows(figures: dict, prefix: str = "") -> list:
 
 
 def _figure(src: str, caption: str) -> str:
-    src = html.escape(src)  # a link to the picture at its own size
+    src = html.escape(urllib.parse.quote(src))  # a link to the picture at its own size; '#', '?', '%' in names
     return (f'<figure><a href="{src}"><img src="{src}" alt="{html.escape(caption)}"></a>'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
@@ -155,8 +156,9 @@ def write_report(out_dir, summary: dict, stages: list, notes: dict | None = None
     """``out_dir/report.html`` for the run so far, written atomically (a reader never sees half a
     page); a stage that has finished and lacks one of its pictures says so."""
     out_dir = Path(out_dir)
-    pictures, missing = stage_pictures(out_dir, stages)
     finished = summary.get("steps", {})
+    # Only a stage with figures in this run shows pictures: the others' are the last run's.
+    pictures, missing = stage_pictures(out_dir, [name for name in stages if name in finished])
     merged = {name: list((notes or {}).get(name, ())) + (missing.get(name, []) if name in finished else [])
               for name in stages}
     path = out_dir / REPORT

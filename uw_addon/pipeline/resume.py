@@ -29,7 +29,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..io.files import atomic_write_text, stat_pair
-from .stages import STAGE_NAMES
+from .stages import OWNS, STAGE_NAMES
 
 RECORDS = "stage_records"
 # What uw_addon.io.files.atomic_path names its temporary files (mkstemp: 8 random characters):
@@ -38,6 +38,11 @@ _ATOMIC_TEMPORARY = re.compile(r"^\..*\.[A-Za-z0-9_]{8}\.part(\.[^.]*)?$")
 # The pipeline's own bookkeeping, rewritten every run: the summary, the records, the report and its pictures.
 _NOT_OUTPUTS = {RECORDS, "summary.json", "report.html", "report"}
 
+# How a record names a path inside the output folder, so that a copied or moved folder resumes on
+# its own files; a record of another format (absolute paths) is stale.
+OUT = "{OUT}"
+FORMAT = 2
+
 # What stage_states says of a stage.
 NOT_RUN, DONE, STALE, FAILED = "not run", "done", "stale", "failed"
 
@@ -45,6 +50,28 @@ NOT_RUN, DONE, STALE, FAILED = "not run", "done", "stale", "failed"
 def _plain(value):
     """``value`` as it reads back from JSON (tuples become lists, paths strings...)."""
     return json.loads(json.dumps(value, default=str, sort_keys=True))
+
+
+def _portable(value, out_dir: str):
+    """``value`` with every path inside ``out_dir`` written relative to it (``{OUT}/...``)."""
+    if isinstance(value, dict):
+        return {key: _portable(item, out_dir) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_portable(item, out_dir) for item in value]
+    if isinstance(value, str) and (value == out_dir or value.startswith(out_dir + os.sep)):
+        return OUT + value[len(out_dir):]
+    return value
+
+
+def _located(value, out_dir: str):
+    """The inverse of :func:`_portable` for the output folder the record is read in."""
+    if isinstance(value, dict):
+        return {key: _located(item, out_dir) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_located(item, out_dir) for item in value]
+    if isinstance(value, str) and (value == OUT or value.startswith(OUT + os.sep)):
+        return out_dir + value[len(OUT):]
+    return value
 
 
 def snapshot(out_dir: Path) -> dict:
@@ -64,7 +91,15 @@ def snapshot(out_dir: Path) -> dict:
 
 
 def source_stats(paths) -> dict:
-    return {str(Path(path).resolve()): stat_pair(path) for path in paths}
+    """{photo: [size, mtime_ns]}; a photo that cannot be read (a broken link) is [None, None]:
+    the enhance stage skips it by name, and the first stage runs again once it can be read."""
+    stats = {}
+    for path in paths:
+        try:
+            stats[str(Path(path).resolve())] = stat_pair(path)
+        except OSError:
+            stats[str(Path(path).resolve())] = [None, None]
+    return stats
 
 
 def _digest(record: dict | None) -> str | None:
@@ -88,6 +123,7 @@ class Resume:
         self.rewrites = [tuple(rewrites) for _, _, rewrites in stages]
         self.sources = sources
         self.records = {name: self._load(name) for name in self.names}
+        self.why = None  # why the first stage to run runs (None: none runs, or --from)
         self.first = self._first_to_run(from_stage)
         self._before = None
 
@@ -110,21 +146,27 @@ class Resume:
             record = self.records[name]
             ok, relies[i] = self._matches(i, record, previous)
             if not ok:
-                first = min(first, i)
+                if i < first:
+                    first, self.why = i, ("it has not run" if record is None else
+                                          "its record no longer matches its options, inputs or outputs")
                 break
             previous = record
         changed = True
         while changed:  # a stage runs again when a later stage it relies on does
             changed = False
             for i in range(first):
-                if any(j >= first for j in relies.get(i, ())):
+                later = [self.names[j] for j in relies.get(i, ()) if j >= first]
+                if later:
                     first, changed = i, True
+                    self.why = (f"the {later[0]} stage, which runs again, rewrote its files in place; it must "
+                                "start from this stage's own")
                     break
         return first
 
     def _matches(self, i, record, previous):
         name = self.names[i]
-        if (record is None or record.get("version") != __version__ or record.get("options") != self.options[name]
+        if (record is None or record.get("format") != FORMAT or record.get("version") != __version__
+                or record.get("options") != self.options[name]
                 or record.get("after") != _digest(previous)
                 or record.get("sources") != (self.sources if i == 0 else None)):
             return False, set()
@@ -173,7 +215,8 @@ class Resume:
         return self.names.index(name) < self.first
 
     def figures(self, name) -> dict:
-        return self.records[name]["figures"]
+        """The stage's figures, its paths in this output folder (wherever the record was written)."""
+        return _located(self.records[name]["figures"], str(self.out_dir))
 
     def start(self, name) -> None:
         """Before running ``name``: the files its last record and every later one name, then
@@ -185,6 +228,9 @@ class Resume:
         for later in again:
             for path in ((self.records.get(later) or self._load(later) or {}).get("outputs") or {}):
                 (self.out_dir / path).unlink(missing_ok=True)
+            for pattern in OWNS[later]:  # also what a killed run of it wrote before its record
+                for path in self.out_dir.glob(pattern):
+                    path.unlink(missing_ok=True)
         for later in again:
             (self.folder / f"{later}.json").unlink(missing_ok=True)
             self._marker(later).unlink(missing_ok=True)
@@ -203,7 +249,7 @@ class Resume:
         previous = self.records[self.names[i - 1]] if i else None
         record = {"stage": name, "version": __version__, "options": self.options[name],
                   "after": _digest(previous), "sources": self.sources if i == 0 else None,
-                  "outputs": outputs, "figures": _plain(figures)}
+                  "outputs": outputs, "figures": _portable(_plain(figures), str(self.out_dir)), "format": FORMAT}
         self.folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.folder / f"{name}.json", json.dumps(record, indent=1, sort_keys=True))
         self._marker(name).unlink(missing_ok=True)  # after the record: a kill between leaves both

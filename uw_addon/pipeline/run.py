@@ -58,6 +58,9 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
         check_output_folder(out_dir)
     except OutputPathError as error:
         raise PipelineError(str(error)) from None
+    if Path(images).is_dir() and Path(images).resolve() == out_dir:
+        raise PipelineError(f"--out {out_dir}: the photo folder itself; give the output a folder of its own "
+                            "(inside the photo folder is fine: it is not searched for photos)")
     photos = source_photos(images, out_dir)
     if not photos:
         raise PipelineError(f"no photos ({', '.join(sorted(PHOTO_SUFFIXES))}) in {images} or its sub-folders")
@@ -79,6 +82,9 @@ def check_options(options: PipelineOptions) -> None:
         validate(options)
     except OptionError as error:
         raise PipelineError(f"option {error}") from None
+    if options.web and not options.blender:
+        raise PipelineError("--web needs the blender stage (model_web.glb is made from model.blend): "
+                            "leave out --no-blender")
     names = [name for name, _ in planned_stages(options)]
     for what, stage in (("from", options.from_stage), ("until", options.until_stage)):
         if stage is not None and stage not in names:
@@ -221,6 +227,8 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             _stage_pictures(name, out_dir, photo_files, options.enhance_options, missing_only=True)
             report()
         else:
+            if name == resume.names[resume.first] and resume.why and name != options.from_stage:
+                logger.info(f"{name}: runs: {resume.why}")
             try:
                 figures = summary["steps"][name] = run_stage(resume, name, out_dir, lambda: works[name](spans[name]),
                                                              started=lambda: report(running=name))
@@ -234,6 +242,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
             else:
                 resume.finish(name, figures)
             _stage_pictures(name, out_dir, photo_files, options.enhance_options)
+            write_summary(out_dir, summary)  # a run killed later still has this stage's figures
             report()
         if name == options.until_stage:
             summary["stopped_after"] = name
@@ -267,7 +276,8 @@ def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_o
         from ..enhance.preview import before_after_files, preview_picture
         from ..io.images import write_image
         enhanced = {Path(path).name: path for path in (out_dir / "enhanced").rglob("*")}
-        for photo in sorted({photo_files[round(i * (len(photo_files) - 1) / 2)] for i in range(3)}):
+        shown = [photo for photo in photo_files if Path(photo).name in enhanced]  # not one that failed
+        for photo in sorted({shown[round(i * (len(shown) - 1) / 2)] for i in range(3)} if shown else ()):
             def make(destination, photo=photo):
                 # Adams' preview redoes the enhancement with its histograms; another method's photos
                 # are shown as the stage wrote them.

@@ -26,6 +26,7 @@ class Stage:
     title: str      # the report's heading
     share: float    # of the pipeline's progress bar (measured on the sample, roughly)
     command: str | None  # its own CLI sub-command (None: it runs only inside ``pipeline``)
+    owns: tuple = ()     # files (globs in the output folder) it writes whole: gone before it runs again
 
 
 STAGES = (
@@ -33,11 +34,12 @@ STAGES = (
     Stage("reconstruct", "Reconstruction (sparse)", 0.35, "reconstruct"),
     Stage("dense", "Depth maps and fusion", 0.30, "dense"),
     Stage("surface", "Surface: mesh, trim, texture", 0.18, "surface"),
-    Stage("blender", "Blender scene, recolouring, export", 0.09, None),
-    Stage("web", "Web export", 0.03, None),
+    Stage("blender", "Blender scene, recolouring, export", 0.09, None, owns=("model.blend", "model.glb")),
+    Stage("web", "Web export", 0.03, None, owns=("model_web.glb",)),
 )
 STAGE_NAMES = tuple(stage.name for stage in STAGES)
 TITLES = {stage.name: stage.title for stage in STAGES}
+OWNS = {stage.name: stage.owns for stage in STAGES}
 
 # Each stage's one function: module (under uw_addon) and name. The tests check that each exists.
 ENTRY_POINTS = {"enhance": ("enhance.batch", "run_enhance"), "reconstruct": ("reconstruct.sfm", "run_reconstruct"),
