@@ -1,0 +1,1 @@
+"""The tests, one folder per package of the code; `synthetic/` holds the scenes they share with bench/."""

@@ -1,0 +1,1 @@
+"""The Blender layer: the extension, its operators, panels, jobs and command."""

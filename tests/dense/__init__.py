@@ -1,0 +1,1 @@
+"""uw_addon.dense: depth maps, their files, fusion, the dense stage against the truth."""

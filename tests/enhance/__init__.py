@@ -1,0 +1,1 @@
+"""uw_addon.enhance and its operators."""

@@ -1,0 +1,1 @@
+"""uw_addon.geometry: cameras, rasteriser, mesh measures."""

@@ -1,0 +1,1 @@
+"""uw_addon.import_model and its Blender side."""

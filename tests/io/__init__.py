@@ -1,0 +1,1 @@
+"""uw_addon.io: file formats, atomic writes."""

@@ -1,0 +1,1 @@
+"""The whole pipeline: its run, resume, config, report and web model."""

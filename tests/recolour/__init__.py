@@ -1,0 +1,1 @@
+"""uw_addon.recolour and its Blender side."""

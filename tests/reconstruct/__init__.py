@@ -1,0 +1,1 @@
+"""uw_addon.reconstruct: SfM with pycolmap, the reprojection filter."""

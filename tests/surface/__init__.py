@@ -1,0 +1,1 @@
+"""uw_addon.surface: meshing and texturing."""

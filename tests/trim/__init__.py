@@ -1,0 +1,1 @@
+"""uw_addon.trim and its Blender side."""
