@@ -4,7 +4,7 @@ layer outside the core), relative imports inside the core, one package per stage
 import ast
 from pathlib import Path
 
-from conftest import ROOT
+from tests.helpers import ROOT
 
 CORE = ROOT / "uw_addon"
 BLENDER_MODULES = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "addon_utils"}

@@ -12,7 +12,6 @@ Linux only (/proc/self/maps, ELF); skipped where the module has no symbol table.
 
 import json
 import mmap
-import os
 import struct
 import subprocess
 import sys
@@ -20,7 +19,7 @@ import textwrap
 
 import pytest
 
-from conftest import ROOT
+from tests.helpers import ROOT, python_env
 
 EXEC = b"_Z28BKE_blender_cli_command_execP8bContextPKciPS2_"  # (bContext *, const char *, int, const char **)
 HELP = b"_Z34BKE_blender_cli_command_print_helpv"
@@ -65,8 +64,7 @@ def first_load_address(path) -> int:
 
 CHILD = textwrap.dedent("""
     import ctypes, json, sys
-    sys.path.insert(0, {tests!r})
-    from conftest import load_extension
+    from tests.helpers import load_extension
     import bpy
     so = {so!r}
     base = next(int(line.split()[0].split("-")[0], 16) for line in open("/proc/self/maps")
@@ -99,13 +97,12 @@ def blender_command():
     symbols = local_symbols(so, {EXEC, HELP})
     if set(symbols) != {EXEC, HELP}:
         pytest.skip(f"{so} has no symbol table with Blender's command dispatch")
-    script = CHILD.format(tests=str(ROOT / "tests"), so=so, load=first_load_address(so),
+    script = CHILD.format(so=so, load=first_load_address(so),
                           exec_=symbols[EXEC], help_=symbols[HELP])
 
     def command(*argvs):
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
         result = subprocess.run([sys.executable, "-c", script, json.dumps(argvs)], capture_output=True, text=True,
-                                env=env, cwd=ROOT, timeout=300)
+                                env=python_env(), cwd=ROOT, timeout=300)
         assert result.returncode == 0, result.stderr[-3000:]
         codes = {}
         for line in result.stderr.splitlines():

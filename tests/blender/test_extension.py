@@ -10,7 +10,7 @@ import zipfile
 
 import pytest
 
-from conftest import ROOT
+from tests.helpers import ROOT
 
 
 def test_registers_panel_operators_and_settings(extension, empty_blend):

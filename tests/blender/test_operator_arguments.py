@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
-from trim_synthetic import survey  # noqa: F401 (fixture)
+from tests.helpers import last_json, run_cli
+from tests.synthetic.trim_scene import survey  # noqa: F401 (fixture)
 
 
 GROUPS = ("enhance", "reconstruct", "import_model", "trim", "recolour", "pipeline")
@@ -93,7 +93,7 @@ def test_enhance_with_arguments_writes_what_the_cli_writes(untouched, tmp_path):
 
 
 def test_calibrate_fpn_with_arguments(untouched, tmp_path):
-    from test_enhance_operator import flat_field_stops
+    from tests.synthetic.photo_files import flat_field_stops
     bpy = untouched
     flat_field_stops(tmp_path / "stops", np.random.default_rng(7))
     npz = tmp_path / "cal" / "fpn.npz"
@@ -108,7 +108,7 @@ def cli_json(*args):
 
 
 def test_trim_preview_and_apply_with_arguments_do_what_the_cli_does(untouched, survey, tmp_path):
-    import trim_synthetic as ts
+    from tests.synthetic import trim_scene as ts
     from uw_addon.blender import trim as blender_trim
     from uw_addon.geometry.mesh import face_geometry
     bpy = untouched
@@ -148,7 +148,7 @@ def test_trim_preview_and_apply_with_arguments_do_what_the_cli_does(untouched, s
 
 
 def test_recolour_with_arguments_writes_what_the_cli_writes(untouched, tmp_path):
-    from recolour_scene import cast_pages, textured_object
+    from tests.synthetic.recolour_scene import cast_pages, textured_object
     bpy = untouched
     pages, _ = cast_pages(128)
 
@@ -346,7 +346,7 @@ def test_redo_panel_shows_the_arguments_of_the_operators_it_can_re_run(extension
     so the redo itself cannot run here: what can be read off the operators is checked."""
     import bpy
 
-    from test_blender_ux import RecordingLayout
+    from tests.blender.recording_layout import RecordingLayout
     from uw_photogrammetry import operators
     from uw_photogrammetry.operators.jobs import JobOperator
     undoable = {cls.bl_idname.split(".")[1] for module in operators.SHARED_MODULES + operators.STAGE_MODULES

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from conftest import last_json, run_cli
-from test_blender_ux import drawn
+from tests.helpers import last_json, run_cli
+from tests.blender.recording_layout import drawn
 
 # A short real run (about 20 s): six small photos, no depth maps, a coarse mesh.
 CLI_OPTIONS = ("--no-dense", "--mesh-depth", "6", "--page-size", "2048")

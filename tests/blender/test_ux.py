@@ -6,6 +6,8 @@ import re
 
 import pytest
 
+from tests.blender.recording_layout import RecordingLayout, drawn
+
 # A tooltip says what a number means: a range or unit in its words.
 UNIT_OR_RANGE = re.compile(r"\d|pixel|fraction|spacing|texel|keypoint|photo|tiles|neighbours|rounds|multiple", re.I)
 
@@ -61,41 +63,6 @@ def test_every_property_and_operator_has_a_one_line_tooltip(extension):
     assert not problems, "\n".join(problems)
 
 
-class RecordingLayout:
-    """Stands in for ``UILayout`` in background Blender: records what a panel draws."""
-
-    def __init__(self, rows):
-        self.rows = rows
-
-    def _add(self, kind, **what):
-        self.rows.append(dict(kind=kind, **what))
-
-    def prop(self, data, identifier, **options):
-        prop = data.bl_rna.properties[identifier]
-        text = options.get("text", prop.name)
-        self._add("prop", owner=type(data).__name__, identifier=identifier,
-                  text=text or f"({prop.name}, no label)")
-
-    def operator(self, idname, **options):
-        self._add("operator", identifier=idname, text=options.get("text", ""))
-        return type("OperatorProperties", (), {})()
-
-    def label(self, **options):
-        self._add("label", text=options.get("text", ""))
-
-    def _sub(self, *args, **options):
-        return RecordingLayout(self.rows)
-
-    row = column = box = split = column_flow = grid_flow = _sub
-
-    def panel(self, idname, **options):
-        self._add("label", text=f"[section {idname}]")
-        return RecordingLayout(self.rows), RecordingLayout(self.rows)
-
-    def separator(self, **options):
-        pass
-
-
 def panel_tree():
     """The extension's panels, parents before children, as (class, depth)."""
     import bpy
@@ -113,12 +80,6 @@ def panel_tree():
 
     walk("", 0)
     return tree
-
-
-def drawn(cls, context):
-    rows = []
-    cls.draw(type("Panel", (), {"layout": RecordingLayout(rows)})(), context)
-    return rows
 
 
 def described(row):
@@ -162,7 +123,7 @@ def test_sub_panels_per_stage_in_pipeline_order_with_closed_advanced(empty_blend
     import bpy
 
     from uw_photogrammetry import operators
-    from conftest import ROOT
+    from tests.helpers import ROOT
     context = bpy.context
     tree = panel_tree()
     (root, _), *rest = tree

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from tests.helpers import run_cli
 
 # ---------------------------------------------------------------- the inputs
 
@@ -43,7 +43,7 @@ def textured_scene(folder: Path) -> None:
     has a strong blue-green cast (a recolour would rewrite it)."""
     import bpy
 
-    from recolour_scene import textured_object
+    from tests.synthetic.recolour_scene import textured_object
     rng = np.random.default_rng(7)
     page = np.clip(np.array([150, 120, 60]) + rng.normal(0, 12, (32, 32, 3)), 0, 255).astype(np.uint8)
     assert cv2.imwrite(str(folder / "tex_0.png"), page)
@@ -453,7 +453,7 @@ def test_recolour_names_each_texture_it_could_not_do_on_stderr(tmp_path, capfd):
     expected at; the other texture is recoloured and the exit status is 1."""
     import bpy
 
-    from recolour_scene import textured_object
+    from tests.synthetic.recolour_scene import textured_object
     rng = np.random.default_rng(3)
     paths = []
     for k in range(2):

@@ -5,7 +5,7 @@ they were."""
 import io
 import re
 
-from conftest import ROOT, last_json, run_cli, run_cli_on_terminal
+from tests.helpers import ROOT, last_json, run_cli, run_cli_on_terminal
 from uw_addon.progress import Progress, StderrReporter, eta_seconds, format_duration
 
 PHOTOS = sorted((ROOT / "samples" / "pool" / "images").glob("*.jpg"))[:2]

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from conftest import last_json, run_cli
-from test_dense_stereo import BALL_C, BALL_R, make_scene
+from tests.helpers import last_json, run_cli
+from tests.synthetic.ball_scene import BALL_C, BALL_R, make_scene
 from uw_addon.io.ply import read_ply
 
 

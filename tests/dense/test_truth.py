@@ -1,19 +1,15 @@
-"""Ground truth for the dense-surface stage (tests/dense_truth.py): the synthetic survey's
+"""Ground truth for the dense-surface stage (tests/synthetic/dense_truth.py): the synthetic survey's
 cameras are right, the scorer gives known answers, today's sparse mesh is scored as the
 baseline, and the dense stage (uw_addon.dense) is held to the truth.
 
 pytest -s prints the figures; they are also recorded with ``record_property``.
 """
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import dense_truth as dt  # noqa: E402
-from uw_addon.dense.stage import DenseOptions, run_dense  # noqa: E402
+from tests.synthetic import dense_truth as dt
+from uw_addon.dense.stage import DenseOptions, run_dense
 
 TOLERANCE_PX = 4.0
 

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import interrupt_cli, last_json, run_cli
+from tests.helpers import ROOT, interrupt_cli, last_json, run_cli
+from tests.synthetic.photo_files import exif_block, jpeg_with_exif
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
 from uw_addon.enhance.adams import adams_enhance, clahe_continuous
@@ -158,46 +159,6 @@ def test_grey_is_clahe_only_and_rgba_keeps_its_alpha():
 
 # --- EXIF and orientation ---------------------------------------------------------------
 
-def exif_block(orientation=1, make="UWCam", model="Diver 3000", focal=(245, 10), size=(256, 192), order="<",
-               focal_35mm=35):
-    """An EXIF block built by hand (independent of uw_addon.exif), in either byte order."""
-    o = order
-    entries0 = [(0x010F, 2, make.encode() + b"\0"), (0x0110, 2, model.encode() + b"\0"),
-                (0x0112, 3, struct.pack(o + "HH", orientation, 0))]
-    exif_entries = [(0x920A, 5, struct.pack(o + "II", *focal)), (0xA405, 3, struct.pack(o + "HH", focal_35mm, 0)),
-                    (0xA002, 4, struct.pack(o + "I", size[0])), (0xA003, 4, struct.pack(o + "I", size[1])),
-                    (0x9000, 7, b"0232")]
-    ifd0_at = 8
-    ifd0_len = 2 + 12 * (len(entries0) + 1) + 4
-    exif_at = ifd0_at + ifd0_len
-    exif_len = 2 + 12 * len(exif_entries) + 4
-    data_at = exif_at + exif_len
-    blobs = bytearray()
-
-    def ifd(entries, extra=()):
-        nonlocal blobs
-        out = struct.pack(o + "H", len(entries) + len(extra))
-        for tag, kind, value in list(entries) + list(extra):
-            count = len(value) if kind in (2, 7) else 1
-            if len(value) <= 4:
-                out += struct.pack(o + "HHI", tag, kind, count) + value.ljust(4, b"\0")
-            else:
-                out += struct.pack(o + "HHII", tag, kind, count, data_at + len(blobs))
-                blobs += value
-        return out + b"\0\0\0\0"
-
-    first = ifd(entries0, [(0x8769, 4, struct.pack(o + "I", exif_at))])
-    second = ifd(exif_entries)
-    magic = b"II*\0" if o == "<" else b"MM\0*"
-    return magic + struct.pack(o + "I", ifd0_at) + first + second + bytes(blobs)
-
-
-def jpeg_with_exif(image, block):
-    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-    data = data.tobytes()
-    return data[:2] + b"\xff\xe1" + struct.pack(">H", len(block) + 8) + b"Exif\0\0" + block + data[2:]
-
-
 @pytest.mark.parametrize("orientation", range(1, 9))
 def test_orientation_is_applied_as_opencv_does(orientation):
     stored = underwater_like(9, (48, 64))
@@ -242,7 +203,7 @@ def test_exif_survives_and_no_photo_is_rotated_twice(tmp_path):
 
 def test_stray_bytes_between_jpeg_segments_are_read_as_libjpeg_does(tmp_path):
     from uw_addon.io.images import ImageError, image_size, read_image
-    pool = sorted((Path(__file__).resolve().parent.parent / "samples" / "pool" / "images").glob("*.jpg"))
+    pool = sorted((ROOT / "samples" / "pool" / "images").glob("*.jpg"))
     data = pool[0].read_bytes()
     assert data[2:4] == b"\xff\xe0"  # a real camera JPEG: SOI, then a JFIF APP0
     app0_end = 4 + int.from_bytes(data[4:6], "big")

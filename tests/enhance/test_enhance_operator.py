@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.synthetic.photo_files import flat_field_stops
 from uw_addon.enhance import noise_aware as na
 from uw_addon.enhance.options import EnhanceOptions
 from uw_addon.enhance.batch import enhance_batch
@@ -114,24 +115,6 @@ def test_enhance_operator_groups_by_the_panels_name_pattern_as_the_core_does(emp
     s.group_pattern = r"^(view\d+"
     with pytest.raises(RuntimeError, match=re.escape(repr(s.group_pattern)) + " is not a regular expression"):
         bpy.ops.uw.enhance_images()
-
-
-def flat_field_stops(folder, rng, h=48, w=64, levels=(0.2, 0.45, 0.7), per_stop=4):
-    """A uniform surface through a sensor with per-pixel scale and offset, at several stops
-    (16-bit PNGs, one sub-folder per stop), as in tests/test_enhance_noise_aware.py."""
-    scale = (1 + rng.normal(0, 0.05, (h, w))).astype(np.float32)
-    offset = rng.normal(0, 0.01, (h, w)).astype(np.float32)
-    stops = []
-    for k, level in enumerate(levels):
-        stack = []
-        for i in range(per_stop):
-            v = scale * (level + rng.normal(0, 0.01, (h, w))) + offset
-            path = folder / f"stop{k}" / f"{i}.png"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(path), np.clip(np.rint(v * 65535), 0, 65535).astype(np.uint16))
-            stack.append(path)
-        stops.append(stack)
-    return stops, scale
 
 
 def test_calibrate_sensor_noise_operator_writes_the_cores_calibration_and_uses_it(empty_blend, tmp_path):

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
+from tests.helpers import last_json, run_cli
 from uw_addon.enhance import quality
 from uw_addon.enhance.features import sift_features, verified_matches
 

@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-from conftest import last_json, run_cli
+from tests.helpers import last_json, run_cli
 from uw_addon import deps, import_model
 from uw_addon.io import ply
 from uw_addon.blender import import_scene

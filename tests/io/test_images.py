@@ -11,13 +11,14 @@ import cv2
 import numpy as np
 import pytest
 
-from test_enhance import exif_block, jpeg_with_exif
+from tests.helpers import ROOT
+from tests.synthetic.photo_files import exif_block, jpeg_with_exif
 from uw_addon.io import exif
 from uw_addon.enhance.options import EnhanceOptions
 from uw_addon.enhance.batch import enhance_batch
 from uw_addon.io.images import ImageError, image_size, read_image, read_photo
 
-POOL = Path(__file__).resolve().parent.parent / "samples" / "pool" / "images"
+POOL = ROOT / "samples" / "pool" / "images"
 
 
 def pool_photo(index=0):

@@ -4,7 +4,7 @@ import tomllib
 
 import pytest
 
-from conftest import run_cli
+from tests.helpers import run_cli
 from uw_addon import config
 from uw_addon.cli import build_parser
 
@@ -61,7 +61,7 @@ def test_a_bad_config_is_refused_naming_the_key_and_line(tmp_path, text, named):
 def test_a_shading_no_material_has_is_refused_before_any_stage(tmp_path):
     """A config's shading is a string to TOML; one the Blender stage does not know is refused at
     the start, not after hours of work in the last stage."""
-    from conftest import ROOT
+    from tests.helpers import ROOT
     cfg = tmp_path / "run.toml"
     cfg.write_text('[pipeline]\nshading = "flat"\n')
     out = tmp_path / "out"

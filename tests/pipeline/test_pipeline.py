@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-from conftest import ROOT, last_json, run_cli
+from tests.helpers import ROOT, last_json, run_cli
 
 pytestmark = pytest.mark.slow  # the whole chain runs, about 30 s
 
@@ -241,7 +241,7 @@ def test_the_terminal_summary_gives_each_stage_its_figures_and_time_and_the_file
 
 
 def test_on_a_terminal_the_bar_names_each_stage_and_the_summary_ends_the_run(pipeline_run):
-    from conftest import run_cli_on_terminal
+    from tests.helpers import run_cli_on_terminal
     out, summary = pipeline_run
     # The same run again: every stage is up to date, so this takes seconds.
     code, stdout, terminal = run_cli_on_terminal("pipeline", out.parent / "images", "--out", out, "--page-size",

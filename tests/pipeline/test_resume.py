@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, last_json, run_cli
+from tests.helpers import ROOT, last_json, python_env, run_cli
 from uw_addon.resume import RECORDS, Resume, snapshot, source_stats
 
 
@@ -160,7 +160,7 @@ def test_a_stage_that_raises_is_failed_with_its_error(tmp_path):
 
 def test_a_cancelled_stage_is_failed_cancelled(pool_small, tmp_path):
     """The panel's cancel (SIGTERM to the CLI) inside the reconstruct stage."""
-    from conftest import interrupt_cli
+    from tests.helpers import interrupt_cli
     from uw_addon.pipeline import PipelineOptions
     from uw_addon.resume import stage_states
     out = tmp_path / "out"
@@ -264,10 +264,9 @@ def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finis
     out, summary, files = finished
     recorded = comparable(json.loads((out / "summary.json").read_text()))  # earlier tests re-ran stages
     low, high = INSIDE[stage]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     child = subprocess.Popen([sys.executable, "-m", "uw_addon", "pipeline", str(photos), "--out", str(out),
                               *pipeline_args, "--progress-lines", "--from", stage],
-                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=python_env(), cwd=ROOT)
     killed_at, skipped_by_killed_run = None, []
     for line in child.stderr:
         if ": skipped, up to date" in line:

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from recolour_scene import (CAST, RECTS, TINTS, bgr_of, cast_pages, clipping_pages, lab_of, page_mask, photo_pages,
+from tests.synthetic.recolour_scene import (CAST, RECTS, TINTS, bgr_of, cast_pages, clipping_pages, lab_of, page_mask, photo_pages,
                             textured_object)
 
 REAL_PHOTO = "underwater/single/uieb_waternet_616.png"  # 1280x720 reef, strong blue cast (b about -17)
@@ -437,15 +437,15 @@ def test_the_lock_is_refused_while_held_and_free_once_its_holder_is_killed(tmp_p
     import subprocess
     import sys
 
-    from conftest import ROOT
+    from tests.helpers import python_env
     from uw_addon.recolour.backup import _locked
     from uw_addon.recolour.options import LOCK, RecolourError
-    code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r})\n"
+    code = ("import time\n"
             "from pathlib import Path\n"
             "from uw_addon.recolour.backup import _locked\n"
             f"with _locked(Path({str(tmp_path)!r})):\n"
             "    print('HOLDING', flush=True); time.sleep(120)\n")
-    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=python_env())
     try:
         assert child.stdout.readline().strip() == "HOLDING"
         with pytest.raises(RecolourError, match=f"another recolour or restore \\(process {child.pid}\\)"):

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import ROOT, last_json, run_cli
-from recolour_scene import RECTS, cast_pages, lab_of, page_mask, textured_object
+from tests.helpers import last_json, python_env, run_cli
+from tests.synthetic.recolour_scene import RECTS, cast_pages, lab_of, page_mask, textured_object
 
 
 def sha(path):
@@ -108,7 +108,6 @@ def test_killed_half_way_leaves_no_texture_half_written_and_originals_restorable
     paths, originals = page_files(tmp_path, pages)
     _run_killed_child(f"""
         import os, signal, sys
-        sys.path.insert(0, {str(ROOT)!r})
         from uw_addon.progress import Progress
         from uw_addon.recolour import RecolourOptions, TexturePage, recolour
         def die(fraction, message):
@@ -271,7 +270,7 @@ def test_restore_touches_only_the_selected_objects_textures(scene):
 
 def _run_killed_child(code: str):
     done = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
-                          timeout=120)
+                          timeout=120, env=python_env())
     assert done.returncode == -signal.SIGKILL, done.stderr
     return done
 
@@ -284,7 +283,6 @@ def test_killed_after_the_first_replace_a_rerun_keeps_the_true_originals(tmp_pat
     # Fault injection in the child only: os.replace kills the process after the first texture replace.
     _run_killed_child(f"""
         import os, signal, sys
-        sys.path.insert(0, {str(ROOT)!r})
         from uw_addon.recolour import RecolourOptions, TexturePage, recolour
         real_replace = os.replace
         def replace(source, destination):
@@ -321,7 +319,6 @@ def test_a_second_concurrent_recolour_is_refused_and_a_dead_runs_lock_is_taken_o
     backup = tmp_path / "uw_recolour_backup"
     code = textwrap.dedent(f"""
         import os, sys, time
-        sys.path.insert(0, {str(ROOT)!r})
         from uw_addon.progress import Progress
         from uw_addon.recolour import RecolourOptions, TexturePage, recolour
         def pause(fraction, message):
@@ -331,7 +328,7 @@ def test_a_second_concurrent_recolour_is_refused_and_a_dead_runs_lock_is_taken_o
         paths = {[str(p) for p in paths]!r}
         recolour([TexturePage(os.path.basename(p), path=p) for p in paths], RecolourOptions(), Progress(pause))
     """)
-    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=python_env())
     try:
         assert child.stdout.readline().strip() == "HOLDING"
         assert (backup / LOCK).read_text().strip() == str(child.pid)
@@ -468,7 +465,6 @@ def _kill_after_replace(textures, kill_after: int, run_code: str):
     the exact step, and no hook in the product)."""
     head = f"""
         import os, signal, sys
-        sys.path.insert(0, {str(ROOT)!r})
         textures, kill_after = {sorted(map(str, textures))!r}, {kill_after}
         real_replace, replaced = os.replace, []
         def replace(source, destination, *args, **kwargs):

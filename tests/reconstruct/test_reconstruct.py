@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import interrupt_cli, last_json, run_cli
+from tests.helpers import interrupt_cli, last_json, run_cli
 from uw_addon.cli import build_parser
 from uw_addon.commands.reconstruct import options_from_args, to_argv
 from uw_addon.deps import pycolmap as _pycolmap

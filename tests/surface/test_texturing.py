@@ -5,36 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.synthetic.plane_scene import look_at, render_plane_photo, surface_colour
 from uw_addon.geometry.camera import Camera
 from uw_addon.geometry.raster import rasterise_page
 from uw_addon.surface.texture import TextureOptions, texture_mesh, write_obj
-
-
-def surface_colour(x, y):
-    """The ground truth: a smooth colour pattern on the plane z = 0 (BGR, 0..255)."""
-    return np.stack([128 + 90 * np.sin(2.1 * x), 128 + 90 * np.cos(1.7 * y),
-                     128 + 60 * np.sin(1.3 * (x + y))], axis=-1)
-
-
-def render_plane_photo(camera_K, R, t, width, height):
-    """What a pinhole camera sees of the plane: back-project each pixel centre to z = 0."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    rays_cam = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], axis=-1) @ np.linalg.inv(camera_K).T
-    rays = rays_cam @ R  # to world (R is cam_from_world)
-    centre = -R.T @ t
-    s = -centre[2] / rays[..., 2]
-    points = centre + rays * s[..., None]
-    return np.clip(np.rint(surface_colour(points[..., 0], points[..., 1])), 0, 255).astype(np.uint8)
-
-
-def look_at(centre, target):
-    forward = target - centre
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 1.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    R = np.stack([right, down, forward])  # rows: camera x (right), y (down), z (forward)
-    return R, -R @ centre
 
 
 def plane_mesh(n=24, extent=2.0):
@@ -547,10 +521,7 @@ def test_seams_blend_into_the_photo_across_them_over_the_strip_only(tmp_path):
     """Two photos of the plane two stops apart, left unlevelled: the seam between their patches
     shows the whole step; blended, both sides at the seam show nearly the same colour, and
     texels farther than the strip from every seam keep their own photo's colour exactly."""
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import texture_truth as tt
+    from tests.synthetic import texture_truth as tt
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     cameras = _photos(tmp_path, K, [(-0.9, 0.0, 4.0), (0.9, 0.0, 4.0)], [(1.0, 1.0, 1.0), (3.0, 3.0, 3.0)])
     vertices, faces = plane_mesh(40, 1.6)
@@ -654,14 +625,13 @@ TRUTH_OPTIONS = dict(page_size=2048, max_pages=2)
 
 @pytest.fixture(scope="session")
 def texture_truth(tmp_path_factory):
-    """The rendered survey (tests/texture_truth.py) textured today's way (each face its most
+    """The rendered survey (tests/synthetic/texture_truth.py) textured today's way (each face its most
     square-on photo, no levelling) and the new way, both rendered from the held-out viewpoints."""
-    import sys
     import time
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
     import bpy
-    import texture_truth as tt
+
+    from tests.synthetic import texture_truth as tt
     started = time.perf_counter()
     scene = tt.make_scene(tmp_path_factory.mktemp("texture_truth"))
     results = tt.compare(bpy, scene, {

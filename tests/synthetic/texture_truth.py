@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-import dense_truth as dt
+from . import dense_truth as dt
 
 TEXTURE_SIZE = 1024
 HELD_OUT = (  # (centre, target, up hint): between the survey's strips and stations, and oblique

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-import trim_synthetic as ts
-from trim_synthetic import grid, noisy_survey, seam_split_model, sheets_survey, survey  # noqa: F401 (fixtures)
+from tests.synthetic import trim_scene as ts
+from tests.synthetic.trim_scene import grid, noisy_survey, seam_split_model, sheets_survey, survey  # noqa: F401 (fixtures)
 
 from uw_addon import trim
 from uw_addon.geometry.camera import Camera, intrinsics
