@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_dense.py [--skip-truth] [--skip-real] [--only sceaux|pool]
 
-1. Ground truth (tests/dense_truth.py): the rendered dive survey (24 views, true
+1. Ground truth (tests/synthetic/dense_truth.py): the rendered dive survey (24 views, true
    cameras, Blender's Z pass). Prints the generation time, today's sparse Poisson
    mesh scored Tanks-and-Temples style at 4 ground pixels (raw with its cocoon,
    trimmed as the pipeline trims, and the sparse points), and, when uw_addon.dense
@@ -24,7 +24,7 @@ precision 0.921, completeness 0.812; fused points alone 0.766): by the number of
 a true surface sample, the fused points reach 14% of what exactly 2 cameras see (13% of the
 surface), 58% at 3 (16%), 72% at 4-5 (14%), 91% at 6-8 and 98-100% above. Of the 2-camera
 surface, 42% lies in photo pairs that are not each other's sources, because the truth
-workspace matches only pairs sharing 25% of their view (tests/dense_truth.py), so they share no
+workspace matches only pairs sharing 25% of their view (tests/synthetic/dense_truth.py), so they share no
 sparse point; in the linked pairs 21% is reached: grazing far-field seabed, where the
 photometric maps have a value on 43% of the pixels and a right one (within 1%) on 23%. Tried on
 the same run, none moving F by more than 0.01: fusion's normal tolerance 10 -> 25 degrees and its
@@ -58,10 +58,9 @@ DATASETS = ROOT.parent / "shared" / "datasets"
 TOLERANCE_PX = 4.0
 TARGETS = {"median_relative_error": 0.01, "fill": 0.80, "f_score": 0.90}
 
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # a bench script, run from the repository: not extension code
+from tests.synthetic import dense_truth as dt  # noqa: E402
 
-import dense_truth as dt  # noqa: E402
-
+from tests.synthetic.views import between_view, view_camera  # noqa: E402
 from uw_addon.dense.stage import DenseOptions, run_dense  # noqa: E402
 
 
@@ -110,46 +109,6 @@ CASES = {
     "sceaux": (DATASETS / "sceaux_castle" / "images", dict(matcher="exhaustive", max_image_size=1600)),
     "pool": (DATASETS / "underwater" / "multiview_subvo_pool", dict(matcher="sequential")),
 }
-
-
-def between_view(model):
-    """(Blender matrix_world, lens in mm for a 36 mm sensor, width, height) of a viewpoint
-    halfway between the two registered cameras nearest each other in the middle of the
-    name order: centres averaged, rotations slerped. Rendering there shows the mesh as
-    a photo would, but from a place no photo was taken."""
-    from scipy.spatial.transform import Rotation, Slerp
-    images = sorted(model.images.values(), key=lambda image: image.name)
-    middle = len(images) // 2
-    a, b = images[max(middle - 1, 0)], images[middle]
-    centre = (a.center + b.center) / 2
-    rotations = Rotation.from_matrix([a.rotation.T, b.rotation.T])  # camera to world
-    c2w = Slerp([0.0, 1.0], rotations)(0.5).as_matrix()
-    matrix = np.eye(4)
-    matrix[:3, :3] = c2w @ np.diag([1.0, -1.0, -1.0])  # COLMAP (right, down, forward) to Blender's
-    matrix[:3, 3] = centre
-    camera = model.cameras[a.camera_id]
-    fx = camera.focal[0]
-    return matrix, fx / camera.width * 36.0, camera.width, camera.height, (a.name, b.name)
-
-
-def view_camera(scene, view, extent: float, width: int):
-    """The scene's camera at ``view`` (:func:`between_view`), clipping for a model of ``extent``,
-    and a Workbench render ``width`` pixels wide in the photos' aspect."""
-    import bpy
-    from mathutils import Matrix
-    matrix, lens, photo_width, photo_height, _ = view
-    data = bpy.data.cameras.new("between")
-    data.lens, data.sensor_width, data.sensor_fit = lens, 36.0, "HORIZONTAL"
-    data.clip_start, data.clip_end = extent * 1e-3, extent * 10
-    camera = bpy.data.objects.new("between", data)
-    camera.matrix_world = Matrix(matrix.tolist())
-    scene.collection.objects.link(camera)
-    scene.camera = camera
-    scene.render.engine = "BLENDER_WORKBENCH"
-    scene.render.resolution_x = width
-    scene.render.resolution_y = int(round(photo_height * width / photo_width))
-    scene.render.resolution_percentage = 100
-    scene.render.image_settings.file_format = "PNG"
 
 
 def render_mesh(vertices, faces, colors, view, path):

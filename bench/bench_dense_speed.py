@@ -2,7 +2,7 @@
 
 Two workloads:
 
-* synthetic: the analytic ball-on-ground scene of tests/test_dense_stereo.py (6
+* synthetic: the analytic ball-on-ground scene of tests/synthetic/ball_scene.py (6
   views, 640x480, exact depth): run_dense end to end (2 workers), then per map the
   median relative depth error where the map has a value, and the share of the
   ball's pixels filled, for the raw ("photometric") and checked ("geometric") maps.
@@ -16,12 +16,12 @@ Seconds per megapixel are of the ORIGINAL photos: wall time of run_dense over th
 photos' total pixels. CPU seconds (this process and its workers) are printed as
 well, because the 2-core machine is shared and wall times move from run to run.
 
-Anchor: ``pyarchinit-photogrammetry-core==0.5.0`` (``bench/requirements.txt``; or ``--anchor
-DIR`` with it installed there) runs its ``patchmatch_depth`` on the synthetic middle view at
+Anchor: ``pyarchinit-photogrammetry-core==0.5.0`` (``bench/requirements.txt``; or installed in
+a folder named by ``PYTHONPATH``) runs its ``patchmatch_depth`` on the synthetic middle view at
 the medium map size, beside our plane sweep on the same view. Growth: the medium run on
 10 and 40 photos (``--growth``), seconds per photo and the ratio.
 
-    .venv/bin/python bench/bench_dense_speed.py [--quality low,medium,high] [--real] [--anchor DIR]
+    .venv/bin/python bench/bench_dense_speed.py [--quality low,medium,high] [--real]
 """
 
 from __future__ import annotations
@@ -30,14 +30,11 @@ import argparse
 import json
 import resource
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
 import cv2  # noqa: E402,F401  (before pycolmap)
 import numpy as np  # noqa: E402
@@ -59,7 +56,7 @@ def timed_run(dense, quality, jobs):
 
 
 def synthetic(quality, jobs, work):
-    import test_dense_stereo as T
+    from tests.synthetic import ball_scene as T
     from uw_addon.dense import maps, stereo
     dense = work / f"synthetic_{quality}"
     K, poses, names = T.make_scene(dense)
@@ -111,7 +108,7 @@ def growth(counts, quality, jobs, work):
     neighbours are bounded, so the time must grow linearly with the photos. (Spreading a
     fixed arc over more photos instead changes each photo's work: at 10 photos 18 degrees
     apart a photo has 2-4 usable sources, at 40 it has the preset's 8.)"""
-    import test_dense_stereo as T
+    from tests.synthetic import ball_scene as T
     rows = []
     for count in counts:
         dense = work / f"growth_{count}"
@@ -128,12 +125,10 @@ def growth(counts, quality, jobs, work):
             "photo_ratio": round(last["photos"] / first["photos"], 2)}
 
 
-def anchor(anchor_dir, work):
+def anchor(work):
     """pyarchinit's patchmatch_depth on the synthetic middle view, medium map size."""
-    if anchor_dir:
-        sys.path.insert(0, anchor_dir)
     import ppg_core
-    import test_dense_stereo as T
+    from tests.synthetic import ball_scene as T
     from uw_addon.dense import neighbours, stereo
     dense = work / "anchor"
     K, poses, names = T.make_scene(dense)
@@ -174,8 +169,6 @@ def main():
     parser.add_argument("--quality", default="low,medium,high")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--real", action="store_true", help="also the real 5-photo workspace")
-    parser.add_argument("--anchor", help="folder with ppg_core installed (default: the venv's, from "
-                                         "bench/requirements.txt)")
     parser.add_argument("--growth", default="10,40", help="photo counts for the growth run ('' to skip)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_dense_") as tmp:
@@ -188,7 +181,7 @@ def main():
             print(json.dumps(growth([int(n) for n in args.growth.split(",")], "medium", args.jobs, work)),
                   flush=True)
         try:
-            print(json.dumps(anchor(args.anchor, work)), flush=True)
+            print(json.dumps(anchor(work)), flush=True)
         except ImportError:
             print(json.dumps({"workload": "anchor", "skipped": "ppg_core is not installed: "
                               ".venv/bin/pip install -r bench/requirements.txt"}), flush=True)

@@ -19,13 +19,11 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
 os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's per-image log lines drown the figures
 
 import cv2  # noqa: E402,F401  (before anything can load pycolmap)

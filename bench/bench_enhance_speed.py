@@ -24,13 +24,11 @@ import concurrent.futures as futures
 import multiprocessing
 import resource
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
 
 import cv2  # noqa: E402  (before anything can load pycolmap)
 import numpy as np  # noqa: E402

@@ -53,13 +53,12 @@ print(json.dumps({"seconds": seconds, "cpu": time.process_time() - cpu,
 
 _END_TO_END = """
 import json, resource, sys, time
-sys.path[:0] = [sys.argv[1], sys.argv[1] + '/tests']
 import cv2, bpy
-from recolour_scene import textured_object
+from tests.synthetic.recolour_scene import textured_object
 from uw_addon.blender.textures import recolour_objects
 from uw_addon.progress import Progress
 from uw_addon.recolour import RecolourOptions
-paths = sys.argv[2:]
+paths = sys.argv[1:]
 phases, last = {}, [None, 0.0]
 def phase(fraction, message):  # wall time per kind of step ("measuring", "recolouring", ...)
     now = time.perf_counter()
@@ -111,7 +110,7 @@ def main(argv=None):
                 subprocess.run([sys.executable, "-c", _MAKE, str(args.size), str(path), str(k)], check=True)
         load_before = os.getloadavg()[0]
         floor = _child(_FLOOR, *paths)
-        run = _child(_END_TO_END, ROOT, *paths)
+        run = _child(_END_TO_END, *paths)
         load_after = os.getloadavg()[0]
         for path in folder.glob("*.floor.*"):
             path.unlink()

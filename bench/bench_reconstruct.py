@@ -22,7 +22,6 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
 
 import cv2  # noqa: E402,F401  (before anything can load pycolmap)
 

@@ -1,6 +1,6 @@
 """Benchmark (issue 11): what each sparse quality buys once the dense stage carries the detail.
 
-On the rendered dive survey of tests/dense_truth.py (24 views with known cameras and a known
+On the rendered dive survey of tests/synthetic/dense_truth.py (24 views with known cameras and a known
 surface), each sparse quality (``--sparse-quality``: COLMAP's SIFT defaults, or native size
 with twice the keypoints and matches) reconstructs the renders from scratch (real SfM, no
 known poses); the model is aligned to the truth by a similarity on the camera centres
@@ -12,7 +12,7 @@ precision / completeness / F at 4 ground pixels; then the ratio of "detail" to "
 The renders are given to SfM as a camera would give them: JPEG (quality 95) with the EXIF
 focal length (FocalLength 28 mm, FocalLengthIn35mmFilm 27, from which pycolmap 4.2 takes its
 prior over the diagonals, 27 / 43.27 x 800 = 499 px, as its database shows; the truth 498 px). Without it COLMAP starts from 1.2 x 640 = 768 px,
-54% off. The seabed's texture must not repeat inside the survey: with tests/dense_truth.py's 3
+54% off. The seabed's texture must not repeat inside the survey: with tests/synthetic/dense_truth.py's 3
 repeats over 20 m the survey's 7 m sees one period, so photos of its two ends look alike, and SfM
 linked them (24/24 registered at 0.63 px, yet a 178-degree rotation error and no similarity
 fitting the true centres: RMS 2.2 m over a 7 m survey); this bench renders the scene with 1.
@@ -42,12 +42,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # a bench script, run from the repository
 
 import cv2  # noqa: E402,F401  (before pycolmap: uw_addon/deps.py)
 import numpy as np  # noqa: E402
 
-import dense_truth as dt  # noqa: E402
+from tests.synthetic import dense_truth as dt  # noqa: E402
 from uw_addon.dense.stage import DenseOptions, run_dense  # noqa: E402
 from uw_addon.io.colmap import read_model  # noqa: E402
 from uw_addon.io.ply import read_ply  # noqa: E402
@@ -85,7 +84,7 @@ def pose_errors(model, truth, transform):
 
 def photos_with_exif(truth, folder) -> Path:
     """The renders as JPEG photos with the EXIF focal length of the rendering camera."""
-    from test_enhance import exif_block, jpeg_with_exif
+    from tests.synthetic.photo_files import exif_block, jpeg_with_exif
     folder.mkdir(parents=True, exist_ok=True)
     focal_35mm = int(round(dt.LENS_MM / dt.SENSOR_MM * 35))
     block = exif_block(make="Blender", model="survey camera", focal=(int(dt.LENS_MM), 1),

@@ -4,7 +4,7 @@
                                   [--dense-work bench/out/dense/work] [--faces 1000000]
                                   [--photos 45] [--photo-size 4000x3000] [--pages 4] [--page-size 8192]
 
-1. The synthetic survey (tests/texture_truth.py: Blender renders of a textured scene, photos
+1. The synthetic survey (tests/synthetic/texture_truth.py: Blender renders of a textured scene, photos
    +-1 EV and +-10% per channel apart, 3 held-out viewpoints): PSNR on the covered pixels of
    the held-out renders (after a per-channel gain and offset fit), the seam step (mean
    |difference| of both sides' mean colour along each seam edge), faces without a photo and
@@ -105,9 +105,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-# A bench script, run from the repository: not extension code.
-sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
-
 import cv2  # noqa: E402  (before pycolmap and bpy: uw_addon/deps.py)
 import numpy as np  # noqa: E402
 
@@ -132,7 +129,7 @@ def load_before():
 
 def synthetic(folder: Path) -> None:
     import bpy
-    import texture_truth as tt
+    from tests.synthetic import texture_truth as tt
     from uw_addon.surface.texture import TextureOptions
     options = dict(page_size=2048, max_pages=2)
     scene = tt.make_scene(folder)
@@ -162,7 +159,7 @@ def synthetic(folder: Path) -> None:
 
 def plane_photos(folder: Path, n_photos: int, width: int, height: int, extent):
     """Nadir-ish photos of the z = 0 plane over ``extent`` (x0, x1, y0, y1), a lawnmower grid."""
-    from test_texturing import look_at, render_plane_photo
+    from tests.synthetic.plane_scene import look_at, render_plane_photo
 
     from uw_addon.geometry.camera import Camera
     folder.mkdir(parents=True, exist_ok=True)
@@ -196,7 +193,7 @@ def grid_mesh(faces: int, extent):
     # slow here: 200k faces took 112 s (1 mm) and 137 s (5 mm) to unwrap at load 5-12; at 1M faces
     # with 5 mm it had not finished after 16 CPU minutes. In pieces of 40k faces, packed at 2048
     # (TextureOptions.unwrap_piece_faces, pack_resolution), 1M faces unwrapped in 61 s.
-    import dense_truth as dt
+    from tests.synthetic import dense_truth as dt
     relief = dt.seabed_height(gx, gy) + 0.001 * np.random.default_rng(0).standard_normal(gx.shape)
     vertices = np.stack([gx.ravel(), gy.ravel(), relief.ravel()], axis=1)
     idx = np.arange(n * n).reshape(n, n)
@@ -313,9 +310,9 @@ def on_pages(textured):
 
 def render_obj(obj_path: Path, view, path: Path, width: int = 1000):
     """A Workbench render (TEXTURE colour, FLAT light: the pages as they are) of an OBJ from ``view``
-    (bench_dense.between_view's (matrix, lens, width, height, names))."""
+    (tests.synthetic.views.between_view's (matrix, lens, width, height, names))."""
     import bpy
-    from bench_dense import view_camera
+    from tests.synthetic.views import view_camera
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     # The OBJ holds the model's own coordinates: no axis conversion (the importer's default turns Y up).
@@ -339,8 +336,8 @@ def render_obj(obj_path: Path, view, path: Path, width: int = 1000):
 
 
 def real_data(args) -> None:
-    import texture_truth as tt
-    from bench_dense import between_view
+    from tests.synthetic import texture_truth as tt
+    from tests.synthetic.views import between_view
 
     from uw_addon.io.colmap import read_model
     from uw_addon.surface.texture import TextureOptions, texture_mesh, write_obj

@@ -10,7 +10,7 @@ run in the same process on the same arrays, beside the current one.
    labelled by the distance from their centroid to the TRUE surface. Prints the
    area-weighted precision and recall of the removed faces and the kept share of
    the true surface (targets: >= 0.97, >= 0.97, >= 99%).
-2. Sheets: a hull standing over an unseen gap on a seabed (tests/trim_synthetic.py),
+2. Sheets: a hull standing over an unseen gap on a seabed (tests/synthetic/trim_scene.py),
    150k points, Poisson bridging hull and seabed with sheets; each face labelled by 16
    points of its area against the true surfaces; uniform points, then a seabed sampled
    1.5x sparser than the hull. Points only and points+cameras (targets >= 0.98 each).
@@ -26,7 +26,6 @@ run in the same process on the same arrays, beside the current one.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -40,20 +39,11 @@ OUT = ROOT / "bench" / "out" / "trim"
 DATASETS = ROOT.parent / "shared" / "datasets"
 
 
-def _load(name, path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-sys.path.insert(0, str(ROOT))  # a bench script, run from the repository: not extension code
+from tests.synthetic import trim_scene as ts  # noqa: E402
 from uw_addon import trim  # noqa: E402
 from uw_addon.blender import trim as blender_trim  # noqa: E402
 from uw_addon.geometry.mesh import face_geometry  # noqa: E402
 
-ts = _load("trim_synthetic", ROOT / "tests" / "trim_synthetic.py")
 TODAY = "64c0289"  # the trim before issue 13
 
 

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT)]  # a bench script, run from the repository: not extension code
 
 import cv2  # noqa: E402  (before pycolmap and bpy: uw_addon/deps.py)
 import numpy as np  # noqa: E402

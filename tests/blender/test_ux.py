@@ -135,7 +135,7 @@ def test_sub_panels_per_stage_in_pipeline_order_with_closed_advanced(empty_blend
     assert advanced and all(cls.bl_label == "Advanced" and "DEFAULT_CLOSED" in cls.bl_options for cls in advanced)
 
     lines = ["# The sidebar's panels", "",
-             "Written by `tests/test_blender_ux.py` (background Blender, default settings): the panel tree",
+             "Written by `tests/blender/test_ux.py` (background Blender, default settings): the panel tree",
              "and what each panel draws, in order. Closed panels are marked.", ""]
     main_props = 0
     for cls, depth in tree:

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.synthetic.recolour_scene import (CAST, RECTS, TINTS, bgr_of, cast_pages, clipping_pages, lab_of, page_mask, photo_pages,
-                            textured_object)
+from tests.synthetic.recolour_scene import (CAST, RECTS, TINTS, bgr_of, cast_pages, clipping_pages, lab_of, page_mask,
+                                            photo_pages, textured_object)
 
 REAL_PHOTO = "underwater/single/uieb_waternet_616.png"  # 1280x720 reef, strong blue cast (b about -17)
 
