@@ -58,17 +58,24 @@ def test_work_in_a_child_process_returns_raises_crashes_and_is_killed_on_cancel(
     import time
 
     from uw_addon.progress import Cancelled, Progress, run_in_child
+    started = time.monotonic()
     assert run_in_child(pow, (2, 10), Progress()) == 1024
+    round_trip = time.monotonic() - started  # a child started, run and joined, on this machine's load
     with pytest.raises(ValueError, match="x.jpg"):
         run_in_child(int, ("x.jpg",), Progress())
     with pytest.raises(RuntimeError, match="signal 6"):
         run_in_child(os.abort, (), Progress())
-    progress = Progress()
-    threading.Timer(1.0, progress.cancel).start()
-    started = time.monotonic()
+    progress, cancelled_at = Progress(), []
+
+    def cancel():
+        cancelled_at.append(time.monotonic())
+        progress.cancel()
+
+    threading.Timer(1.0, cancel).start()
     with pytest.raises(Cancelled):
         run_in_child(time.sleep, (60,), progress)
-    assert time.monotonic() - started < 3
+    stopped = time.monotonic() - cancelled_at[0]
+    assert stopped < round_trip + 1.0, (stopped, round_trip)  # killed, not waited for; 1 s for the polls
 
 
 def test_machine_progress_lines_round_trip():

@@ -53,12 +53,20 @@ def test_cancel_terminates_a_silent_child_at_once(extension):
     import threading
     import time
     from uw_photogrammetry.operators.jobs import run_child
-    progress = Progress()
-    threading.Timer(1.0, progress.cancel).start()
     started = time.monotonic()
+    assert run_child([sys.executable, "-c", "print('{\"ok\": 1}')"], Progress(), name="quick") == {"ok": 1}
+    round_trip = time.monotonic() - started  # a child started, read and reaped, on this machine's load
+    progress, cancelled_at = Progress(), []
+
+    def cancel():
+        cancelled_at.append(time.monotonic())
+        progress.cancel()
+
+    threading.Timer(1.0, cancel).start()
     with pytest.raises(Cancelled):
         run_child([sys.executable, "-c", "import time; time.sleep(120)"], progress, name="sleep")
-    assert time.monotonic() - started < 8
+    stopped = time.monotonic() - cancelled_at[0]
+    assert stopped < round_trip + 1.0, (stopped, round_trip)  # terminated, not waited for; 1 s for the polls
 
 
 def test_a_crashed_child_is_an_error_naming_the_signal(extension):

@@ -9,14 +9,17 @@ from tests.helpers import last_json, run_cli
 from tests.synthetic.trim_scene import survey  # noqa: F401 (fixture)
 
 
-GROUPS = ("enhance", "reconstruct", "import_model", "trim", "recolour", "pipeline")
 RECORDED = ("last_summary", "fpn_file", "directory")  # what a finished run records for the panel
 
 
 def settings_off_default(bpy):
-    """The scene's uw settings that differ from their defaults, as (group, name, value)."""
+    """The scene's uw settings (every group of them) that differ from their defaults, as
+    (group, name, value)."""
     changed = []
-    for group_name in GROUPS:
+    groups = [prop.identifier for prop in bpy.context.scene.uw.bl_rna.properties
+              if prop.type == "POINTER" and prop.identifier != "rna_type"]
+    assert groups
+    for group_name in groups:
         group = getattr(bpy.context.scene.uw, group_name)
         for prop in group.bl_rna.properties:
             name = prop.identifier

@@ -6,10 +6,11 @@ import sys
 from tests.helpers import ROOT, run_cli
 
 
-def test_help_lists_all_six_stages():
+def test_help_lists_every_stage():
+    from uw_addon.cli import STAGES
     result = run_cli("--help")
     assert result.returncode == 0, result.stderr
-    for stage in ("enhance", "reconstruct", "import", "trim", "recolour", "pipeline"):
+    for stage, _module in STAGES:
         assert f"    {stage} " in result.stdout or f"    {stage}\n" in result.stdout, stage
 
 

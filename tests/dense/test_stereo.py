@@ -128,9 +128,12 @@ def test_cancel_leaves_whole_maps_and_rerun_reuses_them(scene):
             progress.cancel()
 
     progress = Progress(on_update)
+    started = time.monotonic()
     with pytest.raises(Cancelled):
         run_dense(dense, DenseOptions(quality="medium", jobs=2), progress)
-    assert time.monotonic() - asked[0] < 5.0  # stopped within seconds
+    # Stopped once the maps under way are written: no longer than the first maps took.
+    to_cancel, stopped = asked[0] - started, time.monotonic() - asked[0]
+    assert stopped < to_cancel + 1.0, (stopped, to_cancel)
     assert leftovers(dense) == []
     raw = [n for n in names if maps.map_paths(dense, n, "photometric")[0].exists()]
     assert 1 <= len(raw) < len(names), raw

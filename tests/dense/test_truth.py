@@ -31,7 +31,7 @@ def _print(label, scores):
 
 # ----------------------------------------------------------------------------- (a) the scene itself
 
-def test_scene_is_built_quickly_with_relief_and_overlap(dense_scene, record_property):
+def test_scene_has_relief_and_overlap(dense_scene, record_property):
     truth = dense_scene
     print(f"\nscene: {len(truth.cameras)} views {dt.WIDTH}x{dt.HEIGHT}, generated in "
           + ", ".join(f"{k} {v:.1f} s" for k, v in truth.seconds.items())
@@ -48,10 +48,7 @@ def test_scene_is_built_quickly_with_relief_and_overlap(dense_scene, record_prop
     print(f"relief: {np.min(relief):.2f} to {np.max(relief):.2f} of the depth, median {np.median(relief):.2f}")
     assert 0.3 <= np.max(relief) <= 0.6 and np.median(relief) >= 0.25
     assert truth.object_masks.mean() > 0.1
-    assert truth.sparse_points > 2000
-    # About 45 s on an idle 2-core machine; a loaded one takes over twice that: only a
-    # gross bound here (the figure is printed and recorded).
-    assert truth.seconds["total"] < 300
+    assert truth.sparse_points > 2000  # the time it took is bench/bench_dense.py's figure
 
 
 def test_colmap_cameras_project_like_blender(dense_scene):

@@ -250,7 +250,9 @@ def test_a_rerun_with_nothing_changed_runs_no_stage(finished, photos):
         section = report[report.index(f'id="stage-{name}"'):].split("</section>")[0]
         assert "up to date, skipped" in section and "<table>" in section, name
     assert "report/top_view.png" in report and (out / "report" / "top_view.png").is_file()
-    assert seconds < 30, seconds  # the import of the CLI and a stat of each file (6 s here, loaded)
+    # The import of the CLI and a stat of each file: a fraction of what the stages took when they ran.
+    ran = sum(figures["seconds"] for figures in rerun["steps"].values())
+    assert seconds < ran / 3, (seconds, ran)
 
 
 # Progress fractions inside each stage (pipeline._STEPS: enhance 0-0.05, reconstruct -0.40,
