@@ -8,6 +8,13 @@ import pytest
 import cv2  # noqa: F401
 
 from tests.helpers import DATASETS, ROOT, load_extension
+# The trim surveys, here so that each is built once a session, whichever folder uses it.
+from tests.synthetic.trim_scene import noisy_survey, sheets_survey, survey  # noqa: F401 (fixtures)
+
+# Fixtures that take over about 10 s to build here (pytest --durations, the setup of the first
+# test to use one): a test that uses one is slow, or the quick tier would pay for the fixture.
+SLOW_FIXTURES = {"dense_scene", "sparse_scores", "sheets_survey", "cli_workspace", "cli_run",
+                 "texture_truth", "pipeline_run", "finished"}
 
 
 @pytest.fixture(scope="session")
@@ -75,9 +82,11 @@ def browser(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """The tiers that follow from a test's fixtures: real datasets, the package index."""
+    """The tiers that follow from a test's fixtures: slow ones, real datasets, the package index."""
     for item in items:
         fixtures = getattr(item, "fixturenames", ())
+        if SLOW_FIXTURES.intersection(fixtures):
+            item.add_marker(pytest.mark.slow)
         if "datasets" in fixtures:
             item.add_marker(pytest.mark.datasets)
         if "linux_zip" in fixtures:

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from tests.helpers import last_json, run_cli
-from tests.synthetic.trim_scene import survey  # noqa: F401 (fixture)
 
 
 RECORDED = ("last_summary", "fpn_file", "directory")  # what a finished run records for the panel
@@ -319,6 +318,7 @@ def test_reconstruct_with_import_builds_what_the_cli_builds(untouched, pool_smal
     assert_same_import(imported, imported_figures(bpy))
 
 
+@pytest.mark.slow
 def test_pipeline_with_arguments_runs_what_the_cli_runs(untouched, pool_small, tmp_path):
     """The CLI, run after the operator on its output folder with the same options, finds every
     stage's record up to date (a record holds the stage's options: one the operator ignored

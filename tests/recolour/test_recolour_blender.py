@@ -195,6 +195,7 @@ def test_operators_recolour_then_restore(scene):
     assert all(p.read_bytes() == originals[p] for p in paths)
 
 
+@pytest.mark.slow
 def test_cli_recolour_json_and_restore(scene, tmp_path):
     bpy, obj, paths, masks = scene
     originals = {p: p.read_bytes() for p in paths}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from tests.synthetic import trim_scene as ts
-from tests.synthetic.trim_scene import grid, noisy_survey, seam_split_model, sheets_survey, survey  # noqa: F401 (fixtures)
+from tests.synthetic.trim_scene import grid, seam_split_model
 
 from uw_addon import trim
 from uw_addon.geometry.camera import Camera, intrinsics

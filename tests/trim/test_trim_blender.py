@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from tests.synthetic import trim_scene as ts
 from tests.helpers import last_json, run_cli
-from tests.synthetic.trim_scene import survey  # noqa: F401 (fixture)
 
 from uw_addon.blender import trim as blender_trim
 from uw_addon.geometry.mesh import face_geometry
