@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from uw_addon.surface.meshing import MeshOptions, estimate_normals, poisson_mesh
 
@@ -35,6 +36,7 @@ def test_normals_face_the_cameras_and_the_true_surface():
     assert np.percentile(cosine, 5) > 0.98
 
 
+@pytest.mark.slow  # 3.5 s on a quiet machine, 12 to 57 s on a shared one
 def test_poisson_surface_lies_on_the_sphere(tmp_path):
     rng = np.random.default_rng(2)
     points = rng.normal(size=(20000, 3))
