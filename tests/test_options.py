@@ -9,7 +9,7 @@ import math
 import types
 
 import pytest
-from conftest import ROOT, run_cli
+from tests.helpers import ROOT, run_cli
 
 from uw_addon.cli import build_parser
 from uw_addon.enhance.options import EnhanceOptions
