@@ -8,6 +8,7 @@ import struct
 import pytest
 
 from tests.helpers import ROOT, last_json, run_cli
+from uw_addon.pipeline.stages import STAGE_NAMES
 
 pytestmark = pytest.mark.slow  # the whole chain runs, about 30 s
 
@@ -216,7 +217,7 @@ def test_stills_differ_where_the_model_did(pipeline_run):
     assert np.sign(shift_b) == np.sign(cast["shift"][1]) and abs(shift_b) > 0.3 * abs(cast["shift"][1]), shift_b
 
 
-STAGES_RUN = ["enhance", "reconstruct", "dense", "surface", "blender"]
+STAGES_RUN = [name for name in STAGE_NAMES if name != "web"]  # a run without --web
 
 
 def test_the_terminal_summary_gives_each_stage_its_figures_and_time_and_the_files(pipeline_run):

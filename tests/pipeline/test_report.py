@@ -7,6 +7,7 @@ import numpy as np
 
 from uw_addon.geometry.camera import Camera, between, intrinsics, neighbouring_pair
 from uw_addon.pipeline.report import build_html, write_report
+from uw_addon.pipeline.stages import STAGE_NAMES
 
 
 class Page(HTMLParser):
@@ -29,7 +30,7 @@ class Page(HTMLParser):
         self.text.append(data)
 
 
-STAGES = ["enhance", "reconstruct", "dense", "surface", "blender"]
+STAGES = [name for name in STAGE_NAMES if name != "web"]
 
 
 def a_run(tmp_path):

@@ -17,6 +17,7 @@ import pytest
 
 from tests.helpers import ROOT, last_json, python_env, run_cli
 from uw_addon.pipeline.resume import RECORDS, Resume, snapshot, source_stats
+from uw_addon.pipeline.stages import STAGE_NAMES
 
 
 # ------------------------------------------------------------------ the records themselves
@@ -304,7 +305,7 @@ def test_a_rerun_with_nothing_changed_runs_no_stage(finished, photos):
     seconds = time.monotonic() - started
     assert result.returncode == 0, result.stderr[-3000:]
     rerun = last_json(result.stdout)
-    assert rerun["skipped"] == ["enhance", "reconstruct", "dense", "surface", "blender", "web"]
+    assert rerun["skipped"] == list(STAGE_NAMES)
     assert "enhance: skipped, up to date" in result.stderr
     assert comparable(rerun) == summary and snapshot(out) == before  # not a file rewritten
     # The report, rewritten, still has every stage's section: its figures from its record.
@@ -349,7 +350,7 @@ def test_killed_in_a_stage_then_rerun_gives_what_an_uninterrupted_run_gave(finis
     result = run_cli("pipeline", photos, "--out", out, *pipeline_args, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     rerun = last_json(result.stdout)
-    order = ["enhance", "reconstruct", "dense", "surface", "blender", "web"]
+    order = list(STAGE_NAMES)
     assert rerun["skipped"] == order[:order.index(stage)], killed_at
     # The stages neither run ran: their figures as recorded, exactly. The others ran again: their
     # figures as an uninterrupted run's, to within run-to-run variation. Besides the stage killed

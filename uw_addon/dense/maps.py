@@ -4,7 +4,7 @@ Format (COLMAP ``src/colmap/mvs/mat.h``, ``Mat<T>::Write``): an ASCII header
 ``W&H&C&`` followed directly by ``W*H*C`` little-endian float32 values, stored
 channel-planar: index ``c*W*H + row*W + col``. Depth maps have C=1, normal maps
 C=3. Verified against pycolmap 4.2.1 (``DepthMap.write``/``NormalMap.write``
-give byte-identical files; see tests/test_dense_maps.py).
+give byte-identical files; see tests/dense/test_maps.py).
 
 We write the files ourselves instead of going through ``pycolmap.NormalMap.from_array``:
 that copies an interleaved (H, W, 3) array element by element into COLMAP's planar
