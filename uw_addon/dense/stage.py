@@ -8,7 +8,8 @@ own patch match would: ``stereo/{depth,normal}_maps/<photo>.{photometric,geometr
 Order of work:
 
 1. photometric pass: one plane sweep per photo (``stereo.plane_sweep``) in a pool of
-   ``jobs`` 'spawn' processes; a worker reads only its photo and that photo's sources;
+   ``jobs`` 'spawn' processes, or as tasks on a Dask cluster (``pipeline/executor.py``);
+   a task reads only its photo and that photo's sources and writes its maps atomically;
 2. geometric pass, once all raw maps exist: each map keeps the pixels its neighbours'
    raw maps confirm (``stereo.consistent``) and gets normals from the kept depth;
 3. fusion of the geometric maps by COLMAP (``fuse.fuse``).
@@ -34,7 +35,7 @@ import numpy as np
 from ..deps import cv2 as _cv2, pycolmap as _pycolmap
 from ..io import colmap
 from ..io.files import atomic_path, stat_pair, write_synced
-from ..processes import WorkerPool
+from ..pipeline.executor import task_executor
 from ..progress import Cancelled, cancellation_token, null_progress
 from . import maps, stereo
 from .neighbours import load_views
@@ -94,8 +95,15 @@ class DenseResult:
 
 # ---------------------------------------------------------------- entry point
 
-def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> DenseResult:
+def run_dense(dense_dir, options: DenseOptions | None = None, progress=None, cluster: str | None = None
+              ) -> DenseResult:
     """Depth maps, normal maps and ``fused.ply`` for the dense workspace ``dense_dir``.
+
+    The depth maps are computed in this machine's worker processes, or with ``cluster`` (a
+    Dask scheduler's address, :mod:`uw_addon.pipeline.executor`) on that cluster's workers,
+    which must see ``dense_dir`` at the same path; the same maps either way. A scheduler that
+    cannot be reached raises :class:`~uw_addon.pipeline.executor.ClusterError` before anything
+    is written.
 
     Raises :class:`DenseError` (naming the folder) when ``images/`` or ``sparse/`` is
     missing or unreadable, or the disk lacks room for the maps; :class:`Cancelled`
@@ -136,17 +144,23 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
     usable = {n: v for n, v in views.items() if v.sources}
     result.skipped = [{"image": n, "reason": v.reason} for n, v in views.items() if not v.sources]
     _check_disk(dense, usable.values(), params)
-    for sub in ("depth_maps", "normal_maps"):
-        (dense / "stereo" / sub).mkdir(parents=True, exist_ok=True)
-    maps.write_configs(dense, {n: v.sources for n, v in usable.items()}, fusion_names=[])
-
     pycolmap = _pycolmap()
-    if pycolmap.has_cuda and options.use_cuda is not False:
-        result.method = "cuda"
-        _cuda_patch_match(dense, usable, params, progress.sub(0.0, 0.9))
-        done = [n for n in usable if maps.map_paths(dense, n, "geometric")[0].is_file()]
-    else:
-        done = _cpu_maps(dense, views, usable, params, options, progress.sub(0.0, 0.9), result)
+    cuda = pycolmap.has_cuda and options.use_cuda is not False
+    pool = _Pool(options.jobs or min(2, os.cpu_count() or 1), None if cuda else cluster)
+    if pool.address is not None:
+        pool.get()  # a scheduler that cannot be reached is said before anything is written
+    try:
+        for sub in ("depth_maps", "normal_maps"):
+            (dense / "stereo" / sub).mkdir(parents=True, exist_ok=True)
+        maps.write_configs(dense, {n: v.sources for n, v in usable.items()}, fusion_names=[])
+        if cuda:
+            result.method = "cuda"
+            _cuda_patch_match(dense, usable, params, progress.sub(0.0, 0.9))
+            done = [n for n in usable if maps.map_paths(dense, n, "geometric")[0].is_file()]
+        else:
+            done = _cpu_maps(dense, views, usable, params, pool, progress.sub(0.0, 0.9), result)
+    finally:
+        pool.close()
     result.depth_maps = len(done)
     maps.write_configs(dense, {n: v.sources for n, v in usable.items()}, fusion_names=done)
     if options.fuse and done:
@@ -199,12 +213,11 @@ def _check_disk(dense: Path, views, params) -> None:
 
 # ---------------------------------------------------------------- CPU path
 
-def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
-    """Both passes; returns the names that have geometric maps."""
+def _cpu_maps(dense, views, usable, params, pool, progress, result) -> list:
+    """Both passes, their tasks in ``pool``; returns the names that have geometric maps."""
     record_path = dense / "stereo" / RECORD
     record = _load_record(record_path)
     photo_keys = {n: _photo_key(dense, views, v, params) for n, v in usable.items()}
-    jobs = options.jobs or min(2, os.cpu_count() or 1)
     failed = {}
 
     def reusable(name, kind, key):
@@ -235,24 +248,21 @@ def _cpu_maps(dense, views, usable, params, options, progress, result) -> list:
     # Pass 1: photometric maps.
     todo = [n for n in usable if not reusable(n, "photometric", photo_keys[n])]
     tasks = [(n, (str(dense), usable[n], [views[s] for s in usable[n].sources], params)) for n in todo]
-    pool = _Pool(jobs if len(todo) > 1 else 1)
-    try:
-        _run(_photometric_job, tasks, pool, progress.sub(0.0, 0.85), finished("photometric", photo_keys),
-             "depth map")
-        # Pass 2: geometric maps, from the photometric maps of the photo and its sources.
-        # Cheap (a few remaps per photo): in the pool only if pass 1 already started it.
-        have = [n for n in usable if n not in failed]
-        geo_keys = {n: _hash([photo_keys[n], [photo_keys[s] for s in usable[n].sources if s in have],
-                              asdict(params)]) for n in have}
-        todo2 = [n for n in have if not reusable(n, "geometric", geo_keys[n])]
-        tasks = [(n, (str(dense), usable[n], [views[s] for s in usable[n].sources if s in have], params))
-                 for n in todo2]
-        if pool.executor is None:
-            pool.jobs = 1
-        _run(_geometric_job, tasks, pool, progress.sub(0.85, 1.0), finished("geometric", geo_keys),
-             "consistency check")
-    finally:
-        pool.close()
+    if len(todo) <= 1:
+        pool.jobs = 1  # no processes to start for one photo
+    _run(_photometric_job, tasks, pool, progress.sub(0.0, 0.85), finished("photometric", photo_keys), "depth map")
+    # Pass 2: geometric maps, from the photometric maps of the photo and its sources.
+    # Cheap (a few remaps per photo): in the pool only if pass 1 already started it.
+    have = [n for n in usable if n not in failed]
+    geo_keys = {n: _hash([photo_keys[n], [photo_keys[s] for s in usable[n].sources if s in have],
+                          asdict(params)]) for n in have}
+    todo2 = [n for n in have if not reusable(n, "geometric", geo_keys[n])]
+    tasks = [(n, (str(dense), usable[n], [views[s] for s in usable[n].sources if s in have], params))
+             for n in todo2]
+    if pool.executor is None:
+        pool.jobs = 1
+    _run(_geometric_job, tasks, pool, progress.sub(0.85, 1.0), finished("geometric", geo_keys),
+         "consistency check")
     result.reused = len([n for n in have if n not in todo])  # raw maps reused (the costly part)
     result.skipped += [{"image": n, "reason": r} for n, r in failed.items()]
     return [n for n in usable if n not in failed]
@@ -266,25 +276,33 @@ def _stat(path):
 
 
 class _Pool:
-    """A 'spawn' process pool made on first use (starting one costs about a second:
-    each worker imports numpy and OpenCV), shared by both passes; ``jobs`` <= 1 runs
-    in this process."""
+    """The executor of the depth-map tasks (:func:`task_executor`), made on first use (starting
+    a process pool costs about a second: each worker imports numpy and OpenCV) and shared by
+    both passes. ``jobs`` <= 1 without a cluster ``address`` runs the tasks in this process."""
 
-    def __init__(self, jobs):
+    def __init__(self, jobs, address=None):
         self.jobs = jobs
+        self.address = address
         self.executor = None
         self.stop = None
 
+    @property
+    def in_process(self) -> bool:
+        return self.address is None and self.jobs <= 1
+
     def get(self):
         if self.executor is None:
-            self.stop = multiprocessing.get_context("spawn").Event()
-            # Its workers ignore Ctrl-C: this process cancels them through ``stop``.
-            self.executor = WorkerPool(self.jobs, initializer=_worker_init, initargs=(self.stop,))
+            # The pool's workers ignore Ctrl-C: this process cancels them through ``stop``, an
+            # event they inherit; a cluster's tasks are released instead.
+            self.stop = multiprocessing.get_context("spawn").Event() if self.address is None else None
+            self.executor = task_executor(self.jobs, self.address, initializer=_worker_init,
+                                          initargs=(self.stop,))
         return self.executor
 
     def abort(self):
         if self.executor is not None:
-            self.stop.set()
+            if self.stop is not None:
+                self.stop.set()
             self.executor.shutdown(wait=True, cancel_futures=True)
             self.executor = None
 
@@ -301,7 +319,7 @@ def _run(fn, tasks, pool, progress, on_done, what):
     total = max(len(tasks), 1)
     if not tasks:
         return
-    if pool.jobs <= 1:  # in this process: cancel through the plane-sweep callback
+    if pool.in_process:  # cancel through the plane-sweep callback
         for i, (name, args) in enumerate(tasks):
             progress.update(i / total, f"{what} {i + 1}/{len(tasks)}: {name}")
             on_done(name, fn(*args, cancelled=lambda: progress.cancelled))
@@ -455,8 +473,10 @@ def _cuda_patch_match(dense, usable, params, progress) -> None:
 
 # ---------------------------------------------------------------- on a workspace
 
-def dense_workspace(workspace, options: DenseOptions | None = None, mesh_options=None, progress=None) -> dict:
-    """The dense stage on a COLMAP workspace: depth maps and fusion in ``workspace/dense``, then
+def dense_workspace(workspace, options: DenseOptions | None = None, mesh_options=None, progress=None,
+                    cluster: str | None = None) -> dict:
+    """The dense stage on a COLMAP workspace: depth maps and fusion in ``workspace/dense`` (on the
+    Dask ``cluster`` when given, see :func:`run_dense`), then
     (unless ``mesh_options`` is False) the Poisson mesh of the fused points into
     ``workspace/meshed-poisson.ply``. Returns the figures the CLI prints: ``depth_maps``,
     ``fused_points``, ``faces``, ``seconds``, ``method`` ("cpu" or "cuda"), ``skipped``...
@@ -470,7 +490,7 @@ def dense_workspace(workspace, options: DenseOptions | None = None, mesh_options
     dense = workspace / "dense" if (workspace / "dense").is_dir() or not (workspace / "images").is_dir() \
         else workspace  # the dense folder itself may be given
     meshing = mesh_options is not False
-    result = run_dense(dense, options, progress.sub(0.0, 0.8 if meshing else 1.0)).as_dict()
+    result = run_dense(dense, options, progress.sub(0.0, 0.8 if meshing else 1.0), cluster).as_dict()
     result["faces"] = 0
     if meshing and result["fused_points"]:
         root = dense.parent if dense.name == "dense" else dense
