@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ..dense.stage import DenseError, DenseOptions, dense_workspace
 from ..log import get_logger
+from ..pipeline.executor import ClusterError, ClusterOptions
 from ..options import add_arguments, declared, from_args
 from ..surface.meshing import MeshOptions
 
@@ -18,6 +19,7 @@ def configure(parser) -> None:
     add_dense_options(parser)
     parser.add_argument("--no-mesh", action="store_true", help="stop after fusion (no Poisson mesh)")
     add_arguments(parser, MeshOptions, ("depth",), dest_prefix="mesh_", flags={"depth": "--mesh-depth"})
+    add_arguments(parser, ClusterOptions, dest_prefix="cluster_")
 
 
 # What ``reconstruct --dense`` and ``pipeline`` offer of the dense options (with a prefix).
@@ -38,9 +40,10 @@ def options_from_args(args) -> DenseOptions:
 def run_on(workspace, args, progress) -> dict:
     from ..cli import CommandError
     mesh = False if getattr(args, "no_mesh", False) else from_args(MeshOptions, args, dest_prefix="mesh_")
+    cluster = from_args(ClusterOptions, args, dest_prefix="cluster_")
     try:
-        result = dense_workspace(workspace, options_from_args(args), mesh, progress)
-    except DenseError as error:
+        result = dense_workspace(workspace, options_from_args(args), mesh, progress, cluster.address)
+    except (DenseError, ClusterError) as error:
         raise CommandError(str(error)) from None
     for skipped in result["skipped"]:
         logger.warning(f"{skipped['image']}: no depth map ({skipped['reason']})")

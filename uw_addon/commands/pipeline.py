@@ -22,7 +22,8 @@ HELP = ("Run the whole chain: enhance, reconstruct, dense, mesh, trim and textur
 STAGE_FLAGS = (("dense", "quality", "--dense-quality"), ("dense", "jobs", "--dense-jobs"),
                ("mesh", "depth", "--mesh-depth"), ("texture", "page_size", "--page-size"),
                ("texture", "max_pages", "--pages"), ("reconstruct", "matcher", "--matcher"),
-               ("web", "max_faces", "--web-faces"), ("web", "page_size", "--web-page-size"))
+               ("web", "max_faces", "--web-faces"), ("web", "page_size", "--web-page-size"),
+               ("cluster", "address", "--cluster"))
 
 
 def configure(parser) -> None:

@@ -29,6 +29,7 @@ from ..surface.build import SurfaceOptions
 from ..surface.meshing import MeshOptions
 from ..surface.texture import TextureOptions
 from ..trim.cocoon import TrimOptions
+from .executor import ClusterOptions
 from .stages import PipelineOptions
 
 
@@ -49,6 +50,7 @@ SECTIONS = (
     ("texture", TextureOptions, ("surface_options", "texture")),
     ("recolour", RecolourOptions, ("recolour_options",)),
     ("web", WebOptions, ("web_options",)),
+    ("cluster", ClusterOptions, ("cluster_options",)),
 )
 SECTIONS_BY_TABLE = {table: cls for table, cls, _ in SECTIONS}
 # The pipeline picks the backup folder and writes no picture of its own.

@@ -31,6 +31,7 @@ from ..log import get_logger
 from ..options import OptionError, validate
 from ..progress import Cancelled, null_progress
 from .errors import PipelineError
+from .executor import ClusterError, check_cluster
 from .report import PICTURES, REPORT, remove_stage_pictures, write_report
 from .resume import RECORDS, Resume, source_stats
 from .stages import STAGES, PipelineOptions, planned_stages, resume_stages, surface_of
@@ -165,7 +166,8 @@ def _stage_works(images, out_dir: Path, options: PipelineOptions, summary: dict,
             "registered", "images", "points", "rms_before", "rms_after", "seconds")}
 
     def dense(span):
-        return run_dense(workspace / "dense", options.dense_options, span).as_dict()  # no points: surface says so
+        return run_dense(workspace / "dense", options.dense_options, span,  # no points: surface says so
+                         options.cluster_options.address).as_dict()
 
     def surface(span):
         return run_surface(workspace, surface_of(options), span, images_dir=photos)
@@ -187,6 +189,20 @@ def _stage_works(images, out_dir: Path, options: PipelineOptions, summary: dict,
             "blender": blender, "web": web}
 
 
+def _check_cluster_of_run(resume: Resume, options: PipelineOptions) -> None:
+    """PipelineError, before any stage, when the dense stage will run on a cluster that cannot be
+    reached (a run whose dense stage is up to date or after its ``until_stage`` needs none)."""
+    names = resume.names
+    if options.cluster_options.address is None or "dense" not in names or resume.skip("dense"):
+        return
+    if options.until_stage is not None and names.index(options.until_stage) < names.index("dense"):
+        return
+    try:
+        check_cluster(options.cluster_options.address)
+    except ClusterError as error:
+        raise PipelineError(str(error)) from None
+
+
 def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, progress, scene) -> dict:
     """The stages, in order, resumed from their records; ``photo_files`` are the source
     photos (listed once by :func:`run_pipeline`) whose sizes and times the records keep."""
@@ -204,6 +220,7 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
         if native:
             raise PipelineError(f"{', '.join(native)}: not up to date; the stages before the blender stage run "
                                 "in a child process first")
+    _check_cluster_of_run(resume, options)
     notes = {} if options.blender else {
         "surface": ["renders of the model and the colour cast come from the Blender stage, which this run "
                     "leaves out (no Blender)"]}

@@ -15,6 +15,7 @@ from ..blender.web import WebOptions
 from ..dense.stage import DenseOptions
 from ..enhance.options import EnhanceOptions
 from ..options import option
+from .executor import ClusterOptions
 from ..reconstruct.sfm import ReconstructOptions
 from ..recolour.options import RecolourOptions
 from ..surface.build import SurfaceOptions
@@ -76,6 +77,8 @@ class PipelineOptions:
     surface_options: SurfaceOptions = dataclasses.field(default_factory=SurfaceOptions)
     recolour_options: RecolourOptions = dataclasses.field(default_factory=RecolourOptions)
     web_options: WebOptions = dataclasses.field(default_factory=WebOptions)
+    # Where the work runs, not what it makes: in no stage's record.
+    cluster_options: ClusterOptions = dataclasses.field(default_factory=ClusterOptions)
 
 
 def surface_of(options: PipelineOptions) -> SurfaceOptions:
