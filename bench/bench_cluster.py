@@ -2,7 +2,7 @@
 against two, on the same photos.
 
 A real cluster on this machine (``dask scheduler``, ``dask worker`` processes of one thread,
-``tests/dask_cluster.py``); the survey is the ball-on-ground scene of ``tests/test_dense_stereo.py``
+``tests/synthetic/dask_cluster.py``); the survey is the ball-on-ground scene of ``tests/synthetic/ball_scene.py``
 with ``--photos`` views (640x480) at ``--quality``. Each run starts from a fresh copy of the
 workspace (no map to reuse), without fusion (one node's work, not the cluster's). Prints both
 wall times, the ratio (the target: at least 1.7x faster with two workers) and the machine's load,
@@ -23,8 +23,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
 import cv2  # noqa: E402,F401  (before pycolmap)
 
@@ -32,7 +30,7 @@ TARGET = 1.7
 
 
 def timed_run(template: Path, work: Path, workers: int, quality: str) -> dict:
-    from dask_cluster import local_cluster
+    from tests.synthetic.dask_cluster import local_cluster
     from uw_addon.dense.stage import DenseOptions, run_dense
 
     dense = work / f"dense_{workers}"
@@ -51,7 +49,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
-    import test_dense_stereo as scene
+    from tests.synthetic import ball_scene as scene
 
     with tempfile.TemporaryDirectory(prefix="bench_cluster_") as tmp:
         work = Path(tmp)
