@@ -37,13 +37,17 @@ class Option:
     def values(self) -> tuple:
         return tuple(c[0] if isinstance(c, tuple) else c for c in self.choices)
 
-    def range_text(self) -> str:
+    def range_text(self, field_units: bool = False) -> str:
+        """The allowed values, as the command line and the panel give them (``field_units``: as the
+        field and the config hold them, which differ where ``scale`` is not 1)."""
         if self.values:
             return "one of " + ", ".join(map(str, self.values))
-        low, high = (None if b is None else b / self.scale for b in (self.low, self.high))
+        scale = 1 if field_units else self.scale
+        unit = "" if field_units and self.scale != 1 else self.unit
+        low, high = (None if b is None else b / scale for b in (self.low, self.high))
         text = f"{_num(low)}..{_num(high)}" if low is not None and high is not None else \
             f">= {_num(low)}" if low is not None else f"<= {_num(high)}" if high is not None else ""
-        return f"{text} {self.unit}".strip() if text else self.unit
+        return f"{text} {unit}".strip() if text else unit
 
 
 def _num(value) -> str:
@@ -58,10 +62,11 @@ def option(default, help: str, **declaration):
 class OptionError(ValueError):
     """An option's value is refused; ``key`` is its dotted path in the options object."""
 
-    def __init__(self, key: str, message: str):
+    def __init__(self, key: str, message: str, problem: str = ""):
         super().__init__(f"{key} {message}")
         self.key = key
         self.reason = message
+        self.problem = problem or message  # the reason without the value, for a message that shows it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +122,8 @@ def check(d: Declared, value, key: str):
         raise OptionError(key, f"{value!r} is not one of {', '.join(map(repr, o.values))}")
     if not isinstance(value, bool) and isinstance(value, (int, float)) and (
             (o.low is not None and value < o.low) or (o.high is not None and value > o.high)):
-        raise OptionError(key, f"{value!r} is out of range: must be {o.range_text()}")
+        problem = f"is out of range: must be {o.range_text(field_units=True)}"
+        raise OptionError(key, f"{value!r} {problem}", problem)
     return value
 
 
@@ -146,13 +152,14 @@ def flag_of(d: Declared) -> str:
     return d.option.flag or "--" + d.name.replace("_", "-")
 
 
-def help_of(d: Declared, default=dataclasses.MISSING) -> str:
-    """The help line with the range and the default, as the command line shows it."""
+def help_of(d: Declared, default=dataclasses.MISSING, field_units: bool = False) -> str:
+    """The help line with the range and the default, as the command line shows it (``field_units``:
+    as the config holds the value)."""
     o = d.option
     default = d.default if default is dataclasses.MISSING else default
-    parts = [o.range_text()] if o.range_text() and bool not in d.kinds else []
+    parts = [o.range_text(field_units)] if o.range_text(field_units) and bool not in d.kinds else []
     if default is not None:
-        shown = default / o.scale if o.scale != 1 else default
+        shown = default / o.scale if o.scale != 1 and not field_units else default
         parts.append(f"default {'on' if shown is True else 'off' if shown is False else _plain(shown)}")
     return o.help + (f" ({'; '.join(parts)})" if parts else "")
 
@@ -173,8 +180,9 @@ def _parse(d: Declared, flag: str):
                 from None
         try:
             return check(d, value * d.option.scale if d.option.scale != 1 else value, flag)
-        except OptionError as error:
-            raise argparse.ArgumentTypeError(error.reason) from None
+        except OptionError as error:  # the value as the user typed it
+            raise argparse.ArgumentTypeError(f"{text} {error.problem}" if error.problem != error.reason
+                                             else error.reason) from None
     parse.__name__ = kind.__name__  # argparse names the type in some of its own messages
     return parse
 
@@ -252,7 +260,8 @@ def markdown(tables) -> str:
         for d in declared(cls):
             default = "unset" if d.default is None else str(d.default).lower() if isinstance(d.default, bool) \
                 else _plain(d.default)
-            out.append(f"| `{d.name}` | `{flag_of(d)}` | {default} | {d.option.range_text()} | "
+            flag = f"`{flag_of(d)}`" + (f" (in {d.option.unit})" if d.option.scale != 1 else "")
+            out.append(f"| `{d.name}` | {flag} | {default} | {d.option.range_text(field_units=True)} | "
                        f"{d.option.panel or ''} | {d.option.help} |")
         out.append("")
     return "\n".join(out)

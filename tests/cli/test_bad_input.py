@@ -187,7 +187,7 @@ CASES = [
          2, "--jpeg-quality: 0 is out of range"),
     Case("enhance-strength-out-of-range", lambda r, t: ["enhance", put(r, t, "photos"), "--out", r / "out",
                                                         "--strength", "5"],
-         1, "strength must be 0..2"),
+         2, "--strength: 5 is out of range: must be 0..2"),  # refused by the command line, as every range
     # reconstruct (each fails before feature extraction)
     Case("reconstruct-missing-folder", lambda r, t: ["reconstruct", r / "nope", "--workspace", r / "ws"],
          1, "{r}/nope: no such folder"),

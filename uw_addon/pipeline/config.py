@@ -197,7 +197,7 @@ def config_text(settings: dict) -> str:
         out.append(f"[{name}]")
         for key, d in keys(name).items():
             value = settings.get(name, {}).get(key, d.default)
-            comment = help_of(d, None)
+            comment = help_of(d, None, field_units=True)
             if value is None:
                 out.append(f"# {key} =   # {comment} (unset by default)")
             else:
