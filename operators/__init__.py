@@ -9,7 +9,10 @@ the work itself is done by ``uw_addon`` (the core). ``command`` registers the co
 as ``blender --command uw_photogrammetry <stage> ...``.
 """
 
-from . import common, enhance, import_model, pipeline, preferences, recolour, reconstruct, trim
+import bpy
+
+from . import (command, common, enhance, import_model, panel, pipeline, preferences, properties, recolour,
+               reconstruct, trim)
 
 STAGE_MODULES = (enhance, reconstruct, import_model, trim, recolour, pipeline)
 SHARED_MODULES = (common, preferences)
@@ -17,9 +20,6 @@ EXTRA_CLASSES = preferences.classes
 
 
 def register():
-    import bpy
-
-    from . import command, panel, properties
     for module in SHARED_MODULES + STAGE_MODULES:
         for cls in module.classes:
             _one_line_description(cls)
@@ -32,9 +32,6 @@ def register():
 
 
 def unregister():
-    import bpy
-
-    from . import command, panel, properties
     command.unregister()
     for menu, draw in _menus():
         getattr(bpy.types, menu).remove(draw)

@@ -6,6 +6,11 @@ those a call does not give are filled from the scene's settings, the panel's
 the redo panel shows what was used.
 """
 
+import dataclasses
+
+import bpy
+
+from ..uw_addon.options import declared
 
 
 def settings_arguments(settings_class, names) -> dict:
@@ -41,9 +46,6 @@ def option_properties(cls, names, rename=None) -> dict:
     """Blender properties for the declared options ``names`` of the core's options class ``cls``
     (:mod:`uw_addon.options`): the same default, range, choices and help, so the panel cannot
     drift from the command line. ``rename``: {property name: field name} where they differ."""
-    import bpy
-
-    from ..uw_addon.options import declared
     fields = {d.name: d for d in declared(cls)}
     properties = {}
     for prop, field in _pairs(names, rename):
@@ -72,9 +74,6 @@ def option_properties(cls, names, rename=None) -> dict:
 def options_from_properties(cls, settings, names, rename=None, base=None):
     """``base`` (default ``cls()``) with the options ``names`` taken from the properties of
     ``settings`` (an empty string is an unset option)."""
-    import dataclasses
-
-    from ..uw_addon.options import declared
     fields = {d.name: d for d in declared(cls)}
     values = {}
     for prop, field in _pairs(names, rename):

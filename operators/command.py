@@ -8,6 +8,8 @@ returns. This one runs ``uw_addon.cli.main`` in Blender's own process, so every 
 
 import bpy
 
+from ..uw_addon.cli import main
+
 COMMAND = "uw_photogrammetry"  # the extension's id (blender_manifest.toml)
 PROG = f"blender --command {COMMAND}"
 
@@ -17,7 +19,6 @@ _handle = None
 def execute(argv) -> int:
     """Run the CLI on ``argv``; its exit status. argparse ends ``--help`` and a usage error
     with SystemExit: here its status, not the end of Blender's own shutdown."""
-    from ..uw_addon.cli import main
     try:
         return main(list(argv), prog=PROG)
     except SystemExit as end:

@@ -12,6 +12,8 @@ from bpy.props import IntProperty, StringProperty
 
 from ..uw_addon.enhance.batch import default_jobs
 from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern
+from ..uw_addon.enhance.preview import write_preview
+from ..uw_addon.io.images import ImageError
 from ..uw_addon.options import declared, to_argv
 from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator, child_process_work
@@ -158,8 +160,6 @@ class UW_OT_enhance_preview(bpy.types.Operator):
     bl_options = {"REGISTER"}
 
     def execute(self, context):
-        from ..uw_addon.enhance.preview import write_preview
-        from ..uw_addon.io.images import ImageError
         s = fill_from_settings(self, context.scene.uw.enhance)
         photo = _abs(s.preview_photo)
         if not photo:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import bpy
 
+from ..uw_addon.io.files import atomic_write_text
 from ..uw_addon.progress import Cancelled, Progress, StderrReporter, parse_progress_line
 
 EXTENSION_ROOT = Path(__file__).resolve().parent.parent
@@ -120,7 +121,6 @@ def run_child(argv, progress: Progress, name: str, log_file=None) -> dict:
 
 def _write_log(path: Path, lines) -> None:
     """The child's log as ``path`` (its folder made if the run did not make it), atomically."""
-    from ..uw_addon.io.files import atomic_write_text
     atomic_write_text(path, "".join(lines))
 
 

@@ -5,12 +5,13 @@ Plain Python on numpy, OpenCV, pycolmap, xatlas and scipy. Nothing here imports
 the few modules that build Blender data import ``bpy`` inside their functions.
 """
 
+from . import deps
+
 __version__ = "0.1.0"
 
 
 def dependency_report() -> dict:
     """Version of each bundled library, or None where it does not import."""
-    from . import deps
     versions = {}
     for name, load in (("opencv", deps.cv2), ("pycolmap", deps.pycolmap),
                        ("xatlas", lambda: __import__("xatlas")),

@@ -22,7 +22,7 @@ import threading
 import time
 import traceback
 
-from . import __version__, log
+from . import __version__, deps, log
 from .pipeline.stages import STAGES as PIPELINE_STAGES
 from .progress import Cancelled, Progress, StderrReporter
 
@@ -107,7 +107,6 @@ def main(argv=None, prog: str = "python -m uw_addon") -> int:
 
 
 def _main(argv, prog) -> int:
-    from . import deps
     deps.cv2()  # before anything can load pycolmap (see deps.py)
 
     parser = build_parser(prog)

@@ -12,20 +12,21 @@ from __future__ import annotations
 import signal
 import sys
 
+from .log import apply_colmap_level
+
 
 def cv2():
-    import cv2 as _cv2
+    import cv2 as _cv2  # lazy: heavy, loaded on first use, not by importing the core
     return _cv2
 
 
 def pycolmap():
-    import cv2  # noqa: F401  (must be loaded before pycolmap, see module docstring)
+    import cv2  # noqa: F401  # lazy: cv2 must be loaded before pycolmap (see the module docstring)
     first = "pycolmap" not in sys.modules
-    import pycolmap as _pycolmap
+    import pycolmap as _pycolmap  # lazy: heavy, not needed by --help
 
     if first:
         _take_back_sigterm()
-    from .log import apply_colmap_level
     apply_colmap_level(_pycolmap)  # COLMAP's glog at the project's one level (see log.py)
     return _pycolmap
 

@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import signal
 import threading
+from multiprocessing import resource_tracker
 
 from . import log
 from .progress import Progress
@@ -34,7 +35,6 @@ def signals_held(signals=(signal.SIGINT,)):
         return
     # Starting the resource tracker unblocks SIGINT and SIGTERM in the calling thread
     # (multiprocessing.resource_tracker.ensure_running): start it first, outside the block.
-    from multiprocessing import resource_tracker
     resource_tracker.ensure_running()
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     try:

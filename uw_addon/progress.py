@@ -23,6 +23,8 @@ import threading
 import time
 from typing import Callable, Optional
 
+from .deps import pycolmap as _pycolmap
+
 PROGRESS_PREFIX = "PROGRESS "
 
 
@@ -299,8 +301,7 @@ def parse_progress_line(line: str):
 def cancellation_token(progress: Progress):
     """A pycolmap CancellationToken that fires when ``progress`` is cancelled
     (from another thread), so long native calls stop early; raises Cancelled after."""
-    from .deps import pycolmap
-    token = pycolmap().CancellationToken()
+    token = _pycolmap().CancellationToken()
     done = threading.Event()
 
     def watch():

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..import_model.plan import continuous_quaternions
 from .mesh import mesh_from_arrays
+from .session import removed_on_error
 
 POINTS_NODE_GROUP = "UW Point Cubes"
 POINTS_MATERIAL = "UW Point Colour"
@@ -25,15 +26,13 @@ POINTS_MATERIAL = "UW Point Colour"
 
 def build(plan, options, scene=None) -> dict:
     """Create the plan's collection, cameras, points and meshes; return the figures."""
-    import bpy
-
-    from .session import removed_on_error
+    import bpy  # lazy: the core imports without Blender
     with removed_on_error():
         return _build(bpy, plan, options, scene or bpy.context.scene)
 
 
 def _build(bpy, plan, options, scene) -> dict:
-    from mathutils import Matrix
+    from mathutils import Matrix  # lazy: the core imports without Blender
 
     collection = bpy.data.collections.new(plan.name)
     collection["uw_source"] = plan.source
@@ -162,7 +161,7 @@ def show_colour_attributes(scene) -> None:
     the scene's own display settings (Workbench renders) and every 3D viewport open: the
     points show their colours in Solid view. Meshes without a colour attribute stay grey
     there (measured); Material Preview still shows textures."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     scene.display.shading.color_type = "VERTEX"
     window_manager = bpy.context.window_manager
     for window in window_manager.windows if window_manager else ():

@@ -18,7 +18,7 @@ def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray | None =
     (byte colour: 4 bytes a point instead of 16); ``point_attributes`` and
     ``face_attributes`` map names to float arrays of one value a point or face.
     """
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     vertices = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(vertices))

@@ -17,6 +17,14 @@ from __future__ import annotations
 import contextlib
 from pathlib import Path
 
+from ..geometry.camera import between, neighbouring_pair
+from ..import_model.plan import blender_intrinsics, camera_matrix_world
+from ..io.files import atomic_path
+from ..io.ply import read_ply
+from .import_scene import _set_intrinsics
+from .mesh import mesh_from_arrays
+from .session import native_stderr_logged
+
 WIDTH = 640  # pixels: a still costs about a second
 
 
@@ -24,12 +32,8 @@ class ReportRenders:
     """The stills of one scene, from one viewpoint between two of ``cameras`` (geometry Cameras)."""
 
     def __init__(self, scene, cameras, extent: float, folder: Path):
-        import bpy
-        from mathutils import Matrix
-
-        from ..geometry.camera import between, neighbouring_pair
-        from ..import_model.plan import blender_intrinsics, camera_matrix_world
-        from .import_scene import _set_intrinsics
+        import bpy  # lazy: the core imports without Blender
+        from mathutils import Matrix  # lazy: the core imports without Blender
 
         self.scene, self.folder = scene, Path(folder)
         first, second = neighbouring_pair(cameras)
@@ -45,7 +49,7 @@ class ReportRenders:
         self.made, self.errors = {}, []
 
     def close(self) -> None:
-        import bpy
+        import bpy  # lazy: the core imports without Blender
         data = self.camera.data
         bpy.data.objects.remove(self.camera)
         bpy.data.cameras.remove(data)
@@ -53,10 +57,7 @@ class ReportRenders:
     def render(self, name: str, objects, colour: str, light: str = "FLAT") -> Path | None:
         """``objects`` alone, coloured by ``colour`` ("TEXTURE", "VERTEX"...), as ``folder/name``;
         None (and the error kept) when Blender could not render it."""
-        import bpy
-
-        from ..io.files import atomic_path
-        from .session import native_stderr_logged
+        import bpy  # lazy: the core imports without Blender
         destination = self.folder / name
         try:
             with self._settings(objects, colour, light), atomic_path(destination) as tmp, native_stderr_logged():
@@ -70,10 +71,7 @@ class ReportRenders:
 
     def render_mesh_file(self, name: str, ply_path: Path) -> Path | None:
         """A mesh file (the untrimmed Poisson mesh) with its vertex colours, added for the still only."""
-        import bpy
-
-        from ..io.ply import read_ply
-        from .mesh import mesh_from_arrays
+        import bpy  # lazy: the core imports without Blender
         try:
             ply = read_ply(ply_path)
             mesh = mesh_from_arrays("uw report untrimmed", ply.vertices, ply.faces[:, :3],

@@ -9,6 +9,19 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
+
+from ..geometry.raster import udim_offset, udim_tile_at
+from ..import_model.plan import ImportOptions, load
+from ..io.files import atomic_path
+from ..pipeline.errors import PipelineError
+from ..recolour.options import RecolourError, RecolourOptions
+from . import import_scene, session
+from .import_scene import use_camera
+from .render import ReportRenders
+from .session import removed_on_error
+from .textures import base_colour_image_nodes, recolour_objects, tile_path
+
 # What shade_photo_material makes of a photo texture: (value, label, description).
 SHADING_CHOICES = (("principled", "Principled", "The photos as base colour, lit by the scene's lights, no shine"),
                    ("unlit", "Unlit", "The photos' own colours whatever the lights (KHR_materials_unlit in the "
@@ -19,7 +32,6 @@ SHADINGS = tuple(value for value, _, _ in SHADING_CHOICES)
 def run_blender(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, renders=None) -> dict:
     """A new .blend with the reconstruction and the textured mesh, recoloured; saved and exported.
     With ``renders`` (a folder): the report's stills there (:func:`build_scene`)."""
-    from . import session
     with session.blender_output_quieted():
         session.new_blend()
         result = build_scene(workspace, textured_obj, options, progress.sub(0.0, 0.85), renders=renders)
@@ -46,9 +58,7 @@ def add_model(workspace: Path, textured_obj: Path, out_dir: Path, options, progr
     built (nothing is left of it); a file that could not be written is in the figures'
     ``"errors"`` as (file, exception), and the model stays in ``scene``.
     """
-    import bpy
-
-    from .import_scene import use_camera
+    import bpy  # lazy: the core imports without Blender
     own = bpy.data.scenes.new("uw model")
     errors = []
     try:
@@ -84,9 +94,7 @@ def save_scene_blend(scene, path: Path) -> Path:
     never saved, when all become relative to the new file. "RELATIVE_ALL" would leave a
     relative path relative to the open file, wrong from the new one. The file holds no UI
     data; opening it, Blender says "Library file, loading empty scene" and loads this scene."""
-    import bpy
-
-    from ..io.files import atomic_path
+    import bpy  # lazy: the core imports without Blender
     path = Path(path).resolve()
     with atomic_path(path) as tmp:
         bpy.data.libraries.write(str(tmp), {scene}, path_remap="RELATIVE")
@@ -99,11 +107,7 @@ def build_scene(workspace: Path, textured_obj: Path, options, progress, scene=No
     With ``renders`` (a folder), the report's stills go there (:mod:`.render`), from between two
     photos: the untrimmed Poisson mesh (``workspace/meshed-poisson.ply``), the textured mesh before
     recolouring and after; the figures' ``renders`` name those made, a still that failed is a warning."""
-    import bpy
-
-    from ..import_model.plan import ImportOptions, load
-    from . import import_scene
-    from .session import removed_on_error
+    import bpy  # lazy: the core imports without Blender
 
     scene = scene or bpy.context.scene
     progress.update(0.05, "importing cameras and points")
@@ -133,7 +137,6 @@ def _stills(scene, plan, folder, errors):
     """The report's renderer for this scene, or None (no folder asked for; too few cameras: in ``errors``)."""
     if folder is None:
         return None
-    from .render import ReportRenders
     try:
         return ReportRenders(scene, [camera.camera for camera in plan.cameras], plan.extent, folder)
     except ValueError as error:
@@ -142,11 +145,7 @@ def _stills(scene, plan, folder, errors):
 
 
 def _add_textured_mesh(textured_obj, collection, figures, options, progress, stills=None) -> dict:
-    import bpy
-
-    from ..pipeline.errors import PipelineError
-    from ..recolour.options import RecolourError, RecolourOptions
-    from .textures import recolour_objects
+    import bpy  # lazy: the core imports without Blender
 
     progress.update(0.35, "importing the textured mesh")
     before = set(bpy.data.objects)
@@ -208,11 +207,7 @@ def join_pages(obj, name: str):
     What it changes nothing of: Blender samples tile 1001 + k at u + k as it sampled page k
     at u (the tests render both); the recolouring reads and writes the same files; the .glb
     has a material per page again (:func:`export_glb`)."""
-    import bpy
-    import numpy as np
-
-    from ..geometry.raster import udim_offset
-    from .textures import base_colour_image_nodes
+    import bpy  # lazy: the core imports without Blender
     mesh = obj.data
     if not obj.material_slots or mesh.uv_layers.active is None or not _plain_data_slots(obj):
         return None
@@ -288,11 +283,7 @@ def split_pages(obj):
 
     Why: Blender's exporter splits a tiled image into materials itself, in Python, face by
     face, far slower than with a material per page (docs/decisions/gltf-material-per-tile.md)."""
-    import bpy
-    import numpy as np
-
-    from ..geometry.raster import udim_offset, udim_tile_at
-    from .textures import base_colour_image_nodes, tile_path
+    import bpy  # lazy: the core imports without Blender
     mesh = obj.data
     if obj.type != "MESH" or len(obj.material_slots) != 1 or mesh.uv_layers.active is None or not mesh.polygons:
         return None
@@ -399,9 +390,7 @@ def export_glb(objects, destination: Path, **exporter_options) -> Path:
     ``exporter_options`` go to Blender's glTF exporter as they are (Draco, image format...).
     An object coloured by UDIM pages goes out with a material per page (:func:`split_pages`),
     and is as it was afterwards."""
-    import bpy
-
-    from ..io.files import atomic_path
+    import bpy  # lazy: the core imports without Blender
     view_layer = bpy.context.view_layer
     selected, active = set(bpy.context.selected_objects), view_layer.objects.active
     restores = []

@@ -12,6 +12,7 @@ import contextlib
 import logging
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 from ..io.files import atomic_path
@@ -31,7 +32,7 @@ DATA_KINDS = ("collections", "objects", "meshes", "cameras", "images", "material
 def removed_on_error():
     """Every datablock made inside the block is removed again if the block raises (a
     cancel included): a failed step leaves the file as it was."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     before = {kind: set(getattr(bpy.data, kind)) for kind in DATA_KINDS}
     try:
         yield
@@ -62,7 +63,6 @@ def native_stderr_logged():
     debug level instead of the terminal: a headless Workbench render here prints three
     "EGL Error (0x3009): EGL_BAD_MATCH" lines while its GPU context falls back, and renders
     all the same (bpy 5.0.1, measured); a user reading them would think it failed."""
-    import tempfile
     with tempfile.TemporaryFile() as caught:
         try:
             with _descriptor_redirected(2, sys.stderr, caught.fileno()):
@@ -88,7 +88,7 @@ def blender_output_quieted():
 def require_bpy():
     """``bpy``, or a :class:`BlendFileError` saying it is not available here."""
     try:
-        import bpy
+        import bpy  # lazy: the core imports without Blender
     except ImportError as error:
         raise BlendFileError(f"Blender's bpy module is not available here ({error})") from error
     return bpy
@@ -101,7 +101,7 @@ def open_file_path() -> str:
 
 def open_blend(path=None):
     """Load ``path`` (or keep the loaded file when None); return ``bpy``."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     if path is None:
         if not bpy.data.filepath and not bpy.app.background:
             raise BlendFileError("no .blend given (--blend FILE) and none is open")
@@ -118,14 +118,14 @@ def open_blend(path=None):
 
 def new_blend():
     """An empty scene (factory settings, no default cube); return ``bpy``."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return bpy
 
 
 def save_blend(path) -> Path:
     """Save the current data to ``path`` atomically (a copy: the open file keeps its name)."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     path = Path(path).resolve()
     with contextlib.ExitStack() as cleanup:
         tmp = cleanup.enter_context(atomic_path(path))

@@ -202,7 +202,7 @@ class Gathered:
 
 def gather(objects, options: RecolourOptions | None = None) -> Gathered:
     """Pages (with UV coverage) for every base-colour image of ``objects`` (mesh objects)."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     options = options or RecolourOptions()
     out = Gathered(objects=[o.name for o in objects])
     triangles = {}   # image -> list of (T,3,2) arrays
@@ -246,7 +246,7 @@ def _cover(uv, erode_px, tile=None):
 
 
 def _add_pages(out: Gathered, image, uv, options: RecolourOptions):
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     linear = _is_linear(image)
     name = image.name
     if image.source == "TILED":
@@ -282,7 +282,7 @@ def _backup_name(image) -> str:
 
 def _back_up_packed(image, original: bytes) -> None:
     """Keep a packed image's original bytes as a fake-user copy (kept when the .blend is saved)."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     backup = bpy.data.images.get(_backup_name(image))
     ours = image.get(WRITTEN_KEY) == hashlib.sha1(original).hexdigest()
     if backup is not None and ours:
@@ -303,7 +303,7 @@ def _repack(image, data: bytes) -> None:
 def apply_results(gathered: Gathered, result) -> None:
     """Main thread: packed images take their new bytes (after their backup); file images are reloaded,
     those an interrupted run had changed and this one put back included."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     written = set(result.written)
     reloaded = set()
     undone = {Path(p) for p in result.undone}
@@ -358,7 +358,7 @@ def run_core(gathered: Gathered, options: RecolourOptions, progress=None):
 def restore_objects(objects, progress=None, backup_dir=None) -> dict:
     """Bring back the originals of the objects' textures: files from their backup folders, packed
     images from their copies in the .blend. Returns restored/unchanged/failed lists."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     gathered = gather(objects)
     summary = {"restored": [], "unchanged": [], "failed": [], "backup": [], "warnings": []}
     folders = [Path(backup_dir)] if backup_dir else []

@@ -87,7 +87,7 @@ def is_point_cloud(obj) -> bool:
 def reconstruction_objects(obj):
     """The objects of the reconstruction ``obj`` belongs to (its collection's, innermost
     first a collection with ``uw_source``), or of its own collections otherwise."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     holders = [c for c in bpy.data.collections if obj.name in c.all_objects and "uw_source" in c]
     if holders:
         return list(min(holders, key=lambda c: len(c.all_objects)).all_objects)
@@ -228,7 +228,7 @@ def gather(obj, points_obj=None, use_cameras=True, camera_objects=None) -> TrimI
         if camera_objects is None:
             cameras = cameras_from_objects(find_cameras(obj))
         else:
-            import bpy
+            import bpy  # lazy: the core imports without Blender
             cameras = cameras_from_objects(camera_objects, render_size(bpy.context.scene))
             if cameras is None:
                 notes.append("none of the picked objects is a perspective camera: camera support not used")
@@ -273,7 +273,7 @@ def _set_face_attribute(mesh, name, data_type, values):
 def object_mode(obj):
     """Object mode for the duration (Edit mode keeps the mesh in a BMesh, where the
     attribute arrays read as empty); Edit mode comes back afterwards."""
-    import bpy
+    import bpy  # lazy: the core imports without Blender
     editing = obj.mode == "EDIT"
     if editing:
         with bpy.context.temp_override(active_object=obj, object=obj):
@@ -422,7 +422,7 @@ def delete_faces(obj, mask, reference=None) -> int:
     calling operator's UNDO makes it one undo step. The preview's labels go too: they
     describe the mesh before.
     """
-    import bmesh
+    import bmesh  # lazy: the core imports without Blender
     mask = np.asarray(mask, bool)
     count = int(mask.sum())
     mesh = obj.data

@@ -13,7 +13,14 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from ..deps import cv2 as _cv2
+from ..io.images import read_image, write_image
 from ..options import option
+from . import session
+from .scene import export_glb
+from .textures import reload_image, tile_path
 
 
 @dataclass
@@ -41,14 +48,8 @@ def _triangles(objects) -> int:
 
 def run_web(blend: Path, destination: Path, options: WebOptions, progress) -> dict:
     """``destination`` (a .glb) from the textured meshes (uw_role='mesh') of ``blend``."""
-    import bpy
-    import cv2
-    import numpy as np
-
-    from .scene import export_glb
-    from .textures import reload_image, tile_path
-    from ..io.images import read_image, write_image
-    from . import session
+    import bpy  # lazy: the core imports without Blender
+    cv2 = _cv2()
 
     with session.blender_output_quieted():
         session.open_blend(str(blend))

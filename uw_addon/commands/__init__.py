@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..cli import CommandError
 from ..io import files
 
 
@@ -37,7 +38,6 @@ def number_in(kind, low=None, high=None, what: str = ""):
 
 def output_folder(path, option: str):
     """``path`` if it can be a folder to write into; otherwise a CommandError naming ``option``."""
-    from ..cli import CommandError
     try:
         return files.check_output_folder(path)
     except files.OutputPathError as error:
@@ -46,7 +46,6 @@ def output_folder(path, option: str):
 
 def output_file(path, option: str):
     """``path`` if it can be a file to write; otherwise a CommandError naming ``option``."""
-    from ..cli import CommandError
     try:
         return files.check_output_file(path)
     except files.OutputPathError as error:

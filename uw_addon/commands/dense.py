@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..cli import CommandError
 from ..dense.stage import DenseError, DenseOptions, dense_workspace
 from ..log import get_logger
 from ..options import add_arguments, declared, from_args
@@ -36,7 +37,6 @@ def options_from_args(args) -> DenseOptions:
 
 
 def run_on(workspace, args, progress) -> dict:
-    from ..cli import CommandError
     mesh = False if getattr(args, "no_mesh", False) else from_args(MeshOptions, args, dest_prefix="mesh_")
     try:
         result = dense_workspace(workspace, options_from_args(args), mesh, progress)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..cli import CommandError
 from ..enhance.batch import run_enhance
+from ..enhance.noise_aware import calibrate_fpn, save_fpn
 from ..enhance.options import EnhanceOptions
 from ..enhance.preview import write_preview
 from ..io.images import IMAGE_SUFFIXES, ImageError
@@ -80,7 +81,6 @@ def run(args, progress):
 
 
 def _make_fpn(args, progress):
-    from ..enhance.noise_aware import calibrate_fpn, save_fpn
     if not args.fpn_file:
         raise CommandError("--make-fpn needs --fpn FILE.npz to write the calibration to")
     root = Path(args.make_fpn)

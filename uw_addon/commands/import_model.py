@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .. import import_model
-from ..blender import session
+from ..blender import import_scene, session
 from ..cli import CommandError
 from ..log import get_logger
 from . import number_in, output_file, output_folder
@@ -59,7 +59,6 @@ def run(args, progress) -> dict:
         plan = import_model.load(options, progress.sub(0.0, 0.7))
     except import_model.ModelImportError as error:
         raise CommandError(str(error)) from error
-    from ..blender import import_scene
     progress.update(0.75, "building the Blender scene")
     try:
         if not args.blend and not session.open_file_path():

@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..cli import CommandError
 from ..log import get_logger
 from ..options import add_arguments
 from ..pipeline import config
+from ..pipeline.errors import PipelineError
+from ..pipeline.run import SAMPLE_IMAGES, check_options, run_pipeline
 from ..pipeline.stages import STAGE_NAMES, PipelineOptions
 from ..progress import format_duration
 from . import output_file, output_folder
@@ -72,10 +75,6 @@ def settings_from_args(args) -> dict:
 
 
 def run(args, progress) -> dict:
-    from ..cli import CommandError
-    from ..pipeline.errors import PipelineError
-    from ..pipeline.run import SAMPLE_IMAGES, check_options, run_pipeline
-
     try:
         settings = settings_from_args(args)
     except config.ConfigError as error:

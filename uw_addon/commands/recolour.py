@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from ..blender.session import BlendFileError, open_blend, save_blend
+from ..blender.textures import recolour_objects, restore_objects
+from ..cli import CommandError
 from ..log import get_logger
 from ..options import add_arguments, from_args
-from ..recolour.options import RecolourOptions
+from ..recolour.options import RecolourError, RecolourOptions
 from . import output_file, output_folder
 
 logger = get_logger(__name__)
@@ -25,7 +28,6 @@ def configure(parser):
 
 
 def _objects(bpy, names):
-    from ..cli import CommandError
     if not names:
         found = [o for o in bpy.data.objects if o.type == "MESH" and o.get("uw_role") == "mesh"]
         if not found:
@@ -38,11 +40,6 @@ def _objects(bpy, names):
 
 
 def run(args, progress) -> dict:
-    from ..blender.session import BlendFileError, open_blend, save_blend
-    from ..blender.textures import recolour_objects, restore_objects
-    from ..cli import CommandError
-    from ..recolour.options import RecolourError
-
     if args.picture:
         output_file(args.picture, "--picture")
     if args.backup_dir and not args.restore:

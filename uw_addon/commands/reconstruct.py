@@ -8,7 +8,9 @@ parses it back with :func:`options_from_args`, so both share one options object.
 from __future__ import annotations
 
 import dataclasses
+import sys
 
+from ..cli import CommandError
 from ..log import get_logger
 from ..options import add_arguments, from_args, to_argv as options_argv
 from ..reconstruct.reproj_filter import FilterOptions
@@ -69,9 +71,6 @@ def dense_argv(quality: str, jobs: int = 0) -> list:
 
 
 def run(args, progress) -> dict:
-    import sys
-
-    from ..cli import CommandError
     if args.dense and not args.undistort:
         raise CommandError("--dense needs the undistorted dense/ folder: leave out --no-undistort")
     output_folder(args.workspace, "--workspace")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from ..cli import CommandError
 from ..options import add_arguments, from_args
 from ..surface.build import SurfaceError, SurfaceOptions, run_surface
 from ..surface.meshing import MeshOptions
@@ -38,7 +39,6 @@ def options_from_args(args) -> SurfaceOptions:
 
 
 def run(args, progress) -> dict:
-    from ..cli import CommandError
     try:
         return run_surface(args.workspace, options_from_args(args), progress, images_dir=args.images)
     except SurfaceError as error:

@@ -7,6 +7,8 @@ goes to ``--out``; without it nothing is saved and only the figures are printed.
 
 from __future__ import annotations
 
+from ..blender import session as blender_session
+from ..blender import trim as blender_trim
 from ..cli import CommandError
 from ..log import get_logger
 from ..trim import TrimOptions
@@ -36,8 +38,6 @@ def options_from_args(args) -> TrimOptions:
 
 
 def run(args, progress) -> dict:
-    from ..blender import session as blender_session
-    from ..blender import trim as blender_trim
     if args.out:  # before the work: the trimmed scene is saved last
         output_file(args.out, "--out")
     try:

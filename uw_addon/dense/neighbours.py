@@ -131,7 +131,7 @@ def _choose_sources(views, rows, xyz, max_neighbours, min_angle_deg, max_angle_d
     the reference's points inside its frame, their median triangulation angle, and a score of
     that count times an angle weight saturating at 10 degrees. The work grows with the
     photos, not with their pairs."""
-    from scipy import sparse
+    from scipy import sparse  # lazy: heavy (scipy), not needed by --help
 
     names = list(views)
     unique = {n: np.unique(rows[n]) for n in names}

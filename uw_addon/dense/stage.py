@@ -36,7 +36,9 @@ from ..io import colmap
 from ..io.files import atomic_path, stat_pair, write_synced
 from ..processes import WorkerPool
 from ..progress import Cancelled, cancellation_token, null_progress
+from ..surface.build import mesh_workspace  # the surface stage's meshing, shared
 from . import maps, stereo
+from .fuse import fuse
 from .neighbours import load_views
 from ..options import option
 
@@ -150,7 +152,6 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None) -> 
     maps.write_configs(dense, {n: v.sources for n, v in usable.items()}, fusion_names=done)
     if options.fuse and done:
         progress.update(0.9, "fusing the depth maps")
-        from .fuse import fuse
         fusion_options = pycolmap.StereoFusionOptions()
         fusion_options.min_num_pixels = options.fusion_min_num_pixels
         # COLMAP checks each pixel against up to 50 overlapping photos: where every photo sees
@@ -441,7 +442,6 @@ def dense_workspace(workspace, options: DenseOptions | None = None, mesh_options
     ``workspace/meshed-poisson.ply``. Returns the figures the CLI prints: ``depth_maps``,
     ``fused_points``, ``faces``, ``seconds``, ``method`` ("cpu" or "cuda"), ``skipped``...
     """
-    from ..surface.build import mesh_workspace  # the surface stage's meshing, shared
     started = time.perf_counter()
     progress = progress if progress is not None else null_progress()
     workspace = Path(workspace)

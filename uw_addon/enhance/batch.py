@@ -7,6 +7,7 @@ a run with a suffix so a re-run can tell them from the user's photos.
 
 from __future__ import annotations
 
+import concurrent.futures as futures
 import contextlib
 import json
 import os
@@ -260,8 +261,6 @@ def _run_pool(tasks, options, fpn, jobs, collect, progress):
     would waste a core. Every process runs one OpenCV thread (N jobs, N cores);
     this one gets its own thread count back afterwards.
     """
-    import concurrent.futures as futures
-
     cv2 = _cv2()
     workers = jobs - 1
     # Its workers ignore Ctrl-C: a cancel reaches them through this process, which

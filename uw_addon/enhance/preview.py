@@ -8,7 +8,7 @@ import numpy as np
 
 from .. import color
 from ..deps import cv2 as _cv2
-from ..io.images import read_photo
+from ..io.images import read_photo, write_image
 from .adams import _u8, adams_enhance
 from .options import EnhanceOptions
 
@@ -71,7 +71,6 @@ def _histogram_plot(before, after, threshold, width, height) -> np.ndarray:
 
 def write_preview(path, destination, options: EnhanceOptions | None = None) -> Path:
     """:func:`preview_picture` written atomically as a PNG; returns its path."""
-    from ..io.images import write_image
     destination = Path(destination)
     write_image(destination, preview_picture(path, options))
     return destination

@@ -95,7 +95,7 @@ def cameras_from_model(model, images_dir=None) -> list:
 def between(a: Camera, b: Camera, t: float = 0.5) -> Camera:
     """A camera ``t`` of the way from ``a`` to ``b``: centres lerped, rotations slerped (the
     shorter arc), ``a``'s intrinsics and size. For a view of the scene from between two photos."""
-    from scipy.spatial.transform import Rotation, Slerp
+    from scipy.spatial.transform import Rotation, Slerp  # lazy: heavy (scipy), not needed by --help
     rotation = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a.R, b.R])))([t]).as_matrix()[0]
     centre = (1.0 - t) * a.centre + t * b.centre
     return Camera(a.K.copy(), rotation, -rotation @ centre, a.width, a.height, f"between {a.name} and {b.name}")

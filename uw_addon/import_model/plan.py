@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..deps import pycolmap as _pycolmap
 from ..geometry.camera import Camera, intrinsics
 from ..io import colmap, ply
 from ..io.colmap import ModelError
@@ -225,8 +226,7 @@ def _undistort(model, images_dir, output: Path, warnings):
     if images_dir is None:
         raise ModelImportError(f"{model.path}: cannot undistort without the photos (no images folder found)")
     _check_undistort_folder(output, model.path, Path(images_dir))
-    from .. import deps
-    pycolmap = deps.pycolmap()
+    pycolmap = _pycolmap()
     output.mkdir(parents=True, exist_ok=True)
     pycolmap.undistort_images(str(output), str(model.path), str(images_dir))
     try:

@@ -15,6 +15,7 @@ import zlib
 
 import numpy as np
 
+from ..deps import cv2 as _cv2
 from .containers import (APP0, APP1, PNG_SIGNATURE, SOS, TIFF_TYPE_SIZES, ContainerError, is_jpeg, is_tiff,
                          jpeg_segments, png_chunks, read_ifd, tiff_header)
 
@@ -152,7 +153,7 @@ def normalized(tiff: bytes, transposed: bool) -> bytes:
 
 def apply_orientation(image: np.ndarray, value: int) -> np.ndarray:
     """Turn stored pixels upright, exactly as ``cv2.imread`` does for EXIF ``value``."""
-    import cv2
+    cv2 = _cv2()
     if value == 2:
         return cv2.flip(image, 1)
     if value == 3:

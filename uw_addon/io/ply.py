@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import atomic_path
+
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
     "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
@@ -317,7 +319,6 @@ def write_ply(path, vertices, faces=None, normals=None, colors=None) -> Path:
     """Binary little-endian PLY, written atomically: float32 positions, optional normals,
     uint8 colours and triangles (``vertex_indices`` as uchar count + int32 indices, as
     COLMAP and Blender write them)."""
-    from .files import atomic_path
     vertices = np.asarray(vertices, np.float32)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if normals is not None:

@@ -23,13 +23,23 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
+from ..blender.scene import add_model, run_blender
+from ..blender.web import run_web
+from ..dense.stage import run_dense
+from ..enhance.batch import run_enhance
+from ..enhance.preview import before_after_files, preview_picture
 from ..io.files import OutputPathError, atomic_write_text, check_output_folder
+from ..io.images import PHOTO_SUFFIXES, write_image
 from ..log import get_logger
 from ..options import OptionError, validate
 from ..progress import Cancelled, null_progress
+from ..reconstruct.sfm import ReconstructError, list_photos, run_reconstruct
+from ..reconstruct.top_view import write_top_view
+from ..surface.build import run_surface
 from .errors import PipelineError
 from .report import PICTURES, REPORT, remove_stage_pictures, write_report
 from .resume import RECORDS, Resume, source_stats
@@ -49,8 +59,6 @@ def run_pipeline(images, out_dir, options: PipelineOptions | None = None, progre
     output folder of its own making behind. With ``scene`` (the panel's: Blender's open scene)
     the blender stage puts the model into that scene; every stage before it must then be up
     to date (the panel runs them in a child process first)."""
-    from ..io.images import PHOTO_SUFFIXES
-
     out_dir = Path(out_dir).resolve()
     options = options or PipelineOptions()
     check_options(options)
@@ -92,8 +100,6 @@ def _remove_lone_bookkeeping(out_dir: Path, made_folder: bool) -> None:
     """After a failed run that wrote nothing but its bookkeeping (the report, the failed stage's
     marker), deletes all of it, so the folder goes as it came. The markers stay in a folder that
     was there before (the panel shows the failure from them), and the report beside them."""
-    import shutil
-
     records = out_dir / RECORDS
     with contextlib.suppress(OSError):
         contents = {path.name for path in out_dir.iterdir()} if out_dir.is_dir() else set()
@@ -111,7 +117,6 @@ def _remove_lone_bookkeeping(out_dir: Path, made_folder: bool) -> None:
 
 def source_photos(images, out_dir) -> list:
     """The source photos of a run on ``images`` (a folder, searched without ``out_dir``, or one file)."""
-    from ..reconstruct.sfm import list_photos
     source = Path(images)
     if not source.is_dir():
         return [source]
@@ -130,13 +135,6 @@ def stage_states(out_dir, options: PipelineOptions, images) -> tuple[dict, dict]
 
 def _stage_works(images, out_dir: Path, options: PipelineOptions, summary: dict, scene) -> dict:
     """{stage: work(progress) -> figures}: each stage's one function on this run's folders."""
-    from ..blender.scene import add_model, run_blender
-    from ..blender.web import run_web
-    from ..dense.stage import run_dense
-    from ..enhance.batch import run_enhance
-    from ..reconstruct.sfm import ReconstructError, run_reconstruct
-    from ..surface.build import run_surface
-
     photos = out_dir / "enhanced" if options.enhance else images
     workspace = out_dir / "workspace"
 
@@ -252,7 +250,6 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
 def _add_model_as_it_stands(out_dir: Path, summary: dict, options: PipelineOptions, scene) -> None:
     """The up-to-date model into ``scene``: model.blend and the pages are as the blender stage
     left them (recoloured), so nothing is recoloured again and no file is written."""
-    from ..blender.scene import add_model
     add_model(out_dir / "workspace", Path(summary["steps"]["surface"]["textured_mesh"]), out_dir,
               dataclasses.replace(options, recolour=False), null_progress(), scene, save=False)
 
@@ -264,8 +261,6 @@ def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_o
     folder = out_dir / PICTURES
     jobs = []  # (destination, how to make it)
     if name == "enhance" and photo_files:
-        from ..enhance.preview import before_after_files, preview_picture
-        from ..io.images import write_image
         enhanced = {Path(path).name: path for path in (out_dir / "enhanced").rglob("*")}
         for photo in sorted({photo_files[round(i * (len(photo_files) - 1) / 2)] for i in range(3)}):
             def make(destination, photo=photo):
@@ -276,7 +271,6 @@ def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_o
                             before_after_files(photo, enhanced[Path(photo).name], 960))
             jobs.append((folder / f"enhance_{Path(photo).stem}.png", make))
     elif name == "reconstruct":
-        from ..reconstruct.top_view import write_top_view
         jobs.append((folder / "top_view.png",
                      lambda destination: write_top_view(out_dir / "workspace" / "sparse" / "0", destination)))
     for destination, make in jobs:
@@ -322,7 +316,6 @@ def clear_recolour_backup(textured_mesh) -> None:
     """Before the blender stage: the pages are the surface stage's own then (resume re-runs it
     whenever this stage runs again on pages it recoloured), so a backup left by an earlier,
     stopped recolouring holds nothing but stale links to them."""
-    import shutil
     shutil.rmtree(Path(textured_mesh).parent / "uw_recolour_backup", ignore_errors=True)
 
 

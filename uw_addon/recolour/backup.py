@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import filecmp
 import glob
 import json
 import os
@@ -436,5 +437,4 @@ def _restore(folder: Path, progress: Progress, only) -> dict:
 
 
 def _same_bytes(a: Path, b: Path) -> bool:
-    import filecmp
     return filecmp.cmp(a, b, shallow=False)

@@ -33,6 +33,7 @@ from .cast import (ClipSample, LabBins, apply_colour_table, clipped_shift, colou
 from .options import (NEUTRAL_DELTA_E, BackupFolderError, PageStats, RecolourError, RecolourOptions,
                       RecolourResult, TexturePage)
 from .pages import bands, check_page, coverage_mask, decode_page, encode_page, thumbnail
+from .picture import draw_picture
 
 # ---------------------------------------------------------------- the two passes
 
@@ -309,7 +310,6 @@ def _recolour(usable: list, folders: dict, options: RecolourOptions, progress: P
                                f"(too many texels clip)")
 
     if options.picture:
-        from .picture import draw_picture
         result.picture = str(draw_picture(options.picture, [m.page for m in measured], swatches,
                                           total, after_total, result))
     progress.update(1.0, "recoloured")

@@ -31,6 +31,7 @@ from ..options import OptionError, option, validate
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
 from ..processes import available_memory, run_in_child
 from ..progress import Cancelled, Progress, cancellation_token, null_progress
+from ..recolour.backup import relocate_backups
 from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
@@ -356,7 +357,6 @@ def _set_aside_derived(workspace: Path):
         target.parent.mkdir(parents=True, exist_ok=True)
         os.replace(path, target)
         if target.is_dir():  # recoloured textures: their backups must restore them where they are now
-            from ..recolour.backup import relocate_backups
             relocate_backups(path, target)
     return aside, [str(p.relative_to(workspace)) for p in found]
 

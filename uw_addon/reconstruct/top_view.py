@@ -13,6 +13,8 @@ import numpy as np
 
 from ..deps import cv2 as _cv2
 from ..geometry.camera import cameras_from_model
+from ..io.colmap import read_model
+from ..io.images import write_image
 
 _BACKGROUND = (40, 40, 40)
 _CAMERA = (0, 200, 255)   # BGR: amber
@@ -83,8 +85,6 @@ def top_view_picture(model, size: int = 800) -> np.ndarray:
 
 def write_top_view(model_dir, destination, size: int = 800) -> Path:
     """:func:`top_view_picture` of the model in ``model_dir``, written atomically; returns its path."""
-    from ..io.colmap import read_model
-    from ..io.images import write_image
     destination = Path(destination)
     write_image(destination, top_view_picture(read_model(model_dir), size))
     return destination

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..deps import cv2 as _cv2
+from .projection import sample_bilinear
 
 SEAM_SAMPLES = 3  # points per seam edge where both sides are compared
 SEAM_BLUR = 1.5  # Gaussian sigma (statistics-image pixels) before sampling seams: compares local means
@@ -80,7 +81,6 @@ def seam_edges(pairs, edge_vertices, labels):
 def sample_seams(vertices, seam_pairs, seam_vertices, labels, cameras, images):
     """Log colours of both sides at SEAM_SAMPLES points along each seam edge, each side in its
     own photo's statistics image: ((S,k,3), (S,k,3), valid (S,k), fractions (k,))."""
-    from .projection import sample_bilinear
     fractions = (np.arange(SEAM_SAMPLES) + 0.5) / SEAM_SAMPLES
     ends = vertices[seam_vertices]  # (S,2,3)
     points = ends[:, None, 0] * (1 - fractions)[None, :, None] + ends[:, None, 1] * fractions[None, :, None]
@@ -130,8 +130,8 @@ def global_adjustment(vertices, src_faces, pairs, edge_vertices, labels, cameras
       the seams give no clear evidence the photo's own colours stay (Waechter has no such term:
       without the per-photo offsets, the per-vertex adjustment carries the exposure too).
     """
-    import scipy.sparse as sparse
-    from scipy.sparse.linalg import lsqr
+    import scipy.sparse as sparse  # lazy: heavy (scipy), not needed by --help
+    from scipy.sparse.linalg import lsqr  # lazy: heavy (scipy), not needed by --help
     variables, n = corner_variables(src_faces, labels)
     seam_pairs, seam_vertices = seam_edges(pairs, edge_vertices, labels)
     figures = {"seam_edges": int(len(seam_pairs)), "adjustment_variables": int(n)}
@@ -201,9 +201,9 @@ def fill_unseen(face_colour, known, pairs, fallback=None):
     faces fixed, ``scipy.sparse.linalg.spsolve``). A piece of the mesh that no known face
     touches takes ``fallback`` (F,3; the mesh's vertex colours, where there are any), else
     the known faces' mean."""
-    import scipy.sparse as sparse
-    from scipy.sparse.csgraph import connected_components
-    from scipy.sparse.linalg import spsolve
+    import scipy.sparse as sparse  # lazy: heavy (scipy), not needed by --help
+    from scipy.sparse.csgraph import connected_components  # lazy: heavy (scipy), not needed by --help
+    from scipy.sparse.linalg import spsolve  # lazy: heavy (scipy), not needed by --help
     colour = np.array(face_colour, np.float64)
     unknown = np.flatnonzero(~known)
     if not len(unknown):

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..deps import pycolmap as _pycolmap
 from ..io.files import atomic_path
-from ..io.ply import write_ply
+from ..io.ply import read_ply, write_ply
 from ..options import option
 
 
@@ -42,7 +42,7 @@ def estimate_normals(points: np.ndarray, viewpoints: np.ndarray, neighbours: int
     ``viewpoints`` are camera centres: a surface seen by a camera faces it, which
     fixes the sign that PCA leaves open.
     """
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # lazy: heavy (scipy), not needed by --help
     points = np.asarray(points, np.float64)
     k = int(min(max(neighbours, 3), len(points)))
     _, index = cKDTree(points).query(points, k=k)
@@ -105,7 +105,6 @@ def mesh_from_fused(fused_ply, output_ply, options: MeshOptions | None = None, p
     Fusion writes each point's normal from the depth maps' normals, oriented towards the
     cameras that saw it, so no normal estimation is needed; a cloud without normals (another
     tool's) has them estimated, turned away from the cloud's centre."""
-    from ..io.ply import read_ply
     return mesh_from_cloud(read_ply(fused_ply), output_ply, options, progress)
 
 

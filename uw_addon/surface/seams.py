@@ -45,7 +45,7 @@ def find_seams(vertices, faces, src_faces, pairs, edge_vertices, labels, corner_
     ``vertices``/``faces``: the unwrapped mesh (corner k of a face is ``src_faces[f, k]``);
     ``pairs``/``edge_vertices``: the face adjacency over ``src_faces``; ``corner_terms`` (F,3,3)
     log adjustment per face corner (None: the photos unlevelled)."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # lazy: heavy (scipy), not needed by --help
     la, lb = labels[pairs[:, 0]], labels[pairs[:, 1]]
     seam = (la >= 0) & (lb >= 0) & (la != lb)
     if not seam.any() or strip <= 0:

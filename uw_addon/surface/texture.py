@@ -24,7 +24,13 @@ Why the unwrap is done in pieces: docs/decisions/texture-unwrap.md.
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
+
+try:
+    import resource  # the process' peak memory, for the benches' figures
+except ImportError:  # not on Windows
+    resource = None
 
 import numpy as np
 
@@ -35,6 +41,7 @@ from ..io.files import atomic_path, atomic_write_text
 from ..io.images import read_image, write_image
 from ..options import option
 from ..processes import available_memory
+from ..progress import null_progress
 from . import levelling, seams
 from .projection import PhotoCache, centred_pixels, sample_bilinear, visibility_buffer, visible_in_buffer
 from .view_selection import select_views
@@ -177,7 +184,7 @@ def unwrap(vertices, faces, options: TextureOptions, texels_per_unit: float = 0.
     The first packing's scale aims at ``fill`` of the pages; xatlas packs less densely than
     that on some meshes and opens one more page, so the charts are packed again, each time
     smaller by the square root of the overflow and 3% more, until they fit."""
-    import xatlas
+    import xatlas  # lazy: a native library only unwrapping needs (not loaded by --help)
     # xatlas leaves out (on no page, atlas index 0xFFFFFFFF) every face of area <= FLT_EPSILON
     # in the mesh's own units (many in a dense mesh in COLMAP's units), so it gets the mesh
     # scaled to a median face area of 1; the UVs do not depend on the scale.
@@ -362,18 +369,14 @@ class _Steps:
     """Seconds and the process' peak memory so far after each step (figures for the benches)."""
 
     def __init__(self):
-        import time
         self.clock, self.mark, self.seconds, self.peak = time.perf_counter, time.perf_counter(), {}, {}
 
     def done(self, name: str) -> None:
         now = self.clock()
         self.seconds[name] = round(now - self.mark, 3)
         self.mark = now
-        try:
-            import resource  # not on Windows
+        if resource is not None:
             self.peak[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
-        except ImportError:
-            pass
 
 
 def _colouring(new_vertices, new_faces, vmapping, cameras, photos, options, vertex_colours, progress, steps,
@@ -435,7 +438,6 @@ def texture_mesh(vertices, faces, cameras, options: TextureOptions | None = None
 
     ``vertex_colours`` (V,3) RGB 0..255, optional (a Poisson mesh's, from the fused points):
     the colour of a piece of the mesh that no photo sees and no seen face touches."""
-    from ..progress import null_progress
     options = options or TextureOptions()
     progress = progress or null_progress()
     vertices = np.asarray(vertices, np.float64)

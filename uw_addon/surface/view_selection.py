@@ -227,7 +227,7 @@ def alpha_expansion(face, view, cost, n_faces, pairs, weight: float, cycles: int
 
     ``face``, ``view``, ``cost``: the candidate pairs (any order). Starts from each face's
     cheapest view; each move offers one label to every face that may take it."""
-    import maxflow
+    import maxflow  # lazy: a native library only view selection needs (not loaded by --help)
     labels = np.full(n_faces, -1, np.int64)
     current = np.full(n_faces, np.inf)
     by_cost = np.lexsort((cost, face))

@@ -111,7 +111,7 @@ def _progress(progress, fraction, message):
 def point_spacing(points, tree=None, neighbours: int = 6, at=None) -> np.ndarray:
     """Local spacing: mean distance to the ``neighbours`` nearest other points, at each
     point (or only at the points indexed by ``at``)."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # lazy: heavy (scipy), not needed by --help
     points = np.asarray(points, np.float64)
     if tree is None:
         tree = cKDTree(points)
@@ -138,7 +138,7 @@ def smoothed_spacing(points, tree, neighbours: int = 6, every: int = 8, smooth: 
     where the cocoon starts. Queries in the tree's order run three times faster than in
     random order.
     """
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # lazy: heavy (scipy), not needed by --help
     step = int(max(1, min(every, len(points) // 1000)))
     sample = tree.indices[::step]
     spacing = point_spacing(points, tree, neighbours, at=sample)
@@ -264,8 +264,8 @@ def camera_support(centroids, spacing, points, cameras: list, max_points: int = 
 
 def _vertex_components(triangles, vertex_count, faces_mask):
     """Component label per face (faces sharing a vertex are connected) among ``faces_mask``."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from scipy.sparse import coo_matrix  # lazy: heavy (scipy), not needed by --help
+    from scipy.sparse.csgraph import connected_components  # lazy: heavy (scipy), not needed by --help
     tris = triangles[faces_mask]
     rows = np.concatenate([tris[:, 0], tris[:, 1]])
     cols = np.concatenate([tris[:, 1], tris[:, 2]])
@@ -327,8 +327,8 @@ class EdgeRegions:
 
     def label(self, mask):
         """Region label of each face among ``mask`` (faces outside get labels of their own)."""
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
+        from scipy.sparse import coo_matrix  # lazy: heavy (scipy), not needed by --help
+        from scipy.sparse.csgraph import connected_components  # lazy: heavy (scipy), not needed by --help
         inside = mask[self.a] & mask[self.b]
         graph = coo_matrix((np.ones(int(inside.sum()), np.int8), (self.a[inside], self.b[inside])),
                            shape=(self.count, self.count))
@@ -422,7 +422,7 @@ def classify(vertices, triangles, points=None, cameras: list | None = None,
         warnings.append("the point cloud has fewer than 4 points: not used")
 
     if have_points:
-        from scipy.spatial import cKDTree
+        from scipy.spatial import cKDTree  # lazy: heavy (scipy), not needed by --help
         points = np.asarray(points, np.float64).reshape(-1, 3)
         _progress(progress, 0.05, "indexing the point cloud")
         tree = cKDTree(points)

@@ -152,7 +152,7 @@ def quaternion_to_matrix(qvec) -> np.ndarray:
     """Rotation matrix of a (w, x, y, z) quaternion, COLMAP's order (normalised first, as COLMAP does).
 
     SciPy's :class:`~scipy.spatial.transform.Rotation` takes (x, y, z, w)."""
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # lazy: heavy (scipy), not needed by --help
     w, x, y, z = np.asarray(qvec, np.float64)
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
@@ -216,7 +216,7 @@ def _compose(a, b):
 
 def matrix_to_quaternion(r) -> np.ndarray:
     """(w, x, y, z) of a rotation matrix, w >= 0 (SciPy's conversion is stable at 180 degrees)."""
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # lazy: heavy (scipy), not needed by --help
     x, y, z, w = Rotation.from_matrix(np.asarray(r, np.float64)).as_quat()
     q = np.array([w, x, y, z])
     return -q if q[0] < 0 else q
