@@ -1,7 +1,12 @@
 """The layout's rules, read off the source: bpy only in ``uw_addon/blender/`` (and the Blender
-layer outside the core), relative imports inside the core, one package per stage."""
+layer outside the core), relative imports inside the core, one package per stage, no import
+cycle, an import inside a function only with its reason, and a command line that starts without
+the heavy libraries."""
 
 import ast
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 from conftest import ROOT
@@ -99,3 +104,50 @@ def test_the_cycle_check_sees_a_cycle():
     graph = _module_graph()
     assert "uw_addon.pipeline.stages" in graph["uw_addon.pipeline.run"]
     assert "uw_addon.options" in graph["uw_addon.enhance.options"]
+
+
+def function_imports(path: Path):
+    """(line, source line) of every import statement inside a function of the file."""
+    lines = path.read_text().splitlines()
+    found = set()
+    for function in ast.walk(ast.parse("\n".join(lines), str(path))):
+        if isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            found |= {node.lineno for node in ast.walk(function) if isinstance(node, (ast.Import, ast.ImportFrom))}
+    return [(line, lines[line - 1]) for line in sorted(found)]
+
+
+def test_an_import_inside_a_function_says_why():
+    """An import belongs at the top of its module unless it must wait: Blender (the core imports
+    without it), the cv2-before-pycolmap order, a heavy library the command line does not load.
+    Each one left inside a function says which on its line: ``# lazy: <reason>``
+    (docs/decisions/lazy-imports.md)."""
+    unexplained = [f"{path.relative_to(ROOT)}:{line}: {text.strip()}"
+                   for folder in (CORE, ROOT / "operators") for path in sorted(folder.rglob("*.py"))
+                   for line, text in function_imports(path) if "# lazy: " not in text]
+    assert unexplained == []
+
+
+def test_the_walk_sees_the_imports_inside_functions():
+    """The control: the walk above finds bpy where the Blender package imports it, in a function."""
+    lines = [text for _, text in function_imports(CORE / "blender" / "session.py")]
+    assert any(text.strip().startswith("import bpy") for text in lines)
+
+
+HEAVY_MODULES = ("pycolmap", "scipy", "xatlas", "bpy")
+
+
+def test_the_command_line_starts_without_the_heavy_libraries():
+    """Importing the CLI and printing its help load none of pycolmap, SciPy, xatlas or Blender:
+    a stage pays for the libraries it uses, when it uses them (a fresh interpreter)."""
+    child = f"""
+import contextlib, io, json, sys
+heavy = {HEAVY_MODULES!r}
+import uw_addon.cli
+imported = [name for name in heavy if name in sys.modules]
+with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):
+    uw_addon.cli.main(["--help"])
+print(json.dumps({{"import": imported, "help": [name for name in heavy if name in sys.modules]}}))
+"""
+    result = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == {"import": [], "help": []}
