@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..cli import CommandError
 from ..dense.stage import DenseError, DenseOptions, dense_workspace
 from ..log import get_logger
 from ..pipeline.executor import ClusterError, ClusterOptions
@@ -38,7 +39,6 @@ def options_from_args(args) -> DenseOptions:
 
 
 def run_on(workspace, args, progress) -> dict:
-    from ..cli import CommandError
     mesh = False if getattr(args, "no_mesh", False) else from_args(MeshOptions, args, dest_prefix="mesh_")
     cluster = from_args(ClusterOptions, args, dest_prefix="cluster_")
     try:
