@@ -59,7 +59,7 @@ def connect(address: str):
     """A ``distributed.Client`` of the scheduler at ``address``; :class:`ClusterError` naming the
     address when Dask is missing or the scheduler does not answer within ``CONNECT_TIMEOUT``."""
     try:
-        import distributed
+        import distributed  # lazy: an optional dependency, only when a cluster is named
     except ImportError:
         raise ClusterError(f"cluster {address}: Dask is not installed (pip install -r requirements.txt "
                            "installs dask and distributed); leave the cluster address unset to use this "
