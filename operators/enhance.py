@@ -14,7 +14,7 @@ from ..uw_addon.enhance.batch import default_jobs
 from ..uw_addon.enhance.options import EnhanceOptions, check_group_pattern
 from ..uw_addon.enhance.preview import write_preview
 from ..uw_addon.io.images import ImageError
-from ..uw_addon.options import declared, to_argv
+from ..uw_addon.options import declared, panel_options, to_argv
 from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator, child_process_work
 from .preferences import default_output, log_path, preferences
@@ -26,8 +26,7 @@ OUTPUT_SETTING = "output_dir"  # the panel's "open output folder" button
 
 
 # The enhance options the panel shows (the rest take the core's defaults).
-PANEL_OPTIONS = ("method", "tile", "clip_limit", "use_mask", "mask_side", "strength", "suffix", "group",
-                 "group_pattern", "band", "window")
+PANEL_OPTIONS = panel_options(EnhanceOptions)
 
 
 class UW_PG_enhance(bpy.types.PropertyGroup):

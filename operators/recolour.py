@@ -3,6 +3,7 @@
 import bpy
 
 from ..uw_addon.blender.textures import apply_results, gather, restore_objects, run_core
+from ..uw_addon.options import panel_options
 from ..uw_addon.recolour.options import RecolourError, RecolourOptions
 from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator
@@ -11,7 +12,7 @@ LABEL = "Recolour Textures"
 ICON = "COLOR"
 
 
-PANEL_OPTIONS = ("strength", "use_otsu", "erode_px")
+PANEL_OPTIONS = panel_options(RecolourOptions)
 
 
 class UW_PG_recolour(bpy.types.PropertyGroup):

@@ -10,6 +10,7 @@ from ..uw_addon.commands.reconstruct import dense_argv, to_argv
 from ..uw_addon.io.workspace import WorkspaceError, locate
 from ..uw_addon.reconstruct.reproj_filter import FilterOptions
 from ..uw_addon.dense.stage import DenseOptions
+from ..uw_addon.options import panel_options
 from ..uw_addon.reconstruct.sfm import ReconstructOptions
 from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator, child_process_work
@@ -52,8 +53,7 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
 
 
 # The panel's reconstruct and filter options (property -> field where the names differ).
-PANEL_OPTIONS = ("matcher", "sequential_overlap", "mapper", "camera_sharing", "max_image_size", "max_num_features",
-                 "guided_matching", "undistort")
+PANEL_OPTIONS = panel_options(ReconstructOptions)
 FILTER_OPTIONS = {"max_reproj_error": "max_error", "filter_rounds": "max_rounds",
                   "filter_min_fraction": "min_removed_fraction", "min_observations": "min_observations_per_image"}
 UW_PG_reconstruct.__annotations__.update({

@@ -9,6 +9,7 @@ re-runs it with the changed arguments (a classification in the foreground).
 import bpy
 
 from ..uw_addon.blender import trim as blender_trim
+from ..uw_addon.options import panel_options
 from ..uw_addon.trim import TrimOptions
 from .arguments import fill_from_settings, option_properties, options_from_properties, with_arguments
 from .jobs import JobOperator
@@ -37,7 +38,7 @@ class UW_PG_trim(bpy.types.PropertyGroup):
                     "(0: automatic, 4 × the median longest edge)")
 
 
-PANEL_OPTIONS = ("use_cameras", "far_spacing")
+PANEL_OPTIONS = panel_options(TrimOptions)
 UW_PG_trim.__annotations__.update(option_properties(TrimOptions, PANEL_OPTIONS))
 Settings = UW_PG_trim
 

@@ -146,6 +146,12 @@ def validate(obj, prefix: str = "") -> None:
         validate(inner, f"{prefix}{name}.")
 
 
+def panel_options(cls, panel: str | None = None) -> tuple:
+    """The names of ``cls``'s options that the Blender panel shows (only those in ``panel``:
+    "main" or "advanced", when given)."""
+    return tuple(d.name for d in declared(cls) if d.option.panel and panel in (None, d.option.panel))
+
+
 # --- the command line ----------------------------------------------------------------------
 
 def flag_of(d: Declared) -> str:

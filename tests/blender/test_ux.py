@@ -310,3 +310,38 @@ def test_preferences_give_the_output_folder_workers_and_the_kept_log(empty_blend
         bpy.context.preferences.addons.remove(addon)
     with pytest.raises(RuntimeError, match="does not exist"):
         bpy.ops.uw.open_folder(path=str(tmp_path / "nothing"))
+
+
+def test_every_option_the_registry_puts_in_a_panel_is_drawn_there(empty_blend):
+    """The option registry's ``panel`` ("main" or "advanced") is where the panel draws the option,
+    in one of the states its layout depends on (the enhance method, its viewpoint grouping, the
+    matcher)."""
+    import bpy
+
+    from uw_addon.enhance.options import EnhanceOptions
+    from uw_addon.options import panel_options
+    from uw_addon.recolour.options import RecolourOptions
+    from uw_addon.reconstruct.reproj_filter import FilterOptions
+    from uw_addon.reconstruct.sfm import ReconstructOptions
+    from uw_addon.trim.cocoon import TrimOptions
+    from uw_photogrammetry.operators import reconstruct
+    context = bpy.context
+    panels = {cls.bl_idname: cls for cls, _ in panel_tree()}
+    settings = context.scene.uw
+    shown = {}  # (settings group, panel) -> properties drawn in any state
+    for method, group, matcher in (("adams", "subfolder", "exhaustive"), ("noise-aware", "pattern", "sequential")):
+        settings.enhance.method, settings.enhance.group, settings.reconstruct.matcher = method, group, matcher
+        for stage in ("enhance", "reconstruct", "trim", "recolour"):
+            for panel, idname in (("main", f"UW_PT_{stage}"), ("advanced", f"UW_PT_{stage}_advanced")):
+                if idname in panels:
+                    shown.setdefault((stage, panel), set()).update(
+                        row["identifier"] for row in drawn(panels[idname], context) if row["kind"] == "prop")
+    checked = 0
+    for stage, cls, rename in (("enhance", EnhanceOptions, {}), ("recolour", RecolourOptions, {}),
+                               ("trim", TrimOptions, {}), ("reconstruct", ReconstructOptions, {}),
+                               ("reconstruct", FilterOptions, {v: k for k, v in reconstruct.FILTER_OPTIONS.items()})):
+        for panel in ("main", "advanced"):
+            for name in panel_options(cls, panel):
+                assert rename.get(name, name) in shown[(stage, panel)], (stage, panel, name)
+                checked += 1
+    assert checked >= 25

@@ -35,9 +35,9 @@ class EnhanceOptions:
     group: str = option("subfolder", "how the exposures of one viewpoint are found", choices=(
         ("subfolder", "Sub-folders", "One sub-folder of photos per viewpoint"),
         ("pattern", "Name Pattern", "Photos whose names match the pattern's group 1")),
-        panel="advanced", label="Viewpoints")
+        panel="main", label="Viewpoints")
     group_pattern: str = option(r"^(.*?)[_-]\d+$", "regular expression on the file stem; group 1 names the "
-                                                    "viewpoint", panel="advanced", label="Pattern")
+                                                    "viewpoint", panel="main", label="Pattern")
     band: str = option("green", "the one band the tone mapping is measured on", choices=(
         ("green", "Green", "The green channel (least attenuated under water)"),
         ("L", "L", "Lightness of CIE L*a*b*")), panel="advanced", label="Band")

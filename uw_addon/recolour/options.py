@@ -37,9 +37,9 @@ class RecolourOptions:
                                   "clipping; a shift under 0.5 delta E is not written", low=0.0, high=1.0,
                              panel="main", label="Strength")
     use_otsu: bool = option(False, "measure the cast only over texels brighter than OTSU's threshold of L",
-                            flag="--otsu", panel="main", label="OTSU Mask")
+                            flag="--otsu", panel="advanced", label="OTSU Mask")
     erode_px: int = option(1, "texels eroded off the UV coverage", low=0, high=8, unit="texels", flag="--erode",
-                           panel="main", label="Erode")
+                           panel="advanced", label="Erode")
     backup_dir: str | None = option(None, "backup folder (unset: uw_recolour_backup/ beside the textures)",
                                     metavar="DIR")
     jpeg_quality: int = option(95, "quality for JPEG textures (100 best)", low=1, high=100)

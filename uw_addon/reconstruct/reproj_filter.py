@@ -29,16 +29,16 @@ class FilterOptions:
     # why: docs/decisions/reproj-filter-max-error.md
     max_error: float = option(2.0, "delete points whose RMS reprojection error exceeds this; 0 turns the "
                                    "filter off", low=0.0, unit="px", flag="--max-reproj-error",
-                              panel="main", label="Max RMS Error")
+                              panel="advanced", label="Max RMS Error")
     max_rounds: int = option(5, "at most this many delete-then-bundle-adjust rounds", low=0,
                              flag="--filter-rounds", metavar="N", panel="advanced", label="Filter Rounds")
     min_removed_fraction: float = option(0.01, "stop when a round removes less than this fraction of the "
                                                "points", low=0.0, high=1.0, flag="--filter-min-fraction",
-                                         metavar="F", label="Stop Below")
+                                         metavar="F", panel="advanced", label="Stop Below")
     min_observations_per_image: int = option(30, "never delete a point if that leaves one of its photos with "
                                                  "fewer observations than this (COLMAP's registration minimum)",
                                              low=0, flag="--min-observations", metavar="N",
-                                             label="Keep per Photo")
+                                             panel="advanced", label="Keep per Photo")
     refine_intrinsics: bool = option(True, "let bundle adjustment refine focal length and distortion")
 
 

@@ -85,22 +85,27 @@ class ReconstructOptions:
                                            "different sizes never share one", choices=CAMERA_SHARING_CHOICES,
                                  panel="advanced", label="Cameras")
     max_image_size: int = option(_DEFAULT["max_image_size"], "longest side SIFT sees; 0 = native resolution "
-                                                             "(lowered when memory cannot hold it)", low=0, unit="px")
+                                                             "(lowered when memory cannot hold it)", low=0, unit="px",
+                                 panel="advanced")
     max_num_features: int = option(_DEFAULT["max_num_features"], "SIFT keypoints per photo", low=1,
-                                   flag="--max-features", metavar="N", label="Max Keypoints")
+                                   flag="--max-features", metavar="N", panel="advanced",
+                                   label="Max Keypoints")
     max_num_matches: int = option(_DEFAULT["max_num_matches"], "matches per photo pair", low=1,
                                   flag="--max-matches", metavar="N")
     # why: docs/decisions/sparse-guided-matching.md
     guided_matching: bool = option(False, "re-match guided by the two-view geometry (on the CPU it costs about "
-                                          "20x the time and GBs of memory per pair at high keypoint counts)")
+                                          "20x the time and GBs of memory per pair at high keypoint counts)",
+                                   panel="advanced")
     matcher: str = option("exhaustive", "photo pairs to match: all, neighbours in name order (video-like "
                                         "surveys), or by GPS in the EXIF", choices=MATCHER_CHOICES,
                           panel="main", label="Matcher")
-    sequential_overlap: int = option(10, "sequential matcher: neighbours per photo", low=1, metavar="N")
+    sequential_overlap: int = option(10, "sequential matcher: neighbours per photo", low=1, metavar="N",
+                                     panel="main", label="Overlap")
     mapper: str = option("incremental", "incremental or COLMAP's global mapper", choices=MAPPER_CHOICES,
                          panel="advanced", label="Mapper")
     filter: FilterOptions = field(default_factory=FilterOptions)
-    undistort: bool = option(True, "also write dense/ with undistorted photos", label="Undistorted Workspace")
+    undistort: bool = option(True, "also write dense/ with undistorted photos", panel="main",
+                             label="Undistorted Workspace")
     num_threads: int = option(-1, "threads for COLMAP (-1: all cores)", low=-1, flag="--threads", metavar="N")
 
     @classmethod
