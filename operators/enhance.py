@@ -179,8 +179,7 @@ class UW_OT_enhance_preview(bpy.types.Operator):
 
 
 _ADAMS = ("method", "tile", "clip_limit", "use_mask", "mask_side", "strength")
-with_arguments(UW_OT_enhance_images, UW_PG_enhance, ("input_dir", "output_dir", *_ADAMS, "suffix", "jobs",
-                                                     "fpn_file", "group", "group_pattern", "band", "window"))
+with_arguments(UW_OT_enhance_images, UW_PG_enhance, ("input_dir", "output_dir", *PANEL_OPTIONS, "jobs", "fpn_file"))
 with_arguments(UW_OT_enhance_calibrate_fpn, UW_PG_enhance, ("fpn_stops_dir", "fpn_output"))
 with_arguments(UW_OT_enhance_preview, UW_PG_enhance, ("preview_photo", "output_dir", *_ADAMS))
 

@@ -335,9 +335,7 @@ class UW_OT_save_pipeline_config(_ConfigFile, bpy.types.Operator):
         return {"FINISHED"}
 
 
-with_arguments(UW_OT_run_pipeline, UW_PG_pipeline,
-               ("images_dir", "out_dir", "enhance", "dense", "dense_quality", "trim", "recolour", "mesh_depth",
-                "page_size", "shading", "config_file"))
+with_arguments(UW_OT_run_pipeline, UW_PG_pipeline, ("images_dir", "out_dir", *CONFIG_KEYS, "config_file"))
 
 classes = (UW_PG_pipeline, UW_OT_run_pipeline, UW_OT_refresh_pipeline_states, UW_OT_load_pipeline_config,
            UW_OT_save_pipeline_config)

@@ -110,7 +110,7 @@ class UW_OT_restore_textures(bpy.types.Operator):
         return {"FINISHED"} if not summary["failed"] else {"CANCELLED"}
 
 
-with_arguments(UW_OT_recolour_textures, UW_PG_recolour, ("strength", "use_otsu", "erode_px", "picture"))
+with_arguments(UW_OT_recolour_textures, UW_PG_recolour, (*PANEL_OPTIONS, "picture"))
 classes = (UW_PG_recolour, UW_OT_recolour_textures, UW_OT_restore_textures)
 
 

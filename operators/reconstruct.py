@@ -20,11 +20,6 @@ LABEL = "Reconstruct"
 ICON = "CAMERA_DATA"
 OUTPUT_SETTING = "workspace_dir"  # the panel's "open output folder" button
 
-_D = ReconstructOptions()
-
-
-def _items(*pairs):
-    return [(key, label, description) for key, label, description in pairs]
 
 
 class UW_PG_reconstruct(bpy.types.PropertyGroup):
@@ -33,14 +28,6 @@ class UW_PG_reconstruct(bpy.types.PropertyGroup):
     workspace_dir: bpy.props.StringProperty(
         name="Workspace", subtype="DIR_PATH",
         description="COLMAP workspace to write (database.db, sparse/0, dense/)")
-    camera_model: bpy.props.EnumProperty(
-        name="Camera Model", default=_D.camera_model,
-        description="COLMAP lens model fitted to the photos (its parameters)", items=_items(
-        ("SIMPLE_PINHOLE", "Simple Pinhole", "f, cx, cy"),
-        ("PINHOLE", "Pinhole", "fx, fy, cx, cy"),
-        ("SIMPLE_RADIAL", "Simple Radial", "f, cx, cy, k (COLMAP's default)"),
-        ("RADIAL", "Radial", "f, cx, cy, k1, k2"),
-        ("OPENCV", "OpenCV", "fx, fy, cx, cy, k1, k2, p1, p2")))
     dense: bpy.props.BoolProperty(
         name="Dense Surface", default=True,
         description="Then depth maps per photo, fused into a dense cloud, and its Poisson mesh "
@@ -64,7 +51,7 @@ Settings = UW_PG_reconstruct
 
 
 def options_from_settings(settings) -> ReconstructOptions:
-    options = options_from_properties(ReconstructOptions, settings, PANEL_OPTIONS + ("camera_model",))
+    options = options_from_properties(ReconstructOptions, settings, PANEL_OPTIONS)
     return dataclasses.replace(options, filter=options_from_properties(FilterOptions, settings, FILTER_OPTIONS,
                                                                        FILTER_OPTIONS))
 

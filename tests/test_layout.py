@@ -58,8 +58,8 @@ def test_one_package_per_stage_in_pipeline_order():
                     "recolour", "blender", "commands", "pipeline"):
         assert (CORE / package / "__init__.py").is_file(), package
     flat = sorted(p.name for p in CORE.glob("*.py"))
-    assert flat == ["__init__.py", "__main__.py", "cli.py", "color.py", "deps.py", "log.py", "options.py",
-                    "processes.py", "progress.py"]
+    assert flat == ["__init__.py", "__main__.py", "cli.py", "color.py", "deps.py", "executor.py", "log.py",
+                    "options.py", "processes.py", "progress.py"]
 
 
 def _module_graph():
@@ -82,9 +82,8 @@ def _module_graph():
     return graph
 
 
-def test_no_import_cycle_in_the_core():
-    """Imports inside functions count: a cycle they hide is still one."""
-    graph = _module_graph()
+def import_cycles(graph) -> list:
+    """Every cycle through each module of ``graph`` ({module: modules it imports}), as text."""
     cycles = []
     for start in graph:
         stack, seen = [(start, [start])], set()
@@ -96,11 +95,19 @@ def test_no_import_cycle_in_the_core():
                 elif nxt not in seen:
                     seen.add(nxt)
                     stack.append((nxt, path + [nxt]))
-    assert cycles == []
+    return cycles
+
+
+def test_no_import_cycle_in_the_core():
+    """Imports inside functions count: a cycle they hide is still one."""
+    assert import_cycles(_module_graph()) == []
 
 
 def test_the_cycle_check_sees_a_cycle():
-    """The control: the walk above finds the edges of a known import."""
+    """The control: the detector finds a cycle where there is one, and the walk finds the edges of a
+    known import."""
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a -> b -> c -> a",
+                                                                              "b -> c -> a -> b", "c -> a -> b -> c"]
     graph = _module_graph()
     assert "uw_addon.pipeline.stages" in graph["uw_addon.pipeline.run"]
     assert "uw_addon.options" in graph["uw_addon.enhance.options"]

@@ -57,7 +57,8 @@ def test_work_in_a_child_process_returns_raises_crashes_and_is_killed_on_cancel(
     import os
     import time
 
-    from uw_addon.progress import Cancelled, Progress, run_in_child
+    from uw_addon.processes import run_in_child
+    from uw_addon.progress import Cancelled, Progress
     started = time.monotonic()
     assert run_in_child(pow, (2, 10), Progress()) == 1024
     round_trip = time.monotonic() - started  # a child started, run and joined, on this machine's load
@@ -98,7 +99,7 @@ def test_pool_workers_exit_when_their_parent_is_killed(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(textwrap.dedent("""
         import os, time
-        from uw_addon.progress import WorkerPool
+        from uw_addon.processes import WorkerPool
         if __name__ == "__main__":
             pool = WorkerPool(1)
             print(pool.submit(os.getpid).result(), flush=True)

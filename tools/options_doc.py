@@ -9,8 +9,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def text() -> str:
-    from uw_addon.options import markdown
-    from uw_addon.pipeline.config import SECTIONS
+    from uw_addon.options import markdown  # lazy: after __main__ put the repository on sys.path
+    from uw_addon.pipeline.config import SECTIONS  # lazy: the same
     return markdown([(table, cls) for table, cls, _ in SECTIONS])
 
 

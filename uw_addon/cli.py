@@ -29,7 +29,7 @@ from .progress import Cancelled, Progress, StderrReporter
 
 # (sub-command, module under commands/): the pipeline's stages that have a command, in pipeline
 # order (pipeline/stages.py), then the commands on a .blend or a model, the whole chain, the tools.
-STAGES = tuple((stage.command, stage.command) for stage in PIPELINE_STAGES if stage.command) + (
+COMMANDS = tuple((stage.command, stage.command) for stage in PIPELINE_STAGES if stage.command) + (
     ("import", "import_model"),
     ("trim", "trim"),
     ("recolour", "recolour"),
@@ -54,12 +54,13 @@ def build_parser(prog: str = "python -m uw_addon") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Underwater photogrammetry: dive photos to an exhibition-ready 3D model. "
-                    f"Stages, in pipeline order: {', '.join(name for name, _ in STAGES[:-1])}; "
-                    "'pipeline' runs them all.",
+                    f"The pipeline's stages, in order: {', '.join(stage.name for stage in PIPELINE_STAGES)} "
+                    "('pipeline' runs them all; the blender stage imports, recolours and exports, as the "
+                    "import, trim and recolour commands do on a .blend).",
     )
     parser.add_argument("--version", action="version", version=f"uw_addon {__version__}")
     sub = parser.add_subparsers(dest="stage", metavar="STAGE")
-    for name, module_name in STAGES + TOOLS:
+    for name, module_name in COMMANDS + TOOLS:
         module = _command_module(module_name)
         help_text = getattr(module, "HELP", "")
         p = sub.add_parser(name, help=help_text, description=help_text)

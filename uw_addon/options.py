@@ -248,8 +248,10 @@ def to_argv(obj, names=None, flags: dict | None = None) -> list:
         elif isinstance(value, bool):
             argv.append(flag if value else "--no-" + flag[2:])
         else:
-            shown = value / d.option.scale if d.option.scale != 1 else value
-            argv += [flag, repr(float(shown)) if isinstance(shown, float) else str(shown)]
+            shown = (value // d.option.scale if isinstance(value, int) else value / d.option.scale) \
+                if d.option.scale != 1 else value
+            text = repr(float(shown)) if isinstance(shown, float) else str(shown)
+            argv += [f"{flag}={text}"] if text.startswith("-") else [flag, text]  # "-x" would read as a flag
     return argv
 
 

@@ -23,9 +23,9 @@ def test_registers_panel_operators_and_settings(extension, empty_blend):
 
 def test_panel_boxes_follow_pipeline_order(extension):
     from uw_photogrammetry import operators
-    from uw_addon.cli import STAGES
+    from uw_addon.cli import COMMANDS
     labels = [module.__name__.rsplit(".", 1)[-1] for module in operators.STAGE_MODULES]
-    in_pipeline_order = [module for _name, module in STAGES]
+    in_pipeline_order = [module for _name, module in COMMANDS]
     assert set(labels) <= set(in_pipeline_order), labels
     assert labels == [module for module in in_pipeline_order if module in labels]
 

@@ -201,7 +201,7 @@ CASES = [
          1, "{r}/bad: 0 readable photo(s) of 1"),
     Case("reconstruct-unknown-camera-model", lambda r, t: ["reconstruct", put(r, t, "photos"), "--workspace",
                                                            r / "ws", "--camera-model", "BARREL_LENS"],
-         1, "unknown camera model 'BARREL_LENS'"),
+         2, "--camera-model: invalid choice: 'BARREL_LENS'"),  # a usage error, as every choice
     Case("reconstruct-workspace-is-a-file", lambda r, t: ["reconstruct", put(r, t, "photos"), "--workspace",
                                                           existing_file(r / "ws")],
          1, "--workspace {r}/ws: is a file, not a folder"),

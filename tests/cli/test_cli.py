@@ -7,10 +7,10 @@ from tests.helpers import ROOT, run_cli
 
 
 def test_help_lists_every_stage():
-    from uw_addon.cli import STAGES
+    from uw_addon.cli import COMMANDS
     result = run_cli("--help")
     assert result.returncode == 0, result.stderr
-    for stage, _module in STAGES:
+    for stage, _module in COMMANDS:
         assert f"    {stage} " in result.stdout or f"    {stage}\n" in result.stdout, stage
 
 

@@ -19,8 +19,8 @@ from tests.helpers import ROOT, run_cli  # noqa: E402
 from tests.synthetic.ball_scene import make_scene  # noqa: E402
 from tests.synthetic.dask_cluster import free_port, local_cluster  # noqa: E402
 from uw_addon.dense.stage import DenseOptions, run_dense  # noqa: E402
-from uw_addon.pipeline import executor  # noqa: E402
-from uw_addon.pipeline.executor import ClusterError  # noqa: E402
+from uw_addon import executor  # noqa: E402
+from uw_addon.executor import ClusterError  # noqa: E402
 from uw_addon.progress import Progress  # noqa: E402
 
 WORKERS = 2

@@ -144,8 +144,7 @@ def test_operator_runs_the_chain_in_a_child_and_appends_the_model(pipeline_run, 
 
 def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_blend, tmp_path):
     """Cameras and points import first; when the textured mesh then fails, they go again."""
-    from uw_addon.blender.scene import build_scene
-    from uw_addon.pipeline.errors import PipelineError
+    from uw_addon.blender.scene import SceneError, build_scene
     from uw_addon.pipeline.stages import PipelineOptions
     from uw_addon.progress import Progress
     out, _ = pipeline_run
@@ -154,7 +153,7 @@ def test_a_failed_scene_build_leaves_the_scene_as_it_was(pipeline_run, empty_ble
     before = {kind: len(getattr(bpy.data, kind)) for kind in kinds}
     empty_obj = tmp_path / "empty.obj"
     empty_obj.write_text("# no geometry\n")
-    with pytest.raises(PipelineError, match="empty.obj"):
+    with pytest.raises(SceneError, match="empty.obj"):
         build_scene(out / "workspace", empty_obj, PipelineOptions(), Progress())
     assert {kind: len(getattr(bpy.data, kind)) for kind in kinds} == before
 

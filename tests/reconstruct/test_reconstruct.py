@@ -295,7 +295,8 @@ def test_sparse_quality_presets_and_explicit_limits_on_top():
 def test_unknown_camera_model_is_refused(tmp_path):
     done = run_cli("reconstruct", tmp_path, "--workspace", tmp_path / "ws", "--camera-model", "FISHEYE9",
                    "--json")
-    assert done.returncode == 1 and "unknown camera model 'FISHEYE9'" in last_json(done.stdout)["error"]
+    # A usage error, as every value outside an option's choices (the registry holds COLMAP's models).
+    assert done.returncode == 2 and "invalid choice: 'FISHEYE9'" in done.stderr
 
 
 @pytest.mark.slow

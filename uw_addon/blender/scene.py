@@ -14,8 +14,7 @@ import numpy as np
 from ..geometry.raster import udim_offset, udim_tile_at
 from ..import_model.plan import ImportOptions, load
 from ..io.files import atomic_path
-from ..pipeline.errors import PipelineError
-from ..recolour.options import RecolourError, RecolourOptions
+from ..recolour.options import RecolourError
 from . import import_scene, session
 from .import_scene import use_camera
 from .render import ReportRenders
@@ -27,6 +26,11 @@ SHADING_CHOICES = (("principled", "Principled", "The photos as base colour, lit 
                    ("unlit", "Unlit", "The photos' own colours whatever the lights (KHR_materials_unlit in the "
                                       ".glb): what photogrammetry viewers show"))
 SHADINGS = tuple(value for value, _, _ in SHADING_CHOICES)
+
+
+class SceneError(Exception):
+    """The model's scene cannot be built; the message names the file."""
+
 
 
 def run_blender(workspace: Path, textured_obj: Path, out_dir: Path, options, progress, renders=None) -> dict:
@@ -157,11 +161,11 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
             parent.objects.unlink(obj)
         collection.objects.link(obj)
     if not meshes:
-        raise PipelineError(f"{textured_obj}: Blender's OBJ importer made no mesh")
+        raise SceneError(f"{textured_obj}: Blender's OBJ importer made no mesh")
     for obj in meshes:
         join_pages(obj, textured_obj.stem)
     for material in {slot.material for obj in meshes for slot in obj.material_slots if slot.material}:
-        shade_photo_material(material, getattr(options, "shading", "principled"))
+        shade_photo_material(material, options.shading)
     result = {"collection": collection.name, "cameras": figures.get("cameras"), "points": figures.get("points"),
               "mesh_faces": sum(len(obj.data.polygons) for obj in meshes), "mesh_objects": meshes,
               "warnings": []}
@@ -172,7 +176,7 @@ def _add_textured_mesh(textured_obj, collection, figures, options, progress, sti
     if options.recolour:
         progress.update(0.5, "recolouring the textures together")
         try:
-            recoloured, _ = recolour_objects(meshes, getattr(options, "recolour_options", None) or RecolourOptions(),
+            recoloured, _ = recolour_objects(meshes, options.recolour_options,
                                               progress.sub(0.5, 1.0))
         except RecolourError as error:  # the model stands without it; say so
             result["warnings"].append(f"textures not recoloured: {error}")

@@ -28,10 +28,13 @@ class WebOptions:
     """What model_web.glb is made with; why these defaults: docs/decisions/web-model-budget.md."""
 
     max_faces: int = option(200_000, "face budget of the web model (Blender's Decimate modifier)", low=100,
-                            metavar="N")
-    page_size: int = option(2048, "longest side of its texture pages", low=64, high=16384, unit="texels")
-    jpeg_quality: int = option(85, "its pages are JPEG at this quality (100 best)", low=1, high=100)
-    draco_level: int = option(6, "Draco compression level, 0 (fastest) .. 10 (smallest)", low=0, high=10)
+                            metavar="N", flag="--web-faces")
+    page_size: int = option(2048, "longest side of its texture pages", low=64, high=16384, unit="texels",
+                            flag="--web-page-size")
+    jpeg_quality: int = option(85, "its pages are JPEG at this quality (100 best)", low=1, high=100,
+                               flag="--web-jpeg-quality")
+    draco_level: int = option(6, "Draco compression level, 0 (fastest) .. 10 (smallest)", low=0, high=10,
+                              flag="--web-draco-level")
 
 class WebExportError(Exception):
     pass

@@ -5,7 +5,7 @@ from __future__ import annotations
 from ..cli import CommandError
 from ..dense.stage import DenseError, DenseOptions, dense_workspace
 from ..log import get_logger
-from ..pipeline.executor import ClusterError, ClusterOptions
+from ..executor import ClusterError, ClusterOptions
 from ..options import add_arguments, declared, from_args
 from ..surface.meshing import MeshOptions
 
@@ -19,7 +19,7 @@ def configure(parser) -> None:
                                           "(reconstruct makes it), or the dense/ folder itself")
     add_dense_options(parser)
     parser.add_argument("--no-mesh", action="store_true", help="stop after fusion (no Poisson mesh)")
-    add_arguments(parser, MeshOptions, ("depth",), dest_prefix="mesh_", flags={"depth": "--mesh-depth"})
+    add_arguments(parser, MeshOptions, ("depth",), dest_prefix="mesh_")
     add_arguments(parser, ClusterOptions, dest_prefix="cluster_")
 
 

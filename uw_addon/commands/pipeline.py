@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..blender.scene import SceneError
 from ..cli import CommandError
 from ..log import get_logger
 from ..options import add_arguments
@@ -18,15 +19,15 @@ from .reconstruct import add_sparse_quality, sparse_quality_settings
 
 logger = get_logger(__name__)
 
-HELP = ("Run the whole chain: enhance, reconstruct, dense, mesh, trim and texture, import, recolour; "
-        "save .blend and .glb (no IMAGES: the underwater sample in samples/pool)")
+HELP = (f"Run the whole chain ({', '.join(STAGE_NAMES)}), ending in a .blend and a .glb (no IMAGES: the "
+        "underwater sample in samples/pool)")
 
-# The stages' options the pipeline's command line offers besides its own: (table, key, flag).
-STAGE_FLAGS = (("dense", "quality", "--dense-quality"), ("dense", "jobs", "--dense-jobs"),
-               ("mesh", "depth", "--mesh-depth"), ("texture", "page_size", "--page-size"),
-               ("texture", "max_pages", "--pages"), ("reconstruct", "matcher", "--matcher"),
-               ("web", "max_faces", "--web-faces"), ("web", "page_size", "--web-page-size"),
-               ("cluster", "address", "--cluster"))
+# The stages' options the pipeline's command line offers besides its own: (table, key), each with
+# its own flag; the dense stage's with "dense-" before theirs, as `reconstruct --dense` offers them.
+STAGE_OPTIONS = (("dense", "quality"), ("dense", "jobs"), ("mesh", "depth"), ("texture", "page_size"),
+                 ("texture", "max_pages"), ("reconstruct", "matcher"), ("web", "max_faces"), ("web", "page_size"),
+                 ("cluster", "address"))
+PREFIXED = {"dense": "--dense-"}
 
 
 def configure(parser) -> None:
@@ -36,9 +37,10 @@ def configure(parser) -> None:
     unset = argparse.SUPPRESS
     add_arguments(parser, PipelineOptions, dest_prefix="pipeline.",
                   defaults={d: unset for d in config.keys("pipeline")})
-    for table, key, flag in STAGE_FLAGS:
-        add_arguments(parser, config.SECTIONS_BY_TABLE[table], (key,), dest_prefix=f"{table}.",
-                      flags={key: flag}, defaults={key: unset})
+    for table, key in STAGE_OPTIONS:
+        flags = {key: PREFIXED[table] + key.replace("_", "-")} if table in PREFIXED else None
+        add_arguments(parser, config.SECTIONS_BY_TABLE[table], (key,), dest_prefix=f"{table}.", flags=flags,
+                      defaults={key: unset})
     add_sparse_quality(parser, default=unset)
     parser.add_argument("--from", dest="from_stage", choices=STAGE_NAMES,
                         help="run this stage and every later one even when their records in OUT/stage_records "
@@ -104,7 +106,7 @@ def run(args, progress) -> dict:
     output_folder(out, "--out")
     try:
         summary = run_pipeline(images, out, options, progress)
-    except PipelineError as error:
+    except (PipelineError, SceneError) as error:
         raise CommandError(str(error)) from None
     for failure in summary["steps"].get("enhance", {}).get("failed", []):  # the chain went on without them
         logger.warning(f"not enhanced, left out: {failure['error']}")

@@ -1,6 +1,6 @@
 """``python -m uw_addon reconstruct IMAGES --workspace DIR ...``
 
-The CLI face of :func:`uw_addon.reconstruct.reconstruct`. The Blender operator
+The CLI face of :func:`uw_addon.reconstruct.run_reconstruct`. The Blender operator
 builds its child-process command line with :func:`to_argv`, and this module
 parses it back with :func:`options_from_args`, so both share one options object.
 """
@@ -11,6 +11,7 @@ import dataclasses
 import sys
 
 from ..cli import CommandError
+from ..dense.stage import DenseOptions
 from ..log import get_logger
 from ..options import add_arguments, from_args, to_argv as options_argv
 from ..reconstruct.reproj_filter import FilterOptions
@@ -67,7 +68,8 @@ def to_argv(images, workspace, options: ReconstructOptions) -> list:
 
 def dense_argv(quality: str, jobs: int = 0) -> list:
     """``reconstruct``'s extra arguments that run the dense stage after it (for a child process)."""
-    return ["--dense", "--dense-quality", quality, "--dense-jobs", str(int(jobs))]
+    return ["--dense", *options_argv(DenseOptions(quality=quality, jobs=int(jobs)), SHARED_DENSE,
+                                     flags={name: f"--dense-{name}" for name in SHARED_DENSE})]
 
 
 def run(args, progress) -> dict:

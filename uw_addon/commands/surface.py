@@ -21,13 +21,9 @@ def configure(parser) -> None:
     parser.add_argument("--no-trim", action="store_true", help="keep the extrapolated cocoon")
     parser.add_argument("--sparse", action="store_true", help="mesh the sparse points even when there are fused ones")
     add_arguments(parser, SurfaceOptions)
-    add_arguments(parser.add_argument_group("mesh"), MeshOptions, dest_prefix="mesh.",
-                  flags={d: f"--mesh-{d.replace('_', '-')}" for d in ("depth", "point_weight", "trim",
-                                                                      "normal_neighbours", "max_threads")})
+    add_arguments(parser.add_argument_group("mesh"), MeshOptions, dest_prefix="mesh.")
     add_arguments(parser.add_argument_group("texture"), TextureOptions, dest_prefix="texture.")
-    add_arguments(parser.add_argument_group("trim"), TrimOptions, dest_prefix="trim.",
-                  flags={"use_cameras": "--trim-use-cameras", "use_density": "--trim-use-density",
-                         "min_views": "--trim-min-views", "depth_points": "--trim-depth-points"})
+    add_arguments(parser.add_argument_group("trim"), TrimOptions, dest_prefix="trim.")
 
 
 def options_from_args(args) -> SurfaceOptions:

@@ -8,7 +8,7 @@ own patch match would: ``stereo/{depth,normal}_maps/<photo>.{photometric,geometr
 Order of work:
 
 1. photometric pass: one plane sweep per photo (``stereo.plane_sweep``) in a pool of
-   ``jobs`` 'spawn' processes, or as tasks on a Dask cluster (``pipeline/executor.py``);
+   ``jobs`` 'spawn' processes, or as tasks on a Dask cluster (``executor.py``);
    a task reads only its photo and that photo's sources and writes its maps atomically;
 2. geometric pass, once all raw maps exist: each map keeps the pixels its neighbours'
    raw maps confirm (``stereo.consistent``) and gets normals from the kept depth;
@@ -35,7 +35,7 @@ import numpy as np
 from ..deps import cv2 as _cv2, pycolmap as _pycolmap
 from ..io import colmap
 from ..io.files import atomic_path, stat_pair, write_synced
-from ..pipeline.executor import task_executor
+from ..executor import task_executor
 from ..progress import Cancelled, cancellation_token, null_progress
 from ..surface.build import mesh_workspace  # the surface stage's meshing, shared
 from . import maps, stereo
@@ -102,9 +102,9 @@ def run_dense(dense_dir, options: DenseOptions | None = None, progress=None, clu
     """Depth maps, normal maps and ``fused.ply`` for the dense workspace ``dense_dir``.
 
     The depth maps are computed in this machine's worker processes, or with ``cluster`` (a
-    Dask scheduler's address, :mod:`uw_addon.pipeline.executor`) on that cluster's workers,
+    Dask scheduler's address, :mod:`uw_addon.executor`) on that cluster's workers,
     which must see ``dense_dir`` at the same path; the same maps either way. A scheduler that
-    cannot be reached raises :class:`~uw_addon.pipeline.executor.ClusterError` before anything
+    cannot be reached raises :class:`~uw_addon.executor.ClusterError` before anything
     is written.
 
     Raises :class:`DenseError` (naming the folder) when ``images/`` or ``sparse/`` is
@@ -228,7 +228,8 @@ def _cpu_maps(dense, views, usable, params, pool, progress, result) -> list:
         if entry.get(kind) != key:
             return False
         paths = maps.map_paths(dense, name, kind)
-        if all(maps.is_whole(p) for p in paths) and entry.get(f"{kind}_files") == [_stat(p) for p in paths]:
+        files = entry.get(f"{kind}_files")  # absent in a record an earlier version wrote: whole is enough
+        if all(maps.is_whole(p) for p in paths) and files in (None, [_stat(p) for p in paths]):
             return True
         result.remade += 1
         return False

@@ -8,8 +8,8 @@ folder on worker processes; ``preview`` draws the before/after, ``quality`` and
 
 from .adams import adams_enhance, clahe_continuous
 from .batch import BatchResult, default_jobs, run_enhance
-from .options import METHODS, EnhanceOptions, check_group_pattern
+from .options import EnhanceOptions, check_group_pattern
 from .preview import preview_picture, write_preview
 
-__all__ = ["METHODS", "BatchResult", "EnhanceOptions", "adams_enhance", "check_group_pattern",
+__all__ = ["BatchResult", "EnhanceOptions", "adams_enhance", "check_group_pattern",
            "clahe_continuous", "default_jobs", "run_enhance", "preview_picture", "write_preview"]

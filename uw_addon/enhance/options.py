@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from ..options import option, validate
 
@@ -65,7 +65,3 @@ def check_group_pattern(pattern: str) -> None:
     except re.error as error:
         raise ValueError(f"the name pattern {pattern!r} is not a regular expression ({error})") from None
 
-
-_DECLARED = {f.name: f.metadata["option"] for f in fields(EnhanceOptions)}
-METHODS = _DECLARED["method"].values
-MASK_SIDES = _DECLARED["mask_side"].values

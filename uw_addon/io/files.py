@@ -82,7 +82,7 @@ def atomic_path(destination, suffix: str | None = None):
     except OSError as error:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        if error.filename is None:  # a write on an open file: name the file it was for
+        if error.filename is None and error.errno is not None:  # a write on an open file: name its file
             raise OSError(error.errno, error.strerror, str(destination)) from error
         raise
     except BaseException:

@@ -29,7 +29,7 @@ from ..surface.build import SurfaceOptions
 from ..surface.meshing import MeshOptions
 from ..surface.texture import TextureOptions
 from ..trim.cocoon import TrimOptions
-from .executor import ClusterOptions
+from ..executor import ClusterOptions
 from .stages import PipelineOptions
 
 

@@ -9,7 +9,7 @@ the output folder that was new or changed while it ran) and its figures for the 
 A record is written atomically after the stage's outputs: a stage killed before it has no
 record and runs again. While a stage runs, ``STAGE.started.json`` says so (with the error
 when it raised or was cancelled); a stage that finished has its record and no marker, so a
-marker without a record is a stage that started and did not finish (:func:`stage_states`).
+marker without a record is a stage that started and did not finish (:func:`.run.stage_states`).
 
 A later stage may change an earlier stage's files in place (the recolouring rewrites the
 texture pages); the earlier file then counts as intact when the later record holds it as
@@ -230,7 +230,8 @@ class Resume:
                 (self.out_dir / path).unlink(missing_ok=True)
             for pattern in OWNS[later]:  # also what a killed run of it wrote before its record
                 for path in self.out_dir.glob(pattern):
-                    path.unlink(missing_ok=True)
+                    if path.is_file():
+                        path.unlink()
         for later in again:
             (self.folder / f"{later}.json").unlink(missing_ok=True)
             self._marker(later).unlink(missing_ok=True)
@@ -256,7 +257,7 @@ class Resume:
         self.records[name] = record
 
     def fail(self, name, error: str) -> None:
-        """``name`` raised or was cancelled: its marker keeps why, for :func:`stage_states`."""
+        """``name`` raised or was cancelled: its marker keeps why, for :func:`.run.stage_states`."""
         try:
             started = json.loads(self._marker(name).read_text())["started"]
         except (OSError, ValueError, KeyError):

@@ -12,7 +12,8 @@
                           skips the stages that are up to date (``from_stage`` forces one,
                           ``until_stage`` stops after one)
 
-Each step calls the same core function as its own CLI stage and operator. The
+Each stage is one core function, the one its CLI command and operator call (the blender and web
+stages have no command of their own: `pipeline --from blender --until blender` runs one). The
 mesh is trimmed before it is textured (no atlas space for the cocoon); the
 recolouring works on the textured mesh's pages after import, in place (they are
 this run's own files, and a backup is kept all the same).
@@ -34,16 +35,17 @@ from ..enhance.batch import run_enhance
 from ..enhance.preview import before_after_files, preview_picture
 from ..io.files import OutputPathError, atomic_write_text, check_output_folder
 from ..io.images import PHOTO_SUFFIXES, write_image
+from ..enhance.options import check_group_pattern
+from ..executor import ClusterError, check_cluster
 from ..log import get_logger
-from ..options import OptionError, validate
+from ..options import validate
 from ..progress import Cancelled, null_progress
 from ..reconstruct.sfm import ReconstructError, list_photos, run_reconstruct
 from ..reconstruct.top_view import write_top_view
 from ..surface.build import run_surface
 from .errors import PipelineError
-from .executor import ClusterError, check_cluster
 from .report import PICTURES, REPORT, remove_stage_pictures, write_report
-from .resume import RECORDS, Resume, source_stats
+from .resume import FAILED, RECORDS, Resume, source_stats
 from .stages import STAGES, PipelineOptions, planned_stages, resume_stages, surface_of
 
 logger = get_logger(__name__)
@@ -89,7 +91,8 @@ def check_options(options: PipelineOptions) -> None:
     that are not stages of this run in order; nothing else is looked at."""
     try:
         validate(options)
-    except OptionError as error:
+        check_group_pattern(options.enhance_options.group_pattern)
+    except ValueError as error:  # an OptionError, or the pattern that is no regular expression
         raise PipelineError(f"option {error}") from None
     if options.web and not options.blender:
         raise PipelineError("--web needs the blender stage (model_web.glb is made from model.blend): "
@@ -137,7 +140,7 @@ def stage_states(out_dir, options: PipelineOptions, images) -> tuple[dict, dict]
     out_dir = Path(out_dir).resolve()
     resume = Resume(out_dir, resume_stages(options), source_stats(source_photos(images, out_dir)))
     states = resume.states()
-    return states, {name: resume.failure(name) for name, state in states.items() if state == "failed"}
+    return states, {name: resume.failure(name) for name, state in states.items() if state == FAILED}
 
 
 def _stage_works(images, out_dir: Path, options: PipelineOptions, summary: dict, scene) -> dict:
@@ -276,8 +279,11 @@ def _run_steps(images, photo_files, out_dir: Path, options: PipelineOptions, pro
 def _add_model_as_it_stands(out_dir: Path, summary: dict, options: PipelineOptions, scene) -> None:
     """The up-to-date model into ``scene``: model.blend and the pages are as the blender stage
     left them (recoloured), so nothing is recoloured again and no file is written."""
-    add_model(out_dir / "workspace", Path(summary["steps"]["surface"]["textured_mesh"]), out_dir,
-              dataclasses.replace(options, recolour=False), null_progress(), scene, save=False)
+    brought = add_model(out_dir / "workspace", Path(summary["steps"]["surface"]["textured_mesh"]), out_dir,
+                        dataclasses.replace(options, recolour=False), null_progress(), scene, save=False)
+    figures = summary["steps"]["blender"]  # the record's, with what bringing it in found (a missing tile)
+    figures["warnings"] = list(figures.get("warnings", ())) + [w for w in brought["warnings"]
+                                                               if w not in figures.get("warnings", ())]
 
 
 def _stage_pictures(name, out_dir: Path, photo_files, enhance_options, missing_only=False) -> None:

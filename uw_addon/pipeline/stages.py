@@ -1,8 +1,9 @@
 """The one ordered list of the pipeline's stages, and what a run with given options runs.
 
 The command line, the resume records, the panel's stage rows and the report all take the
-stages from :data:`STAGES`; each stage's work is one function, ``run_<stage>``, named in
-:data:`ENTRY_POINTS` and called by :mod:`.run`.
+stages from :data:`STAGES`; each stage's work is one function, ``run_<stage>`` (``run_enhance``,
+``run_reconstruct``, ``run_dense``, ``run_surface``, ``run_blender``, ``run_web``), which
+``run._stage_works`` calls on the run's folders.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from ..blender.web import WebOptions
 from ..dense.stage import DenseOptions
 from ..enhance.options import EnhanceOptions
 from ..options import option
-from .executor import ClusterOptions
+from ..executor import ClusterOptions
 from ..reconstruct.sfm import ReconstructOptions
 from ..recolour.options import RecolourOptions
 from ..surface.build import SurfaceOptions
@@ -27,26 +28,20 @@ class Stage:
     title: str      # the report's heading
     share: float    # of the pipeline's progress bar (measured on the sample, roughly)
     command: str | None  # its own CLI sub-command (None: it runs only inside ``pipeline``)
-    owns: tuple = ()     # files (globs in the output folder) it writes whole: gone before it runs again
+    owns: tuple = ()     # files (globs in the output folder) it writes anew: gone before it runs again
 
 
 STAGES = (
     Stage("enhance", "Enhancement", 0.05, "enhance"),
     Stage("reconstruct", "Reconstruction (sparse)", 0.35, "reconstruct"),
     Stage("dense", "Depth maps and fusion", 0.30, "dense"),
-    Stage("surface", "Surface: mesh, trim, texture", 0.18, "surface"),
+    Stage("surface", "Surface: mesh, trim, texture", 0.18, "surface", owns=("workspace/textured/*.*",)),
     Stage("blender", "Blender scene, recolouring, export", 0.09, None, owns=("model.blend", "model.glb")),
     Stage("web", "Web export", 0.03, None, owns=("model_web.glb",)),
 )
 STAGE_NAMES = tuple(stage.name for stage in STAGES)
 TITLES = {stage.name: stage.title for stage in STAGES}
 OWNS = {stage.name: stage.owns for stage in STAGES}
-
-# Each stage's one function: module (under uw_addon) and name. The tests check that each exists.
-ENTRY_POINTS = {"enhance": ("enhance.batch", "run_enhance"), "reconstruct": ("reconstruct.sfm", "run_reconstruct"),
-                "dense": ("dense.stage", "run_dense"), "surface": ("surface.build", "run_surface"),
-                "blender": ("blender.scene", "run_blender"), "web": ("blender.web", "run_web")}
-
 
 @dataclass
 class PipelineOptions:

@@ -35,7 +35,18 @@ from ..recolour.backup import relocate_backups
 from .mapping_failure import explain as explain_mapping_failure
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
-# (value, label, description): the choices as the panel shows them.
+# (value, label, description): the choices as the panel shows them. The camera models are COLMAP's
+# (pycolmap.CameraModelId), those a survey camera or housing is fitted with first.
+CAMERA_MODEL_CHOICES = (("SIMPLE_PINHOLE", "Simple Pinhole", "f, cx, cy"), ("PINHOLE", "Pinhole", "fx, fy, cx, cy"),
+                        ("SIMPLE_RADIAL", "Simple Radial", "f, cx, cy, k (COLMAP's default)"),
+                        ("RADIAL", "Radial", "f, cx, cy, k1, k2"),
+                        ("OPENCV", "OpenCV", "fx, fy, cx, cy, k1, k2, p1, p2"),
+                        ("FULL_OPENCV", "Full OpenCV", "OpenCV with k3..k6"),
+                        ("OPENCV_FISHEYE", "OpenCV Fisheye", "fx, fy, cx, cy, k1..k4"),
+                        ("SIMPLE_RADIAL_FISHEYE", "Simple Radial Fisheye", "f, cx, cy, k"),
+                        ("RADIAL_FISHEYE", "Radial Fisheye", "f, cx, cy, k1, k2"),
+                        ("FOV", "FOV", "fx, fy, cx, cy, omega"),
+                        ("THIN_PRISM_FISHEYE", "Thin Prism Fisheye", "fisheye with thin-prism terms"))
 CAMERA_SHARING_CHOICES = (("single", "Single", "One camera for all photos (one per photo size)"),
                           ("per-folder", "Per Folder", "One camera per sub-folder"),
                           ("per-image", "Per Photo", "One camera per photo"))
@@ -44,8 +55,6 @@ MATCHER_CHOICES = (("exhaustive", "Exhaustive", "Every pair of photos"),
                    ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)"))
 MAPPER_CHOICES = (("incremental", "Incremental", "COLMAP's incremental mapper"),
                   ("global", "Global", "COLMAP's global mapper (GLOMAP)"))
-CAMERA_SHARING, MATCHERS, MAPPERS = (tuple(c[0] for c in choices) for choices in (
-    CAMERA_SHARING_CHOICES, MATCHER_CHOICES, MAPPER_CHOICES))
 # Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo
 # (why: docs/decisions/sparse-sift-memory.md).
 SIFT_BYTES_PER_PIXEL = 300
@@ -75,12 +84,12 @@ _DEFAULT = SPARSE_QUALITIES[DEFAULT_SPARSE_QUALITY]
 
 @dataclass
 class ReconstructOptions:
-    """Options of :func:`reconstruct`. ``max_image_size``, ``max_num_features`` and
+    """Options of :func:`run_reconstruct`. ``max_image_size``, ``max_num_features`` and
     ``max_num_matches`` default to the sparse quality DEFAULT_SPARSE_QUALITY
     (:meth:`for_quality` gives the others); ``filter.max_error`` 0 turns the filter off."""
 
-    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model for new cameras (e.g. OPENCV, RADIAL, "
-                                                "PINHOLE)", metavar="MODEL")
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model fitted to the photos (its parameters)",
+                               choices=CAMERA_MODEL_CHOICES, panel="main", label="Camera Model")
     camera_sharing: str = option("single", "one camera for all photos, per folder, or per photo; photos of "
                                            "different sizes never share one", choices=CAMERA_SHARING_CHOICES,
                                  panel="advanced", label="Cameras")

@@ -24,13 +24,14 @@ from ..options import option
 @dataclasses.dataclass
 class MeshOptions:
     depth: int = option(9, "Poisson octree depth: 2^depth cells across the scene (each step about 4x the "
-                           "faces)", low=1, high=16, panel="main", label="Mesh Depth")
+                           "faces)", low=1, high=16, panel="main", label="Mesh Depth", flag="--mesh-depth")
     point_weight: float = option(1.0, "Poisson screening weight (larger follows the points more closely)",
-                                 low=0.0)
+                                 low=0.0, flag="--mesh-point-weight")
     trim: float = option(1e-3, "Poisson density trim; tiny on purpose (keeps the extrapolated cocoon, which "
-                               "the trim stage removes)", low=0.0)
-    normal_neighbours: int = option(16, "neighbours for each point's PCA normal", low=3)
-    max_threads: int = option(-1, "threads for Poisson meshing (-1: all cores)", low=-1)
+                               "the trim stage removes)", low=0.0, flag="--mesh-trim")
+    normal_neighbours: int = option(16, "neighbours for each point's PCA normal", low=3,
+                                    flag="--mesh-normal-neighbours")
+    max_threads: int = option(-1, "threads for Poisson meshing (-1: all cores)", low=-1, flag="--mesh-max-threads")
 
 class MeshingError(Exception):
     pass

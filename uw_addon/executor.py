@@ -16,9 +16,9 @@ from __future__ import annotations
 import concurrent.futures
 from dataclasses import dataclass
 
-from ..log import get_logger
-from ..options import option
-from ..processes import WorkerPool
+from .log import get_logger
+from .options import option
+from .processes import WorkerPool
 
 logger = get_logger(__name__)
 
