@@ -16,23 +16,19 @@ import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from ..uw_addon import import_model
+from ..uw_addon.import_model.plan import ImportOptions
+from ..uw_addon.options import panel_options
 from ..uw_addon.blender import import_scene
 from ..uw_addon.progress import Cancelled, Progress
-from .arguments import fill_from_settings, with_arguments
+from .arguments import fill_from_settings, option_properties, with_arguments
 from .jobs import JobOperator, report_error
 
 LABEL = "Import COLMAP"
 ICON = "IMPORT"
 
 
-PHOTOS_HELP = "Each camera shows its photo as the background seen through it"
-POINTS_HELP = "The model's sparse points, coloured, as a point cloud"
-MESHES_HELP = "The workspace's fused.ply, meshed-poisson.ply and meshed-delaunay.ply"
 IMAGES_HELP = "The photos' folder (empty: found beside the model)"
-ANIMATE_HELP = "A camera flying through the poses, one frame per photo"
 POINT_SIZE_HELP = "Half the side of each point's little cube (0: a thousandth of the model's size)"
-CAMERAS_HELP = "One camera per registered photo, its pose and lens as COLMAP solved them"
-PLANES_HELP = "Each photo on a plane in front of its camera, filling its view (seen in every shading mode)"
 PLANE_DEPTH_HELP = "Distance of the image planes in front of their cameras (0: a tenth of the model's size)"
 UNDISTORT_HELP = ("Undistort a distorted model and its photos with pycolmap first and import the "
                   "pinhole result (else the pinhole part of the cameras is imported, with a warning)")
@@ -47,20 +43,16 @@ class UW_PG_import_settings(bpy.types.PropertyGroup):
     images_dir: bpy.props.StringProperty(
         name="Photos", subtype="DIR_PATH",
         description=IMAGES_HELP)
-    import_photos: bpy.props.BoolProperty(name="Photos as Backgrounds", default=True,
-                                          description=PHOTOS_HELP)
-    import_meshes: bpy.props.BoolProperty(name="Meshes", default=True, description=MESHES_HELP)
     point_size: bpy.props.FloatProperty(name="Point Size", default=0.0, min=0.0, unit="LENGTH",
                                         description=POINT_SIZE_HELP)
-    image_planes: bpy.props.BoolProperty(name="Image Planes", default=False, description=PLANES_HELP)
     image_plane_depth: bpy.props.FloatProperty(name="Plane Depth", default=0.0, min=0.0, unit="LENGTH",
                                                description=PLANE_DEPTH_HELP)
-    animate: bpy.props.BoolProperty(name="Camera Path", default=False, description=ANIMATE_HELP)
     undistort: bpy.props.BoolProperty(name="Undistort", default=False, description=UNDISTORT_HELP)
     undistort_dir: bpy.props.StringProperty(name="Undistort Into", subtype="DIR_PATH",
                                             description=UNDISTORT_DIR_HELP)
 
 
+UW_PG_import_settings.__annotations__.update(option_properties(ImportOptions, panel_options(ImportOptions)))
 Settings = UW_PG_import_settings
 # The panel's settings an import operator starts from.
 SHARED_SETTINGS = ("images_dir", "import_photos", "import_meshes", "point_size", "image_planes",
@@ -75,8 +67,7 @@ class _ImportOptions:
     bl_options = {"REGISTER", "UNDO"}
 
     # The panel's settings (SHARED_SETTINGS) are added to each subclass by with_arguments.
-    import_cameras: bpy.props.BoolProperty(name="Cameras", default=True, description=CAMERAS_HELP)
-    import_points: bpy.props.BoolProperty(name="Points", default=True, description=POINTS_HELP)
+    __annotations__ = option_properties(ImportOptions, ("import_cameras", "import_points"))
     # Set by invoke (the file browser): run as a modal job instead of blocking.
     as_job: bpy.props.BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"},
                                    description="Run in the background with progress (set by the file browser)")

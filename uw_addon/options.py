@@ -32,6 +32,7 @@ class Option:
     scale: int = 1                # the CLI and panel give value / scale (e.g. MB for a field in bytes)
     metavar: str | None = None
     presets: tuple = ()           # (value, label, description): the panel offers a number as this menu
+    off: str = ""                 # a bool's command-line switch that turns it off (e.g. --sparse), alone
 
     @property
     def values(self) -> tuple:
@@ -203,13 +204,16 @@ def add_arguments(parser, cls, names=None, dest_prefix: str = "", flags: dict | 
     for d in declared(cls):
         if names is not None and d.name not in names:
             continue
-        flag = flags.get(d.name) or flag_of(d)
+        flag = flags.get(d.name) or d.option.off or flag_of(d)
         default = defaults.get(d.name, d.default)
         shown = d.default if default is argparse.SUPPRESS else default
         keywords = dict(dest=dest_prefix + d.name, default=default, help=help_of(d, shown))
         if bool in d.kinds:  # --flag / --no-flag; a flag given as --no-x is that switch alone
-            action = "store_false" if flag.startswith("--no-") else argparse.BooleanOptionalAction
-            parser.add_argument(flag, action=action, **keywords)
+            if flag.startswith("--no-") or flag == d.option.off:  # the switch that turns it off, alone
+                keywords["help"] = f"switch off: {d.option.help}"
+                parser.add_argument(flag, action="store_false", **keywords)
+            else:
+                parser.add_argument(flag, action=argparse.BooleanOptionalAction, **keywords)
             continue
         if d.option.values:
             keywords["choices"] = d.option.values
@@ -240,10 +244,10 @@ def to_argv(obj, names=None, flags: dict | None = None) -> list:
         if names is not None and d.name not in names:
             continue
         value = getattr(obj, d.name)
-        flag = flags.get(d.name) or flag_of(d)
+        flag = flags.get(d.name) or d.option.off or flag_of(d)
         if value is None:
             continue
-        if isinstance(value, bool) and flag.startswith("--no-"):
+        if isinstance(value, bool) and (flag.startswith("--no-") or flag == d.option.off):
             argv += [] if value else [flag]
         elif isinstance(value, bool):
             argv.append(flag if value else "--no-" + flag[2:])

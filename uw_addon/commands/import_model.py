@@ -13,7 +13,8 @@ from .. import import_model
 from ..blender import import_scene, session
 from ..cli import CommandError
 from ..log import get_logger
-from . import number_in, output_file, output_folder
+from ..options import add_arguments, from_args
+from . import output_file, output_folder
 
 logger = get_logger(__name__)
 
@@ -25,36 +26,19 @@ def configure(parser):
                                       "or a workspace (sparse/0, dense/0/sparse, fused.ply, meshed-*.ply)")
     parser.add_argument("--blend", help="the .blend to write (added to when it exists); may be left out "
                                         "inside a Blender binary with a file open")
-    parser.add_argument("--images", help="the photos' folder (default: found beside the model)")
-    parser.add_argument("--no-photos", action="store_true", help="no background photos on the cameras")
-    parser.add_argument("--no-points", action="store_true", help="leave out the sparse point cloud")
-    parser.add_argument("--no-meshes", action="store_true", help="leave out fused.ply and meshed-*.ply")
-    parser.add_argument("--sparse", action="store_true",
-                        help="in a workspace, take sparse/0 even when the undistorted dense model is there")
-    parser.add_argument("--undistort", metavar="DIR",
-                        help="undistort a distorted model and its photos with pycolmap into DIR first, "
-                             "then import the exact pinhole result")
-    parser.add_argument("--animate", action="store_true",
-                        help="add a camera that flies through the poses, one frame per photo")
-    parser.add_argument("--point-radius", type=number_in(float, 0.0),
-                        help="point display radius (default: from the scene size)")
-    parser.add_argument("--name", help="collection name (default: the model or workspace folder name)")
+    add_arguments(parser, import_model.ImportOptions)
 
 
 def options_from_args(args) -> import_model.ImportOptions:
-    return import_model.ImportOptions(
-        path=args.model, images_dir=args.images, import_photos=not args.no_photos,
-        import_points=not args.no_points, import_meshes=not args.no_meshes,
-        prefer_undistorted=not args.sparse, undistort_dir=args.undistort, animate=args.animate,
-        point_radius=args.point_radius, name=args.name)
+    return from_args(import_model.ImportOptions, args, base=import_model.ImportOptions(path=args.model))
 
 
 def run(args, progress) -> dict:
     options = options_from_args(args)
     if args.blend:  # before the model is read: the .blend is written last
         output_file(args.blend, "--blend")
-    if args.undistort:
-        output_folder(args.undistort, "--undistort")
+    if options.undistort_dir:
+        output_folder(options.undistort_dir, "--undistort")
     try:  # the whole model is read and checked before Blender is touched
         plan = import_model.load(options, progress.sub(0.0, 0.7))
     except import_model.ModelImportError as error:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..options import option
 from ..deps import cv2 as _cv2
 from ..io.images import IMAGE_SUFFIXES, ImageError, read_photo
 from ..progress import null_progress
@@ -23,11 +24,12 @@ from . import quality
 
 @dataclass
 class EvalOptions:
-    pairs: str = "neighbours"  # neighbours | all | none
-    max_size: int = 1600  # long side at which SIFT runs (both sets alike)
-    ransac_px: float = 4.0
-    ratio: float = 0.8
-    quality: bool = True  # UCIQE and UIQM per image
+    pairs: str = option("neighbours", "which image pairs to match: neighbours in name order, all, or none",
+                        choices=("neighbours", "all", "none"))
+    max_size: int = option(1600, "long side SIFT runs at, both sets alike", low=64, unit="px")
+    ransac_px: float = option(4.0, "RANSAC threshold of the fundamental matrix", low=0.0, unit="px")
+    ratio: float = option(0.8, "Lowe's ratio test of the matches", low=0.0, high=1.0)
+    quality: bool = option(True, "UCIQE and UIQM per image", off="--no-quality")
 
 
 @dataclass

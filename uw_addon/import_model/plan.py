@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..options import option
 from ..deps import pycolmap as _pycolmap
 from ..geometry.camera import Camera, intrinsics
 from ..io import colmap, ply
@@ -38,18 +39,29 @@ class ModelImportError(Exception):
 @dataclass
 class ImportOptions:
     path: str                        # a model folder (cameras/images/points3D) or a workspace
-    images_dir: str | None = None    # where the photos are (default: found beside the model)
-    import_photos: bool = True       # photos as the cameras' background images
-    import_points: bool = True
-    import_meshes: bool = True       # fused.ply, meshed-poisson.ply, meshed-delaunay.ply
-    prefer_undistorted: bool = True  # a workspace's dense (undistorted, pinhole) model when its photos are there
-    undistort_dir: str | None = None  # undistort a distorted model with pycolmap into this folder first
-    animate: bool = False            # one extra camera flying through the poses (by image name)
-    point_radius: float | None = None  # point display radius (default: from the scene size)
-    import_cameras: bool = True      # one camera object per registered image
-    image_planes: bool = False       # each photo on a plane in front of its camera
-    image_plane_depth: float | None = None  # distance of those planes (default: a tenth of the scene size)
-    name: str | None = None          # collection name (default: the model or workspace folder name)
+    images_dir: str | None = option(None, "the photos' folder (unset: found beside the model)", flag="--images",
+                                    metavar="DIR")
+    import_photos: bool = option(True, "the photos as the cameras' background images", off="--no-photos",
+                                 panel="main", label="Photos as Backgrounds")
+    import_points: bool = option(True, "the sparse point cloud", off="--no-points", label="Points")
+    import_meshes: bool = option(True, "the workspace's fused.ply, meshed-poisson.ply and meshed-delaunay.ply",
+                                 off="--no-meshes", panel="main", label="Meshes")
+    prefer_undistorted: bool = option(True, "in a workspace, the undistorted dense model when its photos are "
+                                            "there (off: sparse/0)", off="--sparse")
+    undistort_dir: str | None = option(None, "undistort a distorted model and its photos with pycolmap into "
+                                             "this folder first, then import the exact pinhole result",
+                                       flag="--undistort", metavar="DIR")
+    animate: bool = option(False, "a camera that flies through the poses, one frame per photo", flag="--animate",
+                           panel="main", label="Camera Path")
+    point_radius: float | None = option(None, "point display radius (unset: from the scene size)", low=0.0,
+                                        metavar="R")
+    import_cameras: bool = option(True, "one camera per registered photo, its pose and lens as COLMAP solved "
+                                        "them", off="--no-cameras", label="Cameras")
+    image_planes: bool = option(False, "each photo on a plane in front of its camera, filling its view",
+                                panel="main", label="Image Planes")
+    image_plane_depth: float | None = option(None, "distance of the image planes in front of their cameras "
+                                                   "(unset: a tenth of the scene size)", low=0.0, metavar="D")
+    name: str | None = option(None, "collection name (unset: the model or workspace folder name)")
 
 
 @dataclass
