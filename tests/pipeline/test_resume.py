@@ -439,3 +439,22 @@ def test_a_copied_or_moved_folder_resumes_on_its_own_files(finished, photos, tmp
         links = _blend_links(copy / "model.blend")
         assert links and all(link.startswith(str(copy.resolve()) + os.sep) for link in links), links
         assert _tree_digest(tmp_path / ("moved-away" if moved else "original")) == before
+
+
+@pytestmark_slow
+def test_two_surface_stages_on_the_same_inputs_write_the_same_bytes(finished, tmp_path):
+    """Poisson on one thread (its default): the mesh, the OBJ and the pages are bit-identical."""
+    import hashlib
+    import shutil
+    digests = []
+    for run in ("a", "b"):
+        workspace = tmp_path / run
+        shutil.copytree(finished[0] / "workspace", workspace, symlinks=True)
+        shutil.rmtree(workspace / "textured")
+        (workspace / "meshed-poisson.ply").unlink()
+        result = run_cli("surface", workspace, "--page-size", "256", "--pages", "1", "--mesh-depth", "6",
+                         "--json", timeout=600)
+        assert result.returncode == 0, result.stderr[-3000:]
+        files = [workspace / "meshed-poisson.ply", *sorted((workspace / "textured").glob("textured.*"))]
+        digests.append({path.name: hashlib.sha256(path.read_bytes()).hexdigest() for path in files})
+    assert digests[0] == digests[1] and len(digests[0]) >= 4, digests

@@ -31,7 +31,9 @@ class MeshOptions:
                                "the trim stage removes)", low=0.0, flag="--mesh-trim")
     normal_neighbours: int = option(16, "neighbours for each point's PCA normal", low=3,
                                     flag="--mesh-normal-neighbours")
-    max_threads: int = option(-1, "threads for Poisson meshing (-1: all cores)", low=-1, flag="--mesh-max-threads")
+    # why: docs/decisions/poisson-one-thread.md
+    max_threads: int = option(1, "threads for Poisson meshing (-1: all cores; one thread gives the same mesh "
+                                 "every run)", low=-1, flag="--mesh-max-threads")
 
 class MeshingError(Exception):
     pass
