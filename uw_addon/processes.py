@@ -96,7 +96,7 @@ class WorkerPool(concurrent.futures.ProcessPoolExecutor):
 _CHILD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-def run_in_child(function, args, progress: Progress, poll: float = 0.1):
+def run_in_child(function, args, progress: Progress, poll: float = 0.1, child_progress: bool = False):
     """``function(*args)`` in a spawned child process that a cancel kills at once.
 
     For native work that honours no cancel for a long time: the child is killed within
@@ -104,27 +104,33 @@ def run_in_child(function, args, progress: Progress, poll: float = 0.1):
     raised. It returns what ``function`` returned (picklable), re-raises its exception,
     and raises RuntimeError if the child dies (a native crash). The child ignores Ctrl-C
     and SIGTERM (the parent decides), gets COLMAP's log level from this process, and
-    exits if this process dies.
+    exits if this process dies. With ``child_progress``, ``function`` gets a
+    :class:`~uw_addon.progress.Progress` as its last argument, whose updates reach
+    ``progress`` here.
     """
     context = multiprocessing.get_context("spawn")
     receiver, sender = context.Pipe(duplex=False)
-    child = context.Process(target=_child_main, args=(sender, function, args, log.verbosity()),
-                            daemon=True)
+    child = context.Process(target=_child_main,
+                            args=(sender, function, args, log.verbosity(), child_progress), daemon=True)
     with signals_held(_CHILD_SIGNALS):
         child.start()
     sender.close()
     try:
-        while not receiver.poll(poll):
-            progress.check()
-        try:
-            status, value = receiver.recv()
-        except EOFError:  # died without a word
-            child.join()
-            progress.check()
-            code = child.exitcode
-            how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-            raise RuntimeError(f"{getattr(function, '__name__', 'the work')} crashed in its child "
-                               f"process ({how})") from None
+        while True:
+            while not receiver.poll(poll):
+                progress.check()
+            try:
+                status, value = receiver.recv()
+            except EOFError:  # died without a word
+                child.join()
+                progress.check()
+                code = child.exitcode
+                how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+                raise RuntimeError(f"{getattr(function, '__name__', 'the work')} crashed in its child "
+                                   f"process ({how})") from None
+            if status != "progress":
+                break
+            progress.update(*value)
     finally:
         if child.is_alive():
             child.kill()
@@ -135,10 +141,12 @@ def run_in_child(function, args, progress: Progress, poll: float = 0.1):
     return value
 
 
-def _child_main(sender, function, args, verbosity):
+def _child_main(sender, function, args, verbosity, child_progress):
     _ignore_signals(_CHILD_SIGNALS)
     _follow_parent()
     log.set_colmap_level(verbosity)
+    if child_progress:
+        args = (*args, Progress(on_update=lambda fraction, message: sender.send(("progress", (fraction, message)))))
     try:
         outcome = ("ok", function(*args))
     except Exception as error:  # noqa: BLE001 - handed to the parent, which raises it
