@@ -363,8 +363,9 @@ def _read_float_image(bpy, path) -> np.ndarray:
     return pixels.reshape(height, width, -1)[::-1, :, 0].copy()
 
 
-def render_views(bpy, images_dir, depth_dir):
-    """Render every survey pose (PNG) and its Z pass; return (cameras, depths)."""
+def render_views(bpy, images_dir, depth_dir, poses=None):
+    """Render every pose (PNG) and its Z pass; return (cameras, depths). ``poses``: (centre,
+    target, up hint) triples, :func:`survey_poses` by default."""
     from mathutils import Matrix
     scene = bpy.context.scene
     data = bpy.data.cameras.new("survey camera")
@@ -377,7 +378,7 @@ def render_views(bpy, images_dir, depth_dir):
     output = _depth_output(bpy, scene, depth_dir)
     images_dir.mkdir(parents=True, exist_ok=True)
     cameras, depths = [], []
-    for k, (centre, target, up) in enumerate(survey_poses()):
+    for k, (centre, target, up) in enumerate(survey_poses() if poses is None else poses):
         name = f"view_{k:02d}"
         matrix = look_at(centre, target, up)
         camera.matrix_world = Matrix(matrix.tolist())
