@@ -131,6 +131,9 @@ def draw(layout, context):
     col.prop(settings, "matcher")
     if settings.matcher == "sequential":
         col.prop(settings, "sequential_overlap")
+        col.prop(settings, "loop_detection")
+    elif settings.matcher in ("auto", "vocabtree"):  # auto retrieves with the tree on large surveys
+        col.prop(settings, "vocabtree_images")
     layout.prop(settings, "undistort")
     row = layout.row(align=True)
     row.enabled = settings.undistort

@@ -1,23 +1,26 @@
 """Photos in, a standard COLMAP workspace out (pycolmap, CPU).
 
 ``run_reconstruct(images, workspace, options, progress)`` runs SIFT extraction,
-matching, mapping and the iterative reprojection filter
+matching (:mod:`.matching`), mapping and the iterative reprojection filter
 (:mod:`.reproj_filter`), and writes what COLMAP's GUI, OpenMVS and others open::
 
     workspace/database.db
+    workspace/vocab_tree.bin                           (the survey's own, if a matcher used one)
     workspace/sparse/0/{cameras,images,points3D}.bin   (the filtered model)
     workspace/dense/{images,sparse,stereo}             (undistorted, if asked for)
 
 SIFT's resolution and limits come from a sparse quality (:data:`SPARSE_QUALITIES`).
 All the work happens in a hidden temporary folder inside the workspace, moved into
 place only at the end: a failed or cancelled run never leaves a workspace that looks
-complete. In a re-used workspace, meshes and textures made from the previous model go to
+complete. The database a killed run leaves there is taken up by the next run on the same
+photos and options, whose features and matched pairs it reuses. In a re-used workspace, meshes and textures made from the previous model go to
 ``stale-outputs/`` (the warnings say so): they would not match the new one.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -29,10 +32,11 @@ from ..deps import pycolmap as _pycolmap
 from ..io.files import walk_files
 from ..options import OptionError, option, validate
 from ..io.images import PHOTO_SUFFIXES, ImageError, image_size
-from ..processes import available_memory, run_in_child
+from ..processes import available_memory
 from ..progress import Cancelled, Progress, cancellation_token, null_progress
 from ..recolour.backup import relocate_backups
 from .mapping_failure import explain as explain_mapping_failure
+from .matching import AUTO_EXHAUSTIVE_MAX, VOCAB_TREE_FILE, match_photos
 from .reproj_filter import FilterOptions, filter_reconstruction, observation_rms
 
 # (value, label, description): the choices as the panel shows them. The camera models are COLMAP's
@@ -50,11 +54,16 @@ CAMERA_MODEL_CHOICES = (("SIMPLE_PINHOLE", "Simple Pinhole", "f, cx, cy"), ("PIN
 CAMERA_SHARING_CHOICES = (("single", "Single", "One camera for all photos (one per photo size)"),
                           ("per-folder", "Per Folder", "One camera per sub-folder"),
                           ("per-image", "Per Photo", "One camera per photo"))
-MATCHER_CHOICES = (("exhaustive", "Exhaustive", "Every pair of photos"),
+MATCHER_CHOICES = (("auto", "Auto", f"Exhaustive up to {AUTO_EXHAUSTIVE_MAX} photos, Vocabulary Tree above"),
+                   ("exhaustive", "Exhaustive", "Every pair of photos"),
+                   ("vocabtree", "Vocabulary Tree", "Each photo with the photos that look most like it "
+                                                    "(a tree built from the survey's own features)"),
                    ("sequential", "Sequential", "Neighbours in file order (video-like surveys)"),
                    ("spatial", "Spatial", "Neighbours by GPS position (needs GPS in EXIF)"))
 MAPPER_CHOICES = (("incremental", "Incremental", "COLMAP's incremental mapper"),
                   ("global", "Global", "COLMAP's global mapper (GLOMAP)"))
+# Beside the staging database: what it was made from (:func:`_made_from`).
+MADE_FROM_FILE = "database.json"
 # Peak memory of COLMAP's CPU SIFT per pixel of the extracted photo
 # (why: docs/decisions/sparse-sift-memory.md).
 SIFT_BYTES_PER_PIXEL = 300
@@ -105,11 +114,17 @@ class ReconstructOptions:
     guided_matching: bool = option(False, "re-match guided by the two-view geometry (on the CPU it costs about "
                                           "20x the time and GBs of memory per pair at high keypoint counts)",
                                    panel="advanced")
-    matcher: str = option("exhaustive", "photo pairs to match: all, neighbours in name order (video-like "
-                                        "surveys), or by GPS in the EXIF", choices=MATCHER_CHOICES,
-                          panel="main", label="Matcher")
+    # why: docs/decisions/matcher-default.md
+    matcher: str = option("auto", "photo pairs to match: by photo count, all, the most similar ones "
+                                  "(vocabulary tree), neighbours in name order (video-like surveys), or "
+                                  "by GPS in the EXIF", choices=MATCHER_CHOICES, panel="main", label="Matcher")
     sequential_overlap: int = option(10, "sequential matcher: neighbours per photo", low=1, metavar="N",
                                      panel="main", label="Overlap")
+    loop_detection: bool = option(False, "sequential matcher: also match every 10th photo with the "
+                                         "photos that look most like it (a dive that comes back over the "
+                                         "same ground)", panel="main")
+    vocabtree_images: int = option(100, "vocabulary-tree matcher: the most similar photos each photo is "
+                                        "matched with", low=1, metavar="N", panel="main", label="Similar Photos")
     mapper: str = option("incremental", "incremental or COLMAP's global mapper", choices=MAPPER_CHOICES,
                          panel="advanced", label="Mapper")
     filter: FilterOptions = field(default_factory=FilterOptions)
@@ -143,6 +158,8 @@ class ReconstructResult:
     skipped: list = field(default_factory=list)        # [{"file", "error"}] unreadable photos
     warnings: list = field(default_factory=list)
     phase_seconds: dict = field(default_factory=dict)
+    matcher: str = ""              # the matcher that ran ("auto" resolved)
+    matched_pairs: int = 0         # photo pairs the matcher chose
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -255,6 +272,38 @@ def extraction_plan(largest, max_image_size, threads, available):
                         f"needs about {per_photo / 2**30:.1f} GB; {available / 2**30:.1f} GB free)")
 
 
+def _made_from(images_dir: Path, sizes: dict, options) -> dict:
+    """What a database's photos and features are made from: the photos (size and time of each
+    file) and the options SIFT and the cameras depend on."""
+    photos = {}
+    for name in sorted(sizes):
+        stat = (images_dir / name).stat()
+        photos[name] = [stat.st_size, stat.st_mtime_ns]
+    return {"images": str(images_dir), "photos": photos,
+            **{key: getattr(options, key) for key in ("camera_model", "camera_sharing", "max_image_size",
+                                                       "max_num_features")}}
+
+
+def _take_up_killed_run(workspace: Path, staging: Path, made_from: dict) -> bool:
+    """Move into ``staging`` the database a killed run left in its staging folder (the newest
+    one made from ``made_from``), for its features and matched pairs; delete every staging
+    folder a killed run left. True if a database was taken up."""
+    stale = sorted((folder for folder in workspace.glob(".uw-reconstruct.*.part") if folder != staging),
+                   key=lambda folder: folder.stat().st_mtime, reverse=True)
+    taken = False
+    for folder in stale:
+        record = folder / MADE_FROM_FILE
+        if not taken and (folder / "database.db").is_file() and record.is_file():
+            with contextlib.suppress(OSError, ValueError):
+                if json.loads(record.read_text(encoding="utf-8")) == made_from:
+                    os.replace(record, staging / MADE_FROM_FILE)
+                    for part in folder.glob("database.db*"):  # SQLite's -wal holds the last commits
+                        os.replace(part, staging / part.name)
+                    taken = True
+        shutil.rmtree(folder, ignore_errors=True)
+    return taken
+
+
 def _extract(database, images_dir, names, largest, options, progress, warnings):
     """SIFT features, a few photos per call, for per-photo progress and cancel."""
     pycolmap = _pycolmap()
@@ -278,31 +327,6 @@ def _extract(database, images_dir, names, largest, options, progress, warnings):
             pycolmap.extract_features(database, images_dir, names[start:start + batch],
                                       pycolmap.CameraMode.SINGLE, reader, extraction,
                                       cancellation_token=token)
-
-
-def _match(database, options, num_images, progress):
-    """Match in a child process, which a cancel kills at once: COLMAP's matcher checks its
-    cancellation token only between blocks of up to 50 x 50 photos (see
-    docs/decisions/sparse-matching-child-process.md). A killed matcher leaves the staging
-    database half-written, which the caller deletes with the rest of the staging folder."""
-    progress.update(0.0, f"{options.matcher} matching of {num_images} photos")
-    run_in_child(_match_in_child, (str(database), options), progress)
-
-
-def _match_in_child(database, options):
-    pycolmap = _pycolmap()
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = options.num_threads
-    matching.guided_matching = options.guided_matching
-    matching.max_num_matches = options.max_num_matches
-    if options.matcher == "exhaustive":
-        pycolmap.match_exhaustive(database, matching)
-    elif options.matcher == "sequential":
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = options.sequential_overlap
-        pycolmap.match_sequential(database, matching, pairing)
-    else:
-        pycolmap.match_spatial(database, matching)
 
 
 def _map(database, images_dir, output, options, num_images, progress):
@@ -445,33 +469,45 @@ def run_reconstruct(images, workspace, options: ReconstructOptions | None = None
     phases["check"] = round(time.perf_counter() - started, 3)
 
     workspace.mkdir(parents=True, exist_ok=True)
-    for stale in workspace.glob(".uw-reconstruct.*.part"):  # left by a killed run
-        shutil.rmtree(stale, ignore_errors=True)
     staging = Path(tempfile.mkdtemp(prefix=".uw-reconstruct.", suffix=".part", dir=workspace))
     try:
         database = staging / "database.db"
+        made_from = _made_from(images_dir, sizes, options)
+        resumed = _take_up_killed_run(workspace, staging, made_from)
         with _phase(phases, "extract", images_dir):
-            pycolmap.Database.open(database).close()  # import_images wants an existing database
-            _import(database, images_dir, sizes, options, warnings)
+            if not resumed:
+                pycolmap.Database.open(database).close()  # import_images wants an existing database
+                _import(database, images_dir, sizes, options, warnings)
+                (staging / MADE_FROM_FILE).write_text(json.dumps(made_from), encoding="utf-8")
             _check_gps(database, images_dir, options, warnings)
             with contextlib.closing(pycolmap.Database.open(database)) as db:
-                in_database = {image.name for image in db.read_all_images()}
+                images = db.read_all_images()
+                in_database = {image.name for image in images}
+                extracted = {image.name for image in images if db.exists_keypoints(image.image_id)
+                             and db.exists_descriptors(image.image_id)}
+                reused_pairs = db.num_verified_image_pairs()
                 num_cameras = db.num_cameras()
             for name in sorted(set(sizes) - in_database):
                 warnings.append(f"skipped {images_dir / name}: COLMAP could not read it")
+            if resumed:
+                warnings.append(f"resumed a killed run's work: the features of {len(extracted)} photos "
+                                f"and {reused_pairs} matched pairs")
             largest = max(sizes.values(), key=lambda size: size[0] * size[1])
-            _extract(database, images_dir, sorted(in_database), largest, options,
+            _extract(database, images_dir, sorted(in_database - extracted), largest, options,
                      progress.sub(0.03, 0.45), warnings)
 
         with _phase(phases, "match", images_dir):
-            _match(database, options, len(in_database), progress.sub(0.45, 0.65))
+            # The tree lives in the workspace, not the staging folder: made once, kept across runs.
+            matched = match_photos(database, options, len(in_database), workspace / VOCAB_TREE_FILE,
+                                   progress.sub(0.45, 0.65))
 
         with _phase(phases, "map", images_dir):
             model, num_models = _map(database, images_dir, staging / "mapped", options,
                                      len(in_database), progress.sub(0.65, 0.85))
         if model is None or model.num_reg_images() < 2:
             progress.update(0.85, "no model: measuring why")
-            reason, message = explain_mapping_failure(database, images_dir, len(in_database), options.matcher)
+            reason, message = explain_mapping_failure(database, images_dir, len(in_database),
+                                                      matched["matcher"])
             raise ReconstructError(message, reason)
         if num_models > 1 and model.num_reg_images() < len(in_database):
             warnings.append(f"COLMAP made {num_models} separate models; kept the largest "
@@ -510,7 +546,7 @@ def run_reconstruct(images, workspace, options: ReconstructOptions | None = None
         workspace=str(workspace), images_path=str(images_dir), cameras=num_cameras,
         points_before_filter=points_before,
         unregistered=sorted(in_database - registered_names), skipped=skipped, warnings=warnings,
-        phase_seconds=phases)
+        phase_seconds=phases, matcher=matched["matcher"], matched_pairs=matched["pairs"])
     progress.update(1.0, f"{result.registered}/{result.images} photos registered, "
                          f"{result.points} points, RMS {rms_after:.3f} px")
     return result
