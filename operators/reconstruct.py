@@ -132,8 +132,6 @@ def draw(layout, context):
     if settings.matcher == "sequential":
         col.prop(settings, "sequential_overlap")
         col.prop(settings, "loop_detection")
-    elif settings.matcher in ("auto", "vocabtree"):  # auto retrieves with the tree on large surveys
-        col.prop(settings, "vocabtree_images")
     layout.prop(settings, "undistort")
     row = layout.row(align=True)
     row.enabled = settings.undistort
@@ -152,6 +150,7 @@ def draw_advanced(layout, context):
     settings = context.scene.uw.reconstruct
     col = layout.column(align=True)
     col.prop(settings, "camera_sharing")
+    col.prop(settings, "vocabtree_images")  # auto's matcher on large surveys too
     col.prop(settings, "mapper")
     col = layout.column(align=True)
     col.label(text="Detail")

@@ -124,7 +124,8 @@ class ReconstructOptions:
                                          "photos that look most like it (a dive that comes back over the "
                                          "same ground)", panel="main")
     vocabtree_images: int = option(100, "vocabulary-tree matcher: the most similar photos each photo is "
-                                        "matched with", low=1, metavar="N", panel="main", label="Similar Photos")
+                                        "matched with", low=1, metavar="N", panel="advanced",
+                                   label="Similar Photos")
     mapper: str = option("incremental", "incremental or COLMAP's global mapper", choices=MAPPER_CHOICES,
                          panel="advanced", label="Mapper")
     filter: FilterOptions = field(default_factory=FilterOptions)
