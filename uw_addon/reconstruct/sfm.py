@@ -13,8 +13,9 @@ SIFT's resolution and limits come from a sparse quality (:data:`SPARSE_QUALITIES
 All the work happens in a hidden temporary folder inside the workspace, moved into
 place only at the end: a failed or cancelled run never leaves a workspace that looks
 complete. The database a killed run leaves there is taken up by the next run on the same
-photos and options, whose features and matched pairs it reuses. In a re-used workspace, meshes and textures made from the previous model go to
-``stale-outputs/`` (the warnings say so): they would not match the new one.
+photos and options, whose features and matched pairs it reuses. In a re-used workspace,
+meshes and textures made from the previous model go to ``stale-outputs/`` (the warnings say
+so): they would not match the new one.
 """
 
 from __future__ import annotations
