@@ -555,6 +555,25 @@ def test_a_cli_run_killed_after_each_replace_is_settled_by_a_plain_rerun(empty_b
     assert all(p.read_bytes() == originals[p] for p in paths)
 
 
+def test_restore_after_a_killed_run_lists_what_it_undid(empty_blend, tmp_path, capsys):
+    """--restore after a run killed half-way: the originals back, and "undone" names the textures the
+    killed run had replaced (put back from the backup first), as the README promises."""
+    bpy = empty_blend
+    blend, paths, originals = _big_scene(bpy, tmp_path / "killed")
+    argv = ["recolour", "--blend", str(blend), "--object", "Big"]
+    _kill_after_replace(paths, 2, f"""
+        import runpy
+        sys.argv = ["uw_addon", *{argv!r}]
+        runpy.run_module("uw_addon", run_name="__main__", alter_sys=True)
+    """)
+    changed = sorted(str(p) for p in paths if p.read_bytes() != originals[p])
+    assert len(changed) == 2
+    code, out, err = _cli(capsys, *argv, "--restore")
+    assert code == 0, err
+    assert sorted(out["undone"]) == changed
+    assert all(p.read_bytes() == originals[p] for p in paths)
+
+
 def test_an_interrupted_second_run_is_undone_to_the_first_runs_output(tmp_path):
     """After a complete run at strength 0.5, a second one is killed after two of four replaces: the
     re-run puts back the first run's output (not the originals), so it equals an uninterrupted

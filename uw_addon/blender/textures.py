@@ -357,10 +357,10 @@ def run_core(gathered: Gathered, options: RecolourOptions, progress=None):
 
 def restore_objects(objects, progress=None, backup_dir=None) -> dict:
     """Bring back the originals of the objects' textures: files from their backup folders, packed
-    images from their copies in the .blend. Returns restored/unchanged/failed lists."""
+    images from their copies in the .blend. Returns restored/unchanged/failed/undone lists."""
     import bpy  # lazy: the core imports without Blender
     gathered = gather(objects)
-    summary = {"restored": [], "unchanged": [], "failed": [], "backup": [], "warnings": []}
+    summary = {"restored": [], "unchanged": [], "failed": [], "backup": [], "warnings": [], "undone": []}
     folders = [Path(backup_dir)] if backup_dir else []
     for page in gathered.pages if not backup_dir else ():
         if page.path is not None:
@@ -371,7 +371,7 @@ def restore_objects(objects, progress=None, backup_dir=None) -> dict:
         if not (folder / MANIFEST).is_file():
             continue
         done = restore(folder, progress, only=[p.path for p in gathered.pages if p.path is not None])
-        for key in ("restored", "unchanged", "failed", "warnings"):
+        for key in ("restored", "unchanged", "failed", "warnings", "undone"):
             summary[key] += done[key]
         summary["backup"].append(str(folder))
     reloaded = set()

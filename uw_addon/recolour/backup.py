@@ -384,7 +384,8 @@ def restore(backup_dir, progress: Progress | None = None, only=None) -> dict:
     ``only``: restore just these texture paths (other objects' textures may share the folder).
     An interrupted run recorded there is settled first (:func:`settle_interrupted`), so the
     textures left out of ``only`` are not left half recoloured.
-    Returns ``{"restored": [...], "unchanged": [...], "failed": [{"image", "reason"}], "warnings": [...]}``.
+    Returns ``{"restored": [...], "unchanged": [...], "failed": [{"image", "reason"}], "warnings": [...],
+    "undone": [...]}`` (``undone``: the textures of an interrupted run that were put back first).
     """
     progress = progress or null_progress()
     folder = Path(backup_dir)
@@ -398,9 +399,10 @@ def restore(backup_dir, progress: Progress | None = None, only=None) -> dict:
                 others.enter_context(locked(other))
                 held.add(other)
 
-        line, _ = settle_interrupted(folder, lock)
+        line, undone = settle_interrupted(folder, lock)
         summary = _restore(folder, progress, only)
         summary["warnings"] = [line] if line else []
+        summary["undone"] = [str(path) for path in undone]  # an interrupted run's textures, put back first
         return summary
 
 
