@@ -180,6 +180,39 @@ def test_udim_tiles_and_packed_images(empty_blend, tmp_path):
     assert [p.read_bytes() for p in tile_files] == tile_bytes
 
 
+def test_a_udim_image_with_a_tile_missing_is_recoloured_whole_or_not_at_all(empty_blend, tmp_path):
+    """One tile's file gone: none of the image's tiles is written (a tile alone would leave a seam).
+    The tile back, one run recolours both with one global estimate: both end neutral together."""
+    from uw_addon.blender.textures import recolour_objects
+    from uw_addon.recolour.options import RecolourError
+    bpy = empty_blend
+    pages, _ = cast_pages(128)
+    tiles = [tmp_path / f"hull.{tile}.png" for tile in (1001, 1002)]
+    for k, path in enumerate(tiles):
+        cv2.imwrite(str(path), pages[k])
+    tiled = bpy.data.images.load(str(tiles[0]))
+    tiled.source = "TILED"
+    tiled.filepath = str(tmp_path / "hull.<UDIM>.png")
+    tiled.tiles.new(tile_number=1002)
+    obj = textured_object(bpy, "Hull", [tiled], rects=RECTS[:1], through_group=(False,))
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers[0].uv.foreach_get("vector", uv)
+    uv = uv.reshape(-1, 2)
+    half = np.arange(len(obj.data.polygons))[len(obj.data.polygons) // 2:]
+    uv[(half[:, None] * 4 + np.arange(4)).ravel(), 0] += 1.0  # half the faces on tile 1002
+    obj.data.uv_layers[0].uv.foreach_set("vector", uv.ravel())
+    first = tiles[0].read_bytes()
+    kept = tiles[1].read_bytes()
+    tiles[1].unlink()
+    with pytest.raises(RecolourError, match="tile 1002: missing on disk"):
+        recolour_objects([obj])
+    assert tiles[0].read_bytes() == first and not (tmp_path / "uw_recolour_backup").exists()
+    tiles[1].write_bytes(kept)
+    result, _ = recolour_objects([obj])
+    assert sorted(result.written) == ["hull.1001.png", "hull.1002.png"]
+    assert np.hypot(*result.cast_after) <= 0.5
+
+
 def test_operators_recolour_then_restore(scene):
     bpy, obj, paths, masks = scene
     originals = {p: p.read_bytes() for p in paths}

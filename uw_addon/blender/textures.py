@@ -22,6 +22,7 @@ from ..geometry.raster import coverage_mask, udim_offset
 from ..recolour.backup import default_backup_dir, restore
 from ..recolour.engine import recolour
 from ..recolour.options import MANIFEST, RecolourError, RecolourOptions, TexturePage
+from ..recolour.pages import check_page
 
 COLOUR_SHADERS = {"BSDF_DIFFUSE", "EMISSION", "BSDF_TRANSLUCENT", "SUBSURFACE_SCATTERING", "BACKGROUND"}
 FORMAT_SUFFIX = {"PNG": ".png", "JPEG": ".jpg", "TIFF": ".tif", "OPEN_EXR": ".exr", "OPEN_EXR_MULTILAYER": ".exr",
@@ -254,12 +255,20 @@ def _add_pages(out: Gathered, image, uv, options: RecolourOptions):
             out.skipped.append((name, "packed UDIM images are not supported: unpack them first"))
             return
         template = bpy.path.abspath(image.filepath, library=image.library)
-        for tile in image.tiles:
-            path = Path(tile_path(template, tile.number))
-            page = TexturePage(path.name, path=path,
-                               coverage=_cover(uv, options.erode_px, tile.number), linear=linear)
+        tiles = [(tile.number, TexturePage(Path(tile_path(template, tile.number)).name,
+                                           path=Path(tile_path(template, tile.number)),
+                                           coverage=_cover(uv, options.erode_px, tile.number), linear=linear))
+                 for tile in image.tiles]
+        # Its tiles are one texture: recoloured together or not at all (one tile alone would leave a seam,
+        # and a later run with the tile back would measure a half-neutral cast).
+        refused = [(number, reason) for number, page in tiles if (reason := check_page(page))]
+        if refused:
+            number, reason = refused[0]
+            out.skipped.append((name, f"tile {number}: {reason}; none of its {len(tiles)} tiles is recoloured"))
+            return
+        for number, page in tiles:
             out.pages.append(page)
-            out.targets[id(page)] = (image, tile.number)
+            out.targets[id(page)] = (image, number)
         return
     if image.source != "FILE":
         out.skipped.append((name, f"a {image.source.lower()} image, not a file: save or pack it first"))
