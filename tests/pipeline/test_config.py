@@ -69,3 +69,19 @@ def test_a_shading_no_material_has_is_refused_before_any_stage(tmp_path):
     result = run_cli("pipeline", ROOT / "samples" / "pool" / "images", "--out", out, "--config", cfg, timeout=60)
     assert result.returncode == 1 and "shading 'flat'" in result.stderr, result.stderr[-2000:]
     assert not out.exists()
+
+
+def test_a_byte_order_mark_and_an_array_of_tables_are_read_or_named(tmp_path):
+    """A file saved with a UTF-8 byte-order mark reads as the same config; ``[[pipeline]]`` (an array
+    of tables) is refused with its own message, naming the file and line."""
+    marked = tmp_path / "marked.toml"
+    marked.write_bytes("\ufeff[texture]\npage_size = 2048\n".encode("utf-8"))
+    assert config.read_config(marked) == {"texture": {"page_size": 2048}}
+    array = tmp_path / "array.toml"
+    array.write_text("# run\n[[pipeline]]\ntrim = false\n", encoding="utf-8")
+    try:
+        config.read_config(array)
+    except config.ConfigError as error:
+        assert f"{array}:2: [[pipeline]] is an array of tables; the config has one [pipeline]" == str(error)
+    else:
+        raise AssertionError("[[pipeline]] was read")
