@@ -70,7 +70,7 @@ def defaults() -> dict:
 
 # --- reading -------------------------------------------------------------------------------
 
-_HEADER = re.compile(r"^\s*\[\s*([A-Za-z0-9_.\-\s\"]+?)\s*\]")
+_HEADER = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\-\s\"]+?)\s*\]\]?")  # [table], or [[table]] to name
 _KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
 
 
